@@ -1,0 +1,736 @@
+"""The plant interface: what Safe ES tunes, and what a study checks it against.
+
+A *plant* maps a setting θ ∈ Rⁿ of n knobs to a measured cost J (scalar) and
+m measured safety metrics h ∈ Rᵐ (safe where every hᵢ ≥ 0). The interface is
+small and Gymnasium-like:
+
+``reset(*, seed)``
+    re-seed the measurement noise.
+``measure(theta, *, t)``
+    J and h as a machine would report them (noise, averaging, drift).
+``exact(theta, *, t)``  (model plants only)
+    J, h, ∇J, ∇h without noise, for checking what ES estimates.
+``envelope(theta, *, t)`` (beamline plants only)
+    beam sizes along the line.
+``optimum(start, *, constrained, t)`` (model plants only)
+    the true (constrained) optimum near ``start`` found by IPOPT.
+
+Shapes: one setting θ of shape ``(n,)`` gives J of shape ``()`` and h of shape
+``(m,)``; a batch of shape ``(B, n)`` gives J ``(B,)`` and h ``(B, m)``;
+gradients are ``(n,)``/``(B, n)`` for J and ``(m, n)``/``(B, m, n)`` for h.
+
+:class:`CasadiPlant` implements ``exact``, batching and ``optimum`` once for
+every plant written as a CasADi graph; a concrete plant only builds the graph.
+Run any plant, built-in or your own, through :func:`cbf_tune.check_plant`.
+"""
+
+from __future__ import annotations
+
+import logging
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+
+from ._validation import finite_array, positive, theta_batch
+from .errors import BoundsError, ParameterError, PlantError, ShapeError
+
+__all__ = [
+    "CasadiPlant",
+    "Envelope",
+    "Exact",
+    "Knob",
+    "LinearDrift",
+    "Measurement",
+    "Optimum",
+    "Plant",
+    "SignalInfo",
+    "SineDrift",
+]
+
+log = logging.getLogger(__name__)
+
+DriftFn = Callable[[float], Any]
+
+
+@dataclass(frozen=True)
+class Knob:
+    """One tuning parameter (a machine channel).
+
+    Attributes
+    ----------
+    name : str
+        Channel name, e.g. ``"AQM1"`` or ``"TBSM402P01"``.
+    unit : str
+        Unit of θ for this knob (``"1"`` for a dimensionless fraction).
+    default : float
+        Default (nominal) setting, in ``unit``.
+    lower, upper : float
+        Allowed range of the setting, in ``unit``.
+    description : str
+        What the knob is.
+    scale : float
+        Physical value = θ · ``scale`` in ``physical_unit`` (1 if θ is already physical).
+    physical_unit : str
+        Unit of the physical value (e.g. ``"T/m"``).
+    """
+
+    name: str
+    unit: str
+    default: float
+    lower: float
+    upper: float
+    description: str = ""
+    scale: float = 1.0
+    physical_unit: str = ""
+
+    def __post_init__(self) -> None:
+        vals = (self.default, self.lower, self.upper, self.scale)
+        if not all(np.isfinite(v) for v in vals):
+            raise ParameterError(f"knob {self.name!r}: default, bounds and scale must be finite")
+        if not self.lower < self.upper:
+            raise ParameterError(
+                f"knob {self.name!r}: lower bound {self.lower} must be below upper {self.upper}"
+            )
+        if not self.lower <= self.default <= self.upper:
+            raise ParameterError(
+                f"knob {self.name!r}: default {self.default} outside [{self.lower}, {self.upper}]"
+            )
+
+
+@dataclass(frozen=True)
+class SignalInfo:
+    """Name, unit and meaning of a measured signal (J, an h row, or a diagnostic)."""
+
+    name: str
+    unit: str
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What a plant reports for a setting.
+
+    Attributes
+    ----------
+    J : ndarray, shape () or (B,)
+        Cost.
+    h : ndarray, shape (m,) or (B, m)
+        Safety metrics (safe where ≥ 0).
+    signals : dict[str, ndarray]
+        Raw measured signals (each shape () or (B,)), e.g. ``b``, ``I_c``.
+    t : float
+        Time of the measurement [s].
+    """
+
+    J: np.ndarray
+    h: np.ndarray
+    signals: dict[str, np.ndarray]
+    t: float = 0.0
+
+
+@dataclass(frozen=True)
+class Exact:
+    """Noise-free values and exact gradients from the model.
+
+    Attributes
+    ----------
+    J : ndarray, shape () or (B,)
+    h : ndarray, shape (m,) or (B, m)
+    grad_J : ndarray, shape (n,) or (B, n)
+        ∂J/∂θ in units of J per knob unit.
+    grad_h : ndarray, shape (m, n) or (B, m, n)
+        ∂hᵢ/∂θⱼ.
+    signals : dict[str, ndarray]
+        Noise-free diagnostics.
+    t : float
+        Time [s] at which the (possibly drifting) model was evaluated.
+    """
+
+    J: np.ndarray
+    h: np.ndarray
+    grad_J: np.ndarray
+    grad_h: np.ndarray
+    signals: dict[str, np.ndarray]
+    t: float = 0.0
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """RMS beam sizes along the line.
+
+    Attributes
+    ----------
+    s : ndarray, shape (N,)
+        Longitudinal position [m].
+    sigma_x, sigma_y : ndarray, shape (N,) or (B, N)
+        RMS beam sizes [m].
+    aperture : ndarray, shape (N,) or None
+        Aperture radius [m] along s, where the model has one.
+    elements : list of (name, s_start, s_end, kind)
+        Lattice elements for drawing (kind: ``"quad"``, ``"steerer"``, ``"aperture"``, ...).
+    """
+
+    s: np.ndarray
+    sigma_x: np.ndarray
+    sigma_y: np.ndarray
+    aperture: np.ndarray | None = None
+    elements: list[tuple[str, float, float, str]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Optimum:
+    """A true optimum found by IPOPT.
+
+    Attributes
+    ----------
+    theta : ndarray, shape (n,)
+    J : float
+    h : ndarray, shape (m,)
+    constrained : bool
+        Whether h ≥ 0 was imposed.
+    success : bool
+        IPOPT's own success flag.
+    status : str
+        IPOPT's return status.
+    iterations : int
+    """
+
+    theta: np.ndarray
+    J: float
+    h: np.ndarray
+    constrained: bool
+    success: bool
+    status: str
+    iterations: int = 0
+
+
+@dataclass(frozen=True)
+class LinearDrift:
+    """Drift offsets growing linearly in time: ``offset(t) = rate · t``.
+
+    Parameters
+    ----------
+    rate : array_like, shape (n_p,)
+        Rate of change of each drift parameter [parameter unit / s].
+    """
+
+    rate: Sequence[float]
+
+    def __call__(self, t: float) -> np.ndarray:
+        return np.asarray(self.rate, dtype=float) * float(t)
+
+
+@dataclass(frozen=True)
+class SineDrift:
+    """Drift offsets oscillating slowly: ``offset(t) = amplitude · sin(2π t / period + phase)``.
+
+    Parameters
+    ----------
+    amplitude : array_like, shape (n_p,)
+        Peak offset of each drift parameter.
+    period : float
+        Period [s].
+    phase : float
+        Phase [rad].
+    """
+
+    amplitude: Sequence[float]
+    period: float
+    phase: float = 0.0
+
+    def __call__(self, t: float) -> np.ndarray:
+        return np.asarray(self.amplitude, dtype=float) * np.sin(
+            2 * np.pi * float(t) / self.period + self.phase
+        )
+
+
+class Plant(ABC):
+    """Abstract base of every plant.
+
+    Subclasses set :attr:`name`, :attr:`knobs`, :attr:`cost`, :attr:`safety`
+    and implement :meth:`measure` (and, for model plants, :meth:`exact`).
+
+    Parameters
+    ----------
+    out_of_bounds : {"raise", "clip"}
+        What a setting outside the knob bounds does: raise :class:`BoundsError`
+        (default) or evaluate at the setting clipped to the bounds (the
+        clipped setting is what a power supply with hard limits would apply).
+    seed : int or numpy.random.Generator, optional
+        Seed of the measurement noise.
+    """
+
+    #: Registry name, e.g. ``"prad"``.
+    name: ClassVar[str] = ""
+    #: One-line title.
+    title: ClassVar[str] = ""
+    #: The paper's Safe ES parameters for this plant (keys of :class:`cbf_tune.ESParams`),
+    #: plus ``"steps"`` (episode length). Documented in the plant's module docstring.
+    es_defaults: ClassVar[Mapping[str, Any]] = {}
+
+    knobs: tuple[Knob, ...]
+    cost: SignalInfo
+    safety: tuple[SignalInfo, ...]
+
+    def __init__(
+        self,
+        *,
+        out_of_bounds: Literal["raise", "clip"] = "raise",
+        seed: int | np.random.Generator | None = None,
+    ) -> None:
+        if out_of_bounds not in ("raise", "clip"):
+            raise ParameterError(
+                f"out_of_bounds must be 'raise' or 'clip', got {out_of_bounds!r}"
+            )
+        self.out_of_bounds = out_of_bounds
+        self.rng = np.random.default_rng(seed)
+
+    # ---------------------------------------------------------------- metadata
+    @property
+    def n(self) -> int:
+        """Number of knobs."""
+        return len(self.knobs)
+
+    @property
+    def m(self) -> int:
+        """Number of safety metrics."""
+        return len(self.safety)
+
+    @property
+    def knob_names(self) -> list[str]:
+        return [k.name for k in self.knobs]
+
+    def _knob_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(default, lower, upper), computed once per knob tuple (the hot path reuses them)."""
+        cached = self.__dict__.get("_knob_cache")
+        if cached is None or cached[0] is not self.knobs:
+            arrs = tuple(
+                np.array([getattr(k, a) for k in self.knobs], dtype=float)
+                for a in ("default", "lower", "upper")
+            )
+            for a in arrs:
+                a.flags.writeable = False
+            cached = (self.knobs, arrs)
+            self.__dict__["_knob_cache"] = cached
+        return cached[1]
+
+    @property
+    def default(self) -> np.ndarray:
+        """Default setting, shape (n,)."""
+        return self._knob_arrays()[0].copy()
+
+    @property
+    def lower(self) -> np.ndarray:
+        """Lower knob bounds, shape (n,)."""
+        return self._knob_arrays()[1].copy()
+
+    @property
+    def upper(self) -> np.ndarray:
+        """Upper knob bounds, shape (n,)."""
+        return self._knob_arrays()[2].copy()
+
+    @property
+    def signal_info(self) -> tuple[SignalInfo, ...]:
+        """The raw signals :meth:`measure` reports in ``Measurement.signals``."""
+        return ()
+
+    @property
+    def has_exact(self) -> bool:
+        """Whether :meth:`exact` is implemented (a model plant)."""
+        return type(self).exact is not Plant.exact
+
+    def describe(self) -> str:
+        """A multi-line human description: knobs with units and bounds, J and h."""
+        lines = [f"{self.name}: {self.title}"]
+        for k in self.knobs:
+            phys = f" (x {k.scale:g} {k.physical_unit})" if k.physical_unit else ""
+            lines.append(
+                f"  {k.name:<12} [{k.unit}]{phys}  default {k.default:g}  "
+                f"bounds [{k.lower:g}, {k.upper:g}]  {k.description}"
+            )
+        lines.append(f"  J: {self.cost.name} [{self.cost.unit}] {self.cost.description}")
+        for s in self.safety:
+            lines.append(f"  h: {s.name} [{s.unit}] {s.description}")
+        return "\n".join(lines)
+
+    # ------------------------------------------------------------ the protocol
+    def reset(self, *, seed: int | np.random.Generator | None = None) -> None:
+        """Re-seed the measurement noise (``seed=None`` draws fresh entropy)."""
+        self.rng = np.random.default_rng(seed)
+
+    @abstractmethod
+    def measure(self, theta: Any, *, t: float = 0.0) -> Measurement:
+        """J and h as the machine reports them at setting ``theta`` and time ``t`` [s]."""
+
+    def exact(self, theta: Any, *, t: float = 0.0) -> Exact:
+        """Noise-free J, h and exact gradients (model plants only)."""
+        raise NotImplementedError(f"plant {self.name!r} has no exact model")
+
+    def envelope(self, theta: Any, *, t: float = 0.0) -> Envelope:
+        """Beam sizes along the line (beamline plants only)."""
+        raise NotImplementedError(f"plant {self.name!r} has no beam envelope")
+
+    def optimum(
+        self, start: Any = None, *, constrained: bool = True, t: float = 0.0
+    ) -> Optimum:
+        """True optimum near ``start`` (model plants only)."""
+        raise NotImplementedError(f"plant {self.name!r} has no model to optimize")
+
+    # ----------------------------------------------------------------- helpers
+    def check_theta(self, theta: Any, *, name: str = "theta") -> tuple[np.ndarray, bool]:
+        """Validate a setting; return it as ``(B, n)`` and whether it was batched.
+
+        Raises :class:`ShapeError` for a wrong shape, :class:`NonFiniteError`
+        for NaN/inf, and :class:`BoundsError` for a setting outside the knob
+        bounds (unless ``out_of_bounds="clip"``).
+        """
+        arr = np.asarray(theta, dtype=np.float64) if not isinstance(theta, np.ndarray) else theta
+        _, lo, hi = self._knob_arrays()
+        n = lo.shape[0]
+        if arr.dtype == np.float64 and arr.ndim in (1, 2) and arr.shape[-1:] == (n,) and arr.size:
+            # fast path: NaN fails both comparisons, so this also rejects non-finite values
+            if ((arr >= lo) & (arr <= hi)).all():
+                return (arr if arr.ndim == 2 else arr[None, :]), arr.ndim == 2
+        arr, batched = theta_batch(name, theta, n)
+        outside = (arr < lo) | (arr > hi)
+        if outside.any():
+            if self.out_of_bounds == "clip":
+                return np.clip(arr, lo, hi), batched
+            b, j = (int(i) for i in np.argwhere(outside)[0])
+            k = self.knobs[j]
+            where = f"{name}[{b}, {j}]" if batched else f"{name}[{j}]"
+            raise BoundsError(
+                f"{where} = {arr[b, j]:.6g} ({k.name}) is outside its bounds "
+                f"[{k.lower:g}, {k.upper:g}] {k.unit} ({int(outside.sum())} value(s) out of "
+                f"bounds in all); keep settings within plant.lower/plant.upper, or create the "
+                f"plant with out_of_bounds='clip'"
+            )
+        return arr, batched
+
+
+def _unbatch(batched: bool, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    return arrays if batched else tuple(a[0] for a in arrays)
+
+
+class _FastEval:
+    """Evaluate a CasADi Function over a batch through zero-copy numpy buffers.
+
+    ``f`` has inputs ``(theta[n], p[n_p])`` and dense column outputs. For a
+    batch of B settings a ``map`` over theta (p shared) is built once per B and
+    evaluated through ``Function.buffer()``, which avoids the ~100 µs cost of
+    converting numpy arrays on every call.
+    """
+
+    def __init__(self, f: Any, n: int, n_p: int, max_cached: int = 8) -> None:
+        self.f = f
+        self.n = n
+        self.n_p = n_p
+        self.out_shapes = [(f.size1_out(i), f.size2_out(i)) for i in range(f.n_out())]
+        for i, sh in enumerate(self.out_shapes):
+            if f.nnz_out(i) != sh[0] * sh[1]:
+                raise PlantError(f"output {i} of {f.name()} must be dense for batching")
+        self._cache: dict[int, tuple[Any, np.ndarray, np.ndarray, list[np.ndarray]]] = {}
+        self._max = max_cached
+
+    def _buffers(self, B: int) -> tuple[Any, np.ndarray, np.ndarray, list[np.ndarray]]:
+        hit = self._cache.get(B)
+        if hit is not None:
+            return hit
+        fm = self.f if B == 1 else self.f.map(B, [False, True], [False] * self.f.n_out(), {})
+        buf, ev = fm.buffer()
+        x = np.zeros(B * self.n)
+        p = np.zeros(max(self.n_p, 1))
+        outs = [np.zeros(B * r * c) for (r, c) in self.out_shapes]
+        buf.set_arg(0, memoryview(x))
+        buf.set_arg(1, memoryview(p))
+        for i, o in enumerate(outs):
+            buf.set_res(i, memoryview(o))
+        entry = (ev, x, p, outs, buf)
+        if len(self._cache) >= self._max:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[B] = entry  # type: ignore[assignment]
+        return entry  # type: ignore[return-value]
+
+    def __call__(self, theta: np.ndarray, p: np.ndarray) -> list[np.ndarray]:
+        """Evaluate at ``theta`` (B, n) and ``p`` (n_p,); output i has shape (B, r_i, c_i)."""
+        B = theta.shape[0]
+        ev, x, pbuf, outs, *_ = self._buffers(B)
+        x[:] = theta.ravel()
+        if self.n_p:
+            pbuf[:] = p
+        ev()
+        # mapped output i is (r, c·B) column-major: column block b holds evaluation b
+        return [
+            o.reshape(B, r, 1).copy() if c == 1 else o.reshape(B, c, r).transpose(0, 2, 1).copy()
+            for o, (r, c) in zip(outs, self.out_shapes)
+        ]
+
+
+class CasadiPlant(Plant):
+    """A plant whose J, h and diagnostics are one CasADi graph.
+
+    A subclass implements :meth:`_build_model`, returning a CasADi ``Function``
+    with inputs ``(theta[n], p[n_p])`` and outputs ``(J[1], h[m], signals[n_s])``
+    where ``p`` are the drift parameters (nominal values :attr:`drift_nominal`)
+    and the signals are the diagnostics named by :attr:`signal_info`. The base
+    class derives the exact Jacobian by CasADi's algorithmic differentiation,
+    batches evaluations, adds measurement noise, and finds optima with IPOPT.
+
+    Parameters
+    ----------
+    drift : callable t -> array (n_p,), optional
+        Offsets added to the nominal drift parameters at time t [s]
+        (see :class:`LinearDrift`, :class:`SineDrift`); the drift parameters of
+        each plant are listed in :attr:`drift_info`.
+    noise_J, noise_h : float or array_like
+        Standard deviation of white Gaussian noise on one sample of J and of
+        each h row (units of J and h). Default 0 (noise-free).
+    n_average : int
+        Number of noisy samples averaged into one measurement (≥ 1).
+    out_of_bounds, seed
+        See :class:`Plant`.
+    """
+
+    #: Drift parameters: names, units, meaning (same order as the ``p`` input).
+    drift_info: tuple[SignalInfo, ...] = ()
+
+    # Built graphs are shared between instances with the same model key: CasADi
+    # graphs are immutable, and building some (the LEBT) takes seconds.
+    _graph_cache: ClassVar[dict[tuple[Any, ...], dict[str, Any]]] = {}
+
+    def __init__(
+        self,
+        *,
+        drift: DriftFn | None = None,
+        noise_J: float = 0.0,
+        noise_h: float | Sequence[float] = 0.0,
+        n_average: int = 1,
+        out_of_bounds: Literal["raise", "clip"] = "raise",
+        seed: int | np.random.Generator | None = None,
+    ) -> None:
+        super().__init__(out_of_bounds=out_of_bounds, seed=seed)
+        if drift is not None and not callable(drift):
+            raise ParameterError(f"drift must be a callable t -> offsets, got {drift!r}")
+        self.drift = drift
+        self.noise_J = positive("noise_J", noise_J, allow_zero=True)
+        nh = finite_array("noise_h", noise_h)
+        if nh.ndim > 1 or (nh.ndim == 1 and nh.shape[0] not in (1, self.m)) or np.any(nh < 0):
+            raise ParameterError(
+                f"noise_h must be a non-negative float or {self.m} values, got {noise_h!r}"
+            )
+        self.noise_h = np.broadcast_to(nh, (self.m,)).astype(float)
+        if int(n_average) != n_average or n_average < 1:
+            raise ParameterError(f"n_average must be an integer >= 1, got {n_average!r}")
+        self.n_average = int(n_average)
+
+    # -------------------------------------------------------------- subclasses
+    @property
+    def drift_nominal(self) -> np.ndarray:
+        """Nominal values of the drift parameters, shape (n_p,)."""
+        return np.zeros(0)
+
+    def _model_key(self) -> tuple[Any, ...]:
+        """Hashable key of everything the graph depends on (override if configurable)."""
+        return (type(self).__qualname__,)
+
+    @abstractmethod
+    def _build_model(self) -> Any:
+        """Return the CasADi Function (theta[n], p[n_p]) -> (J[1], h[m], signals[n_s])."""
+
+    def _build_envelope(self) -> tuple[Any, np.ndarray, np.ndarray | None] | None:
+        """Optionally return (Function (theta, p) -> (sigma_x[N], sigma_y[N]), s, aperture)."""
+        return None
+
+    def _envelope_elements(self) -> list[tuple[str, float, float, str]]:
+        return []
+
+    # ---------------------------------------------------------------- graphs
+    def _graphs(self) -> dict[str, Any]:
+        key = self._model_key()
+        g = CasadiPlant._graph_cache.get(key)
+        if g is None:
+            import casadi as ca
+
+            f = self._build_model()
+            if f.n_in() != 2 or f.n_out() != 3:
+                raise PlantError(
+                    f"{type(self).__name__}._build_model must return a Function "
+                    f"(theta, p) -> (J, h, signals), got {f}"
+                )
+            n_p = f.size1_in(1) * f.size2_in(1)
+            sym = ca.SX if f.is_a("SXFunction") else ca.MX
+            th = sym.sym("theta", self.n)
+            p = sym.sym("p", f.size1_in(1), f.size2_in(1))
+            J, h, sig = f(th, p)
+            fj = ca.Function(
+                f"{f.name()}_jac",
+                [th, p],
+                [J, h, ca.jacobian(J, th), ca.jacobian(h, th), sig],
+                ["theta", "p"],
+                ["J", "h", "dJ", "dh", "signals"],
+            )
+            g = {
+                "f": f,
+                "fj": fj,
+                "sym": (th, p, J, h),
+                "n_p": n_p,
+                "eval": _FastEval(f, self.n, n_p),
+                "eval_jac": _FastEval(fj, self.n, n_p),
+                "nlp": {},
+            }
+            env = self._build_envelope()
+            if env is not None:
+                fe, s, ap = env
+                g["env"] = (_FastEval(fe, self.n, n_p), np.asarray(s), ap)
+            CasadiPlant._graph_cache[key] = g
+        return g
+
+    def _p_at(self, t: float) -> np.ndarray:
+        p = np.array(self.drift_nominal, dtype=float)
+        if self.drift is not None:
+            off = finite_array("drift(t)", self.drift(float(t)))
+            if off.shape != p.shape:
+                raise ShapeError(
+                    f"drift(t) must return {p.shape[0]} offsets "
+                    f"({', '.join(d.name for d in self.drift_info)}), got shape {off.shape}"
+                )
+            p = p + off
+        return p
+
+    def _signals_dict(self, sig: np.ndarray) -> dict[str, np.ndarray]:
+        names = [s.name for s in self.signal_info]
+        if sig.shape[1] != len(names):
+            raise PlantError(
+                f"{type(self).__name__}: model returns {sig.shape[1]} signals but "
+                f"signal_info names {len(names)}"
+            )
+        return {nm: sig[:, i] for i, nm in enumerate(names)}
+
+    # ------------------------------------------------------------- protocol
+    def exact(self, theta: Any, *, t: float = 0.0) -> Exact:
+        """Noise-free J, h, ∇J, ∇h and diagnostics at ``theta`` and time ``t`` [s]."""
+        arr, batched = self.check_theta(theta)
+        g = self._graphs()
+        J, h, dJ, dh, sig = g["eval_jac"](arr, self._p_at(t))
+        J, h, dJ, sig = J[:, 0, 0], h[:, :, 0], dJ[:, 0, :], sig[:, :, 0]
+        signals = self._signals_dict(sig)
+        if not batched:
+            signals = {k: v[0] for k, v in signals.items()}
+        J, h, dJ, dh = _unbatch(batched, J, h, dJ, dh)
+        return Exact(J=J, h=h, grad_J=dJ, grad_h=dh, signals=signals, t=float(t))
+
+    def values(self, theta: Any, *, t: float = 0.0) -> tuple[np.ndarray, np.ndarray, dict]:
+        """Noise-free J, h and diagnostics without gradients (cheaper than :meth:`exact`)."""
+        arr, batched = self.check_theta(theta)
+        J, h, sig = self._graphs()["eval"](arr, self._p_at(t))
+        J, h, sig = J[:, 0, 0], h[:, :, 0], sig[:, :, 0]
+        signals = self._signals_dict(sig)
+        if not batched:
+            return J[0], h[0], {k: v[0] for k, v in signals.items()}
+        return J, h, signals
+
+    def _add_noise(
+        self, J: np.ndarray, h: np.ndarray, signals: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """Average ``n_average`` noisy samples of J and h (override for signal-level noise)."""
+        if self.noise_J == 0 and not self.noise_h.any():
+            return J, h, signals
+        N = self.n_average
+        B = J.shape[0]
+        eJ = self.rng.standard_normal((N, B)).mean(axis=0) * self.noise_J
+        eh = self.rng.standard_normal((N, B, self.m)).mean(axis=0) * self.noise_h
+        return J + eJ, h + eh, signals
+
+    def measure(self, theta: Any, *, t: float = 0.0) -> Measurement:
+        """J and h as measured: the model at the drifted parameters, plus averaged noise."""
+        arr, batched = self.check_theta(theta)
+        J, h, sig = self._graphs()["eval"](arr, self._p_at(t))
+        J, h, sig = J[:, 0, 0], h[:, :, 0], sig[:, :, 0]
+        J, h, signals = self._add_noise(J, h, self._signals_dict(sig))
+        if not batched:
+            J, h = J[0], h[0]
+            signals = {k: v[0] for k, v in signals.items()}
+        return Measurement(J=J, h=h, signals=signals, t=float(t))
+
+    def envelope(self, theta: Any, *, t: float = 0.0) -> Envelope:
+        arr, batched = self.check_theta(theta)
+        g = self._graphs()
+        if "env" not in g:
+            raise NotImplementedError(f"plant {self.name!r} has no beam envelope")
+        fe, s, ap = g["env"]
+        sx, sy = fe(arr, self._p_at(t))
+        sx, sy = sx[:, :, 0], sy[:, :, 0]
+        if not batched:
+            sx, sy = sx[0], sy[0]
+        return Envelope(
+            s=s, sigma_x=sx, sigma_y=sy, aperture=ap, elements=self._envelope_elements()
+        )
+
+    def optimum(
+        self,
+        start: Any = None,
+        *,
+        constrained: bool = True,
+        t: float = 0.0,
+        tol: float = 1e-10,
+        max_iter: int = 3000,
+    ) -> Optimum:
+        """Local optimum of J (s.t. h ≥ 0 if ``constrained``) within the knob bounds, by IPOPT.
+
+        Parameters
+        ----------
+        start : array_like, shape (n,), optional
+            Initial guess (default: the default setting). IPOPT finds a local
+            optimum: the one this start leads to.
+        constrained : bool
+            Impose every hᵢ(θ) ≥ 0.
+        t : float
+            Time [s] for drifting plants.
+        tol : float
+            IPOPT's convergence tolerance.
+        """
+        import casadi as ca
+
+        x0 = self.default if start is None else self.check_theta(start, name="start")[0][0]
+        g = self._graphs()
+        key = (bool(constrained), float(tol), int(max_iter))
+        solver = g["nlp"].get(key)
+        if solver is None:
+            th, p, J, h = g["sym"]
+            nlp = {"x": th, "p": p, "f": J}
+            if constrained:
+                nlp["g"] = h
+            opts = {
+                "ipopt.print_level": 0,
+                "print_time": False,
+                "ipopt.sb": "yes",
+                "ipopt.tol": tol,
+                "ipopt.max_iter": max_iter,
+            }
+            solver = ca.nlpsol(f"{self.name}_opt", "ipopt", nlp, opts)
+            g["nlp"][key] = solver
+        args: dict[str, Any] = {
+            "x0": x0,
+            "p": self._p_at(t),
+            "lbx": self.lower,
+            "ubx": self.upper,
+        }
+        if constrained:
+            args["lbg"] = 0.0
+            args["ubg"] = np.inf
+        sol = solver(**args)
+        stats = solver.stats()
+        theta = np.array(sol["x"]).ravel()
+        Jv, hv, _ = self.values(np.clip(theta, self.lower, self.upper), t=t)
+        return Optimum(
+            theta=theta,
+            J=float(Jv),
+            h=np.asarray(hv),
+            constrained=bool(constrained),
+            success=bool(stats.get("success", False)),
+            status=str(stats.get("return_status", "")),
+            iterations=int(stats.get("iter_count", 0)),
+        )
