@@ -1,18 +1,55 @@
-"""cbf_tune: Safe Extremum Seeking with a control-barrier-function safety filter."""
+"""cbf_tune: Safe Extremum Seeking with a control-barrier-function safety filter.
+
+Model-free, real-time tuning of a machine's parameters θ that minimizes a
+measured cost J(θ) while a CBF safety filter keeps a measured safety metric
+h(θ) practically non-negative (Williams, Scheinker, Huang, Taylor, Krstic,
+"Experimental Safe Extremum Seeking for Accelerators").
+
+>>> from cbf_tune import ESParams, SafeES
+>>> p = ESParams(dt=0.012, a=0.005, k=0.04, omega_f=10.0, omegas=[5, 7, 11, 13])
+>>> es = SafeES(p, [1.0, 1.0, 1.0, 1.0])
+>>> theta = es.ask()            # measure J, h at theta, then:
+>>> info = es.tell(0.1, 0.2)
+"""
 
 from .conformance import check_plant
-from .errors import CBFTuneError
-from .plant import CasadiPlant, Knob, Plant, SignalInfo
+from .errors import CBFTuneError, CBFTuneWarning
+from .es import ClassicalES, ESState, SafeES, StepInfo
+from .params import ESParams
+from .plant import (
+    CasadiPlant,
+    Envelope,
+    Exact,
+    Knob,
+    LinearDrift,
+    Measurement,
+    Optimum,
+    Plant,
+    SignalInfo,
+    SineDrift,
+)
 from .registry import make_plant, plant_names, register_plant
 
 __version__ = "0.1.0"
 
 __all__ = [
     "CBFTuneError",
+    "CBFTuneWarning",
     "CasadiPlant",
+    "ClassicalES",
+    "ESParams",
+    "ESState",
+    "Envelope",
+    "Exact",
     "Knob",
+    "LinearDrift",
+    "Measurement",
+    "Optimum",
     "Plant",
+    "SafeES",
     "SignalInfo",
+    "SineDrift",
+    "StepInfo",
     "__version__",
     "check_plant",
     "make_plant",

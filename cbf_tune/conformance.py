@@ -53,11 +53,15 @@ class ConformanceReport:
     def __str__(self) -> str:
         lines = [f"conformance of plant {self.plant!r}: {'OK' if self.ok else 'FAILED'}"]
         for r in self.results:
-            lines.append(f"  [{'ok' if r.ok else 'FAIL'}] {r.name}" + (f": {r.detail}" if r.detail else ""))
+            lines.append(
+                f"  [{'ok' if r.ok else 'FAIL'}] {r.name}" + (f": {r.detail}" if r.detail else "")
+            )
         return "\n".join(lines)
 
 
-def _random_settings(plant: Plant, rng: np.random.Generator, count: int, margin: float) -> np.ndarray:
+def _random_settings(
+    plant: Plant, rng: np.random.Generator, count: int, margin: float
+) -> np.ndarray:
     """Random settings inside the bounds, shrunk by ``margin`` of the range towards the default."""
     lo, hi, d = plant.lower, plant.upper, plant.default
     lo_s = d + (lo - d) * (1 - margin)
@@ -137,13 +141,34 @@ def check_plant(
     meas = _try("measure(default)", lambda: plant.measure(x0))
     if meas is not None:
         ok = np.shape(meas.J) == () and np.shape(meas.h) == (m,)
-        add(CheckResult("measure single shapes J () and h (m,)", ok, f"{np.shape(meas.J)}, {np.shape(meas.h)}"))
-        add(CheckResult("measure single finite", bool(np.isfinite(meas.J) and np.all(np.isfinite(meas.h)))))
+        add(
+            CheckResult(
+                "measure single shapes J () and h (m,)",
+                ok,
+                f"{np.shape(meas.J)}, {np.shape(meas.h)}",
+            )
+        )
+        add(
+            CheckResult(
+                "measure single finite", bool(np.isfinite(meas.J) and np.all(np.isfinite(meas.h)))
+            )
+        )
     mb = _try("measure(batch)", lambda: plant.measure(pts))
     if mb is not None:
         ok = np.shape(mb.J) == (n_random,) and np.shape(mb.h) == (n_random, m)
-        add(CheckResult("measure batch shapes J (B,) and h (B, m)", ok, f"{np.shape(mb.J)}, {np.shape(mb.h)}"))
-        add(CheckResult("measure batch finite", bool(np.all(np.isfinite(mb.J)) and np.all(np.isfinite(mb.h)))))
+        add(
+            CheckResult(
+                "measure batch shapes J (B,) and h (B, m)",
+                ok,
+                f"{np.shape(mb.J)}, {np.shape(mb.h)}",
+            )
+        )
+        add(
+            CheckResult(
+                "measure batch finite",
+                bool(np.all(np.isfinite(mb.J)) and np.all(np.isfinite(mb.h))),
+            )
+        )
 
     # -- reproducibility
     def _repro() -> bool:
@@ -164,7 +189,13 @@ def check_plant(
         except exc_type as exc:
             add(CheckResult(name, True, f"{type(exc).__name__}"))
         except Exception as exc:
-            add(CheckResult(name, False, f"raised {type(exc).__name__} instead of {exc_type.__name__}: {exc}"))
+            add(
+                CheckResult(
+                    name,
+                    False,
+                    f"raised {type(exc).__name__} instead of {exc_type.__name__}: {exc}",
+                )
+            )
         else:
             add(CheckResult(name, False, f"no {exc_type.__name__} raised"))
 
@@ -181,7 +212,12 @@ def check_plant(
     if plant.has_exact:
         ex_b = _try("exact(batch)", lambda: plant.exact(pts))
         if ex_b is not None:
-            shapes = (np.shape(ex_b.J), np.shape(ex_b.h), np.shape(ex_b.grad_J), np.shape(ex_b.grad_h))
+            shapes = (
+                np.shape(ex_b.J),
+                np.shape(ex_b.h),
+                np.shape(ex_b.grad_J),
+                np.shape(ex_b.grad_h),
+            )
             want = ((n_random,), (n_random, m), (n_random, n), (n_random, m, n))
             add(CheckResult("exact batch shapes", shapes == want, f"{shapes}"))
             singles = [plant.exact(p) for p in pts]
@@ -192,9 +228,7 @@ def check_plant(
                 for i, s in enumerate(singles)
             )
             add(CheckResult("exact batch equals single", same))
-            finite = all(
-                np.all(np.isfinite(a)) for a in (ex_b.J, ex_b.h, ex_b.grad_J, ex_b.grad_h)
-            )
+            finite = all(np.all(np.isfinite(a)) for a in (ex_b.J, ex_b.h, ex_b.grad_J, ex_b.grad_h))
             add(CheckResult("exact finite", bool(finite)))
         noise_free = getattr(plant, "noise_J", 0) == 0 and not np.any(getattr(plant, "noise_h", 0))
         if noise_free and ex_b is not None and mb is not None:

@@ -282,9 +282,7 @@ class Plant(ABC):
         seed: int | np.random.Generator | None = None,
     ) -> None:
         if out_of_bounds not in ("raise", "clip"):
-            raise ParameterError(
-                f"out_of_bounds must be 'raise' or 'clip', got {out_of_bounds!r}"
-            )
+            raise ParameterError(f"out_of_bounds must be 'raise' or 'clip', got {out_of_bounds!r}")
         self.out_of_bounds = out_of_bounds
         self.rng = np.random.default_rng(seed)
 
@@ -373,9 +371,7 @@ class Plant(ABC):
         """Beam sizes along the line (beamline plants only)."""
         raise NotImplementedError(f"plant {self.name!r} has no beam envelope")
 
-    def optimum(
-        self, start: Any = None, *, constrained: bool = True, t: float = 0.0
-    ) -> Optimum:
+    def optimum(self, start: Any = None, *, constrained: bool = True, t: float = 0.0) -> Optimum:
         """True optimum near ``start`` (model plants only)."""
         raise NotImplementedError(f"plant {self.name!r} has no model to optimize")
 

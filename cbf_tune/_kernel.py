@@ -1,0 +1,281 @@
+r"""The Euler step of the ES controllers as one compiled CasADi function.
+
+A Safe ES step on a 4-parameter problem is some 30 small vector operations;
+as numpy calls each costs about a microsecond of Python overhead, far more
+than the arithmetic. Here the whole step (estimators, the closed-form filter,
+θ̂ and the next dithered θ) is one CasADi SX function, mapped over B episodes,
+compiled to C by CasADi's JIT (``compiler="shell"``: the system C compiler) and
+evaluated through zero-copy buffers (``Function.buffer()``), so a step costs
+one call. If no C compiler works, the same function runs in CasADi's SX
+virtual machine (slower, identical results up to rounding). The formulas are
+the paper's, written as the explicit Euler update of :mod:`cbf_tune.es`
+(tests compare both paths with a hand-written numpy loop).
+
+Per episode the state is x = (θ̂ (n), G_J (n), η_J (1), G_h (m·n, row-major),
+η_h (m)); inputs (x, J, h (m), v (n), t_i, t_{i+1}, k, a (n), ω (n), ω_f, dt,
+c, M⁺) and outputs (x_{i+1}, θ_{i+1} = θ̂_{i+1} + a⊙sin(ω t_{i+1}), v_used (n),
+active). M(t_i) and S(t_{i+1}) are computed once per step for all episodes.
+The design constants are inputs, so one compiled function serves every
+parameter set of a given (n, m, mode, B).
+
+Modes:
+
+``closed``    v from the paper's closed form inside the step (m = 1);
+``external``  v given (from a QP filter solved outside);
+``classical`` no safety term and no h estimators (m = 0).
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import os
+import shutil
+import tempfile
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["StepKernel", "state_size"]
+
+
+def state_size(n: int, m: int) -> int:
+    return 2 * n + 1 + m * n + m
+
+
+@lru_cache(maxsize=16)
+def _step_function(n: int, m: int, mode: str) -> Any:
+    """The SX step function of one episode (design constants are inputs)."""
+    import casadi as ca
+
+    nx = state_size(n, m)
+    x = ca.SX.sym("x", nx)
+    J = ca.SX.sym("J")
+    h = ca.SX.sym("h", m)
+    v_in = ca.SX.sym("v", n)
+    M = ca.SX.sym("M", n)
+    S_next = ca.SX.sym("S_next", n)
+    k = ca.SX.sym("k")
+    omega_f = ca.SX.sym("omega_f")
+    dt = ca.SX.sym("dt")
+    c = ca.SX.sym("c")
+    m_plus = ca.SX.sym("m_plus")
+    th = x[0:n]
+    GJ = x[n : 2 * n]
+    eJ = x[2 * n]
+    o = 2 * n + 1
+    Gh = [x[o + j * n : o + (j + 1) * n] for j in range(m)]
+    eh = [x[o + m * n + j] for j in range(m)]
+    if mode == "closed":
+        if m != 1:
+            raise ValueError("the closed-form step handles one constraint")
+        g = Gh[0]
+        gg = ca.dot(g, g)
+        r = ca.dot(GJ, g) - c * eh[0]
+        # min{‖G_h‖⁻², M⁺}: the M⁺ branch wherever M⁺·‖G_h‖² ≤ 1 (no division by zero)
+        inv = ca.if_else(gg * m_plus <= 1.0, m_plus, 1.0 / ca.fmax(gg, 1.0 / m_plus))
+        Acoef = inv * ca.fmax(r, 0.0)
+        v = Acoef * g
+        active = Acoef > 0
+    elif mode == "external":
+        v = v_in
+        active = ca.mmax(ca.fabs(v)) > 0
+    elif mode == "classical":
+        v = ca.SX.zeros(n)
+        active = ca.SX(0)
+    else:
+        raise ValueError(mode)
+    # explicit Euler, all right-hand sides at step i
+    th_n = th + dt * (k * omega_f * (-GJ + v))
+    GJ_n = GJ + dt * (-omega_f * (GJ - (J - eJ) * M))
+    eJ_n = eJ + dt * (-omega_f * (eJ - J))
+    parts = [th_n, GJ_n, eJ_n]
+    for j in range(m):
+        parts.append(Gh[j] + dt * (-omega_f * (Gh[j] - (h[j] - eh[j]) * M)))
+    for j in range(m):
+        parts.append(eh[j] + dt * (-omega_f * (eh[j] - h[j])))
+    x_n = ca.vertcat(*parts)
+    theta_next = th_n + S_next
+    return ca.Function(
+        f"es_step_{mode}_{n}_{m}",
+        [x, J, h, v_in, M, S_next, k, omega_f, dt, c, m_plus],
+        [x_n, theta_next, v, active],
+        ["x", "J", "h", "v", "M", "S_next", "k", "omega_f", "dt", "c", "m_plus"],
+        ["x_next", "theta_next", "v_used", "active"],
+    )
+
+
+_N_MAPPED = 4  # x, J, h, v are per episode; the rest is shared
+_JIT_DIR: list[str] = []
+
+
+def _jit_dir() -> str:
+    """A private directory for the JIT's C and .so files, removed at exit."""
+    if not _JIT_DIR:
+        d = tempfile.mkdtemp(prefix="cbf_tune_jit_")
+        atexit.register(shutil.rmtree, d, ignore_errors=True)
+        _JIT_DIR.append(d)
+    return _JIT_DIR[0]
+
+
+def jit_enabled() -> bool:
+    """JIT unless the environment variable ``CBF_TUNE_JIT=0`` disables it."""
+    return os.environ.get("CBF_TUNE_JIT", "1") not in ("0", "false", "no")
+
+
+@lru_cache(maxsize=32)
+def _batched_function(n: int, m: int, mode: str, B: int, jit: bool) -> tuple[Any, bool]:
+    """The step mapped over B episodes, JIT-compiled if possible; returns (f, compiled)."""
+    import casadi as ca
+
+    inner = _step_function(n, m, mode)
+    if B > 1:
+        inner = inner.map(
+            B, [False] * _N_MAPPED + [True] * (inner.n_in() - _N_MAPPED), [False] * 4, {}
+        )
+    # the dither is shared by all episodes: S, M computed once per step, outside the map
+    x = ca.MX.sym("x", inner.size_in(0))
+    J = ca.MX.sym("J", inner.size_in(1))
+    h = ca.MX.sym("h", inner.size_in(2))
+    v = ca.MX.sym("v", inner.size_in(3))
+    t, t_next, k = ca.MX.sym("t"), ca.MX.sym("t_next"), ca.MX.sym("k")
+    a, w = ca.MX.sym("a", n), ca.MX.sym("w", n)
+    consts = [ca.MX.sym(nm) for nm in ("omega_f", "dt", "c", "m_plus")]
+    M = (2.0 / a) * ca.sin(w * t)
+    S_next = a * ca.sin(w * t_next)
+    outs = inner(x, J, h, v, M, S_next, k, *consts)
+    f = ca.Function(
+        f"es_step_{mode}_{n}_{m}_B{B}",
+        [x, J, h, v, t, t_next, k, a, w, *consts],
+        outs,
+        ["x", "J", "h", "v", "t", "t_next", "k", "a", "w", "omega_f", "dt", "c", "m_plus"],
+        ["x_next", "theta_next", "v_used", "active"],
+    )
+    if not jit:
+        return f, False
+    try:
+        args = f.mx_in()
+        fj = ca.Function(
+            f"{f.name()}_jit",
+            args,
+            f.call(args),
+            f.name_in(),
+            f.name_out(),
+            {
+                "jit": True,
+                "compiler": "shell",
+                "jit_cleanup": False,
+                "jit_options": {
+                    "flags": ["-O2"],
+                    "directory": _jit_dir(),
+                    "verbose": False,
+                    "cleanup": False,
+                },
+            },
+        )
+        return fj, True
+    except Exception as exc:  # no working C compiler: the SX virtual machine is exact too
+        log.info("CasADi JIT unavailable (%s); ES steps run in the SX virtual machine", exc)
+        return f, False
+
+
+class StepKernel:
+    """Buffers and the (mapped) step function for B episodes.
+
+    Attributes (numpy views into the buffers the function reads and writes):
+    ``x (B, nx)``, ``J (B,)``, ``h (B, m)``, ``v (B, n)``, ``theta (B, n)``
+    (θ to measure next), ``v_used (B, n)``, ``active (B,)``.
+    """
+
+    def __init__(
+        self,
+        B: int,
+        n: int,
+        m: int,
+        *,
+        a: np.ndarray,
+        w: np.ndarray,
+        omega_f: float,
+        dt: float,
+        c: float,
+        m_plus: float,
+        mode: str,
+        jit: bool | None = None,
+    ) -> None:
+        f, self.compiled = _batched_function(n, m, mode, B, jit_enabled() if jit is None else jit)
+        self.B, self.n, self.m = B, n, m
+        self.nx = state_size(n, m)
+        self._x = np.zeros(B * self.nx)
+        self._x_out = np.zeros(B * self.nx)
+        self._J = np.zeros(B)
+        self._h = np.zeros(max(B * m, 1))
+        self._v = np.zeros(B * n)
+        self._t = np.zeros(1)
+        self._t_next = np.zeros(1)
+        self._k = np.zeros(1)
+        consts = [np.array(a, dtype=float), np.array(w, dtype=float)]
+        consts += [np.array([float(v)]) for v in (omega_f, dt, c, m_plus)]
+        self._consts = consts
+        self._theta = np.zeros(B * n)
+        self._v_used = np.zeros(B * n)
+        self._active = np.zeros(B)
+        buf, self._ev = f.buffer()
+        ins = (self._x, self._J, self._h, self._v, self._t, self._t_next, self._k, *consts)
+        for i, arr in enumerate(ins):
+            buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate((self._x_out, self._theta, self._v_used, self._active)):
+            buf.set_res(i, memoryview(arr))
+        self._buf = buf  # keep alive with the arrays it points to
+        self.x = self._x.reshape(B, self.nx)
+        self.J = self._J
+        self.h = self._h[: B * m].reshape(B, m)
+        self.v = self._v.reshape(B, n)
+        self.theta = self._theta.reshape(B, n)
+        self.v_used = self._v_used.reshape(B, n)
+        self.active = self._active
+
+    # state views
+    @property
+    def theta_hat(self) -> np.ndarray:
+        return self.x[:, 0 : self.n]
+
+    @property
+    def G_J(self) -> np.ndarray:
+        return self.x[:, self.n : 2 * self.n]
+
+    @property
+    def eta_J(self) -> np.ndarray:
+        return self.x[:, 2 * self.n]
+
+    @property
+    def G_h(self) -> np.ndarray:
+        o = 2 * self.n + 1
+        return self.x[:, o : o + self.m * self.n].reshape(self.B, self.m, self.n)
+
+    @property
+    def eta_h(self) -> np.ndarray:
+        o = 2 * self.n + 1 + self.m * self.n
+        return self.x[:, o : o + self.m]
+
+    def set_measurement(self, J: np.ndarray | float, h: np.ndarray | float | None) -> None:
+        """Write J (B,) and h (B, m) (or Python floats for B = 1, m = 1) into the input buffers."""
+        if isinstance(J, float):
+            self._J[0] = J
+        else:
+            self._J[:] = J
+        if h is not None and self.m:
+            if isinstance(h, float):
+                self._h[0] = h
+            else:
+                self.h[:] = h
+
+    def step(self, t: float, t_next: float, k: float) -> None:
+        """Evaluate one step and make x_{i+1} the current state."""
+        self._t[0] = t
+        self._t_next[0] = t_next
+        self._k[0] = k
+        self._ev()
+        self._x[:] = self._x_out

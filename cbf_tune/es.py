@@ -1,0 +1,523 @@
+r"""Safe ES and Classical ES controllers (paper, section ALGORITHM).
+
+Continuous-time dynamics (paper eqs. th_dyn–etah_dyn), with
+θ = θ̂ + S(t), S(t) = a⊙sin(ωt), M(t) = (2/a)⊙sin(ωt):
+
+.. math::
+
+    \dot{\hat\theta} &= k\omega_f\big(-G_J + \min\{\|G_h\|^{-2}, M^+\}
+                       \max\{G_J^\top G_h - c\,\eta_h, 0\}\,G_h\big) \\
+    \dot G_J &= -\omega_f\big(G_J - (J(\theta) - \eta_J)\,M(t)\big), \qquad
+    \dot\eta_J = -\omega_f(\eta_J - J(\theta)) \\
+    \dot G_h &= -\omega_f\big(G_h - (h(\theta) - \eta_h)\,M(t)\big), \qquad
+    \dot\eta_h = -\omega_f(\eta_h - h(\theta))
+
+Classical ES (eqs. th_dyn_classical–etaj_dyn_classical) drops the safety term
+and the h estimators: θ̂' = −kω_f G_J.
+
+Discretization (exact contract of these classes)
+-------------------------------------------------
+Steps i = 0, 1, 2, …, t_i = i·dt.
+
+* :meth:`ask` returns θ_i = θ̂_i + a⊙sin(ω t_i) (the point to measure).
+* :meth:`tell` takes J_i = J(θ_i), h_i = h(θ_i). On the first tell,
+  η_J ← J_0 and η_h ← h_0; G_J = G_h = 0 at the start.
+* Explicit Euler, every right-hand side evaluated at step i (old states):
+  x_{i+1} = x_i + dt·f(x_i, J_i, h_i, t_i), with M = M(t_i). The safety term
+  is the filter's correction v_i (the closed form above by default; a
+  :class:`~cbf_tune.filters.QPFilter` gives the same v where ‖G_h‖² ≥ 1/M⁺ and
+  adds bounds, rate limits and several constraints).
+* Warm-up: for i < ``warmup_steps``, k = 0: θ̂ stays, only the estimators move
+  (the filter is not evaluated).
+
+With m safety metrics, G_h has one row and η_h one entry per metric
+(QP filters only). B episodes (θ̂₀ of shape (B, n)) advance together with the
+same dither; each has its own state.
+
+Implementation: the step is one CasADi SX function evaluated through
+zero-copy buffers (:mod:`cbf_tune._kernel`); a QP filter's correction is
+computed outside it and passed in.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ._kernel import StepKernel
+from ._validation import as_float_array, finite_array, require_finite
+from .errors import ParameterError, ShapeError
+from .filters.base import FilterResult, FilterStatus, SafetyFilter
+from .filters.closed_form import ClosedFormFilter
+from .params import ESParams
+
+__all__ = ["ClassicalES", "ESState", "SafeES", "StepInfo"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(slots=True)
+class StepInfo:
+    """What :meth:`SafeES.tell` did at one step.
+
+    Attributes
+    ----------
+    step : int
+        Index i of the step just completed.
+    t : float
+        t_i = i·dt [s].
+    adapting : bool
+        k > 0 at this step (False during warm-up).
+    correction : ndarray, shape (n,) or (B, n)
+        Filter correction v applied (zeros when not adapting or for Classical ES).
+    safety_active : ndarray of bool, shape () or (B,)
+        The filter changed the nominal step.
+    status : ndarray of int8, shape () or (B,)
+        :class:`~cbf_tune.filters.FilterStatus` per episode.
+    filter_result : FilterResult or None
+        The filter's full output (slack, iterations, solver).
+    """
+
+    step: int
+    t: float
+    adapting: bool
+    correction: np.ndarray
+    safety_active: np.ndarray
+    status: np.ndarray
+    filter_result: FilterResult | None = None
+
+
+@dataclass(frozen=True)
+class ESState:
+    """A copy of a controller's state (always batched shapes) to save or restore."""
+
+    step: int
+    theta_hat: np.ndarray  # (B, n)
+    G_J: np.ndarray  # (B, n)
+    eta_J: np.ndarray  # (B,)
+    G_h: np.ndarray  # (B, m, n)
+    eta_h: np.ndarray  # (B, m)
+    initialized: bool
+
+
+_KEEP = "The state is unchanged; skip or repeat this measurement."
+
+
+def _n_rows(h: np.ndarray | float) -> int:
+    return 1 if isinstance(h, float) else h.shape[1]
+
+
+class _ESBase:
+    """Shared machinery: validation, dither, the step kernel, shapes."""
+
+    _mode = "closed"
+
+    def __init__(self, params: ESParams, theta0: Any, *, n_constraints: int | None = None) -> None:
+        if not isinstance(params, ESParams):
+            raise TypeError(
+                f"params must be an ESParams, got {type(params).__name__}; build one with "
+                f"ESParams(dt=..., a=..., k=..., omega_f=..., omegas=[...])"
+            )
+        th = finite_array("theta0", theta0)
+        if th.ndim == 1 and th.shape[0] >= 1:
+            self._batched = False
+            th = th[None, :]
+        elif th.ndim == 2 and th.shape[0] >= 1 and th.shape[1] >= 1:
+            self._batched = True
+        else:
+            raise ShapeError(
+                f"theta0 must have shape (n,) for one episode or (B, n) for B episodes, got "
+                f"shape {th.shape}"
+            )
+        self.params = params
+        self.B, self.n = th.shape
+        self._a = params.amplitudes(self.n)
+        self._w = params.frequencies(self.n)
+        self._theta0 = np.ascontiguousarray(th, dtype=float).copy()
+        if n_constraints is not None and (
+            isinstance(n_constraints, bool)
+            or int(n_constraints) != n_constraints
+            or n_constraints < 1
+        ):
+            raise ParameterError(f"n_constraints must be an integer >= 1, got {n_constraints!r}")
+        self._m: int | None = None if n_constraints is None else int(n_constraints)
+        self._i = 0
+        self._kernel: StepKernel | None = None
+        self._m_plus = params.m_plus
+        self._no_status = np.full(self.B, FilterStatus.WARMUP, dtype=np.int8)
+        self._no_status.flags.writeable = False
+        self._zeros_v = np.zeros((self.B, self.n))
+        self._zeros_v.flags.writeable = False
+        self._off = np.zeros(self.B, dtype=bool)
+        self._off.flags.writeable = False
+
+    # ------------------------------------------------------------- the kernel
+    def _kernel_m(self, m: int) -> int:
+        return m
+
+    def _make_kernel(self, m: int) -> StepKernel:
+        p = self.params
+        k = StepKernel(
+            self.B, self.n, self._kernel_m(m),
+            a=self._a, w=self._w, omega_f=p.omega_f, dt=p.dt, c=p.c,
+            m_plus=self._m_plus, mode=self._mode,
+        )  # fmt: skip
+        k.theta_hat[:] = self._theta0
+        k.theta[:] = self._theta0 + self._a * np.sin(self._w * 0.0)
+        return k
+
+    def _state(self) -> StepKernel | None:
+        return self._kernel
+
+    # ---------------------------------------------------------------- shapes
+    def _out(self, x: np.ndarray) -> np.ndarray:
+        return x.copy() if self._batched else x[0].copy()
+
+    def _out_h(self, x: np.ndarray) -> np.ndarray:
+        y = x[:, 0] if x.shape[1] == 1 else x
+        return y.copy() if self._batched else y[0].copy()
+
+    @property
+    def step(self) -> int:
+        """Index i of the next step (number of completed tells)."""
+        return self._i
+
+    @property
+    def t(self) -> float:
+        """t_i = i·dt of the next step [s]."""
+        return self._i * self.params.dt
+
+    @property
+    def batched(self) -> bool:
+        return self._batched
+
+    @property
+    def n_constraints(self) -> int | None:
+        """m, fixed by the constructor or the first tell (None before)."""
+        return self._m
+
+    @property
+    def theta_hat(self) -> np.ndarray:
+        """θ̂, shape (n,) or (B, n)."""
+        k = self._kernel
+        return self._out(self._theta0 if k is None else k.theta_hat)
+
+    @property
+    def theta0(self) -> np.ndarray:
+        """θ̂ at the start."""
+        return self._out(self._theta0)
+
+    @property
+    def G_J(self) -> np.ndarray:
+        """Estimate of ∇J, shape (n,) or (B, n)."""
+        k = self._kernel
+        return self._out(np.zeros((self.B, self.n)) if k is None else k.G_J)
+
+    @property
+    def eta_J(self) -> np.ndarray:
+        """Estimate of J, shape () or (B,) (0 before the first tell)."""
+        k = self._kernel
+        return self._out(np.zeros(self.B) if k is None else k.eta_J)
+
+    @property
+    def G_h(self) -> np.ndarray:
+        """Estimate of ∇h: (n,), (m, n), (B, n) or (B, m, n) (m axis dropped when m = 1)."""
+        k = self._kernel
+        m = self._m or 1
+        return self._out_h(np.zeros((self.B, m, self.n)) if k is None or k.m == 0 else k.G_h)
+
+    @property
+    def eta_h(self) -> np.ndarray:
+        """Estimate of h: (), (m,), (B,) or (B, m) (m axis dropped when m = 1)."""
+        k = self._kernel
+        m = self._m or 1
+        return self._out_h(np.zeros((self.B, m)) if k is None or k.m == 0 else k.eta_h)
+
+    def dither(self, t: float | None = None) -> np.ndarray:
+        """S(t) = a⊙sin(ωt), shape (n,) (default: at the next step's t_i)."""
+        return self._a * np.sin(self._w * (self.t if t is None else t))
+
+    # -------------------------------------------------------------- protocol
+    def ask(self) -> np.ndarray:
+        """θ_i = θ̂_i + a⊙sin(ω t_i): where to measure next, shape (n,) or (B, n)."""
+        k = self._kernel
+        if k is None:
+            theta = self._theta0 + self._a * np.sin(self._w * self.t)
+        else:
+            theta = k.theta.copy()
+        return theta if self._batched else theta[0]
+
+    def _check_J(self, J: Any) -> np.ndarray | float:
+        if not self._batched and isinstance(J, float | int) and not isinstance(J, bool):
+            if not math.isfinite(J):
+                require_finite("J", np.asarray(J, dtype=float), hint=_KEEP)
+            return float(J)
+        arr = np.asarray(J, dtype=np.float64)
+        if self._batched:
+            if arr.shape != (self.B,):
+                raise ShapeError(
+                    f"J must have shape ({self.B},) (one value per episode), got {arr.shape}"
+                )
+        elif arr.size != 1:
+            raise ShapeError(f"J must be a scalar for one episode, got shape {arr.shape}")
+        arr = arr.reshape(self.B)
+        if not np.isfinite(arr).all():
+            require_finite("J", arr, hint=_KEEP)
+        return arr
+
+    def _check_h(self, h: Any) -> np.ndarray | float:
+        if (
+            not self._batched
+            and isinstance(h, float | int)
+            and not isinstance(h, bool)
+            and self._m in (None, 1)
+        ):
+            if not math.isfinite(h):
+                require_finite("h", np.asarray(h, dtype=float), hint=_KEEP)
+            return float(h)
+        arr = as_float_array("h", h)
+        B = self.B
+        if self._batched:
+            if arr.shape == (B,):
+                m = 1
+            elif arr.ndim == 2 and arr.shape[0] == B and arr.shape[1] >= 1:
+                m = arr.shape[1]
+            else:
+                raise ShapeError(
+                    f"h must have shape ({B},) or ({B}, m) for {B} episodes, got {arr.shape}"
+                )
+        elif arr.ndim == 0:
+            m = 1
+        elif arr.ndim == 1 and arr.shape[0] >= 1:
+            m = arr.shape[0]
+        else:
+            raise ShapeError(f"h must be a scalar or shape (m,) for one episode, got {arr.shape}")
+        if self._m is not None and m != self._m:
+            raise ShapeError(f"h has {m} safety metric(s) but this controller has {self._m}")
+        arr = arr.reshape(B, m)
+        if not np.isfinite(arr).all():
+            require_finite("h", arr, hint=_KEEP)
+        return arr
+
+    def _start(self, J: np.ndarray | float, h: np.ndarray | float | None) -> StepKernel:
+        """Build the kernel on the first tell: η_J ← J_0, η_h ← h_0, G_J = G_h = 0."""
+        m = 1 if h is None else _n_rows(h)
+        if self._m is None:
+            self._m = m
+        kern = self._make_kernel(m)
+        kern.eta_J[:] = J
+        if h is not None and kern.m:
+            kern.eta_h[:] = h if isinstance(h, float) else h.reshape(kern.eta_h.shape)
+        self._kernel = kern
+        return kern
+
+    def _k_now(self) -> float:
+        return 0.0 if self._i < self.params.warmup_steps else self.params.k
+
+    # ------------------------------------------------------------ save/load
+    def get_state(self) -> ESState:
+        """A copy of the full state (batched shapes)."""
+        k = self._kernel
+        m = self._m or 1
+        if k is None:
+            return ESState(
+                step=self._i,
+                theta_hat=self._theta0.copy(),
+                G_J=np.zeros((self.B, self.n)),
+                eta_J=np.zeros(self.B),
+                G_h=np.zeros((self.B, m, self.n)),
+                eta_h=np.zeros((self.B, m)),
+                initialized=False,
+            )
+        has_h = k.m > 0
+        return ESState(
+            step=self._i,
+            theta_hat=k.theta_hat.copy(),
+            G_J=k.G_J.copy(),
+            eta_J=k.eta_J.copy(),
+            G_h=k.G_h.copy() if has_h else np.zeros((self.B, m, self.n)),
+            eta_h=k.eta_h.copy() if has_h else np.zeros((self.B, m)),
+            initialized=True,
+        )
+
+    def set_state(self, state: ESState) -> None:
+        """Restore a state from :meth:`get_state` (shapes must match)."""
+        if state.theta_hat.shape != (self.B, self.n):
+            raise ShapeError(
+                f"state has theta_hat {state.theta_hat.shape}, controller ({self.B}, {self.n})"
+            )
+        self._i = int(state.step)
+        if not state.initialized:
+            self._kernel = None
+            self._theta0 = state.theta_hat.copy()
+            return
+        m = state.G_h.shape[1]
+        if self._m is None:
+            self._m = m
+        kern = self._make_kernel(m)
+        kern.theta_hat[:] = state.theta_hat
+        kern.G_J[:] = state.G_J
+        kern.eta_J[:] = state.eta_J
+        if kern.m:
+            kern.G_h[:] = state.G_h
+            kern.eta_h[:] = state.eta_h
+        kern.theta[:] = state.theta_hat + self._a * np.sin(self._w * (self._i * self.params.dt))
+        self._kernel = kern
+
+
+class SafeES(_ESBase):
+    """Safe Extremum Seeking (paper eqs. th_dyn–etah_dyn), explicit Euler.
+
+    See the module docstring for the exact discretization.
+
+    Parameters
+    ----------
+    params : ESParams
+    theta0 : array_like, shape (n,) or (B, n)
+        Initial θ̂ (B episodes advance together).
+    safety_filter : SafetyFilter, optional
+        Default: :class:`~cbf_tune.filters.ClosedFormFilter` (the paper's law,
+        one constraint). Use a :class:`~cbf_tune.filters.QPFilter` for several
+        constraints, bounds or rate limits.
+    n_constraints : int, optional
+        m, the number of safety metrics (default: fixed by the first ``tell``).
+
+    Examples
+    --------
+    >>> p = ESParams(dt=0.012, a=0.005, k=0.04, omega_f=10.0, omegas=[5, 7, 11, 13])
+    >>> es = SafeES(p, [1.0, 1.0, 1.0, 1.0])
+    >>> theta = es.ask()
+    >>> info = es.tell(J=0.1, h=0.2)
+    """
+
+    def __init__(
+        self,
+        params: ESParams,
+        theta0: Any,
+        *,
+        safety_filter: SafetyFilter | None = None,
+        n_constraints: int | None = None,
+    ) -> None:
+        super().__init__(params, theta0, n_constraints=n_constraints)
+        if safety_filter is None:
+            safety_filter = ClosedFormFilter()
+        if not isinstance(safety_filter, SafetyFilter):
+            raise TypeError(
+                f"safety_filter must be a cbf_tune.filters.SafetyFilter (ClosedFormFilter, "
+                f"QPFilter, CvxpyFilter), got {type(safety_filter).__name__}"
+            )
+        if self._m is not None and self._m > 1 and not safety_filter.supports_multiple_constraints:
+            raise ParameterError(
+                f"{type(safety_filter).__name__} handles one safety constraint but "
+                f"n_constraints = {self._m}; use QPFilter"
+            )
+        self.safety_filter = safety_filter
+        self._m_plus = safety_filter.effective_m_plus(params.m_plus)
+        self._mode = "closed" if isinstance(safety_filter, ClosedFormFilter) else "external"
+        safety_filter.reset()
+
+    def tell(self, J: Any, h: Any) -> StepInfo:
+        """Advance one Euler step with the measurements at θ_i = :meth:`ask`.
+
+        Parameters
+        ----------
+        J : float or array_like (B,)
+            Cost measured at θ_i.
+        h : float, array_like (m,), (B,) or (B, m)
+            Safety metric(s) measured at θ_i.
+
+        Raises
+        ------
+        ShapeError, NonFiniteError
+            Wrong shape or NaN/inf; the state is left untouched.
+        """
+        Jv = self._check_J(J)
+        hv = self._check_h(h)
+        kern = self._kernel
+        if kern is None:
+            if _n_rows(hv) > 1 and not self.safety_filter.supports_multiple_constraints:
+                raise ParameterError(
+                    f"h has {_n_rows(hv)} safety metrics but {type(self.safety_filter).__name__} "
+                    f"handles one; use QPFilter"
+                )
+            kern = self._start(Jv, hv)
+        p = self.params
+        i = self._i
+        t = i * p.dt
+        k = self._k_now()
+        res = None
+        if k > 0.0 and self._mode == "external":
+            gain = p.dt * k * p.omega_f
+            th = kern.theta_hat if self.safety_filter.uses_theta else None
+            res = self.safety_filter.solve(
+                kern.G_J, kern.G_h, kern.eta_h, p.c, m_plus=self._m_plus, theta_hat=th, gain=gain
+            )
+            kern.v[:] = res.v
+        kern.set_measurement(Jv, hv)
+        kern.step(t, (i + 1) * p.dt, k)
+        self._i = i + 1
+        if k == 0.0:
+            return self._info(i, t, False, self._zeros_v, self._off, self._no_status, None)
+        if res is None:  # closed form inside the kernel
+            status = self.safety_filter._ok_status(self.B)  # type: ignore[attr-defined]
+            if not self._batched:
+                return StepInfo(
+                    i, t, True, kern.v_used[0].copy(), bool(kern.active[0] > 0), status[0], None
+                )
+            return StepInfo(i, t, True, kern.v_used.copy(), kern.active > 0, status, None)
+        return self._info(i, t, True, res.v, res.active, res.status, res)
+
+    def _info(self, i, t, adapting, v, active, status, res) -> StepInfo:
+        if self._batched:
+            return StepInfo(i, t, adapting, v, active, status, res)
+        return StepInfo(i, t, adapting, v[0], active[0], status[0], res)
+
+
+class ClassicalES(_ESBase):
+    """Classical ES (paper eqs. th_dyn_classical–etaj_dyn_classical), explicit Euler.
+
+    θ̂' = −kω_f G_J with the same estimator, dither and warm-up as
+    :class:`SafeES` (module docstring). With ``params.penalty = w > 0`` the
+    controller descends the penalized cost J − w·Σᵢ hᵢ (the usual way to add
+    safety to Classical ES); then ``h`` is required in :meth:`tell`, and G_J, η_J
+    estimate the gradient and value of the penalized cost.
+    """
+
+    _mode = "classical"
+
+    def __init__(self, params: ESParams, theta0: Any) -> None:
+        super().__init__(params, theta0)
+        self.penalty = params.penalty
+
+    def _kernel_m(self, m: int) -> int:
+        return 0
+
+    def tell(self, J: Any, h: Any = None) -> StepInfo:
+        """Advance one Euler step with J (and h when a penalty is set) measured at θ_i."""
+        Jv = self._check_J(J)
+        if self.penalty > 0:
+            if h is None:
+                raise ParameterError(
+                    f"ClassicalES with penalty w = {self.penalty:g} descends J − w·h and needs h: "
+                    f"call tell(J, h)"
+                )
+            hv = self._check_h(h)
+            self._m = _n_rows(hv)
+            Jv = Jv - self.penalty * (hv if isinstance(hv, float) else hv.sum(axis=1))
+        elif h is not None:
+            self._check_h(h)  # validated, then ignored (Classical ES has no safety term)
+        kern = self._kernel or self._start(Jv, None)
+        p = self.params
+        i = self._i
+        t = i * p.dt
+        k = self._k_now()
+        kern.set_measurement(Jv, None)
+        kern.step(t, (i + 1) * p.dt, k)
+        self._i = i + 1
+        if self._batched:
+            return StepInfo(i, t, k > 0.0, self._zeros_v, self._off, self._no_status, None)
+        return StepInfo(i, t, k > 0.0, self._zeros_v[0], self._off[0], self._no_status[0], None)

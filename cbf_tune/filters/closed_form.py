@@ -1,0 +1,79 @@
+r"""The paper's closed-form safety filter (eqs. th_dyn and sf_term_exact).
+
+.. math::
+
+    v = A\,G_h,\qquad
+    A = \min\{\|G_h\|^{-2}, M^+\}\,\max\{G_J^\top G_h - c\,\eta_h,\ 0\} \;\ge 0,
+
+with ‖G_h‖ = 0 read as the M⁺ branch (then v = 0). Where ‖G_h‖² ≥ 1/M⁺ this is
+exactly the minimizer of ‖v‖² subject to c·η_h + G_hᵀ(−G_J + v) ≥ 0; below, the
+cap keeps v finite (its norm is at most M⁺·|r|·‖G_h‖ with r = G_JᵀG_h − cη_h).
+Vectorized over B episodes; one safety constraint only (m = 1).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ParameterError
+from .base import FilterResult, FilterStatus, SafetyFilter
+
+__all__ = ["ClosedFormFilter"]
+
+
+class ClosedFormFilter(SafetyFilter):
+    """The paper's closed-form law ``A·G_h``, for one safety constraint.
+
+    Parameters
+    ----------
+    m_plus : float, optional
+        M⁺ (default: the controller's ``ESParams.m_plus``; 1e4 standalone).
+
+    Raises
+    ------
+    ParameterError
+        For m > 1 constraints: the closed form has no multi-constraint
+        version; use :class:`~cbf_tune.filters.QPFilter`.
+    """
+
+    name = "closed-form"
+    supports_multiple_constraints = False
+
+    def __init__(self, *, m_plus: float | None = None) -> None:
+        super().__init__(m_plus=m_plus)
+        self._ok: dict[int, np.ndarray] = {}
+
+    def _ok_status(self, B: int) -> np.ndarray:
+        ok = self._ok.get(B)
+        if ok is None:
+            ok = self._ok[B] = np.full(B, FilterStatus.OK, dtype=np.int8)
+            ok.flags.writeable = False
+        return ok
+
+    def solve(
+        self,
+        G_J: np.ndarray,
+        G_h: np.ndarray,
+        eta_h: np.ndarray,
+        c: float,
+        *,
+        m_plus: float,
+        theta_hat: np.ndarray | None = None,
+        gain: float | None = None,
+    ) -> FilterResult:
+        if G_h.shape[1] != 1:
+            raise ParameterError(
+                f"ClosedFormFilter handles one safety constraint, got m = {G_h.shape[1]}; "
+                f"use QPFilter (several constraints are QP rows)"
+            )
+        g = G_h[:, 0, :]
+        gg = np.einsum("bi,bi->b", g, g)
+        r = np.einsum("bi,bi->b", G_J, g) - c * eta_h[:, 0]
+        # min{‖G_h‖⁻², M⁺} without dividing by zero: the M⁺ branch wherever M⁺·‖G_h‖² ≤ 1
+        small = gg * m_plus <= 1.0
+        inv = np.where(small, m_plus, 1.0 / np.where(small, 1.0, gg))
+        A = inv * np.maximum(r, 0.0)
+        v = A[:, None] * g
+        return FilterResult(
+            v=v, active=A > 0, status=self._ok_status(G_J.shape[0]), solver=self.name
+        )

@@ -1,0 +1,60 @@
+"""A hand-written reference of the paper's discretized Safe ES / Classical ES.
+
+Deliberately plain numpy, one episode, written straight from the equations
+(paper eqs. th_dyn–etah_dyn, explicit Euler, k = 0 warm-up), independent of
+cbf_tune's implementation; the tests require the library to agree with it.
+"""
+
+import numpy as np
+
+
+def reference_run(
+    J,
+    h,
+    theta0,
+    *,
+    dt,
+    a,
+    k,
+    omega_f,
+    omegas,
+    c=1.0,
+    m_plus=1e4,
+    warmup=0,
+    steps=100,
+    safe=True,
+    penalty=0.0,
+):
+    theta_hat = np.array(theta0, dtype=float)
+    n = theta_hat.size
+    a = np.broadcast_to(np.asarray(a, dtype=float), (n,))
+    w = np.asarray(omegas, dtype=float)
+    G_J, G_h = np.zeros(n), np.zeros(n)
+    eta_J = eta_h = None
+    out = []
+    for i in range(steps):
+        t = i * dt
+        theta = theta_hat + a * np.sin(w * t)
+        Ji, hi = J(theta), h(theta)
+        if not safe and penalty:
+            Ji = Ji - penalty * hi
+        if eta_J is None:
+            eta_J, eta_h = Ji, hi
+        M = (2.0 / a) * np.sin(w * t)
+        kk = 0.0 if i < warmup else k
+        if safe:
+            gg = G_h @ G_h
+            inv = m_plus if gg * m_plus <= 1.0 else 1.0 / gg
+            A = inv * max(G_J @ G_h - c * eta_h, 0.0)
+            dtheta = kk * omega_f * (-G_J + A * G_h)
+        else:
+            dtheta = -kk * omega_f * G_J
+        dG_J = -omega_f * (G_J - (Ji - eta_J) * M)
+        deta_J = -omega_f * (eta_J - Ji)
+        dG_h = -omega_f * (G_h - (hi - eta_h) * M)
+        deta_h = -omega_f * (eta_h - hi)
+        out.append((theta.copy(), theta_hat.copy(), G_J.copy(), eta_J, G_h.copy(), eta_h, Ji, hi))
+        theta_hat = theta_hat + dt * dtheta
+        G_J, eta_J = G_J + dt * dG_J, eta_J + dt * deta_J
+        G_h, eta_h = G_h + dt * dG_h, eta_h + dt * deta_h
+    return out, (theta_hat, G_J, eta_J, G_h, eta_h)
