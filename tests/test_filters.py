@@ -42,7 +42,9 @@ def _agree_tol(v_ref, name=""):
     return max(AGREE * (1.0 + np.abs(v_ref).max()), floor)
 
 
-finite = st.floats(-10, 10, allow_nan=False, allow_infinity=False, allow_subnormal=False)
+# zero, or magnitudes in [1e-6, 10]: products of smaller values reach the subnormal range,
+# where relative rounding checks are meaningless (the law itself stays finite there)
+finite = st.one_of(st.just(0.0), st.floats(1e-6, 10.0), st.floats(-10.0, -1e-6))
 vec = arrays(np.float64, 4, elements=finite)
 
 
