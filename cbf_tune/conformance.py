@@ -230,8 +230,7 @@ def check_plant(
             add(CheckResult("exact batch equals single", same))
             finite = all(np.all(np.isfinite(a)) for a in (ex_b.J, ex_b.h, ex_b.grad_J, ex_b.grad_h))
             add(CheckResult("exact finite", bool(finite)))
-        noise_free = getattr(plant, "noise_J", 0) == 0 and not np.any(getattr(plant, "noise_h", 0))
-        if noise_free and ex_b is not None and mb is not None:
+        if not plant.noisy and ex_b is not None and mb is not None:
             same = np.allclose(mb.J, ex_b.J, rtol=1e-12, atol=0) and np.allclose(
                 mb.h, ex_b.h, rtol=1e-12, atol=1e-15
             )

@@ -336,6 +336,11 @@ class Plant(ABC):
         return ()
 
     @property
+    def noisy(self) -> bool:
+        """Whether :meth:`measure` adds noise (then it differs from :meth:`exact`)."""
+        return False
+
+    @property
     def has_exact(self) -> bool:
         """Whether :meth:`exact` is implemented (a model plant)."""
         return type(self).exact is not Plant.exact
@@ -564,7 +569,7 @@ class CasadiPlant(Plant):
             fj = ca.Function(
                 f"{f.name()}_jac",
                 [th, p],
-                [J, h, ca.jacobian(J, th), ca.jacobian(h, th), sig],
+                [J, h, ca.densify(ca.jacobian(J, th)), ca.densify(ca.jacobian(h, th)), sig],
                 ["theta", "p"],
                 ["J", "h", "dJ", "dh", "signals"],
             )
@@ -585,7 +590,10 @@ class CasadiPlant(Plant):
         return g
 
     def _p_at(self, t: float) -> np.ndarray:
-        p = np.array(self.drift_nominal, dtype=float)
+        p = self.__dict__.get("_p_nominal")
+        if p is None:
+            p = self.__dict__["_p_nominal"] = np.array(self.drift_nominal, dtype=float)
+            p.flags.writeable = False
         if self.drift is not None:
             off = finite_array("drift(t)", self.drift(float(t)))
             if off.shape != p.shape:
@@ -597,7 +605,9 @@ class CasadiPlant(Plant):
         return p
 
     def _signals_dict(self, sig: np.ndarray) -> dict[str, np.ndarray]:
-        names = [s.name for s in self.signal_info]
+        names = self.__dict__.get("_signal_names")
+        if names is None:
+            names = self.__dict__["_signal_names"] = [s.name for s in self.signal_info]
         if sig.shape[1] != len(names):
             raise PlantError(
                 f"{type(self).__name__}: model returns {sig.shape[1]} signals but "
@@ -627,6 +637,10 @@ class CasadiPlant(Plant):
         if not batched:
             return J[0], h[0], {k: v[0] for k, v in signals.items()}
         return J, h, signals
+
+    @property
+    def noisy(self) -> bool:
+        return self.noise_J > 0 or bool(self.noise_h.any())
 
     def _add_noise(
         self, J: np.ndarray, h: np.ndarray, signals: dict[str, np.ndarray]

@@ -1,0 +1,1 @@
+"""Independent reference implementations of the plants, for cross-checks and benchmarks."""
