@@ -12,6 +12,7 @@ h(θ) practically non-negative (Williams, Scheinker, Huang, Taylor, Krstic,
 >>> info = es.tell(0.1, 0.2)
 """
 
+from ._version import __version__
 from .conformance import check_plant
 from .errors import CBFTuneError, CBFTuneWarning
 from .es import ClassicalES, ESState, SafeES, StepInfo
@@ -28,9 +29,9 @@ from .plant import (
     SignalInfo,
     SineDrift,
 )
+from .records import load_record
 from .registry import make_plant, plant_names, register_plant
-
-__version__ = "0.1.0"
+from .runner import RunConfig, RunResult, RunSummary, default_params, replay, run, tune
 
 __all__ = [
     "CBFTuneError",
@@ -46,13 +47,21 @@ __all__ = [
     "Measurement",
     "Optimum",
     "Plant",
+    "RunConfig",
+    "RunResult",
+    "RunSummary",
     "SafeES",
     "SignalInfo",
     "SineDrift",
     "StepInfo",
     "__version__",
     "check_plant",
+    "default_params",
+    "load_record",
     "make_plant",
     "plant_names",
     "register_plant",
+    "replay",
+    "run",
+    "tune",
 ]

@@ -380,6 +380,25 @@ class Plant(ABC):
         """True optimum near ``start`` (model plants only)."""
         raise NotImplementedError(f"plant {self.name!r} has no model to optimize")
 
+    def random_starts(
+        self,
+        count: int,
+        *,
+        rng: int | np.random.Generator | None = None,
+        spread: float = 0.2,
+    ) -> np.ndarray:
+        """``count`` random starts, shape (count, n): the default perturbed by up to ±spread.
+
+        Each knob is drawn uniformly in default·(1 ± spread) (or ± spread·half-range for a
+        knob whose default is 0), clipped to the bounds. Plants override this to reject
+        unrealistic starts (pRad keeps only starts with enough beam, as the paper does).
+        """
+        g = np.random.default_rng(rng)
+        d, lo, hi = self._knob_arrays()
+        half = np.where(d != 0, np.abs(d), 0.5 * (hi - lo))
+        th = d + spread * half * g.uniform(-1.0, 1.0, (int(count), self.n))
+        return np.clip(th, lo, hi)
+
     # ----------------------------------------------------------------- helpers
     def check_theta(self, theta: Any, *, name: str = "theta") -> tuple[np.ndarray, bool]:
         """Validate a setting; return it as ``(B, n)`` and whether it was batched.

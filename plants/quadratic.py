@@ -45,7 +45,25 @@ class QuadraticPlant(CasadiPlant):
 
     name: ClassVar[str] = "quadratic"
     title: ClassVar[str] = "teaching: quadratic cost, linear barrier θ₁ + θ₂ ≤ 1"
-    es_defaults: ClassVar[dict] = {}
+    #: Teaching parameters (no paper values exist for this problem): a = 0.05 dither on a
+    #: problem of unit scale; ω = 7, 11 rad/s with dt = 0.01 s (ω·dt ≤ 0.11, ≥ 57 samples
+    #: per period); ω_f = 2 rad/s smooths the demodulated gradient; k = 0.03 gives a
+    #: descent time constant 1/(2kω_f) ≈ 8 s and keeps Classical ES stable from the default
+    #: start (k = 0.05 with ω_f = 4 already runs Classical ES out of the box). Measured
+    #: (``cbf-tune run quadratic``): Safe ES ends within 0.05 of θ*_c, min measured h
+    #: −0.02 (the dither alone moves h by up to √2·a = 0.07); Classical ES ends within
+    #: 0.01 of the unsafe goal (2, 2).
+    es_defaults: ClassVar[dict] = {
+        "dt": 0.01,
+        "a": 0.05,
+        "k": 0.03,
+        "omega_f": 2.0,
+        "omegas": (7.0, 11.0),
+        "c": 1.0,
+        "m_plus": 1e4,
+        "warmup_steps": 100,
+        "steps": 8000,
+    }
 
     knobs = (
         Knob("theta1", "1", -1.5, -5.0, 5.0, "first knob"),
@@ -66,4 +84,6 @@ class QuadraticPlant(CasadiPlant):
         g = ca.DM(GOAL)
         J = ca.sumsqr(th - g)
         h = OFFSET - ca.dot(ca.DM(NORMAL), th)
-        return ca.Function("quadratic", [th, p], [J, h, ca.SX(0, 1)], ["theta", "p"], ["J", "h", "signals"])
+        return ca.Function(
+            "quadratic", [th, p], [J, h, ca.SX(0, 1)], ["theta", "p"], ["J", "h", "signals"]
+        )

@@ -1,0 +1,288 @@
+"""Figures: a run's logbook figure, and the teaching pictures of the 2-D problems.
+
+Everything uses matplotlib's object API with the non-interactive Agg backend
+(no display needed) and returns the Figure; :func:`save` writes PNG and PDF.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["plot_run", "plot_teaching", "save"]
+
+_COLORS = {"safe": "#1f77b4", "classical": "#d62728", "penalty": "#ff7f0e"}
+
+
+def _mpl():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save(fig, path: str | os.PathLike, *, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
+    """Save ``fig`` as ``path`` with each suffix in ``formats``; returns the files written."""
+    base = Path(path)
+    base = base.with_suffix("") if base.suffix in (".png", ".pdf", ".svg") else base
+    out = []
+    for fmt in formats:
+        p = base.with_suffix("." + fmt)
+        fig.savefig(p, dpi=150 if fmt == "png" else None, bbox_inches="tight")
+        out.append(p)
+    return out
+
+
+def _label(result, name: str, default: str) -> str:
+    u = result.units.get(name, "")
+    return f"{default} [{u}]" if u and u != "1" else default
+
+
+def plot_run(result, *, title: str | None = None, max_episodes: int = 20):
+    """The logbook figure of a run.
+
+    Panels: J and h against step (h = 0 marked, the unsafe side shaded); θ̂ − θ̂₀ per
+    knob (the paper's magnet-trajectory figure); and, when the model's exact values
+    were recorded, the estimates G_J, G_h against ∇J, ∇h (episode 0), plus the cosine
+    similarity of estimate and gradient.
+    """
+    plt = _mpl()
+    N, B = result.J.shape
+    steps = np.arange(N)
+    exact = result.grad_J is not None and np.isfinite(result.grad_J).any()
+    rows = 3 if exact else 2
+    fig, axes = plt.subplots(rows, 2, figsize=(11, 3.1 * rows), squeeze=False)
+    algo = str(result.config.get("algo", ""))
+    color = _COLORS.get(algo, "#1f77b4")
+    show = min(B, max_episodes)
+    alpha = 0.9 if show == 1 else 0.35
+
+    ax = axes[0, 0]
+    for b in range(show):
+        ax.plot(steps, result.J[:, b], color=color, lw=1.0, alpha=alpha)
+    if B > 1:
+        ax.plot(steps, np.median(result.J, axis=1), color="k", lw=1.5, label="median")
+        ax.legend(loc="best", fontsize=8)
+    ax.set_xlabel("step")
+    ax.set_ylabel(_label(result, "J", "cost J"))
+    ax.set_title("cost")
+    ax.grid(alpha=0.3)
+
+    ax = axes[0, 1]
+    hmin = result.h.min(axis=2)
+    for j, cname in enumerate(result.constraint_names):
+        for b in range(show):
+            ax.plot(
+                steps, result.h[:, b, j], lw=1.0, alpha=alpha, color=f"C{j}",
+                label=cname if b == 0 and result.h.shape[2] > 1 else None,
+            )  # fmt: skip
+    lo = min(
+        float(np.nanmin(hmin)) if N else 0.0,
+        -0.05 * max(1e-12, float(np.nanmax(np.abs(hmin))) if N else 1.0),
+    )
+    ax.axhline(0.0, color="k", lw=1.0)
+    ax.axhspan(lo * 1.1 - 1e-12, 0.0, color="#d62728", alpha=0.12, label="unsafe (h < 0)")
+    ax.set_xlabel("step")
+    ax.set_ylabel(_label(result, "h", "safety h"))
+    ax.set_title(f"safety (min h = {np.nanmin(hmin):.3g})" if N else "safety")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+
+    ax = axes[1, 0]
+    d = (
+        result.theta_hat[:, 0, :] - result.theta_hat[0, 0, :]
+        if N
+        else np.zeros((0, len(result.knob_names)))
+    )
+    for j, k in enumerate(result.knob_names):
+        ax.plot(steps, d[:, j], lw=1.2, label=k)
+    ax.set_xlabel("step")
+    ax.set_ylabel(_label(result, "theta_hat", "θ̂ − θ̂₀"))
+    ax.set_title("parameter change" + (" (episode 0)" if B > 1 else ""))
+    ax.legend(loc="best", fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+
+    ax = axes[1, 1]
+    act = result.safety_active.mean(axis=1) if N else np.zeros(0)
+    status = result.filter_status
+    ax.plot(
+        steps,
+        act,
+        color="#2ca02c",
+        lw=1.0,
+        label="filter active" if B == 1 else "fraction of episodes with filter active",
+    )
+    relaxed = (status == 1).any(axis=1)
+    held = (status == 2).any(axis=1)
+    if relaxed.any():
+        ax.plot(
+            steps[relaxed], np.full(relaxed.sum(), 1.05), "|", color="#ff7f0e", label="QP relaxed"
+        )
+    if held.any():
+        ax.plot(steps[held], np.full(held.sum(), 1.1), "|", color="#d62728", label="step held")
+    ax.set_ylim(-0.05, 1.2)
+    ax.set_xlabel("step")
+    ax.set_ylabel("active fraction")
+    ax.set_title("safety filter")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+
+    if exact:
+        ax = axes[2, 0]
+        for j, k in enumerate(result.knob_names):
+            ax.plot(steps, result.G_J[:, 0, j], color=f"C{j}", lw=1.0, label=f"G_J {k}")
+            ax.plot(steps, result.grad_J[:, 0, j], color=f"C{j}", lw=1.0, ls="--")
+        ax.set_xlabel("step")
+        ax.set_ylabel("∂J/∂θ")
+        ax.set_title("gradient estimate G_J (solid) vs exact ∇J(θ̂) (dashed)")
+        ax.legend(loc="best", fontsize=7, ncol=2)
+        ax.grid(alpha=0.3)
+        ax = axes[2, 1]
+        gh, tr = result.G_h[:, 0, 0, :], result.grad_h[:, 0, 0, :]
+        for j, k in enumerate(result.knob_names):
+            ax.plot(steps, gh[:, j], color=f"C{j}", lw=1.0, label=f"G_h {k}")
+            ax.plot(steps, tr[:, j], color=f"C{j}", lw=1.0, ls="--")
+        ax.set_xlabel("step")
+        ax.set_ylabel("∂h/∂θ")
+        ax.set_title("G_h (solid) vs exact ∇h(θ̂) (dashed)")
+        ax.legend(loc="best", fontsize=7, ncol=2)
+        ax.grid(alpha=0.3)
+
+    plant = result.config.get("plant", "")
+    fig.suptitle(title or f"{plant}: {algo} ES, {N} steps, {B} episode{'s' if B > 1 else ''}")
+    fig.tight_layout()
+    return fig
+
+
+def plot_teaching(
+    plant,
+    results: dict[str, Any] | None = None,
+    *,
+    grid: int = 160,
+    arrows: int = 13,
+    c: float = 1.0,
+    m_plus: float = 1e4,
+    qp_solver: str = "daqp",
+    lim: tuple[tuple[float, float], tuple[float, float]] | None = None,
+):
+    """Teaching picture of a 2-D plant (exact model needed).
+
+    Left: contours of J, the boundary h = 0 with the unsafe side shaded, and each
+    result's θ̂ trajectory (``results = {"Safe ES": r1, "Classical ES": r2}``).
+    Middle and right: the safety filter as a vector field on a grid, nominal −∇J
+    (grey) and the filtered direction −∇J + v (colour) computed from the *exact*
+    gradients, with the closed form (one constraint only) and with the QP.
+    """
+    from .filters import ClosedFormFilter, QPFilter
+
+    plt = _mpl()
+    if plant.n != 2:
+        raise ValueError(f"teaching pictures need a 2-knob plant, {plant.name!r} has {plant.n}")
+    if lim is None:
+        d = plant.default
+        pts = [d]
+        for r in (results or {}).values():
+            pts.append(r.theta_hat[:, 0, :])
+        try:
+            pts.append(plant.optimum(d, constrained=True).theta[None])
+            pts.append(plant.optimum(d, constrained=False).theta[None])
+        except Exception:
+            pass
+        P = np.vstack([np.atleast_2d(p) for p in pts])
+        span = np.ptp(P, axis=0).max() + 1.0
+        mid = 0.5 * (P.min(axis=0) + P.max(axis=0))
+        lo = np.maximum(mid - 0.6 * span, plant.lower)
+        hi = np.minimum(mid + 0.6 * span, plant.upper)
+        lim = ((lo[0], hi[0]), (lo[1], hi[1]))
+    x = np.linspace(*lim[0], grid)
+    y = np.linspace(*lim[1], grid)
+    X, Y = np.meshgrid(x, y)
+    pts = np.column_stack([X.ravel(), Y.ravel()])
+    J, H, _ = plant.values(pts)
+    J = J.reshape(X.shape)
+    Hmin = H.min(axis=1).reshape(X.shape)
+    one_row = plant.m == 1  # the closed form exists only for one constraint
+    ncols = 3 if one_row else 2
+    fig, axes = plt.subplots(1, ncols, figsize=(5.2 * ncols, 4.8), squeeze=False)
+    axes = axes[0]
+
+    def background(ax):
+        levels = np.quantile(J, np.linspace(0.02, 0.98, 14))
+        cs = ax.contour(X, Y, J, levels=np.unique(levels), colors="0.55", linewidths=0.7)
+        ax.clabel(cs, fontsize=6, fmt="%.2g")
+        ax.contourf(X, Y, Hmin, levels=[Hmin.min() - 1, 0.0], colors=["#d62728"], alpha=0.15)
+        for j in range(plant.m):
+            ax.contour(
+                X, Y, H[:, j].reshape(X.shape), levels=[0.0], colors="#d62728", linewidths=1.6
+            )
+        ax.set_xlabel(f"{plant.knobs[0].name} [{plant.knobs[0].unit}]")
+        ax.set_ylabel(f"{plant.knobs[1].name} [{plant.knobs[1].unit}]")
+        ax.set_xlim(*lim[0])
+        ax.set_ylim(*lim[1])
+        ax.set_aspect("equal", adjustable="box")
+
+    ax = axes[0]
+    background(ax)
+    for idx, (name, r) in enumerate((results or {}).items()):
+        th = r.theta_hat[:, 0, :]
+        col = _COLORS.get(str(r.config.get("algo", "")), f"C{idx}")
+        ax.plot(th[:, 0], th[:, 1], color=col, lw=1.8, label=name)
+        ax.plot(th[0, 0], th[0, 1], "o", color=col, ms=5)
+        ax.plot(r.theta_hat_final[0, 0], r.theta_hat_final[0, 1], "*", color=col, ms=11)
+    try:
+        opt = plant.optimum(plant.default, constrained=True)
+        ax.plot(*opt.theta, "kx", ms=9, mew=2, label="constrained optimum (IPOPT)")
+    except Exception:
+        pass
+    ax.plot([], [], color="#d62728", lw=1.6, label="h = 0 (unsafe side shaded)")
+    ax.legend(loc="best", fontsize=7)
+    ax.set_title("J contours, barrier, trajectories θ̂")
+
+    xa = np.linspace(*lim[0], arrows)
+    ya = np.linspace(*lim[1], arrows)
+    XA, YA = np.meshgrid(xa, ya)
+    pa = np.column_stack([XA.ravel(), YA.ravel()])
+    ex = plant.exact(pa)
+    nominal = -ex.grad_J
+    scale = np.linalg.norm(nominal, axis=1).max() or 1.0
+    filters = []
+    if one_row:
+        filters.append(("closed form", ClosedFormFilter(m_plus=m_plus)))
+    filters.append((f"QP ({qp_solver})", QPFilter(qp_solver, m_plus=m_plus)))
+    for ax, (fname, f) in zip(axes[1:], filters):
+        background(ax)
+        res = f.solve(ex.grad_J, ex.grad_h, ex.h, c, m_plus=m_plus)
+        filt = nominal + res.v
+        ax.quiver(
+            pa[:, 0],
+            pa[:, 1],
+            nominal[:, 0] / scale,
+            nominal[:, 1] / scale,
+            color="0.6",
+            angles="xy",
+            width=0.004,
+            label="nominal −∇J",
+        )
+        ax.quiver(
+            pa[:, 0],
+            pa[:, 1],
+            filt[:, 0] / scale,
+            filt[:, 1] / scale,
+            color="#1f77b4",
+            angles="xy",
+            width=0.004,
+            label="filtered −∇J + v",
+        )
+        on = res.active
+        ax.plot(pa[on, 0], pa[on, 1], ".", color="#ff7f0e", ms=3, label="filter active")
+        ax.set_title(f"safety filter: {fname}, c = {c:g}")
+        ax.legend(loc="lower left", fontsize=7)
+    fig.suptitle(f"{plant.name}: {plant.title}", fontsize=10)
+    fig.tight_layout()
+    return fig
