@@ -55,7 +55,7 @@ class CvxpyFilter(SafetyFilter):
         max_step: Any = None,
         on_infeasible: Literal["slack", "hold", "raise"] = "slack",
         slack_weight: float = 1e6,
-        feasibility_tol: float = 1e-7,
+        feasibility_tol: float = 1e-9,
         solver_options: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(m_plus=m_plus)

@@ -84,7 +84,12 @@ HIGH_ACCURACY: dict[str, dict[str, Any]] = {
     "piqp": {"eps_abs": 1e-12, "eps_rel": 1e-12},
     "cvxopt": {"abstol": 1e-12, "reltol": 1e-12, "feastol": 1e-12},
     "ecos": {"abstol": 1e-12, "reltol": 1e-12, "feastol": 1e-12},
-    "highs": {"output_flag": False},
+    "highs": {
+        "output_flag": False,
+        "primal_feasibility_tolerance": 1e-10,
+        "dual_feasibility_tolerance": 1e-10,
+    },
+    "daqp": {"primal_tol": 1e-12, "dual_tol": 1e-12},
     "qpalm": {"eps_abs": 1e-12, "eps_rel": 1e-12},
 }
 
@@ -284,7 +289,7 @@ class _DaqpBackend:
         import daqp
 
         self._daqp = daqp
-        self.options = dict(options)
+        self.options = {**HIGH_ACCURACY["daqp"], **options}
         self.solver = "daqp"
 
     def solve(self, rows, rhs, lb, ub, *, slack: bool, rho: float, b: int) -> _Outcome:
@@ -413,8 +418,8 @@ class QPFilter(SafetyFilter):
         Use the in-loop fast path for osqp/daqp (persistent OSQP problem;
         direct DAQP call). ``False`` goes through qpsolvers every step.
     feasibility_tol : float
-        A solver's x is accepted only if every row holds to this tolerance
-        (absolute, in the normalized rows' units) and x is finite.
+        A solver's x is accepted only if x is finite and every row holds to
+        ``feasibility_tol·(1 + |r̂|)`` (normalized rows, units of G_J).
     solver_options : dict, optional
         Extra backend settings (override :data:`HIGH_ACCURACY`).
     """
@@ -433,7 +438,7 @@ class QPFilter(SafetyFilter):
         on_infeasible: Literal["slack", "hold", "raise"] = "slack",
         slack_weight: float = 1e6,
         fast: bool = True,
-        feasibility_tol: float = 1e-7,
+        feasibility_tol: float = 1e-9,
         solver_options: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(m_plus=m_plus)
