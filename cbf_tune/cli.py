@@ -389,11 +389,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except CBFTuneError as exc:
         print(f"cbf-tune {args.command}: error: {exc}", file=sys.stderr)
-        return (
-            EXIT_USAGE
-            if isinstance(exc, (ConfigError, ValueError, TypeError, LookupError))
-            else EXIT_RUN_ERROR
-        )
+        usage = (ConfigError, ValueError, TypeError, LookupError, ImportError)
+        return EXIT_USAGE if isinstance(exc, usage) else EXIT_RUN_ERROR
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

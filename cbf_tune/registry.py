@@ -16,11 +16,13 @@ hide the others.
 
 from __future__ import annotations
 
+import inspect
 import logging
 from collections.abc import Callable
 from importlib import metadata
 from typing import Any
 
+from ._validation import reject_unknown
 from .errors import PlantError, UnknownNameError
 from .plant import Plant
 
@@ -88,6 +90,19 @@ class PlantRegistry:
     def make(self, name: str, **options: Any) -> Plant:
         """Build the plant ``name`` with keyword ``options``."""
         factory = self.get(name)
+        try:
+            sig = inspect.signature(factory)
+        except (TypeError, ValueError):  # builtins without a signature: let the call decide
+            sig = None
+        if sig is not None and not any(
+            p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values()
+        ):
+            valid = [
+                p.name
+                for p in sig.parameters.values()
+                if p.kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+            ]
+            reject_unknown(f"option of plant {name!r}", options, valid)
         plant = factory(**options)
         if not isinstance(plant, Plant):
             raise PlantError(

@@ -1,0 +1,220 @@
+"""Runner, run records (NetCDF and journal), replay, and the CLI end to end."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import cbf_tune
+from cbf_tune import ESParams, RunConfig, SafeES, load_record, replay, run, tune
+from cbf_tune.cli import main
+from cbf_tune.errors import ConfigError, RecordError, UnknownNameError, UnknownOptionError
+from cbf_tune.records import JournalWriter, read_journal
+
+QUICK = dict(steps=400)
+
+
+def test_run_records_everything_and_summarizes():
+    r = run(RunConfig(plant="quadratic", **QUICK), progress=False)
+    assert r.n_steps == 400 and r.n_episodes == 1
+    assert r.theta.shape == (400, 1, 2) and r.h.shape == (400, 1, 1) and r.G_h.shape == (400, 1, 1, 2)
+    assert r.grad_J is not None and np.isfinite(r.grad_J).all()
+    # θ_i = θ̂_i + S(t_i) at every step
+    p = cbf_tune.default_params(cbf_tune.make_plant("quadratic"))
+    S = p.amplitudes(2) * np.sin(np.outer(r.t, p.frequencies(2)))
+    np.testing.assert_allclose(r.theta[:, 0] - r.theta_hat[:, 0], S, atol=1e-12)
+    s = r.summary()
+    assert s.episodes[0].J_start == pytest.approx(r.J[0, 0])
+    assert s.episodes[0].h_min == pytest.approx(r.h.min())
+    assert "J start" in str(s)
+
+
+def test_record_roundtrip_netcdf_and_replay(tmp_path):
+    cfg = RunConfig(plant="steering", steps=60, episodes=3, start="random", seed=5)
+    r = run(cfg, progress=False)
+    path = r.save(tmp_path / "rec.nc")
+    back = load_record(path)
+    for name in ("t", "theta", "theta_hat", "J", "h", "G_J", "eta_J", "G_h", "eta_h",
+                 "correction", "safety_active", "filter_status", "grad_J", "grad_h", "theta_hat_final"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(r, name), err_msg=name)
+    assert back.signals.keys() == r.signals.keys()
+    assert back.config == r.config and back.knob_names == r.knob_names
+    assert back.meta["versions"]["numpy"] == np.__version__
+    new, diff = replay(path)  # noisy plant: the seed makes the replay exact
+    assert diff == 0.0
+    assert new.n_steps == r.n_steps
+
+
+def test_record_to_pandas_and_xarray():
+    r = run(RunConfig(plant="quadratic", steps=50), progress=False)
+    df = r.to_pandas()
+    assert len(df) == 50 and "theta_hat[theta1]" in df.columns and "h[h]" in df.columns
+    ds = r.to_xarray()
+    assert ds["G_h"].dims == ("step", "episode", "constraint", "knob")
+    assert ds["J"].attrs["units"] == "1"
+
+
+def test_record_save_is_atomic_and_load_errors(tmp_path):
+    with pytest.raises(RecordError, match="no record"):
+        load_record(tmp_path / "missing.nc")
+    bad = tmp_path / "bad.nc"
+    bad.write_bytes(b"not netcdf")
+    with pytest.raises(RecordError):
+        load_record(bad)
+    r = run(RunConfig(plant="quadratic", steps=20), progress=False)
+    with pytest.raises(RecordError):
+        r.save(tmp_path / "no_such_dir" / "x.nc")
+    assert not list(tmp_path.glob("**/*.part"))
+
+
+def test_run_stops_on_error_with_partial_record():
+    """A setting out of bounds mid-run ends the run; the completed steps are kept."""
+    plant = cbf_tune.make_plant("quadratic")
+    p = ESParams(dt=0.01, a=0.05, k=1.0, omega_f=4.0, omegas=[7.0, 11.0])
+
+    class Failing(type(plant)):
+        calls = 0
+
+        def measure(self, theta, *, t=0.0):
+            Failing.calls += 1
+            if Failing.calls > 10:
+                raise cbf_tune.errors.NonFiniteError("sensor returned NaN")
+            return super().measure(theta, t=t)
+
+    res = tune(Failing(), SafeES(p, [0.0, 0.0]), 100, progress=False)
+    assert res.stop_reason == "error" and res.n_steps == 10 and "NaN" in res.error
+    with pytest.raises(cbf_tune.errors.NonFiniteError):
+        Failing.calls = 0
+        tune(Failing(), SafeES(p, [0.0, 0.0]), 100, progress=False, on_error="raise")
+
+
+def test_early_stop_goal_and_floor():
+    r = run(RunConfig(plant="quadratic", steps=3000, goal=10.0), progress=False)
+    assert r.stop_reason.startswith("goal") and r.J[-1, 0] <= 10.0 and r.n_steps < 3000
+    r = run(RunConfig(plant="quadratic", algo="classical", steps=8000, h_floor=-0.5), progress=False)
+    assert r.stop_reason.startswith("h below floor") and r.h[-1].min() < -0.5
+
+
+def test_penalty_algorithm_is_classical_with_weight():
+    with pytest.raises(ConfigError, match="penalty=W"):
+        RunConfig(plant="quadratic", algo="penalty")
+    r = run(RunConfig(plant="quadratic", algo="penalty", params={"penalty": 2.0}, steps=3000), progress=False)
+    assert r.meta["es_params"]["penalty"] == 2.0 and r.meta["controller"] == "ClassicalES"
+
+
+def test_config_validation_names_choices():
+    with pytest.raises(UnknownNameError, match="safe, classical, penalty"):
+        RunConfig(algo="greedy")
+    with pytest.raises(UnknownOptionError, match="valid run options"):
+        RunConfig.from_mapping({"plant": "quadratic", "stepz": 3})
+    with pytest.raises(UnknownOptionError, match="valid ES parameters"):
+        RunConfig(plant="quadratic", params={"gain": 1})
+    with pytest.raises(UnknownNameError, match="registered plants are"):
+        run(RunConfig(plant="nope"))
+    with pytest.raises(ConfigError, match="no safety filter"):
+        RunConfig(algo="classical", filter="qp")
+
+
+def test_multi_constraint_run_with_qp():
+    r = run(RunConfig(plant="two_constraints", filter="qp", solver="daqp", steps=300,
+                      params=dict(dt=0.01, a=0.05, k=0.02, omega_f=2.0, omegas=[7.0, 11.0])),
+            progress=False)
+    assert r.h.shape[2] == 2 and r.G_h.shape[2] == 2
+    with pytest.raises(cbf_tune.errors.ParameterError, match="QPFilter"):
+        run(RunConfig(plant="two_constraints", steps=10,
+                      params=dict(dt=0.01, a=0.05, k=0.02, omega_f=2.0, omegas=[7.0, 11.0])))
+
+
+def test_journal_is_crash_safe(tmp_path):
+    path = tmp_path / "run.jsonl"
+    w = JournalWriter(path, {"config": {"plant": "x"}, "knob": ["a", "b"], "constraint": ["h"]})
+    for i in range(5):
+        w.append({"t": 0.1 * i, "theta": [i, i], "J": float(i), "h": [1.0]})
+    w._f.write('{"kind":"step","t":0.5,"the')  # a torn line, as a SIGKILL mid-write leaves
+    w._f.flush()
+    j = read_journal(path)
+    assert len(j.steps) == 5 and j.torn_tail and j.footer is None
+    res = load_record(path)
+    assert res.n_steps == 5 and "did not finish" in res.stop_reason
+    np.testing.assert_array_equal(res.J[:, 0], np.arange(5.0))
+    with pytest.raises(RecordError, match="exists"):
+        JournalWriter(path, {})
+
+
+# --------------------------------------------------------------------- the CLI
+def test_cli_run_writes_record_figure_summary(tmp_path, capsys):
+    out = tmp_path / "quad"
+    assert main(["run", "quadratic", "--steps", "300", "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "J start" in text and "min h" in text and "record.nc" in text
+    for f in ("record.nc", "run.png", "run.pdf", "summary.txt", "config.json"):
+        assert (out / f).stat().st_size > 0, f
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["plant"] == "quadratic" and cfg["steps"] == 300
+    assert main(["plot", str(out / "record.nc"), "--out", str(tmp_path / "again.png")]) == 0
+    assert (tmp_path / "again.png").exists() and (tmp_path / "again.pdf").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["run", "quadratic", "--set", "gain=1"], "valid ES parameters are"),
+        (["run", "quadratic", "--set", "k"], "KEY=VALUE"),
+        (["run", "nosuchplant"], "registered plants are"),
+        (["run", "quadratic", "--set", "dt=-1"], "dt must be"),
+        (["run", "quadratic", "--algo", "classical", "--filter", "qp"], "no safety filter"),
+        (["run", "quadratic", "--filter", "qp", "--solver", "gurobi"], "pip install gurobipy"),
+        (["run", "quadratic", "--option", "colour=1"], "colour"),
+    ],
+)
+def test_cli_rejects_bad_input_and_writes_nothing(tmp_path, capsys, argv, message):
+    out = tmp_path / "out"
+    assert main([*argv, "--out", str(out), "--quiet"]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_cli_unknown_option_and_help(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["run", "quadratic", "--stepz", "3"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit) as e:
+        main(["run", "--help"])
+    assert e.value.code == 0
+    assert "examples:" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["run", "quadratic", "--algo", "greedy"])
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_cli_config_file(tmp_path):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('plant = "quadratic"\nsteps = 200\n[params]\nk = 0.01\n', encoding="utf-8")
+    out = tmp_path / "o"
+    assert main(["run", "--config", str(cfg), "--set", "c=2", "--out", str(out), "--quiet"]) == 0
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["params"] == {"k": 0.01, "c": 2} and saved["steps"] == 200
+    bad = tmp_path / "bad.toml"
+    bad.write_text('plant = "quadratic"\nsteppes = 3\n', encoding="utf-8")
+    assert main(["run", "--config", str(bad), "--out", str(tmp_path / "b")]) == 2
+
+
+def test_cli_plants_teach_crosscheck(tmp_path, capsys):
+    assert main(["plants"]) == 0
+    text = capsys.readouterr().out
+    assert "TBSM402P01" in text and "quadratic" in text
+    assert main(["teach", "quadratic", "--steps", "500", "--out", str(tmp_path / "t.png")]) == 0
+    assert (tmp_path / "t.png").exists()
+    assert main(["crosscheck", "--states", "40"]) == 0
+    assert "qp:daqp" in capsys.readouterr().out
+    assert main(["check-plant", "steering"]) == 0
+
+
+def test_console_script_installed():
+    """The README's entry point: `cbf-tune` is on PATH after pip install."""
+    exe = os.path.join(os.path.dirname(sys.executable), "cbf-tune")
+    out = subprocess.run([exe, "--version"], capture_output=True, text=True, check=True)
+    assert out.stdout.startswith("cbf-tune ")
