@@ -100,7 +100,8 @@ class PlantRegistry:
             valid = [
                 p.name
                 for p in sig.parameters.values()
-                if p.kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+                if p.kind
+                in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
             ]
             reject_unknown(f"option of plant {name!r}", options, valid)
         plant = factory(**options)

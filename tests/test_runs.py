@@ -20,7 +20,9 @@ QUICK = dict(steps=400)
 def test_run_records_everything_and_summarizes():
     r = run(RunConfig(plant="quadratic", **QUICK), progress=False)
     assert r.n_steps == 400 and r.n_episodes == 1
-    assert r.theta.shape == (400, 1, 2) and r.h.shape == (400, 1, 1) and r.G_h.shape == (400, 1, 1, 2)
+    assert (
+        r.theta.shape == (400, 1, 2) and r.h.shape == (400, 1, 1) and r.G_h.shape == (400, 1, 1, 2)
+    )
     assert r.grad_J is not None and np.isfinite(r.grad_J).all()
     # θ_i = θ̂_i + S(t_i) at every step
     p = cbf_tune.default_params(cbf_tune.make_plant("quadratic"))
@@ -37,8 +39,23 @@ def test_record_roundtrip_netcdf_and_replay(tmp_path):
     r = run(cfg, progress=False)
     path = r.save(tmp_path / "rec.nc")
     back = load_record(path)
-    for name in ("t", "theta", "theta_hat", "J", "h", "G_J", "eta_J", "G_h", "eta_h",
-                 "correction", "safety_active", "filter_status", "grad_J", "grad_h", "theta_hat_final"):
+    for name in (
+        "t",
+        "theta",
+        "theta_hat",
+        "J",
+        "h",
+        "G_J",
+        "eta_J",
+        "G_h",
+        "eta_h",
+        "correction",
+        "safety_active",
+        "filter_status",
+        "grad_J",
+        "grad_h",
+        "theta_hat_final",
+    ):
         np.testing.assert_array_equal(getattr(back, name), getattr(r, name), err_msg=name)
     assert back.signals.keys() == r.signals.keys()
     assert back.config == r.config and back.knob_names == r.knob_names
@@ -94,14 +111,19 @@ def test_run_stops_on_error_with_partial_record():
 def test_early_stop_goal_and_floor():
     r = run(RunConfig(plant="quadratic", steps=3000, goal=10.0), progress=False)
     assert r.stop_reason.startswith("goal") and r.J[-1, 0] <= 10.0 and r.n_steps < 3000
-    r = run(RunConfig(plant="quadratic", algo="classical", steps=8000, h_floor=-0.5), progress=False)
+    r = run(
+        RunConfig(plant="quadratic", algo="classical", steps=8000, h_floor=-0.5), progress=False
+    )
     assert r.stop_reason.startswith("h below floor") and r.h[-1].min() < -0.5
 
 
 def test_penalty_algorithm_is_classical_with_weight():
     with pytest.raises(ConfigError, match="penalty=W"):
         RunConfig(plant="quadratic", algo="penalty")
-    r = run(RunConfig(plant="quadratic", algo="penalty", params={"penalty": 2.0}, steps=3000), progress=False)
+    r = run(
+        RunConfig(plant="quadratic", algo="penalty", params={"penalty": 2.0}, steps=3000),
+        progress=False,
+    )
     assert r.meta["es_params"]["penalty"] == 2.0 and r.meta["controller"] == "ClassicalES"
 
 
@@ -119,13 +141,25 @@ def test_config_validation_names_choices():
 
 
 def test_multi_constraint_run_with_qp():
-    r = run(RunConfig(plant="two_constraints", filter="qp", solver="daqp", steps=300,
-                      params=dict(dt=0.01, a=0.05, k=0.02, omega_f=2.0, omegas=[7.0, 11.0])),
-            progress=False)
+    r = run(
+        RunConfig(
+            plant="two_constraints",
+            filter="qp",
+            solver="daqp",
+            steps=300,
+            params=dict(dt=0.01, a=0.05, k=0.02, omega_f=2.0, omegas=[7.0, 11.0]),
+        ),
+        progress=False,
+    )
     assert r.h.shape[2] == 2 and r.G_h.shape[2] == 2
     with pytest.raises(cbf_tune.errors.ParameterError, match="QPFilter"):
-        run(RunConfig(plant="two_constraints", steps=10,
-                      params=dict(dt=0.01, a=0.05, k=0.02, omega_f=2.0, omegas=[7.0, 11.0])))
+        run(
+            RunConfig(
+                plant="two_constraints",
+                steps=10,
+                params=dict(dt=0.01, a=0.05, k=0.02, omega_f=2.0, omegas=[7.0, 11.0]),
+            )
+        )
 
 
 def test_journal_is_crash_safe(tmp_path):
