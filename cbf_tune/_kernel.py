@@ -4,10 +4,10 @@ A Safe ES step on a 4-parameter problem is some 30 small vector operations;
 as numpy calls each costs about a microsecond of Python overhead, far more
 than the arithmetic. Here the whole step (estimators, the closed-form filter,
 θ̂ and the next dithered θ) is one CasADi SX function, mapped over B episodes,
-compiled to C by CasADi's JIT (``compiler="shell"``: the system C compiler) and
-evaluated through zero-copy buffers (``Function.buffer()``), so a step costs
-one call. If no C compiler works, the same function runs in CasADi's SX
-virtual machine (slower, identical results up to rounding). The formulas are
+compiled to C once (:mod:`cbf_tune._codegen`, cached on disk) and evaluated
+through zero-copy buffers (``Function.buffer()``), so a step costs one call.
+If no C compiler works (or ``CBF_TUNE_JIT=0``), the same function runs in
+CasADi's SX virtual machine (slower, identical results up to rounding). The formulas are
 the paper's, written as the explicit Euler update of :mod:`cbf_tune.es`
 (tests compare both paths with a hand-written numpy loop).
 
@@ -27,15 +27,13 @@ Modes:
 
 from __future__ import annotations
 
-import atexit
 import logging
-import os
-import shutil
-import tempfile
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
+
+from ._codegen import compile_function, jit_enabled
 
 log = logging.getLogger(__name__)
 
@@ -109,21 +107,6 @@ def _step_function(n: int, m: int, mode: str) -> Any:
 
 
 _N_MAPPED = 4  # x, J, h, v are per episode; the rest is shared
-_JIT_DIR: list[str] = []
-
-
-def _jit_dir() -> str:
-    """A private directory for the JIT's C and .so files, removed at exit."""
-    if not _JIT_DIR:
-        d = tempfile.mkdtemp(prefix="cbf_tune_jit_")
-        atexit.register(shutil.rmtree, d, ignore_errors=True)
-        _JIT_DIR.append(d)
-    return _JIT_DIR[0]
-
-
-def jit_enabled() -> bool:
-    """JIT unless the environment variable ``CBF_TUNE_JIT=0`` disables it."""
-    return os.environ.get("CBF_TUNE_JIT", "1") not in ("0", "false", "no")
 
 
 @lru_cache(maxsize=32)
@@ -156,30 +139,8 @@ def _batched_function(n: int, m: int, mode: str, B: int, jit: bool) -> tuple[Any
     )
     if not jit:
         return f, False
-    try:
-        args = f.mx_in()
-        fj = ca.Function(
-            f"{f.name()}_jit",
-            args,
-            f.call(args),
-            f.name_in(),
-            f.name_out(),
-            {
-                "jit": True,
-                "compiler": "shell",
-                "jit_cleanup": False,
-                "jit_options": {
-                    "flags": ["-O2"],
-                    "directory": _jit_dir(),
-                    "verbose": False,
-                    "cleanup": False,
-                },
-            },
-        )
-        return fj, True
-    except Exception as exc:  # no working C compiler: the SX virtual machine is exact too
-        log.info("CasADi JIT unavailable (%s); ES steps run in the SX virtual machine", exc)
-        return f, False
+    fc = compile_function(f)
+    return (f, False) if fc is None else (fc, True)
 
 
 class StepKernel:

@@ -34,6 +34,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from ._codegen import compile_function
 from ._validation import finite_array, positive, theta_batch
 from .errors import BoundsError, ParameterError, PlantError, ShapeError
 
@@ -119,8 +120,9 @@ class Measurement:
         Cost.
     h : ndarray, shape (m,) or (B, m)
         Safety metrics (safe where ≥ 0).
-    signals : dict[str, ndarray]
-        Raw measured signals (each shape () or (B,)), e.g. ``b``, ``I_c``.
+    signals : dict[str, float or ndarray]
+        Raw measured signals (a float each for one setting, shape (B,) for a batch),
+        e.g. ``b``, ``I_c``.
     t : float
         Time of the measurement [s].
     """
@@ -313,6 +315,7 @@ class Plant(ABC):
                 a.flags.writeable = False
             cached = (self.knobs, arrs)
             self.__dict__["_knob_cache"] = cached
+            self.__dict__["_bounds_lists"] = (arrs[1].tolist(), arrs[2].tolist())
         return cached[1]
 
     @property
@@ -410,7 +413,12 @@ class Plant(ABC):
         arr = np.asarray(theta, dtype=np.float64) if not isinstance(theta, np.ndarray) else theta
         _, lo, hi = self._knob_arrays()
         n = lo.shape[0]
-        if arr.dtype == np.float64 and arr.ndim in (1, 2) and arr.shape[-1:] == (n,) and arr.size:
+        if arr.dtype == np.float64 and arr.ndim == 1 and arr.shape[0] == n:
+            # one setting: plain-float comparisons (NaN fails them, so this rejects NaN too)
+            lo_l, hi_l = self.__dict__["_bounds_lists"]
+            if all(a <= x <= b for a, x, b in zip(lo_l, arr.tolist(), hi_l)):
+                return arr[None, :], False
+        elif arr.dtype == np.float64 and arr.ndim == 2 and arr.shape[1] == n and arr.size:
             # fast path: NaN fails both comparisons, so this also rejects non-finite values
             if ((arr >= lo) & (arr <= hi)).all():
                 return (arr if arr.ndim == 2 else arr[None, :]), arr.ndim == 2
@@ -452,10 +460,10 @@ class _FastEval:
         for i, sh in enumerate(self.out_shapes):
             if f.nnz_out(i) != sh[0] * sh[1]:
                 raise PlantError(f"output {i} of {f.name()} must be dense for batching")
-        self._cache: dict[int, tuple[Any, np.ndarray, np.ndarray, list[np.ndarray]]] = {}
+        self._cache: dict[int, tuple[Any, ...]] = {}
         self._max = max_cached
 
-    def _buffers(self, B: int) -> tuple[Any, np.ndarray, np.ndarray, list[np.ndarray]]:
+    def _buffers(self, B: int) -> tuple[Any, ...]:
         hit = self._cache.get(B)
         if hit is not None:
             return hit
@@ -463,29 +471,37 @@ class _FastEval:
         buf, ev = fm.buffer()
         x = np.zeros(B * self.n)
         p = np.zeros(max(self.n_p, 1))
-        outs = [np.zeros(B * r * c) for (r, c) in self.out_shapes]
+        sizes = [B * r * c for (r, c) in self.out_shapes]
+        block = np.zeros(sum(sizes))  # all outputs in one buffer: one copy per call
+        offsets = np.cumsum([0, *sizes])
         buf.set_arg(0, memoryview(x))
         buf.set_arg(1, memoryview(p))
-        for i, o in enumerate(outs):
-            buf.set_res(i, memoryview(o))
-        entry = (ev, x, p, outs, buf)
+        for i in range(len(sizes)):
+            buf.set_res(i, memoryview(block[offsets[i] : offsets[i + 1]]))
+        entry = (ev, x.reshape(B, self.n), p, block, offsets, buf)
         if len(self._cache) >= self._max:
             self._cache.pop(next(iter(self._cache)))
-        self._cache[B] = entry  # type: ignore[assignment]
-        return entry  # type: ignore[return-value]
+        self._cache[B] = entry
+        return entry
 
     def __call__(self, theta: np.ndarray, p: np.ndarray) -> list[np.ndarray]:
-        """Evaluate at ``theta`` (B, n) and ``p`` (n_p,); output i has shape (B, r_i, c_i)."""
+        """Evaluate at ``theta`` (B, n) and ``p`` (n_p,).
+
+        A column output (r×1) comes back as (B, r), a matrix output (r×c) as (B, r, c).
+        """
         B = theta.shape[0]
-        ev, x, pbuf, outs, *_ = self._buffers(B)
-        x[:] = theta.ravel()
+        ev, x, pbuf, block, off, _ = self._buffers(B)
+        x[:] = theta
         if self.n_p:
             pbuf[:] = p
         ev()
+        out = block.copy()
         # mapped output i is (r, c·B) column-major: column block b holds evaluation b
         return [
-            o.reshape(B, r, 1).copy() if c == 1 else o.reshape(B, c, r).transpose(0, 2, 1).copy()
-            for o, (r, c) in zip(outs, self.out_shapes)
+            out[off[i] : off[i + 1]].reshape(B, r)
+            if c == 1
+            else out[off[i] : off[i + 1]].reshape(B, c, r).transpose(0, 2, 1)
+            for i, (r, c) in enumerate(self.out_shapes)
         ]
 
 
@@ -497,7 +513,9 @@ class CasadiPlant(Plant):
     where ``p`` are the drift parameters (nominal values :attr:`drift_nominal`)
     and the signals are the diagnostics named by :attr:`signal_info`. The base
     class derives the exact Jacobian by CasADi's algorithmic differentiation,
-    batches evaluations, adds measurement noise, and finds optima with IPOPT.
+    compiles both to C once (disk-cached, :mod:`cbf_tune._codegen`; the virtual
+    machine if no compiler), batches evaluations, adds measurement noise, and
+    finds optima with IPOPT (on the symbolic graph).
 
     Parameters
     ----------
@@ -592,19 +610,21 @@ class CasadiPlant(Plant):
                 ["theta", "p"],
                 ["J", "h", "dJ", "dh", "signals"],
             )
+            fc, fjc = compile_function(f), compile_function(fj)
             g = {
                 "f": f,
                 "fj": fj,
                 "sym": (th, p, J, h),
                 "n_p": n_p,
-                "eval": _FastEval(f, self.n, n_p),
-                "eval_jac": _FastEval(fj, self.n, n_p),
+                "eval": _FastEval(fc or f, self.n, n_p),
+                "eval_jac": _FastEval(fjc or fj, self.n, n_p),
+                "compiled": fc is not None and fjc is not None,
                 "nlp": {},
             }
             env = self._build_envelope()
             if env is not None:
                 fe, s, ap = env
-                g["env"] = (_FastEval(fe, self.n, n_p), np.asarray(s), ap)
+                g["env"] = (_FastEval(compile_function(fe) or fe, self.n, n_p), np.asarray(s), ap)
             CasadiPlant._graph_cache[key] = g
         return g
 
@@ -623,7 +643,8 @@ class CasadiPlant(Plant):
             p = p + off
         return p
 
-    def _signals_dict(self, sig: np.ndarray) -> dict[str, np.ndarray]:
+    def _signals_dict(self, sig: np.ndarray, batched: bool = True) -> dict[str, np.ndarray]:
+        """Signals (B, n_s) as a dict of (B,) arrays (batched) or 0-d arrays (one setting)."""
         names = self.__dict__.get("_signal_names")
         if names is None:
             names = self.__dict__["_signal_names"] = [s.name for s in self.signal_info]
@@ -632,18 +653,17 @@ class CasadiPlant(Plant):
                 f"{type(self).__name__}: model returns {sig.shape[1]} signals but "
                 f"signal_info names {len(names)}"
             )
-        return {nm: sig[:, i] for i, nm in enumerate(names)}
+        if batched:
+            return {nm: sig[:, i] for i, nm in enumerate(names)}
+        return dict(zip(names, sig[0].tolist()))
 
     # ------------------------------------------------------------- protocol
     def exact(self, theta: Any, *, t: float = 0.0) -> Exact:
         """Noise-free J, h, ∇J, ∇h and diagnostics at ``theta`` and time ``t`` [s]."""
         arr, batched = self.check_theta(theta)
-        g = self._graphs()
-        J, h, dJ, dh, sig = g["eval_jac"](arr, self._p_at(t))
-        J, h, dJ, sig = J[:, 0, 0], h[:, :, 0], dJ[:, 0, :], sig[:, :, 0]
-        signals = self._signals_dict(sig)
-        if not batched:
-            signals = {k: v[0] for k, v in signals.items()}
+        J, h, dJ, dh, sig = self._graphs()["eval_jac"](arr, self._p_at(t))
+        J, dJ = J[:, 0], dJ[:, 0, :]
+        signals = self._signals_dict(sig, batched)
         J, h, dJ, dh = _unbatch(batched, J, h, dJ, dh)
         return Exact(J=J, h=h, grad_J=dJ, grad_h=dh, signals=signals, t=float(t))
 
@@ -651,11 +671,10 @@ class CasadiPlant(Plant):
         """Noise-free J, h and diagnostics without gradients (cheaper than :meth:`exact`)."""
         arr, batched = self.check_theta(theta)
         J, h, sig = self._graphs()["eval"](arr, self._p_at(t))
-        J, h, sig = J[:, 0, 0], h[:, :, 0], sig[:, :, 0]
-        signals = self._signals_dict(sig)
+        signals = self._signals_dict(sig, batched)
         if not batched:
-            return J[0], h[0], {k: v[0] for k, v in signals.items()}
-        return J, h, signals
+            return J[0, 0], h[0], signals
+        return J[:, 0], h, signals
 
     @property
     def noisy(self) -> bool:
@@ -677,8 +696,7 @@ class CasadiPlant(Plant):
         """J and h as measured: the model at the drifted parameters, plus averaged noise."""
         arr, batched = self.check_theta(theta)
         J, h, sig = self._graphs()["eval"](arr, self._p_at(t))
-        J, h, sig = J[:, 0, 0], h[:, :, 0], sig[:, :, 0]
-        J, h, signals = self._add_noise(J, h, self._signals_dict(sig))
+        J, h, signals = self._add_noise(J[:, 0], h, self._signals_dict(sig, True))
         if not batched:
             J, h = J[0], h[0]
             signals = {k: v[0] for k, v in signals.items()}
@@ -691,7 +709,6 @@ class CasadiPlant(Plant):
             raise NotImplementedError(f"plant {self.name!r} has no beam envelope")
         fe, s, ap = g["env"]
         sx, sy = fe(arr, self._p_at(t))
-        sx, sy = sx[:, :, 0], sy[:, :, 0]
         if not batched:
             sx, sy = sx[0], sy[0]
         return Envelope(
