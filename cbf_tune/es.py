@@ -306,7 +306,7 @@ class _ESBase:
     def _start(self, J: np.ndarray | float, h: np.ndarray | float | None) -> StepKernel:
         """Build the kernel on the first tell: η_J ← J_0, η_h ← h_0, G_J = G_h = 0."""
         m = 1 if h is None else _n_rows(h)
-        if self._m is None:
+        if self._m is None and h is not None:
             self._m = m
         kern = self._make_kernel(m)
         kern.eta_J[:] = J

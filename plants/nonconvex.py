@@ -41,7 +41,7 @@ break it. A local solver is fooled the same way: IPOPT started on the axis, at
 returns θ*_c.
 
 Units: θ, J and h are dimensionless. Knob bounds [−3, 3] (all of the above inside).
-This is a teaching model, not a machine surrogate. ``es_defaults`` is left empty.
+This is a teaching model, not a machine surrogate.
 """
 
 from __future__ import annotations
@@ -73,7 +73,22 @@ class NonconvexPlant(CasadiPlant):
 
     name: ClassVar[str] = "nonconvex"
     title: ClassVar[str] = "teaching: quadratic cost, goal inside a forbidden disc (non-convex)"
-    es_defaults: ClassVar[dict[str, Any]] = {}
+    #: Teaching parameters (chosen by the lead; the paper has none for this problem): as for
+    #: the quadratic plant, a = 0.05, ω = (7, 11) rad/s, dt = 0.01 s, ω_f = 2 rad/s,
+    #: k = 0.03. Measured (``cbf-tune run nonconvex``, 12000 steps): Safe ES ends at (0.998,
+    #: 0.040), within 0.04 of θ*_c, min measured h −0.107 (the dither alone moves h by up to
+    #: |∇h|₁·a ≈ 0.14 on the circle); Classical ES ends at the unsafe goal (0.5, 0).
+    es_defaults: ClassVar[dict[str, Any]] = {
+        "dt": 0.01,
+        "a": 0.05,
+        "k": 0.03,
+        "omega_f": 2.0,
+        "omegas": (7.0, 11.0),
+        "c": 1.0,
+        "m_plus": 1e4,
+        "warmup_steps": 100,
+        "steps": 12000,
+    }
 
     knobs = (
         Knob("theta1", "1", -2.0, -3.0, 3.0, "first knob"),

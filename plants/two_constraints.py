@@ -36,7 +36,7 @@ filter switches on for wall 2 alone first, at about (−1.19, −1.68), and for 
 about (0.03, −0.06): one constraint, then both.
 
 Units: θ, J and h are dimensionless. Knob bounds [−4, 4] (all of the above inside).
-This is a teaching model, not a machine surrogate. ``es_defaults`` is left empty.
+This is a teaching model, not a machine surrogate.
 """
 
 from __future__ import annotations
@@ -87,7 +87,22 @@ class TwoConstraintsPlant(CasadiPlant):
 
     name: ClassVar[str] = "two_constraints"
     title: ClassVar[str] = "teaching: quadratic cost, two linear barriers meeting at the optimum"
-    es_defaults: ClassVar[dict[str, Any]] = {}
+    #: Teaching parameters (chosen by the lead; the paper has none for this problem): as for
+    #: the quadratic plant, a = 0.05, ω = (7, 11) rad/s, dt = 0.01 s, ω_f = 2 rad/s,
+    #: k = 0.02. Measured (``cbf-tune run two_constraints``, 12000 steps): Safe ES with
+    #: QPFilter('daqp') ends at (0.989, 0.982), min measured h −0.21 (the dither moves h₂ by up to
+    #: ‖n₂‖₁·a = 0.25); Classical ES ends at the unsafe goal (2, 3.5).
+    es_defaults: ClassVar[dict[str, Any]] = {
+        "dt": 0.01,
+        "a": 0.05,
+        "k": 0.02,
+        "omega_f": 2.0,
+        "omegas": (7.0, 11.0),
+        "c": 1.0,
+        "m_plus": 1e4,
+        "warmup_steps": 100,
+        "steps": 12000,
+    }
 
     knobs = (
         Knob("theta1", "1", -2.0, -4.0, 4.0, "first knob"),

@@ -319,3 +319,11 @@ def test_safe_es_practically_safe_on_teaching_problem():
     assert h_meas > -np.sqrt(2) * p.a - 0.005
     assert h_centre > -0.005
     assert np.linalg.norm(es.theta_hat - theta_c) < 0.01  # measured 2e-4
+
+
+def test_classical_es_ignores_several_safety_metrics():
+    """Classical ES validates h but ignores it, whatever m is (regression: m was fixed to 1)."""
+    es = ClassicalES(ESParams(**KW), THETA0)
+    for _ in range(3):
+        es.tell(1.0, [0.5, 0.7])
+    assert es.step == 3

@@ -263,12 +263,16 @@ def test_solver_garbage_is_rejected(monkeypatch):
         def __init__(self, x):
             self.x, self.iterations, self.infeasible = x, 1, False
 
-    monkeypatch.setattr(f._backend, "solve", lambda *a, **k: Garbage(np.array([np.nan, 0.0])))
+    def patch(x):  # both the general and the one-row in-loop entry points
+        monkeypatch.setattr(f._backend, "solve", lambda *a, **k: Garbage(x))
+        monkeypatch.setattr(f._backend, "solve_one", lambda *a, **k: Garbage(x))
+
+    patch(np.array([np.nan, 0.0]))
     res = f.solve(
         np.array([[1.0, 0.0]]), np.array([[[1.0, 0.0]]]), np.array([[0.0]]), 1.0, m_plus=M_PLUS
     )
     assert res.status[0] == FilterStatus.HELD
-    monkeypatch.setattr(f._backend, "solve", lambda *a, **k: Garbage(np.array([0.1, 0.0])))
+    patch(np.array([0.1, 0.0]))
     res = f.solve(
         np.array([[1.0, 0.0]]), np.array([[[1.0, 0.0]]]), np.array([[0.0]]), 1.0, m_plus=M_PLUS
     )

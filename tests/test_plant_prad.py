@@ -30,6 +30,9 @@ from plants.prad import (
     series_terms,
 )
 
+#: Registered plants this module tests (tests/test_plants_registry.py checks every plant has one)
+TESTED_PLANTS = ("prad",)
+
 G0A = np.array(G0)
 #: Data sheet: the unsafe and the safe exact-spot solutions [T/m] (rounded to 0.01 T/m).
 G_UNSAFE = np.array([4.87, -5.48, 3.72, -2.84])

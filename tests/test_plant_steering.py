@@ -20,6 +20,9 @@ from comparisons.baselines import numpy_steering
 from plants import steering
 from plants.steering import SteeringPlant
 
+#: Registered plants this module tests (tests/test_plants_registry.py checks every plant has one)
+TESTED_PLANTS = ("steering",)
+
 # The data sheet quotes its IPOPT currents to 3 decimals: a correct model is within half
 # a unit of the last digit of each.
 SHEET_ATOL = 5e-4

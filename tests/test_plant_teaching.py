@@ -19,6 +19,9 @@ from plants.nonconvex import NonconvexPlant
 from plants.quadratic import QuadraticPlant
 from plants.two_constraints import TwoConstraintsPlant
 
+#: Registered plants this module tests (tests/test_plants_registry.py checks every plant has one)
+TESTED_PLANTS = ("quadratic", "nonconvex", "two_constraints")
+
 PLANTS = (QuadraticPlant, NonconvexPlant, TwoConstraintsPlant)
 CLOSED_FORM = {
     QuadraticPlant: quadratic.constrained_optimum,

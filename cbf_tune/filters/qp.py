@@ -57,6 +57,7 @@ tight (:data:`HIGH_ACCURACY`) so that the QP agrees with the closed form to
 from __future__ import annotations
 
 import logging
+import math
 import warnings
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -291,6 +292,30 @@ class _DaqpBackend:
         self._daqp = daqp
         self.options = {**HIGH_ACCURACY["daqp"], **options}
         self.solver = "daqp"
+        self._one: dict[int, tuple[np.ndarray, ...]] = {}
+
+    def solve_one(self, ghat: list[float], rhat: float, b: int) -> _Outcome:
+        """One row ĝᵀv ≥ r̂, no box: the in-loop case, with preallocated arrays."""
+        n = len(ghat)
+        bufs = self._one.get(n)
+        if bufs is None:
+            bufs = self._one[n] = (
+                2.0 * np.eye(n),
+                np.zeros(n),
+                np.zeros((1, n)),
+                np.full(n + 1, _INF),
+                np.full(n + 1, -_INF),
+                np.zeros(n + 1, dtype=np.int32),
+            )
+        H, f, A, bu, bl, sense = bufs
+        A[0] = ghat
+        bl[n] = rhat
+        sense[:] = 0
+        x, _fval, exitflag, info = self._daqp.solve(H, f, A, bu, bl, sense, **self.options)
+        iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+        if exitflag == -1:
+            return _Outcome(None, iters, infeasible=True)
+        return _Outcome(np.asarray(x, dtype=float) if exitflag >= 1 else None, iters)
 
     def solve(self, rows, rhs, lb, ub, *, slack: bool, rho: float, b: int) -> _Outcome:
         keep = np.isfinite(rhs)
@@ -347,6 +372,10 @@ class _OsqpBackend:
         prob = self._osqp.OSQP()
         prob.setup(P, np.zeros(nv), A, np.full(rows, -_INF), np.full(rows, _INF), **self.settings)
         return prob, A
+
+    def solve_one(self, ghat: list[float], rhat: float, b: int) -> _Outcome:
+        """One row ĝᵀv ≥ r̂, no box: update the persistent problem in place."""
+        return self.solve(np.array([ghat]), np.array([rhat]), None, None, slack=False, rho=1.0, b=b)
 
     def solve(self, rows, rhs, lb, ub, *, slack: bool, rho: float, b: int) -> _Outcome:
         m, n = rows.shape
@@ -542,17 +571,72 @@ class QPFilter(SafetyFilter):
         for nm, arr in (("lower", self.lower), ("upper", self.upper)):
             if arr is not None and arr.shape != (n,):
                 raise ShapeError(f"QPFilter {nm} has shape {arr.shape}, the parameters are ({n},)")
+        v = np.zeros((B, n))
+        status = np.zeros(B, dtype=np.int8)
+        slack = np.zeros((B, m))
+        iters = np.zeros(B, dtype=np.int64)
+        if self.fast and m == 1 and not self.uses_theta:
+            rest = self._solve_lean(G_J, G_h, eta_h, c, m_plus, v, iters)
+        else:
+            rest = range(B)
+        if rest:
+            self._solve_general(
+                G_J, G_h, eta_h, c, m_plus, theta_hat, gain, list(rest), v, status, slack, iters
+            )
+        active = np.any(v != 0.0, axis=1)
+        return FilterResult(
+            v=v, active=active, status=status, slack=slack, iterations=iters, solver=self.name
+        )
+
+    def _solve_lean(self, G_J, G_h, eta_h, c, m_plus, v, iters) -> list[int]:
+        """One safety row and no box (the in-loop case): the same normalized QP as
+        :func:`build_qp_batch`, posed with Python floats to spare numpy's per-call
+        overhead. Returns the episodes left for the general path (a failed or
+        infeasible solve, handled there by the policy)."""
+        cap = m_plus if self.m_plus_cap else None
+        tol = self.feasibility_tol
+        rest = []
+        for b in range(G_J.shape[0]):
+            g = G_h[b, 0].tolist()
+            gg = sum(x * x for x in g)
+            r = sum(a * x for a, x in zip(G_J[b].tolist(), g)) - c * float(eta_h[b, 0])
+            if cap is not None and r > 0 and cap * gg < 1.0:
+                r *= cap * gg
+            if gg < _TINY:
+                if cap is None and r > 0:
+                    rest.append(b)  # 0ᵀv ≥ r > 0: infeasible, the policy decides
+                continue
+            nrm = math.sqrt(gg)
+            rhat = r / nrm
+            if rhat <= _ZERO_RHS:
+                continue  # v = 0 is optimal
+            ghat = [x / nrm for x in g]
+            out = self._backend.solve_one(ghat, rhat, b)
+            iters[b] = out.iterations
+            x = out.x
+            if (
+                x is not None
+                and np.isfinite(x).all()
+                and sum(a * y for a, y in zip(ghat, x.tolist())) >= rhat - tol * (1.0 + abs(rhat))
+            ):
+                v[b] = x
+            else:
+                rest.append(b)
+        return rest
+
+    def _solve_general(
+        self, G_J, G_h, eta_h, c, m_plus, theta_hat, gain, idx, v, status, slack, iters
+    ) -> None:
+        _, m, n = G_h.shape
         q = build_qp_batch(
             G_J, G_h, eta_h, c,
             m_plus=m_plus if self.m_plus_cap else None,
             theta_hat=theta_hat, gain=gain,
             lower=self.lower, upper=self.upper, max_step=self.max_step,
         )  # fmt: skip
-        v = np.zeros((B, n))
-        status = np.zeros(B, dtype=np.int8)
-        slack = np.zeros((B, m))
-        iters = np.zeros(B, dtype=np.int64)
-        for b in np.flatnonzero(~q.zero_ok):
+        for b in idx:
+            if q.zero_ok[b]:
+                continue
             lb = None if q.lb is None else q.lb[b]
             ub = None if q.ub is None else q.ub[b]
             if q.box_empty[b]:
@@ -592,10 +676,6 @@ class QPFilter(SafetyFilter):
                     continue
                 why += "; the slack problem failed too"
             self._give_up(b, why, G_J, v, status)
-        active = np.any(v != 0.0, axis=1)
-        return FilterResult(
-            v=v, active=active, status=status, slack=slack, iterations=iters, solver=self.name
-        )
 
     def _give_up(
         self, b: int, why: str, G_J: np.ndarray, v: np.ndarray, status: np.ndarray

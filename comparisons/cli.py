@@ -1,0 +1,58 @@
+"""``cbf-tune reproduce``: run the studies of :mod:`comparisons.studies`."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from .study import STUDIES, load_study
+
+EXAMPLES = (
+    """examples:
+  cbf-tune reproduce prad-episodes --out studies/
+  cbf-tune reproduce all --out studies/
+  cbf-tune reproduce lebt-c --reduced          (small size, as in CI)
+
+studies: """
+    + ", ".join(STUDIES)
+    + """
+each writes figures (PNG and PDF) and report.md into OUT/NAME/."""
+)
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    names = list(STUDIES) if args.name == "all" else [args.name]
+    mods = [load_study(n) for n in names]  # unknown names fail before any work
+    out = Path(args.out)
+    total = time.perf_counter()
+    failed = []
+    for name, mod in zip(names, mods):
+        res = mod.run(out / name, reduced=args.reduced, seed=args.seed)
+        flag = (
+            "all claims hold"
+            if res.ok
+            else f"{sum(not c.ok for c in res.checks)} claim(s) do not hold"
+        )
+        print(f"{name:16s} {res.elapsed_s:7.1f} s  {flag:28s} {res.report}")
+        for c in res.checks:
+            if not c.ok:
+                print(f"{'':16s}   not reproduced: {c.claim} ({c.detail})")
+        if not res.ok:
+            failed.append(name)
+    print(f"{'total':16s} {time.perf_counter() - total:7.1f} s")
+    return 0
+
+
+def add_reproduce_command(sub, formatter_class) -> None:
+    sp = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's studies, gradient accuracy and filter cross-checks",
+        formatter_class=formatter_class,
+        epilog=EXAMPLES,
+    )
+    sp.add_argument("name", choices=[*STUDIES, "all"], help="study to run")
+    sp.add_argument("--out", default="studies", help="output folder (one subfolder per study)")
+    sp.add_argument("--reduced", action="store_true", help="reduced size (fast; what CI runs)")
+    sp.add_argument("--seed", type=int, default=0, help="seed of random starts and noise")
+    sp.set_defaults(func=cmd_reproduce)

@@ -1,0 +1,107 @@
+"""The study interface: each study writes figures and a Markdown report into a folder.
+
+A study module in :mod:`comparisons.studies` defines ``NAME``, ``TITLE`` and
+
+    def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult
+
+``reduced`` runs a smaller size (fewer episodes/steps/grid points) with the same
+code path, for CI; the report states which size was run. A study states what
+matched the paper and what did not, with the measured numbers, in
+``StudyResult.checks`` and in its report.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = ["STUDIES", "Check", "StudyResult", "load_study", "markdown_table", "write_report"]
+
+#: Study name → module (imported on demand).
+STUDIES: dict[str, str] = {
+    "prad-episodes": "comparisons.studies.prad_episodes",
+    "prad-trajectory": "comparisons.studies.prad_trajectory",
+    "lebt-c": "comparisons.studies.lebt_c",
+    "lebt-w": "comparisons.studies.lebt_w",
+    "lebt-envelope": "comparisons.studies.lebt_envelope",
+    "steering": "comparisons.studies.steering",
+    "gradients": "comparisons.studies.gradients",
+    "filters": "comparisons.studies.filters",
+}
+
+
+@dataclass(frozen=True)
+class Check:
+    """One claim checked by a study: what was expected, whether it held, the numbers."""
+
+    claim: str
+    ok: bool
+    detail: str = ""
+
+
+@dataclass
+class StudyResult:
+    name: str
+    out: Path
+    report: Path
+    figures: list[Path] = field(default_factory=list)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    checks: list[Check] = field(default_factory=list)
+    elapsed_s: float = 0.0
+    reduced: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return all(c.ok for c in self.checks)
+
+
+def load_study(name: str):
+    """The study module ``name`` (raises UnknownNameError listing the studies)."""
+    from cbf_tune.errors import UnknownNameError
+
+    mod = STUDIES.get(name)
+    if mod is None:
+        raise UnknownNameError(f"unknown study {name!r}; studies are: {', '.join(STUDIES)}, all")
+    return importlib.import_module(mod)
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
+    """A Markdown table; floats formatted with 4 significant digits."""
+
+    def fmt(x: Any) -> str:
+        if isinstance(x, float):
+            return f"{x:.4g}"
+        return str(x)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(fmt(x) for x in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(
+    path: Path,
+    title: str,
+    *,
+    reduced: bool,
+    command: str,
+    sections: Sequence[tuple[str, str]],
+    checks: Sequence[Check],
+    elapsed_s: float,
+) -> Path:
+    """Write a study's Markdown report: size, command, sections, and the checked claims."""
+    size = "reduced (CI) size" if reduced else "full size"
+    parts = [
+        f"# {title}\n",
+        f"Run: `{command}` ({size}), {time.strftime('%Y-%m-%d %H:%M')}, {elapsed_s:.1f} s.\n",
+    ]
+    for head, body in sections:
+        parts.append(f"## {head}\n\n{body.strip()}\n")
+    if checks:
+        rows = [("yes" if c.ok else "**no**", c.claim, c.detail) for c in checks]
+        parts.append("## What matched\n\n" + markdown_table(["holds", "claim", "measured"], rows))
+    path.write_text("\n".join(parts), encoding="utf-8")
+    return path
