@@ -1,1 +1,0 @@
-"""EPICS Channel Access: tune a real machine with Safe ES, and a soft IOC to test it."""
