@@ -127,15 +127,14 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer repeats")
     args = ap.parse_args()
     number, repeat = (2000, 3) if args.quick else (20000, 5)
-    print("Safe ES controller, closed-form filter (best of %d rounds)" % repeat)
+    print(f"Safe ES controller, closed-form filter (best of {repeat} rounds)")
     print(f"{'case':45s} {'µs':>9s} {'target':>8s}")
     for n in (4, 6):
-        print(
-            f"{'ask+tell, one episode, n=%d' % n:45s} {bench_controller(n, 1, number, repeat):9.2f} {'<= 15':>8s}"
-        )
+        us = bench_controller(n, 1, number, repeat)
+        print(f"{f'ask+tell, one episode, n={n}':45s} {us:9.2f} {'<= 15':>8s}")
     for n in (4, 6):
         us = bench_controller(n, 100, max(number // 20, 100), repeat)
-        print(f"{'per episode-step, B=100, n=%d' % n:45s} {us:9.3f} {'<= 0.5':>8s}")
+        print(f"{f'per episode-step, B=100, n={n}':45s} {us:9.3f} {'<= 0.5':>8s}")
     count = 100 if args.quick else 300
     for n in (4, 6):
         print(
