@@ -341,9 +341,11 @@ def build_parser() -> argparse.ArgumentParser:
         "crosscheck",
         help="closed-form filter vs every installed QP backend",
         formatter_class=_Formatter,
-        epilog="example:\n  cbf-tune crosscheck --states 2000 --n 6",
+        epilog="examples:\n  cbf-tune crosscheck --states 2000 --n 6\n"
+        "  cbf-tune crosscheck --record runs/prad/record.nc     (the states a run visited)",
     )
-    sp.add_argument("--states", type=int, default=500, help="number of random states")
+    sp.add_argument("--states", type=int, default=500, help="number of states (at most)")
+    sp.add_argument("--record", help="use the filter states visited by this run record")
     sp.add_argument("--n", type=int, default=4, help="number of parameters")
     sp.add_argument("--c", type=float, default=1.0, help="CBF rate c")
     sp.add_argument("--m-plus", dest="m_plus", type=float, default=1e4, help="M⁺")

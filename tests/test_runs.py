@@ -245,6 +245,14 @@ def test_cli_plants_teach_crosscheck(tmp_path, capsys):
     assert main(["crosscheck", "--states", "40"]) == 0
     assert "qp:daqp" in capsys.readouterr().out
     assert main(["check-plant", "steering"]) == 0
+    assert (
+        main(["run", "quadratic", "--steps", "400", "--out", str(tmp_path / "q"), "--quiet"]) == 0
+    )
+    capsys.readouterr()
+    assert (
+        main(["crosscheck", "--record", str(tmp_path / "q" / "record.nc"), "--states", "50"]) == 0
+    )
+    assert "states visited by" in capsys.readouterr().out
 
 
 def test_console_script_installed():
