@@ -193,11 +193,33 @@ def cmd_teach(args: argparse.Namespace) -> int:
 
 
 def cmd_crosscheck(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from .filters import cross_check, random_states
 
-    rep = cross_check(
-        *random_states(args.n, args.states, rng=args.seed), c=args.c, m_plus=args.m_plus
-    )
+    if args.record:
+        from .records import load_record
+
+        res = load_record(args.record)
+        if res.G_h.shape[2] != 1:
+            raise ConfigError(
+                f"{args.record} has {res.G_h.shape[2]} safety metrics; the closed form (the "
+                f"reference) handles one"
+            )
+        evaluated = res.filter_status != 3  # WARMUP: the filter was not evaluated
+        G_J = res.G_J[evaluated]
+        G_h = res.G_h[evaluated][:, 0, :]
+        eta = res.eta_h[evaluated][:, 0]
+        if G_J.shape[0] > args.states:
+            pick = np.random.default_rng(args.seed).choice(G_J.shape[0], args.states, replace=False)
+            G_J, G_h, eta = G_J[pick], G_h[pick], eta[pick]
+        es = res.meta.get("es_params", {})
+        c, m_plus = float(es.get("c", args.c)), float(es.get("m_plus", args.m_plus))
+        print(f"{G_J.shape[0]} states visited by {args.record} (after warm-up), c = {c:g}")
+        rep = cross_check(G_J, G_h, eta, c=c, m_plus=m_plus)
+    else:
+        states = random_states(args.n, args.states, rng=args.seed)
+        rep = cross_check(*states, c=args.c, m_plus=args.m_plus)
     print(rep)
     return EXIT_OK
 
