@@ -578,6 +578,16 @@ class CasadiPlant(Plant):
     def _build_model(self) -> Any:
         """Return the CasADi Function (theta[n], p[n_p]) -> (J[1], h[m], signals[n_s])."""
 
+    def _build_jacobian(self) -> Any | None:
+        """Optionally return a Function (theta, p) -> (J, h, dJ[1×n], dh[m×n], signals).
+
+        Default None: the base differentiates the model by one reverse sweep. A plant whose
+        model has a cheaper derivative (e.g. forward sensitivities of an integrator) returns
+        it here; it must agree with the model's AD Jacobian (the conformance checker and
+        the plant's tests compare both with finite differences).
+        """
+        return None
+
     def _build_envelope(self) -> tuple[Any, np.ndarray, np.ndarray | None] | None:
         """Optionally return (Function (theta, p) -> (sigma_x[N], sigma_y[N]), s, aperture)."""
         return None
@@ -603,13 +613,21 @@ class CasadiPlant(Plant):
             th = sym.sym("theta", self.n)
             p = sym.sym("p", f.size1_in(1), f.size2_in(1))
             J, h, sig = f(th, p)
-            fj = ca.Function(
-                f"{f.name()}_jac",
-                [th, p],
-                [J, h, ca.densify(ca.jacobian(J, th)), ca.densify(ca.jacobian(h, th)), sig],
-                ["theta", "p"],
-                ["J", "h", "dJ", "dh", "signals"],
-            )
+            fj = self._build_jacobian()
+            if fj is None:  # one AD sweep over the stacked outputs (J; h)
+                jac = ca.densify(ca.jacobian(ca.vertcat(J, h), th))
+                fj = ca.Function(
+                    f"{f.name()}_jac",
+                    [th, p],
+                    [J, h, jac[0, :], jac[1:, :], sig],
+                    ["theta", "p"],
+                    ["J", "h", "dJ", "dh", "signals"],
+                )
+            elif fj.n_in() != 2 or fj.n_out() != 5:
+                raise PlantError(
+                    f"{type(self).__name__}._build_jacobian must return a Function (theta, p) -> "
+                    f"(J, h, dJ[1×n], dh[m×n], signals), got {fj}"
+                )
             fc, fjc = compile_function(f), compile_function(fj)
             g = {
                 "f": f,
@@ -723,6 +741,7 @@ class CasadiPlant(Plant):
         t: float = 0.0,
         tol: float = 1e-10,
         max_iter: int = 3000,
+        ipopt_options: dict[str, Any] | None = None,
     ) -> Optimum:
         """Local optimum of J (s.t. h ≥ 0 if ``constrained``) within the knob bounds, by IPOPT.
 
@@ -737,12 +756,16 @@ class CasadiPlant(Plant):
             Time [s] for drifting plants.
         tol : float
             IPOPT's convergence tolerance.
+        ipopt_options : dict, optional
+            Extra IPOPT options without the ``ipopt.`` prefix, e.g.
+            ``{"hessian_approximation": "limited-memory"}`` for large graphs.
         """
         import casadi as ca
 
         x0 = self.default if start is None else self.check_theta(start, name="start")[0][0]
         g = self._graphs()
-        key = (bool(constrained), float(tol), int(max_iter))
+        extra = dict(ipopt_options or {})
+        key = (bool(constrained), float(tol), int(max_iter), tuple(sorted(extra.items())))
         solver = g["nlp"].get(key)
         if solver is None:
             th, p, J, h = g["sym"]
@@ -755,6 +778,7 @@ class CasadiPlant(Plant):
                 "ipopt.sb": "yes",
                 "ipopt.tol": tol,
                 "ipopt.max_iter": max_iter,
+                **{f"ipopt.{k}": v for k, v in extra.items()},
             }
             solver = ca.nlpsol(f"{self.name}_opt", "ipopt", nlp, opts)
             g["nlp"][key] = solver

@@ -224,9 +224,9 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from cbf_tune._codegen import compile_function, jit_enabled
+from cbf_tune._codegen import jit_enabled
 from cbf_tune.errors import ParameterError, UnknownNameError
-from cbf_tune.plant import CasadiPlant, Knob, SignalInfo, _FastEval
+from cbf_tune.plant import CasadiPlant, Knob, SignalInfo
 
 __all__ = [
     "BRHO",
@@ -955,26 +955,14 @@ class LEBTPlant(CasadiPlant):
     def _envelope_elements(self) -> list[tuple[str, float, float, str]]:
         return [e for e in self.grid.elements if e[3] != "drift"]
 
-    def _jacobian_function(self) -> tuple[Any, Any]:
-        """(compiled or None, uncompiled) forward-sensitivity model; compiled once, disk-cached."""
+    def _build_jacobian(self) -> Any:
+        """The forward-sensitivity Jacobian (module docstring, "Performance"): one forward
+        pass carrying S = ∂x/∂θ, about 2.5× cheaper here than the base's reverse sweep.
+        The base compiles it (disk-cached) like the model."""
         tag = hashlib.sha256(repr(self._key).encode()).hexdigest()[:10]
-        fj = self._sensitivity_model(f"lebt_sens_{tag}")
-        return (compile_function(fj, flags=("-O2",)) if self._key[-1] else None), fj
-
-    def _graphs(self) -> dict[str, Any]:
-        # Work-around (module docstring, "Performance"): the base class derives the Jacobian
-        # with one reverse sweep per output (≈ 2.5× the cost here); swap in the forward-
-        # sensitivity Jacobian, keeping the base's symbolic graphs (``g["f"]``, ``g["sym"]``,
-        # ``g["fj"]``) for IPOPT and tests.
-        g = super()._graphs()
-        if "lebt_sens" not in g:
-            compiled, fj = self._jacobian_function()
-            g["eval_jac"] = _FastEval(compiled or fj, self.n, g["n_p"])
-            g["lebt_sens"] = compiled is not None
-        return g
+        return self._sensitivity_model(f"lebt_sens_{tag}")
 
     @property
     def is_compiled(self) -> bool:
         """Whether evaluation runs through compiled C code (False: CasADi virtual machine)."""
-        g = self._graphs()
-        return bool(g["compiled"] and g["lebt_sens"])
+        return bool(self._graphs()["compiled"])

@@ -132,13 +132,17 @@ def test_compiled_equals_uncompiled(plant):
 
 
 def test_sensitivities_equal_casadi_ad(plant):
-    # the forward-sensitivity Jacobian must be CasADi's AD of the same discrete map
-    # (g["fj"] is the base class's reverse-mode graph); both are exact, so only rounding
-    # of the two different operation orders separates them: 1e-9 relative is generous
-    g = plant._graphs()
+    # the forward-sensitivity Jacobian (the plant's _build_jacobian, used by exact) must be
+    # CasADi's reverse-mode AD of the same discrete map (built here from the symbolic
+    # graph); both are exact, so only rounding of the two operation orders separates
+    # them: 1e-9 relative is generous
+    import casadi as ca
+
+    th, p, J, h = plant._graphs()["sym"]
+    ad = ca.Function("lebt_ad", [th, p], [J, h, ca.jacobian(J, th), ca.jacobian(h, th), J])
     for theta in _random_settings(plant, 3, seed=5):
         ex = plant.exact(theta)
-        _, _, dJ, dh, _ = g["fj"](theta, plant.drift_nominal)
+        _, _, dJ, dh, _ = ad(theta, plant.drift_nominal)
         np.testing.assert_allclose(ex.grad_J, np.array(dJ).ravel(), rtol=1e-9)
         np.testing.assert_allclose(ex.grad_h, np.array(dh), rtol=1e-9, atol=1e-12)
 
