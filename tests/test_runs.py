@@ -260,3 +260,21 @@ def test_console_script_installed():
     exe = os.path.join(os.path.dirname(sys.executable), "cbf-tune")
     out = subprocess.run([exe, "--version"], capture_output=True, text=True, check=True)
     assert out.stdout.startswith("cbf-tune ")
+
+
+def test_runs_see_plant_drift():
+    """The runner passes t_i to the plant: a drifting orbit error shows in the signals."""
+    from cbf_tune import LinearDrift
+
+    params = cbf_tune.default_params(cbf_tune.make_plant("steering"))
+    rate = [0.01, 0.0]  # y0 grows by 0.01 mm per second
+    runs = {}
+    for label, drift in (("still", None), ("drift", LinearDrift(rate))):
+        plant = cbf_tune.make_plant("steering", noise=False, drift=drift)
+        runs[label] = tune(
+            plant, cbf_tune.ClassicalES(params.replace(k=0.0), plant.default), 50, progress=False
+        )
+    t_end = runs["drift"].t[-1]
+    dy = runs["drift"].signals["y"][-1, 0] - runs["still"].signals["y"][-1, 0]
+    # y = y0 + A·kick: with the knobs frozen (k = 0) the centroid moves by the drift alone
+    assert dy == pytest.approx(rate[0] * t_end, rel=1e-9)
