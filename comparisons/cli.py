@@ -41,6 +41,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         if not res.ok:
             failed.append(name)
     print(f"{'total':16s} {time.perf_counter() - total:7.1f} s")
+    if failed and args.strict:
+        print(f"--strict: claims not reproduced in {', '.join(failed)}")
+        return 1
     return 0
 
 
@@ -55,4 +58,7 @@ def add_reproduce_command(sub, formatter_class) -> None:
     sp.add_argument("--out", default="studies", help="output folder (one subfolder per study)")
     sp.add_argument("--reduced", action="store_true", help="reduced size (fast; what CI runs)")
     sp.add_argument("--seed", type=int, default=0, help="seed of random starts and noise")
+    sp.add_argument(
+        "--strict", action="store_true", help="exit with status 1 if any claim is not reproduced"
+    )
     sp.set_defaults(func=cmd_reproduce)

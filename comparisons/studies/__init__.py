@@ -1,0 +1,6 @@
+"""The studies of :mod:`comparisons`: one module per study, run by ``cbf-tune reproduce NAME``.
+
+Each module defines ``NAME``, ``TITLE`` and ``run(out, *, reduced=False, seed=0)``, writes its
+figures (PNG and PDF) and ``report.md`` into ``out`` and returns a
+:class:`comparisons.study.StudyResult` (see :mod:`comparisons.study`).
+"""
