@@ -1,0 +1,59 @@
+"""Tune a real machine over EPICS Channel Access, and a soft IOC to test it against.
+
+>>> from cbf_tune.epics import load_config, MachineTuner          # doctest: +SKIP
+>>> cfg = load_config("steering.toml")                           # doctest: +SKIP
+>>> with MachineTuner(cfg, "runs/lebt.jsonl") as tuner:          # doctest: +SKIP
+...     result = tuner.run(steps=100)                            # rolls back at the end
+
+* :mod:`cbf_tune.epics.config` — the TOML run description (PVs, bounds, step limits,
+  J and h as safe arithmetic expressions, ES and filter parameters), validated before any
+  PV is touched;
+* :mod:`cbf_tune.epics.machine` — :class:`Machine` (the checked, verified Channel Access
+  side, usable by any optimizer) and :class:`MachineTuner` (Safe ES on it, journaled,
+  with rollback);
+* :mod:`cbf_tune.epics.ioc` — ``cbf-tune ioc PLANT``: any registered plant as a caproto
+  soft IOC with fault injection;
+* :mod:`cbf_tune.epics.cli` — the ``ioc`` and ``tune`` commands.
+"""
+
+from .config import (
+    Expression,
+    MachineConfig,
+    MachineSettings,
+    MeasurementSpec,
+    ParameterSpec,
+    load_config,
+    parse_config,
+)
+from .machine import (
+    HardFloorError,
+    Machine,
+    MachineTuner,
+    Measured,
+    Reading,
+    RollbackReport,
+    SafetyViolationError,
+    StepOutcome,
+    UnknownPVError,
+    summarize,
+)
+
+__all__ = [
+    "Expression",
+    "HardFloorError",
+    "Machine",
+    "MachineConfig",
+    "MachineSettings",
+    "MachineTuner",
+    "Measured",
+    "MeasurementSpec",
+    "ParameterSpec",
+    "Reading",
+    "RollbackReport",
+    "SafetyViolationError",
+    "StepOutcome",
+    "UnknownPVError",
+    "load_config",
+    "parse_config",
+    "summarize",
+]

@@ -1,0 +1,166 @@
+"""``cbf-tune ioc`` and ``cbf-tune tune``: registered by :func:`add_epics_commands`.
+
+``cbf_tune.cli`` imports this module and calls ``add_epics_commands(subparsers,
+formatter_class)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from .ioc import IOC_EPILOG, add_ioc_arguments, cmd_ioc
+
+__all__ = ["TUNE_EPILOG", "add_epics_commands", "cmd_tune"]
+
+log = logging.getLogger(__name__)
+
+TUNE_EPILOG = """examples:
+  cbf-tune tune --config run.toml --dry-run             read everything, write nothing
+  cbf-tune tune --config run.toml --steps 100 --journal runs/lebt.jsonl
+  cbf-tune tune --config run.toml --no-rollback         keep the tuned values at the end
+  cbf-tune plot runs/lebt.jsonl                         figure of the run record
+
+config: a TOML file with [machine], [[parameter]] (setpoint, readback, lower, upper,
+max_step, tolerance), [[measurement]] (name, pv), [objective] (J, h, h_floor), [es] and
+[filter]; start from a copy of cbf_tune/epics/examples/steering.toml (the paper's LEBT).
+
+each step: the proposal is checked (finite, inside the bounds, change <= max_step) before
+any write; puts wait for completion and the readbacks are verified; readings that are NaN,
+INVALID, stale or disconnected hold the step (retried max_retries times, then the run
+stops); MAJOR on a safety signal, or h below h_floor, stops the run. Stopping (the end,
+Ctrl-C, SIGTERM, any error) ramps the parameters back to their start values unless
+--no-rollback, and says so. Every step is appended (fsync) to the journal.
+
+Channel Access: set EPICS_CA_ADDR_LIST, EPICS_CA_AUTO_ADDR_LIST and EPICS_CA_SERVER_PORT as
+for any CA client; against the soft IOC (cbf-tune ioc steering --port 5070):
+  export EPICS_CA_ADDR_LIST=127.0.0.1 EPICS_CA_AUTO_ADDR_LIST=NO EPICS_CA_SERVER_PORT=5070
+
+exit status: 0 all steps done, 1 the run stopped early (safety, readings, CA), 2 bad config,
+130 interrupted."""
+
+
+def _default_journal() -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"tune-{stamp}.jsonl"
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    """``cbf-tune tune``: Safe ES on the machine described by ``--config``."""
+    import numpy as np
+
+    from .config import load_config
+    from .machine import MachineTuner, summarize
+
+    cfg = load_config(args.config)
+    steps = args.steps if args.steps is not None else cfg.steps
+    if steps is None:
+        print(
+            "cbf-tune tune: error: give --steps N (or [run] steps in the config)",
+            file=sys.stderr,
+        )
+        return 2
+    journal = Path(args.journal) if args.journal else _default_journal()
+    tuner = MachineTuner(
+        cfg,
+        journal,
+        dry_run=args.dry_run,
+        rollback=False if args.no_rollback else None,
+        overwrite=args.overwrite,
+    )
+
+    def _term(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, _term)
+    try:
+        tuner.start()
+        names = cfg.knob_names
+        start = tuner.machine.initial
+        mode = "DRY RUN (nothing is written)" if args.dry_run else "tuning"
+        print(
+            f"{mode}: {', '.join(f'{n}={v:.6g}' for n, v in zip(names, start))}; "
+            f"{steps} steps of {cfg.es.dt:g} s; journal {journal}",
+            flush=True,
+        )
+        if not args.quiet:
+            _print_steps(tuner)
+        result = tuner.run(steps)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    print(summarize(result), flush=True)
+    rep = tuner.rollback_report
+    if rep is not None and rep.error and not rep.ok:
+        print(
+            f"WARNING: rollback failed ({rep.error}); parameters may NOT be at their start "
+            f"values: {result.meta.get('set_by_hand')}",
+            file=sys.stderr,
+        )
+    elif not tuner.rollback_enabled and not args.dry_run:
+        last = np.round(result.theta[-1, 0], 6).tolist() if result.n_steps else None
+        print(f"not rolled back (--no-rollback): parameters left at {last}")
+    print(f"journal: {journal}")
+    if tuner.stop_reason == "steps":
+        return 0
+    if tuner.stop_reason == "interrupted":
+        return 130
+    return 1
+
+
+def _print_steps(tuner: Any) -> None:
+    """Print one line per completed step (wraps ``tuner.step``)."""
+    step = tuner.step
+
+    def printing_step() -> Any:
+        out = step()
+        th = " ".join(f"{v:+.5f}" for v in out.theta)
+        hs = " ".join(f"{v:+.4f}" for v in out.h)
+        held = f"  (held {out.holds}x)" if out.holds else ""
+        print(f"step {out.index:5d}  J {out.J:+.5g}  h {hs}  θ {th}{held}", flush=True)
+        return out
+
+    tuner.step = printing_step
+
+
+def add_epics_commands(sub: Any, formatter_class: type[argparse.HelpFormatter]) -> None:
+    """Add the ``ioc`` and ``tune`` subcommands to ``cbf-tune``."""
+    sp = sub.add_parser(
+        "ioc",
+        help="serve a simulated plant as an EPICS soft IOC (Channel Access, caproto)",
+        description="Serve a registered plant as an EPICS soft IOC on Channel Access: one "
+        "writable PV per knob (with drive limits), read-only readbacks and measurements "
+        "with noise, alarm severity and timestamps, and a FAULT PV to inject faults.",
+        formatter_class=formatter_class,
+        epilog=IOC_EPILOG,
+    )
+    add_ioc_arguments(sp)
+    sp.set_defaults(func=cmd_ioc)
+
+    sp = sub.add_parser(
+        "tune",
+        help="run Safe ES on a machine over EPICS Channel Access (with rollback)",
+        description="Run Safe ES on a real machine (or the soft IOC) over EPICS Channel "
+        "Access, with an operator's safety layer, a crash-safe journal and a rollback.",
+        formatter_class=formatter_class,
+        epilog=TUNE_EPILOG,
+    )
+    sp.add_argument("--config", required=True, help="TOML machine config")
+    sp.add_argument("--dry-run", dest="dry_run", action="store_true", help="write nothing")
+    sp.add_argument("--steps", type=int, help="number of steps (default: [run] steps)")
+    sp.add_argument(
+        "--journal", help="run journal to create (.jsonl; default runs/tune-<UTC time>.jsonl)"
+    )
+    sp.add_argument("--overwrite", action="store_true", help="replace an existing journal")
+    sp.add_argument(
+        "--no-rollback",
+        dest="no_rollback",
+        action="store_true",
+        help="leave the parameters where the run ends",
+    )
+    sp.add_argument("--quiet", action="store_true", help="no line per step")
+    sp.set_defaults(func=cmd_tune)

@@ -1,0 +1,749 @@
+r"""Machine-run configuration: a TOML file → a validated :class:`MachineConfig`.
+
+Everything is checked when the file is loaded, before any PV is connected or written:
+unknown keys (typos), missing bounds, step limits or tolerances, expressions that do not
+parse or name an unknown measurement, ES parameters, and the dither against the bounds
+and the step limit. Every error is a :class:`~cbf_tune.errors.ConfigError` naming the key
+and the fix. (Whether the PVs exist is checked by connecting, also before any write:
+:meth:`cbf_tune.epics.machine.Machine.connect`.)
+
+File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented example)::
+
+    [machine]                 # how to talk to the machine
+    prefix = ""               # prepended to every PV name
+    settle = 0.2              # s after the readbacks are verified, before reading   (required)
+    n_average = 10            # readings of each measurement averaged per step        (required)
+    max_age = 1.0             # s: timestamp not advancing for longer = stale         (required)
+    max_retries = 3           # held retries of a bad reading before the run stops
+    connect_timeout = 5.0     # s
+    write_timeout = 2.0       # s for put completion
+    readback_timeout = 2.0    # s for the readback to agree with the setpoint
+    rollback = true           # on stop, put the parameters back to their start values
+
+    [[parameter]]             # one table per tuned parameter, in the order of θ
+    name = "TBSM402P01"       # label in the record (default: the setpoint PV)
+    setpoint = "TBSM402P01"   # PV written                                           (required)
+    readback = "TBSM402P01:RBV"   # PV read back (default: the setpoint PV itself)
+    lower = -1.0              # bounds, in the PV's units                            (required)
+    upper = 1.0
+    max_step = 0.02           # largest change of the written value per step         (required)
+    tolerance = 1e-6          # |readback − setpoint| accepted                        (required)
+    unit = "1"
+
+    [[measurement]]           # one table per measured PV
+    name = "I_b"              # the name used in the expressions (a Python identifier)
+    pv = "TDCM001102"
+    unit = "mA"
+    # safety = true           # default: true if an h expression uses it
+
+    [objective]
+    J = "I_b"                 # cost to minimize: arithmetic on the measurement names
+    h = "10 * (0.5 + I_c)"    # safety metric(s), safe where >= 0 (a string or a list)
+    h_floor = -2.0            # hard floor: the run stops when any h < h_floor (-inf: none)
+
+    [es]                      # cbf_tune.ESParams: dt [s] (also the step period), a, k,
+    dt = 0.359                # omega_f, omegas (one per parameter), c, m_plus, warmup_steps
+    ...
+
+    [filter]                  # the CBF-QP (cbf_tune.filters.QPFilter)
+    solver = "osqp"
+    on_infeasible = "slack"
+
+    [run]
+    steps = 100               # default number of steps (cbf-tune tune --steps overrides)
+
+Expressions are parsed with :mod:`ast` and evaluated by a small interpreter that knows
+only numbers, the measurement names, ``+ - * / **``, unary ``-``/``+``, parentheses and
+the functions ``abs, min, max, sqrt, exp, log, log10``; nothing else (no attributes, no
+calls of other names, no ``eval``). Every constant is a float, so ``**`` cannot build a
+huge integer; a value that is not finite (``log(-1)``, ``1/0``) is a bad reading.
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+import operator
+import os
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import CBFTuneError, ConfigError
+from ..params import ESParams
+
+__all__ = [
+    "Expression",
+    "MachineConfig",
+    "MachineSettings",
+    "MeasurementSpec",
+    "ParameterSpec",
+    "load_config",
+    "parse_config",
+]
+
+#: Functions an expression may call.
+FUNCTIONS: dict[str, Callable[..., float]] = {
+    "abs": abs,
+    "min": min,
+    "max": max,
+    "sqrt": math.sqrt,
+    "exp": math.exp,
+    "log": math.log,
+    "log10": math.log10,
+}
+_BINOPS: dict[type, Callable[[float, float], float]] = {
+    ast.Add: operator.add,
+    ast.Sub: operator.sub,
+    ast.Mult: operator.mul,
+    ast.Div: operator.truediv,
+    ast.Pow: operator.pow,
+}
+_UNARY: dict[type, Callable[[float], float]] = {ast.USub: operator.neg, ast.UAdd: operator.pos}
+#: Longest expression accepted (characters): far beyond any real J or h, short enough that
+#: parsing cannot be abused.
+_MAX_EXPR = 1000
+
+
+@dataclass(frozen=True)
+class Expression:
+    """An arithmetic expression of named measurements, compiled without ``eval``.
+
+    Parameters
+    ----------
+    source : str
+        The text, e.g. ``"10 * (0.5 + I_c)"``.
+    allowed : sequence of str
+        Names it may use (the measurement names).
+    key : str
+        Config key, for error messages (e.g. ``"objective.h"``).
+
+    Raises
+    ------
+    ConfigError
+        Bad syntax, a construct other than arithmetic, or an unknown name.
+    """
+
+    source: str
+    names: tuple[str, ...] = field(default=())
+    _fn: Callable[[Mapping[str, float]], float] = field(
+        default=lambda v: math.nan, repr=False, compare=False
+    )
+
+    @classmethod
+    def compile(cls, source: Any, allowed: Sequence[str], key: str) -> Expression:
+        if not isinstance(source, str) or not source.strip():
+            raise ConfigError(
+                f'{key} must be an expression in quotes, e.g. {key.split(".")[-1]} = "I_b"; '
+                f"got {source!r}"
+            )
+        if len(source) > _MAX_EXPR:
+            raise ConfigError(f"{key} is longer than {_MAX_EXPR} characters")
+        try:
+            tree = ast.parse(source.strip(), mode="eval")
+        except SyntaxError as exc:
+            raise ConfigError(
+                f"{key} = {source!r} is not a valid expression ({exc.msg} at column "
+                f"{exc.offset}); write arithmetic on the measurement names, e.g. "
+                f'"10 * (0.5 + I_c)"'
+            ) from exc
+        used: list[str] = []
+        allowed_set = set(allowed)
+
+        def bad(node: ast.AST, what: str) -> ConfigError:
+            return ConfigError(
+                f"{key} = {source!r}: {what} is not allowed; expressions may use numbers, the "
+                f"measurement names ({', '.join(allowed) or 'none defined'}), + - * / **, "
+                f"parentheses and {', '.join(FUNCTIONS)}"
+            )
+
+        def build(node: ast.AST) -> Callable[[Mapping[str, float]], float]:
+            if isinstance(node, ast.Expression):
+                return build(node.body)
+            if isinstance(node, ast.Constant):
+                v = node.value
+                if isinstance(v, bool) or not isinstance(v, int | float):
+                    raise bad(node, f"the constant {v!r}")
+                c = float(v)
+                return lambda _v: c
+            if isinstance(node, ast.Name):
+                name = node.id
+                if name not in allowed_set:
+                    hint = " (a function needs parentheses)" if name in FUNCTIONS else ""
+                    raise ConfigError(
+                        f"{key} = {source!r} uses {name!r}{hint}, which is not a measurement; "
+                        f"defined measurements: {', '.join(allowed) or 'none'}. Add a "
+                        f"[[measurement]] named {name!r} or fix the name"
+                    )
+                if name not in used:
+                    used.append(name)
+                return lambda v: v[name]
+            if isinstance(node, ast.BinOp):
+                op = _BINOPS.get(type(node.op))
+                if op is None:
+                    raise bad(node, f"the operator {type(node.op).__name__}")
+                left, right = build(node.left), build(node.right)
+                return lambda v: op(left(v), right(v))
+            if isinstance(node, ast.UnaryOp):
+                uop = _UNARY.get(type(node.op))
+                if uop is None:
+                    raise bad(node, f"the operator {type(node.op).__name__}")
+                arg = build(node.operand)
+                return lambda v: uop(arg(v))
+            if isinstance(node, ast.Call):
+                if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
+                    raise bad(node, f"calling {ast.unparse(node.func)}")
+                if node.keywords or not node.args:
+                    raise bad(node, f"{node.func.id}() without positional arguments")
+                fn = FUNCTIONS[node.func.id]
+                two_or_more = node.func.id in ("min", "max")
+                if (len(node.args) < 2) if two_or_more else (len(node.args) != 1):
+                    need = "at least 2 arguments" if two_or_more else "exactly 1 argument"
+                    raise bad(
+                        node, f"{node.func.id}() with {len(node.args)} argument(s) (needs {need})"
+                    )
+                args = [build(a) for a in node.args]
+                return lambda v: fn(*(a(v) for a in args))
+            raise bad(node, f"{type(node).__name__} ({ast.unparse(node)!r})")
+
+        try:
+            fn = build(tree)
+        except RecursionError as exc:
+            raise ConfigError(f"{key} is nested too deeply") from exc
+        return cls(source=source.strip(), names=tuple(used), _fn=fn)
+
+    def __call__(self, values: Mapping[str, float]) -> float:
+        """Evaluate; NaN if the arithmetic fails (1/0, log of a negative, overflow)."""
+        try:
+            out = float(self._fn(values))
+        except (ZeroDivisionError, OverflowError, ValueError, TypeError):
+            return math.nan
+        return out
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One tuned parameter: its PVs, bounds, step limit and readback tolerance.
+
+    Attributes
+    ----------
+    name : str
+        Label in the record (``knob`` coordinate).
+    setpoint, readback : str
+        Full PV names (prefix included); ``readback`` is ``setpoint`` when not given.
+    lower, upper : float
+        Bounds [PV units].
+    max_step : float
+        Largest change of the written value from one step to the next [PV units].
+    tolerance : float
+        Accepted |readback − written value| [PV units].
+    unit : str
+    """
+
+    name: str
+    setpoint: str
+    readback: str
+    lower: float
+    upper: float
+    max_step: float
+    tolerance: float
+    unit: str = ""
+
+
+@dataclass(frozen=True)
+class MeasurementSpec:
+    """One measured PV: the name used in the expressions, the PV, unit, safety role."""
+
+    name: str
+    pv: str
+    unit: str = ""
+    safety: bool = False
+
+
+@dataclass(frozen=True)
+class MachineSettings:
+    """How to talk to the machine (section ``[machine]``); times in seconds.
+
+    ``settle``, ``n_average`` and ``max_age`` depend on the machine and have no default.
+    The others default to: ``max_retries = 3`` (a glitch of a few scans is held through;
+    a lasting fault stops the run within about ``(max_retries + 1)·max_age``);
+    ``write_timeout = readback_timeout = 2`` (the usual Channel Access timeout, caproto's
+    default); ``connect_timeout = 5`` (searches on a busy control network); ``rollback =
+    true``.
+    """
+
+    settle: float
+    n_average: int
+    max_age: float
+    prefix: str = ""
+    max_retries: int = 3
+    connect_timeout: float = 5.0
+    write_timeout: float = 2.0
+    readback_timeout: float = 2.0
+    rollback: bool = True
+
+
+@dataclass(frozen=True)
+class MachineConfig:
+    """A validated machine run (see the module docstring for the file format).
+
+    Attributes
+    ----------
+    machine : MachineSettings
+    parameters : tuple of ParameterSpec
+        In the order of θ.
+    measurements : tuple of MeasurementSpec
+    J : Expression
+    h : tuple of Expression
+    h_names : tuple of str
+    h_floor : float
+        The run stops when any measured h falls below it.
+    es : ESParams
+        ``es.dt`` is also the wall-clock step period.
+    filter : dict
+        Options of :class:`~cbf_tune.filters.QPFilter` (``solver``, ``on_infeasible``,
+        ``slack_weight``); bounds and step limits come from the parameters.
+    steps : int or None
+        Default number of steps.
+    J_unit, h_unit : str
+    source : str
+        Where the config came from.
+    raw : dict
+        The mapping it was parsed from (stored in the run record).
+    """
+
+    machine: MachineSettings
+    parameters: tuple[ParameterSpec, ...]
+    measurements: tuple[MeasurementSpec, ...]
+    J: Expression
+    h: tuple[Expression, ...]
+    h_names: tuple[str, ...]
+    h_floor: float
+    es: ESParams
+    filter: dict[str, Any]
+    steps: int | None = None
+    J_unit: str = ""
+    h_unit: str = ""
+    source: str = "<mapping>"
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def n(self) -> int:
+        """Number of tuned parameters."""
+        return len(self.parameters)
+
+    @property
+    def knob_names(self) -> list[str]:
+        return [p.name for p in self.parameters]
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([p.lower for p in self.parameters], dtype=float)
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([p.upper for p in self.parameters], dtype=float)
+
+    @property
+    def max_step(self) -> np.ndarray:
+        return np.array([p.max_step for p in self.parameters], dtype=float)
+
+    @property
+    def tolerance(self) -> np.ndarray:
+        return np.array([p.tolerance for p in self.parameters], dtype=float)
+
+    def dither_step(self) -> np.ndarray:
+        """Largest change of the dither a⊙sin(ωt) between two steps: 2a|sin(ω dt/2)|."""
+        a = self.es.amplitudes(self.n)
+        w = self.es.frequencies(self.n)
+        return 2.0 * a * np.abs(np.sin(w * self.es.dt / 2.0))
+
+    def pv_names(self) -> list[tuple[str, str]]:
+        """Every PV with the config key it comes from: [(pv, key), ...]."""
+        out = []
+        for i, p in enumerate(self.parameters):
+            out.append((p.setpoint, f"parameter[{i}].setpoint"))
+            if p.readback != p.setpoint:
+                out.append((p.readback, f"parameter[{i}].readback"))
+        for i, m in enumerate(self.measurements):
+            out.append((m.pv, f"measurement[{i}].pv"))
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """A plain, JSON-able summary (for the run record's header)."""
+        return {
+            "source": self.source,
+            "machine": asdict(self.machine),
+            "parameters": [asdict(p) for p in self.parameters],
+            "measurements": [asdict(m) for m in self.measurements],
+            "objective": {
+                "J": self.J.source,
+                "h": [e.source for e in self.h],
+                "h_names": list(self.h_names),
+                "h_floor": self.h_floor,
+                "J_unit": self.J_unit,
+                "h_unit": self.h_unit,
+            },
+            "es": self.es.to_dict(),
+            "filter": dict(self.filter),
+            "steps": self.steps,
+        }
+
+
+# ------------------------------------------------------------------ parsing
+_SECTIONS = ("machine", "parameter", "measurement", "objective", "es", "filter", "run")
+_MACHINE_KEYS = {
+    "prefix",
+    "settle",
+    "n_average",
+    "max_age",
+    "max_retries",
+    "connect_timeout",
+    "write_timeout",
+    "readback_timeout",
+    "rollback",
+}
+_PARAM_KEYS = {"name", "setpoint", "readback", "lower", "upper", "max_step", "tolerance", "unit"}
+_MEAS_KEYS = {"name", "pv", "unit", "safety"}
+_OBJ_KEYS = {"J", "h", "h_names", "h_floor", "J_unit", "h_unit"}
+_FILTER_KEYS = {"solver", "on_infeasible", "slack_weight"}
+_RUN_KEYS = {"steps"}
+
+
+def _unknown(where: str, table: Mapping[str, Any], valid: set[str] | Sequence[str]) -> None:
+    extra = sorted(set(table) - set(valid))
+    if extra:
+        import difflib
+
+        hints = []
+        for k in extra:
+            close = difflib.get_close_matches(k, list(valid), n=1)
+            hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+        raise ConfigError(
+            f"unknown key(s) in {where}: {', '.join(hints)}; valid keys: {', '.join(sorted(valid))}"
+        )
+
+
+def _number(
+    where: str,
+    value: Any,
+    *,
+    positive: bool = False,
+    nonneg: bool = False,
+    allow_inf: bool = False,
+    fix: str = "",
+) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{where} must be a number, got {value!r}" + (f"; {fix}" if fix else ""))
+    x = float(value)
+    if math.isnan(x) or (math.isinf(x) and not allow_inf):
+        raise ConfigError(f"{where} must be finite, got {value!r}")
+    if positive and not x > 0:
+        raise ConfigError(f"{where} must be > 0, got {value!r}" + (f"; {fix}" if fix else ""))
+    if nonneg and not x >= 0:
+        raise ConfigError(f"{where} must be >= 0, got {value!r}" + (f"; {fix}" if fix else ""))
+    return x
+
+
+def _integer(where: str, value: Any, *, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ConfigError(f"{where} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _pv_name(where: str, value: Any, prefix: str) -> str:
+    if not isinstance(value, str) or not value.strip() or any(c.isspace() for c in value):
+        raise ConfigError(f"{where} must be a PV name (a string without spaces), got {value!r}")
+    return prefix + value
+
+
+def _require(where: str, table: Mapping[str, Any], key: str, fix: str) -> Any:
+    if key not in table:
+        raise ConfigError(f"{where}: missing {key!r}; {fix}")
+    return table[key]
+
+
+def _table(raw: Mapping[str, Any], key: str, *, required: bool) -> dict[str, Any]:
+    val = raw.get(key)
+    if val is None:
+        if required:
+            raise ConfigError(f"missing section [{key}]; see cbf_tune/epics/examples/steering.toml")
+        return {}
+    if not isinstance(val, Mapping):
+        raise ConfigError(f"[{key}] must be a table (a [{key}] section), got {type(val).__name__}")
+    return dict(val)
+
+
+def _array_of_tables(raw: Mapping[str, Any], key: str) -> list[dict[str, Any]]:
+    val = raw.get(key)
+    if val is None:
+        raise ConfigError(
+            f"no [[{key}]] table; add one per {key} (see cbf_tune/epics/examples/steering.toml)"
+        )
+    if isinstance(val, Mapping):
+        raise ConfigError(f"write [[{key}]] (double brackets: one table per {key}), not [{key}]")
+    if not isinstance(val, list) or not val or not all(isinstance(t, Mapping) for t in val):
+        raise ConfigError(f"[[{key}]] must be one or more tables")
+    return [dict(t) for t in val]
+
+
+def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> MachineConfig:
+    """Validate a config mapping (a parsed TOML file) into a :class:`MachineConfig`.
+
+    Raises
+    ------
+    ConfigError
+        Naming the offending key and the fix.
+    """
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"a machine config must be a mapping, got {type(raw).__name__}")
+    _unknown("the config file (top level)", raw, _SECTIONS)
+
+    m = _table(raw, "machine", required=True)
+    _unknown("[machine]", m, _MACHINE_KEYS)
+    prefix = m.get("prefix", "")
+    if not isinstance(prefix, str) or any(c.isspace() for c in prefix):
+        raise ConfigError(f"[machine] prefix must be a string without spaces, got {prefix!r}")
+    settle = _number(
+        "[machine] settle",
+        _require("[machine]", m, "settle", "add settle = <seconds to wait after a write>"),
+        nonneg=True,
+    )
+    n_avg = _integer(
+        "[machine] n_average",
+        _require("[machine]", m, "n_average", "add n_average = <readings averaged per step>"),
+        minimum=1,
+    )
+    max_age = _number(
+        "[machine] max_age",
+        _require(
+            "[machine]",
+            m,
+            "max_age",
+            "add max_age = <seconds without a new timestamp after which a reading is stale>",
+        ),
+        positive=True,
+    )
+    settings = MachineSettings(
+        settle=settle,
+        n_average=n_avg,
+        max_age=max_age,
+        prefix=prefix,
+        max_retries=_integer("[machine] max_retries", m.get("max_retries", 3), minimum=0),
+        connect_timeout=_number(
+            "[machine] connect_timeout", m.get("connect_timeout", 5.0), positive=True
+        ),
+        write_timeout=_number(
+            "[machine] write_timeout", m.get("write_timeout", 2.0), positive=True
+        ),
+        readback_timeout=_number(
+            "[machine] readback_timeout", m.get("readback_timeout", 2.0), positive=True
+        ),
+        rollback=bool(m.get("rollback", True)),
+    )
+    if not isinstance(m.get("rollback", True), bool):
+        raise ConfigError(f"[machine] rollback must be true or false, got {m['rollback']!r}")
+
+    params = []
+    for i, t in enumerate(_array_of_tables(raw, "parameter")):
+        where = f"[[parameter]] #{i + 1}"
+        _unknown(where, t, _PARAM_KEYS)
+        sp_raw = _require(where, t, "setpoint", 'add setpoint = "<PV name>"')
+        sp = _pv_name(f"{where} setpoint", sp_raw, prefix)
+        name = t.get("name", sp_raw)
+        if not isinstance(name, str) or not name:
+            raise ConfigError(f"{where} name must be a non-empty string, got {name!r}")
+        where = f"{where} ({name})"
+        rb = _pv_name(f"{where} readback", t["readback"], prefix) if "readback" in t else sp
+        lo = _number(
+            f"{where} lower",
+            _require(where, t, "lower", "add lower = <lowest allowed setpoint, PV units>"),
+        )
+        hi = _number(
+            f"{where} upper",
+            _require(where, t, "upper", "add upper = <highest allowed setpoint, PV units>"),
+        )
+        if not lo < hi:
+            raise ConfigError(f"{where}: lower = {lo:g} must be below upper = {hi:g}")
+        ms = _number(
+            f"{where} max_step",
+            _require(where, t, "max_step", "add max_step = <largest change per step, PV units>"),
+            positive=True,
+        )
+        tol = _number(
+            f"{where} tolerance",
+            _require(
+                where,
+                t,
+                "tolerance",
+                "add tolerance = <largest accepted |readback - setpoint|, PV units>",
+            ),
+            nonneg=True,
+        )
+        unit = t.get("unit", "")
+        if not isinstance(unit, str):
+            raise ConfigError(f"{where} unit must be a string, got {unit!r}")
+        params.append(ParameterSpec(name, sp, rb, lo, hi, ms, tol, unit))
+    _no_duplicates("[[parameter]] name", [p.name for p in params])
+    _no_duplicates("[[parameter]] setpoint", [p.setpoint for p in params])
+
+    meas_tables = _array_of_tables(raw, "measurement")
+    names = []
+    for i, t in enumerate(meas_tables):
+        where = f"[[measurement]] #{i + 1}"
+        _unknown(where, t, _MEAS_KEYS)
+        nm = _require(where, t, "name", 'add name = "<identifier used in J and h>"')
+        if not isinstance(nm, str) or not nm.isidentifier() or nm in FUNCTIONS:
+            raise ConfigError(
+                f"{where} name = {nm!r} must be a Python identifier (letters, digits, _) and "
+                f"not one of the functions {', '.join(FUNCTIONS)}: it is used in J and h"
+            )
+        names.append(nm)
+    _no_duplicates("[[measurement]] name", names)
+
+    obj = _table(raw, "objective", required=True)
+    _unknown("[objective]", obj, _OBJ_KEYS)
+    J = Expression.compile(
+        _require("[objective]", obj, "J", 'add J = "<expression of the measurements>"'),
+        names,
+        "objective.J",
+    )
+    h_raw = _require("[objective]", obj, "h", 'add h = "<safety expression, safe where >= 0>"')
+    h_list = [h_raw] if isinstance(h_raw, str) else h_raw
+    if not isinstance(h_list, list) or not h_list:
+        raise ConfigError(f"objective.h must be an expression or a list of them, got {h_raw!r}")
+    h = tuple(
+        Expression.compile(src, names, f"objective.h[{i}]" if len(h_list) > 1 else "objective.h")
+        for i, src in enumerate(h_list)
+    )
+    default_names = ["h"] if len(h) == 1 else [f"h{i}" for i in range(len(h))]
+    h_names = obj.get("h_names", default_names)
+    if (
+        not isinstance(h_names, list)
+        or len(h_names) != len(h)
+        or not all(isinstance(s, str) and s for s in h_names)
+    ):
+        raise ConfigError(f"objective.h_names must be a list of {len(h)} names, got {h_names!r}")
+    _no_duplicates("objective.h_names", h_names)
+    h_floor = _number(
+        "objective.h_floor",
+        _require(
+            "[objective]",
+            obj,
+            "h_floor",
+            "add h_floor = <hard floor on h: the run stops below it> (-inf to disable)",
+        ),
+        allow_inf=True,
+    )
+    if h_floor > 0:
+        raise ConfigError(f"objective.h_floor = {h_floor:g} must be <= 0 (h >= 0 is safe)")
+    J_unit, h_unit = obj.get("J_unit", ""), obj.get("h_unit", "")
+
+    safety_used = {nm for e in h for nm in e.names}
+    measurements = []
+    for i, t in enumerate(meas_tables):
+        where = f"[[measurement]] #{i + 1} ({t['name']})"
+        pv = _pv_name(f"{where} pv", _require(where, t, "pv", 'add pv = "<PV name>"'), prefix)
+        unit = t.get("unit", "")
+        safety = t.get("safety", t["name"] in safety_used)
+        if not isinstance(safety, bool):
+            raise ConfigError(f"{where} safety must be true or false, got {safety!r}")
+        measurements.append(MeasurementSpec(t["name"], pv, str(unit), safety))
+
+    es_raw = _table(raw, "es", required=True)
+    try:
+        es = ESParams.from_mapping(es_raw)
+    except CBFTuneError as exc:
+        raise ConfigError(f"[es]: {exc}") from exc
+    except TypeError as exc:  # a required ES parameter is missing
+        raise ConfigError(
+            f"[es]: {exc}; give dt [s], a, k, omega_f [rad/s] and omegas (one per parameter)"
+        ) from exc
+    n = len(params)
+    try:
+        a = es.amplitudes(n)
+        es.frequencies(n)
+    except CBFTuneError as exc:
+        raise ConfigError(f"[es]: {exc}") from exc
+
+    filt = _table(raw, "filter", required=False)
+    _unknown("[filter]", filt, _FILTER_KEYS)
+    filt.setdefault("solver", "osqp")
+    filt.setdefault("on_infeasible", "slack")
+    if filt["on_infeasible"] not in ("slack", "hold"):
+        raise ConfigError(
+            f"[filter] on_infeasible must be 'slack' or 'hold' on a machine, got "
+            f"{filt['on_infeasible']!r}"
+        )
+
+    run = _table(raw, "run", required=False)
+    _unknown("[run]", run, _RUN_KEYS)
+    steps = _integer("[run] steps", run["steps"], minimum=1) if "steps" in run else None
+
+    cfg = MachineConfig(
+        machine=settings,
+        parameters=tuple(params),
+        measurements=tuple(measurements),
+        J=J,
+        h=h,
+        h_names=tuple(h_names),
+        h_floor=h_floor,
+        es=es,
+        filter=filt,
+        steps=steps,
+        J_unit=str(J_unit),
+        h_unit=str(h_unit),
+        source=source,
+        raw=dict(raw),
+    )
+    _check_dither(cfg, a)
+    return cfg
+
+
+def _no_duplicates(what: str, values: Sequence[str]) -> None:
+    seen = set()
+    for v in values:
+        if v in seen:
+            raise ConfigError(f"{what} {v!r} appears twice; each must be unique")
+        seen.add(v)
+
+
+def _check_dither(cfg: MachineConfig, a: np.ndarray) -> None:
+    """The dither must fit in the bounds and, per step, in the step limit."""
+    for i, p in enumerate(cfg.parameters):
+        if 2 * a[i] >= p.upper - p.lower:
+            raise ConfigError(
+                f"[[parameter]] {p.name}: the dither amplitude a = {a[i]:g} does not fit in the "
+                f"bounds [{p.lower:g}, {p.upper:g}] (need 2a < upper - lower); lower [es] a"
+            )
+    ds = cfg.dither_step()
+    for i, p in enumerate(cfg.parameters):
+        if not ds[i] < p.max_step:
+            raise ConfigError(
+                f"[[parameter]] {p.name}: max_step = {p.max_step:g} leaves no room for θ̂ to move: "
+                f"the dither alone changes the setpoint by up to 2a·|sin(ω·dt/2)| = {ds[i]:.4g} "
+                f"per step; raise max_step or lower a"
+            )
+
+
+def load_config(path: str | os.PathLike) -> MachineConfig:
+    """Read and validate a TOML machine config.
+
+    Raises
+    ------
+    ConfigError
+        The file cannot be read, is not TOML, or fails validation.
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {path}: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path} is not valid TOML: {exc}") from exc
+    return parse_config(raw, source=str(path))

@@ -1,0 +1,185 @@
+"""Overhead of the Channel Access path per Safe ES step, against the paper's 0.359 s step.
+
+Starts the soft IOC (``cbf-tune ioc steering``) on a free loopback port, runs N Safe ES
+steps through :class:`cbf_tune.epics.MachineTuner` with ``settle = 0`` and
+``n_average = 1``, and prints, from the run's own journal (each step times its phases):
+
+write
+    the three setpoint puts, each waiting for put completion;
+readback
+    until the three readbacks (monitored) agree with the written values;
+delivery
+    CA latency of the reading used: client receipt time − the IOC's timestamp of the
+    sample (one host, one clock);
+CA overhead = write + readback + delivery
+    what the Channel Access path adds to a step;
+read wait
+    from asking for a fresh reading to having it: delivery plus the wait for the IOC's
+    next scan (up to one scan period: the machine's pace, not CA's).
+
+Usage::
+
+    python comparisons/bench_epics.py                 # 300 steps, IOC scan 10 ms
+    python comparisons/bench_epics.py --steps 1000 --scan 0.005
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+PAPER_STEP = 0.359  # s, the paper's dt on the machine
+KNOBS = ("TBSM402P01", "TBSM502P01", "TBSM602P01")
+
+
+def free_port() -> int:
+    """A port free for both UDP and TCP on 127.0.0.1."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
+            t.bind(("127.0.0.1", 0))
+            port = t.getsockname()[1]
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
+                try:
+                    u.bind(("127.0.0.1", port))
+                except OSError:
+                    continue
+        return port
+    raise RuntimeError("no free port")
+
+
+def config(n_average: int = 1) -> dict:
+    """The run: the soft IOC's PVs, settle 0, the test suite's ES gains (stable here)."""
+    return {
+        "machine": {
+            "settle": 0.0,
+            "n_average": n_average,
+            "max_age": 0.5,
+            "max_retries": 3,
+            "readback_timeout": 0.5,
+        },
+        "parameter": [
+            {
+                "setpoint": k,
+                "readback": k + ":RBV",
+                "lower": -1.0,
+                "upper": 1.0,
+                "max_step": 0.01,
+                "tolerance": 1e-9,
+            }
+            for k in KNOBS
+        ],
+        "measurement": [
+            {"name": "I_b", "pv": "TDCM001102", "unit": "mA"},
+            {"name": "I_c", "pv": "TDBA001101", "unit": "mA"},
+        ],
+        "objective": {"J": "I_b", "h": "10 * (0.5 + I_c)", "h_floor": -3.0},
+        "es": {
+            "dt": 0.0359,
+            "a": 0.01,
+            "k": 0.002,
+            "omega_f": 10.0,
+            "omegas": [10.0, 13.75, 17.5],
+            "warmup_steps": 35,
+        },
+    }
+
+
+def start_ioc(port: int, scan: float, log: Path) -> subprocess.Popen:
+    env = {
+        **os.environ,
+        "EPICS_CA_ADDR_LIST": "127.0.0.1",
+        "EPICS_CA_AUTO_ADDR_LIST": "NO",
+        "EPICS_CA_SERVER_PORT": str(port),
+    }
+    cmd = [sys.executable, "-m", "cbf_tune.cli", "ioc", "steering", "--port", str(port)]
+    cmd += ["--scan", str(scan), "--option", "n_average=10"]
+    f = open(log, "w")  # noqa: SIM115 - the IOC writes it until it is stopped
+    return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+
+
+def wait_for_ioc(proc: subprocess.Popen, log: Path, timeout: float = 60.0) -> None:
+    from caproto.sync.client import read
+
+    deadline = time.monotonic() + timeout
+    while True:
+        if proc.poll() is not None:
+            raise SystemExit(f"the IOC exited:\n{log.read_text()}")
+        try:
+            read(KNOBS[0], timeout=0.5, repeater=False)
+            return
+        except Exception:
+            if time.monotonic() > deadline:
+                msg = f"the IOC did not answer in {timeout:g} s:\n{log.read_text()}"
+                raise SystemExit(msg) from None
+            time.sleep(0.2)
+
+
+def stats(x: np.ndarray) -> str:
+    return f"median {np.median(x):7.3f} ms   p95 {np.percentile(x, 95):7.3f} ms"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--steps", type=int, default=300, help="Safe ES steps to time")
+    p.add_argument("--scan", type=float, default=0.01, help="IOC scan period [s]")
+    args = p.parse_args(argv)
+
+    port = free_port()
+    os.environ.update(
+        EPICS_CA_ADDR_LIST="127.0.0.1", EPICS_CA_AUTO_ADDR_LIST="NO", EPICS_CA_SERVER_PORT=str(port)
+    )
+    from cbf_tune.epics import MachineTuner, parse_config
+
+    with tempfile.TemporaryDirectory(prefix="bench_epics.") as tmp:
+        log = Path(tmp) / "ioc.log"
+        proc = start_ioc(port, args.scan, log)
+        try:
+            wait_for_ioc(proc, log)
+            journal = Path(tmp) / "bench.jsonl"
+            with MachineTuner(parse_config(config()), journal) as tuner:
+                res = tuner.run(steps=args.steps)
+            lines = [json.loads(x) for x in journal.read_text().splitlines()]
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    steps = [x for x in lines if x["kind"] == "step"]
+    if res.stop_reason != "steps":
+        print(f"warning: the run stopped early: {res.stop_reason} ({res.meta.get('error')})")
+    ms = {k: np.array([s["timing"][k] for s in steps]) * 1e3 for k in ("write", "readback")}
+    ms["read wait"] = np.array([s["timing"]["read"] for s in steps]) * 1e3
+    # per step, the slowest-arriving reading used: receipt − the IOC's timestamp (one clock)
+    ms["delivery"] = (
+        np.array([max(r["received"] - r["timestamp"] for r in s["readings"]) for s in steps]) * 1e3
+    )
+    ca = ms["write"] + ms["readback"] + ms["delivery"]
+    print(
+        f"CA path per Safe ES step, {len(steps)} steps, soft IOC on loopback (scan "
+        f"{args.scan * 1e3:g} ms), settle 0, n_average 1, 3 setpoints + 3 readbacks + 2 readings"
+    )
+    load = os.getloadavg()
+    print(f"  load average {load[0]:.2f} on {os.cpu_count()} CPUs (CPU contention inflates this)")
+    for k in ("write", "readback", "delivery", "read wait"):
+        print(f"  {k:<10} {stats(ms[k])}")
+    print(f"  {'CA total':<10} {stats(ca)}   (write + readback + delivery, per step)")
+    r50, r95 = np.median(ca) / (PAPER_STEP * 1e3), np.percentile(ca, 95) / (PAPER_STEP * 1e3)
+    print(
+        f"  against the paper's {PAPER_STEP:g} s step: {100 * r50:.2f} % (median), "
+        f"{100 * r95:.2f} % (p95)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
