@@ -481,7 +481,7 @@ class RunResult:
         try:
             self.to_xarray().to_netcdf(tmp, engine="h5netcdf")
             os.replace(tmp, path)
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, ImportError) as exc:
             tmp.unlink(missing_ok=True)
             raise RecordError(f"cannot write record {path}: {exc}") from exc
         return path
@@ -497,7 +497,7 @@ class RunResult:
                 if ds.attrs.get("format") != "cbf_tune run record":
                     raise RecordError(f"{path} is not a cbf_tune run record")
                 return cls.from_xarray(ds)
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError, ImportError) as exc:
             raise RecordError(f"cannot read record {path}: {exc}") from exc
 
     @classmethod
