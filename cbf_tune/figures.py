@@ -134,25 +134,32 @@ def plot_run(result, *, title: str | None = None, max_episodes: int = 20):
     ax.grid(alpha=0.3)
 
     if exact:
-        ax = axes[2, 0]
-        for j, k in enumerate(result.knob_names):
-            ax.plot(steps, result.G_J[:, 0, j], color=f"C{j}", lw=1.0, label=f"G_J {k}")
-            ax.plot(steps, result.grad_J[:, 0, j], color=f"C{j}", lw=1.0, ls="--")
-        ax.set_xlabel("step")
-        ax.set_ylabel("∂J/∂θ")
-        ax.set_title("gradient estimate G_J (solid) vs exact ∇J(θ̂) (dashed)")
-        ax.legend(loc="best", fontsize=7, ncol=2)
-        ax.grid(alpha=0.3)
-        ax = axes[2, 1]
-        gh, tr = result.G_h[:, 0, 0, :], result.grad_h[:, 0, 0, :]
-        for j, k in enumerate(result.knob_names):
-            ax.plot(steps, gh[:, j], color=f"C{j}", lw=1.0, label=f"G_h {k}")
-            ax.plot(steps, tr[:, j], color=f"C{j}", lw=1.0, ls="--")
-        ax.set_xlabel("step")
-        ax.set_ylabel("∂h/∂θ")
-        ax.set_title("G_h (solid) vs exact ∇h(θ̂) (dashed)")
-        ax.legend(loc="best", fontsize=7, ncol=2)
-        ax.grid(alpha=0.3)
+        es = result.meta.get("es_params", {})
+        try:  # a running mean over the slowest dither period shows the estimate under the ripple
+            window = round(2 * np.pi / min(es["omegas"]) / es["dt"])
+        except (KeyError, TypeError, ValueError, ZeroDivisionError):
+            window = 1
+        for ax, est, true, name in (
+            (axes[2, 0], result.G_J[:, 0, :], result.grad_J[:, 0, :], "J"),
+            (axes[2, 1], result.G_h[:, 0, 0, :], result.grad_h[:, 0, 0, :], "h"),
+        ):
+            for j, k in enumerate(result.knob_names):
+                ax.plot(steps, est[:, j], color=f"C{j}", lw=0.6, alpha=0.25)
+                if 1 < window < N:
+                    kern = np.ones(window) / window
+                    mean = np.convolve(est[:, j], kern, mode="valid")
+                    ax.plot(steps[window - 1 :], mean, color=f"C{j}", lw=1.4, label=f"{k}")
+                else:
+                    ax.plot(steps, est[:, j], color=f"C{j}", lw=1.0, label=f"{k}")
+                ax.plot(steps, true[:, j], color=f"C{j}", lw=1.2, ls="--")
+            ax.set_xlabel("step")
+            ax.set_ylabel(f"∂{name}/∂θ")
+            smooth = f", mean over {window} steps" if window > 1 else ""
+            ax.set_title(
+                f"G_{name} (solid{smooth}; raw faint) vs exact ∇{name}(θ̂) (dashed)", fontsize=10
+            )
+            ax.legend(loc="best", fontsize=7, ncol=2)
+            ax.grid(alpha=0.3)
 
     plant = result.config.get("plant", "")
     fig.suptitle(title or f"{plant}: {algo} ES, {N} steps, {B} episode{'s' if B > 1 else ''}")
