@@ -1,0 +1,157 @@
+"""The ``steering`` and ``gradients`` studies (issue #5) at reduced size, and their helpers.
+
+Each study runs once per module (reduced size, into a temporary folder); the tests check the
+files and the robust key claims. Tolerances are justified where they are used.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cbf_tune import ESParams
+from comparisons.studies import gradients, steering
+from plants.steering import I_C_LIMIT, KICK_PER_UNIT, W_H, SteeringPlant
+
+
+@pytest.fixture(scope="module")
+def steering_result(tmp_path_factory):
+    return steering.run(tmp_path_factory.mktemp("steering"), reduced=True, seed=0)
+
+
+@pytest.fixture(scope="module")
+def gradients_result(tmp_path_factory):
+    return gradients.run(tmp_path_factory.mktemp("gradients"), reduced=True, seed=0)
+
+
+def _files_ok(res, stems: list[str]) -> None:
+    assert res.report.is_file()
+    text = res.report.read_text(encoding="utf-8")
+    assert "reduced (CI) size" in text and "## What matched" in text
+    for c in res.checks:
+        assert c.claim in text
+    names = {p.name for p in res.figures}
+    for stem in stems:
+        for ext in ("png", "pdf"):
+            assert f"{stem}.{ext}" in names
+            assert (res.out / f"{stem}.{ext}").stat().st_size > 0
+
+
+# ---------------------------------------------------------------- helpers
+def test_knob_unit_plant_scales_settings_and_gradients():
+    base = SteeringPlant(noise=False)
+    plant = steering.KnobUnitPlant(base, 1.0)
+    assert plant.factor == pytest.approx(KICK_PER_UNIT)
+    np.testing.assert_allclose(plant.upper, base.upper * KICK_PER_UNIT)
+    u = steering.manual_optimum()[0]
+    th = plant.from_base(u)
+    e, eb = plant.exact(th), base.exact(u)
+    assert float(e.J) == pytest.approx(float(eb.J), abs=1e-15)
+    # chain rule: ∂J/∂θ' = ∂J/∂θ / f; central differences in the new units agree with it
+    # to O(eps²·∂³J) ≈ 1e-12 (eps = 1e-6 unit), far inside 1e-6
+    eps = 1e-6
+    fd = np.array(
+        [
+            (float(plant.values(th + eps * d)[0]) - float(plant.values(th - eps * d)[0]))
+            / (2 * eps)
+            for d in np.eye(3)
+        ]
+    )
+    np.testing.assert_allclose(e.grad_J, fd, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(e.grad_J, eb.grad_J / KICK_PER_UNIT, rtol=1e-12)
+
+
+def test_equivalent_params_scale_like_a_change_of_units():
+    p = ESParams(dt=0.359, a=0.1, k=0.03, omega_f=1.0, omegas=(1.0, 1.375, 1.75), c=1.0)
+    q = steering.equivalent_params(p, 5.0)
+    assert (q.a, q.k, q.c, q.m_plus) == pytest.approx((0.02, 0.0012, 25.0, 400.0))
+    # every rate in time is unchanged: c·k·ω_f, ω_f, ω
+    assert q.c * q.k * q.omega_f == pytest.approx(p.c * p.k * p.omega_f)
+    assert q.omegas == p.omegas and q.omega_f == p.omega_f
+
+
+def test_demod_gain_continuous_limit_and_fundamental():
+    # for dt → 0 the discrete gain tends to ω²/(ω² + ω_f²); the Euler filter's error is
+    # O(ω·dt) ≈ 1e-5 here, so 1e-4 is a safe bound
+    w = np.array([1.0, 5.0, 13.0])
+    g = gradients.demod_gain(w, 10.0, 1e-6)
+    np.testing.assert_allclose(g, w**2 / (w**2 + 100.0), atol=1e-4)
+    assert gradients.fundamental((5, 7, 11, 13)) == pytest.approx(1.0)
+    assert gradients.fundamental((1.0, 1.375, 1.75)) == pytest.approx(0.125)
+    assert gradients.fundamental((10, 14, 22, 26)) == pytest.approx(2.0)
+
+
+# ----------------------------------------------------------------- steering
+def test_steering_writes_report_and_figures(steering_result):
+    _files_ok(
+        steering_result,
+        ["recovery_unsafe_start", "recovery_safe_start", "knob_unit_scan", "drift"],
+    )
+
+
+def test_steering_stability_bound(steering_result):
+    m = steering_result.metrics
+    # the data sheet's unit is unstable by the Euler bound, 1 mrad is not (factor ≈ 5 either way)
+    assert m["lambda_max_u_star"] > m["stability_bound"]
+    assert m["lambda_max_u_star"] / KICK_PER_UNIT**2 < m["stability_bound"]
+
+
+def test_steering_paper_units_do_not_recover(steering_result):
+    m = steering_result.metrics["unsafe_paper"]
+    # 5 mrad units: the loop oscillates (eigenvalue 5× over the bound): at step 100 no seed is
+    # within 0.25 mA of the optimum (measured −0.1 to −1.1 mA; −1.55 mA leaves a wide margin)
+    assert max(m["Ib_100"]) > -1.55
+
+
+def test_steering_scaled_recovers_and_stays_practically_safe(steering_result):
+    m = steering_result.metrics
+    u = m["unsafe_scaled"]
+    # |I_b| ≥ 1.75 mA: within 3 σ of one 10-point averaged reading (σ = 0.016 mA) of the
+    # optimum's 1.80 mA; measured at reduced size −1.81 mA in every seed
+    assert max(u["Ib_end"]) <= steering.I_B_RECOVERED
+    # from the unsafe start (h = −1.29) h rises (Theorem 2): by 300 steps h ≥ −0.6, i.e. I_c
+    # within 0.06 mA of the limit (measured −0.2; the bound leaves room for noise seeds)
+    h_end = [W_H * (I_C_LIMIT + ic) for ic in u["Ic_end"]]
+    assert min(h_end) >= -0.6
+    # the safe-side start never leaves h(θ̂) ≥ 0 (measured min 0.36 over 4 seeds)
+    assert min(m["safe_scaled"]["h_hat_min"]) >= 0.0
+    # the rescaled run is the data-sheet-unit run with a/5, k/25, c·25, M⁺/25 to rounding
+    assert m["equivalence_max_diff"] < 1e-9
+
+
+# ---------------------------------------------------------------- gradients
+def test_gradients_writes_report_and_figures(gradients_result):
+    _files_ok(gradients_result, ["along_runs", "bias_vs_a", "omega_f", "warmup"])
+
+
+def test_gradient_bias_is_second_order_in_a(gradients_result):
+    ex = gradients_result.metrics["exponents"]
+    # the fit uses a ≤ a_paper, where the a² term dominates the next one by > 10× (see
+    # gradients.BIAS_TOL): exponent within 2 ± 0.5 for pRad and steering
+    for key in ("prad_paper", "steering"):
+        assert abs(ex[key]["J"] - 2.0) <= gradients.BIAS_TOL, (key, ex[key])
+    # a resonant set (12 = 5 + 7) is first order: within 1 ± 0.5 (measured 1.01)
+    assert abs(ex["prad_resonant"]["J"] - 1.0) <= 0.5
+
+
+def test_demodulation_gain_is_exact_on_the_quadratic(gradients_result):
+    # no third derivatives: the averaged estimate is Γ⊙∇J up to the Hann-window floor
+    # (measured 1.4e-7 with 5 periods)
+    assert gradients_result.metrics["quadratic_gain_error"] < 1e-6
+
+
+def test_estimate_lags_by_one_over_omega_f(gradients_result):
+    m = gradients_result.metrics
+    ratio = np.asarray(m["lag_ratio"])
+    # a first-order filter lags a ramp by exactly its time constant; the Hann-weighted fit
+    # over 20 s leaves a few % (measured 1.00 to 1.05): 25 % is generous
+    assert np.all(np.abs(ratio - 1.0) <= 0.25), ratio
+    assert len(ratio) >= 2 and all(math.isfinite(r) for r in ratio)
+
+
+def test_estimate_is_a_descent_direction_along_the_runs(gradients_result):
+    frac = gradients_result.metrics["descent_fraction"]
+    # measured 94 % to 100 % of adapting steps with cos(G_J, ∇J) > 0
+    assert min(frac.values()) >= 0.9, frac
