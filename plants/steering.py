@@ -151,6 +151,7 @@ rather than hides it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
@@ -323,6 +324,11 @@ class SteeringPlant(CasadiPlant):
         Samples averaged per measurement (default 10, the paper's 10-point average).
     drift : callable t -> array (2,), optional
         Offsets of the orbit error (y0 [mm], yp0 [mrad]) at time t [s].
+    kick_per_unit : float
+        Kick of one knob unit [mrad] (default 5, the data sheet's). The physical range
+        stays ±5 mrad: the knob bounds become ±5/kick_per_unit. With the paper's ES gains
+        this surrogate is stable only for kick_per_unit ≲ 2.2 mrad (module docstring,
+        "Known limit"; ``cbf-tune reproduce steering`` shows 5 and 1 mrad side by side).
     out_of_bounds, seed
         See :class:`cbf_tune.plant.Plant`.
     """
@@ -375,9 +381,21 @@ class SteeringPlant(CasadiPlant):
         noise_Ic: float = NOISE_IC,
         n_average: int = N_AVERAGE,
         drift: DriftFn | None = None,
+        kick_per_unit: float = KICK_PER_UNIT,
         out_of_bounds: Literal["raise", "clip"] = "raise",
         seed: int | np.random.Generator | None = None,
     ) -> None:
+        self.kick_per_unit = positive(
+            "kick_per_unit", kick_per_unit, hint="kick of one knob unit [mrad], e.g. 5 or 1."
+        )
+        if self.kick_per_unit != KICK_PER_UNIT:  # same ±5 mrad range in the new unit
+            r = KICK_PER_UNIT / self.kick_per_unit
+            self.knobs = tuple(
+                dataclasses.replace(
+                    k, lower=k.lower * r, upper=k.upper * r, scale=self.kick_per_unit
+                )
+                for k in type(self).knobs
+            )
         s_b = positive("noise_Ib", noise_Ib, allow_zero=True, hint="σ of one I_b sample [mA].")
         s_c = positive("noise_Ic", noise_Ic, allow_zero=True, hint="σ of one I_c sample [mA].")
         if not isinstance(noise, bool | np.bool_):
@@ -397,6 +415,9 @@ class SteeringPlant(CasadiPlant):
             seed=seed,
         )
 
+    def _model_key(self) -> tuple[Any, ...]:
+        return (type(self).__qualname__, self.kick_per_unit)
+
     @property
     def signal_info(self) -> tuple[SignalInfo, ...]:
         return _SIGNALS
@@ -410,7 +431,7 @@ class SteeringPlant(CasadiPlant):
 
         th = ca.SX.sym("theta", 3)
         p = ca.SX.sym("p", 2)
-        z = p + ca.mtimes(ca.DM(A_MATRIX), KICK_PER_UNIT * th)
+        z = p + ca.mtimes(ca.DM(A_MATRIX), self.kick_per_unit * th)
         y, yp = z[0], z[1]
         s = math.sqrt(2.0) * COLL_SIGMA_Y
         off = y - COLL_OFFSET
@@ -491,4 +512,4 @@ class SteeringPlant(CasadiPlant):
         u = (5 mrad·A)⁺ (z − z₀(t)); it may lie outside the knob box for a large request.
         """
         z = finite_array("(y, yp)", [y, yp])
-        return np.linalg.pinv(KICK_PER_UNIT * np.asarray(A_MATRIX)) @ (z - self._p_at(t))
+        return np.linalg.pinv(self.kick_per_unit * np.asarray(A_MATRIX)) @ (z - self._p_at(t))

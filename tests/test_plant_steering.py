@@ -485,3 +485,16 @@ def test_numpy_baseline_agrees(exact_plant):
     assert abs(i_b - (-1.297)) < SHEET_ATOL and abs(i_c - (-0.329)) < SHEET_ATOL
     with pytest.raises(ValueError):
         numpy_steering.values(np.zeros(4))
+
+
+def test_kick_per_unit_is_a_change_of_units():
+    """kick_per_unit = 1 is the data-sheet plant in 1-mrad knob units: same physics at the
+    same kick, gradients scaled by the unit ratio (rounding only: 1e-12)."""
+    five, one = SteeringPlant(noise=False), SteeringPlant(noise=False, kick_per_unit=1.0)
+    np.testing.assert_allclose(one.upper, five.upper * 5.0)
+    assert one.knobs[0].scale == 1.0 and five.knobs[0].scale == 5.0
+    u5 = np.array([0.1, -0.2, 0.15])
+    a, b = five.exact(u5), one.exact(u5 * 5.0)
+    np.testing.assert_allclose(b.J, a.J, rtol=1e-12)
+    np.testing.assert_allclose(b.grad_J, a.grad_J / 5.0, rtol=1e-12, atol=1e-15)
+    check_plant(one)
