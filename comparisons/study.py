@@ -73,9 +73,8 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
     """A Markdown table; floats formatted with 4 significant digits."""
 
     def fmt(x: Any) -> str:
-        if isinstance(x, float):
-            return f"{x:.4g}"
-        return str(x)
+        text = f"{x:.4g}" if isinstance(x, float) else str(x)
+        return text.replace("|", "\\|")  # a literal pipe would split the cell
 
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(fmt(x) for x in row) + " |" for row in rows]

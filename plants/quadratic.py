@@ -47,12 +47,13 @@ class QuadraticPlant(CasadiPlant):
     title: ClassVar[str] = "teaching: quadratic cost, linear barrier θ₁ + θ₂ ≤ 1"
     #: Teaching parameters (no paper values exist for this problem): a = 0.05 dither on a
     #: problem of unit scale; ω = 7, 11 rad/s with dt = 0.01 s (ω·dt ≤ 0.11, ≥ 57 samples
-    #: per period); ω_f = 2 rad/s smooths the demodulated gradient; k = 0.03 gives a
+    #: per period); ω_f = 2 rad/s smooths the demodulated gradient, and 250 warm-up steps
+    #: (5/ω_f) let its start-up transient decay; k = 0.03 gives a
     #: descent time constant 1/(2kω_f) ≈ 8 s and keeps Classical ES stable from the default
     #: start (k = 0.05 with ω_f = 4 already runs Classical ES out of the box). Measured
-    #: (``cbf-tune run quadratic``): Safe ES ends within 0.05 of θ*_c, min measured h
-    #: −0.02 (the dither alone moves h by up to √2·a = 0.07); Classical ES ends within
-    #: 0.01 of the unsafe goal (2, 2).
+    #: (``cbf-tune run quadratic``, 8000 steps): Safe ES ends 0.011 from θ*_c, min measured
+    #: h −0.054 (the dither alone moves h by up to √2·a = 0.07); Classical ES
+    #: (``--algo classical``) ends at J = 0.0013, next to the unsafe goal (2, 2).
     es_defaults: ClassVar[dict] = {
         "dt": 0.01,
         "a": 0.05,
@@ -61,7 +62,7 @@ class QuadraticPlant(CasadiPlant):
         "omegas": (7.0, 11.0),
         "c": 1.0,
         "m_plus": 1e4,
-        "warmup_steps": 100,
+        "warmup_steps": 250,
         "steps": 8000,
     }
 
