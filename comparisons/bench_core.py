@@ -59,7 +59,10 @@ def bench_controller(n: int, B: int, number: int, repeat: int) -> float:
 def active_states(n: int, count: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     G_J, G_h, eta = random_states(n, 4 * count, rng=seed, tiny_fraction=0.0)
     r = np.einsum("bi,bi->b", G_J, G_h) - eta
-    keep = np.flatnonzero(r > 1e-3)[:count]
+    gg = np.einsum("bi,bi->b", G_h, G_h)
+    # active (the QP is solved) and regular (‖G_h‖² ≥ 1/M⁺: the plain QP1–QP2 posed
+    # through qpsolvers below is then the same problem as the capped closed form)
+    keep = np.flatnonzero((r > 1e-3) & (gg >= 1e-4))[:count]
     return G_J[keep], G_h[keep], eta[keep]
 
 
@@ -79,9 +82,17 @@ def bench_filters(n: int, count: int, repeat: int) -> list[tuple[str, float, flo
         us = best_of(go, 1, repeat) / count
         return us, float(np.abs(out - ref).max())
 
+    # the in-loop call: Filter.solve on batched (1, ...) arrays, as SafeES makes it
+    gj, gh, eh = G_J[:, None, :].copy(), G_h[:, None, None, :].copy(), eta[:, None, None].copy()
     rows.append(
         (
-            "closed form (ClosedFormFilter.correction)",
+            "closed form, ClosedFormFilter.solve (numpy)",
+            *per_state(lambda i: cf.solve(gj[i], gh[i], eh[i], 1.0, m_plus=1e4).v[0]),
+        )
+    )
+    rows.append(
+        (
+            "closed form, public correction() (validates input)",
             *per_state(lambda i: cf.correction(G_J[i], G_h[i], eta[i], 1.0)),
         )
     )
@@ -90,8 +101,8 @@ def bench_filters(n: int, count: int, repeat: int) -> list[tuple[str, float, flo
             f = QPFilter(name, m_plus=1e4)
             rows.append(
                 (
-                    f"QPFilter({name!r}) in-loop fast path",
-                    *per_state(lambda i, f=f: f.correction(G_J[i], G_h[i], eta[i], 1.0)),
+                    f"QPFilter({name!r}).solve, in-loop fast path",
+                    *per_state(lambda i, f=f: f.solve(gj[i], gh[i], eh[i], 1.0, m_plus=1e4).v[0]),
                 )
             )
     import qpsolvers

@@ -568,25 +568,40 @@ class QPFilter(SafetyFilter):
         gain: float | None = None,
     ) -> FilterResult:
         B, m, n = G_h.shape
-        for nm, arr in (("lower", self.lower), ("upper", self.upper)):
-            if arr is not None and arr.shape != (n,):
-                raise ShapeError(f"QPFilter {nm} has shape {arr.shape}, the parameters are ({n},)")
+        lean = self.fast and m == 1 and not self.uses_theta
+        if not lean:
+            for nm, arr in (("lower", self.lower), ("upper", self.upper)):
+                if arr is not None and arr.shape != (n,):
+                    raise ShapeError(
+                        f"QPFilter {nm} has shape {arr.shape}, the parameters are ({n},)"
+                    )
         v = np.zeros((B, n))
-        status = np.zeros(B, dtype=np.int8)
-        slack = np.zeros((B, m))
         iters = np.zeros(B, dtype=np.int64)
-        if self.fast and m == 1 and not self.uses_theta:
-            rest = self._solve_lean(G_J, G_h, eta_h, c, m_plus, v, iters)
-        else:
-            rest = range(B)
+        status = slack = None
+        rest: list[int] | range = (
+            self._solve_lean(G_J, G_h, eta_h, c, m_plus, v, iters) if lean else range(B)
+        )
         if rest:
+            status = np.zeros(B, dtype=np.int8)
+            slack = np.zeros((B, m))
             self._solve_general(
                 G_J, G_h, eta_h, c, m_plus, theta_hat, gain, list(rest), v, status, slack, iters
             )
-        active = np.any(v != 0.0, axis=1)
+        else:  # every episode solved in the lean path: all OK, no slack
+            status = self._zeros_status(B)
+        active = np.any(v != 0.0, axis=1) if B > 1 else np.array([bool(v.any())])
         return FilterResult(
             v=v, active=active, status=status, slack=slack, iterations=iters, solver=self.name
         )
+
+    def _zeros_status(self, B: int) -> np.ndarray:
+        """A read-only all-OK status array per batch size (shared: never written)."""
+        cache = self.__dict__.setdefault("_ok_status", {})
+        arr = cache.get(B)
+        if arr is None:
+            arr = cache[B] = np.zeros(B, dtype=np.int8)
+            arr.flags.writeable = False
+        return arr
 
     def _solve_lean(self, G_J, G_h, eta_h, c, m_plus, v, iters) -> list[int]:
         """One safety row and no box (the in-loop case): the same normalized QP as
@@ -613,11 +628,12 @@ class QPFilter(SafetyFilter):
             ghat = [x / nrm for x in g]
             out = self._backend.solve_one(ghat, rhat, b)
             iters[b] = out.iterations
-            x = out.x
+            x = None if out.x is None else out.x.tolist()
+            # accept only a finite x satisfying the row (NaN fails the comparison too)
             if (
                 x is not None
-                and np.isfinite(x).all()
-                and sum(a * y for a, y in zip(ghat, x.tolist())) >= rhat - tol * (1.0 + abs(rhat))
+                and sum(a * y for a, y in zip(ghat, x)) >= rhat - tol * (1.0 + abs(rhat))
+                and all(math.isfinite(y) for y in x)
             ):
                 v[b] = x
             else:
