@@ -13,13 +13,29 @@ matched the paper and what did not, with the measured numbers, in
 from __future__ import annotations
 
 import importlib
+import json
+import logging
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["STUDIES", "Check", "StudyResult", "load_study", "markdown_table", "write_report"]
+from cbf_tune import RunConfig, RunResult, run
+from cbf_tune.errors import RecordError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "STUDIES",
+    "Check",
+    "StudyResult",
+    "load_or_run",
+    "load_study",
+    "markdown_table",
+    "reproduce_command",
+    "write_report",
+]
 
 #: Study name → module (imported on demand).
 STUDIES: dict[str, str] = {
@@ -104,3 +120,62 @@ def write_report(
         parts.append("## What matched\n\n" + markdown_table(["holds", "claim", "measured"], rows))
     path.write_text("\n".join(parts), encoding="utf-8")
     return path
+
+
+def _same_config(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two run configs describe the same run (every RunConfig field agrees)."""
+
+    def norm(d: dict[str, Any]) -> str:
+        return json.dumps(
+            {k: d.get(k) for k in RunConfig.field_names()}, sort_keys=True, default=str
+        )
+
+    return norm(a) == norm(b)
+
+
+def load_or_run(
+    cfg: RunConfig, filename: str, search: Sequence[Path] = (), *, save_to: Path | None = None
+) -> tuple[RunResult, str]:
+    """A run's record: loaded from the first folder of ``search`` that holds it with the same
+    config (and no error), else run here (and saved into ``save_to``, if given).
+
+    Studies share runs this way (``filters`` reuses ``prad-episodes``' records, ``lebt-w``
+    and ``lebt-envelope`` reuse ``lebt-c``'s) while each still works on its own.
+
+    Returns
+    -------
+    record : RunResult
+    source : str
+        ``"loaded <path>"`` or ``"run here (<s> s)"``, for the report.
+    """
+    for folder in search:
+        path = Path(folder) / filename
+        if not path.exists():
+            continue
+        try:
+            rec = RunResult.load(path)
+        except RecordError as exc:
+            log.warning("cannot reuse %s (%s)", path, exc)
+            continue
+        if _same_config(rec.config, cfg.to_dict()) and not rec.error:
+            log.info("reusing %s", path)
+            return rec, f"loaded {path}"
+        log.info("%s has another config (size, seed or start); not reused", path)
+    t0 = time.perf_counter()
+    rec = run(cfg, progress=False)
+    if rec.error:
+        log.warning("%s stopped: %s", filename, rec.error)
+    source = f"run here ({time.perf_counter() - t0:.1f} s)"
+    if save_to is not None:
+        Path(save_to).mkdir(parents=True, exist_ok=True)
+        rec.save(Path(save_to) / filename)
+    return rec, source
+
+
+def reproduce_command(name: str, *, reduced: bool, seed: int) -> str:
+    """The command line that reproduces a study (for its report)."""
+    return (
+        f"cbf-tune reproduce {name}"
+        + (" --reduced" if reduced else "")
+        + (f" --seed {seed}" if seed else "")
+    )

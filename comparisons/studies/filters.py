@@ -48,7 +48,7 @@ from cbf_tune.filters import (
     random_states,
 )
 from comparisons.studies import prad_episodes as ep
-from comparisons.study import Check, StudyResult, markdown_table, write_report
+from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
 
 __all__ = ["NAME", "TITLE", "Backend", "BackendRow", "States", "compare", "run"]
 
@@ -936,9 +936,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
         out / "report.md",
         TITLE,
         reduced=reduced,
-        command=f"cbf-tune reproduce {NAME}"
-        + (" --reduced" if reduced else "")
-        + (f" --seed {seed}" if seed else ""),
+        command=reproduce_command(NAME, reduced=reduced, seed=seed),
         sections=sections,
         checks=checks,
         elapsed_s=elapsed,

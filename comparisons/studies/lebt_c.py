@@ -52,7 +52,6 @@ are not: about 7 MB each at full size, and nothing reuses them);
 from __future__ import annotations
 
 import itertools
-import json
 import logging
 import math
 import time
@@ -64,10 +63,15 @@ from typing import Any
 import numpy as np
 
 from cbf_tune import RunConfig, RunResult, make_plant
-from cbf_tune import run as run_config
-from cbf_tune.errors import RecordError
 from cbf_tune.plant import Plant
-from comparisons.study import Check, StudyResult, markdown_table, write_report
+from comparisons.study import (
+    Check,
+    StudyResult,
+    load_or_run,
+    markdown_table,
+    reproduce_command,
+    write_report,
+)
 
 __all__ = [
     "B_MIN",
@@ -250,77 +254,8 @@ def record_name(algo: str, *, c: float = 1.0, w: float = 0.0) -> str:
     return f"safe_c{c:g}.nc" if algo == "safe" else f"classical_w{w:g}.nc"
 
 
-#: Config keys that must agree for a saved record to stand for a run.
-_MATCH_KEYS = (
-    "plant",
-    "plant_options",
-    "algo",
-    "params",
-    "filter",
-    "solver",
-    "filter_options",
-    "respect_bounds",
-    "steps",
-    "episodes",
-    "start",
-    "spread",
-    "theta0",
-    "seed",
-    "record_exact",
-)
-
-
-def _same_config(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    def norm(d: dict[str, Any]) -> str:
-        return json.dumps({k: d.get(k) for k in _MATCH_KEYS}, sort_keys=True, default=str)
-
-    return norm(a) == norm(b)
-
-
-def get_record(
-    cfg: RunConfig, filename: str, search: Sequence[Path] = (), *, save_to: Path | None = None
-) -> tuple[RunResult, str]:
-    """A run's record: loaded from the first folder of ``search`` that has it with the same
-    config, else run here (and saved into ``save_to``, if given).
-
-    Parameters
-    ----------
-    cfg : RunConfig
-        The run.
-    filename : str
-        Record file name (:func:`record_name`).
-    search : sequence of Path
-        Folders to look in (other studies' output folders); empty: always run.
-    save_to : Path, optional
-        Folder to save the record in when it was run here.
-
-    Returns
-    -------
-    record : RunResult
-    source : str
-        ``"loaded <path>"`` or ``"run here (<s> s)"``.
-    """
-    for folder in search:
-        path = Path(folder) / filename
-        if not path.exists():
-            continue
-        try:
-            rec = RunResult.load(path)
-        except RecordError as exc:
-            log.warning("cannot reuse %s (%s)", path, exc)
-            continue
-        if _same_config(rec.config, cfg.to_dict()) and not rec.error:
-            log.info("reusing %s", path)
-            return rec, f"loaded {path}"
-        log.info("%s has another config (size, seed or start); not reused", path)
-    t0 = time.perf_counter()
-    rec = run_config(cfg, progress=False)
-    if rec.error:
-        log.warning("%s stopped: %s", filename, rec.error)
-    source = f"run here ({time.perf_counter() - t0:.1f} s)"
-    if save_to is not None:
-        rec.save(Path(save_to) / filename)
-    return rec, source
+#: A run's record, loaded from another study's folder when its config agrees, else run here.
+get_record = load_or_run
 
 
 # ------------------------------------------------------------------ analysis
@@ -911,9 +846,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
         out / "report.md",
         TITLE,
         reduced=reduced,
-        command=f"cbf-tune reproduce {NAME}"
-        + (" --reduced" if reduced else "")
-        + (f" --seed {seed}" if seed else ""),
+        command=reproduce_command(NAME, reduced=reduced, seed=seed),
         sections=sections,
         checks=checks,
         elapsed_s=elapsed,

@@ -34,7 +34,7 @@ import numpy as np
 from cbf_tune import make_plant
 from cbf_tune.plant import Envelope, Plant
 from comparisons.studies import lebt_c as lc
-from comparisons.study import Check, StudyResult, markdown_table, write_report
+from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
 
 __all__ = ["NAME", "PAPER_LOSS", "TITLE", "envelope_stats", "run", "station_losses"]
 
@@ -386,9 +386,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
         out / "report.md",
         TITLE,
         reduced=reduced,
-        command=f"cbf-tune reproduce {NAME}"
-        + (" --reduced" if reduced else "")
-        + (f" --seed {seed}" if seed else ""),
+        command=reproduce_command(NAME, reduced=reduced, seed=seed),
         sections=sections,
         checks=checks,
         elapsed_s=elapsed,

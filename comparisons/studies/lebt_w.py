@@ -39,7 +39,7 @@ import numpy as np
 from cbf_tune import make_plant
 from cbf_tune.plant import Plant
 from comparisons.studies import lebt_c as lc
-from comparisons.study import Check, StudyResult, markdown_table, write_report
+from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
 
 __all__ = [
     "FULL_SWEEP",
@@ -402,9 +402,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
         out / "report.md",
         TITLE,
         reduced=reduced,
-        command=f"cbf-tune reproduce {NAME}"
-        + (" --reduced" if reduced else "")
-        + (f" --seed {seed}" if seed else ""),
+        command=reproduce_command(NAME, reduced=reduced, seed=seed),
         sections=sections,
         checks=checks,
         elapsed_s=elapsed,

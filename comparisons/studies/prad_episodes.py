@@ -20,7 +20,6 @@ h = −0.02, after 2,000 none).
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -30,10 +29,15 @@ from typing import Any
 import numpy as np
 
 from cbf_tune import RunConfig, RunResult, make_plant
-from cbf_tune import run as run_config
-from cbf_tune.errors import RecordError
 from cbf_tune.plant import Plant
-from comparisons.study import Check, StudyResult, markdown_table, write_report
+from comparisons.study import (
+    Check,
+    StudyResult,
+    load_or_run,
+    markdown_table,
+    reproduce_command,
+    write_report,
+)
 
 __all__ = [
     "ALGOS",
@@ -110,32 +114,6 @@ def episode_config(algo: str, *, reduced: bool = False, seed: int = 0) -> RunCon
     )
 
 
-#: Config keys that must agree for a saved record to stand for a run of :func:`episode_config`.
-_MATCH_KEYS = (
-    "plant",
-    "plant_options",
-    "algo",
-    "params",
-    "filter",
-    "solver",
-    "filter_options",
-    "respect_bounds",
-    "steps",
-    "episodes",
-    "start",
-    "spread",
-    "theta0",
-    "seed",
-)
-
-
-def _same_config(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    def norm(d: dict[str, Any]) -> str:
-        return json.dumps({k: d.get(k) for k in _MATCH_KEYS}, sort_keys=True, default=str)
-
-    return norm(a) == norm(b)
-
-
 def episode_records(
     folder: Path | None,
     *,
@@ -165,21 +143,8 @@ def episode_records(
     sources: dict[str, str] = {}
     for algo in algos:
         cfg = episode_config(algo, reduced=reduced, seed=seed)
-        path = None if folder is None else Path(folder) / RECORD_FILES[algo]
-        if path is not None and path.exists():
-            try:
-                rec = RunResult.load(path)
-            except RecordError as exc:
-                log.warning("cannot reuse %s (%s); running instead", path, exc)
-            else:
-                if _same_config(rec.config, cfg.to_dict()):
-                    records[algo], sources[algo] = rec, f"loaded {path}"
-                    log.info("reusing %s", path)
-                    continue
-                log.info("%s has another size or seed; running instead", path)
-        t0 = time.perf_counter()
-        records[algo] = run_config(cfg, progress=False)
-        sources[algo] = f"run here ({time.perf_counter() - t0:.1f} s)"
+        search = () if folder is None else (Path(folder),)
+        records[algo], sources[algo] = load_or_run(cfg, RECORD_FILES[algo], search)
         log.info("%s: %d episodes × %d steps %s", algo, cfg.episodes, cfg.steps, sources[algo])
     return records, sources
 
@@ -569,9 +534,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
         out / "report.md",
         TITLE,
         reduced=reduced,
-        command=f"cbf-tune reproduce {NAME}"
-        + (" --reduced" if reduced else "")
-        + (f" --seed {seed}" if seed else ""),
+        command=reproduce_command(NAME, reduced=reduced, seed=seed),
         sections=sections,
         checks=checks,
         elapsed_s=elapsed,

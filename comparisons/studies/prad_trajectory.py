@@ -36,7 +36,7 @@ import numpy as np
 from cbf_tune import RunResult, make_plant
 from cbf_tune import run as run_config
 from comparisons.studies import prad_episodes as ep
-from comparisons.study import Check, StudyResult, markdown_table, write_report
+from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
 
 __all__ = ["NAME", "TITLE", "choose_episode", "run"]
 
@@ -361,9 +361,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
         out / "report.md",
         TITLE,
         reduced=reduced,
-        command=f"cbf-tune reproduce {NAME}"
-        + (" --reduced" if reduced else "")
-        + (f" --seed {seed}" if seed else ""),
+        command=reproduce_command(NAME, reduced=reduced, seed=seed),
         sections=sections,
         checks=checks,
         elapsed_s=elapsed,

@@ -57,7 +57,7 @@ import numpy as np
 from cbf_tune import ESParams, SafeES, SineDrift, default_params, tune
 from cbf_tune.plant import Exact, Measurement, Optimum, Plant
 from cbf_tune.runner import RunResult
-from comparisons.study import Check, StudyResult, markdown_table, write_report
+from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
 from plants.steering import (
     A_MATRIX,
     I_C_LIMIT,
@@ -1025,9 +1025,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
         out / "report.md",
         TITLE,
         reduced=reduced,
-        command=f"cbf-tune reproduce {NAME}"
-        + (" --reduced" if reduced else "")
-        + (f" --seed {seed}" if seed else ""),
+        command=reproduce_command(NAME, reduced=reduced, seed=seed),
         sections=sections,
         checks=checks,
         elapsed_s=elapsed,
