@@ -15,9 +15,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..errors import InfeasibleError, ParameterError, SolverNotFoundError
+from ..errors import InfeasibleError, SolverNotFoundError
 from .base import FilterResult, FilterStatus, SafetyFilter
-from .qp import build_qp_batch
+from .qp import _QPOptions, build_qp_batch
 
 __all__ = ["CvxpyFilter"]
 
@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 _BIG = 1e8  # finite stand-in for an infinite bound (interior-point solvers need finite data)
 
 
-class CvxpyFilter(SafetyFilter):
+class CvxpyFilter(_QPOptions, SafetyFilter):
     """The CBF-QP through cvxpy.
 
     Parameters
@@ -67,25 +67,13 @@ class CvxpyFilter(SafetyFilter):
             raise SolverNotFoundError(
                 f"cvxpy solver {solver!r} is not installed; installed: {', '.join(installed)}"
             )
-        if on_infeasible not in ("slack", "hold", "raise"):
-            raise ParameterError(
-                f"on_infeasible must be 'slack', 'hold' or 'raise', got {on_infeasible!r}"
-            )
         self.solver = solver.upper()
         self.name = f"cvxpy:{self.solver.lower()}"
-        self.m_plus_cap = bool(m_plus_cap)
-        self.lower = None if lower is None else np.asarray(lower, dtype=float)
-        self.upper = None if upper is None else np.asarray(upper, dtype=float)
-        self.max_step = None if max_step is None else np.asarray(max_step, dtype=float)
-        self.on_infeasible = on_infeasible
-        self.slack_weight = float(slack_weight)
-        self.feasibility_tol = float(feasibility_tol)
+        self._set_qp_options(
+            m_plus_cap, lower, upper, max_step, on_infeasible, slack_weight, feasibility_tol
+        )
         self.solver_options = {**self._default_options(self.solver), **(solver_options or {})}
         self._problems: dict[tuple[int, int, bool, bool], tuple[Any, ...]] = {}
-
-    @property
-    def uses_theta(self) -> bool:  # type: ignore[override]
-        return self.lower is not None or self.upper is not None or self.max_step is not None
 
     @staticmethod
     def _default_options(solver: str) -> dict[str, Any]:

@@ -421,7 +421,50 @@ class _OsqpBackend:
 
 
 # ----------------------------------------------------------------------- filter
-class QPFilter(SafetyFilter):
+class _QPOptions:
+    """Validation of the options QPFilter and CvxpyFilter share (bounds, rate limit, policy)."""
+
+    lower: np.ndarray | None
+    upper: np.ndarray | None
+    max_step: np.ndarray | None
+
+    def _set_qp_options(
+        self, m_plus_cap, lower, upper, max_step, on_infeasible, slack_weight, feasibility_tol
+    ) -> None:
+        if on_infeasible not in ("slack", "hold", "raise"):
+            raise ParameterError(
+                f"on_infeasible must be 'slack', 'hold' or 'raise', got {on_infeasible!r}"
+            )
+        self.m_plus_cap = bool(m_plus_cap)
+        self.lower = None if lower is None else np.asarray(lower, dtype=float)
+        self.upper = None if upper is None else np.asarray(upper, dtype=float)
+        for nm, arr in (("lower", self.lower), ("upper", self.upper)):
+            if arr is not None and (arr.ndim != 1 or np.isnan(arr).any()):
+                raise ParameterError(
+                    f"{nm} must be a 1-D array of bounds (±inf allowed), got {arr}"
+                )
+        if self.lower is not None and self.upper is not None:
+            if self.lower.shape != self.upper.shape:
+                raise ShapeError(f"lower {self.lower.shape} and upper {self.upper.shape} differ")
+            if np.any(self.lower > self.upper):
+                raise ParameterError(f"lower {self.lower} exceeds upper {self.upper} somewhere")
+        self.max_step = None
+        if max_step is not None:
+            ms = finite_array("max_step", max_step)
+            if np.any(ms <= 0):
+                raise ParameterError(f"max_step must be > 0, got {max_step!r}")
+            self.max_step = ms
+        self.on_infeasible = on_infeasible
+        self.slack_weight = positive("slack_weight", slack_weight)
+        self.feasibility_tol = positive("feasibility_tol", feasibility_tol)
+
+    @property
+    def uses_theta(self) -> bool:
+        """Bounds or a rate limit: the filter needs θ̂ and the step gain."""
+        return self.lower is not None or self.upper is not None or self.max_step is not None
+
+
+class QPFilter(_QPOptions, SafetyFilter):
     """The CBF safety filter as an explicit QP (several constraints, bounds, rate limits).
 
     Parameters
@@ -483,34 +526,11 @@ class QPFilter(SafetyFilter):
                 f"QP solver {solver!r} is not available; installed backends: "
                 f"{', '.join(installed)}; {fix}"
             )
-        if on_infeasible not in ("slack", "hold", "raise"):
-            raise ParameterError(
-                f"on_infeasible must be 'slack', 'hold' or 'raise', got {on_infeasible!r}"
-            )
         self.solver = solver
         self.name = f"qp:{solver}"
-        self.m_plus_cap = bool(m_plus_cap)
-        self.lower = None if lower is None else np.asarray(lower, dtype=float)
-        self.upper = None if upper is None else np.asarray(upper, dtype=float)
-        for nm, arr in (("lower", self.lower), ("upper", self.upper)):
-            if arr is not None and (arr.ndim != 1 or np.isnan(arr).any()):
-                raise ParameterError(
-                    f"{nm} must be a 1-D array of bounds (±inf allowed), got {arr}"
-                )
-        if self.lower is not None and self.upper is not None:
-            if self.lower.shape != self.upper.shape:
-                raise ShapeError(f"lower {self.lower.shape} and upper {self.upper.shape} differ")
-            if np.any(self.lower > self.upper):
-                raise ParameterError(f"lower {self.lower} exceeds upper {self.upper} somewhere")
-        self.max_step = None
-        if max_step is not None:
-            ms = finite_array("max_step", max_step)
-            if np.any(ms <= 0):
-                raise ParameterError(f"max_step must be > 0, got {max_step!r}")
-            self.max_step = ms
-        self.on_infeasible = on_infeasible
-        self.slack_weight = positive("slack_weight", slack_weight)
-        self.feasibility_tol = positive("feasibility_tol", feasibility_tol)
+        self._set_qp_options(
+            m_plus_cap, lower, upper, max_step, on_infeasible, slack_weight, feasibility_tol
+        )
         opts = dict(solver_options or {})
         self.fast = bool(fast) and solver in ("osqp", "daqp")
         if self.fast and solver == "osqp":
@@ -519,10 +539,6 @@ class QPFilter(SafetyFilter):
             self._backend = _DaqpBackend(opts)
         else:
             self._backend = _QpsolversBackend(solver, opts)
-
-    @property
-    def uses_theta(self) -> bool:  # type: ignore[override]
-        return self.lower is not None or self.upper is not None or self.max_step is not None
 
     def describe(self) -> dict[str, Any]:
         d = super().describe()
