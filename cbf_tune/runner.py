@@ -238,6 +238,8 @@ class EpisodeSummary:
     h_min: float
     steps_unsafe: int
     dist_to_optimum: float | None = None
+    steps_relaxed: int = 0
+    steps_held: int = 0
 
 
 @dataclass
@@ -290,6 +292,13 @@ class RunSummary:
             )
         if len(self.episodes) > 20:
             lines.append(f"... {len(self.episodes) - 20} more episodes")
+        relaxed = sum(e.steps_relaxed for e in self.episodes)
+        held = sum(e.steps_held for e in self.episodes)
+        if relaxed or held:
+            lines.append(
+                f"safety QP: {relaxed} step(s) relaxed (infeasible: slack used), {held} held "
+                f"(no admissible step: θ̂ kept); see filter_status in the record"
+            )
         if len(self.episodes) > 1:
             agg = self.aggregate()
             lines.append(
@@ -381,6 +390,8 @@ class RunResult:
                     h_min=float(hmin_step[:, b].min()) if N else math.nan,
                     steps_unsafe=int((hmin_step[:, b] < 0).sum()),
                     dist_to_optimum=dist,
+                    steps_relaxed=int((self.filter_status[:, b] == FilterStatus.RELAXED).sum()),
+                    steps_held=int((self.filter_status[:, b] == FilterStatus.HELD).sum()),
                 )
             )
         return RunSummary(

@@ -303,6 +303,21 @@ def test_status_reaches_step_info():
     assert info.status == FilterStatus.HELD and info.filter_result is not None
 
 
+def test_held_steps_reach_the_run_summary():
+    """An unsafe start whose escape the rate limit forbids: the QP is infeasible every step,
+    the policy holds θ̂, and the run summary counts and prints the held steps."""
+    from cbf_tune import RunConfig, run
+
+    cfg = RunConfig(
+        plant="quadratic", filter="qp", solver="daqp", steps=300,
+        filter_options={"max_step": 1e-9, "on_infeasible": "hold"},
+        theta0=[1.0, 1.0],  # h = (1 − 2)/√2 < 0: the CBF row demands a step back
+    )  # fmt: skip
+    summary = run(cfg, progress=False).summary()
+    e = summary.episodes[0]
+    assert e.steps_held + e.steps_relaxed > 0 and "held" in str(summary)
+
+
 def test_filter_errors():
     with pytest.raises(SolverNotFoundError, match="pip install"):
         QPFilter("gurobi")
