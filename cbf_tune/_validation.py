@@ -6,7 +6,7 @@ value, the expected form and the fix.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -94,10 +94,3 @@ def reject_unknown(kind: str, given: Iterable[str], valid: Iterable[str]) -> Non
             f"unknown {kind} {', '.join(repr(u) for u in unknown)}; "
             f"valid {kind}s are: {', '.join(valid)}"
         )
-
-
-def mapping(name: str, value: Any) -> Mapping[str, Any]:
-    """Check that ``value`` is a mapping with string keys."""
-    if not isinstance(value, Mapping) or not all(isinstance(k, str) for k in value):
-        raise ParameterError(f"{name} must be a mapping with string keys, got {_short(value)}")
-    return value

@@ -170,9 +170,6 @@ class _ESBase:
         k.theta[:] = self._theta0 + self._a * np.sin(self._w * 0.0)
         return k
 
-    def _state(self) -> StepKernel | None:
-        return self._kernel
-
     # ---------------------------------------------------------------- shapes
     def _out(self, x: np.ndarray) -> np.ndarray:
         return x.copy() if self._batched else x[0].copy()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -177,7 +177,3 @@ class ESParams:
                 f"exactly {n} distinct frequencies [rad/s]"
             )
         return np.array(self.omegas, dtype=float)
-
-    @staticmethod
-    def _seq(x: Sequence[float] | float) -> list[float]:
-        return list(x) if isinstance(x, Sequence) else [float(x)]
