@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from study_checks import assert_study_outputs
 
 from cbf_tune import make_plant, replay
 from cbf_tune import run as run_config
@@ -39,23 +40,7 @@ def plant():
 
 @pytest.mark.parametrize("name", [m.NAME for m in MODULES])
 def test_study_writes_report_and_figures(studies, name):
-    res = studies[name]
-    assert res.reduced and res.report.name == "report.md"
-    text = res.report.read_text(encoding="utf-8")
-    assert "reduced (CI) size" in text and "## What matched" in text
-    assert res.checks, "a study must check its claims"
-    pngs = [p for p in res.figures if p.suffix == ".png"]
-    assert pngs
-    for p in res.figures:
-        assert p.stat().st_size > 0, p
-        assert p.name in text or p.suffix == ".pdf", f"{p.name} not shown in the report"
-    for p in pngs:
-        assert p.with_suffix(".pdf").exists()
-    # every row of every Markdown table has as many cells as its header (no stray '|')
-    for block in text.split("\n\n"):
-        lines = [ln for ln in block.splitlines() if ln.startswith("|")]
-        if lines:
-            assert len({ln.count("|") for ln in lines}) == 1, lines[0]
+    text = assert_study_outputs(studies[name])
     assert not re.search(r"\bnan\b", text, flags=re.IGNORECASE), "a number in the report is NaN"
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from study_checks import assert_study_outputs
 
 from cbf_tune import RunResult, replay
 from comparisons.studies import filters, prad_episodes, prad_trajectory
@@ -27,23 +28,7 @@ def studies(tmp_path_factory):
 
 @pytest.mark.parametrize("name", [m.NAME for m in MODULES])
 def test_study_writes_report_and_figures(studies, name):
-    res = studies[name]
-    assert res.reduced and res.report.name == "report.md"
-    text = res.report.read_text(encoding="utf-8")
-    assert "reduced (CI) size" in text and "## What matched" in text
-    assert res.checks, "a study must check its claims"
-    pngs = [p for p in res.figures if p.suffix == ".png"]
-    assert pngs
-    for p in res.figures:
-        assert p.stat().st_size > 0, p
-        assert p.name in text or p.suffix == ".pdf", f"{p.name} not shown in the report"
-    for p in pngs:
-        assert p.with_suffix(".pdf").exists()
-    # every row of every Markdown table has as many cells as its header (no stray '|')
-    for block in text.split("\n\n"):
-        lines = [ln for ln in block.splitlines() if ln.startswith("|")]
-        if lines:
-            assert len({ln.count("|") for ln in lines}) == 1, lines[0]
+    assert_study_outputs(studies[name])
 
 
 def test_episodes_records_are_saved_and_replay(studies):
