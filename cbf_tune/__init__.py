@@ -13,11 +13,10 @@ h(θ) practically non-negative (Williams, Scheinker, Huang, Taylor, Krstic,
 """
 
 from ._version import __version__
-from .conformance import check_plant
+from .core.es import ClassicalES, ESState, SafeES, StepInfo
+from .core.params import ESParams
 from .errors import CBFTuneError, CBFTuneWarning
-from .es import ClassicalES, ESState, SafeES, StepInfo
-from .params import ESParams
-from .plant import (
+from .plant_api.base import (
     CasadiPlant,
     Envelope,
     Exact,
@@ -29,9 +28,11 @@ from .plant import (
     SignalInfo,
     SineDrift,
 )
-from .records import load_record
-from .registry import make_plant, plant_names, register_plant
-from .runner import RunConfig, RunResult, RunSummary, default_params, replay, run, tune
+from .plant_api.conformance import check_plant
+from .plant_api.registry import make_plant, plant_names, register_plant
+from .runs.records import RunResult, load_record
+from .runs.runner import RunConfig, default_params, replay, run, tune
+from .runs.summary import RunSummary
 
 __all__ = [
     "CBFTuneError",

@@ -18,6 +18,7 @@ __all__ = [
     "CBFTuneWarning",
     "ConfigError",
     "EPICSError",
+    "HardFloorError",
     "InfeasibleError",
     "MachineSafetyError",
     "NonFiniteError",
@@ -25,11 +26,13 @@ __all__ = [
     "PlantError",
     "ReadbackError",
     "RecordError",
+    "SafetyViolationError",
     "ShapeError",
     "SolverError",
     "SolverNotFoundError",
     "UnknownNameError",
     "UnknownOptionError",
+    "UnknownPVError",
 ]
 
 
@@ -106,3 +109,22 @@ class BadReadingError(EPICSError):
 
 class MachineSafetyError(EPICSError):
     """A proposed setting failed a safety check (bounds, step limit) before any write."""
+
+
+class UnknownPVError(ConfigError, EPICSError):
+    """A PV of the config did not connect (wrong name, or its IOC is not reachable)."""
+
+
+class SafetyViolationError(MachineSafetyError):
+    """A safety measurement reported MAJOR severity: counted as a violation, the run stops.
+
+    ``measured`` holds the readings of the attempt (a :class:`cbf_tune.epics.Measured`).
+    """
+
+    def __init__(self, message: str, measured: object = None) -> None:
+        super().__init__(message)
+        self.measured = measured
+
+
+class HardFloorError(MachineSafetyError):
+    """A measured h fell below the config's hard floor: the run stops."""

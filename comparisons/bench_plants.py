@@ -6,7 +6,7 @@ For each plant, measured side by side in one run (best of several rounds):
 
 * µs per ``values`` (J, h) and per ``exact`` (J, h and the exact Jacobian), one
   setting and per point of a batch of B = 100;
-* the numpy/scipy baseline of :mod:`comparisons.baselines` (``values``, and
+* the numpy/scipy baseline of :mod:`cbf_tune.comparisons.baselines` (``values``, and
   ``values_and_jacobian`` by central differences) on the same settings;
 * graph build time in a fresh process, with an empty compile cache (build +
   C compilation) and with the cache filled (what every later process pays).
@@ -79,7 +79,7 @@ def bench_plant(name: str, number: int, repeat: int) -> None:
         ),
     ]
     try:
-        base = importlib.import_module(f"comparisons.baselines.numpy_{name}")
+        base = importlib.import_module(f"cbf_tune.comparisons.baselines.numpy_{name}")
     except ModuleNotFoundError:
         base = None
     if base is not None:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cbf_tune.runner import RunResult
+from cbf_tune import RunResult
 
 
 def synthetic(N: int = 2500, B: int = 100, n: int = 6, m: int = 1) -> RunResult:

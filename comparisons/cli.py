@@ -1,4 +1,4 @@
-"""``cbf-tune reproduce``: run the studies of :mod:`comparisons.studies`."""
+"""``cbf-tune reproduce``: run the studies of :mod:`cbf_tune.comparisons.studies`."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The study interface: each study writes figures and a Markdown report into a folder.
 
-A study module in :mod:`comparisons.studies` defines ``NAME``, ``TITLE`` and
+A study module in :mod:`cbf_tune.comparisons.studies` defines ``NAME``, ``TITLE`` and
 
     def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult
 
@@ -39,14 +39,14 @@ __all__ = [
 
 #: Study name → module (imported on demand).
 STUDIES: dict[str, str] = {
-    "prad-episodes": "comparisons.studies.prad_episodes",
-    "prad-trajectory": "comparisons.studies.prad_trajectory",
-    "lebt-c": "comparisons.studies.lebt_c",
-    "lebt-w": "comparisons.studies.lebt_w",
-    "lebt-envelope": "comparisons.studies.lebt_envelope",
-    "steering": "comparisons.studies.steering",
-    "gradients": "comparisons.studies.gradients",
-    "filters": "comparisons.studies.filters",
+    "prad-episodes": "cbf_tune.comparisons.studies.prad_episodes",
+    "prad-trajectory": "cbf_tune.comparisons.studies.prad_trajectory",
+    "lebt-c": "cbf_tune.comparisons.studies.lebt_c",
+    "lebt-w": "cbf_tune.comparisons.studies.lebt_w",
+    "lebt-envelope": "cbf_tune.comparisons.studies.lebt_envelope",
+    "steering": "cbf_tune.comparisons.studies.steering",
+    "gradients": "cbf_tune.comparisons.studies.gradients",
+    "filters": "cbf_tune.comparisons.studies.filters",
 }
 
 

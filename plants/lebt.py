@@ -195,7 +195,7 @@ Checks (``tests/test_plant_lebt.py``; story numbers by ``optimum`` and batched `
 Performance
 -----------
 The graph is CasADi MX: the step is an SX function ``mapaccum``-ed over the 706 steps. The base
-class compiles J, h and the envelope to C once into a disk cache (:mod:`cbf_tune._codegen`:
+class compiles J, h and the envelope to C once into a disk cache (:mod:`cbf_tune.core.codegen`:
 ``CBF_TUNE_CACHE``, ``CBF_TUNE_JIT=0`` for the virtual machine); the exact Jacobian here is a
 forward-sensitivity pass (S = ∂x/∂θ carried with the exact step Jacobian), compiled the same
 way at -O2, instead of the base class's one reverse sweep per output. :meth:`LEBTPlant._graphs`
@@ -224,9 +224,9 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from cbf_tune._codegen import jit_enabled
+from cbf_tune.core.codegen import jit_enabled
 from cbf_tune.errors import ParameterError, UnknownNameError
-from cbf_tune.plant import CasadiPlant, Knob, SignalInfo
+from cbf_tune.plant_api import CasadiPlant, Knob, SignalInfo
 
 __all__ = [
     "BRHO",
@@ -585,7 +585,7 @@ class LEBTPlant(CasadiPlant):
         Gradients [T/m] overriding the stored ones of fixed quads (``TBQL006V01``,
         ``TBQL006V02``, ``TDQL001V01`` … ``TDQL001V04``), e.g. all 0 to test drift optics.
     drift, noise_J, noise_h, n_average, out_of_bounds, seed
-        See :class:`cbf_tune.plant.CasadiPlant`. The drift parameters are
+        See :class:`cbf_tune.plant_api.CasadiPlant`. The drift parameters are
         :attr:`drift_info`.
     """
 
@@ -671,7 +671,7 @@ class LEBTPlant(CasadiPlant):
         self.step = float(step)
         self.station_spacing = None if station_spacing is None else float(station_spacing)
         self.fixed_gradients = fixed
-        # compiled (cbf_tune._codegen, CBF_TUNE_JIT) or virtual-machine graphs: keyed apart
+        # compiled (cbf_tune.core.codegen, CBF_TUNE_JIT) or virtual-machine graphs: keyed apart
         self._key = (
             type(self).__qualname__,
             self.current,

@@ -50,7 +50,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from cbf_tune.plant import CasadiPlant, Knob, SignalInfo
+from cbf_tune.plant_api import CasadiPlant, Knob, SignalInfo
 
 __all__ = ["CENTER", "DEADLOCK", "GOAL", "RADIUS", "NonconvexPlant", "constrained_optimum"]
 

@@ -79,7 +79,7 @@ starts the paper keeps). So the data sheet's orders hold. With the paper's gains
 about 0.4·5e-3·30 ≈ 0.06 (6 % of the default) in an episode at the median gradient, and tens of
 percent at the largest.
 
-Drift parameters (input ``p``; see :class:`cbf_tune.plant.LinearDrift` and ``SineDrift``)
+Drift parameters (input ``p``; see :class:`cbf_tune.plant_api.LinearDrift` and ``SineDrift``)
 ----------------------------------------------------------------------------------------
 ``dG_AQM1`` … ``dG_XQM4`` [1]: relative gradient error of each quad, applied gradient
 G = θ G₀ (1 + dG) (nominal 0; e.g. a power-supply calibration drift). ``beam_scale`` [1]: factor
@@ -114,7 +114,7 @@ regions near the default, so *which* exact spot a descent finds depends on the m
   only those), 1528 (76 %) are safe (b ≥ 0.8). From the first 100 kept starts, unconstrained
   IPOPT ends unsafe in 15 (b < 0 in 2), gradient descent in 23 (5 of the 78 safe starts end
   unsafe).
-* The paper's experiment itself (``cbf_tune.es.SafeES`` / ``ClassicalES`` with
+* The paper's experiment itself (``cbf_tune.SafeES`` / ``ClassicalES`` with
   ``es_defaults``, 2500 steps, noise-free, the default plus the first 100 kept starts of
   seed 0): 22 starts begin unsafe. Safe ES ends with none unsafe (the 22 recover to
   h ≈ 0.01, b ≈ 0.81); Classical ES ends with 19 unsafe (12 with b < 0.7) but lower cost,
@@ -145,7 +145,7 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 
 from cbf_tune.errors import ParameterError
-from cbf_tune.plant import CasadiPlant, DriftFn, Knob, SignalInfo
+from cbf_tune.plant_api import CasadiPlant, DriftFn, Knob, SignalInfo
 
 __all__ = [
     "BRHO",
@@ -386,7 +386,7 @@ class PRadPlant(CasadiPlant):
         Sample spacing [m] of the envelope and the Simpson integrals (default 0.1; every element
         length must be an even multiple of it). Smaller is more accurate and slower.
     drift, noise_J, noise_h, n_average, out_of_bounds, seed
-        See :class:`cbf_tune.plant.CasadiPlant`. Drift parameters: :attr:`drift_info`.
+        See :class:`cbf_tune.plant_api.CasadiPlant`. Drift parameters: :attr:`drift_info`.
     """
 
     name: ClassVar[str] = "prad"

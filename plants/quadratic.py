@@ -26,7 +26,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from cbf_tune.plant import CasadiPlant, Knob, SignalInfo
+from cbf_tune.plant_api import CasadiPlant, Knob, SignalInfo
 
 GOAL = (2.0, 2.0)
 NORMAL = (1 / np.sqrt(2), 1 / np.sqrt(2))

@@ -137,7 +137,7 @@ with the paper's numbers: the stiff direction exceeds that by a factor 3.5–5 (
 demodulated gradient's gain below 1, about 0.5–0.75 for ω ≈ ω_f, lifts the bound to
 roughly 120–190, still short). The dither is also large on this scale: 0.5 mrad of kick
 moves y' by up to 1.5 mrad, one acceptance rms. Measured while writing this module: Safe
-ES with ``es_defaults`` (``cbf_tune.es.SafeES``, and an independent Euler loop, which
+ES with ``es_defaults`` (``cbf_tune.SafeES``, and an independent Euler loop, which
 agree) from u = 0 lost the beam (I_b ≈ 0 at step 200), with and without noise; in a scan
 of 16 pairs with k ∈ [0.001, 0.02] and a ∈ [0.01, 0.1] (up to 2000 steps) the best got
 to −1.67 mA (noise off, k = 0.01, a = 0.01), none to −1.8 mA; nor did a y' acceptance
@@ -158,9 +158,9 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from cbf_tune._validation import finite_array, positive
 from cbf_tune.errors import ParameterError
-from cbf_tune.plant import CasadiPlant, DriftFn, Knob, SignalInfo
+from cbf_tune.plant_api import CasadiPlant, DriftFn, Knob, SignalInfo
+from cbf_tune.validation import finite_array, positive
 
 __all__ = [
     "A_MATRIX",
@@ -330,7 +330,7 @@ class SteeringPlant(CasadiPlant):
         this surrogate is stable only for kick_per_unit ≲ 2.2 mrad (module docstring,
         "Known limit"; ``cbf-tune reproduce steering`` shows 5 and 1 mrad side by side).
     out_of_bounds, seed
-        See :class:`cbf_tune.plant.Plant`.
+        See :class:`cbf_tune.plant_api.Plant`.
     """
 
     name: ClassVar[str] = "steering"

@@ -52,12 +52,13 @@ from cbf_tune.errors import (
     MachineSafetyError,
     ReadbackError,
 )
-from cbf_tune.records import read_journal
+from cbf_tune.runs.journal import read_journal
 
 pytest.importorskip("caproto")
 
 from caproto.sync.client import read as ca_read
 from caproto.sync.client import write as ca_write
+from cbf_tune.plants.steering import SteeringPlant
 
 from cbf_tune.epics import (
     Machine,
@@ -66,7 +67,6 @@ from cbf_tune.epics import (
     UnknownPVError,
     parse_config,
 )
-from plants.steering import SteeringPlant
 
 #: Tests that talk Channel Access to a soft IOC; the config tests at the end do not.
 epics = pytest.mark.epics

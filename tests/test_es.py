@@ -304,7 +304,7 @@ def test_safe_es_practically_safe_on_teaching_problem():
     so at the barrier the measured h dips to −√2·a; the practical-safety claim is that the
     centre θ̂ stays safe up to a small O(a²) + O(k) margin (0.005 here; measured 0.0006).
     """
-    from plants.quadratic import QuadraticPlant, constrained_optimum
+    from cbf_tune.plants.quadratic import QuadraticPlant, constrained_optimum
 
     plant = QuadraticPlant()
     p = ESParams(dt=0.01, a=0.05, k=0.05, omega_f=2.0, omegas=[7.0, 11.0], warmup_steps=100)

@@ -15,11 +15,12 @@ import math
 import os
 
 import casadi as ca
+import cbf_tune.plants.lebt as lebt
 import numpy as np
 import pytest
+from cbf_tune.comparisons.baselines import numpy_lebt
+from cbf_tune.plants.lebt import FIXED_QUADS, LEBTPlant
 
-import plants.lebt as lebt
-from cbf_tune.conformance import check_plant
 from cbf_tune.errors import (
     BoundsError,
     NonFiniteError,
@@ -27,8 +28,7 @@ from cbf_tune.errors import (
     ShapeError,
     UnknownNameError,
 )
-from comparisons.baselines import numpy_lebt
-from plants.lebt import FIXED_QUADS, LEBTPlant
+from cbf_tune.plant_api.conformance import check_plant
 
 TESTED_PLANTS = ("lebt",)  # claimed for tests/test_plants_registry.py
 

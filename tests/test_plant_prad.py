@@ -9,12 +9,8 @@ import math
 
 import numpy as np
 import pytest
-
-from cbf_tune import check_plant
-from cbf_tune.errors import BoundsError, NonFiniteError, ParameterError, ShapeError
-from cbf_tune.plant import LinearDrift
-from comparisons.baselines import numpy_prad
-from plants.prad import (
+from cbf_tune.comparisons.baselines import numpy_prad
+from cbf_tune.plants.prad import (
     BRHO,
     G0,
     K1,
@@ -29,6 +25,10 @@ from plants.prad import (
     rigidity,
     series_terms,
 )
+
+from cbf_tune import check_plant
+from cbf_tune.errors import BoundsError, NonFiniteError, ParameterError, ShapeError
+from cbf_tune.plant_api import LinearDrift
 
 #: Registered plants this module tests (tests/test_plants_registry.py checks every plant has one)
 TESTED_PLANTS = ("prad",)
@@ -539,8 +539,8 @@ def test_random_starts_keep_enough_beam(plant: PRadPlant) -> None:
 
 def test_safe_es_vs_classical_es_paper_experiment(plant: PRadPlant, starts: np.ndarray) -> None:
     """The paper's episodes (2500 steps, es_defaults): Safe ES recovers, Classical ES does not."""
-    from cbf_tune.es import ClassicalES, SafeES
-    from cbf_tune.params import ESParams
+    from cbf_tune.core.es import ClassicalES, SafeES
+    from cbf_tune.core.params import ESParams
 
     params = dict(PRadPlant.es_defaults)
     steps = params.pop("steps")

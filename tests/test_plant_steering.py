@@ -6,6 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from cbf_tune.comparisons.baselines import numpy_steering
+from cbf_tune.plants import steering
+from cbf_tune.plants.steering import SteeringPlant
 
 from cbf_tune import check_plant
 from cbf_tune.errors import (
@@ -15,10 +18,7 @@ from cbf_tune.errors import (
     ParameterError,
     ShapeError,
 )
-from cbf_tune.plant import LinearDrift
-from comparisons.baselines import numpy_steering
-from plants import steering
-from plants.steering import SteeringPlant
+from cbf_tune.plant_api import LinearDrift
 
 #: Registered plants this module tests (tests/test_plants_registry.py checks every plant has one)
 TESTED_PLANTS = ("steering",)

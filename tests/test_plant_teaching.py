@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from cbf_tune.plants import nonconvex, quadratic, two_constraints
+from cbf_tune.plants.nonconvex import NonconvexPlant
+from cbf_tune.plants.quadratic import QuadraticPlant
+from cbf_tune.plants.two_constraints import TwoConstraintsPlant
 
 from cbf_tune import check_plant
 from cbf_tune.errors import BoundsError, NonFiniteError, ShapeError
-from plants import nonconvex, quadratic, two_constraints
-from plants.nonconvex import NonconvexPlant
-from plants.quadratic import QuadraticPlant
-from plants.two_constraints import TwoConstraintsPlant
 
 #: Registered plants this module tests (tests/test_plants_registry.py checks every plant has one)
 TESTED_PLANTS = ("quadratic", "nonconvex", "two_constraints")

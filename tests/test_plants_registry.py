@@ -96,7 +96,9 @@ class ToyMachine(Plant):
 def scratch_registry(monkeypatch):
     """Registrations made by a test vanish after it."""
     monkeypatch.setattr(
-        cbf_tune.registry._DEFAULT, "_factories", dict(cbf_tune.registry._DEFAULT._factories)
+        cbf_tune.plant_api.registry._DEFAULT,
+        "_factories",
+        dict(cbf_tune.plant_api.registry._DEFAULT._factories),
     )
 
 
@@ -126,7 +128,7 @@ def test_registry_errors(scratch_registry):
 
 def test_conformance_catches_a_wrong_gradient():
     """The checker must fail a plant whose reported gradient is wrong."""
-    from plants.quadratic import QuadraticPlant
+    from cbf_tune.plants.quadratic import QuadraticPlant
 
     class Wrong(QuadraticPlant):
         def exact(self, theta, *, t=0.0):

@@ -10,9 +10,9 @@ import pytest
 
 import cbf_tune
 from cbf_tune import ESParams, RunConfig, SafeES, load_record, replay, run, tune
-from cbf_tune.cli import main
+from cbf_tune.cli.main import main
 from cbf_tune.errors import ConfigError, RecordError, UnknownNameError, UnknownOptionError
-from cbf_tune.records import JournalWriter, read_journal
+from cbf_tune.runs.journal import JournalWriter, read_journal
 
 QUICK = dict(steps=400)
 

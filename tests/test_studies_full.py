@@ -7,8 +7,7 @@ report.md, not a test failure; the assertion lists those claims for the reader.
 """
 
 import pytest
-
-from comparisons.study import STUDIES, load_study
+from cbf_tune.comparisons.study import STUDIES, load_study
 
 
 @pytest.mark.slow

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cbf_tune.comparisons.studies import lebt_c, lebt_envelope, lebt_w
 from study_checks import assert_study_outputs
 
 from cbf_tune import make_plant, replay
 from cbf_tune import run as run_config
-from comparisons.studies import lebt_c, lebt_envelope, lebt_w
 
 MODULES = (lebt_c, lebt_w, lebt_envelope)
 

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cbf_tune.comparisons.studies import filters, prad_episodes, prad_trajectory
+from cbf_tune.comparisons.studies.prad_episodes import PRACTICAL_H, EpisodeStats, episode_records
 from study_checks import assert_study_outputs
 
 from cbf_tune import RunResult, replay
-from comparisons.studies import filters, prad_episodes, prad_trajectory
-from comparisons.studies.prad_episodes import PRACTICAL_H, EpisodeStats, episode_records
 
 MODULES = (prad_episodes, prad_trajectory, filters)
 
@@ -144,7 +144,7 @@ def test_filters_multi_constraint_cases_hold(studies):
 
 
 def test_cli_knows_the_studies():
-    from comparisons.study import STUDIES, load_study
+    from cbf_tune.comparisons.study import STUDIES, load_study
 
     for mod in MODULES:
         assert STUDIES[mod.NAME] == mod.__name__

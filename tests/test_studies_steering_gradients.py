@@ -10,10 +10,10 @@ import math
 
 import numpy as np
 import pytest
+from cbf_tune.comparisons.studies import gradients, steering
+from cbf_tune.plants.steering import I_C_LIMIT, KICK_PER_UNIT, W_H, SteeringPlant
 
 from cbf_tune import ESParams
-from comparisons.studies import gradients, steering
-from plants.steering import I_C_LIMIT, KICK_PER_UNIT, W_H, SteeringPlant
 
 
 @pytest.fixture(scope="module")

@@ -8,14 +8,17 @@
 * :mod:`cbf_tune.epics.config` — the TOML run description (PVs, bounds, step limits,
   J and h as safe arithmetic expressions, ES and filter parameters), validated before any
   PV is touched;
-* :mod:`cbf_tune.epics.machine` — :class:`Machine` (the checked, verified Channel Access
-  side, usable by any optimizer) and :class:`MachineTuner` (Safe ES on it, journaled,
-  with rollback);
+* :mod:`cbf_tune.epics.client` — :class:`Machine`: the checked, verified Channel Access
+  side, usable by any optimizer;
+* :mod:`cbf_tune.epics.tuner` — :class:`MachineTuner`: Safe ES on a :class:`Machine`,
+  journaled, with rollback;
 * :mod:`cbf_tune.epics.ioc` — ``cbf-tune ioc PLANT``: any registered plant as a caproto
   soft IOC with fault injection;
 * :mod:`cbf_tune.epics.cli` — the ``ioc`` and ``tune`` commands.
 """
 
+from ..errors import HardFloorError, SafetyViolationError, UnknownPVError
+from .client import Machine, Measured, Reading, RollbackReport
 from .config import (
     Expression,
     MachineConfig,
@@ -25,18 +28,7 @@ from .config import (
     load_config,
     parse_config,
 )
-from .machine import (
-    HardFloorError,
-    Machine,
-    MachineTuner,
-    Measured,
-    Reading,
-    RollbackReport,
-    SafetyViolationError,
-    StepOutcome,
-    UnknownPVError,
-    summarize,
-)
+from .tuner import MachineTuner, StepOutcome, summarize
 
 __all__ = [
     "Expression",

@@ -55,7 +55,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .config import load_config
-    from .machine import MachineTuner, summarize
+    from .tuner import MachineTuner, summarize
 
     cfg = load_config(args.config)
     steps = args.steps if args.steps is not None else cfg.steps

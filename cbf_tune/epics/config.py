@@ -5,7 +5,7 @@ unknown keys (typos), missing bounds, step limits or tolerances, expressions tha
 parse or name an unknown measurement, ES parameters, and the dither against the bounds
 and the step limit. Every error is a :class:`~cbf_tune.errors.ConfigError` naming the key
 and the fix. (Whether the PVs exist is checked by connecting, also before any write:
-:meth:`cbf_tune.epics.machine.Machine.connect`.)
+:meth:`cbf_tune.epics.client.Machine.connect`.)
 
 File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented example)::
 
@@ -73,8 +73,8 @@ from typing import Any
 
 import numpy as np
 
+from ..core.params import ESParams
 from ..errors import CBFTuneError, ConfigError
-from ..params import ESParams
 
 __all__ = [
     "Expression",

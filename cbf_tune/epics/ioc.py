@@ -2,7 +2,7 @@ r"""A soft IOC (caproto's pure-Python Channel Access server) serving a simulated
 
 ``cbf-tune ioc PLANT`` (or ``python -m cbf_tune.epics.ioc PLANT``) serves any registered
 plant (:func:`cbf_tune.make_plant`) as an EPICS soft IOC, so the machine side of
-cbf_tune (:mod:`cbf_tune.epics.machine`) can be run and tested against a real Channel
+cbf_tune (:mod:`cbf_tune.epics.tuner`) can be run and tested against a real Channel
 Access server instead of a mock.
 
 PVs (``P`` is ``--prefix``)
@@ -146,7 +146,7 @@ class PlantIOC:
         readback_delay: float = 0.0,
         aliases: Mapping[str, str] | None = None,
     ) -> None:
-        from ..registry import get_plant_class, make_plant
+        from ..plant_api.registry import get_plant_class, make_plant
 
         if not (isinstance(scan, int | float) and math.isfinite(scan) and scan > 0):
             raise ConfigError(f"scan must be a period > 0 in seconds, got {scan!r}")

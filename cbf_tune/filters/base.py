@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import finite_array, positive
 from ..errors import ShapeError
+from ..validation import finite_array, positive
 
 __all__ = ["FilterResult", "FilterStatus", "SafetyFilter", "as_filter_inputs"]
 

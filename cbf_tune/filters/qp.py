@@ -64,8 +64,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .._validation import finite_array, positive
 from ..errors import InfeasibleError, ParameterError, ShapeError, SolverNotFoundError
+from ..validation import finite_array, positive
 from .base import FilterResult, FilterStatus, SafetyFilter
 
 __all__ = ["HIGH_ACCURACY", "QPBatch", "QPFilter", "available_solvers", "build_qp_batch"]

@@ -1,16 +1,16 @@
-"""Plain numpy/scipy baseline of the LEBT surrogate (:mod:`plants.lebt`), written independently.
+"""Plain numpy/scipy baseline of the LEBT surrogate (:mod:`cbf_tune.plants.lebt`), written independently.
 
 The same model — 750 keV H⁻, 15 mA, rms envelope equations with space charge from TBDB02 to
 the DTL entrance, the HPSim lattice, the Gaussian-core-plus-halo transmission at the
 aperture stations — coded again from the data sheet without CasADi and without importing
-:mod:`plants.lebt`, for cross-checking and for timing. Differences in method, on purpose:
+:mod:`cbf_tune.plants.lebt`, for cross-checking and for timing. Differences in method, on purpose:
 
 * integration by :func:`scipy.integrate.solve_ivp` (adaptive Dormand–Prince 8(5,3),
   ``rtol = 1e-11``, ``atol = 1e-15`` m) restarted at every element edge and aperture
   station, instead of fixed-step RK4 at 1 cm;
 * the Jacobian by central differences (step ``1e-3`` DVM) instead of forward sensitivities.
 
-Model (see :mod:`plants.lebt` for the sources of every number):
+Model (see :mod:`cbf_tune.plants.lebt` for the sources of every number):
 
     σ'' + k σ − f K / (2(σx + σy)) − ε² / σ³ = 0   per plane, k_y = −k_x = G/Bρ in a quad
     b = Π_stations [1 − 0.9 exp(−r²/s²) − 0.1 exp(−r²/(6.25 s²))],  s² = σx² + σy²

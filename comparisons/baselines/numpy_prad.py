@@ -1,6 +1,6 @@
 """Plain-numpy reference of the pRad Line C surrogate (``plants/prad.py``), written independently.
 
-Same physics, units and numbers as :class:`plants.prad.PRadPlant` (see that module's
+Same physics, units and numbers as :class:`cbf_tune.plants.prad.PRadPlant` (see that module's
 docstring for the sources), but computed differently, so that an agreement of the two
 checks both:
 

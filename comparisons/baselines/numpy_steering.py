@@ -1,6 +1,6 @@
 """Plain-numpy reference of the LEBT steering model (``plants/steering.py``), written independently.
 
-Same physics and numbers as :class:`plants.steering.SteeringPlant` (data sheet, section "LEBT
+Same physics and numbers as :class:`cbf_tune.plants.steering.SteeringPlant` (data sheet, section "LEBT
 steering"; see that module's docstring), computed differently so that an agreement checks both:
 
 * SI units throughout (m, rad, A) where the plant works in mm, mrad and mA;

@@ -2,5 +2,5 @@
 
 Each module defines ``NAME``, ``TITLE`` and ``run(out, *, reduced=False, seed=0)``, writes its
 figures (PNG and PDF) and ``report.md`` into ``out`` and returns a
-:class:`comparisons.study.StudyResult` (see :mod:`comparisons.study`).
+:class:`cbf_tune.comparisons.study.StudyResult` (see :mod:`cbf_tune.comparisons.study`).
 """

@@ -9,7 +9,7 @@ filter states (G_J, G_h, η_h):
 
 * every state the filter saw in the ``prad-episodes`` Safe ES run (every step after warm-up of
   every episode; its record is reused from ``../prad-episodes`` when present, else the run is
-  made here through :func:`comparisons.studies.prad_episodes.episode_records`);
+  made here through :func:`cbf_tune.comparisons.studies.prad_episodes.episode_records`);
 * random states (:func:`cbf_tune.filters.random_states`: gradients over six decades, 15 % with
   ‖G_h‖² < 1/M⁺, about half needing a correction).
 
@@ -34,6 +34,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cbf_tune.comparisons.studies import prad_episodes as ep
+from cbf_tune.comparisons.study import (
+    Check,
+    StudyResult,
+    markdown_table,
+    reproduce_command,
+    write_report,
+)
 
 from cbf_tune import ClassicalES, ESParams, RunResult, SafeES, make_plant, tune
 from cbf_tune import run as run_config
@@ -47,8 +55,6 @@ from cbf_tune.filters import (
     available_solvers,
     random_states,
 )
-from comparisons.studies import prad_episodes as ep
-from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
 
 __all__ = ["NAME", "TITLE", "Backend", "BackendRow", "States", "compare", "run"]
 
@@ -356,7 +362,7 @@ def _binding(rec: RunResult, c: float) -> np.ndarray:
 
 def _two_constraints(size: Size) -> dict[str, Any]:
     """Part (a): Safe ES with a QP filter (and Classical ES) on the two-wall teaching plant."""
-    from plants.two_constraints import NORMALS, constrained_optimum
+    from cbf_tune.plants.two_constraints import NORMALS, constrained_optimum
 
     plant = make_plant("two_constraints")
     p = dict(TWO_PARAMS)
@@ -477,7 +483,7 @@ def _plt():
 
 
 def _fig_agreement(rows_v: list[BackendRow], rows_r: list[BackendRow], out: Path) -> list[Path]:
-    from cbf_tune import figures
+    from cbf_tune.runs import figures
 
     plt = _plt()
     floor = 1e-18  # exact zeros drawn here (log axis)
@@ -514,7 +520,7 @@ def _fig_agreement(rows_v: list[BackendRow], rows_r: list[BackendRow], out: Path
 def _fig_mplus(
     sv: States, sr: States, rows_v: list[BackendRow], rows_r: list[BackendRow], out: Path
 ) -> list[Path]:
-    from cbf_tune import figures
+    from cbf_tune.runs import figures
 
     plt = _plt()
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
@@ -559,8 +565,9 @@ def _fig_mplus(
 
 
 def _fig_two(two: dict[str, Any], out: Path) -> list[Path]:
-    from cbf_tune import figures
-    from plants.two_constraints import GOAL, NORMALS, OFFSETS
+    from cbf_tune.plants.two_constraints import GOAL, NORMALS, OFFSETS
+
+    from cbf_tune.runs import figures
 
     plt = _plt()
     safe, cl = two["safe"], two["classical"]
@@ -634,7 +641,7 @@ def _fig_two(two: dict[str, Any], out: Path) -> list[Path]:
 
 
 def _fig_bounds(pb: dict[str, Any], out: Path) -> list[Path]:
-    from cbf_tune import figures
+    from cbf_tune.runs import figures
 
     plt = _plt()
     rec = pb["record"]

@@ -47,7 +47,7 @@ Parts
    the lag on an open-loop ramp of θ (quadratic).
 4. Warm-up: error at the end of a warm-up of W dither periods, and the first adapting period.
 
-The steering plant is used in a knob unit of 1 mrad (:mod:`comparisons.studies.steering`):
+The steering plant is used in a knob unit of 1 mrad (:mod:`cbf_tune.comparisons.studies.steering`):
 in the data sheet's 5 mrad unit the paper's gains are unstable on it.
 """
 
@@ -63,18 +63,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from cbf_tune import ESParams, SafeES, default_params, make_plant, plant_names, tune
-from cbf_tune.plant import Exact, Measurement, Plant
-from cbf_tune.runner import RunResult
-from comparisons.studies.steering import (
+from cbf_tune.comparisons.studies.steering import (
     SCALED_UNIT_MRAD,
     KnobUnitPlant,
     detuned_start,
     manual_optimum,
 )
-from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
-from plants.steering import COLL_OFFSET, SteeringPlant
+from cbf_tune.comparisons.study import (
+    Check,
+    StudyResult,
+    markdown_table,
+    reproduce_command,
+    write_report,
+)
+from cbf_tune.plants.steering import COLL_OFFSET, SteeringPlant
+
+from cbf_tune import ESParams, RunResult, SafeES, default_params, make_plant, plant_names, tune
+from cbf_tune.plant_api import Exact, Measurement, Plant
 
 __all__ = [
     "FULL",
@@ -985,7 +990,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
     seed : int
         Seed of the random starts and the noise.
     """
-    from cbf_tune import figures
+    from cbf_tune.runs import figures
 
     t_start = time.perf_counter()
     out = Path(out)

@@ -3,7 +3,7 @@
 The paper runs Safe ES on HPSim's LEBT with several values of the CBF rate c and states that
 "for various values of c, approximate safety is enforced" and "the smaller values of c dictate
 a slower rate of approach of the trajectory towards the barrier". This study runs the same on
-the surrogate (:mod:`plants.lebt`) with the paper's other parameters (the plant's
+the surrogate (:mod:`cbf_tune.plants.lebt`) with the paper's other parameters (the plant's
 ``es_defaults``: dt = 0.005 s, a = 0.1 DVM, k = 0.05, ω_f = 10 rad/s, ω = 5 … 19 rad/s,
 M⁺ = 1e4, 503 warm-up steps) and c ∈ :data:`C_VALUES`.
 
@@ -61,10 +61,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from cbf_tune import RunConfig, RunResult, make_plant
-from cbf_tune.plant import Plant
-from comparisons.study import (
+from cbf_tune.comparisons.study import (
     Check,
     StudyResult,
     load_or_run,
@@ -72,6 +69,9 @@ from comparisons.study import (
     reproduce_command,
     write_report,
 )
+
+from cbf_tune import RunConfig, RunResult, make_plant
+from cbf_tune.plant_api import Plant
 
 __all__ = [
     "B_MIN",
@@ -551,7 +551,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
     seed : int
         Seed of the start draws (:func:`choose_start`).
     """
-    from cbf_tune import figures
+    from cbf_tune.runs import figures
 
     t_start = time.perf_counter()
     out = Path(out)

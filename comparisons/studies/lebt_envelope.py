@@ -8,7 +8,7 @@ of about 30 %".
 
 This study takes the two runs of ``lebt-c`` / ``lebt-w`` (same start, size and seed: the records
 ``classical_w0.nc`` and ``safe_c1.nc`` are loaded from those studies' folders when present,
-else run here) and evaluates the plant's :meth:`~cbf_tune.plant.CasadiPlant.envelope` at the
+else run here) and evaluates the plant's :meth:`~cbf_tune.plant_api.CasadiPlant.envelope` at the
 final θ̂ of each (clipped to the ±15 % bounds, as the plant applies it), and at the start for
 reference. Figure: σx and σy [mm] along s [m] with the apertures (the 25.4 mm pipe and the
 10 mm apertures TDBA01 and DTL entrance), the loss at every aperture station of the
@@ -30,11 +30,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cbf_tune.comparisons.studies import lebt_c as lc
+from cbf_tune.comparisons.study import (
+    Check,
+    StudyResult,
+    markdown_table,
+    reproduce_command,
+    write_report,
+)
 
 from cbf_tune import make_plant
-from cbf_tune.plant import Envelope, Plant
-from comparisons.studies import lebt_c as lc
-from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
+from cbf_tune.plant_api import Envelope, Plant
 
 __all__ = ["NAME", "PAPER_LOSS", "TITLE", "envelope_stats", "run", "station_losses"]
 
@@ -71,7 +77,7 @@ def station_losses(plant: Plant, env: Envelope) -> tuple[list[str], np.ndarray, 
     loss : ndarray
         1 − T at each station, T = 1 − 0.9 exp(−r²/s²) − 0.1 exp(−r²/(6.25 s²)).
     """
-    from plants.lebt import transmission
+    from cbf_tune.plants.lebt import transmission
 
     names, pos, loss = [], [], []
     for name, s, r in plant.stations:
@@ -202,7 +208,7 @@ def _rect(xy: tuple[float, float], w: float, h: float, *, color: str) -> Any:
 
 
 def _lattice() -> tuple[Any, ...]:
-    from plants.lebt import LATTICE
+    from cbf_tune.plants.lebt import LATTICE
 
     return LATTICE
 
@@ -220,7 +226,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
     seed : int
         Seed of the start draws (:func:`lebt_c.choose_start`).
     """
-    from cbf_tune import figures
+    from cbf_tune.runs import figures
 
     t_start = time.perf_counter()
     out = Path(out)

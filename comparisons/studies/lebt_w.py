@@ -35,11 +35,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cbf_tune.comparisons.studies import lebt_c as lc
+from cbf_tune.comparisons.study import (
+    Check,
+    StudyResult,
+    markdown_table,
+    reproduce_command,
+    write_report,
+)
 
 from cbf_tune import make_plant
-from cbf_tune.plant import Plant
-from comparisons.studies import lebt_c as lc
-from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
+from cbf_tune.plant_api import Plant
 
 __all__ = [
     "FULL_SWEEP",
@@ -101,7 +107,7 @@ def _figures(
     title: str,
     out: Path,
 ) -> list[Path]:
-    from cbf_tune import figures
+    from cbf_tune.runs import figures
 
     plt = lc.pyplot()
     # the paper's w is dashed: on this surrogate it nearly coincides with w = 0

@@ -27,10 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from cbf_tune import RunConfig, RunResult, make_plant
-from cbf_tune.plant import Plant
-from comparisons.study import (
+from cbf_tune.comparisons.study import (
     Check,
     StudyResult,
     load_or_run,
@@ -38,6 +35,9 @@ from comparisons.study import (
     reproduce_command,
     write_report,
 )
+
+from cbf_tune import RunConfig, RunResult, make_plant
+from cbf_tune.plant_api import Plant
 
 __all__ = [
     "ALGOS",
@@ -357,7 +357,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
     seed : int
         Seed of the random starts.
     """
-    from cbf_tune import figures
+    from cbf_tune.runs import figures
 
     t_start = time.perf_counter()
     out = Path(out)

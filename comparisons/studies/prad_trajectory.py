@@ -32,11 +32,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cbf_tune.comparisons.studies import prad_episodes as ep
+from cbf_tune.comparisons.study import (
+    Check,
+    StudyResult,
+    markdown_table,
+    reproduce_command,
+    write_report,
+)
 
 from cbf_tune import RunResult, make_plant
 from cbf_tune import run as run_config
-from comparisons.studies import prad_episodes as ep
-from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
 
 __all__ = ["NAME", "TITLE", "choose_episode", "run"]
 
@@ -108,7 +114,7 @@ def _figures(data: dict[str, dict], plant, warmup: int, episode: int, out: Path)
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    from cbf_tune import figures
+    from cbf_tune.runs import figures
 
     paths: list[Path] = []
     steps = np.arange(data["safe"]["J"].shape[0])

@@ -1,6 +1,6 @@
 r"""LEBT steering: recovery from a detuned start (paper, "Experimental LEBT Tuning").
 
-The paper's in-hardware demonstration, on the surrogate of :mod:`plants.steering`: the three
+The paper's in-hardware demonstration, on the surrogate of :mod:`cbf_tune.plants.steering`: the three
 LEBT steerers start at the manual optimum (the model's constrained optimum, I_b ≈ −1.8 mA with
 I_c = −0.5 mA on the barrier), are detuned, and Safe ES with the paper's parameters (dt =
 0.359 s, a = 0.1, k = 0.03, ω_f = 1, ω = 1, 1.375, 1.75, c = 1, M⁺ = 1e4, warm-up 35 steps)
@@ -9,7 +9,7 @@ I_b recovered to −1.8 mA with I_c near −0.5 mA within about 100 steps.
 
 Detuning
 --------
-From the minimum-norm optimal setting u* (:meth:`plants.steering.SteeringPlant.min_norm_setting`
+From the minimum-norm optimal setting u* (:meth:`cbf_tune.plants.steering.SteeringPlant.min_norm_setting`
 at the constrained optimal centroid), one steerer, TBSM502P01, is moved by a fixed offset of
 ±0.5 mrad (±0.1 data-sheet unit):
 
@@ -23,7 +23,7 @@ each with its own noise).
 Knob units
 ----------
 (a) The paper's parameters in the data sheet's knob unit (5 mrad): the linearized loop is
-unstable on the stiff y' direction (:mod:`plants.steering`, "Known limit"): Euler gradient
+unstable on the stiff y' direction (:mod:`cbf_tune.plants.steering`, "Known limit"): Euler gradient
 descent through the first-order estimator is stable only for Hessian eigenvalues
 λ < 1/(k·ω_f·dt) = 93 per unit², and the stiff eigenvalue is about 480 at u*. The study
 computes both numbers and shows what the run does.
@@ -53,12 +53,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from cbf_tune import ESParams, SafeES, SineDrift, default_params, tune
-from cbf_tune.plant import Exact, Measurement, Optimum, Plant
-from cbf_tune.runner import RunResult
-from comparisons.study import Check, StudyResult, markdown_table, reproduce_command, write_report
-from plants.steering import (
+from cbf_tune.comparisons.study import (
+    Check,
+    StudyResult,
+    markdown_table,
+    reproduce_command,
+    write_report,
+)
+from cbf_tune.plants.steering import (
     A_MATRIX,
     I_C_LIMIT,
     KICK_PER_UNIT,
@@ -69,6 +71,9 @@ from plants.steering import (
     SteeringPlant,
     optimal_centroid,
 )
+
+from cbf_tune import ESParams, RunResult, SafeES, SineDrift, default_params, tune
+from cbf_tune.plant_api import Exact, Measurement, Optimum, Plant
 
 __all__ = [
     "DETUNE_MRAD",
@@ -209,7 +214,7 @@ class KnobUnitPlant(Plant):
         )
 
     def values(self, theta: Any, *, t: float = 0.0) -> tuple[np.ndarray, np.ndarray, dict]:
-        """Noise-free J, h, signals (see :meth:`plants.steering.SteeringPlant.values`)."""
+        """Noise-free J, h, signals (see :meth:`cbf_tune.plants.steering.SteeringPlant.values`)."""
         return self.base.values(self.to_base(theta), t=t)
 
     def optimum(self, start: Any = None, *, constrained: bool = True, t: float = 0.0) -> Optimum:
@@ -576,7 +581,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
     seed : int
         Seed of the measurement noise.
     """
-    from cbf_tune import figures
+    from cbf_tune.runs import figures
 
     t_start = time.perf_counter()
     out = Path(out)

@@ -22,9 +22,9 @@ from collections.abc import Callable
 from importlib import metadata
 from typing import Any
 
-from ._validation import reject_unknown
-from .errors import PlantError, UnknownNameError
-from .plant import Plant
+from ..errors import PlantError, UnknownNameError
+from ..validation import reject_unknown
+from .base import Plant
 
 __all__ = ["PlantRegistry", "get_plant_class", "make_plant", "plant_names", "register_plant"]
 

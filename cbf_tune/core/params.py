@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import positive, reject_unknown
-from .errors import CBFTuneWarning, ParameterError
+from ..errors import CBFTuneWarning, ParameterError
+from ..validation import positive, reject_unknown
 
 __all__ = ["ESParams"]
 

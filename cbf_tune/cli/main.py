@@ -17,8 +17,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ._version import __version__
-from .errors import CBFTuneError, ConfigError
+from .._version import __version__
+from ..comparisons.cli import add_reproduce_command
+from ..epics.cli import add_epics_commands
+from ..errors import CBFTuneError, ConfigError
 
 log = logging.getLogger("cbf_tune.cli")
 
@@ -51,7 +53,7 @@ def _pairs(items: Sequence[str] | None, what: str) -> dict[str, Any]:
 
 # ------------------------------------------------------------------ commands
 def cmd_plants(args: argparse.Namespace) -> int:
-    from .registry import make_plant, plant_names
+    from ..plant_api.registry import make_plant, plant_names
 
     for name in plant_names():
         try:
@@ -68,7 +70,7 @@ def cmd_plants(args: argparse.Namespace) -> int:
 
 
 def _config_from_args(args: argparse.Namespace):
-    from .runner import RunConfig
+    from ..runs.runner import RunConfig
 
     base: dict[str, Any] = {}
     if args.config:
@@ -114,8 +116,8 @@ def _config_from_args(args: argparse.Namespace):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from . import figures
-    from .runner import build, tune
+    from ..runs import figures
+    from ..runs.runner import build, tune
 
     config = _config_from_args(args)
     plant, ctrl, steps = build(config)  # validates everything before a file is touched
@@ -152,8 +154,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from . import figures
-    from .records import load_record
+    from ..runs import figures
+    from ..runs.records import load_record
 
     res = load_record(args.record)
     fig = figures.plot_run(res)
@@ -164,9 +166,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_teach(args: argparse.Namespace) -> int:
-    from . import figures
-    from .registry import make_plant
-    from .runner import RunConfig, run
+    from ..plant_api.registry import make_plant
+    from ..runs import figures
+    from ..runs.runner import RunConfig, run
 
     plant = make_plant(args.plant)
     results = {}
@@ -195,10 +197,10 @@ def cmd_teach(args: argparse.Namespace) -> int:
 def cmd_crosscheck(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .filters import cross_check, random_states
+    from ..filters import cross_check, random_states
 
     if args.record:
-        from .records import load_record
+        from ..runs.records import load_record
 
         res = load_record(args.record)
         if res.G_h.shape[2] != 1:
@@ -225,8 +227,8 @@ def cmd_crosscheck(args: argparse.Namespace) -> int:
 
 
 def cmd_check_plant(args: argparse.Namespace) -> int:
-    from .conformance import check_plant
-    from .registry import make_plant
+    from ..plant_api.conformance import check_plant
+    from ..plant_api.registry import make_plant
 
     rep = check_plant(make_plant(args.plant), raise_on_failure=False)
     print(rep)
@@ -383,25 +385,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("plant")
     sp.set_defaults(func=cmd_check_plant)
 
-    _add_optional_commands(sub)
+    add_reproduce_command(sub, _Formatter)
+    add_epics_commands(sub, _Formatter)
     return p
-
-
-def _add_optional_commands(sub) -> None:
-    """Commands defined in other modules (studies, EPICS) register here."""
-    import importlib
-
-    for module, func in (
-        ("comparisons.cli", "add_reproduce_command"),
-        ("cbf_tune.epics.cli", "add_epics_commands"),
-    ):
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:  # not written yet / not installed: no command
-            if exc.name and module.startswith(exc.name):
-                continue
-            raise
-        getattr(mod, func)(sub, _Formatter)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

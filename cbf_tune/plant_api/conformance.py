@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import BoundsError, NonFiniteError, PlantError, ShapeError
-from .plant import Plant
+from ..errors import BoundsError, NonFiniteError, PlantError, ShapeError
+from .base import Plant
 
 __all__ = ["CheckResult", "ConformanceReport", "check_plant"]
 

@@ -186,7 +186,7 @@ def plot_teaching(
     (grey) and the filtered direction −∇J + v (colour) computed from the *exact*
     gradients, with the closed form (one constraint only) and with the QP.
     """
-    from .filters import ClosedFormFilter, QPFilter
+    from ..filters import ClosedFormFilter, QPFilter
 
     plt = _mpl()
     if plant.n != 2:

@@ -35,7 +35,7 @@ With m safety metrics, G_h has one row and η_h one entry per metric
 same dither; each has its own state.
 
 Implementation: the step is one CasADi SX function evaluated through
-zero-copy buffers (:mod:`cbf_tune._kernel`); a QP filter's correction is
+zero-copy buffers (:mod:`cbf_tune.core.kernel`); a QP filter's correction is
 computed outside it and passed in.
 """
 
@@ -48,11 +48,11 @@ from typing import Any
 
 import numpy as np
 
-from ._kernel import StepKernel
-from ._validation import as_float_array, finite_array, require_finite
-from .errors import ParameterError, ShapeError
-from .filters.base import FilterResult, FilterStatus, SafetyFilter
-from .filters.closed_form import ClosedFormFilter
+from ..errors import ParameterError, ShapeError
+from ..filters.base import FilterResult, FilterStatus, SafetyFilter
+from ..filters.closed_form import ClosedFormFilter
+from ..validation import as_float_array, finite_array, require_finite
+from .kernel import StepKernel
 from .params import ESParams
 
 __all__ = ["ClassicalES", "ESState", "SafeES", "StepInfo"]

@@ -34,12 +34,13 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from ._codegen import compile_function
-from ._validation import finite_array, positive, theta_batch
-from .errors import BoundsError, ParameterError, PlantError, ShapeError
+from ..core.codegen import compile_function
+from ..errors import BoundsError, ParameterError, PlantError, ShapeError
+from ..validation import finite_array, positive, theta_batch
 
 __all__ = [
     "CasadiPlant",
+    "DriftFn",
     "Envelope",
     "Exact",
     "Knob",
@@ -513,7 +514,7 @@ class CasadiPlant(Plant):
     where ``p`` are the drift parameters (nominal values :attr:`drift_nominal`)
     and the signals are the diagnostics named by :attr:`signal_info`. The base
     class derives the exact Jacobian by CasADi's algorithmic differentiation,
-    compiles both to C once (disk-cached, :mod:`cbf_tune._codegen`; the virtual
+    compiles both to C once (disk-cached, :mod:`cbf_tune.core.codegen`; the virtual
     machine if no compiler), batches evaluations, adds measurement noise, and
     finds optima with IPOPT (on the symbolic graph).
 

@@ -4,11 +4,11 @@ A Safe ES step on a 4-parameter problem is some 30 small vector operations;
 as numpy calls each costs about a microsecond of Python overhead, far more
 than the arithmetic. Here the whole step (estimators, the closed-form filter,
 θ̂ and the next dithered θ) is one CasADi SX function, mapped over B episodes,
-compiled to C once (:mod:`cbf_tune._codegen`, cached on disk) and evaluated
+compiled to C once (:mod:`cbf_tune.core.codegen`, cached on disk) and evaluated
 through zero-copy buffers (``Function.buffer()``), so a step costs one call.
 If no C compiler works (or ``CBF_TUNE_JIT=0``), the same function runs in
 CasADi's SX virtual machine (slower, identical results up to rounding). The formulas are
-the paper's, written as the explicit Euler update of :mod:`cbf_tune.es`
+the paper's, written as the explicit Euler update of :mod:`cbf_tune.core.es`
 (tests compare both paths with a hand-written numpy loop).
 
 Per episode the state is x = (θ̂ (n), G_J (n), η_J (1), G_h (m·n, row-major),
@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from ._codegen import compile_function, jit_enabled
+from .codegen import compile_function, jit_enabled
 
 log = logging.getLogger(__name__)
 

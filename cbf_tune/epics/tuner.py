@@ -1,0 +1,645 @@
+r"""Safe ES on a real machine over EPICS Channel Access, with an operator's safety layer.
+
+:class:`MachineTuner` runs Safe ES (:class:`~cbf_tune.SafeES` with a
+:class:`~cbf_tune.filters.QPFilter` that keeps θ̂ inside the bounds shrunk by the dither
+and within the step limit) on a :class:`~cbf_tune.epics.client.Machine`, one step every
+``dt`` seconds, every step appended to a crash-safe journal
+(:class:`~cbf_tune.runs.journal.JournalWriter`), and a rollback when it stops.
+
+One step of :class:`MachineTuner`
+---------------------------------
+1. θ_i = ``es.ask()`` (the proposal, dither included).
+2. The checker: finite, inside [lower, upper], |θ_i − θ_{i−1}| ≤ max_step. This is
+   independent of the filter: a controller proposing anything else is refused before
+   any write; the refusal is journaled, nothing is written, and the run stops (the
+   controller would propose the same setting again) with the usual rollback.
+3. Write every setpoint (put with completion, ``write_timeout``), then wait until every
+   readback agrees within its ``tolerance`` (``readback_timeout``), else
+   :class:`~cbf_tune.errors.ReadbackError`.
+4. Wait ``settle`` seconds.
+5. Collect ``n_average`` new readings of every measurement: monitor updates received
+   after the settle time, each with a timestamp later than the previous reading used.
+   A reading is **bad** if it is NaN/inf, has INVALID severity, is stale (its timestamp
+   has not advanced for ``max_age`` seconds), or its PV is disconnected; then the step
+   **holds** (nothing new is written, the controller is not told) and collects again,
+   up to ``max_retries`` times, after which the run stops
+   (:class:`~cbf_tune.errors.BadReadingError`). MAJOR severity on a *safety*
+   measurement (one used in h) is a **violation**: the run stops.
+6. J and h from the averaged values; ``es.tell(J, h)``. If any h < ``h_floor`` the step
+   is recorded and the run stops.
+
+Stopping (the end, the hard floor, a violation, repeated bad readings, a refusal, a
+readback failure, Ctrl-C, any exception) puts the parameters back to the values they
+had at the start, ramped in increments within ``max_step`` at the step period (unless
+``rollback = false``), and journals what was done — or that it failed (e.g. the IOC is
+gone), with the values to set by hand.
+
+Journal (``.jsonl``, :mod:`cbf_tune.runs.journal`): the header (config, knob and
+constraint names, measurement names, θ₀, units, meta), one ``step`` line per completed
+step with the schema variables of :func:`~cbf_tune.runs.schema.step_row` (``t, theta,
+theta_hat, J, h, G_J, eta_J, G_h, eta_h, correction, safety_active, filter_status``), the
+signals and the machine fields (``proposal``, ``written``, ``readback``, ``readings`` —
+every reading with pv, value, severity, status, timestamp —, ``action``, ``reason``,
+``timing``), ``event`` lines for holds, refusals, violations and the rollback, and a
+``footer`` (with ``theta_hat_final``). :func:`cbf_tune.load_record` reads it back (up
+to the last complete step if the tuner was killed).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import (
+    BadReadingError,
+    CBFTuneError,
+    ConfigError,
+    EPICSError,
+    HardFloorError,
+    MachineSafetyError,
+    ReadbackError,
+    SafetyViolationError,
+)
+from ..runs.schema import step_row
+from .client import Machine, Measured, Reading, RollbackReport
+from .config import MachineConfig
+
+__all__ = ["MachineTuner", "StepOutcome", "summarize"]
+
+log = logging.getLogger(__name__)
+
+#: Relative margin by which the QP's bounds and step limit sit inside the checker's: far
+#: above the QP's verified feasibility tolerance (1e-9·(1 + |bound|)), far below a step.
+_QP_MARGIN = 1e-6
+
+
+@dataclass
+class StepOutcome:
+    """One completed :meth:`MachineTuner.step`."""
+
+    index: int
+    t: float
+    action: str
+    theta: np.ndarray
+    J: float
+    h: np.ndarray
+    values: dict[str, float]
+    readings: list[Reading]
+    holds: int
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+def _now_iso() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+class MachineTuner:
+    """Safe ES on a machine over Channel Access (module docstring: the step, stopping).
+
+    Parameters
+    ----------
+    config : MachineConfig
+        From :func:`cbf_tune.epics.load_config`.
+    journal : path-like
+        The run journal (``.jsonl``) to create.
+    dry_run : bool
+        Read everything, write nothing (the controller runs on readings of the
+        unchanged machine, so the loop, the checker and the readings are exercised).
+    rollback : bool, optional
+        Restore the start setpoints when the run stops (default: the config's).
+    controller : object, optional
+        Anything with ``ask() -> θ`` and ``tell(J, h)`` (and, to record the estimator
+        state, ``get_state()``); default: :class:`~cbf_tune.SafeES` with a
+        :class:`~cbf_tune.filters.QPFilter` built from the config.
+    overwrite : bool
+        Replace an existing journal.
+
+    Examples
+    --------
+    >>> cfg = load_config("steering.toml")                      # doctest: +SKIP
+    >>> with MachineTuner(cfg, "runs/lebt.jsonl") as tuner:     # doctest: +SKIP
+    ...     result = tuner.run(steps=100)
+    >>> print(result.summary())                                 # doctest: +SKIP
+
+    or step by step (a control-room script)::
+
+        tuner = MachineTuner(cfg, "runs/lebt.jsonl")
+        tuner.start()
+        try:
+            for _ in range(100):
+                out = tuner.step()
+        finally:
+            tuner.close()          # rolls back (unless rollback=False) and writes the footer
+    """
+
+    def __init__(
+        self,
+        config: MachineConfig,
+        journal: str | Path,
+        *,
+        dry_run: bool = False,
+        rollback: bool | None = None,
+        controller: Any = None,
+        overwrite: bool = False,
+    ) -> None:
+        if not isinstance(config, MachineConfig):
+            raise TypeError(
+                f"config must be a MachineConfig (cbf_tune.epics.load_config), got "
+                f"{type(config).__name__}"
+            )
+        self.config = config
+        self.journal_path = Path(journal)
+        self.dry_run = bool(dry_run)
+        self.rollback_enabled = config.machine.rollback if rollback is None else bool(rollback)
+        self.machine = Machine(config, dry_run=dry_run)
+        self.controller = controller
+        self._custom_controller = controller is not None
+        self._overwrite = overwrite
+        self._journal: Any = None
+        self._i = 0
+        self._started = False
+        self._closed = False
+        self._next_start = 0.0
+        self._t_start = 0.0
+        self._last_setpoint: np.ndarray | None = None
+        self._wrote = False
+        self.holds = 0
+        self.overruns = 0
+        self.rollback_report: RollbackReport | None = None
+        self.stop_reason: str | None = None
+        self.error: str | None = None
+
+    # ---------------------------------------------------------------- start
+    def _build_controller(self, theta0: np.ndarray) -> Any:
+        from ..core.es import SafeES
+        from ..filters import QPFilter
+
+        cfg = self.config
+        a = cfg.es.amplitudes(cfg.n)
+        lo, hi = cfg.lower, cfg.upper
+        margin = _QP_MARGIN * (hi - lo)
+        inner_lo, inner_hi = lo + a + margin, hi - a - margin
+        outside = (theta0 < inner_lo) | (theta0 > inner_hi)
+        if outside.any():
+            bad = ", ".join(
+                f"{p.name} = {v:g} (needs [{lo_:g}, {hi_:g}])"
+                for p, v, lo_, hi_, o in zip(cfg.parameters, theta0, inner_lo, inner_hi, outside)
+                if o
+            )
+            raise MachineSafetyError(
+                f"the machine starts within the dither amplitude a of a bound, so the dithered "
+                f"setpoint would leave the bounds: {bad}; move it inside or lower [es] a. "
+                f"Nothing was written"
+            )
+        max_step_hat = cfg.max_step - cfg.dither_step() - margin
+        filt = QPFilter(
+            cfg.filter.get("solver", "osqp"),
+            lower=inner_lo,
+            upper=inner_hi,
+            max_step=max_step_hat,
+            on_infeasible=cfg.filter.get("on_infeasible", "slack"),
+            **{k: cfg.filter[k] for k in ("slack_weight",) if k in cfg.filter},
+        )
+        return SafeES(cfg.es, theta0, safety_filter=filt, n_constraints=len(cfg.h))
+
+    def _header(self) -> dict[str, Any]:
+        from .._version import __version__
+        from ..runs.schema import SIGNAL_PREFIX, versions
+
+        cfg = self.config
+        units_k = {p.unit for p in cfg.parameters}
+        theta_unit = units_k.pop() if len(units_k) == 1 else "see knob_units"
+        units = {
+            "theta": theta_unit,
+            "theta_hat": theta_unit,
+            "J": cfg.J_unit,
+            "h": cfg.h_unit,
+            "knob_units": ",".join(p.unit for p in cfg.parameters),
+        }
+        for m in cfg.measurements:
+            units[SIGNAL_PREFIX + m.name] = m.unit
+        filt = getattr(self.controller, "safety_filter", None)
+        conf = cfg.to_dict()
+        conf.update(plant=f"epics:{Path(cfg.source).name}", algo="safe")
+        return {
+            "config": conf,
+            "knob": cfg.knob_names,
+            "constraint": list(cfg.h_names),
+            "signals": [m.name for m in cfg.measurements],
+            "theta0": self.machine.initial.tolist(),
+            "units": units,
+            "meta": {
+                "cbf_tune_version": __version__,
+                "versions": versions(),
+                "created": _now_iso(),
+                "dry_run": self.dry_run,
+                "rollback_enabled": self.rollback_enabled,
+                "controller": type(self.controller).__name__,
+                "filter": None if filt is None else filt.describe(),
+                "es_params": cfg.es.to_dict(),
+                "ioc_limits": self.machine.ioc_limits,
+                "readbacks0": self.machine.readbacks().tolist(),
+                "pvs": [pv for pv, _ in cfg.pv_names()],
+            },
+        }
+
+    def start(self) -> None:
+        """Connect, read the start setpoints, build the controller, open the journal.
+
+        Nothing is written. Raises the errors of :meth:`Machine.connect`, and
+        :class:`~cbf_tune.errors.MachineSafetyError` if the start is within the dither
+        amplitude of a bound.
+        """
+        if self._started:
+            return
+        from ..runs.journal import JournalWriter
+
+        self.machine.connect()
+        try:
+            theta0 = self.machine.initial
+            assert theta0 is not None
+            if not self._custom_controller:
+                self.controller = self._build_controller(theta0)
+            self.journal_path.parent.mkdir(parents=True, exist_ok=True)
+            self._journal = JournalWriter(
+                self.journal_path, self._header(), overwrite=self._overwrite
+            )
+        except BaseException:
+            self.machine.close()
+            raise
+        self._last_setpoint = theta0.copy()
+        self._started = True
+        self._t_start = self._next_start = time.monotonic()
+        self._event("start", theta0=theta0.tolist(), dry_run=self.dry_run)
+        log.info(
+            "started%s: %s at %s",
+            " (dry run)" if self.dry_run else "",
+            self.config.knob_names,
+            theta0.tolist(),
+        )
+
+    def _event(self, what: str, **fields: Any) -> None:
+        if self._journal is not None:
+            self._journal.event(what, time=_now_iso(), **fields)
+
+    # ----------------------------------------------------------------- step
+    def step(self) -> StepOutcome:
+        """One Safe ES step on the machine (module docstring); paced at ``dt``.
+
+        Raises
+        ------
+        MachineSafetyError
+            A refused proposal (nothing written), a violation
+            (:class:`SafetyViolationError`) or the hard floor (:class:`HardFloorError`,
+            the step is recorded first).
+        BadReadingError, ReadbackError, EPICSError
+            The run cannot go on; call :meth:`close` (which rolls back).
+        """
+        if not self._started:
+            self.start()
+        if self._closed:
+            raise EPICSError(f"this run has stopped ({self.stop_reason}); start a new tuner")
+        cfg = self.config
+        ms = cfg.machine
+        dt = cfg.es.dt
+        # steps on a fixed grid of period dt; a step that starts late (the previous one
+        # took longer than dt, e.g. held) is an overrun and restarts the grid
+        now = time.monotonic()
+        if now <= self._next_start:
+            time.sleep(self._next_start - now)
+            t_begin = self._next_start
+        else:
+            if self._i > 0:
+                self.overruns += 1
+            t_begin = now
+        self._next_start = t_begin + dt
+        i = self._i
+        ctrl = self.controller
+        t_i = float(getattr(ctrl, "t", i * dt))
+        theta = np.array(ctrl.ask(), dtype=float).reshape(-1)
+        state = ctrl.get_state() if hasattr(ctrl, "get_state") else None
+        base = {"step": i, "t": t_i, "proposal": theta.tolist()}
+        try:
+            theta = self.machine.check(theta, previous=self._last_setpoint)
+        except MachineSafetyError as exc:
+            self._event("refused", **base, action="refused", reason=str(exc), written=None)
+            raise
+        timing: dict[str, float] = {}
+        if self.dry_run:
+            written = None
+            readback = self.machine.readbacks().tolist()
+            action = "dry_run"
+        else:
+            # set first: an interrupt during the puts must still lead to the rollback
+            self._wrote = True
+            try:
+                w = self.machine.write(theta, previous=self._last_setpoint)
+            except ReadbackError as exc:
+                self._event(
+                    "readback_failed",
+                    **base,
+                    action="stopped",
+                    reason=str(exc),
+                    written=theta.tolist(),
+                    readback=self.machine.readbacks().tolist(),
+                )
+                raise
+            except EPICSError as exc:
+                self._event(
+                    "write_failed",
+                    **base,
+                    action="stopped",
+                    reason=str(exc),
+                    written=theta.tolist(),
+                )
+                raise
+            self._last_setpoint = theta.copy()
+            written = theta.tolist()
+            readback = w["readback"]
+            timing.update(write=w["write_s"], readback=w["readback_s"])
+            action = "applied"
+        if ms.settle > 0:
+            time.sleep(ms.settle)
+        timing["settle"] = ms.settle
+        holds = 0
+
+        def on_hold(attempt: int, bad: Measured) -> None:
+            nonlocal holds
+            holds = attempt
+            self.holds += 1
+            self._event(
+                "hold",
+                **base,
+                attempt=attempt,
+                action="held",
+                reason=bad.problem,
+                written=written,
+                readback=readback,
+                readings=[r.to_dict() for r in bad.readings],
+            )
+            log.warning("step %d held (%d/%d): %s", i, attempt, ms.max_retries, bad.problem)
+
+        try:
+            meas = self.machine.acquire(on_hold=on_hold)
+        except SafetyViolationError as exc:
+            bad = exc.measured
+            self._event(
+                "violation",
+                **base,
+                action="stopped",
+                reason=bad.violation,
+                written=written,
+                readback=readback,
+                readings=[r.to_dict() for r in bad.readings],
+            )
+            raise SafetyViolationError(f"safety violation at step {i}: {bad.violation}") from exc
+        except BadReadingError as exc:
+            raise BadReadingError(f"step {i}: {exc}") from exc
+        read_s = meas.wait_s
+        timing["read"] = read_s
+        J, h = meas.J, meas.h
+        floor_hit = bool(np.min(h) < cfg.h_floor)
+        info = None
+        if not floor_hit:
+            m = len(cfg.h)
+            info = ctrl.tell(J, h if m > 1 else float(h[0]))
+        timing["total"] = time.monotonic() - t_begin
+        line = self._step_line(i, t_i, theta, state, info, J, h, meas, written, readback)
+        reason = ""
+        if floor_hit:
+            reason = f"h = {h.tolist()} below the hard floor {cfg.h_floor:g}: the run stops"
+        elif holds:
+            reason = f"applied after {holds} held attempt(s)"
+        line.update(action=action, reason=reason, holds=holds, timing=timing)
+        self._journal.append(line)
+        self._i += 1
+        if floor_hit:
+            raise HardFloorError(f"step {i}: {reason}")
+        return StepOutcome(
+            i, t_i, action, theta, J, h, dict(meas.values), list(meas.readings), holds, timing
+        )
+
+    def _step_line(
+        self,
+        i: int,
+        t_i: float,
+        theta: np.ndarray,
+        state: Any,
+        info: Any,
+        J: float,
+        h: np.ndarray,
+        meas: Measured,
+        written: list[float] | None,
+        readback: list[float],
+    ) -> dict[str, Any]:
+        if not hasattr(info, "status"):  # a custom controller's tell returned no StepInfo
+            info = None
+        row = step_row(
+            theta[None, :], np.array([J]), np.asarray(h, dtype=float)[None, :], state, info
+        )
+        line: dict[str, Any] = {"step": i, "t": t_i, "time": _now_iso()}
+        line.update({name: val[0].tolist() for name, val in row.items()})
+        line.update(
+            signals=dict(meas.values),
+            proposal=theta.tolist(),
+            written=written,
+            readback=readback,
+            readings=[r.to_dict() for r in meas.readings],
+        )
+        return line
+
+    # ------------------------------------------------------------ run, stop
+    def run(self, steps: int | None = None, *, on_error: str = "stop") -> Any:
+        """Run ``steps`` steps (default the config's ``[run] steps``), stop, roll back.
+
+        Parameters
+        ----------
+        steps : int, optional
+        on_error : {"stop", "raise"}
+            On a stop condition or error: record it and return (default), or raise it
+            after the rollback and the footer.
+
+        Returns
+        -------
+        cbf_tune.RunResult
+            The journal read back (``result.stop_reason``, ``result.meta["rollback"]``).
+        """
+        n_steps = steps if steps is not None else self.config.steps
+        if n_steps is None or isinstance(n_steps, bool) or int(n_steps) != n_steps or n_steps < 1:
+            raise ConfigError(
+                f"give the number of steps (run(steps=N), --steps N or [run] steps), got "
+                f"{n_steps!r}"
+            )
+        if on_error not in ("stop", "raise"):
+            raise ConfigError(f"on_error must be 'stop' or 'raise', got {on_error!r}")
+        self.start()
+        reason, err, pending = "steps", None, None
+        try:
+            for _ in range(int(n_steps)):
+                self.step()
+        except HardFloorError as exc:
+            reason, err, pending = "h_floor", str(exc), exc
+        except SafetyViolationError as exc:
+            reason, err, pending = "safety_violation", str(exc), exc
+        except BadReadingError as exc:
+            reason, err, pending = "bad_readings", str(exc), exc
+        except ReadbackError as exc:
+            reason, err, pending = "readback", str(exc), exc
+        except MachineSafetyError as exc:
+            reason, err, pending = "refused", str(exc), exc
+        except EPICSError as exc:
+            reason, err, pending = "epics_error", str(exc), exc
+        except CBFTuneError as exc:
+            reason, err, pending = "error", f"{type(exc).__name__}: {exc}", exc
+        except KeyboardInterrupt as exc:
+            reason, err, pending = "interrupted", "interrupted (Ctrl-C or SIGTERM)", exc
+        except Exception as exc:  # a bug or an unexpected library error: stop safely, re-raise
+            self.close(stop_reason="exception", error=f"{type(exc).__name__}: {exc}")
+            raise
+        if err:
+            log.error("run stopped at step %d: %s", self._i, err)
+        self.close(stop_reason=reason, error=err)
+        if pending is not None and on_error == "raise":
+            raise pending
+        return self.result()
+
+    def rollback(self) -> RollbackReport:
+        """Ramp the parameters back to their start values now (journaled)."""
+        if self.dry_run or not self._wrote:
+            init = self.machine.initial
+            rep = RollbackReport(
+                True,
+                [] if init is None else init.tolist(),
+                None,
+                None,
+                0,
+                None,
+                note="nothing was written",
+            )
+            self._event("rollback", ok=True, increments=0, note=rep.note)
+            self.rollback_report = rep
+            return rep
+        rep = self.machine.restore(pause=self.config.es.dt)
+        self.rollback_report = rep
+        self._last_setpoint = None if rep.final is None else np.array(rep.final)
+        self._event(
+            "rollback",
+            ok=rep.ok,
+            target=rep.target,
+            start=rep.start,
+            final=rep.final,
+            increments=rep.increments,
+            error=rep.error,
+        )
+        if rep.ok:
+            log.warning(
+                "rolled back to the start values %s in %d increment(s)", rep.target, rep.increments
+            )
+        else:
+            log.error(
+                "ROLLBACK FAILED (%s): the parameters may not be at their start values; set by "
+                "hand: %s",
+                rep.error,
+                self._by_hand(),
+            )
+        return rep
+
+    def _by_hand(self) -> str:
+        init = self.machine.initial
+        if init is None:
+            return "(unknown)"
+        return ", ".join(f"{p.setpoint} = {v:.6g}" for p, v in zip(self.config.parameters, init))
+
+    def close(self, stop_reason: str = "closed", error: str | None = None) -> None:
+        """Stop: roll back (unless disabled), write the footer, disconnect. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self.stop_reason, self.error = stop_reason, error
+        try:
+            if self._started:
+                if self.rollback_enabled:
+                    self.rollback()
+                elif self._wrote:
+                    self._event("no_rollback", reason="rollback disabled")
+                    log.warning(
+                        "not rolled back (rollback disabled): parameters left at %s",
+                        None if self._last_setpoint is None else self._last_setpoint.tolist(),
+                    )
+                rep = self.rollback_report
+                if rep is None:
+                    rb = "disabled" if self._wrote else "disabled (nothing was written)"
+                elif rep.note:
+                    rb = f"ok ({rep.note})"
+                else:
+                    rb = "ok" if rep.ok else f"FAILED: {rep.error}"
+                if self._journal is not None:
+                    self._journal.close(
+                        stop_reason=stop_reason,
+                        error=error,
+                        steps=self._i,
+                        holds=self.holds,
+                        overruns=self.overruns,
+                        rollback=rb,
+                        rollback_report=None if rep is None else rep.__dict__,
+                        set_by_hand=None if rep is None or rep.ok else self._by_hand(),
+                        wall_time_s=time.monotonic() - self._t_start,
+                        ended=_now_iso(),
+                        theta_hat_final=self._theta_hat_now(),
+                    )
+        finally:
+            self.machine.close()
+
+    def _theta_hat_now(self) -> list[float] | None:
+        th = getattr(self.controller, "theta_hat", None)
+        return None if th is None else np.asarray(th, dtype=float).reshape(-1).tolist()
+
+    def result(self) -> Any:
+        """The journal read back as a :class:`cbf_tune.RunResult`."""
+        from ..runs.records import load_record
+
+        return load_record(self.journal_path)
+
+    @property
+    def steps_done(self) -> int:
+        return self._i
+
+    def __enter__(self) -> MachineTuner:
+        self.start()
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if exc is None:
+            self.close(stop_reason=self.stop_reason or "closed")
+        elif isinstance(exc, KeyboardInterrupt):
+            self.close(stop_reason="interrupted", error="interrupted (Ctrl-C or SIGTERM)")
+        else:
+            self.close(stop_reason="exception", error=f"{exc_type.__name__}: {exc}")
+
+
+def summarize(result: Any) -> str:
+    """A short human summary of a machine run's record."""
+    meta: Mapping[str, Any] = result.meta
+    lines = [
+        f"steps: {result.n_steps} · stop: {result.stop_reason}"
+        + (f" ({meta.get('error')})" if meta.get("error") else "")
+    ]
+    if result.n_steps:
+        J, h = result.J[:, 0], result.h[:, 0]
+        lines.append(
+            f"J: {J[0]:.4g} -> {J[-1]:.4g} · min h {np.nanmin(h):.4g} · last h "
+            f"{np.round(h[-1], 4).tolist()}"
+        )
+    rb = meta.get("rollback", "unknown")
+    lines.append(f"rollback: {rb}")
+    if meta.get("set_by_hand"):
+        lines.append(f"SET BY HAND: {meta['set_by_hand']}")
+    lines.append(f"held attempts: {meta.get('holds', 0)} · overruns: {meta.get('overruns', 0)}")
+    return "\n".join(lines)

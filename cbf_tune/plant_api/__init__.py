@@ -1,0 +1,54 @@
+"""The plant contract: the interface a plant implements, the registry, the conformance checker.
+
+* :mod:`cbf_tune.plant_api.base` — :class:`Plant` (the small Gymnasium-like protocol:
+  ``reset(*, seed)``, ``measure``, optional ``exact``/``envelope``/``optimum``) and
+  :class:`CasadiPlant` (a plant written as one CasADi graph: exact gradients by AD,
+  batching, compiled graphs, IPOPT optima, drift and noise), with the value types
+  (:class:`Knob`, :class:`SignalInfo`, :class:`Measurement`, :class:`Exact`, ...).
+* :mod:`cbf_tune.plant_api.registry` — plants by name (the ``cbf_tune.plants`` entry-point
+  group, or :func:`register_plant`).
+* :mod:`cbf_tune.plant_api.conformance` — :func:`check_plant`: run any plant, yours too,
+  through the checks every plant must pass.
+
+A plant of your own imports only from here (and :mod:`cbf_tune.validation`,
+:mod:`cbf_tune.errors`), as the built-in plants in :mod:`cbf_tune.plants` do.
+"""
+
+from ..core.codegen import compile_function, jit_enabled
+from .base import (
+    CasadiPlant,
+    DriftFn,
+    Envelope,
+    Exact,
+    Knob,
+    LinearDrift,
+    Measurement,
+    Optimum,
+    Plant,
+    SignalInfo,
+    SineDrift,
+)
+from .conformance import ConformanceReport, check_plant
+from .registry import get_plant_class, make_plant, plant_names, register_plant
+
+__all__ = [
+    "CasadiPlant",
+    "ConformanceReport",
+    "DriftFn",
+    "Envelope",
+    "Exact",
+    "Knob",
+    "LinearDrift",
+    "Measurement",
+    "Optimum",
+    "Plant",
+    "SignalInfo",
+    "SineDrift",
+    "check_plant",
+    "compile_function",
+    "get_plant_class",
+    "jit_enabled",
+    "make_plant",
+    "plant_names",
+    "register_plant",
+]

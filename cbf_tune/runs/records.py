@@ -1,0 +1,340 @@
+"""Run records: :class:`RunResult` and its two encodings.
+
+A record holds a run's configuration (enough to replay it), the library and
+dependency versions, and every per-step array of :data:`~cbf_tune.runs.schema.SCHEMA`.
+
+NetCDF (``.nc``, via xarray + h5netcdf)
+    for simulated runs, written once at the end (atomically): a standard
+    self-describing format (ncdump, xarray, netCDF4, MATLAB and most analysis tools
+    read it).
+Journal (``.jsonl``, JSON Lines, :mod:`cbf_tune.runs.journal`)
+    for runs on a real machine, appended and flushed after every step, readable up to
+    the last completed step after any crash.
+
+:func:`load_record` reads both into the same :class:`RunResult`, and
+:func:`journal_to_netcdf` converts a journal.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..errors import RecordError
+from ..filters.base import FilterStatus
+from .journal import Journal, read_journal
+from .schema import FORMAT_VERSION, SCHEMA, SIGNAL_PREFIX, STEP_ARRAYS, _unjson, dumps
+from .summary import EpisodeSummary, RunSummary
+
+if TYPE_CHECKING:
+    from ..plant_api.base import Plant
+
+__all__ = ["RunResult", "journal_to_netcdf", "load_record"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunResult:
+    """Every recorded array of a run, with its config and metadata.
+
+    Arrays have a leading ``step`` axis of length N and an ``episode`` axis of
+    length B (also for one episode): ``theta (N, B, n)``, ``J (N, B)``,
+    ``h (N, B, m)``, ``G_h (N, B, m, n)``, ...; see :data:`cbf_tune.runs.schema.SCHEMA`
+    for every variable and its units. ``theta_hat_final (B, n)`` is θ̂ after the
+    last step. Exact-model arrays are None when not recorded.
+    """
+
+    config: dict[str, Any]
+    knob_names: list[str]
+    constraint_names: list[str]
+    t: np.ndarray
+    theta: np.ndarray
+    theta_hat: np.ndarray
+    J: np.ndarray
+    h: np.ndarray
+    G_J: np.ndarray
+    eta_J: np.ndarray
+    G_h: np.ndarray
+    eta_h: np.ndarray
+    correction: np.ndarray
+    safety_active: np.ndarray
+    filter_status: np.ndarray
+    theta_hat_final: np.ndarray
+    J_exact: np.ndarray | None = None
+    h_exact: np.ndarray | None = None
+    grad_J: np.ndarray | None = None
+    grad_h: np.ndarray | None = None
+    signals: dict[str, np.ndarray] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+    units: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.theta_hat_final.shape[0])
+
+    @property
+    def stop_reason(self) -> str:
+        return str(self.meta.get("stop_reason", ""))
+
+    @property
+    def error(self) -> str | None:
+        return self.meta.get("error")
+
+    # ---------------------------------------------------------- summaries
+    def summary(self, plant: Plant | None = None, *, optimum: bool = False) -> RunSummary:
+        """Per-episode start/end J and h, min h, unsafe steps; with ``optimum`` and a
+        model plant, the distance of the final θ̂ to IPOPT's constrained optimum from the
+        episode's start."""
+        N, B = self.J.shape
+        hmin_step = self.h.min(axis=2) if self.h.size else np.zeros((N, B))
+        eps = []
+        for b in range(B):
+            dist = None
+            if optimum and plant is not None and plant.has_exact and N:
+                try:
+                    opt = plant.optimum(self.theta_hat[0, b], constrained=True)
+                    if opt.success:
+                        dist = float(np.linalg.norm(self.theta_hat_final[b] - opt.theta))
+                except Exception as exc:  # IPOPT trouble: report no distance
+                    log.warning("optimum of episode %d failed: %s", b, exc)
+            eps.append(
+                EpisodeSummary(
+                    episode=b,
+                    J_start=float(self.J[0, b]) if N else math.nan,
+                    J_end=float(self.J[-1, b]) if N else math.nan,
+                    h_start=float(hmin_step[0, b]) if N else math.nan,
+                    h_end=float(hmin_step[-1, b]) if N else math.nan,
+                    h_min=float(hmin_step[:, b].min()) if N else math.nan,
+                    steps_unsafe=int((hmin_step[:, b] < 0).sum()),
+                    dist_to_optimum=dist,
+                    steps_relaxed=int((self.filter_status[:, b] == FilterStatus.RELAXED).sum()),
+                    steps_held=int((self.filter_status[:, b] == FilterStatus.HELD).sum()),
+                )
+            )
+        return RunSummary(
+            plant=str(self.config.get("plant", "")),
+            algo=str(self.config.get("algo", "")),
+            steps=N,
+            stop_reason=self.stop_reason,
+            episodes=eps,
+            wall_time_s=float(self.meta.get("wall_time_s", 0.0)),
+            error=self.error,
+        )
+
+    # ------------------------------------------------------------ xarray
+    def _arrays(self) -> dict[str, np.ndarray]:
+        out = {}
+        for name in STEP_ARRAYS:
+            val = getattr(self, name)
+            if val is not None:
+                out[name] = val
+        return out
+
+    def to_xarray(self):
+        """The record as an ``xarray.Dataset`` (dims step, episode, knob, constraint)."""
+        import xarray as xr
+
+        N, B = self.J.shape
+        coords = {
+            "step": np.arange(N),
+            "episode": np.arange(B),
+            "knob": list(self.knob_names),
+            "constraint": list(self.constraint_names),
+        }
+        data_vars = {
+            "t": (("step",), self.t, {"units": "s", "description": SCHEMA["t"].description})
+        }
+        for name, arr in self._arrays().items():
+            spec = SCHEMA[name]
+            data_vars[name] = (
+                ("step", *spec.dims),
+                arr,
+                {"units": self.units.get(name, spec.units), "description": spec.description},
+            )
+        for sname, arr in self.signals.items():
+            data_vars[SIGNAL_PREFIX + sname] = (
+                ("step", "episode"),
+                arr,
+                {
+                    "units": self.units.get(SIGNAL_PREFIX + sname, ""),
+                    "description": f"plant signal {sname}",
+                },
+            )
+        final = SCHEMA["theta_hat_final"]
+        data_vars["theta_hat_final"] = (
+            final.dims,
+            self.theta_hat_final,
+            {"units": self.units.get("theta_hat", final.units), "description": final.description},
+        )
+        attrs = {
+            "title": "cbf_tune run record: "
+            f"{self.config.get('plant', '')} / {self.config.get('algo', '')}",
+            "format": "cbf_tune run record",
+            "format_version": FORMAT_VERSION,
+            "config_json": dumps(self.config),
+            "meta_json": dumps(self.meta),
+            "units_json": dumps(self.units),
+        }
+        return xr.Dataset(data_vars, coords=coords, attrs=attrs)
+
+    @classmethod
+    def from_xarray(cls, ds) -> RunResult:
+
+        def get(name):
+            return ds[name].values if name in ds.variables else None
+
+        signals = {
+            str(v)[len(SIGNAL_PREFIX) :]: ds[v].values
+            for v in ds.data_vars
+            if str(v).startswith(SIGNAL_PREFIX)
+        }
+        return cls(
+            config=_unjson(json.loads(ds.attrs.get("config_json", "{}"))),
+            knob_names=[str(k) for k in ds["knob"].values],
+            constraint_names=[str(k) for k in ds["constraint"].values],
+            t=ds["t"].values,
+            theta_hat_final=ds["theta_hat_final"].values,
+            signals=signals,
+            meta=_unjson(json.loads(ds.attrs.get("meta_json", "{}"))),
+            units=_unjson(json.loads(ds.attrs.get("units_json", "{}"))),
+            **{name: get(name) for name in STEP_ARRAYS},
+        )
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write a NetCDF record (atomically: a complete file or none)."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".part")
+        try:
+            self.to_xarray().to_netcdf(tmp, engine="h5netcdf")
+            os.replace(tmp, path)
+        except (OSError, ValueError, ImportError) as exc:
+            tmp.unlink(missing_ok=True)
+            raise RecordError(f"cannot write record {path}: {exc}") from exc
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> RunResult:
+        """Read a NetCDF record written by :meth:`save`."""
+        import xarray as xr
+
+        try:
+            with xr.open_dataset(path, engine="h5netcdf") as ds:
+                ds.load()
+                if ds.attrs.get("format") != "cbf_tune run record":
+                    raise RecordError(f"{path} is not a cbf_tune run record")
+                return cls.from_xarray(ds)
+        except (OSError, ValueError, KeyError, ImportError) as exc:
+            raise RecordError(f"cannot read record {path}: {exc}") from exc
+
+    @classmethod
+    def from_journal(cls, journal: Journal) -> RunResult:
+        """Assemble a result from a machine-run journal (:func:`~.journal.read_journal`)."""
+        hd = journal.header
+        knobs, cons = hd["knob"], hd["constraint"]
+        n, m = len(knobs), len(cons)
+        steps = journal.steps
+        N = len(steps)
+
+        def stack(name: str) -> np.ndarray:
+            spec = SCHEMA[name]
+            shape = tuple({"knob": n, "constraint": m}[d] for d in spec.dims[1:])
+            dtype = np.dtype(spec.dtype)
+            arr = np.full((N, 1, *shape), np.nan if dtype.kind == "f" else 0, dtype=dtype)
+            for i, s in enumerate(steps):
+                if s.get(name) is not None:
+                    arr[i, 0] = np.asarray(s[name], dtype=dtype).reshape(shape)
+            return arr
+
+        sig_names = hd.get("signals", [])
+        signals = {
+            nm: np.array([[float(s.get("signals", {}).get(nm, np.nan))] for s in steps]).reshape(
+                N, 1
+            )
+            for nm in sig_names
+        }
+        # θ̂ after the last step is in the footer; a journal cut short (no footer) ends
+        # at the θ̂ of its last completed step, or at the start if it has none
+        final = np.asarray(hd.get("theta0", [np.nan] * n), dtype=float)[None]
+        if journal.footer and journal.footer.get("theta_hat_final") is not None:
+            final = np.asarray(journal.footer["theta_hat_final"], dtype=float).reshape(1, n)
+        elif steps and steps[-1].get("theta_hat") is not None:
+            final = np.asarray(steps[-1]["theta_hat"], dtype=float).reshape(1, n)
+        meta = dict(hd.get("meta", {}))
+        meta["events"] = journal.events
+        meta["torn_tail"] = journal.torn_tail
+        if journal.footer:
+            meta.update(journal.footer)
+        else:
+            meta.setdefault("stop_reason", "interrupted (no footer: the run did not finish)")
+        return cls(
+            config=hd.get("config", {}),
+            knob_names=list(knobs),
+            constraint_names=list(cons),
+            t=np.array([s.get("t", np.nan) for s in steps], dtype=float),
+            **{name: stack(name) for name in STEP_ARRAYS if not SCHEMA[name].optional},
+            theta_hat_final=final,
+            signals=signals,
+            meta=meta,
+            units=hd.get("units", {}),
+        )
+
+    def to_pandas(self):
+        """A long table: one row per (step, episode); vector variables as one column each."""
+        import pandas as pd
+
+        N, B = self.J.shape
+        cols: dict[str, np.ndarray] = {
+            "step": np.repeat(np.arange(N), B),
+            "episode": np.tile(np.arange(B), N),
+            "t": np.repeat(self.t, B),
+        }
+        for name, arr in self._arrays().items():
+            spec = SCHEMA[name]
+            flat = arr.reshape(N * B, -1)
+            labels = _labels(spec.dims[1:], self.knob_names, self.constraint_names)
+            if not labels:
+                cols[name] = flat[:, 0]
+            else:
+                for j, lab in enumerate(labels):
+                    cols[f"{name}[{lab}]"] = flat[:, j]
+        for sname, arr in self.signals.items():
+            cols[sname] = arr.reshape(-1)
+        return pd.DataFrame(cols).set_index(["step", "episode"])
+
+
+def _labels(dims: Sequence[str], knobs: list[str], cons: list[str]) -> list[str]:
+    if not dims:
+        return []
+    lists = [knobs if d == "knob" else cons for d in dims]
+    if len(lists) == 1:
+        return list(lists[0])
+    return [f"{a},{b}" for a in lists[0] for b in lists[1]]
+
+
+def load_record(path: str | os.PathLike):
+    """Load a run record (``.nc`` or ``.jsonl``) as a :class:`RunResult`."""
+    path = Path(path)
+    if not path.exists():
+        raise RecordError(f"no record at {path}")
+    if path.suffix == ".jsonl":
+        return RunResult.from_journal(read_journal(path))
+    return RunResult.load(path)
+
+
+def journal_to_netcdf(journal: str | os.PathLike, out: str | os.PathLike) -> Path:
+    """Convert a machine-run journal into a NetCDF record with the same schema."""
+    res = load_record(journal)
+    return res.save(out)

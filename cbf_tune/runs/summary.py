@@ -1,0 +1,95 @@
+"""Summaries of a run: per-episode start and end values, the minimum h, QP steps relaxed or held.
+
+:meth:`cbf_tune.runs.records.RunResult.summary` builds a :class:`RunSummary`; ``str()`` of it
+is the table ``cbf-tune run`` prints, :meth:`RunSummary.to_pandas` a DataFrame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["EpisodeSummary", "RunSummary"]
+
+
+@dataclass
+class EpisodeSummary:
+    episode: int
+    J_start: float
+    J_end: float
+    h_start: float
+    h_end: float
+    h_min: float
+    steps_unsafe: int
+    dist_to_optimum: float | None = None
+    steps_relaxed: int = 0
+    steps_held: int = 0
+
+
+@dataclass
+class RunSummary:
+    """Start and end J, h, the minimum h over the run, unsafe steps, distance to θ*."""
+
+    plant: str
+    algo: str
+    steps: int
+    stop_reason: str
+    episodes: list[EpisodeSummary]
+    wall_time_s: float
+    error: str | None = None
+
+    def to_pandas(self):
+        import pandas as pd
+
+        return pd.DataFrame([dataclasses.asdict(e) for e in self.episodes]).set_index("episode")
+
+    def aggregate(self) -> dict[str, float]:
+        """Batch aggregates: median end J, worst min h, episodes ending safe."""
+        hmin = np.array([e.h_min for e in self.episodes])
+        hend = np.array([e.h_end for e in self.episodes])
+        jend = np.array([e.J_end for e in self.episodes])
+        return {
+            "median_J_end": float(np.median(jend)),
+            "worst_h_min": float(hmin.min()),
+            "ending_safe": int((hend >= 0).sum()),
+            "ending_safe_2pct": int((hend >= -0.02).sum()),
+            "episodes": len(self.episodes),
+        }
+
+    def __str__(self) -> str:
+        lines = [
+            f"{self.plant} · {self.algo} · {self.steps} steps · stop: {self.stop_reason}"
+            f" · {self.wall_time_s:.2f} s"
+        ]
+        if self.error:
+            lines.append(f"error: {self.error}")
+        head = (
+            f"{'ep':>3} {'J start':>11} {'J end':>11} {'h start':>9} {'h end':>9} "
+            f"{'min h':>9} {'h<0':>5} {'|θ̂−θ*|':>9}"
+        )
+        lines.append(head)
+        for e in self.episodes[:20]:
+            d = "" if e.dist_to_optimum is None else f"{e.dist_to_optimum:9.4f}"
+            lines.append(
+                f"{e.episode:>3} {e.J_start:11.4g} {e.J_end:11.4g} {e.h_start:9.4f} "
+                f"{e.h_end:9.4f} {e.h_min:9.4f} {e.steps_unsafe:5d} {d}"
+            )
+        if len(self.episodes) > 20:
+            lines.append(f"... {len(self.episodes) - 20} more episodes")
+        relaxed = sum(e.steps_relaxed for e in self.episodes)
+        held = sum(e.steps_held for e in self.episodes)
+        if relaxed or held:
+            lines.append(
+                f"safety QP: {relaxed} step(s) relaxed (infeasible: slack used), {held} held "
+                f"(no admissible step: θ̂ kept); see filter_status in the record"
+            )
+        if len(self.episodes) > 1:
+            agg = self.aggregate()
+            lines.append(
+                f"median J end {agg['median_J_end']:.4g} · worst min h {agg['worst_h_min']:.4f} · "
+                f"ending safe {agg['ending_safe']}/{agg['episodes']} "
+                f"(h >= -0.02: {agg['ending_safe_2pct']})"
+            )
+        return "\n".join(lines)
