@@ -6,12 +6,35 @@ value, the expected form and the fix.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import difflib
+import math
+import tomllib
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
 
-from .errors import NonFiniteError, ParameterError, ShapeError, UnknownOptionError
+from .errors import (
+    CBFTuneError,
+    ConfigError,
+    NonFiniteError,
+    ParameterError,
+    ShapeError,
+    UnknownOptionError,
+)
+
+__all__ = [
+    "as_float_array",
+    "finite_array",
+    "integer",
+    "number",
+    "parse_pairs",
+    "parse_value",
+    "positive",
+    "reject_unknown",
+    "require_finite",
+    "theta_batch",
+]
 
 
 def _short(value: Any, limit: int = 80) -> str:
@@ -66,6 +89,57 @@ def positive(name: str, value: Any, *, allow_zero: bool = False, hint: str = "")
     return x
 
 
+def number(
+    name: str,
+    value: Any,
+    *,
+    positive: bool = False,
+    nonneg: bool = False,
+    allow_inf: bool = False,
+    fix: str = "",
+    error: type[CBFTuneError] = ParameterError,
+) -> float:
+    """``value`` as a float: a real number (not a bool or a string), finite unless
+    ``allow_inf``, and > 0 (``positive``) or >= 0 (``nonneg``) if asked.
+
+    Raises ``error`` (default :class:`ParameterError`) naming ``name``, the value and ``fix``.
+    """
+    tail = f"; {fix}" if fix else ""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise error(f"{name} must be a number, got {_short(value)}{tail}")
+    x = float(value)
+    if math.isnan(x) or (math.isinf(x) and not allow_inf):
+        raise error(f"{name} must be finite, got {_short(value)}{tail}")
+    if positive and not x > 0:
+        raise error(f"{name} must be > 0, got {_short(value)}{tail}")
+    if nonneg and not x >= 0:
+        raise error(f"{name} must be >= 0, got {_short(value)}{tail}")
+    return x
+
+
+def integer(
+    name: str,
+    value: Any,
+    *,
+    minimum: int | None = None,
+    fix: str = "",
+    error: type[CBFTuneError] = ParameterError,
+) -> int:
+    """``value`` as an int: an integer (an integral float such as 3.0 is accepted; a bool,
+    a string, NaN/inf or 2.5 is not), at least ``minimum`` if given.
+
+    Raises ``error`` (default :class:`ParameterError`) naming ``name``, the value and ``fix``.
+    """
+    tail = f"; {fix}" if fix else ""
+    what = "an integer" if minimum is None else f"an integer >= {minimum}"
+    ok = not isinstance(value, bool) and isinstance(value, int | float | np.integer | np.floating)
+    if ok and isinstance(value, float | np.floating):
+        ok = math.isfinite(value) and float(value).is_integer()
+    if not ok or (minimum is not None and value < minimum):
+        raise error(f"{name} must be {what}, got {_short(value)}{tail}")
+    return int(value)
+
+
 def theta_batch(name: str, theta: Any, n: int) -> tuple[np.ndarray, bool]:
     """Return ``theta`` as a C-contiguous ``(B, n)`` array and whether it was batched.
 
@@ -85,12 +159,46 @@ def theta_batch(name: str, theta: Any, n: int) -> tuple[np.ndarray, bool]:
     return np.ascontiguousarray(out), batched
 
 
-def reject_unknown(kind: str, given: Iterable[str], valid: Iterable[str]) -> None:
-    """Raise :class:`UnknownOptionError` listing the valid names if any key is unknown."""
+def reject_unknown(
+    kind: str,
+    given: Iterable[str],
+    valid: Iterable[str],
+    *,
+    error: type[CBFTuneError] = UnknownOptionError,
+) -> None:
+    """Raise ``error`` (default :class:`UnknownOptionError`) if any key is unknown, naming
+    each with the closest valid name (“did you mean …?”) and listing the valid ones."""
     valid = list(valid)
     unknown = [k for k in given if k not in valid]
     if unknown:
-        raise UnknownOptionError(
-            f"unknown {kind} {', '.join(repr(u) for u in unknown)}; "
-            f"valid {kind}s are: {', '.join(valid)}"
-        )
+        hints = []
+        for k in unknown:
+            close = difflib.get_close_matches(str(k), [str(v) for v in valid], n=1)
+            hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+        raise error(f"unknown {kind} {', '.join(hints)}; valid {kind}s are: {', '.join(valid)}")
+
+
+def parse_value(text: str) -> Any:
+    """A ``KEY=VALUE`` value read as TOML (numbers, lists, booleans, quoted strings), else
+    the text itself as a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parse_pairs(items: Sequence[str] | None, what: str) -> dict[str, Any]:
+    """``["k=0.04", "omegas=[5,7]"]`` → ``{"k": 0.04, "omegas": [5, 7]}``.
+
+    Raises :class:`~cbf_tune.errors.ConfigError` naming the option ``what`` for an item
+    without ``=``.
+    """
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError(
+                f"{what} takes KEY=VALUE (e.g. k=0.04 or omegas=[5,7,11,13]), got {item!r}"
+            )
+        key, val = item.split("=", 1)
+        out[key.strip()] = parse_value(val.strip())
+    return out

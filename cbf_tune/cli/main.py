@@ -21,6 +21,7 @@ from .._version import __version__
 from ..comparisons.cli import add_reproduce_command
 from ..epics.cli import add_epics_commands
 from ..errors import CBFTuneError, ConfigError
+from ..validation import parse_pairs
 
 log = logging.getLogger("cbf_tune.cli")
 
@@ -29,26 +30,6 @@ EXIT_OK, EXIT_RUN_ERROR, EXIT_USAGE = 0, 1, 2
 
 class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
     pass
-
-
-def _parse_value(text: str) -> Any:
-    """A --set value as TOML (numbers, lists, booleans, strings in quotes), else a string."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
-def _pairs(items: Sequence[str] | None, what: str) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ConfigError(
-                f"{what} takes KEY=VALUE (e.g. k=0.04 or omegas=[5,7,11,13]), got {item!r}"
-            )
-        key, val = item.split("=", 1)
-        out[key.strip()] = _parse_value(val.strip())
-    return out
 
 
 # ------------------------------------------------------------------ commands
@@ -102,13 +83,13 @@ def _config_from_args(args: argparse.Namespace):
     if args.no_exact:
         base["record_exact"] = False
     params = dict(base.get("params", {}))
-    params.update(_pairs(args.set, "--set"))
+    params.update(parse_pairs(args.set, "--set"))
     base["params"] = params
     popts = dict(base.get("plant_options", {}))
-    popts.update(_pairs(args.option, "--option"))
+    popts.update(parse_pairs(args.option, "--option"))
     base["plant_options"] = popts
     fopts = dict(base.get("filter_options", {}))
-    fopts.update(_pairs(args.filter_option, "--filter-option"))
+    fopts.update(parse_pairs(args.filter_option, "--filter-option"))
     base["filter_options"] = fopts
     if "plant" not in base:
         raise ConfigError("name a plant (cbf-tune run PLANT) or set plant in the config file")
@@ -172,7 +153,7 @@ def cmd_teach(args: argparse.Namespace) -> int:
 
     plant = make_plant(args.plant)
     results = {}
-    params = _pairs(args.set, "--set")
+    params = parse_pairs(args.set, "--set")
     for algo, label in (("safe", "Safe ES"), ("classical", "Classical ES")):
         results[label] = run(
             RunConfig(plant=args.plant, algo=algo, params=params, steps=args.steps,

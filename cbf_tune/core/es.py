@@ -51,7 +51,7 @@ import numpy as np
 from ..errors import ParameterError, ShapeError
 from ..filters.base import FilterResult, FilterStatus, SafetyFilter
 from ..filters.closed_form import ClosedFormFilter
-from ..validation import as_float_array, finite_array, require_finite
+from ..validation import as_float_array, finite_array, integer, require_finite
 from .kernel import StepKernel
 from .params import ESParams
 
@@ -138,13 +138,9 @@ class _ESBase:
         self._a = params.amplitudes(self.n)
         self._w = params.frequencies(self.n)
         self._theta0 = np.ascontiguousarray(th, dtype=float).copy()
-        if n_constraints is not None and (
-            isinstance(n_constraints, bool)
-            or int(n_constraints) != n_constraints
-            or n_constraints < 1
-        ):
-            raise ParameterError(f"n_constraints must be an integer >= 1, got {n_constraints!r}")
-        self._m: int | None = None if n_constraints is None else int(n_constraints)
+        self._m: int | None = (
+            None if n_constraints is None else integer("n_constraints", n_constraints, minimum=1)
+        )
         self._i = 0
         self._kernel: StepKernel | None = None
         self._m_plus = params.m_plus

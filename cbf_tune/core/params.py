@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import CBFTuneWarning, ParameterError
-from ..validation import positive, reject_unknown
+from ..validation import integer, positive, reject_unknown
 
 __all__ = ["ESParams"]
 
@@ -99,13 +99,7 @@ class ESParams:
         set_(self, "omegas", om)
         set_(self, "c", positive("c", self.c))
         set_(self, "m_plus", positive("m_plus", self.m_plus))
-        if (
-            isinstance(self.warmup_steps, bool)
-            or int(self.warmup_steps) != self.warmup_steps
-            or self.warmup_steps < 0
-        ):
-            raise ParameterError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
-        set_(self, "warmup_steps", int(self.warmup_steps))
+        set_(self, "warmup_steps", integer("warmup_steps", self.warmup_steps, minimum=0))
         set_(self, "penalty", positive("penalty", self.penalty, allow_zero=True))
         wdt = max(om) * self.dt
         if wdt >= math.pi:

@@ -75,6 +75,7 @@ import numpy as np
 
 from ..core.params import ESParams
 from ..errors import CBFTuneError, ConfigError
+from ..validation import integer, number, reject_unknown
 
 __all__ = [
     "Expression",
@@ -415,44 +416,15 @@ _RUN_KEYS = {"steps"}
 
 
 def _unknown(where: str, table: Mapping[str, Any], valid: set[str] | Sequence[str]) -> None:
-    extra = sorted(set(table) - set(valid))
-    if extra:
-        import difflib
-
-        hints = []
-        for k in extra:
-            close = difflib.get_close_matches(k, list(valid), n=1)
-            hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
-        raise ConfigError(
-            f"unknown key(s) in {where}: {', '.join(hints)}; valid keys: {', '.join(sorted(valid))}"
-        )
+    reject_unknown(f"key in {where}", table, sorted(valid), error=ConfigError)
 
 
-def _number(
-    where: str,
-    value: Any,
-    *,
-    positive: bool = False,
-    nonneg: bool = False,
-    allow_inf: bool = False,
-    fix: str = "",
-) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{where} must be a number, got {value!r}" + (f"; {fix}" if fix else ""))
-    x = float(value)
-    if math.isnan(x) or (math.isinf(x) and not allow_inf):
-        raise ConfigError(f"{where} must be finite, got {value!r}")
-    if positive and not x > 0:
-        raise ConfigError(f"{where} must be > 0, got {value!r}" + (f"; {fix}" if fix else ""))
-    if nonneg and not x >= 0:
-        raise ConfigError(f"{where} must be >= 0, got {value!r}" + (f"; {fix}" if fix else ""))
-    return x
+def _number(where: str, value: Any, **kw: Any) -> float:
+    return number(where, value, error=ConfigError, **kw)
 
 
 def _integer(where: str, value: Any, *, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ConfigError(f"{where} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+    return integer(where, value, minimum=minimum, error=ConfigError)
 
 
 def _pv_name(where: str, value: Any, prefix: str) -> str:

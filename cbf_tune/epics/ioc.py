@@ -79,6 +79,7 @@ from typing import IO, Any
 import numpy as np
 
 from ..errors import CBFTuneError, ConfigError
+from ..validation import parse_pairs
 
 __all__ = [
     "FAULTS",
@@ -541,21 +542,6 @@ def run_ioc(
         ioc.close()
 
 
-def _pairs(items: Sequence[str] | None, what: str) -> dict[str, Any]:
-    import tomllib
-
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ConfigError(f"{what} takes KEY=VALUE, got {item!r}")
-        key, val = item.split("=", 1)
-        try:
-            out[key.strip()] = tomllib.loads(f"v = {val.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key.strip()] = val.strip()
-    return out
-
-
 IOC_EPILOG = """examples:
   cbf-tune ioc steering                               (loopback, port 5064, scan 0.1 s)
   cbf-tune ioc steering --port 5070 --scan 0.02 --write-log ioc-writes.jsonl
@@ -625,12 +611,12 @@ def ioc_from_args(args: argparse.Namespace) -> PlantIOC:
         args.plant,
         prefix=args.prefix,
         scan=args.scan,
-        plant_options=_pairs(args.option, "--option"),
-        initial=_numbers(_pairs(args.set, "--set"), "--set"),
+        plant_options=parse_pairs(args.option, "--option"),
+        initial=_numbers(parse_pairs(args.set, "--set"), "--set"),
         seed=args.seed,
         write_log=args.write_log,
         readback_delay=args.readback_delay,
-        aliases={k: str(v) for k, v in _pairs(args.alias, "--alias").items()},
+        aliases={k: str(v) for k, v in parse_pairs(args.alias, "--alias").items()},
     )
 
 

@@ -68,6 +68,7 @@ from ..errors import (
     SafetyViolationError,
 )
 from ..runs.schema import step_row
+from ..validation import integer
 from .client import Machine, Measured, Reading, RollbackReport
 from .config import MachineConfig
 
@@ -472,11 +473,13 @@ class MachineTuner:
             The journal read back (``result.stop_reason``, ``result.meta["rollback"]``).
         """
         n_steps = steps if steps is not None else self.config.steps
-        if n_steps is None or isinstance(n_steps, bool) or int(n_steps) != n_steps or n_steps < 1:
-            raise ConfigError(
-                f"give the number of steps (run(steps=N), --steps N or [run] steps), got "
-                f"{n_steps!r}"
-            )
+        n_steps = integer(
+            "the number of steps",
+            n_steps,
+            minimum=1,
+            fix="give it as run(steps=N), --steps N or [run] steps",
+            error=ConfigError,
+        )
         if on_error not in ("stop", "raise"):
             raise ConfigError(f"on_error must be 'stop' or 'raise', got {on_error!r}")
         self.start()

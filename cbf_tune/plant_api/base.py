@@ -36,7 +36,7 @@ import numpy as np
 
 from ..core.codegen import compile_function
 from ..errors import BoundsError, ParameterError, PlantError, ShapeError
-from ..validation import finite_array, positive, theta_batch
+from ..validation import finite_array, integer, positive, theta_batch
 
 __all__ = [
     "CasadiPlant",
@@ -561,9 +561,7 @@ class CasadiPlant(Plant):
                 f"noise_h must be a non-negative float or {self.m} values, got {noise_h!r}"
             )
         self.noise_h = np.broadcast_to(nh, (self.m,)).astype(float)
-        if int(n_average) != n_average or n_average < 1:
-            raise ParameterError(f"n_average must be an integer >= 1, got {n_average!r}")
-        self.n_average = int(n_average)
+        self.n_average = integer("n_average", n_average, minimum=1)
 
     # -------------------------------------------------------------- subclasses
     @property

@@ -37,7 +37,7 @@ from ..errors import CBFTuneError, ConfigError, ParameterError, RecordError, Unk
 from ..filters import make_filter
 from ..plant_api.base import Plant
 from ..plant_api.registry import make_plant
-from ..validation import reject_unknown
+from ..validation import integer, reject_unknown
 from .records import RunResult
 from .schema import SIGNAL_PREFIX, allocate, step_row, versions
 
@@ -141,17 +141,9 @@ class RunConfig:
             )
         if self.start not in ("default", "random"):
             raise ConfigError(f"start must be 'default' or 'random', got {self.start!r}")
-        if (
-            isinstance(self.episodes, bool)
-            or int(self.episodes) != self.episodes
-            or self.episodes < 1
-        ):
-            raise ConfigError(f"episodes must be an integer >= 1, got {self.episodes!r}")
-        self.episodes = int(self.episodes)
+        self.episodes = integer("episodes", self.episodes, minimum=1, error=ConfigError)
         if self.steps is not None:
-            if isinstance(self.steps, bool) or int(self.steps) != self.steps or self.steps < 1:
-                raise ConfigError(f"steps must be an integer >= 1, got {self.steps!r}")
-            self.steps = int(self.steps)
+            self.steps = integer("steps", self.steps, minimum=1, error=ConfigError)
         if not (isinstance(self.spread, (int, float)) and 0 <= self.spread < 1):
             raise ConfigError(f"spread must be a number in [0, 1), got {self.spread!r}")
         if self.algo == "penalty" and not float(self.params.get("penalty", 0)) > 0:
@@ -285,9 +277,7 @@ def tune(
     config : mapping, optional
         Stored in the result (a :class:`RunConfig`'s dict makes it replayable).
     """
-    if isinstance(steps, bool) or int(steps) != steps or steps < 1:
-        raise ParameterError(f"steps must be an integer >= 1, got {steps!r}")
-    steps = int(steps)
+    steps = integer("steps", steps, minimum=1)
     B, n, m = controller.B, controller.n, plant.m
     if n != plant.n:
         raise ParameterError(f"controller has {n} parameters, plant {plant.name!r} has {plant.n}")

@@ -1,4 +1,5 @@
-"""Plain numpy/scipy baseline of the LEBT surrogate (:mod:`cbf_tune.plants.lebt`), written independently.
+"""Plain numpy/scipy baseline of the LEBT surrogate (:mod:`cbf_tune.plants.lebt`), written
+independently.
 
 The same model — 750 keV H⁻, 15 mA, rms envelope equations with space charge from TBDB02 to
 the DTL entrance, the HPSim lattice, the Gaussian-core-plus-halo transmission at the

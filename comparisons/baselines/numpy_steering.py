@@ -1,7 +1,9 @@
-"""Plain-numpy reference of the LEBT steering model (``plants/steering.py``), written independently.
+"""Plain-numpy reference of the LEBT steering model (``plants/steering.py``), written
+independently.
 
-Same physics and numbers as :class:`cbf_tune.plants.steering.SteeringPlant` (data sheet, section "LEBT
-steering"; see that module's docstring), computed differently so that an agreement checks both:
+Same physics and numbers as :class:`cbf_tune.plants.steering.SteeringPlant` (data sheet,
+section "LEBT steering"; see that module's docstring), computed differently so that an
+agreement checks both:
 
 * SI units throughout (m, rad, A) where the plant works in mm, mrad and mA;
 * the constants are typed in again here from the data sheet, not imported from the plant;

@@ -1,16 +1,18 @@
 r"""LEBT steering: recovery from a detuned start (paper, "Experimental LEBT Tuning").
 
-The paper's in-hardware demonstration, on the surrogate of :mod:`cbf_tune.plants.steering`: the three
-LEBT steerers start at the manual optimum (the model's constrained optimum, I_b ≈ −1.8 mA with
-I_c = −0.5 mA on the barrier), are detuned, and Safe ES with the paper's parameters (dt =
-0.359 s, a = 0.1, k = 0.03, ω_f = 1, ω = 1, 1.375, 1.75, c = 1, M⁺ = 1e4, warm-up 35 steps)
-and the paper's 10-point averaged noisy measurements must bring them back. The paper reports
+The paper's in-hardware demonstration, on the surrogate of :mod:`cbf_tune.plants.steering`:
+the three LEBT steerers start at the manual optimum (the model's constrained optimum, I_b ≈
+−1.8 mA with I_c = −0.5 mA on the barrier), are detuned, and Safe ES with the paper's
+parameters (dt = 0.359 s, a = 0.1, k = 0.03, ω_f = 1, ω = 1, 1.375, 1.75, c = 1, M⁺ = 1e4,
+warm-up 35 steps) and the paper's 10-point averaged noisy measurements must bring them back.
+The paper reports
 I_b recovered to −1.8 mA with I_c near −0.5 mA within about 100 steps.
 
 Detuning
 --------
-From the minimum-norm optimal setting u* (:meth:`cbf_tune.plants.steering.SteeringPlant.min_norm_setting`
-at the constrained optimal centroid), one steerer, TBSM502P01, is moved by a fixed offset of
+From the minimum-norm optimal setting u*
+(:meth:`cbf_tune.plants.steering.SteeringPlant.min_norm_setting` at the constrained optimal
+centroid), one steerer, TBSM502P01, is moved by a fixed offset of
 ±0.5 mrad (±0.1 data-sheet unit):
 
 * ``unsafe`` (+0.5 mrad): |I_b| falls and |I_c| rises past 0.5 mA (h < 0), the paper's
