@@ -590,6 +590,8 @@ class LEBTPlant(CasadiPlant):
     """
 
     name: ClassVar[str] = "lebt"
+    #: Model version (see :attr:`cbf_tune.Plant.version`): change it when the model changes.
+    version: ClassVar[str] = "1"
     title: ClassVar[str] = (
         "LANSCE 750 keV H⁻ LEBT, 6 quads, rms envelope with space charge (surrogate of HPSim)"
     )

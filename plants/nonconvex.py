@@ -72,6 +72,8 @@ class NonconvexPlant(CasadiPlant):
     """Quadratic cost, disc obstacle ‖θ‖ ≥ 1 around the goal; optimum (1, 0) in closed form."""
 
     name: ClassVar[str] = "nonconvex"
+    #: Model version (see :attr:`cbf_tune.Plant.version`): change it when the model changes.
+    version: ClassVar[str] = "1"
     title: ClassVar[str] = "teaching: quadratic cost, goal inside a forbidden disc (non-convex)"
     #: Teaching parameters (chosen by the lead; the paper has none for this problem): as for
     #: the quadratic plant, a = 0.05, ω = (7, 11) rad/s, dt = 0.01 s, ω_f = 2 rad/s,

@@ -390,6 +390,8 @@ class PRadPlant(CasadiPlant):
     """
 
     name: ClassVar[str] = "prad"
+    #: Model version (see :attr:`cbf_tune.Plant.version`): change it when the model changes.
+    version: ClassVar[str] = "1"
     title: ClassVar[str] = "pRad Line C (800 MeV p): 4 quads, 2.5 cm spot, beam remaining ≥ 80 %"
     es_defaults: ClassVar[dict[str, Any]] = {
         "dt": 0.012,

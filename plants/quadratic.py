@@ -44,6 +44,8 @@ class QuadraticPlant(CasadiPlant):
     """Quadratic cost, linear barrier; constrained optimum (0.5, 0.5) in closed form."""
 
     name: ClassVar[str] = "quadratic"
+    #: Model version (see :attr:`cbf_tune.Plant.version`): change it when the model changes.
+    version: ClassVar[str] = "1"
     title: ClassVar[str] = "teaching: quadratic cost, linear barrier θ₁ + θ₂ ≤ 1"
     #: Teaching parameters (no paper values exist for this problem): a = 0.05 dither on a
     #: problem of unit scale; ω = 7, 11 rad/s with dt = 0.01 s (ω·dt ≤ 0.11, ≥ 57 samples

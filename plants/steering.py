@@ -334,6 +334,8 @@ class SteeringPlant(CasadiPlant):
     """
 
     name: ClassVar[str] = "steering"
+    #: Model version (see :attr:`cbf_tune.Plant.version`): change it when the model changes.
+    version: ClassVar[str] = "1"
     title: ClassVar[str] = "LEBT steering: 3 steerers, collimator current ≤ 0.5 mA (experiment)"
     es_defaults: ClassVar[dict[str, Any]] = {
         "dt": 0.359,

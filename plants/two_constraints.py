@@ -86,6 +86,8 @@ class TwoConstraintsPlant(CasadiPlant):
     """Quadratic cost, two linear barriers; the corner (1, 1) is the constrained optimum."""
 
     name: ClassVar[str] = "two_constraints"
+    #: Model version (see :attr:`cbf_tune.Plant.version`): change it when the model changes.
+    version: ClassVar[str] = "1"
     title: ClassVar[str] = "teaching: quadratic cost, two linear barriers meeting at the optimum"
     #: Teaching parameters (chosen by the lead; the paper has none for this problem): as for
     #: the quadratic plant, a = 0.05, ω = (7, 11) rad/s, dt = 0.01 s, ω_f = 2 rad/s,

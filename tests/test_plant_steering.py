@@ -51,7 +51,7 @@ def _near_settings(count: int, seed: int = 0, radius: float = 0.1) -> np.ndarray
 def test_conformance_noise_off(exact_plant):
     report = check_plant(exact_plant)
     assert report.ok, str(report)
-    assert any(r.name == "noise-free measure equals exact" for r in report.results)
+    assert not report["noise-free measure equals exact"].skipped
 
 
 def test_conformance_noise_on():
@@ -59,7 +59,7 @@ def test_conformance_noise_on():
     report = check_plant(plant)
     assert report.ok, str(report)
     # a noisy plant must not be mistaken for a noise-free one by generic code
-    assert not any(r.name == "noise-free measure equals exact" for r in report.results)
+    assert report["noise-free measure equals exact"].skipped
 
 
 def test_metadata(exact_plant):

@@ -73,6 +73,7 @@ class ToyMachine(Plant):
     """A user's own plant, not written in CasADi: J = (x - 1)², h = 1 - |y|."""
 
     name = "toy"
+    version = "1"
     knobs = (Knob("x", "A", 0.0, -3.0, 3.0), Knob("y", "A", 0.5, -3.0, 3.0))
     cost = SignalInfo("J", "1", "")
     safety = (SignalInfo("h", "1", ""),)

@@ -36,7 +36,7 @@ from ..core.params import ESParams
 from ..errors import CBFTuneError, ConfigError, ParameterError, RecordError, UnknownNameError
 from ..filters import make_filter
 from ..plant_api.base import Plant
-from ..plant_api.registry import make_plant
+from ..plant_api.registry import get_plant_class, make_plant
 from ..validation import integer, reject_unknown
 from .records import RunResult
 from .schema import SIGNAL_PREFIX, allocate, step_row, versions
@@ -363,6 +363,7 @@ def tune(
         "stop_reason": stop_reason,
         "error": error,
         "plant_description": plant.describe(),
+        "plant_version": type(plant).version,
         "es_params": controller.params.to_dict(),
         "controller": type(controller).__name__,
         "filter": None if filt is None else filt.describe(),
@@ -404,6 +405,8 @@ def replay(record: RunResult | str | os.PathLike) -> tuple[RunResult, float]:
     """Re-run a record's config; return the new result and the largest difference in θ̂, J, h.
 
     Needs a record made by :func:`run` (its config names the plant, parameters and seed).
+    Raises :class:`~cbf_tune.errors.RecordError` if the record's ``meta["plant_version"]``
+    differs from the installed plant's :attr:`~cbf_tune.Plant.version`.
     """
     from .records import load_record
 
@@ -415,6 +418,16 @@ def replay(record: RunResult | str | os.PathLike) -> tuple[RunResult, float]:
         raise RecordError(
             f"this record's config cannot be replayed ({exc}); use cbf_tune.run"
         ) from exc
+    factory = get_plant_class(config.plant)  # the version is a class attribute of the plant
+    current = factory.version if isinstance(factory, type) else type(build(config)[0]).version
+    recorded = res.meta.get("plant_version")
+    if recorded != current:
+        made = "no version (older than plant versions)" if recorded is None else repr(recorded)
+        raise RecordError(
+            f"this record of plant {config.plant!r} has plant version {made}, the installed "
+            f"plant is version {current!r}: the model differs, so a replay would not reproduce "
+            f"it. Run the config again with cbf_tune.run(RunConfig.from_mapping(record.config))"
+        )
     new = run(config, progress=False)
     diffs = [0.0]
     for name in ("theta_hat", "J", "h"):
