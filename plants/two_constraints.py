@@ -33,7 +33,10 @@ both QP rows bind from the first step, so ḣ = −c·h for both and, the map θ
 affine and invertible, θ(t) = θ*_c + (θ₀ − θ*_c)·e^{−ct}: a straight run into the
 corner, where a filter that watches one wall ends elsewhere (above). With c = 5 the
 filter switches on for wall 2 alone first, at about (−1.19, −1.68), and for both at
-about (0.03, −0.06): one constraint, then both.
+about (0.03, −0.07), where the unfiltered step alone would break wall 1 too: one
+constraint, then both. (Row 1 of the QP binds a little earlier, from about (−0.02, −0.13):
+there the correction for wall 2 alone would push through wall 1. Points of the
+continuous-time flow, to 2 decimals.)
 
 Units: θ, J and h are dimensionless. Knob bounds [−4, 4] (all of the above inside).
 This is a teaching model, not a machine surrogate.

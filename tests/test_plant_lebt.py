@@ -1,7 +1,9 @@
 """Tests of the LEBT surrogate (plants/lebt.py).
 
-Reference numbers quoted in the comments were measured with this code (see the module
-docstring of plants.lebt, "Checks"). Every tolerance says where it comes from. Variant
+Numbers quoted in the comments as "measured" were measured with this code (see the module
+docstring of plants.lebt, "Checks") and justify tolerances only; expected values come from
+the data sheet, closed forms, cvodes or the independent numpy baseline
+(``comparisons/baselines/numpy_lebt.py``). Every tolerance says where it comes from. Variant
 plants (other step, zero current, …) run in CasADi's virtual machine (built with
 ``CBF_TUNE_JIT=0``) so that a cold cache compiles only the default model; the compiled and
 virtual-machine paths are checked to agree.
@@ -354,8 +356,12 @@ def test_stations(plant):
     pipe = [s for s in st if s[0].startswith("pipe")]
     assert len(pipe) == 33  # 0.2, 0.4, …, 6.6 m
     np.testing.assert_allclose([s[1] for s in pipe], 0.2 * np.arange(1, 34), atol=1e-12)
-    # TDBA01 after TDDR01: sum of the lattice lengths up to there
-    assert dict((s[0], s[1]) for s in st)["TDBA01"] == pytest.approx(4.573771, abs=1e-6)
+    # TDBA01 at the exit of TDDR01: the sum of the element lengths up to there in the numpy
+    # baseline's own copy of the HPSim lattice (typed in independently); the same additions
+    # in a possibly different order: 1e-12 m
+    s_tdba01 = sum(L for L, _, _ in numpy_lebt._LINE[: numpy_lebt._TDBA01_AFTER + 1])
+    assert dict((s[0], s[1]) for s in st)["TDBA01"] == pytest.approx(s_tdba01, abs=1e-12)
+    assert abs(s_tdba01 - 4.5738) < 5e-5  # the module docstring's 4 decimals
 
 
 # --------------------------------------------------------------------------- accuracy
@@ -462,9 +468,13 @@ def test_story_nominal_transmission(plant):
     _, h, sig = plant.values(plant.default)
     assert 0.91 < sig["b"] < 0.94
     assert h[0] > 0
-    # DTL entrance spot 1.435 × 0.683 mm rms; J = 50 (0.1435² + 0.0683²) = 1.263
-    assert sig["sigma_x"] == pytest.approx(1.435, abs=1e-3)
-    assert sig["sigma_y"] == pytest.approx(0.683, abs=1e-3)
+    # the DTL-entrance spot against the numpy baseline's DOP853 envelope (rtol 1e-11):
+    # both integrators' truncation, measured 1.1e-9 relative (J ∝ σ² agrees to 4e-9): 5e-8
+    _, sx, sy = numpy_lebt.envelope(plant.default)
+    assert sig["sigma_x"] == pytest.approx(1e3 * sx[-1], rel=5e-8)
+    assert sig["sigma_y"] == pytest.approx(1e3 * sy[-1], rel=5e-8)
+    # the module docstring's 1.435 × 0.683 mm rms (3 decimals), checked against the baseline
+    assert abs(1e3 * sx[-1] - 1.435) < 5e-4 and abs(1e3 * sy[-1] - 0.683) < 5e-4
 
 
 def test_story_random_detuning_quarter_unsafe(plant):

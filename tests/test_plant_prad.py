@@ -25,6 +25,7 @@ from cbf_tune.plants.prad import (
     rigidity,
     series_terms,
 )
+from scipy.optimize import minimize
 
 from cbf_tune import check_plant
 from cbf_tune.errors import BoundsError, NonFiniteError, ParameterError, ShapeError
@@ -37,6 +38,14 @@ G0A = np.array(G0)
 #: Data sheet: the unsafe and the safe exact-spot solutions [T/m] (rounded to 0.01 T/m).
 G_UNSAFE = np.array([4.87, -5.48, 3.72, -2.84])
 G_SAFE = np.array([-4.40, 2.91, -4.10, 7.02])
+
+#: Regression values (measured with this code, CasADi 3.8.2's IPOPT at tol 1e-10, and quoted
+#: in the module docstring; not independent): where IPOPT lands from the default. J's zero
+#: set is 2-D, so these depend on IPOPT's path; the tests check independently what they can
+#: (J, h with the numpy baseline, SLSQP on the baseline) and pin these only to see a change.
+REGRESSION_THETA_CONSTRAINED = np.array([0.8796, 0.9845, 1.0043, 1.1322])
+REGRESSION_B_CONSTRAINED = 0.983
+REGRESSION_B_UNCONSTRAINED = 0.204
 
 EPS = np.finfo(float).eps
 
@@ -429,8 +438,15 @@ def test_unconstrained_optimum_from_default_is_unsafe(plant: PRadPlant) -> None:
     o = plant.optimum(constrained=False)
     # IPOPT stops at its acceptable level here (J = 6e-13 m², i.e. σ within 0.6 µm of 25 mm)
     assert o.success and o.J < 1e-10
-    assert o.h[0] < 0  # unsafe: b = 0.204
-    assert abs(o.h[0] + 0.8 - 0.204) < 0.01
+    # the numpy baseline, evaluated at IPOPT's point, agrees: a near-exact spot, unsafe
+    # (J, h to rounding: 1e-11 relative, see test_numpy_baseline_agrees)
+    Jn, hn = numpy_prad.values(o.theta)
+    assert Jn < 1e-10 and hn[0] < 0
+    assert abs(o.h[0] - hn[0]) <= 1e-11 * max(1.0, abs(hn[0]))
+    # regression value, not an independent one: where IPOPT lands on J's 2-D zero set
+    # depends on its path; b = 0.204 was measured with this code (CasADi 3.8.2's IPOPT,
+    # tol 1e-10) and is quoted in the module docstring. A change means IPOPT's path changed.
+    assert abs(hn[0] + 0.8 - REGRESSION_B_UNCONSTRAINED) < 0.01
     # ... but not at the data sheet's unsafe point (see the module docstring)
     assert np.max(np.abs(o.theta * G0A - G_UNSAFE)) > 0.5
 
@@ -449,19 +465,44 @@ def test_gradient_descent_from_default_stays_safe(plant: PRadPlant) -> None:
 
 
 def test_constrained_optimum_from_default(plant: PRadPlant) -> None:
+    """J ≥ 0 is a sum of squares, so a safe exact spot (J = 0, h > 0) is a constrained
+    optimum, with the constraint inactive. IPOPT's point is one, by the numpy baseline's
+    evaluation; SLSQP on the baseline from the same start independently finds another
+    (J's zero set is 2-D: which point a solver reaches depends on its path)."""
     o = plant.optimum(constrained=True)
     assert o.success and o.status == "Solve_Succeeded"
-    # an exact spot with the constraint inactive (b = 0.983)
-    assert o.J < 1e-18 and abs(o.h[0] - 0.1828) < 1e-3
-    np.testing.assert_allclose(o.theta, [0.8796, 0.9845, 1.0043, 1.1322], atol=1e-3)
+    Jn, hn = numpy_prad.values(o.theta)
+    assert o.J < 1e-18 and Jn < 1e-18 and hn[0] > 0.1
+    assert abs(o.h[0] - hn[0]) <= 1e-11  # rounding (see test_numpy_baseline_agrees)
+    ref = minimize(
+        lambda x: numpy_prad.values(x)[0],
+        plant.default,
+        method="SLSQP",
+        bounds=list(zip(plant.lower, plant.upper)),
+        constraints=[{"type": "ineq", "fun": lambda x: numpy_prad.values(x)[1]}],
+        options={"ftol": 1e-20, "maxiter": 500},
+    )
+    # SLSQP's finite-difference gradients stop it near J = 1e-18 m² (σ within 1 nm of 25 mm)
+    # (measured 2e-18, h = 0.146)
+    assert ref.success and ref.fun < 1e-16 and numpy_prad.values(ref.x)[1][0] > 0.1
+    # regression values, not independent ones: IPOPT's landing point, measured with this
+    # code (CasADi 3.8.2's IPOPT, tol 1e-10) and quoted in the module docstring
+    np.testing.assert_allclose(o.theta, REGRESSION_THETA_CONSTRAINED, atol=1e-3)
+    assert abs(hn[0] + 0.8 - REGRESSION_B_CONSTRAINED) < 5e-4
 
 
 def test_random_starts(plant: PRadPlant, starts: np.ndarray) -> None:
     _, _, sig = plant.values(starts)
     b = sig["b"]
-    # counts for seed 0 (deterministic given numpy's PCG64 stream)
-    assert (b >= 0.2).sum() == 1979  # the starts the paper keeps
-    assert (b >= 0.8).sum() == 1528  # safe starts
+    # the counts of kept and of safe starts, computed again with the numpy baseline: the two
+    # agree to 1e-11 in h (test_numpy_baseline_agrees) and no b is that close to 0.2 or 0.8
+    b_ref = np.array([numpy_prad.values(x)[1][0] + 0.8 for x in starts])
+    for level in (0.2, 0.8):
+        assert np.min(np.abs(b_ref - level)) > 1e-9
+        assert (b >= level).sum() == (b_ref >= level).sum()
+    # the module docstring's counts for seed 0 (numpy's PCG64 stream), against the baseline
+    assert (b_ref >= 0.2).sum() == 1979  # the starts the paper keeps
+    assert (b_ref >= 0.8).sum() == 1528  # safe starts
     kept = starts[b >= 0.2][:20]
     unc = [plant.optimum(x, constrained=False) for x in kept]
     con = [plant.optimum(x, constrained=True) for x in kept]

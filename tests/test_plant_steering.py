@@ -1,14 +1,24 @@
-"""Tests of the LEBT steering plant (``plants/steering.py``) and its numpy baseline."""
+"""Tests of the LEBT steering plant (``plants/steering.py``) and its numpy baseline.
+
+Expected optima, settings and curvatures are computed here independently of the plant
+module: from the numpy baseline (``comparisons/baselines/numpy_steering.py``: the data
+sheet's constants typed in again, SI units) with scipy (a Brent root, SLSQP, Nelder–Mead,
+second differences). The plant's docstring numbers are checked against those, never
+used as the expected value.
+"""
 
 from __future__ import annotations
 
+import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 from cbf_tune.comparisons.baselines import numpy_steering
 from cbf_tune.plants import steering
 from cbf_tune.plants.steering import SteeringPlant
+from scipy.optimize import brentq, minimize
 
 from cbf_tune import check_plant
 from cbf_tune.errors import (
@@ -28,6 +38,65 @@ TESTED_PLANTS = ("steering",)
 SHEET_ATOL = 5e-4
 
 
+# ---------------------------------------------------------------- independent references
+_PINV_SI = np.linalg.pinv(numpy_steering.KICK * numpy_steering.A_SI)
+
+
+def _baseline_setting(y_mm: float, yp_mrad: float = 0.0) -> np.ndarray:
+    """Minimum-norm u that puts the baseline's centroid at (y [mm], y' [mrad])."""
+    return _PINV_SI @ (np.array([y_mm, yp_mrad]) * 1e-3 - numpy_steering.Z0_SI)
+
+
+def _baseline_centroid(u: np.ndarray) -> np.ndarray:
+    """The baseline's centroid (y [mm], y' [mrad]) at setting u."""
+    return 1e3 * (numpy_steering.Z0_SI + numpy_steering.KICK * numpy_steering.A_SI @ u)
+
+
+@functools.cache
+def _baseline_y_star() -> float:
+    """y [mm] where the baseline's I_c = −0.5 mA (y' = 0, y in [0, d]), by Brent to 1e-14."""
+    return brentq(
+        lambda y: numpy_steering.currents(_baseline_setting(y))[1] + 0.5,
+        0.0,
+        numpy_steering.D * 1e3,
+        xtol=1e-14,
+    )
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Optima of the baseline found by scipy, without the analysis of the plant module."""
+
+    y_star: float  # constrained optimal centroid: root of I_c = −0.5 mA [mm]
+    u_con: np.ndarray  # SLSQP: min J s.t. h ≥ 0 in the knob box, from u = 0
+    J_con: float
+    u_unc: np.ndarray  # Nelder–Mead: min J, from u = 0
+    J_unc: float
+
+
+@pytest.fixture(scope="module")
+def reference() -> Reference:
+    def J(u):
+        return numpy_steering.values(u)[0]
+
+    con = minimize(
+        J,
+        np.zeros(3),
+        method="SLSQP",
+        bounds=[(-1.0, 1.0)] * 3,
+        constraints=[{"type": "ineq", "fun": lambda u: numpy_steering.values(u)[1]}],
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
+    unc = minimize(
+        J,
+        np.zeros(3),
+        method="Nelder-Mead",
+        options={"xatol": 1e-12, "fatol": 1e-15, "maxiter": 20_000, "maxfev": 40_000},
+    )
+    assert con.success and unc.success, (con.message, unc.message)
+    return Reference(_baseline_y_star(), con.x, float(con.fun), unc.x, float(unc.fun))
+
+
 @pytest.fixture(scope="module")
 def exact_plant() -> SteeringPlant:
     return SteeringPlant(noise=False)
@@ -43,7 +112,7 @@ def _near_settings(count: int, seed: int = 0, radius: float = 0.1) -> np.ndarray
     """Uniform within ±radius of the minimum-norm constrained optimum (the beam survives:
     |Δy'| ≤ 5·0.1·Σ|A₂ⱼ| ≈ 4 mrad, so T_d > 3 %, and J, ∇J are not negligible)."""
     rng = np.random.default_rng(seed)
-    center = np.array([-0.1133, 0.3966, 0.2144])
+    center = _baseline_setting(_baseline_y_star())
     return center + radius * (2 * rng.random((count, 3)) - 1)
 
 
@@ -142,11 +211,12 @@ def test_stored_setting_matches_data_sheet(exact_plant):
     _, h, sig = exact_plant.values(np.zeros(3))
     assert abs(sig["I_b"] - (-1.297)) < SHEET_ATOL
     assert abs(sig["I_c"] - (-0.329)) < SHEET_ATOL
-    assert h[0] > 0  # the stored setting is safe (h ≈ 1.71)
-    assert abs(h[0] - 1.71) < 5e-3  # docstring quotes 2 decimals
+    assert h[0] > 0  # the stored setting is safe
+    # the docstring's h = 1.71 is 10·(0.5 − 0.329) from the sheet's I_c: 2 decimals
+    assert abs(h[0] - 1.71) < 5e-3
 
 
-def test_constrained_optimum_matches_data_sheet(exact_plant):
+def test_constrained_optimum_matches_data_sheet(exact_plant, reference):
     opt = exact_plant.optimum(constrained=True)
     assert opt.success, opt.status
     sig = exact_plant.values(opt.theta)[2]
@@ -154,12 +224,20 @@ def test_constrained_optimum_matches_data_sheet(exact_plant):
     assert abs(sig["I_c"] - (-0.500)) < SHEET_ATOL
     # h = 0 at the optimum; IPOPT (tol 1e-10) ends ≲ 1e-8 inside or outside the barrier
     assert abs(opt.h[0]) < 1e-7
-    # the same centroid as the independent scalar root of F_c(y) = 0.2: IPOPT's 1e-8 in h
-    # is ≲ 1e-8 mm in y (|∂h/∂y| ≈ 2.7 per mm), so 1e-6 mm leaves a wide margin
+    # IPOPT against SLSQP on the baseline: the active constraint fixes y (h depends on y
+    # alone, ∂h/∂y ≈ 2.5 per mm), so a |h| ≤ 1e-7 is ≤ 4e-8 mm in y and, with ∂J/∂y ≈
+    # 0.28 mA/mm there, ≤ 1.2e-8 mA in J (measured 1.1e-9 mA): 1e-6 mm and 2e-8 mA
+    y_slsqp, yp_slsqp = _baseline_centroid(reference.u_con)
+    assert abs(sig["y"] - y_slsqp) < 1e-6
+    assert abs(opt.J - reference.J_con) < 2e-8
+    # SLSQP lands on the root of I_c = −0.5 mA (its h ≈ 1e-13) with y' ≈ 0 (y' enters J
+    # only through exp(−y'²/2σ²), quadratically: SLSQP leaves ~1e-7 mrad)
+    assert abs(y_slsqp - reference.y_star) < 1e-9 and abs(yp_slsqp) < 1e-5
+    # the plant module's own scalar root is the baseline's (both Brent to 1e-14 mm)
     y_c, yp_c = steering.optimal_centroid(constrained=True)
-    assert abs(sig["y"] - y_c) < 1e-6
-    assert abs(sig["yp"] - yp_c) < 1e-6
-    assert abs(y_c - 0.6367) < 5e-5  # docstring quotes 4 decimals
+    assert abs(y_c - reference.y_star) < 1e-12 and yp_c == 0.0
+    assert abs(sig["yp"]) < 1e-6
+    assert abs(reference.y_star - 0.6367) < 5e-5  # the docstring's 4 decimals
 
 
 def test_constrained_optimum_is_the_best_safe_centroid(exact_plant):
@@ -177,20 +255,26 @@ def test_constrained_optimum_is_the_best_safe_centroid(exact_plant):
     assert J[~safe].min() < J[safe].min()  # and unsafe settings do better: J and h fight
 
 
-def test_unconstrained_optimum_matches_data_sheet(exact_plant):
+def test_unconstrained_optimum_matches_data_sheet(exact_plant, reference):
     opt = exact_plant.optimum(constrained=False)
     assert opt.success, opt.status
     sig = exact_plant.values(opt.theta)[2]
     assert abs(sig["I_b"] - (-1.844)) < SHEET_ATOL
     assert abs(sig["I_c"] - (-0.581)) < SHEET_ATOL
     assert opt.h[0] < 0  # unsafe
-    assert abs(opt.h[0] - (-0.81)) < 5e-3  # docstring quotes 2 decimals
-    # an interior minimum: y from bounded Brent (1e-12 mm) against IPOPT (KKT tol 1e-10;
-    # with curvature ≈ 0.6 mA/mm² the y error is ≲ 1e-5 mm)
+    # the docstring's h = −0.81 is 10·(0.5 − 0.581) from the sheet's I_c: 2 decimals
+    assert abs(opt.h[0] - (-0.81)) < 5e-3
+    # an interior minimum: IPOPT (KKT tol 1e-10; with curvature ≈ 0.6 mA/mm² its y error is
+    # ≲ 1e-5 mm) against Nelder–Mead on the baseline (fatol 1e-15 mA: ≲ 1e-7 mm; measured
+    # 4e-10 mm apart)
+    y_nm, yp_nm = _baseline_centroid(reference.u_unc)
+    assert abs(sig["y"] - y_nm) < 1e-5
+    assert abs(opt.J - reference.J_unc) < 1e-10  # a minimum: J is flat there (measured 0)
+    assert abs(sig["yp"]) < 1e-6 and abs(yp_nm) < 1e-5
+    # the plant module's bounded Brent on the y axis finds the same y
     y_u, _ = steering.optimal_centroid(constrained=False)
-    assert abs(sig["y"] - y_u) < 1e-5
-    assert abs(sig["yp"]) < 1e-6
-    assert abs(y_u - 0.3353) < 5e-5
+    assert abs(y_u - y_nm) < 1e-5
+    assert abs(y_nm - 0.3353) < 5e-5  # the docstring's 4 decimals
 
 
 def test_collimator_sees_the_dtl_entrance_centroid(exact_plant):
@@ -251,7 +335,10 @@ def test_optimal_set_distance(exact_plant):
 def test_min_norm_optimal_setting(exact_plant):
     y_c, _ = steering.optimal_centroid()
     u = exact_plant.min_norm_setting(y_c)
-    np.testing.assert_allclose(u, [-0.1133, 0.3966, 0.2144], atol=5e-5)  # 4 decimals quoted
+    # the baseline's pseudo-inverse (SI units) at its own root: rounding only
+    u_ref = _baseline_setting(_baseline_y_star())
+    np.testing.assert_allclose(u, u_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(u_ref, [-0.1133, 0.3966, 0.2144], atol=5e-5)  # docstring, 4 dp
     assert abs(u @ steering.null_direction()) < 1e-14  # minimum norm: orthogonal to the line
     sig = exact_plant.values(u)[2]
     assert sig["I_c"] == pytest.approx(-0.5, abs=1e-12)
@@ -271,14 +358,21 @@ def test_beam_centred_in_collimator_loses_least_there(exact_plant):
     _, h, sig = exact_plant.values(_random_settings(exact_plant, 2000, seed=2))
     assert ex.h[0] > h.max()
     assert sig["F_c"].min() > ex.signals["F_c"]
-    # docstring numbers: F_c = 1 − erf(w/√2σ_y)·erf(w/√2σ_x) ≈ 0.0917, h ≈ 2.71,
-    # T_d ≈ 0.156 and I_b ≈ −0.354 mA (quoted to 3–4 decimals)
+    # closed forms at y = d, y' = 0 from the data sheet's formulas, then the docstring's
+    # numbers (quoted to 2–4 decimals) against them: F_c ≈ 0.0917, h ≈ 2.71, T_d ≈ 0.156,
+    # I_b ≈ −0.354 mA
     fc = 1 - math.erf(4.5 / (math.sqrt(2) * 2.25)) * math.erf(4.5 / (math.sqrt(2) * 2.28))
+    td = 0.985 * math.exp(-(2.88**2) / (2 * 1.5**2))
+    i_b, h_c = -2.5 * (1 - fc) * td, 10 * (0.5 - 2.5 * fc)
     assert ex.signals["F_c"] == pytest.approx(fc, rel=1e-14)
+    # rounding of erf/exp and of the few operations after them: 1e-13
+    assert ex.signals["T_d"] == pytest.approx(td, rel=1e-13)
+    assert ex.signals["I_b"] == pytest.approx(i_b, rel=1e-13)
+    assert ex.h[0] == pytest.approx(h_c, rel=1e-13)
     assert abs(fc - 0.0917) < 5e-5
-    assert abs(ex.h[0] - 2.71) < 5e-3
-    assert abs(ex.signals["T_d"] - 0.156) < 5e-4
-    assert abs(ex.signals["I_b"] - (-0.354)) < 5e-4
+    assert abs(h_c - 2.71) < 5e-3
+    assert abs(td - 0.156) < 5e-4
+    assert abs(i_b - (-0.354)) < 5e-4
     # the beam on the line's axis (y = 0) loses more on the collimator than the centred one
     u0 = exact_plant.min_norm_setting(0.0)
     assert exact_plant.values(u0)[2]["F_c"] > ex.signals["F_c"] + 0.1
@@ -299,11 +393,36 @@ def test_fractions_in_range(exact_plant):
     assert sig["F_c"].min() >= 1 - math.erf(4.5 / (math.sqrt(2) * 2.28)) - 1e-15
 
 
+def _baseline_hessian_eigenvalues(u: np.ndarray, e: float = 1e-4) -> np.ndarray:
+    """Eigenvalues of ∇²J of the baseline by second differences of J (no gradient code).
+
+    Step 1e-4: truncation ∝ e² (measured: 2.8e-2 at e = 1e-3, 2.8e-4 at 1e-4 on the largest
+    eigenvalue, i.e. ≤ 1e-6 relative), round-off eps·|J|/e² ≈ 4e-8.
+    """
+    E = np.eye(3) * e
+
+    def J(x):
+        return numpy_steering.values(x)[0]
+
+    H = np.array(
+        [
+            [
+                (J(u + E[i] + E[j]) - J(u + E[i] - E[j]) - J(u - E[i] + E[j]) + J(u - E[i] - E[j]))
+                / (4 * e * e)
+                for j in range(3)
+            ]
+            for i in range(3)
+        ]
+    )
+    return np.linalg.eigvalsh(0.5 * (H + H.T))
+
+
 def test_stiffness_and_stability_limit(exact_plant):
     """The module's "known limit": Hessian eigenvalues and the linear stability bound.
 
-    Hessian by central differences of the exact gradient (step 1e-4: truncation ≈ 1e-8·
-    |∂⁴J| ≲ 1e-4 relative); eigenvalues quoted to 2 significant digits.
+    The plant's Hessian by central differences of its exact gradient (step 1e-4: truncation
+    ≈ 1e-8·|∂⁴J| ≲ 1e-4 relative) against the baseline's by second differences of J; the
+    docstring's eigenvalues (2–3 significant digits) against the baseline's.
     """
 
     def hessian(u):
@@ -318,11 +437,15 @@ def test_stiffness_and_stability_limit(exact_plant):
         H = np.array(cols).T
         return np.linalg.eigvalsh(0.5 * (H + H.T))
 
-    lam0 = hessian(np.zeros(3))
-    lam_c = hessian(exact_plant.optimum().theta)
-    # quoted: (0, 0.63, 329) and (0, 2.9, 480); half a unit of the last quoted digit
-    assert np.all(np.abs(lam0 - [0.0, 0.63, 329.0]) < [1e-3, 5e-3, 0.5])
-    assert np.all(np.abs(lam_c - [0.0, 2.9, 480.0]) < [1e-3, 0.05, 0.5])
+    u_c = _baseline_setting(_baseline_y_star())  # on the optimal line: same Hessian anywhere
+    lam0, lam_c = hessian(np.zeros(3)), hessian(u_c)
+    ref0, ref_c = _baseline_hessian_eigenvalues(np.zeros(3)), _baseline_hessian_eigenvalues(u_c)
+    # both truncation errors ≤ 1e-6 relative of the largest eigenvalue (measured 4e-7): 1e-5
+    np.testing.assert_allclose(lam0, ref0, rtol=1e-5, atol=1e-5 * ref0[-1])
+    np.testing.assert_allclose(lam_c, ref_c, rtol=1e-5, atol=1e-5 * ref_c[-1])
+    # the docstring quotes (0, 0.63, 329) and (0, 2.9, 480): half a unit of the last digit
+    assert np.all(np.abs(ref0 - [0.0, 0.63, 329.0]) < [1e-3, 5e-3, 0.5])
+    assert np.all(np.abs(ref_c - [0.0, 2.9, 480.0]) < [1e-3, 0.05, 0.5])
     d = SteeringPlant.es_defaults
     bound = 1.0 / (d["k"] * d["omega_f"] * d["dt"])
     assert bound == pytest.approx(93.0, abs=0.5)

@@ -88,6 +88,41 @@ def filtered_flow(
     return np.array(path), np.array(hs)
 
 
+def continuous_flow_until(grads, theta0, event, *, c: float, direction: int, watch=None):
+    """The filtered flow θ̇ = −∇J + v in continuous time, stopped where ``event(θ)`` crosses 0.
+
+    An independent check of the Euler paths and of the docstrings' numbers: hand-derived
+    ``grads(θ) -> (∇J, h, ∇h)`` (not the plant's), DOP853 at rtol = atol = 1e-12, and the
+    crossing located by solve_ivp's root finder. The right-hand side is continuous with kinks
+    where the QP's active set changes; the adaptive step resolves them (measured: rtol 1e-10
+    instead of 1e-12 moves the nonconvex plant's crossing by 2e-10).
+    """
+    from scipy.integrate import solve_ivp
+
+    def rhs(_t, th):
+        gJ, h, G = grads(th)
+        rows = list(range(len(h))) if watch is None else list(watch)
+        return -gJ + _min_norm_qp(G[rows], -c * h[rows] + G[rows] @ gJ)
+
+    def ev(_t, th):
+        return event(th)
+
+    ev.terminal, ev.direction = True, direction
+    sol = solve_ivp(rhs, (0.0, 100.0), theta0, method="DOP853", rtol=1e-12, atol=1e-12, events=ev)
+    assert sol.status == 1, "the event was not reached"
+    return sol.y_events[0][0]
+
+
+def _nonconvex_grads(th):
+    g = np.array(nonconvex.GOAL)
+    return 2 * (th - g), np.array([th @ th - nonconvex.RADIUS**2]), 2 * th[None, :]
+
+
+def _two_constraints_grads(th):
+    N, d = np.array(two_constraints.NORMALS), np.array(two_constraints.OFFSETS)
+    return 2 * (th - np.array(two_constraints.GOAL)), d - N @ th, -N
+
+
 def segment_h(plant, a, b, k: int = 2001) -> np.ndarray:
     """h at k evenly spaced points of the straight segment from a to b, shape (k, m)."""
     s = np.linspace(0.0, 1.0, k)[:, None]
@@ -248,11 +283,16 @@ def test_nonconvex_filtered_descent_goes_around():
     # T = 24; near θ*_c the slide along the circle and the approach to it decay like
     # e^{−t} or faster (h is 1e-10 by then): the end point is within 1e-6
     np.testing.assert_allclose(path[-1], nonconvex.constrained_optimum()[0], atol=1e-6)
-    # "over the top": where the path crosses θ₁ = 0 it is above the disc, at θ₂ ≈ 1.33
-    # (quoted to 2 decimals; Euler at dt = 5e-3 is within 1e-3 of dt = 5e-4)
+    # "over the top": where the continuous flow crosses θ₁ = 0 it is above the disc, at
+    # θ₂ = 1.3333 (the docstring quotes 1.33); the Euler path's nearest point (|θ₁| < 0.01,
+    # O(dt) = 5e-3 off) is within 1e-2 of it (measured 2e-4)
+    top = continuous_flow_until(
+        _nonconvex_grads, np.array([-2.0, 1.5]), lambda th: th[0], c=1.0, direction=1
+    )
+    assert abs(top[1] - 1.33) < 5e-3
     i = int(np.argmin(np.abs(path[:, 0])))
     assert abs(path[i, 0]) < 0.01
-    assert path[i, 1] == pytest.approx(1.33, abs=0.01)
+    assert path[i, 1] == pytest.approx(top[1], abs=0.01)
     # settles "from above": θ₂ > 0 all the way in
     assert np.all(path[i:, 1] > 0)
 
@@ -263,8 +303,13 @@ def test_nonconvex_larger_c_hugs_the_circle():
     assert hs.min() > -1e-12  # convex h, c·dt = 0.01 < 1: Euler stays safe (see above)
     i = int(np.argmin(np.abs(path[:, 0])))
     assert abs(path[i, 0]) < 0.01
-    # θ₂ ≈ 1.004 at the top (1.0037 at dt = 2e-3, 1.0036 at 5e-4): within 1e-3
-    assert path[i, 1] == pytest.approx(1.004, abs=1e-3)
+    # the continuous flow tops the disc at θ₂ = 1.0035 (the docstring quotes 1.004); Euler at
+    # dt = 2e-3 within 1e-3 of it (measured 1.2e-4)
+    top = continuous_flow_until(
+        _nonconvex_grads, np.array([-2.0, 1.5]), lambda th: th[0], c=5.0, direction=1
+    )
+    assert abs(top[1] - 1.004) < 5e-4
+    assert path[i, 1] == pytest.approx(top[1], abs=1e-3)
 
 
 def test_nonconvex_on_axis_start_deadlocks():
@@ -351,10 +396,44 @@ def test_two_constraints_larger_c_switches_one_then_both():
     assert 0 < first < both
     assert not on[first, 0] and on[first, 1]  # wall 2 alone first
     assert np.all(on[first:both, 1]) and not np.any(on[first:both, 0])
-    # switch points quoted to 2 decimals; Euler at dt = 5e-4 differs from dt = 2e-3 by
-    # < 5e-3, so its own error is below ~2e-3: 0.01 covers both
-    np.testing.assert_allclose(path[first], [-1.19, -1.68], atol=0.01)
-    np.testing.assert_allclose(path[both], [0.03, -0.06], atol=0.01)
+    # the same points independently: before any row binds the flow is the plain gradient flow
+    # θ(t) = g + (θ₀ − g)e^{−2t}, so wall 2 switches on where its nominal violation
+    # b₂ = −c·h₂ + ∇h₂ᵀ∇J turns positive on that curve (a scalar root); "both" is where b₁
+    # turns positive along the continuous filtered flow from there
+    from scipy.optimize import brentq
+
+    g = np.array(two_constraints.GOAL)
+
+    def nominal_violation(th):
+        gJ, h, G = _two_constraints_grads(th)
+        return -5.0 * h + G @ gJ
+
+    def curve(t):
+        return g + (plant.default - g) * np.exp(-2.0 * t)
+
+    first_ref = curve(brentq(lambda t: nominal_violation(curve(t))[1], 0.0, 5.0, xtol=1e-14))
+    both_ref = continuous_flow_until(
+        _two_constraints_grads, first_ref, lambda th: nominal_violation(th)[0], c=5.0, direction=1
+    )
+
+    # row 1 of the QP binds earlier, where the correction for wall 2 alone would break wall 1
+    # (the docstring's aside): c·h₁ + ∇h₁ᵀ(−∇J + v₂) reaches 0 along the one-row flow
+    def wall1_after_v2(th):
+        gJ, h, G = _two_constraints_grads(th)
+        v2 = _min_norm_qp(G[1:], -5.0 * h[1:] + G[1:] @ gJ)
+        return 5.0 * h[0] + G[0] @ (-gJ + v2)
+
+    row1_ref = continuous_flow_until(
+        _two_constraints_grads, first_ref, wall1_after_v2, c=5.0, direction=-1, watch=[1]
+    )
+    # the docstring's 2 decimals against the independent points
+    np.testing.assert_allclose(first_ref, [-1.19, -1.68], atol=5e-3)
+    np.testing.assert_allclose(both_ref, [0.03, -0.07], atol=5e-3)
+    np.testing.assert_allclose(row1_ref, [-0.02, -0.13], atol=5e-3)
+    # the Euler path's first grid points after each switch: O(dt) = 5e-4 of the flow plus one
+    # step (|θ̇|·dt ≲ 5e-3) past the switch; measured 1.8e-3 off: 0.01
+    np.testing.assert_allclose(path[first], first_ref, atol=0.01)
+    np.testing.assert_allclose(path[both], both_ref, atol=0.01)
 
 
 @pytest.mark.parametrize("watch", [0, 1])
