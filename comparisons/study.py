@@ -1,6 +1,6 @@
 """The study interface: each study writes figures and a Markdown report into a folder.
 
-A study module in :mod:`cbf_tune.comparisons.studies` defines ``NAME``, ``TITLE`` and
+A study module in :mod:`cbf_tune.comparisons.studies` defines ``NAME``, ``TITLE`` and::
 
     def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult
 

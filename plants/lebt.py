@@ -9,6 +9,7 @@ roughly (space charge, bunching, halo): the numbers below are those of the surro
 
 Sources
 -------
+=====  ========================================================================================
 [DS]   /work/shared/plants-datasheet.md, "Constants" and "LEBT with space charge".
 [DB]   HPSim's LANSCE database, github.com/apphys/hpsim ``db/sql/tbtd.sql`` (tables ``drift``,
        ``quad``, ``quad_family``, ``dipole``, ``caperture``, ``diagnostics``, ``steerer``,
@@ -17,6 +18,7 @@ Sources
        and the example ``pytest/sim-lbeg.py`` (H⁻ beam at TBDB02: mass 939.294 MeV,
        charge −1, 15 mA, Twiss of [DS]).
 [P]    the paper: J, h, w_J, w_h and the Safe ES parameters.
+=====  ========================================================================================
 
 Beam
 ----
@@ -32,14 +34,14 @@ Space charge left after neutralization [DB ``spch_comp``, DS]: f = 0.26 from TBD
 Lattice [DB] (s at the element entrance; lengths in m; bend as a drift [DS])
 -----------------------------------------------------------------------------
 =======  ===========  =========  =====================================================
-s [m]    element      length     notes
+s [m]    element      length     notes (a row of several drifts: then their other lengths)
 =======  ===========  =========  =====================================================
 0.0000   TBDB02                  buncher, start of the model (bunchers ignored [DS])
 0.0000   TBDR31       0.20557    TBBA04 (10 mm collimator, [DB] "in") at its exit: left
                                  out as [DS] lists only TDBA01 and the DTL; it is upstream
                                  of every quad, a knob-independent factor 0.9933 on b
 0.2056   TBDR32       0.15208    then steerer TBSM05 (s = 0.3577)
-0.3577   TBDR33 …34   0.07395, 0.05286  (TBEM03COL between)
+0.3577   TBDR33 …34   0.07395    then 0.05286 (TBEM03COL between)
 0.4845   TBQL005V01   0.1034     knob, stored G = +0.2080 T/m
 0.5879   TBDR35       0.07273
 0.6606   TBQL005V02   0.1034     knob, −2.9246 T/m
@@ -47,21 +49,22 @@ s [m]    element      length     notes
 0.8408   TBQL005V03   0.1034     knob, +4.8542 T/m
 0.9442   TBDR37       0.07679
 1.0210   TBQL005V04   0.1034     knob, −2.4535 T/m
-1.1244   TBDR38 …41   0.06018, 0.79308, 0.79308, 0.14283  (slit TBFJ02 out; TBSM06)
+1.1244   TBDR38 …41   0.06018    then 0.79308, 0.79308, 0.14283 (slit TBFJ02 out; TBSM06)
 2.9135   TBEM04                  f: 0.26 → 0.40
 2.9135   TBDR42       0.04748
 2.9610   TBQL006V01   0.1034     fixed, +0.8787 T/m
 3.0644   TBDR43       0.07679
 3.1412   TBQL006V02   0.1034     fixed, −2.9887 T/m
-3.2446   TBDR44 …46   0.0421, 0.08793, 0.06018  (TBEM04COL; slit TBFJ03 out)
+3.2446   TBDR44 …46   0.0421     then 0.08793, 0.06018 (TBEM04COL; slit TBFJ03 out)
 3.4348   TBQL006V03   0.1034     knob, +3.7922 T/m
 3.5382   TBDR47       0.07273
 3.6110   TBQL006V04   0.1034     knob, −1.8338 T/m
-3.7144   TBDR48 …49   0.14425, 0.29965  (TBSM07)
+3.7144   TBDR48 …49   0.14425    then 0.29965 (TBSM07)
 4.1583   TDBM01       0.25717    9° bend, ρ = 1.6372 m × 0.15708 rad, as a drift [DS]
 4.4154   TDDR01       0.15835
 4.5738   TDBA01                  10 mm aperture
-4.5738   TDDR02 …09   0.30645, 4 × 0.02, 0.36877, 0.11462, 0.08405  (TDDB01, TDSM01, TDEM01)
+4.5738   TDDR02 …09   0.30645    then 4 × 0.02, 0.36877, 0.11462, 0.08405
+                                 (TDDB01, TDSM01, TDEM01)
 5.5277   TDQL001V01   0.1028     fixed, −2.5057 T/m
 5.6305   TDDR10       0.07717
 5.7076   TDQL001V02   0.10278    fixed, +4.6597 T/m ([DB] length; [DS] rounds to 0.1028)
@@ -69,7 +72,7 @@ s [m]    element      length     notes
 6.0080   TDQL001V03   0.1028     fixed, −5.9416 T/m
 6.1108   TDDR12       0.07846
 6.1892   TDQL001V04   0.1028     fixed, +5.2774 T/m
-6.2920   TDDR13 …14   0.04219, 0.35632  ([DB] gives TDDR14 a 10 mm bore; see Transmission)
+6.2920   TDDR13 …14   0.04219    then 0.35632 ([DB] gives TDDR14 a 10 mm bore; see Transmission)
 6.6905   DTL                     DTL entrance, 10 mm aperture; J is read here
 =======  ===========  =========  =====================================================
 

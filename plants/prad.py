@@ -80,7 +80,7 @@ about 0.4·5e-3·30 ≈ 0.06 (6 % of the default) in an episode at the median gr
 percent at the largest.
 
 Drift parameters (input ``p``; see :class:`cbf_tune.plant_api.LinearDrift` and ``SineDrift``)
-----------------------------------------------------------------------------------------
+----------------------------------------------------------------------------------------------
 ``dG_AQM1`` … ``dG_XQM4`` [1]: relative gradient error of each quad, applied gradient
 G = θ G₀ (1 + dG) (nominal 0; e.g. a power-supply calibration drift). ``beam_scale`` [1]: factor
 on the initial σ and σ' (emittance × beam_scale², nominal 1; e.g. a change at the diffuser).

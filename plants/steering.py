@@ -237,7 +237,7 @@ def _fc_numpy(y: np.ndarray | float) -> np.ndarray:
 
 
 def optimal_centroid(*, constrained: bool = True) -> tuple[float, float]:
-    """Optimal centroid (y*, y'*) at the DTL entrance, by a scalar root or minimization.
+    """Optimal centroid ``(y*, y'*)`` at the DTL entrance, by a scalar root or minimization.
 
     y' only enters T_d, which is largest at y' = 0, so y'* = 0 exactly. Then, with
     y < d (the side of the downstream axis):

@@ -35,6 +35,7 @@ __all__ = ["FilterResult", "FilterStatus", "SafetyFilter", "as_filter_inputs"]
 class FilterStatus(IntEnum):
     """Outcome of one filter solve for one episode.
 
+    ========  ==============================================================
     OK        the filter problem was solved; v is its (verified) solution.
     RELAXED   the hard problem was infeasible (or its solver failed); the slack
               problem was solved instead: every hard row (bounds, rate limit)
@@ -42,6 +43,7 @@ class FilterStatus(IntEnum):
     HELD      no acceptable solution (policy ``"hold"``, or the bounds
               themselves are empty): v = G_J, so θ̂ does not move this step.
     WARMUP    not computed (k = 0 during warm-up, or Classical ES).
+    ========  ==============================================================
     """
 
     OK = 0

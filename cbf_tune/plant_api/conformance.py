@@ -12,33 +12,37 @@ a rule does not apply to every plant, the reason it is skipped. :func:`check_pla
 them all and collects a :class:`ConformanceReport`; one check failing does not stop the
 others.
 
-The checks, in order:
+The checks, in order (the names are those of the report):
 
-=========================================  ===========================================
-``version``                                a non-empty ``str`` class attribute
-``knobs``                                  at least one :class:`Knob`, names unique
-``cost and safety described``              :class:`SignalInfo` for J and each h row
-``es_defaults parse as ESParams``          the table (without ``steps``) builds an
-                                           :class:`~cbf_tune.ESParams` for n knobs,
-                                           without a warning; ``steps`` an int ≥ 1
-``random_starts within bounds``            shape (count, n), finite, inside the bounds,
-                                           the same for the same seed
-``measure one setting``                    J of shape (), h of shape (m,), finite
-``measure a batch``                        J (B,), h (B, m), finite
-``signals match signal_info``              ``Measurement.signals`` (and ``Exact.signals``)
-                                           has exactly the names of ``signal_info``,
-                                           a scalar each for one setting, (B,) for a batch
-``reset(seed) reproducibility``            equal seeds give equal measurements
-``NaN setting raises NonFiniteError``      bad input raises the matching
-``wrong shape raises ShapeError``          :mod:`cbf_tune.errors` exception
-``out-of-bounds setting raises             (skipped for ``out_of_bounds="clip"``)
-BoundsError``
-``exact shapes and finite``                model plants only (``exact``): shapes
-                                           (), (m,), (n,), (m, n) and batched
-``exact batch equals single``              a batch row equals the single evaluation
-``noise-free measure equals exact``        noise-free model plants only
-``gradients match central differences``    ‖g − g_fd‖ ≤ rtol·‖g‖ + atol for ∇J, each ∇hᵢ
-=========================================  ===========================================
+==========================================  =========================================
+check                                       what it requires
+==========================================  =========================================
+version                                     a non-empty ``str`` class attribute
+knobs                                       at least one :class:`Knob`, names unique
+cost and safety described                   :class:`SignalInfo` for J and each h row
+es_defaults parse as ESParams               the table (without ``steps``) builds an
+                                            :class:`~cbf_tune.ESParams` for the n
+                                            knobs without a warning; ``steps`` an
+                                            int ≥ 1
+random_starts within bounds                 shape (count, n), finite, inside the
+                                            bounds, the same for the same seed
+measure one setting                         J of shape (), h of shape (m,), finite
+measure a batch                             J of shape (B,), h (B, m), finite
+signals match signal_info                   ``Measurement.signals`` (and
+                                            ``Exact.signals``) has exactly the names
+                                            of ``signal_info``, a scalar each for one
+                                            setting and (B,) for a batch
+reset(seed) reproducibility                 equal seeds give equal measurements
+NaN setting raises NonFiniteError           bad input raises the matching
+wrong shape raises ShapeError               :mod:`cbf_tune.errors` exception
+out-of-bounds setting raises BoundsError    (skipped for ``out_of_bounds="clip"``)
+exact shapes and finite                     model plants only (``exact``): shapes
+                                            (), (m,), (n,), (m, n), and batched
+exact batch equals single                   a batch row equals the single evaluation
+noise-free measure equals exact             noise-free model plants only
+gradients match central differences         ‖g − g_fd‖ ≤ rtol·‖g‖ + atol for ∇J and
+                                            each ∇hᵢ
+==========================================  =========================================
 """
 
 from __future__ import annotations

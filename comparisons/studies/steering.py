@@ -226,7 +226,8 @@ class KnobUnitPlant(Plant):
 
 
 def equivalent_params(params: ESParams, factor: float) -> ESParams:
-    """The ES parameters in data-sheet units equivalent to ``params`` in units ``factor``× smaller.
+    """The ES parameters in data-sheet units equivalent to ``params`` in units ``factor`` times
+    smaller.
 
     With θ' = f·θ: a → a/f, k → k/f², c → c·f², M⁺ → M⁺/f² (the estimates scale as
     G' = G/f; the filter's condition ḣ ≥ −c·k·ω_f·h is unchanged in time).
