@@ -225,7 +225,7 @@ BROKEN = [
         "records made with another model",
         None,
     ),
-    (DuplicateKnobs, "knobs", "knob names must be unique, repeated: x", None),
+    (DuplicateKnobs, "knobs", "knobs: names must be unique, repeated: x", None),
     (UnnamedSafety, "cost and safety described", "safety[0] has an empty name", None),
     (
         UnnamedCost,
@@ -392,37 +392,31 @@ def test_check_plant_raises_on_failure_by_default():
     assert issubclass(CheckFailed, PlantError)
 
 
+class MeasureOnly(Plant):
+    """Good's J and h without an exact model, es_defaults or signals (and no version)."""
+
+    name = "measure_only"
+    knobs = Good.knobs
+    cost = Good.cost
+    safety = Good.safety
+
+    def measure(self, theta, *, t=0.0):
+        ex = Good.exact(self, theta, t=t)
+        return Measurement(ex.J, ex.h, {}, t)
+
+
 def test_a_plant_without_its_own_version_fails():
     """Plant.version is empty: a plant that never sets one does not conform."""
-
-    class Unversioned(Plant):
-        name = "unversioned"
-        knobs = Good.knobs
-        cost = Good.cost
-        safety = Good.safety
-
-        def measure(self, theta, *, t=0.0):
-            ex = Good.exact(self, theta, t=t)
-            return Measurement(ex.J, ex.h, {}, t)
-
-    assert Plant.version == ""
-    report = check_plant(Unversioned(), raise_on_failure=False)
+    assert Plant.version == "" and "version" not in vars(MeasureOnly)
+    report = check_plant(MeasureOnly(), raise_on_failure=False)
     assert [r.name for r in report.failures] == ["version"]
 
 
 def test_checks_that_do_not_apply_are_skipped_with_the_reason():
-    class MeasureOnly(Plant):
-        name = "measure_only"
+    class Versioned(MeasureOnly):
         version = "1"
-        knobs = Good.knobs
-        cost = Good.cost
-        safety = Good.safety
 
-        def measure(self, theta, *, t=0.0):
-            ex = Good.exact(self, theta, t=t)
-            return Measurement(ex.J, ex.h, {}, t)
-
-    report = check_plant(MeasureOnly(out_of_bounds="clip"), raise_on_failure=False)
+    report = check_plant(Versioned(out_of_bounds="clip"), raise_on_failure=False)
     assert report.ok, str(report)
     skipped = {r.name: r.detail for r in report.results if r.skipped}
     no_model = "no exact model (the plant does not implement exact)"

@@ -198,46 +198,35 @@ def check_version(plant: Plant, options: CheckOptions | None = None) -> str:
     return f"version {v!r}"
 
 
+def _described(what: str, items: Any, kind: type, *, allow_empty: bool, fix: str) -> list[str]:
+    """The names of ``items`` (each a ``kind``, named, names unique), or :class:`CheckFailed`."""
+    items = tuple(items)
+    if not items and not allow_empty:
+        raise CheckFailed(f"{what} is empty; {fix}")
+    for i, item in enumerate(items):
+        if not isinstance(item, kind):
+            raise CheckFailed(f"{what}[{i}] is {type(item).__name__}, not a {kind.__name__}")
+        if not item.name:
+            raise CheckFailed(f"{what}[{i}] has an empty name")
+    names = [item.name for item in items]
+    dup = sorted({nm for nm in names if names.count(nm) > 1})
+    if dup:
+        raise CheckFailed(f"{what}: names must be unique, repeated: {', '.join(dup)}")
+    return names
+
+
 def check_knobs(plant: Plant, options: CheckOptions | None = None) -> str:
     """At least one knob, each a :class:`Knob`, with unique non-empty names."""
-    knobs = tuple(plant.knobs)
-    if not knobs:
-        raise CheckFailed(
-            "the plant has no knobs; set knobs = (Knob(name, unit, default, lower, upper), ...)"
-        )
-    for i, k in enumerate(knobs):
-        if not isinstance(k, Knob):
-            raise CheckFailed(f"knobs[{i}] is {type(k).__name__}, not a Knob")
-        if not k.name:
-            raise CheckFailed(f"knobs[{i}] has an empty name; give each knob its channel name")
-    names = [k.name for k in knobs]
-    dup = sorted({nm for nm in names if names.count(nm) > 1})
-    if dup:
-        raise CheckFailed(f"knob names must be unique, repeated: {', '.join(dup)}")
-    return ", ".join(names)
-
-
-def _signal_list(what: str, infos: Any, *, allow_empty: bool) -> list[str]:
-    infos = tuple(infos)
-    if not infos and not allow_empty:
-        raise CheckFailed(f"{what} is empty; describe each row with SignalInfo(name, unit, ...)")
-    for i, s in enumerate(infos):
-        if not isinstance(s, SignalInfo):
-            raise CheckFailed(f"{what}[{i}] is {type(s).__name__}, not a SignalInfo")
-        if not s.name:
-            raise CheckFailed(f"{what}[{i}] has an empty name")
-    names = [s.name for s in infos]
-    dup = sorted({nm for nm in names if names.count(nm) > 1})
-    if dup:
-        raise CheckFailed(f"{what} names must be unique, repeated: {', '.join(dup)}")
-    return names
+    fix = "set knobs = (Knob(name, unit, default, lower, upper), ...)"
+    return ", ".join(_described("knobs", plant.knobs, Knob, allow_empty=False, fix=fix))
 
 
 def check_cost_and_safety(plant: Plant, options: CheckOptions | None = None) -> str:
     """``cost`` is a named :class:`SignalInfo`; ``safety`` one or more, names unique."""
     if not isinstance(plant.cost, SignalInfo) or not plant.cost.name:
         raise CheckFailed(f"cost is {plant.cost!r}; set cost = SignalInfo(name, unit, description)")
-    names = _signal_list("safety", plant.safety, allow_empty=False)
+    fix = "describe each row with SignalInfo(name, unit, description)"
+    names = _described("safety", plant.safety, SignalInfo, allow_empty=False, fix=fix)
     return f"J={plant.cost.name!r}, h={names}"
 
 
@@ -302,34 +291,30 @@ def check_random_starts(plant: Plant, options: CheckOptions | None = None) -> st
 
 
 # --------------------------------------------------------------------------- measure
-def check_measure_single(plant: Plant, options: CheckOptions | None = None) -> str:
-    """``measure(default)``: J of shape (), h of shape (m,), both finite."""
-    meas = _call("measure(default)", lambda: plant.measure(plant.default))
+def _check_measure(plant: Plant, what: str, arg: np.ndarray, want: tuple, rule: str) -> str:
+    meas = _call(what, lambda: plant.measure(arg))
     got = (_shape(meas.J), _shape(meas.h))
-    if got != ((), (plant.m,)):
+    if got != want:
         raise CheckFailed(
-            f"measure(default) returned J of shape {got[0]} and h of shape {got[1]}; one "
-            f"setting must give J of shape () and h of shape ({plant.m},)"
+            f"{what} returned J of shape {got[0]} and h of shape {got[1]}; {rule} must give J "
+            f"of shape {want[0]} and h of shape {want[1]}"
         )
     if not _all_finite(meas.J, meas.h):
-        raise CheckFailed(f"measure(default) returned NaN or inf: J={meas.J}, h={meas.h}")
+        raise CheckFailed(f"{what} returned NaN or inf: J={meas.J}, h={meas.h}")
     return f"J {got[0]}, h {got[1]}"
+
+
+def check_measure_single(plant: Plant, options: CheckOptions | None = None) -> str:
+    """``measure(default)``: J of shape (), h of shape (m,), both finite."""
+    want = ((), (plant.m,))
+    return _check_measure(plant, "measure(default)", plant.default, want, "one setting")
 
 
 def check_measure_batch(plant: Plant, options: CheckOptions | None = None) -> str:
     """``measure`` of B settings: J of shape (B,), h of shape (B, m), both finite."""
     pts = (options or CheckOptions()).settings(plant)
-    B, m = pts.shape[0], plant.m
-    meas = _call(f"measure of {B} settings", lambda: plant.measure(pts))
-    got = (_shape(meas.J), _shape(meas.h))
-    if got != ((B,), (B, m)):
-        raise CheckFailed(
-            f"measure of {B} settings returned J of shape {got[0]} and h of shape {got[1]}; a "
-            f"batch must give J of shape ({B},) and h of shape ({B}, {m})"
-        )
-    if not _all_finite(meas.J, meas.h):
-        raise CheckFailed(f"measure of {B} settings returned NaN or inf")
-    return f"J {got[0]}, h {got[1]}"
+    B = pts.shape[0]
+    return _check_measure(plant, f"measure of {B} settings", pts, ((B,), (B, plant.m)), "a batch")
 
 
 def _check_signal_dict(what: str, signals: Any, names: list[str], shape: tuple[int, ...]) -> None:
@@ -353,7 +338,7 @@ def _check_signal_dict(what: str, signals: Any, names: list[str], shape: tuple[i
 def check_signals(plant: Plant, options: CheckOptions | None = None) -> str:
     """The signals of ``measure`` (and of ``exact``, for model plants) are those of
     ``signal_info``: the same names, a scalar each for one setting and (B,) for B settings."""
-    names = _signal_list("signal_info", plant.signal_info, allow_empty=True)
+    names = _described("signal_info", plant.signal_info, SignalInfo, allow_empty=True, fix="")
     pts = (options or CheckOptions()).settings(plant)
     B = pts.shape[0]
     calls = [("measure(default)", plant.measure, plant.default, ())]
