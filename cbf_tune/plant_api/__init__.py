@@ -29,13 +29,22 @@ from .base import (
     SignalInfo,
     SineDrift,
 )
-from .conformance import CHECKS, CheckFailed, CheckResult, ConformanceReport, check_plant
+from .conformance import (
+    CHECKS,
+    CheckFailed,
+    CheckOptions,
+    CheckResult,
+    ConformanceReport,
+    PlantCheck,
+    check_plant,
+)
 from .registry import get_plant_class, make_plant, plant_names, register_plant
 
 __all__ = [
     "CHECKS",
     "CasadiPlant",
     "CheckFailed",
+    "CheckOptions",
     "CheckResult",
     "ConformanceReport",
     "DriftFn",
@@ -46,6 +55,7 @@ __all__ = [
     "Measurement",
     "Optimum",
     "Plant",
+    "PlantCheck",
     "SignalInfo",
     "SineDrift",
     "check_plant",
