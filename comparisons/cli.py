@@ -1,4 +1,5 @@
-"""``cbf-tune reproduce``: run the studies of :mod:`cbf_tune.comparisons.studies`."""
+"""``cbf-tune reproduce``: run the studies of :mod:`cbf_tune.comparisons.studies` through
+:func:`cbf_tune.comparisons.study.run_study`."""
 
 from __future__ import annotations
 
@@ -6,18 +7,23 @@ import argparse
 import time
 from pathlib import Path
 
-from .study import STUDIES, load_study
+from .study import STUDIES, load_study, run_study
 
 EXAMPLES = (
     """examples:
   cbf-tune reproduce prad-episodes --out studies/
   cbf-tune reproduce all --out studies/
   cbf-tune reproduce lebt-c --reduced          (small size, as in CI)
+  cbf-tune reproduce all --reduced --strict    (exit status 1 if a claim does not hold)
 
 studies: """
     + ", ".join(STUDIES)
     + """
-each writes figures (PNG and PDF) and report.md into OUT/NAME/."""
+each writes figures (PNG and PDF) and report.md into OUT/NAME/; a study that reuses another's
+records (prad-trajectory and filters: prad-episodes'; lebt-w and lebt-envelope: lebt-c's)
+looks for them in OUT/OTHER/ and runs them itself when they are not there.
+to check that a change keeps every number of the reports:
+  python -m cbf_tune.comparisons.diff_reports OLD_OUT NEW_OUT"""
 )
 
 
@@ -28,7 +34,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     total = time.perf_counter()
     failed = []
     for name, mod in zip(names, mods):
-        res = mod.run(out / name, reduced=args.reduced, seed=args.seed)
+        res = run_study(mod, out / name, reduced=args.reduced, seed=args.seed)
         flag = (
             "all claims hold"
             if res.ok

@@ -7,13 +7,13 @@ report.md, not a test failure; the assertion lists those claims for the reader.
 """
 
 import pytest
-from cbf_tune.comparisons.study import STUDIES, load_study
+from cbf_tune.comparisons.study import STUDIES, run_study
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(STUDIES))
 def test_study_full_size(name, tmp_path):
-    res = load_study(name).run(tmp_path / name, reduced=False, seed=0)
+    res = run_study(name, tmp_path / name, reduced=False, seed=0)
     assert res.report.exists() and res.report.stat().st_size > 0
     assert res.figures and all(f.exists() for f in res.figures)
     assert res.checks, f"{name} checks no claim"

@@ -12,7 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 from cbf_tune.comparisons.studies import filters, prad_episodes, prad_trajectory
-from cbf_tune.comparisons.studies.prad_episodes import PRACTICAL_H, EpisodeStats, episode_records
+from cbf_tune.comparisons.studies.common.prad import (
+    PRACTICAL_H,
+    RECORD_FILES,
+    REDUCED,
+    EpisodeStats,
+    episode_records,
+    episode_stats,
+)
+from cbf_tune.comparisons.study import PARTS, run_study
 from study_checks import assert_study_outputs
 
 from cbf_tune import RunResult, replay
@@ -23,7 +31,7 @@ MODULES = (prad_episodes, prad_trajectory, filters)
 @pytest.fixture(scope="module")
 def studies(tmp_path_factory):
     root = tmp_path_factory.mktemp("studies")
-    return {m.NAME: m.run(root / m.NAME, reduced=True, seed=0) for m in MODULES}
+    return {m.NAME: run_study(m, root / m.NAME, reduced=True, seed=0) for m in MODULES}
 
 
 @pytest.mark.parametrize("name", [m.NAME for m in MODULES])
@@ -33,8 +41,8 @@ def test_study_writes_report_and_figures(studies, name):
 
 def test_episodes_records_are_saved_and_replay(studies):
     res = studies[prad_episodes.NAME]
-    size = prad_episodes.REDUCED
-    for algo, fname in prad_episodes.RECORD_FILES.items():
+    size = REDUCED
+    for algo, fname in RECORD_FILES.items():
         rec = RunResult.load(res.out / fname)
         assert rec.theta_hat.shape == (size.steps, size.episodes, 4)
         assert rec.config["algo"] == algo
@@ -45,7 +53,7 @@ def test_episodes_records_are_saved_and_replay(studies):
 
 
 def test_episodes_safe_es_is_practically_safe(studies):
-    m = studies[prad_episodes.NAME].metrics
+    m = studies[prad_episodes.NAME].data
     n = m["episodes"]
     # the paper's central claim: every Safe ES episode ends with b ≥ ~0.8 (h ≥ −0.02)
     assert m["safe"]["end_practically_safe"] == n
@@ -58,18 +66,20 @@ def test_episodes_safe_es_is_practically_safe(studies):
 
 
 def test_trajectory_reuses_records_and_batching_is_exact(studies):
-    m = studies[prad_trajectory.NAME].metrics
-    assert all(s.startswith("loaded") for s in m["sources"].values()), m["sources"]
+    res = studies[prad_trajectory.NAME]
+    m = res.data
+    assert set(res.sources) == set(RECORD_FILES.values())
+    assert all(s.startswith("loaded") for s in res.sources.values()), res.sources
     # batched and single-episode runs do the same arithmetic per episode (see BATCH_TOL)
     assert m["batch_diff"] <= prad_trajectory.BATCH_TOL
-    assert m["tier_counts"][-1] == prad_episodes.REDUCED.episodes
+    assert m["tier_counts"][-1] == REDUCED.episodes
     # the chosen episode is the one the rule gives on the saved records
     out = studies[prad_episodes.NAME].out
     recs, _ = episode_records(out, reduced=True, seed=0)
     from cbf_tune import make_plant
 
     plant = make_plant("prad")
-    st = {a: prad_episodes.episode_stats(plant, r) for a, r in recs.items()}
+    st = {a: episode_stats(plant, r) for a, r in recs.items()}
     b, tier, counts = prad_trajectory.choose_episode(st["safe"], st["classical"])
     assert (b, tier, counts) == (m["episode"], m["tier"], m["tier_counts"])
 
@@ -104,12 +114,12 @@ def test_choose_episode_rule():
 def test_episode_records_run_when_config_differs(studies):
     out = studies[prad_episodes.NAME].out
     _, src = episode_records(out, reduced=True, seed=1, algos=("classical",))
-    assert src["classical"].startswith("run here")  # seed 1 is not the saved seed-0 record
+    assert src["classical.nc"].startswith("run here")  # seed 1 is not the saved seed-0 record
 
 
 def test_filters_every_backend_agrees_with_closed_form(studies):
-    m = studies[filters.NAME].metrics
-    assert m["sources"]["safe"].startswith("loaded")
+    m = studies[filters.NAME].data
+    assert studies[filters.NAME].sources["safe.nc"].startswith("loaded")
     # the in-loop closed form is ClosedFormFilter's formula: rounding only (|v| ≤ ~10)
     assert m["recorded_vs_closed_form"] <= 1e-12
     for key in ("rows_visited", "rows_random"):
@@ -130,7 +140,7 @@ def test_filters_every_backend_agrees_with_closed_form(studies):
 
 
 def test_filters_multi_constraint_cases_hold(studies):
-    m = studies[filters.NAME].metrics
+    m = studies[filters.NAME].data
     # two walls: h at θ̂ above −a tenth of the dither's reach (0.15, 0.25), corner reached
     reach = np.array([0.15, 0.25])
     assert np.all(np.array(m["two_h_hat_min"]) >= -0.1 * reach)
@@ -150,4 +160,5 @@ def test_cli_knows_the_studies():
         assert STUDIES[mod.NAME] == mod.__name__
         assert load_study(mod.NAME) is mod
         assert isinstance(mod.TITLE, str) and mod.TITLE
+        assert all(hasattr(mod, part) for part in PARTS)
     assert Path(prad_episodes.__file__).parent.joinpath("__init__.py").exists()

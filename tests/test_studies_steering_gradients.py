@@ -11,6 +11,9 @@ import math
 import numpy as np
 import pytest
 from cbf_tune.comparisons.studies import gradients, steering
+from cbf_tune.comparisons.studies.common.steering import manual_optimum, steering_plant, to_units
+from cbf_tune.comparisons.studies.steering.cases import I_B_RECOVERED, equivalent_params
+from cbf_tune.comparisons.study import run_study
 from cbf_tune.plants.steering import I_C_LIMIT, KICK_PER_UNIT, W_H, SteeringPlant
 
 from cbf_tune import ESParams
@@ -18,12 +21,12 @@ from cbf_tune import ESParams
 
 @pytest.fixture(scope="module")
 def steering_result(tmp_path_factory):
-    return steering.run(tmp_path_factory.mktemp("steering"), reduced=True, seed=0)
+    return run_study(steering, tmp_path_factory.mktemp("steering"), reduced=True, seed=0)
 
 
 @pytest.fixture(scope="module")
 def gradients_result(tmp_path_factory):
-    return gradients.run(tmp_path_factory.mktemp("gradients"), reduced=True, seed=0)
+    return run_study(gradients, tmp_path_factory.mktemp("gradients"), reduced=True, seed=0)
 
 
 def _files_ok(res, stems: list[str]) -> None:
@@ -40,32 +43,53 @@ def _files_ok(res, stems: list[str]) -> None:
 
 
 # ---------------------------------------------------------------- helpers
-def test_knob_unit_plant_scales_settings_and_gradients():
-    base = SteeringPlant(noise=False)
-    plant = steering.KnobUnitPlant(base, 1.0)
-    assert plant.factor == pytest.approx(KICK_PER_UNIT)
-    np.testing.assert_allclose(plant.upper, base.upper * KICK_PER_UNIT)
-    u = steering.manual_optimum()[0]
-    th = plant.from_base(u)
-    e, eb = plant.exact(th), base.exact(u)
-    assert float(e.J) == pytest.approx(float(eb.J), abs=1e-15)
-    # chain rule: ∂J/∂θ' = ∂J/∂θ / f; central differences in the new units agree with it
-    # to O(eps²·∂³J) ≈ 1e-12 (eps = 1e-6 unit), far inside 1e-6
-    eps = 1e-6
-    fd = np.array(
-        [
-            (float(plant.values(th + eps * d)[0]) - float(plant.values(th - eps * d)[0]))
-            / (2 * eps)
-            for d in np.eye(3)
-        ]
-    )
-    np.testing.assert_allclose(e.grad_J, fd, rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(e.grad_J, eb.grad_J / KICK_PER_UNIT, rtol=1e-12)
+@pytest.mark.parametrize("unit", [0.5, 1.0, 2.5])
+def test_kick_per_unit_is_the_data_sheet_plant_in_other_units(unit):
+    """The plant's kick_per_unit option is the data-sheet plant seen in other knob units.
+
+    What the studies' former wrapper (KnobUnitPlant) computed: J, h and the signals of the
+    data-sheet plant at θ·s/5, gradients (s/5)·∂/∂θ, bounds ±5/s, the same noise draws.
+    """
+    f = KICK_PER_UNIT / unit
+    new = steering_plant(unit, noise=False, seed=0)
+    sheet = SteeringPlant(noise=False, out_of_bounds="clip")
+    np.testing.assert_allclose(new.upper, sheet.upper * f, rtol=1e-15)
+    np.testing.assert_allclose(new.lower, sheet.lower * f, rtol=1e-15)
+    th = np.random.default_rng(1).uniform(new.lower, new.upper, (20, 3))
+    e, eb = new.exact(th), sheet.exact(th / f)
+    # the kick is computed as unit·θ instead of 5·(θ/f): equal to an ulp or two, and J, h are
+    # smooth (erf, exp) with condition numbers far below 1e3, so 1e-12 relative is rounding
+    np.testing.assert_allclose(e.J, eb.J, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(e.h, eb.h, rtol=1e-12, atol=1e-14)
+    for k in e.signals:
+        np.testing.assert_allclose(e.signals[k], eb.signals[k], rtol=1e-12, atol=1e-14)
+    # chain rule: ∂J/∂θ' = ∂J/∂θ / f (atol: components that vanish, relative to the largest)
+    gJ, gh = eb.grad_J / f, eb.grad_h / f
+    np.testing.assert_allclose(e.grad_J, gJ, rtol=1e-12, atol=1e-12 * np.abs(gJ).max())
+    np.testing.assert_allclose(e.grad_h, gh, rtol=1e-12, atol=1e-12 * np.abs(gh).max())
+    # noise: the same seed draws the same samples; a setting beyond the bounds is clipped to
+    # the same physical kick (±5 mrad) in both units
+    th_out = np.vstack([th[:3], [[6.0 / unit, -7.0 / unit, 0.1]]])
+    m = steering_plant(unit, noise=True, seed=3).measure(th_out)
+    mb = SteeringPlant(noise=True, seed=3, out_of_bounds="clip").measure(th_out / f)
+    np.testing.assert_allclose(m.J, mb.J, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(m.h, mb.h, rtol=1e-12, atol=1e-13)
+
+
+def test_to_units_and_manual_optimum():
+    u, y = manual_optimum()
+    th = to_units(u, 1.0)
+    np.testing.assert_array_equal(th, u * KICK_PER_UNIT)
+    # the 1 mrad plant puts the centroid where the data-sheet plant does (rounding only)
+    _, _, s1 = steering_plant(1.0, noise=False, seed=0).values(th)
+    _, _, s5 = SteeringPlant(noise=False).values(u)
+    assert float(s1["y"]) == pytest.approx(y, abs=1e-12)
+    assert float(s1["I_b"]) == pytest.approx(float(s5["I_b"]), abs=1e-13)
 
 
 def test_equivalent_params_scale_like_a_change_of_units():
     p = ESParams(dt=0.359, a=0.1, k=0.03, omega_f=1.0, omegas=(1.0, 1.375, 1.75), c=1.0)
-    q = steering.equivalent_params(p, 5.0)
+    q = equivalent_params(p, 5.0)
     assert (q.a, q.k, q.c, q.m_plus) == pytest.approx((0.02, 0.0012, 25.0, 400.0))
     # every rate in time is unchanged: c·k·ω_f, ω_f, ω
     assert q.c * q.k * q.omega_f == pytest.approx(p.c * p.k * p.omega_f)
@@ -92,25 +116,25 @@ def test_steering_writes_report_and_figures(steering_result):
 
 
 def test_steering_stability_bound(steering_result):
-    m = steering_result.metrics
+    m = steering_result.data
     # the data sheet's unit is unstable by the Euler bound, 1 mrad is not (factor ≈ 5 either way)
     assert m["lambda_max_u_star"] > m["stability_bound"]
     assert m["lambda_max_u_star"] / KICK_PER_UNIT**2 < m["stability_bound"]
 
 
 def test_steering_paper_units_do_not_recover(steering_result):
-    m = steering_result.metrics["unsafe_paper"]
+    m = steering_result.data["unsafe_paper"]
     # 5 mrad units: the loop oscillates (eigenvalue 5× over the bound): at step 100 no seed is
     # within 0.25 mA of the optimum (measured −0.1 to −1.1 mA; −1.55 mA leaves a wide margin)
     assert max(m["Ib_100"]) > -1.55
 
 
 def test_steering_scaled_recovers_and_stays_practically_safe(steering_result):
-    m = steering_result.metrics
+    m = steering_result.data
     u = m["unsafe_scaled"]
     # |I_b| ≥ 1.75 mA: within 3 σ of one 10-point averaged reading (σ = 0.016 mA) of the
     # optimum's 1.80 mA; measured at reduced size −1.81 mA in every seed
-    assert max(u["Ib_end"]) <= steering.I_B_RECOVERED
+    assert max(u["Ib_end"]) <= I_B_RECOVERED
     # from the unsafe start (h = −1.29) h rises (Theorem 2): by 300 steps h ≥ −0.6, i.e. I_c
     # within 0.06 mA of the limit (measured −0.2; the bound leaves room for noise seeds)
     h_end = [W_H * (I_C_LIMIT + ic) for ic in u["Ic_end"]]
@@ -127,7 +151,7 @@ def test_gradients_writes_report_and_figures(gradients_result):
 
 
 def test_gradient_bias_is_second_order_in_a(gradients_result):
-    ex = gradients_result.metrics["exponents"]
+    ex = gradients_result.data["exponents"]
     # the fit uses a ≤ a_paper, where the a² term dominates the next one by > 10× (see
     # gradients.BIAS_TOL): exponent within 2 ± 0.5 for pRad and steering
     for key in ("prad_paper", "steering"):
@@ -139,11 +163,11 @@ def test_gradient_bias_is_second_order_in_a(gradients_result):
 def test_demodulation_gain_is_exact_on_the_quadratic(gradients_result):
     # no third derivatives: the averaged estimate is Γ⊙∇J up to the Hann-window floor
     # (measured 1.4e-7 with 5 periods)
-    assert gradients_result.metrics["quadratic_gain_error"] < 1e-6
+    assert gradients_result.data["quadratic_gain_error"] < 1e-6
 
 
 def test_estimate_lags_by_one_over_omega_f(gradients_result):
-    m = gradients_result.metrics
+    m = gradients_result.data
     ratio = np.asarray(m["lag_ratio"])
     # a first-order filter lags a ramp by exactly its time constant; the Hann-weighted fit
     # over 20 s leaves a few % (measured 1.00 to 1.05): 25 % is generous
@@ -152,6 +176,6 @@ def test_estimate_lags_by_one_over_omega_f(gradients_result):
 
 
 def test_estimate_is_a_descent_direction_along_the_runs(gradients_result):
-    frac = gradients_result.metrics["descent_fraction"]
+    frac = gradients_result.data["descent_fraction"]
     # measured 94 % to 100 % of adapting steps with cos(G_J, ∇J) > 0
     assert min(frac.values()) >= 0.9, frac

@@ -1,6 +1,15 @@
-"""The studies of :mod:`comparisons`: one module per study, run by ``cbf-tune reproduce NAME``.
+"""The studies, one module (or package) each, run by ``cbf-tune reproduce NAME``.
 
-Each module defines ``NAME``, ``TITLE`` and ``run(out, *, reduced=False, seed=0)``, writes its
-figures (PNG and PDF) and ``report.md`` into ``out`` and returns a
-:class:`cbf_tune.comparisons.study.StudyResult` (see :mod:`cbf_tune.comparisons.study`).
+Each provides the four parts of :mod:`cbf_tune.comparisons.study` (``compute``, ``checks``,
+``sections``, ``figures``, with ``NAME`` and ``TITLE``);
+:func:`cbf_tune.comparisons.study.run_study` runs them and writes the figures (PNG and PDF) and
+``report.md`` into the study's folder.
+
+* ``prad_episodes``, ``prad_trajectory``: the paper's simulated pRad tuning.
+* ``lebt_c``, ``lebt_w``, ``lebt_envelope``: the paper's HPSim LEBT figures, on the surrogate.
+* ``steering`` (package): the paper's in-hardware LEBT steering experiment, on the surrogate.
+* ``gradients`` (package): accuracy of the gradient estimate.
+* ``filters`` (package): the closed form against every QP backend; several constraints.
+* ``common``: pieces several studies share (the pRad episode runs, the LEBT start and runs,
+  the steering knob units); a study imports these, never another study.
 """

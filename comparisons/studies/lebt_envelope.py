@@ -25,24 +25,40 @@ DTL modules, which are not modelled here.
 from __future__ import annotations
 
 import logging
-import time
-from pathlib import Path
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
-from cbf_tune.comparisons.studies import lebt_c as lc
-from cbf_tune.comparisons.study import (
-    Check,
-    StudyResult,
-    markdown_table,
-    reproduce_command,
-    write_report,
+from cbf_tune.comparisons.studies.common.lebt import (
+    B_MIN,
+    FULL,
+    PLANT,
+    PLANT_OPTIONS,
+    REDUCED,
+    W_H,
+    choose_start,
+    clip,
+    record_name,
+    run_cfg,
 )
+from cbf_tune.comparisons.study import Check, StudyContext, markdown_table, pyplot
 
 from cbf_tune import make_plant
 from cbf_tune.plant_api import Envelope, Plant
 
-__all__ = ["NAME", "PAPER_LOSS", "TITLE", "envelope_stats", "run", "station_losses"]
+__all__ = [
+    "FULL",
+    "NAME",
+    "PAPER_LOSS",
+    "REDUCED",
+    "TITLE",
+    "checks",
+    "compute",
+    "envelope_stats",
+    "figures",
+    "sections",
+    "station_losses",
+]
 
 log = logging.getLogger(__name__)
 
@@ -55,8 +71,9 @@ TITLE = (
 #: The paper's final loss of Classical ES with w = 0, "about 30 %", read as 30 ± 5 % (one
 #: significant figure).
 PAPER_LOSS = (0.25, 0.35)
-#: Full-size run time bound of this study when it reuses the runs [s].
-TIME_BUDGET_S = 30.0
+#: Full-size run time bound of this study when it reuses the runs [s] (checked in
+#: :func:`checks`: the driver's TIME_BUDGET_S would also apply when the runs are made here).
+REUSED_TIME_BUDGET_S = 30.0
 
 COLORS = {"classical": "#d62728", "safe": "#1f77b4", "start": "0.45"}
 LABELS = {
@@ -108,7 +125,7 @@ def envelope_stats(plant: Plant, env: Envelope) -> dict[str, float]:
 
 
 def _figure(plant: Plant, envs: dict[str, Envelope], title: str) -> Any:
-    plt = lc.pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(
         4,
         1,
@@ -213,45 +230,29 @@ def _lattice() -> tuple[Any, ...]:
     return LATTICE
 
 
-def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
-    """Envelopes at the end of Classical ES (w = 0) and Safe ES (c = 1); figure and report.
+def compute(ctx: StudyContext) -> dict[str, Any]:
+    """The envelopes at the end of Classical ES (w = 0), Safe ES (c = 1) and at the start."""
+    size, seed = ctx.size, ctx.seed
+    plant = make_plant(PLANT, **PLANT_OPTIONS)
+    start = choose_start(plant, seed)
+    search = [ctx.sibling("lebt-c"), ctx.sibling("lebt-w")]
+    recs = {}
+    with ctx.timed("the two runs (loaded or run)"):
+        for key, cfg, fname in (
+            (
+                "classical",
+                run_cfg("classical", start.theta, size.steps, w=0.0, seed=seed),
+                record_name("classical", w=0.0),
+            ),
+            (
+                "safe",
+                run_cfg("safe", start.theta, size.steps, c=1.0, seed=seed),
+                record_name("safe", c=1.0),
+            ),
+        ):
+            recs[key] = ctx.load_or_run(cfg, fname, search)
 
-    Parameters
-    ----------
-    out : Path
-        Study folder (created). Records are looked for in ``out.parent/"lebt-c"`` and
-        ``out.parent/"lebt-w"``.
-    reduced : bool
-        Runs of 5 000 steps instead of 20 000.
-    seed : int
-        Seed of the start draws (:func:`lebt_c.choose_start`).
-    """
-    from cbf_tune.runs import figures
-
-    t_start = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    size = lc.study_size(reduced)
-    plant = make_plant(lc.PLANT, **lc.PLANT_OPTIONS)
-    start = lc.choose_start(plant, seed)
-    search = [out.parent / lc.NAME, out.parent / "lebt-w"]
-    recs, sources = {}, {}
-    for key, cfg, fname in (
-        (
-            "classical",
-            lc.run_cfg("classical", start.theta, size.steps, w=0.0, seed=seed),
-            lc.record_name("classical", w=0.0),
-        ),
-        (
-            "safe",
-            lc.run_cfg("safe", start.theta, size.steps, c=1.0, seed=seed),
-            lc.record_name("safe", c=1.0),
-        ),
-    ):
-        recs[key], sources[key] = lc.get_record(cfg, fname, search)
-    t_runs = time.perf_counter() - t_start
-
-    finals = {k: np.clip(r.theta_hat_final[0], plant.lower, plant.upper) for k, r in recs.items()}
+    finals = {k: clip(plant, r.theta_hat_final[0]) for k, r in recs.items()}
     envs = {
         "classical": plant.envelope(finals["classical"]),
         "safe": plant.envelope(finals["safe"]),
@@ -270,20 +271,93 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
     smaller = frac_smaller(np.hypot(es.sigma_x, es.sigma_y), np.hypot(ec.sigma_x, ec.sigma_y))
     smaller_x = frac_smaller(es.sigma_x, ec.sigma_x)
     smaller_y = frac_smaller(es.sigma_y, ec.sigma_y)
-    t_opt = time.perf_counter()
-    unc = plant.optimum(start.theta, constrained=False)
-    t_opt = time.perf_counter() - t_opt
-    loss_unc = 1 - (float(unc.h[0]) / lc.W_H + lc.B_MIN)
-    fig = _figure(
-        plant,
-        envs,
-        f"rms envelope at the end of {size.steps} steps from the start of lebt-c "
-        f"(b₀ = {start.b:.3f})",
-    )
-    figs = figures.save(fig, out / "lebt_envelope")
-    lc.pyplot().close(fig)
-    elapsed = time.perf_counter() - t_start
+    with ctx.timed("IPOPT"):
+        unc = plant.optimum(start.theta, constrained=False)
+    loss_unc = 1 - (float(unc.h[0]) / W_H + B_MIN)
+    return {
+        **{f"{k}_{m}": v for k, d in st.items() for m, v in d.items()},
+        "b_end_classical": b_end["classical"],
+        "b_end_safe": b_end["safe"],
+        "J_end_classical": J_end["classical"],
+        "J_end_safe": J_end["safe"],
+        "fraction_safe_smaller": smaller,
+        "fraction_safe_smaller_x": smaller_x,
+        "fraction_safe_smaller_y": smaller_y,
+        "unconstrained_loss": loss_unc,
+        "plant": plant,
+        "start": start,
+        "envelopes": envs,
+        "envelope_stats": st,
+        "b_end": b_end,
+        "J_end": J_end,
+        "unconstrained": unc,
+    }
 
+
+def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
+    """Smaller envelope, the paper's loss, the trade of beam for J, the figure's consistency."""
+    st, b_end, J_end, smaller = (
+        data["envelope_stats"],
+        data["b_end"],
+        data["J_end"],
+        data["fraction_safe_smaller"],
+    )
+    size, elapsed = ctx.size, ctx.elapsed_s
+    reused = all(v.startswith("loaded") for v in ctx.sources.values())
+    loss_cl = 1 - b_end["classical"]
+    return [
+        Check(
+            "The Safe ES envelope is smaller along the beam pipe than Classical ES's (w = 0)",
+            st["safe"]["mean_r_mm"] < st["classical"]["mean_r_mm"]
+            and st["safe"]["loss_pipe"] < st["classical"]["loss_pipe"],
+            f"mean √(σx² + σy²) {st['safe']['mean_r_mm']:.3f} vs "
+            f"{st['classical']['mean_r_mm']:.3f} mm; smaller on {100 * smaller:.0f} % of the "
+            f"line; pipe loss {100 * st['safe']['loss_pipe']:.1f} vs "
+            f"{100 * st['classical']['loss_pipe']:.1f} %",
+        ),
+        Check(
+            "Classical ES with w = 0 ends with about 30 % loss (read as 25–35 %)",
+            PAPER_LOSS[0] <= loss_cl <= PAPER_LOSS[1],
+            f"measured {100 * loss_cl:.1f} % after {size.steps} steps (Safe ES "
+            f"{100 * (1 - b_end['safe']):.1f} %)",
+        ),
+        Check(
+            "Classical ES ends with more loss than Safe ES, and with the smaller spot at the "
+            "DTL (it traded beam for J)",
+            loss_cl > 1 - b_end["safe"] and J_end["classical"] < J_end["safe"],
+            f"loss {100 * loss_cl:.1f} vs {100 * (1 - b_end['safe']):.1f} %; J "
+            f"{J_end['classical']:.4f} vs {J_end['safe']:.4f}",
+        ),
+        Check(
+            "The loss model's stations agree with the plant's b (consistency of the figure)",
+            # the product of the station factors is the plant's b exactly (same formula, same
+            # nodes): 1e-9 allows for rounding only
+            all(abs(1 - st[k]["loss"] - b_end[k]) < 1e-9 for k in ("classical", "safe")),
+            ", ".join(f"{k}: {1 - st[k]['loss']:.6f} vs b = {b_end[k]:.6f}" for k in b_end),
+        ),
+        Check(
+            f"Full-size run time within {REUSED_TIME_BUDGET_S:.0f} s when the runs are reused",
+            ctx.reduced or elapsed <= REUSED_TIME_BUDGET_S or not reused,
+            f"{elapsed:.1f} s ("
+            + ("reduced size, not checked" if ctx.reduced else "full size")
+            + "; runs "
+            + ", ".join(f"{k}: {v}" for k, v in ctx.sources.items())
+            + ")",
+        ),
+    ]
+
+
+def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
+    """Setup, the table of envelopes, the figure."""
+    size, seed, start, st = ctx.size, ctx.seed, data["start"], data["envelope_stats"]
+    b_end, J_end, unc, loss_unc = (
+        data["b_end"],
+        data["J_end"],
+        data["unconstrained"],
+        data["unconstrained_loss"],
+    )
+    smaller = data["fraction_safe_smaller"]
+    smaller_x, smaller_y = data["fraction_safe_smaller_x"], data["fraction_safe_smaller_y"]
     keys = ("start", "classical", "safe")
     names = {"start": "start", "classical": "Classical ES, w = 0", "safe": "Safe ES, c = 1"}
     b_all = {"start": start.b, **b_end}
@@ -318,50 +392,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
         ],
         rows,
     )
-    loss_cl = 1 - b_end["classical"]
-    checks = [
-        Check(
-            "The Safe ES envelope is smaller along the beam pipe than Classical ES's (w = 0)",
-            st["safe"]["mean_r_mm"] < st["classical"]["mean_r_mm"]
-            and st["safe"]["loss_pipe"] < st["classical"]["loss_pipe"],
-            f"mean √(σx² + σy²) {st['safe']['mean_r_mm']:.3f} vs "
-            f"{st['classical']['mean_r_mm']:.3f} mm; smaller on {100 * smaller:.0f} % of the "
-            f"line; pipe loss {100 * st['safe']['loss_pipe']:.1f} vs "
-            f"{100 * st['classical']['loss_pipe']:.1f} %",
-        ),
-        Check(
-            "Classical ES with w = 0 ends with about 30 % loss (read as 25–35 %)",
-            PAPER_LOSS[0] <= loss_cl <= PAPER_LOSS[1],
-            f"measured {100 * loss_cl:.1f} % after {size.steps} steps (Safe ES "
-            f"{100 * (1 - b_end['safe']):.1f} %)",
-        ),
-        Check(
-            "Classical ES ends with more loss than Safe ES, and with the smaller spot at the "
-            "DTL (it traded beam for J)",
-            loss_cl > 1 - b_end["safe"] and J_end["classical"] < J_end["safe"],
-            f"loss {100 * loss_cl:.1f} vs {100 * (1 - b_end['safe']):.1f} %; J "
-            f"{J_end['classical']:.4f} vs {J_end['safe']:.4f}",
-        ),
-        Check(
-            "The loss model's stations agree with the plant's b (consistency of the figure)",
-            # the product of the station factors is the plant's b exactly (same formula, same
-            # nodes): 1e-9 allows for rounding only
-            all(abs(1 - st[k]["loss"] - b_end[k]) < 1e-9 for k in ("classical", "safe")),
-            ", ".join(f"{k}: {1 - st[k]['loss']:.6f} vs b = {b_end[k]:.6f}" for k in b_end),
-        ),
-        Check(
-            f"Full-size run time within {TIME_BUDGET_S:.0f} s when the runs are reused",
-            reduced
-            or elapsed <= TIME_BUDGET_S
-            or not all(v.startswith("loaded") for v in sources.values()),
-            f"{elapsed:.1f} s ("
-            + ("reduced size, not checked" if reduced else "full size")
-            + "; runs "
-            + ", ".join(f"{k}: {v}" for k, v in sources.items())
-            + ")",
-        ),
-    ]
-    sections = [
+    return [
         (
             "Setup",
             f"Final θ̂ of Classical ES (w = 0) and Safe ES (c = 1) after {size.steps} steps "
@@ -378,45 +409,16 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
             f"length, its σx on {100 * smaller_x:.0f} %, its σy on {100 * smaller_y:.0f} %. "
             "Classical ES (w = 0) has not converged in J: IPOPT's unconstrained optimum from "
             f"the same start (within the ±15 % bounds) reaches J = {unc.J:.4f} with a loss of "
-            f"{100 * loss_unc:.1f} % ({unc.status}, {t_opt:.1f} s).",
+            f"{100 * loss_unc:.1f} % ({unc.status}, {ctx.timings['IPOPT']:.1f} s).",
         ),
-        ("Figure", f"![envelope]({figs[0].name})"),
-        (
-            "Run time",
-            f"{elapsed:.1f} s in all; runs {t_runs:.1f} s ("
-            + "; ".join(f"{k}: {v}" for k, v in sources.items())
-            + "). Shared 2-core machine: timings are noisy (single measurements).",
-        ),
+        ("Figure", "![envelope](lebt_envelope.png)"),
     ]
-    report = write_report(
-        out / "report.md",
-        TITLE,
-        reduced=reduced,
-        command=reproduce_command(NAME, reduced=reduced, seed=seed),
-        sections=sections,
-        checks=checks,
-        elapsed_s=elapsed,
+
+
+def figures(data: dict[str, Any], ctx: StudyContext) -> Iterator[tuple[str, Any]]:
+    """σx, σy along s with the apertures, the loss per station and the lattice."""
+    title = (
+        f"rms envelope at the end of {ctx.size.steps} steps from the start of lebt-c "
+        f"(b₀ = {data['start'].b:.3f})"
     )
-    metrics: dict[str, Any] = {
-        **{f"{k}_{m}": v for k, d in st.items() for m, v in d.items()},
-        "b_end_classical": b_end["classical"],
-        "b_end_safe": b_end["safe"],
-        "J_end_classical": J_end["classical"],
-        "J_end_safe": J_end["safe"],
-        "fraction_safe_smaller": smaller,
-        "fraction_safe_smaller_x": smaller_x,
-        "fraction_safe_smaller_y": smaller_y,
-        "unconstrained_loss": loss_unc,
-        "sources": sources,
-        "elapsed_s": elapsed,
-    }
-    return StudyResult(
-        name=NAME,
-        out=out,
-        report=report,
-        figures=figs,
-        metrics=metrics,
-        checks=checks,
-        elapsed_s=elapsed,
-        reduced=reduced,
-    )
+    yield "lebt_envelope", _figure(data["plant"], data["envelopes"], title)

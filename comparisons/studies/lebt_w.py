@@ -7,12 +7,12 @@ cannot be known ahead of time to guarantee best performance and safety"; on HPSi
 w ≈ 0.07 ... would deliver performance and safety comparable to that of the Safe ES
 controllers", a value found only with "excessive effort, or extra system knowledge".
 
-Here Classical ES runs on J − w·b for every w of :data:`W_SWEEP` (the ``penalty`` algorithm with
-``penalty = w / w_h``: J − w·b and J − (w/w_h)·h differ by a constant, which ES cannot see),
-with the paper's other parameters, from the start of ``lebt-c`` (:func:`lebt_c.choose_start`),
-against Safe ES with c = 1. The errors shown and tabulated are J = w_J(σx² + σy²) without the
-penalty (the plant's J, as the paper's caption says); the records store that J, the
-controller descends the penalized one.
+Here Classical ES runs on J − w·b for every w of the sweep (:data:`FULL_SWEEP`; the ``penalty``
+algorithm with ``penalty = w / w_h``: J − w·b and J − (w/w_h)·h differ by a constant, which ES
+cannot see), with the paper's other parameters, from the start of ``lebt-c``
+(:mod:`cbf_tune.comparisons.studies.common.lebt`), against Safe ES with c = 1. The errors shown
+and tabulated are J = w_J(σx² + σy²) without the penalty (the plant's J, as the paper's
+caption says); the records store that J, the controller descends the penalized one.
 
 Which w "works" is found by the sweep itself: among the w > 0 that are practically safe by the
 criterion of ``lebt-c`` (b at θ̂ and the measured b below 0.8 by no more than the dither's
@@ -30,32 +30,47 @@ Runs of the same start, size and seed are reused from ``lebt-c`` (``safe_c1.nc``
 from __future__ import annotations
 
 import logging
-import time
-from pathlib import Path
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from cbf_tune.comparisons.studies import lebt_c as lc
-from cbf_tune.comparisons.study import (
-    Check,
-    StudyResult,
-    markdown_table,
-    reproduce_command,
-    write_report,
+from cbf_tune.comparisons.studies.common import lebt
+from cbf_tune.comparisons.studies.common.lebt import (
+    B_MIN,
+    EVAL_EVERY,
+    PLANT,
+    PLANT_OPTIONS,
+    W_H,
+    Trajectory,
+    choose_start,
+    clip,
+    loss_error_figure,
+    practically_safe,
+    record_name,
+    run_cfg,
+    safety_stats,
+    trajectory,
 )
+from cbf_tune.comparisons.study import Check, StudyContext, markdown_table, pyplot
 
 from cbf_tune import make_plant
 from cbf_tune.plant_api import Plant
 
 __all__ = [
+    "FULL",
     "FULL_SWEEP",
     "NAME",
+    "REDUCED",
     "REDUCED_SWEEP",
     "TITLE",
     "W_PAPER",
+    "Size",
     "balance_weight",
-    "run",
-    "sweep_values",
+    "checks",
+    "compute",
+    "figures",
+    "sections",
 ]
 
 log = logging.getLogger(__name__)
@@ -82,46 +97,34 @@ SAFE_COLOR = "#1f77b4"
 W_COLORS = ("#d62728", "#ff7f0e", "#2ca02c", "#8c564b", "#e377c2", "#7f7f7f")
 
 
-def sweep_values(reduced: bool) -> tuple[float, ...]:
-    """The w of the sweep (:data:`REDUCED_SWEEP` or :data:`FULL_SWEEP`)."""
-    return REDUCED_SWEEP if reduced else FULL_SWEEP
+@dataclass(frozen=True)
+class Size:
+    """Steps per run (the LEBT studies' sizes, so that records are shared) and the sweep."""
+
+    steps: int
+    sweep: tuple[float, ...]
+
+
+FULL = Size(steps=lebt.FULL.steps, sweep=FULL_SWEEP)
+REDUCED = Size(steps=lebt.REDUCED.steps, sweep=REDUCED_SWEEP)
 
 
 def balance_weight(plant: Plant, theta: np.ndarray) -> float:
     """w* = w_h ∇J·∇h / ‖∇h‖² at θ: the weight of b that cancels ∇J's push into the barrier."""
-    ex = plant.exact(np.clip(theta, plant.lower, plant.upper))
+    ex = plant.exact(clip(plant, theta))
     gJ, gh = np.asarray(ex.grad_J), np.asarray(ex.grad_h)[0]
-    return float(lc.W_H * (gJ @ gh) / (gh @ gh))
+    return float(W_H * (gJ @ gh) / (gh @ gh))
 
 
-def practically_safe(st: dict[str, float]) -> bool:
-    """The criterion of ``lebt-c``: below 0.8 by no more than the dither's first-order reach."""
-    return lc.B_MIN - st["min_b_hat"] <= st["reach"] and st["worst_violation"] <= st["reach"]
-
-
-def _figures(
-    runs: list[tuple[str, str, lc.Trajectory]],
-    table: list[dict[str, Any]],
-    safe: dict[str, float],
-    warmup: int,
-    title: str,
-    out: Path,
-) -> list[Path]:
-    from cbf_tune.runs import figures
-
-    plt = lc.pyplot()
-    # the paper's w is dashed: on this surrogate it nearly coincides with w = 0
-    paper = [lab for lab, _, _ in runs if "(paper)" in lab]
-    fig = lc.loss_error_figure(runs, warmup, title, dashed=paper)
-    paths = figures.save(fig, out / "lebt_w_loss_error")
-    plt.close(fig)
-
+def _sweep_figure(table: list[dict[str, Any]], safe: dict[str, float]) -> Any:
+    """End points of every w: beam loss and error J, against Safe ES's."""
+    plt = pyplot()
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
     x = np.arange(len(table))
     labels = [f"{r['w']:g}" for r in table]
     loss = [100 * (1 - r["b_end"]) for r in table]
     colors = ["#2ca02c" if r["safe"] else "#d62728" for r in table]
-    ax1.axhline(100 * (1 - lc.B_MIN), color="k", lw=1.0, ls="--", label="barrier (20 %)")
+    ax1.axhline(100 * (1 - B_MIN), color="k", lw=1.0, ls="--", label="barrier (20 %)")
     ax1.axhline(100 * (1 - safe["b_end"]), color=SAFE_COLOR, lw=1.5, label="Safe ES, c = 1")
     ax1.scatter(x, loss, c=colors, s=40, zorder=3)
     ax1.set_ylabel("beam loss at the end  [%]")
@@ -138,62 +141,49 @@ def _figures(
         ax.legend(fontsize=8, loc="best", framealpha=0.9)
     fig.suptitle("end of the runs against w (not to scale in w)", fontsize=10)
     fig.tight_layout()
-    paths += figures.save(fig, out / "lebt_w_sweep")
-    plt.close(fig)
-    return paths
+    return fig
 
 
-def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
-    """Run the w sweep and Safe ES (c = 1); write figures, ``sweep.csv`` and the report.
+def compute(ctx: StudyContext) -> dict[str, Any]:
+    """Run the w sweep and Safe ES (c = 1) from the LEBT start; write ``sweep.csv``.
 
-    Parameters
-    ----------
-    out : Path
-        Study folder (created). Records of ``lebt-c`` are looked for in ``out.parent/"lebt-c"``.
-    reduced : bool
-        5 000 steps and :data:`REDUCED_SWEEP` instead of 20 000 and :data:`FULL_SWEEP`.
-    seed : int
-        Seed of the start draws (:func:`lebt_c.choose_start`).
+    Safe ES and w = 0 are loaded from ``lebt-c``'s folder when it holds them, and saved here.
     """
-    t_start = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    size = lc.study_size(reduced)
-    ws = sweep_values(reduced)
-    plant = make_plant(lc.PLANT, **lc.PLANT_OPTIONS)
-    start = lc.choose_start(plant, seed)
+    size, seed = ctx.size, ctx.seed
+    ws = size.sweep
+    plant = make_plant(PLANT, **PLANT_OPTIONS)
+    start = choose_start(plant, seed)
     es = plant.es_defaults
     warmup, a = int(es["warmup_steps"]), float(es["a"])
-    search = [out.parent / lc.NAME]
+    search = [ctx.sibling("lebt-c")]
 
-    cfg = lc.run_cfg("safe", start.theta, size.steps, c=1.0, seed=seed)
-    rec, src_safe = lc.get_record(cfg, lc.record_name("safe", c=1.0), search, save_to=out)
-    safe_tr = lc.trajectory(plant, rec)
-    trs: dict[float, lc.Trajectory] = {}
-    sources: dict[float, str] = {}
-    for w in ws:
-        cfg = lc.run_cfg("classical", start.theta, size.steps, w=w, seed=seed)
-        name = lc.record_name("classical", w=w)
-        if w == 0.0:
-            rec, sources[w] = lc.get_record(cfg, name, search, save_to=out)
-        else:
-            rec, sources[w] = lc.get_record(cfg, name)
-        trs[w] = lc.trajectory(plant, rec)
-        log.info("w = %g: b end %.4f, J end %.4f (%s)", w, trs[w].b_end, trs[w].J_end, sources[w])
-    t_runs = time.perf_counter() - t_start
+    with ctx.timed(f"{len(ws) + 1} runs of {size.steps} steps"):
+        cfg = run_cfg("safe", start.theta, size.steps, c=1.0, seed=seed)
+        rec = ctx.load_or_run(cfg, record_name("safe", c=1.0), search, save_to=ctx.out)
+        safe_tr = trajectory(plant, rec)
+        trs: dict[float, Trajectory] = {}
+        for w in ws:
+            cfg = run_cfg("classical", start.theta, size.steps, w=w, seed=seed)
+            name = record_name("classical", w=w)
+            if w == 0.0:
+                rec = ctx.load_or_run(cfg, name, search, save_to=ctx.out)
+            else:
+                rec = ctx.load_or_run(cfg, name)
+            trs[w] = trajectory(plant, rec)
+            log.info("w = %g: b end %.4f, J end %.4f", w, trs[w].b_end, trs[w].J_end)
 
-    safe_st = lc.safety_stats(plant, safe_tr, a)
+    safe_st = safety_stats(plant, safe_tr, a)
     safe = {"b_end": safe_tr.b_end, "J_end": safe_tr.J_end, "J_start": start.J, **safe_st}
     table: list[dict[str, Any]] = []
     for w, tr in trs.items():
-        st = lc.safety_stats(plant, tr, a)
+        st = safety_stats(plant, tr, a)
         table.append(
             {
                 "w": w,
                 "b_end": tr.b_end,
                 "J_end": tr.J_end,
                 **st,
-                "hat_unsafe": int((tr.b_hat < lc.B_MIN).sum()) * lc.EVAL_EVERY,
+                "hat_unsafe": int((tr.b_hat < B_MIN).sum()) * EVAL_EVERY,
                 "clipped": tr.clipped,
                 "safe": practically_safe(st),
                 "gain": (start.J - tr.J_end) / (start.J - safe_tr.J_end),
@@ -204,34 +194,8 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
     w_best = None if best is None else float(best["w"])
     w_star_end = balance_weight(plant, safe_tr.theta_final)
     w_star_start = balance_weight(plant, start.theta)
-    t_opt = time.perf_counter()
-    opt = plant.optimum(start.theta, constrained=True)
-    t_opt = time.perf_counter() - t_opt
-
-    # figure: w = 0, the paper's w, the best w, the largest w, and Safe ES
-    shown = [0.0, W_PAPER, *([w_best] if w_best is not None else []), max(ws)]
-    shown = [w for w in dict.fromkeys(shown) if w in trs]
-    runs = [
-        (
-            f"Classical ES, w = {w:g}"
-            + (" (paper)" if w == W_PAPER else "")
-            + (" (best safe w here)" if w == w_best else ""),
-            W_COLORS[i % len(W_COLORS)],
-            trs[w],
-        )
-        for i, w in enumerate(shown)
-    ]
-    runs.append(("Safe ES, c = 1", SAFE_COLOR, safe_tr))
-    figs = _figures(
-        runs,
-        table,
-        safe,
-        warmup,
-        f"Classical ES on J − w·b vs Safe ES (c = 1), {size.steps} steps from one ±10 % "
-        f"detuned start (b₀ = {start.b:.3f})\nerror shown without the penalty: "
-        "J = w_J(σx² + σy²)",
-        out,
-    )
+    with ctx.timed("IPOPT"):
+        opt = plant.optimum(start.theta, constrained=True)
 
     lines = ["w,b_end,J_end,min_b,min_b_hat,steps_unsafe,hat_unsafe,reach,clipped,safe"]
     for r in table:
@@ -243,57 +207,40 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
     lines.append(
         f"safe_c1,{safe_tr.b_end:.6f},{safe_tr.J_end:.6f},{safe_st['min_b']:.6f},"
         f"{safe_st['min_b_hat']:.6f},{safe_st['steps_unsafe']},"
-        f"{int((safe_tr.b_hat < lc.B_MIN).sum()) * lc.EVAL_EVERY},{safe_st['reach']:.6f},"
+        f"{int((safe_tr.b_hat < B_MIN).sum()) * EVAL_EVERY},{safe_st['reach']:.6f},"
         f"{safe_tr.clipped},{int(practically_safe(safe_st))}"
     )
-    (out / "sweep.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    (ctx.out / "sweep.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
 
-    def row(label: str, r: dict[str, Any], ok: bool, gain: float) -> list[Any]:
-        return [
-            label,
-            f"{r['b_end']:.4f}",
-            f"{100 * (1 - r['b_end']):.1f}",
-            f"{r['J_end']:.4f}",
-            f"{100 * gain:.0f}",
-            f"{r['min_b']:.4f}",
-            f"{r['min_b_hat']:.4f}",
-            r["steps_unsafe"],
-            r["hat_unsafe"],
-            r["clipped"],
-            "yes" if ok else "**no**",
-        ]
-
-    rows = [row(f"Classical ES, w = {r['w']:g}", r, r["safe"], r["gain"]) for r in table]
-    safe_all = {
-        **safe,
-        "hat_unsafe": int((safe_tr.b_hat < lc.B_MIN).sum()) * lc.EVAL_EVERY,
-        "clipped": safe_tr.clipped,
+    return {
+        "w_best": w_best,
+        "w_star_end": w_star_end,
+        "w_star_start": w_star_start,
+        "safe": {
+            **safe,
+            "hat_unsafe": int((safe_tr.b_hat < B_MIN).sum()) * EVAL_EVERY,
+            "clipped": safe_tr.clipped,
+        },
+        "sweep": table,
+        "best": best,
+        "start": start,
+        "warmup": warmup,
+        "safe_trajectory": safe_tr,
+        "trajectories": trs,
+        "optimum": opt,
     }
-    rows.append(row("Safe ES, c = 1", safe_all, practically_safe(safe_st), 1.0))
-    sweep_table = markdown_table(
-        [
-            "run",
-            "final b",
-            "final loss [%]",
-            "final J",
-            "J reduction vs Safe ES's [%]",
-            "min b (measured)",
-            "min b at θ̂",
-            "steps measured b < 0.8",
-            "≈ steps b(θ̂) < 0.8",
-            "steps clipped",
-            "practically safe",
-        ],
-        rows,
-    )
-    elapsed = time.perf_counter() - t_start
 
-    # ------------------------------------------------------------------ checks
+
+def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
+    """Not always safe, the w that works, the paper's w, no w right in advance, Safe ES."""
+    ws, table, start = ctx.size.sweep, data["sweep"], data["start"]
+    best, w_best, w_star_end = data["best"], data["w_best"], data["w_star_end"]
+    safe_tr, safe_st = data["safe_trajectory"], data["safe"]
     by_w = {r["w"]: r for r in table}
     unsafe_ws = [r["w"] for r in table if not r["safe"]]
     largest = by_w[max(ws)]
     paper = by_w.get(W_PAPER)
-    checks = [
+    return [
         Check(
             "Classical ES on the modified cost does not always remain safe (w = 0 and small w "
             "cross the barrier)",
@@ -334,14 +281,53 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
             f"min b at θ̂ {safe_st['min_b_hat']:.4f}, measured {safe_st['min_b']:.4f} (dither "
             f"reach {100 * safe_st['reach']:.2f} %); J {start.J:.4f} → {safe_tr.J_end:.4f}",
         ),
-        Check(
-            f"Full-size run time within {TIME_BUDGET_S:.0f} s",
-            reduced or elapsed <= TIME_BUDGET_S,
-            f"{elapsed:.1f} s ({'reduced size, not checked' if reduced else 'full size'})",
-        ),
     ]
 
-    sections = [
+
+def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
+    """Setup, the sweep table, the w that works, the figures."""
+    size, seed, ws, table, start = ctx.size, ctx.seed, ctx.size.sweep, data["sweep"], data["start"]
+    best, w_best, opt = data["best"], data["w_best"], data["optimum"]
+    w_star_end, w_star_start = data["w_star_end"], data["w_star_start"]
+    safe_all = data["safe"]
+    unsafe_ws = [r["w"] for r in table if not r["safe"]]
+    paper = {r["w"]: r for r in table}.get(W_PAPER)
+    shown = _shown(ws, w_best)
+
+    def row(label: str, r: dict[str, Any], ok: bool, gain: float) -> list[Any]:
+        return [
+            label,
+            f"{r['b_end']:.4f}",
+            f"{100 * (1 - r['b_end']):.1f}",
+            f"{r['J_end']:.4f}",
+            f"{100 * gain:.0f}",
+            f"{r['min_b']:.4f}",
+            f"{r['min_b_hat']:.4f}",
+            r["steps_unsafe"],
+            r["hat_unsafe"],
+            r["clipped"],
+            "yes" if ok else "**no**",
+        ]
+
+    rows = [row(f"Classical ES, w = {r['w']:g}", r, r["safe"], r["gain"]) for r in table]
+    rows.append(row("Safe ES, c = 1", safe_all, practically_safe(safe_all), 1.0))
+    sweep_table = markdown_table(
+        [
+            "run",
+            "final b",
+            "final loss [%]",
+            "final J",
+            "J reduction vs Safe ES's [%]",
+            "min b (measured)",
+            "min b at θ̂",
+            "steps measured b < 0.8",
+            "≈ steps b(θ̂) < 0.8",
+            "steps clipped",
+            "practically safe",
+        ],
+        rows,
+    )
+    return [
         (
             "Setup",
             f'Plant `lebt` with `out_of_bounds="clip"`, the start of `lebt-c` (seed {seed}: '
@@ -383,8 +369,8 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
             "the start: a weight of that size is what the penalty needs to stop the descent "
             "at the barrier, and finding it takes the model (or a sweep like this one). "
             f"IPOPT's constrained optimum from the start: J = {opt.J:.4f}, b = "
-            f"{float(opt.h[0]) / lc.W_H + lc.B_MIN:.4f} ({opt.status}, {t_opt:.1f} s): neither "
-            "Safe ES nor the penalized runs get there in "
+            f"{float(opt.h[0]) / W_H + B_MIN:.4f} ({opt.status}, {ctx.timings['IPOPT']:.1f} s): "
+            "neither Safe ES nor the penalized runs get there in "
             f"{size.steps} steps.",
         ),
         (
@@ -393,42 +379,38 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
             + ", ".join(f"{w:g}" for w in shown)
             + " and Safe ES (every w of the sweep is in the table above and in the next "
             "figure); the paper's w is dashed, as it nearly coincides with w = 0 here.\n\n"
-            f"![loss and error]({figs[0].name})",
+            "![loss and error](lebt_w_loss_error.png)",
         ),
-        ("End points against w", f"![sweep]({figs[2].name})"),
-        (
-            "Run time",
-            f"{elapsed:.1f} s in all; runs {t_runs:.1f} s (Safe ES: {src_safe}; "
-            + "; ".join(f"w={w:g}: {sources[w]}" for w in ws)
-            + f"); IPOPT {t_opt:.1f} s. Shared 2-core machine: timings are noisy (single "
-            "measurements).",
-        ),
+        ("End points against w", "![sweep](lebt_w_sweep.png)"),
     ]
-    report = write_report(
-        out / "report.md",
-        TITLE,
-        reduced=reduced,
-        command=reproduce_command(NAME, reduced=reduced, seed=seed),
-        sections=sections,
-        checks=checks,
-        elapsed_s=elapsed,
+
+
+def _shown(ws: tuple[float, ...], w_best: float | None) -> list[float]:
+    """The w drawn in the loss/error figure: 0, the paper's, the best, the largest."""
+    shown = [0.0, W_PAPER, *([w_best] if w_best is not None else []), max(ws)]
+    return [w for w in dict.fromkeys(shown) if w in ws]
+
+
+def figures(data: dict[str, Any], ctx: StudyContext) -> Iterator[tuple[str, Any]]:
+    """Beam loss and error of the shown w and Safe ES; the end points against w."""
+    trs, w_best, start = data["trajectories"], data["w_best"], data["start"]
+    runs = [
+        (
+            f"Classical ES, w = {w:g}"
+            + (" (paper)" if w == W_PAPER else "")
+            + (" (best safe w here)" if w == w_best else ""),
+            W_COLORS[i % len(W_COLORS)],
+            trs[w],
+        )
+        for i, w in enumerate(_shown(ctx.size.sweep, w_best))
+    ]
+    runs.append(("Safe ES, c = 1", SAFE_COLOR, data["safe_trajectory"]))
+    title = (
+        f"Classical ES on J − w·b vs Safe ES (c = 1), {ctx.size.steps} steps from one ±10 % "
+        f"detuned start (b₀ = {start.b:.3f})\nerror shown without the penalty: "
+        "J = w_J(σx² + σy²)"
     )
-    metrics: dict[str, Any] = {
-        "w_best": w_best,
-        "w_star_end": w_star_end,
-        "w_star_start": w_star_start,
-        "safe": {k: v for k, v in safe_all.items() if not isinstance(v, np.ndarray)},
-        "sweep": table,
-        "sources": {"safe": src_safe, **{f"w={w:g}": v for w, v in sources.items()}},
-        "elapsed_s": elapsed,
-    }
-    return StudyResult(
-        name=NAME,
-        out=out,
-        report=report,
-        figures=figs,
-        metrics=metrics,
-        checks=checks,
-        elapsed_s=elapsed,
-        reduced=reduced,
-    )
+    # the paper's w is dashed: on this surrogate it nearly coincides with w = 0
+    paper = [lab for lab, _, _ in runs if "(paper)" in lab]
+    yield "lebt_w_loss_error", loss_error_figure(runs, data["warmup"], title, dashed=paper)
+    yield "lebt_w_sweep", _sweep_figure(table=data["sweep"], safe=data["safe"])

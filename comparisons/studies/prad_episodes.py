@@ -5,200 +5,43 @@ The paper's experiment: start from the default quadrupole settings perturbed by 
 parameters for 2,500 steps, and show the initial and final (error J, beam remaining b) of every
 episode as an arrow (paper, Fig. ``prad_error_summary``).
 
-All episodes of one algorithm advance together: one controller with θ̂₀ of shape (B, 4), one
-:func:`cbf_tune.run` per algorithm (``RunConfig(start="random")``, so the two algorithms get the
-same starts from the same seed and each record is replayable with :func:`cbf_tune.replay`).
-
-The records (``safe.nc``, ``classical.nc``) are saved in the study folder; the ``filters`` and
-``prad-trajectory`` studies reuse them through :func:`episode_records`.
-
-Sizes: full, 100 episodes × 2,500 steps (the paper's); reduced, 12 episodes × 2,500 steps. The
-reduced size keeps the episode length because the slowest recoveries from unsafe starts take
-most of it (measured at seed 0: after 1,500 steps 2 of 100 Safe ES episodes were still below
-h = −0.02, after 2,000 none).
+The runs, their sizes and the per-episode numbers are those of
+:mod:`cbf_tune.comparisons.studies.common.prad`. The records (``safe.nc``, ``classical.nc``)
+are saved in the study folder; the ``filters`` and ``prad-trajectory`` studies reuse them.
 """
 
 from __future__ import annotations
 
-import logging
-import time
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
-from cbf_tune.comparisons.study import (
-    Check,
-    StudyResult,
-    load_or_run,
-    markdown_table,
-    reproduce_command,
-    write_report,
+from cbf_tune.comparisons.studies.common.prad import (
+    COLORS,
+    FULL,
+    LABELS,
+    PRACTICAL_H,
+    RECORD_FILES,
+    REDUCED,
+    EpisodeStats,
+    episode_records,
+    episode_stats,
 )
+from cbf_tune.comparisons.study import Check, StudyContext, markdown_table, pyplot
 
-from cbf_tune import RunConfig, RunResult, make_plant
-from cbf_tune.plant_api import Plant
+from cbf_tune import RunResult, make_plant
 
-__all__ = [
-    "ALGOS",
-    "FULL",
-    "NAME",
-    "PRACTICAL_H",
-    "RECORD_FILES",
-    "REDUCED",
-    "TITLE",
-    "EpisodeStats",
-    "Size",
-    "episode_config",
-    "episode_records",
-    "episode_stats",
-    "run",
-    "study_size",
-]
-
-log = logging.getLogger(__name__)
+__all__ = ["FULL", "NAME", "REDUCED", "TITLE", "checks", "compute", "figures", "sections"]
 
 NAME = "prad-episodes"
 TITLE = "pRad Line C: Safe ES vs Classical ES from random starts (paper, Fig. prad_error_summary)"
-
-ALGOS = ("safe", "classical")
-LABELS = {"safe": "Safe ES", "classical": "Classical ES"}
-COLORS = {"safe": "#1f77b4", "classical": "#d62728"}
-RECORD_FILES = {"safe": "safe.nc", "classical": "classical.nc"}
-#: "Practically safe": h ≥ −0.02, i.e. b ≥ 0.78. The dither alone moves h by up to
-#: a·Σ|∂h/∂θᵢ| ≈ 0.005·Σ|∂h/∂θᵢ| (≈ 0.01 near the boundary, where |∇h| ≈ 1 to 2), so a
-#: run that holds the barrier dips to about −0.01; −0.02 leaves a factor 2 for that.
-PRACTICAL_H = -0.02
 #: Bound of the study's run time at full size (issue #5: under 60 s on this machine).
 TIME_BUDGET_S = 60.0
 
 
-@dataclass(frozen=True)
-class Size:
-    """Number of episodes advanced together and steps per episode (warm-up included)."""
-
-    episodes: int
-    steps: int
-
-
-FULL = Size(episodes=100, steps=2500)
-REDUCED = Size(episodes=12, steps=2500)
-
-
-def study_size(reduced: bool) -> Size:
-    """The size of the study (:data:`REDUCED` or :data:`FULL`)."""
-    return REDUCED if reduced else FULL
-
-
-def episode_config(algo: str, *, reduced: bool = False, seed: int = 0) -> RunConfig:
-    """The run of one algorithm over all episodes: the plant's paper parameters, random starts.
-
-    Parameters
-    ----------
-    algo : {"safe", "classical"}
-    reduced : bool
-        Reduced size (:data:`REDUCED`) instead of :data:`FULL`.
-    seed : int
-        Seed of the random starts (the same for both algorithms).
-    """
-    s = study_size(reduced)
-    return RunConfig(
-        plant="prad",
-        algo=algo,  # type: ignore[arg-type]
-        steps=s.steps,
-        episodes=s.episodes,
-        start="random",
-        spread=0.2,
-        seed=seed,
-        record_exact=False,
-    )
-
-
-def episode_records(
-    folder: Path | None,
-    *,
-    reduced: bool = False,
-    seed: int = 0,
-    algos: tuple[str, ...] = ALGOS,
-) -> tuple[dict[str, RunResult], dict[str, str]]:
-    """The episode records: loaded from ``folder`` when present and of the same config, else run.
-
-    Parameters
-    ----------
-    folder : Path or None
-        Folder of a ``prad-episodes`` study (``None``: always run).
-    reduced, seed
-        Size and seed (see :func:`episode_config`).
-    algos : tuple of str
-        Which algorithms.
-
-    Returns
-    -------
-    records : dict
-        Algorithm → :class:`cbf_tune.RunResult`.
-    sources : dict
-        Algorithm → where the record came from (``"loaded <path>"`` or ``"run here (... s)"``).
-    """
-    records: dict[str, RunResult] = {}
-    sources: dict[str, str] = {}
-    for algo in algos:
-        cfg = episode_config(algo, reduced=reduced, seed=seed)
-        search = () if folder is None else (Path(folder),)
-        records[algo], sources[algo] = load_or_run(cfg, RECORD_FILES[algo], search)
-        log.info("%s: %d episodes × %d steps %s", algo, cfg.episodes, cfg.steps, sources[algo])
-    return records, sources
-
-
-@dataclass(frozen=True)
-class EpisodeStats:
-    """Per-episode numbers of one run (arrays of shape (B,)).
-
-    Start and end are the noise-free model at θ̂₀ and at the final θ̂ (after the last step,
-    where the tuner leaves the magnets, without the dither); ``h_min`` and ``steps_unsafe`` are
-    over the measured h of every step (θ = θ̂ + S, what the machine sees).
-    """
-
-    J_start: np.ndarray
-    h_start: np.ndarray
-    J_end: np.ndarray
-    h_end: np.ndarray
-    h_min: np.ndarray
-    steps_unsafe: np.ndarray
-    dtheta: np.ndarray  # ‖θ̂_final − θ̂₀‖∞ [knob units]
-
-    @property
-    def b_start(self) -> np.ndarray:
-        return self.h_start + 0.8
-
-    @property
-    def b_end(self) -> np.ndarray:
-        return self.h_end + 0.8
-
-
-def episode_stats(plant: Plant, rec: RunResult) -> EpisodeStats:
-    """Per-episode start/end values (model) and run minima (measured) of a record."""
-    th0, th1 = rec.theta_hat[0], rec.theta_hat_final
-    J0, h0, _ = plant.values(th0)
-    J1, h1, _ = plant.values(th1)
-    hm = rec.h[:, :, 0]
-    return EpisodeStats(
-        J_start=np.asarray(J0, dtype=float),
-        h_start=np.asarray(h0, dtype=float)[:, 0],
-        J_end=np.asarray(J1, dtype=float),
-        h_end=np.asarray(h1, dtype=float)[:, 0],
-        h_min=hm.min(axis=0),
-        steps_unsafe=(hm < 0).sum(axis=0),
-        dtheta=np.abs(th1 - th0).max(axis=1),
-    )
-
-
 # ----------------------------------------------------------------------- figure
 def _figure(stats: dict[str, EpisodeStats], title: str):
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), sharex=True, sharey=True)
     allJ = np.concatenate([np.r_[s.J_start, s.J_end] for s in stats.values()])
     allb = np.concatenate([np.r_[s.b_start, s.b_end] for s in stats.values()])
@@ -345,33 +188,21 @@ def _table(stats: dict[str, EpisodeStats], records: dict[str, RunResult]) -> tup
     return markdown_table(["", *(LABELS[a] for a in stats)], rows), metrics
 
 
-def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
-    """Run both algorithms over the random episodes; write records, figure and report.
+def compute(ctx: StudyContext) -> dict[str, Any]:
+    """Run both algorithms over the random episodes; save the records and ``episodes.csv``.
 
-    Parameters
-    ----------
-    out : Path
-        Study folder (created).
-    reduced : bool
-        12 episodes instead of 100 (same episode length).
-    seed : int
-        Seed of the random starts.
+    Returns the records, the per-episode :class:`EpisodeStats` of each algorithm, the results
+    table and its numbers (``"safe"``, ``"classical"``: metric → value; ``"episodes"``,
+    ``"start_unsafe"``, ``"median_J_start"``), and the counts the notes quote.
     """
-    from cbf_tune.runs import figures
-
-    t_start = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    size = study_size(reduced)
-    records, _ = episode_records(None, reduced=reduced, seed=seed)
+    with ctx.timed("batched runs (both algorithms)"):
+        records, sources = episode_records(None, reduced=ctx.reduced, seed=ctx.seed)
+    ctx.sources.update(sources)
     for algo, rec in records.items():
-        rec.save(out / RECORD_FILES[algo])
+        rec.save(ctx.out / RECORD_FILES[algo])
     plant = make_plant("prad")
     stats = {a: episode_stats(plant, r) for a, r in records.items()}
-    table, metrics = _table(stats, records)
-    ss, sc = stats["safe"], stats["classical"]
-    unsafe0 = ss.h_start < 0
-    safe0 = ~unsafe0
+    table, data = _table(stats, records)
 
     # per-episode table (CSV) for reuse
     lines = ["episode,J_start,b_start,algo,J_end,b_end,h_min,steps_unsafe,dtheta_max"]
@@ -381,29 +212,11 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
                 f"{b},{s.J_start[b]:.6e},{s.b_start[b]:.6f},{a},{s.J_end[b]:.6e},"
                 f"{s.b_end[b]:.6f},{s.h_min[b]:.6f},{int(s.steps_unsafe[b])},{s.dtheta[b]:.6f}"
             )
-    (out / "episodes.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    (ctx.out / "episodes.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
 
-    fig = _figure(
-        stats,
-        f"pRad: {size.episodes} random starts (±20 %, b ≥ 0.2), {size.steps} steps; "
-        f"arrows from start to end",
-    )
-    figs = figures.save(fig, out / "prad_episodes")
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-    elapsed = time.perf_counter() - t_start
-    metrics["elapsed_s"] = elapsed
-
-    # ------------------------------------------------------------------ checks
-    n = ss.h_start.size
-    n_u = int(unsafe0.sum())
-    dJ = sc.J_end - ss.J_end
-    # "equal": identical runs (the filter never acted) agree to rounding of J ~ 1e-4 m²
-    tie = 1e-15
-    n_active = int(records["safe"].safety_active.any(axis=0).sum())
-    metrics["safe"]["episodes_filter_active"] = n_active
-    idle = ~records["safe"].safety_active.any(axis=0)
+    active = records["safe"].safety_active.any(axis=0)
+    data["safe"]["episodes_filter_active"] = int(active.sum())
+    idle = ~active
     same = (
         float(
             np.abs(
@@ -413,7 +226,27 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
         if idle.any()
         else 0.0
     )
-    checks = [
+    return {
+        **data,
+        "records": records,
+        "stats": stats,
+        "table": table,
+        "es": plant.es_defaults,
+        "idle_max_diff": same,
+    }
+
+
+def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
+    """The paper's claims about the two algorithms, over every episode."""
+    ss, sc = data["stats"]["safe"], data["stats"]["classical"]
+    unsafe0 = ss.h_start < 0
+    safe0 = ~unsafe0
+    n = ss.h_start.size
+    n_u = int(unsafe0.sum())
+    dJ = sc.J_end - ss.J_end
+    # "equal": identical runs (the filter never acted) agree to rounding of J ~ 1e-4 m²
+    tie = 1e-15
+    return [
         Check(
             "Safe ES: every episode ends practically safe, b ≥ ~0.8 (paper: all Safe ES "
             "trajectories end with about 80 % beam or more)",
@@ -466,18 +299,16 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
             f"the safe set",
         ),
     ]
-    if not reduced:
-        checks.append(
-            Check(
-                f"The full study (both batched runs, records, figure) runs in under "
-                f"{TIME_BUDGET_S:.0f} s",
-                elapsed < TIME_BUDGET_S,
-                f"{elapsed:.1f} s (runs: safe {records['safe'].meta['wall_time_s']:.1f} s, "
-                f"classical {records['classical'].meta['wall_time_s']:.1f} s)",
-            )
-        )
 
-    es = plant.es_defaults
+
+def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
+    """Parameters, the results table, the figure and notes on the surrogate."""
+    size, seed, es = ctx.size, ctx.seed, data["es"]
+    n = data["episodes"]
+    n_u = data["start_unsafe"]
+    n_active = data["safe"]["episodes_filter_active"]
+    same = data["idle_max_diff"]
+    table = data["table"]
     params = markdown_table(
         ["parameter", "value"],
         [
@@ -490,7 +321,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
             ["noise", "none (the paper's simulation)"],
         ],
     )
-    sections = [
+    return [
         ("Parameters", params + "\nSame starts and parameters for both algorithms (the paper's)."),
         (
             "Results",
@@ -499,7 +330,7 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
         ),
         (
             "Figure",
-            f"![episodes]({figs[0].name})\n\nEach arrow is one episode, from its start to its "
+            "![episodes](prad_episodes.png)\n\nEach arrow is one episode, from its start to its "
             "end; the dashed line is h = 0 (b = 0.8), the shaded band the unsafe side. Both "
             "panels share the starts.",
         ),
@@ -521,31 +352,13 @@ def run(out: Path, *, reduced: bool = False, seed: int = 0) -> StudyResult:
             "Records: `safe.nc`, `classical.nc` (NetCDF, replayable with `cbf_tune.replay`); "
             "per-episode numbers: `episodes.csv`.",
         ),
-        (
-            "Run time",
-            f"Whole study {elapsed:.1f} s (one run of each algorithm, all episodes batched; "
-            f"machine shared with other jobs, so timings are noisy). Safe ES "
-            f"{records['safe'].meta['wall_time_s']:.2f} s, Classical ES "
-            f"{records['classical'].meta['wall_time_s']:.2f} s for "
-            f"{size.episodes} × {size.steps} steps.",
-        ),
     ]
-    report = write_report(
-        out / "report.md",
-        TITLE,
-        reduced=reduced,
-        command=reproduce_command(NAME, reduced=reduced, seed=seed),
-        sections=sections,
-        checks=checks,
-        elapsed_s=elapsed,
+
+
+def figures(data: dict[str, Any], ctx: StudyContext) -> Iterator[tuple[str, Any]]:
+    """The arrows from start to end of every episode, one panel per algorithm."""
+    title = (
+        f"pRad: {ctx.size.episodes} random starts (±20 %, b ≥ 0.2), {ctx.size.steps} steps; "
+        f"arrows from start to end"
     )
-    return StudyResult(
-        name=NAME,
-        out=out,
-        report=report,
-        figures=figs,
-        metrics=metrics,
-        checks=checks,
-        elapsed_s=elapsed,
-        reduced=reduced,
-    )
+    yield "prad_episodes", _figure(data["stats"], title)
