@@ -28,32 +28,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 PAPER_STEP = 0.359  # s, the paper's dt on the machine
 KNOBS = ("TBSM402P01", "TBSM502P01", "TBSM602P01")
-
-
-def free_port() -> int:
-    """A port free for both UDP and TCP on 127.0.0.1."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
-            t.bind(("127.0.0.1", 0))
-            port = t.getsockname()[1]
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-                try:
-                    u.bind(("127.0.0.1", port))
-                except OSError:
-                    continue
-        return port
-    raise RuntimeError("no free port")
 
 
 def config(n_average: int = 1) -> dict:
@@ -93,36 +75,6 @@ def config(n_average: int = 1) -> dict:
     }
 
 
-def start_ioc(port: int, scan: float, log: Path) -> subprocess.Popen:
-    env = {
-        **os.environ,
-        "EPICS_CA_ADDR_LIST": "127.0.0.1",
-        "EPICS_CA_AUTO_ADDR_LIST": "NO",
-        "EPICS_CA_SERVER_PORT": str(port),
-    }
-    cmd = [sys.executable, "-m", "cbf_tune.cli", "ioc", "steering", "--port", str(port)]
-    cmd += ["--scan", str(scan), "--option", "n_average=10"]
-    f = open(log, "w")  # noqa: SIM115 - the IOC writes it until it is stopped
-    return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
-
-
-def wait_for_ioc(proc: subprocess.Popen, log: Path, timeout: float = 60.0) -> None:
-    from caproto.sync.client import read
-
-    deadline = time.monotonic() + timeout
-    while True:
-        if proc.poll() is not None:
-            raise SystemExit(f"the IOC exited:\n{log.read_text()}")
-        try:
-            read(KNOBS[0], timeout=0.5, repeater=False)
-            return
-        except Exception:
-            if time.monotonic() > deadline:
-                msg = f"the IOC did not answer in {timeout:g} s:\n{log.read_text()}"
-                raise SystemExit(msg) from None
-            time.sleep(0.2)
-
-
 def stats(x: np.ndarray) -> str:
     return f"median {np.median(x):7.3f} ms   p95 {np.percentile(x, 95):7.3f} ms"
 
@@ -133,27 +85,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scan", type=float, default=0.01, help="IOC scan period [s]")
     args = p.parse_args(argv)
 
-    port = free_port()
-    os.environ.update(
-        EPICS_CA_ADDR_LIST="127.0.0.1", EPICS_CA_AUTO_ADDR_LIST="NO", EPICS_CA_SERVER_PORT=str(port)
-    )
     from cbf_tune.epics import MachineTuner, parse_config
+    from cbf_tune.epics.testing import SoftIOC
 
     with tempfile.TemporaryDirectory(prefix="bench_epics.") as tmp:
-        log = Path(tmp) / "ioc.log"
-        proc = start_ioc(port, args.scan, log)
-        try:
-            wait_for_ioc(proc, log)
+        ioc_args = ["--scan", str(args.scan), "--option", "n_average=10", "--seed", "0"]
+        with SoftIOC("steering", args=ioc_args, log=Path(tmp) / "ioc.log") as ioc:
+            os.environ.update(ioc.env())
             journal = Path(tmp) / "bench.jsonl"
             with MachineTuner(parse_config(config()), journal) as tuner:
                 res = tuner.run(steps=args.steps)
             lines = [json.loads(x) for x in journal.read_text().splitlines()]
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
     steps = [x for x in lines if x["kind"] == "step"]
     if res.stop_reason != "steps":
         print(f"warning: the run stopped early: {res.stop_reason} ({res.meta.get('error')})")

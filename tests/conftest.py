@@ -36,9 +36,9 @@ def pytest_report_header(config: pytest.Config) -> str:
     return f"cbf_tune tests: --seed {config.getoption('--seed')}, hypothesis profile {profile!r}"
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def seed(request: pytest.FixtureRequest) -> int:
-    """The ``--seed`` of this run (default 0)."""
+    """The ``--seed`` of this run (default 0); session-wide, so module fixtures use it too."""
     return int(request.config.getoption("--seed"))
 
 

@@ -6,8 +6,9 @@
 ...     result = tuner.run(steps=100)                            # rolls back at the end
 
 * :mod:`cbf_tune.epics.config` — the TOML run description (PVs, bounds, step limits,
-  J and h as safe arithmetic expressions, ES and filter parameters), validated before any
-  PV is touched;
+  J and h, ES and filter parameters), validated before any PV is touched;
+* :mod:`cbf_tune.epics.expression` — J and h as safe arithmetic expressions (no ``eval``);
+* :mod:`cbf_tune.epics.readings` — readings, measurements and rollback reports;
 * :mod:`cbf_tune.epics.client` — :class:`Machine`: the checked, verified Channel Access
   side, usable by any optimizer;
 * :mod:`cbf_tune.epics.tuner` — :class:`MachineTuner`: Safe ES on a :class:`Machine`,
@@ -18,9 +19,8 @@
 """
 
 from ..errors import HardFloorError, SafetyViolationError, UnknownPVError
-from .client import Machine, Measured, Reading, RollbackReport
+from .client import Machine
 from .config import (
-    Expression,
     MachineConfig,
     MachineSettings,
     MeasurementSpec,
@@ -28,6 +28,8 @@ from .config import (
     load_config,
     parse_config,
 )
+from .expression import Expression
+from .readings import Measured, Reading, RollbackReport
 from .tuner import MachineTuner, StepOutcome, summarize
 
 __all__ = [

@@ -52,21 +52,15 @@ File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented examp
     [run]
     steps = 100               # default number of steps (cbf-tune tune --steps overrides)
 
-Expressions are parsed with :mod:`ast` and evaluated by a small interpreter that knows
-only numbers, the measurement names, ``+ - * / **``, unary ``-``/``+``, parentheses and
-the functions ``abs, min, max, sqrt, exp, log, log10``; nothing else (no attributes, no
-calls of other names, no ``eval``). Every constant is a float, so ``**`` cannot build a
-huge integer; a value that is not finite (``log(-1)``, ``1/0``) is a bad reading.
+J and h are arithmetic on the measurement names, compiled without ``eval``
+(:class:`~cbf_tune.epics.expression.Expression`).
 """
 
 from __future__ import annotations
 
-import ast
-import math
-import operator
 import os
 import tomllib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,9 +70,9 @@ import numpy as np
 from ..core.params import ESParams
 from ..errors import CBFTuneError, ConfigError
 from ..validation import integer, number, reject_unknown
+from .expression import FUNCTIONS, Expression
 
 __all__ = [
-    "Expression",
     "MachineConfig",
     "MachineSettings",
     "MeasurementSpec",
@@ -86,144 +80,6 @@ __all__ = [
     "load_config",
     "parse_config",
 ]
-
-#: Functions an expression may call.
-FUNCTIONS: dict[str, Callable[..., float]] = {
-    "abs": abs,
-    "min": min,
-    "max": max,
-    "sqrt": math.sqrt,
-    "exp": math.exp,
-    "log": math.log,
-    "log10": math.log10,
-}
-_BINOPS: dict[type, Callable[[float, float], float]] = {
-    ast.Add: operator.add,
-    ast.Sub: operator.sub,
-    ast.Mult: operator.mul,
-    ast.Div: operator.truediv,
-    ast.Pow: operator.pow,
-}
-_UNARY: dict[type, Callable[[float], float]] = {ast.USub: operator.neg, ast.UAdd: operator.pos}
-#: Longest expression accepted (characters): far beyond any real J or h, short enough that
-#: parsing cannot be abused.
-_MAX_EXPR = 1000
-
-
-@dataclass(frozen=True)
-class Expression:
-    """An arithmetic expression of named measurements, compiled without ``eval``.
-
-    Parameters
-    ----------
-    source : str
-        The text, e.g. ``"10 * (0.5 + I_c)"``.
-    allowed : sequence of str
-        Names it may use (the measurement names).
-    key : str
-        Config key, for error messages (e.g. ``"objective.h"``).
-
-    Raises
-    ------
-    ConfigError
-        Bad syntax, a construct other than arithmetic, or an unknown name.
-    """
-
-    source: str
-    names: tuple[str, ...] = field(default=())
-    _fn: Callable[[Mapping[str, float]], float] = field(
-        default=lambda v: math.nan, repr=False, compare=False
-    )
-
-    @classmethod
-    def compile(cls, source: Any, allowed: Sequence[str], key: str) -> Expression:
-        if not isinstance(source, str) or not source.strip():
-            raise ConfigError(
-                f'{key} must be an expression in quotes, e.g. {key.split(".")[-1]} = "I_b"; '
-                f"got {source!r}"
-            )
-        if len(source) > _MAX_EXPR:
-            raise ConfigError(f"{key} is longer than {_MAX_EXPR} characters")
-        try:
-            tree = ast.parse(source.strip(), mode="eval")
-        except SyntaxError as exc:
-            raise ConfigError(
-                f"{key} = {source!r} is not a valid expression ({exc.msg} at column "
-                f"{exc.offset}); write arithmetic on the measurement names, e.g. "
-                f'"10 * (0.5 + I_c)"'
-            ) from exc
-        used: list[str] = []
-        allowed_set = set(allowed)
-
-        def bad(node: ast.AST, what: str) -> ConfigError:
-            return ConfigError(
-                f"{key} = {source!r}: {what} is not allowed; expressions may use numbers, the "
-                f"measurement names ({', '.join(allowed) or 'none defined'}), + - * / **, "
-                f"parentheses and {', '.join(FUNCTIONS)}"
-            )
-
-        def build(node: ast.AST) -> Callable[[Mapping[str, float]], float]:
-            if isinstance(node, ast.Expression):
-                return build(node.body)
-            if isinstance(node, ast.Constant):
-                v = node.value
-                if isinstance(v, bool) or not isinstance(v, int | float):
-                    raise bad(node, f"the constant {v!r}")
-                c = float(v)
-                return lambda _v: c
-            if isinstance(node, ast.Name):
-                name = node.id
-                if name not in allowed_set:
-                    hint = " (a function needs parentheses)" if name in FUNCTIONS else ""
-                    raise ConfigError(
-                        f"{key} = {source!r} uses {name!r}{hint}, which is not a measurement; "
-                        f"defined measurements: {', '.join(allowed) or 'none'}. Add a "
-                        f"[[measurement]] named {name!r} or fix the name"
-                    )
-                if name not in used:
-                    used.append(name)
-                return lambda v: v[name]
-            if isinstance(node, ast.BinOp):
-                op = _BINOPS.get(type(node.op))
-                if op is None:
-                    raise bad(node, f"the operator {type(node.op).__name__}")
-                left, right = build(node.left), build(node.right)
-                return lambda v: op(left(v), right(v))
-            if isinstance(node, ast.UnaryOp):
-                uop = _UNARY.get(type(node.op))
-                if uop is None:
-                    raise bad(node, f"the operator {type(node.op).__name__}")
-                arg = build(node.operand)
-                return lambda v: uop(arg(v))
-            if isinstance(node, ast.Call):
-                if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
-                    raise bad(node, f"calling {ast.unparse(node.func)}")
-                if node.keywords or not node.args:
-                    raise bad(node, f"{node.func.id}() without positional arguments")
-                fn = FUNCTIONS[node.func.id]
-                two_or_more = node.func.id in ("min", "max")
-                if (len(node.args) < 2) if two_or_more else (len(node.args) != 1):
-                    need = "at least 2 arguments" if two_or_more else "exactly 1 argument"
-                    raise bad(
-                        node, f"{node.func.id}() with {len(node.args)} argument(s) (needs {need})"
-                    )
-                args = [build(a) for a in node.args]
-                return lambda v: fn(*(a(v) for a in args))
-            raise bad(node, f"{type(node).__name__} ({ast.unparse(node)!r})")
-
-        try:
-            fn = build(tree)
-        except RecursionError as exc:
-            raise ConfigError(f"{key} is nested too deeply") from exc
-        return cls(source=source.strip(), names=tuple(used), _fn=fn)
-
-    def __call__(self, values: Mapping[str, float]) -> float:
-        """Evaluate; NaN if the arithmetic fails (1/0, log of a negative, overflow)."""
-        try:
-            out = float(self._fn(values))
-        except (ZeroDivisionError, OverflowError, ValueError, TypeError):
-            return math.nan
-        return out
 
 
 @dataclass(frozen=True)
@@ -397,34 +253,28 @@ class MachineConfig:
 
 # ------------------------------------------------------------------ parsing
 _SECTIONS = ("machine", "parameter", "measurement", "objective", "es", "filter", "run")
-_MACHINE_KEYS = {
-    "prefix",
-    "settle",
-    "n_average",
-    "max_age",
-    "max_retries",
-    "connect_timeout",
-    "write_timeout",
-    "readback_timeout",
-    "rollback",
-}
-_PARAM_KEYS = {"name", "setpoint", "readback", "lower", "upper", "max_step", "tolerance", "unit"}
-_MEAS_KEYS = {"name", "pv", "unit", "safety"}
-_OBJ_KEYS = {"J", "h", "h_names", "h_floor", "J_unit", "h_unit"}
-_FILTER_KEYS = {"solver", "on_infeasible", "slack_weight"}
-_RUN_KEYS = {"steps"}
-
-
-def _unknown(where: str, table: Mapping[str, Any], valid: set[str] | Sequence[str]) -> None:
-    reject_unknown(f"key in {where}", table, sorted(valid), error=ConfigError)
-
-
-def _number(where: str, value: Any, **kw: Any) -> float:
-    return number(where, value, error=ConfigError, **kw)
-
-
-def _integer(where: str, value: Any, *, minimum: int) -> int:
-    return integer(where, value, minimum=minimum, error=ConfigError)
+_MACHINE_KEYS = tuple(
+    sorted(
+        {
+            "prefix",
+            "settle",
+            "n_average",
+            "max_age",
+            "max_retries",
+            "connect_timeout",
+            "write_timeout",
+            "readback_timeout",
+            "rollback",
+        }
+    )
+)
+_PARAM_KEYS = tuple(
+    sorted({"name", "setpoint", "readback", "lower", "upper", "max_step", "tolerance", "unit"})
+)
+_MEAS_KEYS = tuple(sorted({"name", "pv", "unit", "safety"}))
+_OBJ_KEYS = tuple(sorted({"J", "h", "h_names", "h_floor", "J_unit", "h_unit"}))
+_FILTER_KEYS = tuple(sorted({"solver", "on_infeasible", "slack_weight"}))
+_RUN_KEYS = tuple(sorted({"steps"}))
 
 
 def _pv_name(where: str, value: Any, prefix: str) -> str:
@@ -473,24 +323,26 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
     """
     if not isinstance(raw, Mapping):
         raise ConfigError(f"a machine config must be a mapping, got {type(raw).__name__}")
-    _unknown("the config file (top level)", raw, _SECTIONS)
+    reject_unknown("key in the config file (top level)", raw, _SECTIONS, error=ConfigError)
 
     m = _table(raw, "machine", required=True)
-    _unknown("[machine]", m, _MACHINE_KEYS)
+    reject_unknown("key in [machine]", m, _MACHINE_KEYS, error=ConfigError)
     prefix = m.get("prefix", "")
     if not isinstance(prefix, str) or any(c.isspace() for c in prefix):
         raise ConfigError(f"[machine] prefix must be a string without spaces, got {prefix!r}")
-    settle = _number(
+    settle = number(
         "[machine] settle",
         _require("[machine]", m, "settle", "add settle = <seconds to wait after a write>"),
         nonneg=True,
+        error=ConfigError,
     )
-    n_avg = _integer(
+    n_avg = integer(
         "[machine] n_average",
         _require("[machine]", m, "n_average", "add n_average = <readings averaged per step>"),
         minimum=1,
+        error=ConfigError,
     )
-    max_age = _number(
+    max_age = number(
         "[machine] max_age",
         _require(
             "[machine]",
@@ -499,31 +351,40 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
             "add max_age = <seconds without a new timestamp after which a reading is stale>",
         ),
         positive=True,
+        error=ConfigError,
     )
     settings = MachineSettings(
         settle=settle,
         n_average=n_avg,
         max_age=max_age,
         prefix=prefix,
-        max_retries=_integer("[machine] max_retries", m.get("max_retries", 3), minimum=0),
-        connect_timeout=_number(
-            "[machine] connect_timeout", m.get("connect_timeout", 5.0), positive=True
+        max_retries=integer(
+            "[machine] max_retries", m.get("max_retries", 3), minimum=0, error=ConfigError
         ),
-        write_timeout=_number(
-            "[machine] write_timeout", m.get("write_timeout", 2.0), positive=True
+        connect_timeout=number(
+            "[machine] connect_timeout",
+            m.get("connect_timeout", 5.0),
+            positive=True,
+            error=ConfigError,
         ),
-        readback_timeout=_number(
-            "[machine] readback_timeout", m.get("readback_timeout", 2.0), positive=True
+        write_timeout=number(
+            "[machine] write_timeout", m.get("write_timeout", 2.0), positive=True, error=ConfigError
         ),
-        rollback=bool(m.get("rollback", True)),
+        readback_timeout=number(
+            "[machine] readback_timeout",
+            m.get("readback_timeout", 2.0),
+            positive=True,
+            error=ConfigError,
+        ),
+        rollback=m.get("rollback", True),
     )
-    if not isinstance(m.get("rollback", True), bool):
+    if not isinstance(settings.rollback, bool):
         raise ConfigError(f"[machine] rollback must be true or false, got {m['rollback']!r}")
 
     params = []
     for i, t in enumerate(_array_of_tables(raw, "parameter")):
         where = f"[[parameter]] #{i + 1}"
-        _unknown(where, t, _PARAM_KEYS)
+        reject_unknown(f"key in {where}", t, _PARAM_KEYS, error=ConfigError)
         sp_raw = _require(where, t, "setpoint", 'add setpoint = "<PV name>"')
         sp = _pv_name(f"{where} setpoint", sp_raw, prefix)
         name = t.get("name", sp_raw)
@@ -531,22 +392,25 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
             raise ConfigError(f"{where} name must be a non-empty string, got {name!r}")
         where = f"{where} ({name})"
         rb = _pv_name(f"{where} readback", t["readback"], prefix) if "readback" in t else sp
-        lo = _number(
+        lo = number(
             f"{where} lower",
             _require(where, t, "lower", "add lower = <lowest allowed setpoint, PV units>"),
+            error=ConfigError,
         )
-        hi = _number(
+        hi = number(
             f"{where} upper",
             _require(where, t, "upper", "add upper = <highest allowed setpoint, PV units>"),
+            error=ConfigError,
         )
         if not lo < hi:
             raise ConfigError(f"{where}: lower = {lo:g} must be below upper = {hi:g}")
-        ms = _number(
+        ms = number(
             f"{where} max_step",
             _require(where, t, "max_step", "add max_step = <largest change per step, PV units>"),
             positive=True,
+            error=ConfigError,
         )
-        tol = _number(
+        tol = number(
             f"{where} tolerance",
             _require(
                 where,
@@ -555,6 +419,7 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
                 "add tolerance = <largest accepted |readback - setpoint|, PV units>",
             ),
             nonneg=True,
+            error=ConfigError,
         )
         unit = t.get("unit", "")
         if not isinstance(unit, str):
@@ -567,7 +432,7 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
     names = []
     for i, t in enumerate(meas_tables):
         where = f"[[measurement]] #{i + 1}"
-        _unknown(where, t, _MEAS_KEYS)
+        reject_unknown(f"key in {where}", t, _MEAS_KEYS, error=ConfigError)
         nm = _require(where, t, "name", 'add name = "<identifier used in J and h>"')
         if not isinstance(nm, str) or not nm.isidentifier() or nm in FUNCTIONS:
             raise ConfigError(
@@ -578,7 +443,7 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
     _no_duplicates("[[measurement]] name", names)
 
     obj = _table(raw, "objective", required=True)
-    _unknown("[objective]", obj, _OBJ_KEYS)
+    reject_unknown("key in [objective]", obj, _OBJ_KEYS, error=ConfigError)
     J = Expression.compile(
         _require("[objective]", obj, "J", 'add J = "<expression of the measurements>"'),
         names,
@@ -601,7 +466,7 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
     ):
         raise ConfigError(f"objective.h_names must be a list of {len(h)} names, got {h_names!r}")
     _no_duplicates("objective.h_names", h_names)
-    h_floor = _number(
+    h_floor = number(
         "objective.h_floor",
         _require(
             "[objective]",
@@ -610,6 +475,7 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
             "add h_floor = <hard floor on h: the run stops below it> (-inf to disable)",
         ),
         allow_inf=True,
+        error=ConfigError,
     )
     if h_floor > 0:
         raise ConfigError(f"objective.h_floor = {h_floor:g} must be <= 0 (h >= 0 is safe)")
@@ -643,7 +509,7 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
         raise ConfigError(f"[es]: {exc}") from exc
 
     filt = _table(raw, "filter", required=False)
-    _unknown("[filter]", filt, _FILTER_KEYS)
+    reject_unknown("key in [filter]", filt, _FILTER_KEYS, error=ConfigError)
     filt.setdefault("solver", "osqp")
     filt.setdefault("on_infeasible", "slack")
     if filt["on_infeasible"] not in ("slack", "hold"):
@@ -653,8 +519,12 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
         )
 
     run = _table(raw, "run", required=False)
-    _unknown("[run]", run, _RUN_KEYS)
-    steps = _integer("[run] steps", run["steps"], minimum=1) if "steps" in run else None
+    reject_unknown("key in [run]", run, _RUN_KEYS, error=ConfigError)
+    steps = (
+        integer("[run] steps", run["steps"], minimum=1, error=ConfigError)
+        if "steps" in run
+        else None
+    )
 
     cfg = MachineConfig(
         machine=settings,

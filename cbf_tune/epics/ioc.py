@@ -37,6 +37,9 @@ PVs (``P`` is ``--prefix``)
     ``none`` (logged as a ``reset`` line in the write log, not as a write).
 ``PWRITES``, ``PREJECTS``
     Read-only counts of accepted and rejected setpoint puts.
+``PSCANS``
+    Read-only count of completed scans (posted after each scan's readings), so a client
+    can wait for "k more scans" instead of sleeping against the scan period.
 
 The write log (``--write-log FILE``) gets one JSON line per setpoint put, accepted or
 rejected (``{"t", "pv", "value", "accepted", "reason"}``), and one per reset; each line
@@ -79,7 +82,7 @@ from typing import IO, Any
 import numpy as np
 
 from ..errors import CBFTuneError, ConfigError
-from ..validation import parse_pairs
+from ..validation import number, parse_pairs
 
 __all__ = [
     "FAULTS",
@@ -120,7 +123,7 @@ class PlantIOC:
         Start value of some knobs {knob name: value} [knob units] (default: the plant's
         default setting); must lie inside the knob bounds.
     seed : int, optional
-        Seed of the measurement noise.
+        Seed of the measurement noise (None: unseeded, new noise at every start).
     write_log : path-like, optional
         JSON-lines log of every setpoint put and reset (appended, flushed per line).
     readback_delay : float
@@ -149,10 +152,10 @@ class PlantIOC:
     ) -> None:
         from ..plant_api.registry import get_plant_class, make_plant
 
-        if not (isinstance(scan, int | float) and math.isfinite(scan) and scan > 0):
-            raise ConfigError(f"scan must be a period > 0 in seconds, got {scan!r}")
-        if not (math.isfinite(readback_delay) and readback_delay >= 0):
-            raise ConfigError(f"readback_delay must be >= 0 s, got {readback_delay!r}")
+        scan = number("scan (the scan period, s)", scan, positive=True, error=ConfigError)
+        readback_delay = number(
+            "readback_delay (s)", readback_delay, nonneg=True, error=ConfigError
+        )
         opts = dict(plant_options or {})
         factory = get_plant_class(plant)
         try:
@@ -162,6 +165,7 @@ class PlantIOC:
         if accepts_n:
             opts.setdefault("n_average", 1)
         opts.setdefault("seed", seed)
+        self.seed = opts["seed"]
         self.plant = make_plant(plant, **opts)
         self.plant_name = plant
         self.prefix = prefix
@@ -171,6 +175,7 @@ class PlantIOC:
         self._tasks: set[asyncio.Task] = set()  # keep references until they finish
         self.writes = 0
         self.rejects = 0
+        self.scans = 0
         self._t0 = time.monotonic()
         self._log_path = None if write_log is None else Path(write_log)
         self._log: IO[str] | None = None
@@ -310,8 +315,10 @@ class PlantIOC:
         db[self.pv("RESET")] = Reset(value=0)
         self._writes_pv = ReadOnlyInteger(value=0)
         self._rejects_pv = ReadOnlyInteger(value=0)
+        self._scans_pv = ReadOnlyInteger(value=0)
         db[self.pv("WRITES")] = self._writes_pv
         db[self.pv("REJECTS")] = self._rejects_pv
+        db[self.pv("SCANS")] = self._scans_pv
         self._fault_pv = db[self.pv("FAULT")]
         return db
 
@@ -434,6 +441,8 @@ class PlantIOC:
                 # verify_value=False: caproto's alarm-limit check would override sev/st
                 await chan.write(v, timestamp=now, severity=sev, status=st, verify_value=False)
                 self._last[sig] = (v, now)
+            self.scans += 1
+            await self._scans_pv.write(self.scans, verify_value=False)
             next_t += period
             delay = next_t - time.monotonic()
             if delay < 0:  # overran: skip missed ticks instead of bursting
@@ -443,7 +452,8 @@ class PlantIOC:
 
     def describe(self) -> str:
         """The PVs served, one per line."""
-        lines = [f"soft IOC for plant {self.plant_name!r}, scan {self.scan:g} s"]
+        noise = "unseeded" if self.seed is None else f"seed {self.seed}"
+        lines = [f"soft IOC for plant {self.plant_name!r}, scan {self.scan:g} s, noise {noise}"]
         for k in self.plant.knobs:
             lines.append(
                 f"  {self.pv(k.name):<24} setpoint [{k.unit}], limits [{k.lower:g}, {k.upper:g}]"
@@ -453,6 +463,7 @@ class PlantIOC:
             lines.append(f"  {self.pv(ch):<24} measured {sig} [{self._units.get(sig, '')}]")
         lines.append(f"  {self.pv('FAULT'):<24} fault injection: {', '.join(FAULTS)}")
         lines.append(f"  {self.pv('RESET'):<24} put anything: back to the start values")
+        lines.append(f"  {self.pv('SCANS'):<24} completed scans")
         return "\n".join(lines)
 
     def close(self) -> None:
@@ -557,7 +568,8 @@ then, from another shell (same port):
 
 PVs: one setpoint per knob (drive limits = the knob bounds; out-of-range puts are
 rejected), KNOB:RBV readbacks, the measured signals (steering: TDCM001102 = I_b,
-TDBA001101 = I_c [mA]), FAULT, RESET, WRITES, REJECTS. Stop it with Ctrl-C."""
+TDBA001101 = I_c [mA]), FAULT, RESET, WRITES, REJECTS, SCANS. Stop it with Ctrl-C or
+SIGTERM."""
 
 
 def add_ioc_arguments(p: argparse.ArgumentParser) -> None:
@@ -576,7 +588,12 @@ def add_ioc_arguments(p: argparse.ArgumentParser) -> None:
         help="address to serve on (repeatable; default 127.0.0.1 only; 0.0.0.0 for all)",
     )
     p.add_argument("--scan", type=float, default=0.1, help="scan period of the readings [s]")
-    p.add_argument("--seed", type=int, default=None, help="seed of the measurement noise")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of the measurement noise (default: unseeded, new noise each start)",
+    )
     p.add_argument(
         "--option", action="append", metavar="KEY=VALUE", help="plant constructor option"
     )
@@ -596,15 +613,6 @@ def add_ioc_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _numbers(pairs: Mapping[str, Any], what: str) -> dict[str, float]:
-    out = {}
-    for k, v in pairs.items():
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise ConfigError(f"{what} {k}={v!r}: the value must be a number")
-        out[k] = float(v)
-    return out
-
-
 def ioc_from_args(args: argparse.Namespace) -> PlantIOC:
     """Build the IOC from parsed ``cbf-tune ioc`` arguments."""
     return PlantIOC(
@@ -612,7 +620,10 @@ def ioc_from_args(args: argparse.Namespace) -> PlantIOC:
         prefix=args.prefix,
         scan=args.scan,
         plant_options=parse_pairs(args.option, "--option"),
-        initial=_numbers(parse_pairs(args.set, "--set"), "--set"),
+        initial={
+            k: number(f"--set {k}", v, fix="give KNOB=<number>", error=ConfigError)
+            for k, v in parse_pairs(args.set, "--set").items()
+        },
         seed=args.seed,
         write_log=args.write_log,
         readback_delay=args.readback_delay,

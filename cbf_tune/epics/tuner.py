@@ -69,8 +69,9 @@ from ..errors import (
 )
 from ..runs.schema import step_row
 from ..validation import integer
-from .client import Machine, Measured, Reading, RollbackReport
+from .client import Machine
 from .config import MachineConfig
+from .readings import Measured, Reading, RollbackReport
 
 __all__ = ["MachineTuner", "StepOutcome", "summarize"]
 

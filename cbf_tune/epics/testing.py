@@ -1,0 +1,182 @@
+"""A soft IOC in a subprocess on a free loopback port: for tests, benchmarks and dry runs.
+
+>>> with SoftIOC("steering", args=["--scan", "0.01"]) as ioc:       # doctest: +SKIP
+...     os.environ.update(ioc.env())      # point this process's CA client at it
+...     print(ioc.get("TDCM001102"))
+
+:class:`SoftIOC` starts ``python -m cbf_tune.cli ioc PLANT --port P`` with ``P`` free for
+both UDP and TCP on 127.0.0.1 (:func:`free_port`), waits until the IOC answers a Channel
+Access read, and stops it (SIGTERM, then SIGKILL) when the ``with`` block ends or
+:meth:`SoftIOC.stop` is called — also when starting fails, so no IOC outlives a failed
+start. :meth:`SoftIOC.get` and :meth:`SoftIOC.put` talk to it through
+``caproto.sync.client``, independently of :class:`~cbf_tune.epics.client.Machine`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+from ..errors import EPICSError
+
+__all__ = ["SoftIOC", "ca_env", "free_port"]
+
+
+def free_port() -> int:
+    """A port free for both UDP and TCP on 127.0.0.1 (Channel Access uses both)."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
+            t.bind(("127.0.0.1", 0))
+            port = t.getsockname()[1]
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
+                try:
+                    u.bind(("127.0.0.1", port))
+                except OSError:
+                    continue
+        return port
+    raise EPICSError("no port free for both UDP and TCP on 127.0.0.1")
+
+
+def ca_env(port: int) -> dict[str, str]:
+    """The environment of a CA client that talks to an IOC on loopback port ``port``."""
+    return {
+        "EPICS_CA_ADDR_LIST": "127.0.0.1",
+        "EPICS_CA_AUTO_ADDR_LIST": "NO",
+        "EPICS_CA_SERVER_PORT": str(port),
+    }
+
+
+class SoftIOC:
+    """``cbf-tune ioc PLANT`` in a subprocess on a free loopback port (module docstring).
+
+    Parameters
+    ----------
+    plant : str
+        Registered plant to serve.
+    args : sequence of str
+        Further ``cbf-tune ioc`` options (``--scan``, ``--seed``, ``--set``, ...).
+    prefix : str
+        ``--prefix`` of every PV.
+    log : path-like, optional
+        File for the IOC's output (default: discarded).
+    start_timeout : float
+        Seconds to wait for the IOC to answer [s]. It imports caproto, numpy and CasADi
+        and builds the plant (~3 s alone); 60 s covers a machine loaded by other jobs.
+
+    Raises
+    ------
+    EPICSError
+        The IOC exited or did not answer within ``start_timeout`` (it is stopped first).
+    """
+
+    def __init__(
+        self,
+        plant: str = "steering",
+        *,
+        args: Sequence[str] = (),
+        prefix: str = "",
+        log: str | os.PathLike | None = None,
+        start_timeout: float = 60.0,
+    ) -> None:
+        self.port = free_port()
+        self.prefix = prefix
+        self.log_path = None if log is None else Path(log)
+        cmd = [sys.executable, "-m", "cbf_tune.cli", "ioc", plant, "--port", str(self.port)]
+        cmd += ["--prefix", prefix, *args]
+        self._log: IO[str] | None = None
+        if self.log_path is not None:
+            self._log = open(self.log_path, "w", encoding="utf-8")  # noqa: SIM115 - in stop()
+        out = self._log if self._log is not None else subprocess.DEVNULL
+        self.proc = subprocess.Popen(
+            cmd, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, **self.env()}
+        )
+        try:
+            self._wait_until_answering(start_timeout)
+        except BaseException:
+            self.stop()
+            raise
+
+    def _wait_until_answering(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while True:
+            if self.proc.poll() is not None:
+                raise EPICSError(f"the IOC exited with {self.proc.returncode}:\n{self.output()}")
+            try:
+                self.get("FAULT", timeout=0.5)
+                return
+            except Exception as exc:  # not up yet: any CA failure means "try again"
+                if time.monotonic() > deadline:
+                    raise EPICSError(
+                        f"the IOC did not answer within {timeout:g} s ({exc}):\n{self.output()}"
+                    ) from exc
+                time.sleep(0.2)
+
+    def env(self) -> dict[str, str]:
+        """:func:`ca_env` of this IOC's port."""
+        return ca_env(self.port)
+
+    def output(self) -> str:
+        """What the IOC printed so far (empty without ``log``)."""
+        if self._log is not None:
+            self._log.flush()
+        if self.log_path is None or not self.log_path.exists():
+            return ""
+        return self.log_path.read_text(encoding="utf-8", errors="replace")
+
+    @contextlib.contextmanager
+    def _environ(self) -> Iterator[None]:
+        # caproto.sync.client reads the EPICS_CA_* variables at every call
+        old = {k: os.environ.get(k) for k in self.env()}
+        os.environ.update(self.env())
+        try:
+            yield
+        finally:
+            for k, v in old.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+
+    def get(self, name: str, *, timeout: float = 2.0, full: bool = False) -> Any:
+        """Read ``prefix + name`` (with its timestamp and severity if ``full``)."""
+        from caproto.sync.client import read
+
+        with self._environ():
+            r = read(self.prefix + name, data_type="time", timeout=timeout, repeater=False)
+        return r if full else r.data[0]
+
+    def put(self, name: str, value: Any, *, timeout: float = 2.0) -> None:
+        """Write ``prefix + name`` and wait for the put completion."""
+        from caproto.sync.client import write
+
+        with self._environ():
+            write(self.prefix + name, value, notify=True, timeout=timeout, repeater=False)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> None:
+        """SIGTERM, then SIGKILL after 10 s; idempotent."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def __enter__(self) -> SoftIOC:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()

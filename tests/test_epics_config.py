@@ -1,0 +1,94 @@
+"""The machine config (no Channel Access): the example file, expressions, bad configs."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+from epics_support import EXAMPLE, I_B, I_C, KNOBS, config_dict
+
+from cbf_tune.epics import Expression, load_config, parse_config
+from cbf_tune.errors import ConfigError
+
+
+def test_the_example_config_has_the_papers_channels_and_parameters():
+    cfg = load_config(EXAMPLE)
+    assert cfg.knob_names == list(KNOBS)
+    assert [m.pv for m in cfg.measurements] == [I_B, I_C]
+    assert [m.safety for m in cfg.measurements] == [False, True]  # I_c is in h
+    es = cfg.es
+    assert (es.dt, es.a, es.k, es.omega_f, es.omegas, es.c) == (
+        0.359,
+        0.1,
+        0.03,
+        1.0,
+        (1.0, 1.375, 1.75),
+        1.0,
+    )
+    assert cfg.J({"I_b": -1.8, "I_c": -0.5}) == -1.8
+    assert cfg.h[0]({"I_b": -1.8, "I_c": -0.4}) == pytest.approx(1.0, rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("source", "match"),
+    [
+        ("__import__('os').system('true')", "calling __import__"),
+        ("I_b.real", "Attribute"),
+        ("(lambda: 1)()", "calling"),
+        ("[I_b for I_b in (1,)][0]", "Subscript|ListComp"),
+        ("I_b if I_c else 0", "IfExp"),
+        ("I_b < 0", "Compare"),
+        ("'1' + I_b", "constant"),
+        ("True + I_b", "constant"),
+        ("I_x + 1", "I_x.*not a measurement"),
+        ("sqrt", "needs parentheses"),
+        ("min(I_b)", "at least 2"),
+        ("sqrt(I_b, I_c)", "exactly 1"),
+        ("I_b +", "not a valid expression"),
+        ("", "expression in quotes"),
+    ],
+)
+def test_expressions_allow_only_arithmetic_on_the_measurements(source, match):
+    d = config_dict()
+    d["objective"]["J"] = source
+    with pytest.raises(ConfigError, match=match):
+        parse_config(d)
+
+
+def test_expression_arithmetic_failures_are_nan_not_errors_or_hangs():
+    names = ["x"]
+    assert math.isnan(Expression.compile("1 / x", names, "k")({"x": 0.0}))
+    assert math.isnan(Expression.compile("log(x)", names, "k")({"x": -1.0}))
+    t0 = time.perf_counter()
+    # every constant is a float: 10 ** 10 ** 10 overflows at once instead of building an int
+    assert math.isnan(Expression.compile("10 ** 10 ** 10", names, "k")({"x": 0.0}))
+    assert time.perf_counter() - t0 < 1.0
+    e = Expression.compile("-abs(x) + max(x, 2) * 3 ** 2", names, "k")
+    assert e({"x": -4.0}) == -4.0 + 2 * 9 and e.names == ("x",)
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (lambda d: d["parameter"][0].pop("lower"), r"TBSM402P01.*missing 'lower'"),
+        (lambda d: d["parameter"][2].pop("max_step"), "missing 'max_step'"),
+        (lambda d: d["parameter"][0].pop("tolerance"), "missing 'tolerance'"),
+        (lambda d: d["parameter"][0].update(uper=1.0), "did you mean 'upper'"),
+        (lambda d: d["machine"].pop("max_age"), "missing 'max_age'"),
+        (lambda d: d["objective"].pop("h_floor"), "missing 'h_floor'"),
+        (lambda d: d["objective"].update(h_floor=0.5), "must be <= 0"),
+        (lambda d: d["parameter"][1].update(lower=2.0), "must be below upper"),
+        (lambda d: d["es"].update(omegas=[10.0, 13.75]), "omegas has 2 frequencies"),
+        (lambda d: d["es"].pop("k"), r"\[es\]"),
+        (lambda d: d["measurement"][1].update(name="I b"), "Python identifier"),
+        (lambda d: d.update(extra={}), "unknown key"),
+        # the dither alone (2a·sin(ω dt / 2) = 0.0062 for the fastest knob) exceeds it
+        (lambda d: d["parameter"][2].update(max_step=0.006), "leaves no room"),
+    ],
+)
+def test_invalid_configs_name_the_key_and_the_fix(edit, match):
+    d = config_dict()
+    edit(d)
+    with pytest.raises(ConfigError, match=match):
+        parse_config(d)
