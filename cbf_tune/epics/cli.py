@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from .ioc import IOC_EPILOG, add_ioc_arguments, cmd_ioc
+from .signals import stop_on_signals
 
 __all__ = ["TUNE_EPILOG", "add_epics_commands", "cmd_tune"]
 
@@ -74,12 +74,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
     )
 
-    def _term(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, _term)
-    try:
-        tuner.start()
+    # a signal at any point (also between start and run) closes the tuner: rollback
+    with stop_on_signals(), tuner:
         names = cfg.knob_names
         start = tuner.machine.initial
         mode = "DRY RUN (nothing is written)" if args.dry_run else "tuning"
@@ -91,8 +87,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
         if not args.quiet:
             _print_steps(tuner)
         result = tuner.run(steps)
-    finally:
-        signal.signal(signal.SIGTERM, old)
     print(summarize(result), flush=True)
     rep = tuner.rollback_report
     if rep is not None and rep.error and not rep.ok:

@@ -632,8 +632,8 @@ def ioc_from_args(args: argparse.Namespace) -> PlantIOC:
 
 
 def cmd_ioc(args: argparse.Namespace) -> int:
-    """``cbf-tune ioc``: build and serve (blocks until Ctrl-C or SIGTERM)."""
-    import signal
+    """``cbf-tune ioc``: build and serve (blocks until SIGINT or SIGTERM)."""
+    from .signals import stop_on_signals
 
     ioc = ioc_from_args(args)
     interfaces = args.interface or ["127.0.0.1"]
@@ -642,11 +642,7 @@ def cmd_ioc(args: argparse.Namespace) -> int:
     print(ioc.describe(), flush=True)
     print(f"serving on {', '.join(interfaces)} port {shown} (Ctrl-C to stop)", flush=True)
 
-    def _term(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, _term)
-    with contextlib.suppress(KeyboardInterrupt):
+    with contextlib.suppress(KeyboardInterrupt), stop_on_signals():
         run_ioc(ioc, interfaces=interfaces, port=port)
     return 0
 

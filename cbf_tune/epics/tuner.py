@@ -98,6 +98,11 @@ class StepOutcome:
     timing: dict[str, float] = field(default_factory=dict)
 
 
+def _interrupted(exc: KeyboardInterrupt) -> str:
+    """``interrupted (SIGTERM)``: the signal named by :func:`~.signals.stop_on_signals`."""
+    return f"interrupted ({str(exc) or 'Ctrl-C'})"
+
+
 def _now_iso() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
 
@@ -503,7 +508,7 @@ class MachineTuner:
         except CBFTuneError as exc:
             reason, err, pending = "error", f"{type(exc).__name__}: {exc}", exc
         except KeyboardInterrupt as exc:
-            reason, err, pending = "interrupted", "interrupted (Ctrl-C or SIGTERM)", exc
+            reason, err, pending = "interrupted", _interrupted(exc), exc
         except Exception as exc:  # a bug or an unexpected library error: stop safely, re-raise
             self.close(stop_reason="exception", error=f"{type(exc).__name__}: {exc}")
             raise
@@ -623,7 +628,7 @@ class MachineTuner:
         if exc is None:
             self.close(stop_reason=self.stop_reason or "closed")
         elif isinstance(exc, KeyboardInterrupt):
-            self.close(stop_reason="interrupted", error="interrupted (Ctrl-C or SIGTERM)")
+            self.close(stop_reason="interrupted", error=_interrupted(exc))
         else:
             self.close(stop_reason="exception", error=f"{exc_type.__name__}: {exc}")
 
