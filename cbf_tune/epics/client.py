@@ -482,10 +482,17 @@ class Machine:
     def acquire(self, *, on_hold: Any = None) -> Measured:
         """:meth:`measure`, holding and retrying on bad readings (``max_retries`` times).
 
+        Between two attempts it waits until every measurement has posted a fresh update
+        (a later timestamp), or ``max_age`` seconds (:meth:`wait_fresh`). So a stale or
+        disconnected signal, which posts nothing new, is held through for about
+        ``(max_retries + 1)·max_age`` seconds; NaN or INVALID readings, which keep
+        arriving, for ``max_retries + 1`` fresh readings.
+
         Parameters
         ----------
         on_hold : callable(attempt, Measured), optional
-            Called for every held attempt (the bad readings and why).
+            Called for every held attempt (1, 2, ..., ``max_retries + 1``; the bad
+            readings and why), before the wait.
 
         Returns
         -------
@@ -516,11 +523,38 @@ class Machine:
                 on_hold(attempt, meas)
             if attempt > retries:
                 exc = BadReadingError(
-                    f"{attempt} bad readings in a row (max_retries = {retries}); last: "
-                    f"{meas.problem}"
+                    f"{attempt} bad attempts in a row (the first and max_retries = {retries} "
+                    f"retries); last: {meas.problem}"
                 )
                 exc.measured = meas  # type: ignore[attr-defined]
                 raise exc
+            total += self.wait_fresh()
+
+    def wait_fresh(self, timeout: float | None = None) -> float:
+        """Wait until every measurement PV has a later timestamp than now, or ``timeout``.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            At most this long [s] (default ``max_age``).
+
+        Returns
+        -------
+        float
+            The time waited [s].
+        """
+        self._require()
+        wait = self.config.machine.max_age if timeout is None else float(timeout)
+        t0 = time.monotonic()
+        with self._cond:
+            seen = [mon.max_ts for mon in self._meas_mon]
+            self._cond.wait_for(
+                lambda: all(
+                    mon.connected and mon.max_ts > ts for mon, ts in zip(self._meas_mon, seen)
+                ),
+                timeout=wait,
+            )
+        return time.monotonic() - t0
 
     def evaluate(self, theta: Any, *, previous: Any = None) -> Measured:
         """One safe evaluation for any optimizer: check, write, verify, settle, measure.

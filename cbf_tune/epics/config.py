@@ -14,7 +14,8 @@ File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented examp
     settle = 0.2              # s after the readbacks are verified, before reading   (required)
     n_average = 10            # readings of each measurement averaged per step        (required)
     max_age = 1.0             # s: timestamp not advancing for longer = stale         (required)
-    max_retries = 3           # held retries of a bad reading before the run stops
+    max_retries = 3           # retries of a bad reading (each after a fresh update or
+                              # max_age) before the run stops
     connect_timeout = 5.0     # s
     write_timeout = 2.0       # s for put completion
     readback_timeout = 2.0    # s for the readback to agree with the setpoint
@@ -126,8 +127,10 @@ class MachineSettings:
     """How to talk to the machine (section ``[machine]``); times in seconds.
 
     ``settle``, ``n_average`` and ``max_age`` depend on the machine and have no default.
-    The others default to: ``max_retries = 3`` (a glitch of a few scans is held through;
-    a lasting fault stops the run within about ``(max_retries + 1)·max_age``);
+    The others default to: ``max_retries = 3`` (each retry waits for a fresh update or
+    ``max_age``: a stale or disconnected signal is held through for about
+    ``(max_retries + 1)·max_age``, NaN or INVALID readings for ``max_retries + 1`` fresh
+    readings; then the run stops);
     ``write_timeout = readback_timeout = 2`` (the usual Channel Access timeout, caproto's
     default); ``connect_timeout = 5`` (searches on a busy control network); ``rollback =
     true``.

@@ -21,9 +21,9 @@ One step of :class:`MachineTuner`
    after the settle time, each with a timestamp later than the previous reading used.
    A reading is **bad** if it is NaN/inf, has INVALID severity, is stale (its timestamp
    has not advanced for ``max_age`` seconds), or its PV is disconnected; then the step
-   **holds** (nothing new is written, the controller is not told) and collects again,
-   up to ``max_retries`` times, after which the run stops
-   (:class:`~cbf_tune.errors.BadReadingError`). MAJOR severity on a *safety*
+   **holds** (nothing new is written, the controller is not told) and collects again
+   after a fresh update (or ``max_age``), up to ``max_retries`` times, after which the
+   run stops (:class:`~cbf_tune.errors.BadReadingError`). MAJOR severity on a *safety*
    measurement (one used in h) is a **violation**: the run stops.
 6. J and h from the averaged values; ``es.tell(J, h)``. If any h < ``h_floor`` the step
    is recorded and the run stops.
