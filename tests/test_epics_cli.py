@@ -5,14 +5,18 @@ from __future__ import annotations
 
 import math
 import signal
+from datetime import datetime
 
 import numpy as np
 import pytest
 from epics_support import (
+    KNOBS,
     START,
+    WAIT,
     assert_safe_writes,
     config_dict,
     epics,
+    events,
     fresh_fixture,  # noqa: F401 - the fixtures ioc, fresh, spawn
     ioc_fixture,  # noqa: F401
     journal_lines,
@@ -23,7 +27,8 @@ from epics_support import (
 
 from cbf_tune import load_record
 from cbf_tune.epics import MachineTuner, UnknownPVError, parse_config
-from cbf_tune.errors import ConfigError, MachineSafetyError
+from cbf_tune.epics.restore import restore_from_journal
+from cbf_tune.errors import ConfigError, EPICSError, MachineSafetyError, RecordError
 from cbf_tune.runs.journal import read_journal
 
 pytest.importorskip("caproto")
@@ -140,3 +145,115 @@ def test_a_start_within_the_dither_of_a_bound_is_refused_before_writing(fresh, t
     with pytest.raises(MachineSafetyError, match="dither amplitude"):
         MachineTuner(parse_config(d), tmp_path / "edge.jsonl").start()
     assert fresh.writes_since(fresh.mark) == []
+
+
+# --------------------------------------------------------------- restore
+def _per_pv(values: list[list[float]]) -> dict[str, list[float]]:
+    return {k: [v[i] for v in values] for i, k in enumerate(KNOBS)}
+
+
+@epics
+def test_after_kill_9_restore_ramps_back_to_the_start_from_the_journal(fresh, tmp_path, spawn):
+    toml = write_toml(config_dict(), tmp_path / "run.toml")
+    journal, log = tmp_path / "k9.jsonl", tmp_path / "tune.log"
+    proc = spawn(["tune", "--config", str(toml), "--steps", "5000", "--journal", str(journal),
+                  "--quiet"], fresh.port, log)  # fmt: skip
+    _running(proc, journal, log, 30)
+    proc.kill()
+    proc.wait(timeout=60)
+    left = fresh.setpoints()
+    assert np.abs(left - START).max() > 1e-4  # the dither moved them (a = 0.01)
+    # every write was journaled as an intent before it was sent: the IOC received, per
+    # PV, the journal's intended values in order (all of them, or all but the last, whose
+    # puts the kill may have stopped), each after its intent line (one host clock; 1 ms
+    # for the millisecond resolution of the journal's time)
+    intents = events(journal, "intent")
+    assert intents and all(e["purpose"] == "step" for e in intents)
+    writes = fresh.writes_since(fresh.mark)
+    got = {k: [w["value"] for w in writes if w["pv"] == k] for k in KNOBS}
+    want = _per_pv([e["values"] for e in intents])
+    for k in KNOBS:
+        assert got[k] in (want[k], want[k][:-1]), k
+    sent = {k: [w["t"] for w in writes if w["pv"] == k] for k in KNOBS}
+    t_intent = [datetime.fromisoformat(e["time"]).timestamp() for e in intents]
+    for k in KNOBS:
+        assert all(t_w >= t_i - 1e-3 for t_w, t_i in zip(sent[k], t_intent)), k
+    # so each setpoint is at the last intended value or the one before (exact doubles)
+    for i in range(3):
+        assert left[i] in (intents[-1]["values"][i], intents[-2]["values"][i]), i
+
+    # the dry run shows the ramp and writes nothing
+    mark = len(fresh.log_lines())
+    out = tmp_path / "dry.log"
+    assert (
+        spawn(["restore", "--journal", str(journal), "--dry-run"], fresh.port, out).wait(
+            timeout=WAIT
+        )
+        == 0
+    ), out.read_text()
+    assert "dry run: would ramp" in out.read_text()
+    assert fresh.writes_since(mark) == []
+
+    # the restore: back to START exactly (the last increment writes θ₀ itself), every
+    # put within max_step of the one before, each journaled as a restore intent
+    out = tmp_path / "restore.log"
+    assert spawn(["restore", "--journal", str(journal), "--config", str(toml)], fresh.port,
+                 out).wait(timeout=WAIT) == 0, out.read_text()  # fmt: skip
+    assert "restored the run's start values" in out.read_text()
+    np.testing.assert_array_equal(fresh.setpoints(), START)
+    np.testing.assert_array_equal(fresh.readbacks(), START)
+    assert_safe_writes(fresh.writes_since(fresh.mark))
+    (ev,) = events(journal, "restore")
+    assert ev["ok"] is True and ev["increments"] >= 1
+    assert (
+        len([e for e in events(journal, "intent") if e["purpose"] == "restore"]) == ev["increments"]
+    )
+    res = load_record(journal)  # still a readable record, with the restore in its events
+    assert res.n_steps >= 30 and "no footer" in res.stop_reason
+    # done: a second restore has nothing to do
+    again = restore_from_journal(journal)
+    assert again.ok and again.increments == [] and "nothing to do" in again.message
+
+
+@epics
+def test_restore_refuses_when_the_journal_and_the_machine_do_not_match(fresh, tmp_path):
+    # a run that kept its result (no rollback): restore undoes it, if the machine matches
+    journal = tmp_path / "run.jsonl"
+    with MachineTuner(parse_config(config_dict()), journal, rollback=False) as tuner:
+        tuner.run(steps=20)
+    mark = len(fresh.log_lines())
+    # a config that differs from the journal's (another step limit)
+    d = config_dict()
+    d["parameter"][1]["max_step"] = 0.02
+    other = write_toml(d, tmp_path / "other.toml")
+    with pytest.raises(ConfigError, match=r"TBSM502P01 max_step = 0.02 \(config\) vs 0.01"):
+        restore_from_journal(journal, config=other)
+    # a setpoint moved by something else since the run stopped
+    fresh.put(KNOBS[2], 0.5)
+    with pytest.raises(MachineSafetyError, match=r"TBSM602P01 = 0.5 \(the journal knows"):
+        restore_from_journal(journal)
+    assert [w["value"] for w in fresh.writes_since(mark)] == [0.5]  # only the manual put
+    # put back where the run left it, it matches again: restored
+    fresh.put(KNOBS[2], events(journal, "intent")[-1]["values"][2])
+    assert restore_from_journal(journal, pause=0.0).ok
+    np.testing.assert_array_equal(fresh.setpoints(), START)
+    # not a machine journal
+    bogus = tmp_path / "bogus.jsonl"
+    bogus.write_text('{"kind": "header", "format_version": 1}\n')
+    with pytest.raises(RecordError, match="not the journal of a machine run"):
+        restore_from_journal(bogus)
+
+
+@epics
+def test_restore_refuses_while_the_run_is_still_going(fresh, tmp_path, spawn):
+    toml = write_toml(config_dict(), tmp_path / "run.toml")
+    journal, log = tmp_path / "live.jsonl", tmp_path / "tune.log"
+    proc = spawn(["tune", "--config", str(toml), "--steps", "5000", "--journal", str(journal),
+                  "--quiet"], fresh.port, log)  # fmt: skip
+    _running(proc, journal, log, 3)
+    with pytest.raises(EPICSError, match=rf"process {proc.pid} .* is still running"):
+        restore_from_journal(journal)
+    assert proc.poll() is None
+    proc.terminate()
+    assert proc.wait(timeout=WAIT) == 130
+    assert load_record(journal).meta["rollback"] == "ok"

@@ -12,10 +12,16 @@
 * :mod:`cbf_tune.epics.client` — :class:`Machine`: the checked, verified Channel Access
   side, usable by any optimizer;
 * :mod:`cbf_tune.epics.tuner` — :class:`MachineTuner`: Safe ES on a :class:`Machine`,
-  journaled, with rollback;
+  journaled (every write as an intent before it is sent), with rollback;
+* :mod:`cbf_tune.epics.restore` — ``cbf-tune restore``: back to a run's start values from
+  its journal, after a ``kill -9``;
+* :mod:`cbf_tune.epics.signals` — :func:`stop_on_signals`: SIGINT and SIGTERM stop a run
+  (with its rollback) however the process was started;
+* :mod:`cbf_tune.epics.testing` — :class:`~cbf_tune.epics.testing.SoftIOC`: the soft IOC
+  in a subprocess on a free loopback port;
 * :mod:`cbf_tune.epics.ioc` — ``cbf-tune ioc PLANT``: any registered plant as a caproto
   soft IOC with fault injection;
-* :mod:`cbf_tune.epics.cli` — the ``ioc`` and ``tune`` commands.
+* :mod:`cbf_tune.epics.cli` — the ``ioc``, ``tune`` and ``restore`` commands.
 """
 
 from ..errors import HardFloorError, SafetyViolationError, UnknownPVError
@@ -30,6 +36,8 @@ from .config import (
 )
 from .expression import Expression
 from .readings import Measured, Reading, RollbackReport
+from .restore import RestoreResult, restore_from_journal
+from .signals import stop_on_signals
 from .tuner import MachineTuner, StepOutcome, summarize
 
 __all__ = [
@@ -43,11 +51,14 @@ __all__ = [
     "MeasurementSpec",
     "ParameterSpec",
     "Reading",
+    "RestoreResult",
     "RollbackReport",
     "SafetyViolationError",
     "StepOutcome",
     "UnknownPVError",
     "load_config",
     "parse_config",
+    "restore_from_journal",
+    "stop_on_signals",
     "summarize",
 ]

@@ -1,4 +1,4 @@
-"""``cbf-tune ioc`` and ``cbf-tune tune``: registered by :func:`add_epics_commands`.
+"""``cbf-tune ioc``, ``tune`` and ``restore``: registered by :func:`add_epics_commands`.
 
 ``cbf_tune.cli`` imports this module and calls ``add_epics_commands(subparsers,
 formatter_class)``.
@@ -16,7 +16,7 @@ from typing import Any
 from .ioc import IOC_EPILOG, add_ioc_arguments, cmd_ioc
 from .signals import stop_on_signals
 
-__all__ = ["TUNE_EPILOG", "add_epics_commands", "cmd_tune"]
+__all__ = ["RESTORE_EPILOG", "TUNE_EPILOG", "add_epics_commands", "cmd_restore", "cmd_tune"]
 
 log = logging.getLogger(__name__)
 
@@ -25,6 +25,7 @@ TUNE_EPILOG = """examples:
   cbf-tune tune --config run.toml --steps 100 --journal runs/lebt.jsonl
   cbf-tune tune --config run.toml --no-rollback         keep the tuned values at the end
   cbf-tune plot runs/lebt.jsonl                         figure of the run record
+  cbf-tune restore --journal runs/lebt.jsonl            after a kill -9: back to the start
 
 config: a TOML file with [machine], [[parameter]] (setpoint, readback, lower, upper,
 max_step, tolerance), [[measurement]] (name, pv), [objective] (J, h, h_floor), [es] and
@@ -34,8 +35,10 @@ each step: the proposal is checked (finite, inside the bounds, change <= max_ste
 any write; puts wait for completion and the readbacks are verified; readings that are NaN,
 INVALID, stale or disconnected hold the step (retried max_retries times, then the run
 stops); MAJOR on a safety signal, or h below h_floor, stops the run. Stopping (the end,
-Ctrl-C, SIGTERM, any error) ramps the parameters back to their start values unless
---no-rollback, and says so. Every step is appended (fsync) to the journal.
+SIGINT (Ctrl-C), SIGTERM, any error) ramps the parameters back to their start values
+unless --no-rollback, and says so. Every step is appended (fsync) to the journal, and every
+write is journaled before it is sent: after a kill -9, cbf-tune restore --journal J ramps
+the machine back to the start values.
 
 Channel Access: set EPICS_CA_ADDR_LIST, EPICS_CA_AUTO_ADDR_LIST and EPICS_CA_SERVER_PORT as
 for any CA client; against the soft IOC (cbf-tune ioc steering --port 5070):
@@ -43,6 +46,48 @@ for any CA client; against the soft IOC (cbf-tune ioc steering --port 5070):
 
 exit status: 0 all steps done, 1 the run stopped early (safety, readings, CA), 2 bad config,
 130 interrupted."""
+
+
+RESTORE_EPILOG = """examples:
+  cbf-tune restore --journal runs/lebt.jsonl --dry-run   check, show the ramp, write nothing
+  cbf-tune restore --journal runs/lebt.jsonl             ramp back to the run's start values
+  cbf-tune restore --journal runs/lebt.jsonl --config my.toml    check my.toml against it too
+
+when: a tuner that stops rolls back itself; after one was killed (kill -9, a power cut), or
+its rollback failed or was interrupted, the setpoints stay where the step in flight put
+them. The journal has the config, the start values and an intent line for every write
+(written before the write was sent), so restore knows where the machine can be.
+
+it refuses, writing nothing, when a PV does not connect, the IOC's drive limits are
+narrower than the bounds, --config differs from the journal's parameters, the run's process
+is still running, or a setpoint is neither at the run's last two intended values nor at its
+start (something else moved it: set it by hand). Otherwise it ramps in equal increments
+within every max_step, one step period apart, each journaled, written with put completion
+and read back, and appends a restore event to the journal.
+
+exit status: 0 at the start values (restored, or already there; or a dry run), 1 refused or
+failed (the message says which and what to set by hand), 2 a bad journal or config."""
+
+
+def cmd_restore(args: argparse.Namespace) -> int:
+    """``cbf-tune restore``: ramp a killed run's machine back to its start values."""
+    from ..errors import RecordError
+    from .restore import restore_from_journal
+
+    try:
+        with stop_on_signals():
+            res = restore_from_journal(
+                args.journal, config=args.config, dry_run=args.dry_run, pause=args.pause
+            )
+    except RecordError as exc:
+        print(f"cbf-tune restore: error: {exc}", file=sys.stderr)
+        return 2
+    print(res.message, flush=True)
+    if args.dry_run:
+        for j, v in enumerate(res.increments, start=1):
+            print(f"  {j:4d}  " + "  ".join(f"{x:+.6g}" for x in v))
+        return 0
+    return 0 if res.ok else 1
 
 
 def _default_journal() -> Path:
@@ -122,7 +167,7 @@ def _print_steps(tuner: Any) -> None:
 
 
 def add_epics_commands(sub: Any, formatter_class: type[argparse.HelpFormatter]) -> None:
-    """Add the ``ioc`` and ``tune`` subcommands to ``cbf-tune``."""
+    """Add the ``ioc``, ``tune`` and ``restore`` subcommands to ``cbf-tune``."""
     sp = sub.add_parser(
         "ioc",
         help="serve a simulated plant as an EPICS soft IOC (Channel Access, caproto)",
@@ -158,3 +203,20 @@ def add_epics_commands(sub: Any, formatter_class: type[argparse.HelpFormatter]) 
     )
     sp.add_argument("--quiet", action="store_true", help="no line per step")
     sp.set_defaults(func=cmd_tune)
+
+    sp = sub.add_parser(
+        "restore",
+        help="ramp a machine back to the start values of a run, from its journal",
+        description="After a tuner was killed (kill -9) or its rollback failed: check that "
+        "the machine matches the run's journal, then ramp the setpoints back to the run's "
+        "start values within the step limits, with readback checks.",
+        formatter_class=formatter_class,
+        epilog=RESTORE_EPILOG,
+    )
+    sp.add_argument("--journal", required=True, help="the run's journal (.jsonl)")
+    sp.add_argument("--config", help="the run's TOML config, checked against the journal's")
+    sp.add_argument("--dry-run", dest="dry_run", action="store_true", help="write nothing")
+    sp.add_argument(
+        "--pause", type=float, help="seconds between increments (None: the run's step dt)"
+    )
+    sp.set_defaults(func=cmd_restore)

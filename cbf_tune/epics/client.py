@@ -21,7 +21,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -52,6 +52,11 @@ class Machine:
     config : MachineConfig
     dry_run : bool
         Never write (:meth:`write` and :meth:`restore` refuse).
+    on_intent : callable(values, previous), optional
+        Called by every :meth:`write` after the check and before the first put is sent,
+        with the checked setpoints and the previous ones (None if unknown): the place to
+        journal a write before it can happen, so that after a ``kill -9`` the journal
+        names the values that may be on the machine. If it raises, nothing is written.
 
     Notes
     -----
@@ -62,9 +67,16 @@ class Machine:
     each scan): an update with an old timestamp does not count as new.
     """
 
-    def __init__(self, config: MachineConfig, *, dry_run: bool = False) -> None:
+    def __init__(
+        self,
+        config: MachineConfig,
+        *,
+        dry_run: bool = False,
+        on_intent: Callable[[np.ndarray, np.ndarray | None], None] | None = None,
+    ) -> None:
         self.config = config
         self.dry_run = bool(dry_run)
+        self.on_intent = on_intent
         self._cond = threading.Condition()
         self._ctx: Any = None
         self._sp: list[Any] = []
@@ -307,6 +319,8 @@ class Machine:
         prev = self.last_written if previous is None else previous
         arr = self.check(theta, previous=prev)
         ms = self.config.machine
+        if self.on_intent is not None:
+            self.on_intent(arr.copy(), None if prev is None else np.asarray(prev, dtype=float))
         t0 = time.perf_counter()
         # from here on the machine may have changed: the rollback starts from a read
         self.last_written = arr.copy()
@@ -584,6 +598,22 @@ class Machine:
         return self.acquire()
 
     # --------------------------------------------------------------- restore
+    def ramp(self, start: Any, target: Any) -> list[np.ndarray]:
+        """The settings of a ramp from ``start`` to ``target`` (``target`` last).
+
+        ``floor(max_i |Δ_i|/max_step_i) + 1`` equal increments, so each is strictly below
+        every step limit despite rounding; none if every parameter is already within its
+        tolerance of the target.
+        """
+        cfg = self.config
+        cur = np.asarray(start, dtype=float)
+        tgt = np.asarray(target, dtype=float)
+        delta = tgt - cur
+        if np.all(np.abs(delta) <= cfg.tolerance):
+            return []
+        steps = math.floor(float(np.max(np.abs(delta) / cfg.max_step))) + 1
+        return [tgt if j == steps else cur + delta * (j / steps) for j in range(1, steps + 1)]
+
     def restore(self, target: Any = None, *, pause: float = 0.0) -> RollbackReport:
         """Ramp the setpoints to ``target`` (default: their start values).
 
@@ -603,18 +633,13 @@ class Machine:
             self._require()
             cur = self.read_setpoints()
             report.start = cur.tolist()
-            delta = tgt - cur
-            ratio = float(np.max(np.abs(delta) / cfg.max_step))
-            within = np.all(np.abs(delta) <= cfg.tolerance)
-            # floor(ratio) + 1 increments: each strictly below max_step despite rounding
-            steps = 0 if within else math.floor(ratio) + 1
+            path = self.ramp(cur, tgt)
             prev = cur
-            for j in range(1, steps + 1):
-                v = tgt if j == steps else cur + delta * (j / steps)
+            for j, v in enumerate(path, start=1):
                 self.write(v, previous=prev)
                 prev = v
                 report.increments = j
-                if pause > 0 and j < steps:
+                if pause > 0 and j < len(path):
                     time.sleep(pause)
             final = self.read_setpoints()
             report.final = final.tolist()
@@ -624,5 +649,5 @@ class Machine:
         except (CBFTuneError, OSError) as exc:
             report.error = f"{type(exc).__name__}: {exc}"
         except KeyboardInterrupt:
-            report.error = "interrupted (Ctrl-C during the rollback)"
+            report.error = "interrupted during the ramp (a second signal or Ctrl-C)"
         return report

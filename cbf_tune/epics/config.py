@@ -78,6 +78,7 @@ __all__ = [
     "MachineSettings",
     "MeasurementSpec",
     "ParameterSpec",
+    "config_from_record",
     "load_config",
     "parse_config",
 ]
@@ -592,3 +593,49 @@ def load_config(path: str | os.PathLike) -> MachineConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path} is not valid TOML: {exc}") from exc
     return parse_config(raw, source=str(path))
+
+
+def config_from_record(record: Mapping[str, Any]) -> MachineConfig:
+    """The config a run journal was made with, from its header (``MachineConfig.to_dict``).
+
+    The inverse of :meth:`MachineConfig.to_dict`: the result's ``to_dict()`` equals the
+    one stored (up to ``source``), and it is validated like a file, so a journal whose
+    config would not load today is refused the same way.
+
+    Raises
+    ------
+    ConfigError
+        The mapping is not a stored machine config, or it does not validate.
+    """
+    try:
+        machine = dict(record["machine"])
+        prefix = str(machine.get("prefix", ""))
+
+        def local(pv: str) -> str:  # the stored names include the prefix
+            return pv[len(prefix) :] if prefix and pv.startswith(prefix) else pv
+
+        params = [
+            {
+                **{k: p[k] for k in ("name", "lower", "upper", "max_step", "tolerance", "unit")},
+                "setpoint": local(p["setpoint"]),
+                "readback": local(p["readback"]),
+            }
+            for p in record["parameters"]
+        ]
+        meas = [{**m, "pv": local(m["pv"])} for m in record["measurements"]]
+        obj = dict(record["objective"])
+        raw: dict[str, Any] = {
+            "machine": machine,
+            "parameter": params,
+            "measurement": meas,
+            "objective": obj,
+            "es": {k: v for k, v in record["es"].items() if v is not None},
+            "filter": dict(record.get("filter") or {}),
+        }
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise ConfigError(
+            f"not the config of a machine run (MachineConfig.to_dict), missing or bad {exc}"
+        ) from exc
+    if record.get("steps") is not None:
+        raw["run"] = {"steps": record["steps"]}
+    return parse_config(raw, source=str(record.get("source", "<journal>")))

@@ -40,14 +40,20 @@ step with the schema variables of :func:`~cbf_tune.runs.schema.step_row` (``t, t
 theta_hat, J, h, G_J, eta_J, G_h, eta_h, correction, safety_active, filter_status``), the
 signals and the machine fields (``proposal``, ``written``, ``readback``, ``readings`` —
 every reading with pv, value, severity, status, timestamp —, ``action``, ``reason``,
-``timing``), ``event`` lines for holds, refusals, violations and the rollback, and a
-``footer`` (with ``theta_hat_final``). :func:`cbf_tune.load_record` reads it back (up
-to the last complete step if the tuner was killed).
+``timing``), ``event`` lines for holds, refusals, violations and the rollback, an
+``intent`` event before every write is sent (``values``, ``previous``, ``purpose``
+``step``/``rollback``, fsync'ed first: after a ``kill -9`` the setpoints are at the last
+intent or the one before, and ``cbf-tune restore --journal J`` ramps them back, see
+:mod:`cbf_tune.epics.restore`), and a ``footer`` (with ``theta_hat_final``).
+:func:`cbf_tune.load_record` reads it back (up to the last complete step if the tuner
+was killed).
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import socket
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -165,7 +171,9 @@ class MachineTuner:
         self.journal_path = Path(journal)
         self.dry_run = bool(dry_run)
         self.rollback_enabled = config.machine.rollback if rollback is None else bool(rollback)
-        self.machine = Machine(config, dry_run=dry_run)
+        self.machine = Machine(config, dry_run=dry_run, on_intent=self._intent)
+        self._purpose = "step"
+        self._intent_s = 0.0
         self.controller = controller
         self._custom_controller = controller is not None
         self._overwrite = overwrite
@@ -254,6 +262,8 @@ class MachineTuner:
                 "ioc_limits": self.machine.ioc_limits,
                 "readbacks0": self.machine.readbacks().tolist(),
                 "pvs": [pv for pv, _ in cfg.pv_names()],
+                "pid": os.getpid(),
+                "host": socket.gethostname(),
             },
         }
 
@@ -291,6 +301,25 @@ class MachineTuner:
             self.config.knob_names,
             theta0.tolist(),
         )
+
+    def _intent(self, values: np.ndarray, previous: np.ndarray | None) -> None:
+        """Journal a write before it is sent (:class:`Machine` ``on_intent``).
+
+        A step's write that cannot be journaled is not sent (the error propagates); a
+        rollback's write is sent anyway (logged): it goes back to the known start.
+        """
+        t0 = time.perf_counter()
+        step = self._i if self._purpose == "step" else None
+        prev = None if previous is None else previous.tolist()
+        try:
+            self._event(
+                "intent", purpose=self._purpose, step=step, values=values.tolist(), previous=prev
+            )
+        except (OSError, CBFTuneError) as exc:
+            if self._purpose == "step":
+                raise
+            log.error("cannot journal the %s write (%s); writing it anyway", self._purpose, exc)
+        self._intent_s = time.perf_counter() - t0
 
     def _event(self, what: str, **fields: Any) -> None:
         if self._journal is not None:
@@ -370,7 +399,7 @@ class MachineTuner:
             self._last_setpoint = theta.copy()
             written = theta.tolist()
             readback = w["readback"]
-            timing.update(write=w["write_s"], readback=w["readback_s"])
+            timing.update(intent=self._intent_s, write=w["write_s"], readback=w["readback_s"])
             action = "applied"
         if ms.settle > 0:
             time.sleep(ms.settle)
@@ -535,6 +564,7 @@ class MachineTuner:
             self._event("rollback", ok=True, increments=0, note=rep.note)
             self.rollback_report = rep
             return rep
+        self._purpose = "rollback"
         rep = self.machine.restore(pause=self.config.es.dt)
         self.rollback_report = rep
         self._last_setpoint = None if rep.final is None else np.array(rep.final)
