@@ -139,7 +139,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from ..runs.records import load_record
 
     res = load_record(args.record)
-    fig = figures.plot_run(res)
+    fig = (figures.plot_machine_run if figures.is_machine_run(res) else figures.plot_run)(res)
     out = Path(args.out) if args.out else Path(args.record).with_suffix("")
     files = figures.save(fig, out)
     print("wrote " + ", ".join(str(f) for f in files))

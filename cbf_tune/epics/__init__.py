@@ -13,6 +13,7 @@
   side, usable by any optimizer;
 * :mod:`cbf_tune.epics.tuner` — :class:`MachineTuner`: Safe ES on a :class:`Machine`,
   journaled (every write as an intent before it is sent), with rollback;
+* :mod:`cbf_tune.epics.report` — :func:`summarize`: the summary of a machine run;
 * :mod:`cbf_tune.epics.restore` — ``cbf-tune restore``: back to a run's start values from
   its journal, after a ``kill -9``;
 * :mod:`cbf_tune.epics.signals` — :func:`stop_on_signals`: SIGINT and SIGTERM stop a run
@@ -36,9 +37,10 @@ from .config import (
 )
 from .expression import Expression
 from .readings import Measured, Reading, RollbackReport
+from .report import summarize
 from .restore import RestoreResult, restore_from_journal
 from .signals import stop_on_signals
-from .tuner import MachineTuner, StepOutcome, summarize
+from .tuner import MachineTuner, StepOutcome
 
 __all__ = [
     "Expression",

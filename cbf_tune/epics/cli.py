@@ -97,10 +97,9 @@ def _default_journal() -> Path:
 
 def cmd_tune(args: argparse.Namespace) -> int:
     """``cbf-tune tune``: Safe ES on the machine described by ``--config``."""
-    import numpy as np
-
     from .config import load_config
-    from .tuner import MachineTuner, summarize
+    from .report import summarize
+    from .tuner import MachineTuner
 
     cfg = load_config(args.config)
     steps = args.steps if args.steps is not None else cfg.steps
@@ -126,23 +125,21 @@ def cmd_tune(args: argparse.Namespace) -> int:
         mode = "DRY RUN (nothing is written)" if args.dry_run else "tuning"
         print(
             f"{mode}: {', '.join(f'{n}={v:.6g}' for n, v in zip(names, start))}; "
-            f"{steps} steps of {cfg.es.dt:g} s; journal {journal}",
+            f"{steps} steps of {cfg.es.dt:g} s; journal {journal}\n{tuner.rollback_note()}",
             flush=True,
         )
         if not args.quiet:
             _print_steps(tuner)
         result = tuner.run(steps)
-    print(summarize(result), flush=True)
+    print(summarize(result, journal=journal), flush=True)
     rep = tuner.rollback_report
     if rep is not None and rep.error and not rep.ok:
         print(
             f"WARNING: rollback failed ({rep.error}); parameters may NOT be at their start "
-            f"values: {result.meta.get('set_by_hand')}",
+            f"values: set by hand {result.meta.get('set_by_hand')}, or once the machine "
+            f"answers: cbf-tune restore --journal {journal}",
             file=sys.stderr,
         )
-    elif not tuner.rollback_enabled and not args.dry_run:
-        last = np.round(result.theta[-1, 0], 6).tolist() if result.n_steps else None
-        print(f"not rolled back (--no-rollback): parameters left at {last}")
     print(f"journal: {journal}")
     if tuner.stop_reason == "steps":
         return 0
@@ -159,7 +156,7 @@ def _print_steps(tuner: Any) -> None:
         out = step()
         th = " ".join(f"{v:+.5f}" for v in out.theta)
         hs = " ".join(f"{v:+.4f}" for v in out.h)
-        held = f"  (held {out.holds}x)" if out.holds else ""
+        held = f"  (after {out.holds} held attempt(s))" if out.holds else ""
         print(f"step {out.index:5d}  J {out.J:+.5g}  h {hs}  θ {th}{held}", flush=True)
         return out
 

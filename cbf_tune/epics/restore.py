@@ -31,7 +31,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any
@@ -249,15 +249,7 @@ def restore_from_journal(
             return RestoreResult(False, increments=steps, report=None, message=msg, **base)
         appender = _Appender(path)
         rep = machine.restore(theta0, pause=wait)
-        appender.event(
-            "restore",
-            ok=rep.ok,
-            target=rep.target,
-            start=rep.start,
-            final=rep.final,
-            increments=rep.increments,
-            error=rep.error,
-        )
+        appender.event("restore", **asdict(rep))
         if rep.ok:
             msg = f"restored the run's start values in {rep.increments} increment(s)"
         else:

@@ -55,8 +55,7 @@ import logging
 import os
 import socket
 import time
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -78,8 +77,9 @@ from ..validation import integer
 from .client import Machine
 from .config import MachineConfig
 from .readings import Measured, Reading, RollbackReport
+from .report import stats
 
-__all__ = ["MachineTuner", "StepOutcome", "summarize"]
+__all__ = ["MachineTuner", "StepOutcome"]
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +102,18 @@ class StepOutcome:
     readings: list[Reading]
     holds: int
     timing: dict[str, float] = field(default_factory=dict)
+
+
+#: The record's stop reason for each error that stops a run (the first that matches).
+_STOP_REASONS: tuple[tuple[type[CBFTuneError], str], ...] = (
+    (HardFloorError, "h_floor"),
+    (SafetyViolationError, "safety_violation"),
+    (BadReadingError, "bad_readings"),
+    (ReadbackError, "readback"),
+    (MachineSafetyError, "refused"),
+    (EPICSError, "epics_error"),
+    (CBFTuneError, "error"),
+)
 
 
 def _interrupted(exc: KeyboardInterrupt) -> str:
@@ -186,6 +198,9 @@ class MachineTuner:
         self._last_setpoint: np.ndarray | None = None
         self._wrote = False
         self.holds = 0
+        self.stop_step: int | None = None
+        self._requested: int | None = None
+        self._work: list[float] = []  # seconds of work of each recorded step
         self.overruns = 0
         self.rollback_report: RollbackReport | None = None
         self.stop_reason: str | None = None
@@ -296,10 +311,26 @@ class MachineTuner:
         self._t_start = self._next_start = time.monotonic()
         self._event("start", theta0=theta0.tolist(), dry_run=self.dry_run)
         log.info(
-            "started%s: %s at %s",
+            "started%s: %s at %s; %s",
             " (dry run)" if self.dry_run else "",
             self.config.knob_names,
             theta0.tolist(),
+            self.rollback_note(),
+        )
+
+    def rollback_note(self) -> str:
+        """What happens to the parameters when this run stops (said at its start)."""
+        if self.dry_run:
+            return "a dry run writes nothing, so there is nothing to roll back"
+        if self.rollback_enabled:
+            return (
+                "when the run stops, the parameters are ramped back to these start values "
+                "(rollback): the tuning is undone; to keep the tuned result, run with "
+                "--no-rollback or set [machine] rollback = false (rollback=False in Python)"
+            )
+        return (
+            "rollback disabled: the parameters stay where the run ends; cbf-tune restore "
+            f"--journal {self.journal_path} ramps them back to these start values"
         )
 
     def _intent(self, values: np.ndarray, previous: np.ndarray | None) -> None:
@@ -357,6 +388,7 @@ class MachineTuner:
             t_begin = now
         self._next_start = t_begin + dt
         i = self._i
+        self.stop_step = i  # the step in flight, if it does not complete
         ctrl = self.controller
         t_i = float(getattr(ctrl, "t", i * dt))
         theta = np.array(ctrl.ask(), dtype=float).reshape(-1)
@@ -420,7 +452,15 @@ class MachineTuner:
                 readback=readback,
                 readings=[r.to_dict() for r in bad.readings],
             )
-            log.warning("step %d held (%d/%d): %s", i, attempt, ms.max_retries, bad.problem)
+            last = attempt > ms.max_retries
+            log.warning(
+                "step %d: bad reading, attempt %d of %d (%s); %s",
+                i,
+                attempt,
+                ms.max_retries + 1,
+                bad.problem,
+                "the run stops" if last else "retrying after a fresh update (or max_age)",
+            )
 
         try:
             meas = self.machine.acquire(on_hold=on_hold)
@@ -450,12 +490,15 @@ class MachineTuner:
         line = self._step_line(i, t_i, theta, state, info, J, h, meas, written, readback)
         reason = ""
         if floor_hit:
-            reason = f"h = {h.tolist()} below the hard floor {cfg.h_floor:g}: the run stops"
+            reason = f"h = {h.tolist()} below the hard floor h_floor = {cfg.h_floor:g}"
         elif holds:
             reason = f"applied after {holds} held attempt(s)"
         line.update(action=action, reason=reason, holds=holds, timing=timing)
         self._journal.append(line)
         self._i += 1
+        self._work.append(timing["total"])
+        if not floor_hit:
+            self.stop_step = None
         if floor_hit:
             raise HardFloorError(f"step {i}: {reason}")
         return StepOutcome(
@@ -517,32 +560,23 @@ class MachineTuner:
         )
         if on_error not in ("stop", "raise"):
             raise ConfigError(f"on_error must be 'stop' or 'raise', got {on_error!r}")
+        self._requested = n_steps
         self.start()
         reason, err, pending = "steps", None, None
         try:
             for _ in range(int(n_steps)):
                 self.step()
-        except HardFloorError as exc:
-            reason, err, pending = "h_floor", str(exc), exc
-        except SafetyViolationError as exc:
-            reason, err, pending = "safety_violation", str(exc), exc
-        except BadReadingError as exc:
-            reason, err, pending = "bad_readings", str(exc), exc
-        except ReadbackError as exc:
-            reason, err, pending = "readback", str(exc), exc
-        except MachineSafetyError as exc:
-            reason, err, pending = "refused", str(exc), exc
-        except EPICSError as exc:
-            reason, err, pending = "epics_error", str(exc), exc
         except CBFTuneError as exc:
-            reason, err, pending = "error", f"{type(exc).__name__}: {exc}", exc
+            reason = next(r for kind, r in _STOP_REASONS if isinstance(exc, kind))
+            err = f"{type(exc).__name__}: {exc}" if reason == "error" else str(exc)
+            pending = exc
         except KeyboardInterrupt as exc:
             reason, err, pending = "interrupted", _interrupted(exc), exc
         except Exception as exc:  # a bug or an unexpected library error: stop safely, re-raise
             self.close(stop_reason="exception", error=f"{type(exc).__name__}: {exc}")
             raise
         if err:
-            log.error("run stopped at step %d: %s", self._i, err)
+            log.error("run stopped: %s (%d step(s) recorded)", err, self._i)
         self.close(stop_reason=reason, error=err)
         if pending is not None and on_error == "raise":
             raise pending
@@ -552,31 +586,16 @@ class MachineTuner:
         """Ramp the parameters back to their start values now (journaled)."""
         if self.dry_run or not self._wrote:
             init = self.machine.initial
-            rep = RollbackReport(
-                True,
-                [] if init is None else init.tolist(),
-                None,
-                None,
-                0,
-                None,
-                note="nothing was written",
-            )
-            self._event("rollback", ok=True, increments=0, note=rep.note)
-            self.rollback_report = rep
-            return rep
-        self._purpose = "rollback"
-        rep = self.machine.restore(pause=self.config.es.dt)
+            target = [] if init is None else init.tolist()
+            rep = RollbackReport(True, target, None, None, 0, note="nothing was written")
+        else:
+            self._purpose = "rollback"
+            rep = self.machine.restore(pause=self.config.es.dt)
+            self._last_setpoint = None if rep.final is None else np.array(rep.final)
         self.rollback_report = rep
-        self._last_setpoint = None if rep.final is None else np.array(rep.final)
-        self._event(
-            "rollback",
-            ok=rep.ok,
-            target=rep.target,
-            start=rep.start,
-            final=rep.final,
-            increments=rep.increments,
-            error=rep.error,
-        )
+        self._event("rollback", **asdict(rep))
+        if rep.note:
+            return rep
         if rep.ok:
             log.warning(
                 "rolled back to the start values %s in %d increment(s)", rep.target, rep.increments
@@ -584,9 +603,10 @@ class MachineTuner:
         else:
             log.error(
                 "ROLLBACK FAILED (%s): the parameters may not be at their start values; set by "
-                "hand: %s",
+                "hand: %s, or once the machine answers: cbf-tune restore --journal %s",
                 rep.error,
                 self._by_hand(),
+                self.journal_path,
             )
         return rep
 
@@ -626,6 +646,9 @@ class MachineTuner:
                         steps=self._i,
                         holds=self.holds,
                         overruns=self.overruns,
+                        steps_requested=self._requested,
+                        stop_step=self.stop_step,
+                        step_work_s=stats(self._work),
                         rollback=rb,
                         rollback_report=None if rep is None else rep.__dict__,
                         set_by_hand=None if rep is None or rep.ok else self._by_hand(),
@@ -661,24 +684,3 @@ class MachineTuner:
             self.close(stop_reason="interrupted", error=_interrupted(exc))
         else:
             self.close(stop_reason="exception", error=f"{exc_type.__name__}: {exc}")
-
-
-def summarize(result: Any) -> str:
-    """A short human summary of a machine run's record."""
-    meta: Mapping[str, Any] = result.meta
-    lines = [
-        f"steps: {result.n_steps} · stop: {result.stop_reason}"
-        + (f" ({meta.get('error')})" if meta.get("error") else "")
-    ]
-    if result.n_steps:
-        J, h = result.J[:, 0], result.h[:, 0]
-        lines.append(
-            f"J: {J[0]:.4g} -> {J[-1]:.4g} · min h {np.nanmin(h):.4g} · last h "
-            f"{np.round(h[-1], 4).tolist()}"
-        )
-    rb = meta.get("rollback", "unknown")
-    lines.append(f"rollback: {rb}")
-    if meta.get("set_by_hand"):
-        lines.append(f"SET BY HAND: {meta['set_by_hand']}")
-    lines.append(f"held attempts: {meta.get('holds', 0)} · overruns: {meta.get('overruns', 0)}")
-    return "\n".join(lines)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_run", "plot_teaching", "save"]
+__all__ = ["is_machine_run", "plot_machine_run", "plot_run", "plot_teaching", "save"]
 
 _COLORS = {"safe": "#1f77b4", "classical": "#d62728", "penalty": "#ff7f0e"}
 
@@ -163,6 +163,81 @@ def plot_run(result, *, title: str | None = None, max_episodes: int = 20):
 
     plant = result.config.get("plant", "")
     fig.suptitle(title or f"{plant}: {algo} ES, {N} steps, {B} episode{'s' if B > 1 else ''}")
+    fig.tight_layout()
+    return fig
+
+
+def is_machine_run(result) -> bool:
+    """Whether ``result`` is the record of a machine run (a journal of ``cbf-tune tune``)."""
+    return str(result.config.get("plant", "")).startswith("epics:")
+
+
+def plot_machine_run(result, *, title: str | None = None):
+    """The logbook figure of a machine run (``cbf-tune tune``), one panel per quantity.
+
+    Panels: J against step, in J's unit; h against step with h = 0 and the hard floor
+    ``h_floor`` (the run stops below it) marked; each measured signal in its own unit
+    (the mean of the step's ``n_average`` readings, as J and h use it); the written
+    setpoints θ and the estimate θ̂ per parameter, in their units, with steps held for
+    bad readings marked on the step axis.
+    """
+    plt = _mpl()
+    N = result.n_steps
+    steps = np.arange(N)
+    cfg = result.config
+    signals = list(result.signals)
+    panels = 3 + len(signals)
+    rows = (panels + 1) // 2
+    fig, axes = plt.subplots(rows, 2, figsize=(11, 2.9 * rows), squeeze=False)
+    flat = list(axes.ravel())
+    for ax in flat[panels:]:
+        ax.set_visible(False)
+
+    ax = flat[0]
+    ax.plot(steps, result.J[:, 0], lw=1.0)
+    ax.set_ylabel(_label(result, "J", f"J = {cfg.get('objective', {}).get('J', '')}"))
+    ax.set_title("cost J (to minimize)")
+
+    ax = flat[1]
+    for j, cname in enumerate(result.constraint_names):
+        ax.plot(steps, result.h[:, 0, j], lw=1.0, color=f"C{j}", label=cname)
+    ax.axhline(0.0, color="k", lw=1.0, label="h = 0")
+    floor = cfg.get("objective", {}).get("h_floor")
+    if floor is not None and np.isfinite(floor):
+        ax.axhline(floor, color="#d62728", lw=1.2, ls="--", label=f"h_floor = {floor:g}")
+    ax.set_ylabel(_label(result, "h", "h"))
+    ax.set_title("safety h (safe where h >= 0; the run stops below h_floor)")
+    ax.legend(loc="best", fontsize=8)
+
+    meas = {m["name"]: m for m in cfg.get("measurements", [])}
+    for ax, name in zip(flat[2:], signals):
+        unit = result.units.get(f"signal_{name}", meas.get(name, {}).get("unit", ""))
+        ax.plot(steps, result.signals[name][:, 0], lw=1.0, color="#2ca02c")
+        ax.set_ylabel(f"{name} [{unit}]" if unit else name)
+        ax.set_title(f"{name} ({meas.get(name, {}).get('pv', 'measured')})")
+
+    ax = flat[2 + len(signals)]
+    units = [p.get("unit", "") for p in cfg.get("parameters", [])]
+    for j, k in enumerate(result.knob_names):
+        u = units[j] if j < len(units) and units[j] not in ("", "1") else ""
+        lab = f"{k}" + (f" [{u}]" if u else "")
+        ax.plot(steps, result.theta[:, 0, j], color=f"C{j}", lw=0.7, alpha=0.5)
+        ax.plot(steps, result.theta_hat[:, 0, j], color=f"C{j}", lw=1.4, label=lab)
+    held = sorted({e["step"] for e in result.meta.get("events", []) if e.get("event") == "hold"})
+    if held:
+        ax.plot(held, np.full(len(held), ax.get_ylim()[0]), "|", color="#d62728", label="held")
+    ax.set_ylabel("setting")
+    ax.set_title("θ̂ (bold) and the written θ = θ̂ + dither (faint)")
+    ax.legend(loc="best", fontsize=7, ncol=2)
+
+    for ax in flat[:panels]:
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    dt = cfg.get("es", {}).get("dt")
+    every = f" every {dt:g} s" if dt else ""
+    fig.suptitle(
+        title or f"{cfg.get('plant', 'machine')}: {N} steps{every}, stop: {result.stop_reason}"
+    )
     fig.tight_layout()
     return fig
 
