@@ -35,44 +35,6 @@ from pathlib import Path
 import numpy as np
 
 PAPER_STEP = 0.359  # s, the paper's dt on the machine
-KNOBS = ("TBSM402P01", "TBSM502P01", "TBSM602P01")
-
-
-def config(n_average: int = 1) -> dict:
-    """The run: the soft IOC's PVs, settle 0, the test suite's ES gains (stable here)."""
-    return {
-        "machine": {
-            "settle": 0.0,
-            "n_average": n_average,
-            "max_age": 0.5,
-            "max_retries": 3,
-            "readback_timeout": 0.5,
-        },
-        "parameter": [
-            {
-                "setpoint": k,
-                "readback": k + ":RBV",
-                "lower": -1.0,
-                "upper": 1.0,
-                "max_step": 0.01,
-                "tolerance": 1e-9,
-            }
-            for k in KNOBS
-        ],
-        "measurement": [
-            {"name": "I_b", "pv": "TDCM001102", "unit": "mA"},
-            {"name": "I_c", "pv": "TDBA001101", "unit": "mA"},
-        ],
-        "objective": {"J": "I_b", "h": "10 * (0.5 + I_c)", "h_floor": -3.0},
-        "es": {
-            "dt": 0.0359,
-            "a": 0.01,
-            "k": 0.002,
-            "omega_f": 10.0,
-            "omegas": [10.0, 13.75, 17.5],
-            "warmup_steps": 35,
-        },
-    }
 
 
 def stats(x: np.ndarray) -> str:
@@ -86,14 +48,16 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     from cbf_tune.epics import MachineTuner, parse_config
-    from cbf_tune.epics.testing import SoftIOC
+    from cbf_tune.epics.testing import SoftIOC, steering_config
 
     with tempfile.TemporaryDirectory(prefix="bench_epics.") as tmp:
         ioc_args = ["--scan", str(args.scan), "--option", "n_average=10", "--seed", "0"]
         with SoftIOC("steering", args=ioc_args, log=Path(tmp) / "ioc.log") as ioc:
             os.environ.update(ioc.env())
             journal = Path(tmp) / "bench.jsonl"
-            with MachineTuner(parse_config(config()), journal) as tuner:
+            # the test suite's run (stable gains), settle 0 and n_average 1
+            cfg = parse_config(steering_config(n_average=1))
+            with MachineTuner(cfg, journal) as tuner:
                 res = tuner.run(steps=args.steps)
             lines = [json.loads(x) for x in journal.read_text().splitlines()]
     steps = [x for x in lines if x["kind"] == "step"]

@@ -20,9 +20,8 @@ Choices for speed, documented here once:
 * The IOC scans every 10 ms and publishes 5-sample averages of the plant's noisy currents
   (``--option n_average=5``); the tuner averages 2 of them per step, so each J and h is a
   10-sample average, as in the paper.
-* The ES runs with dt = 0.0359 s and every rate ×10 (ω = 10·(1, 1.375, 1.75) rad/s,
-  ω_f = 10 rad/s): the Euler dynamics depend only on ω·dt, ω_f·dt and k·ω_f·dt, so this is
-  exactly the discrete loop of dt = 0.359 s, ω_f = 1 rad/s, ten times faster.
+* The run (:func:`cbf_tune.epics.testing.steering_config`): the ES with dt = 0.0359 s and
+  every rate ×10, exactly the discrete loop of the paper's dt = 0.359 s ten times faster.
 * Gains and start (the recovery test): the paper's a = 0.1, k = 0.03 are unstable on this
   surrogate (``plants/steering.py``, "Known limit"), and a detune along y (the plant's
   u = 0, the 1.5 mm orbit error) needs thousands of steps. The test uses a = 0.01,
@@ -49,13 +48,13 @@ import numpy as np
 import pytest
 from cbf_tune.plants.steering import SteeringPlant
 
-from cbf_tune.epics.testing import SoftIOC, ca_env
+from cbf_tune.epics.testing import STEERING_KNOBS, SoftIOC, ca_env, steering_config
 from cbf_tune.runs.journal import read_journal
 
 #: Tests that talk Channel Access to a soft IOC.
 epics = pytest.mark.epics
 
-KNOBS = ("TBSM402P01", "TBSM502P01", "TBSM602P01")
+KNOBS = STEERING_KNOBS
 I_B, I_C = "TDCM001102", "TDBA001101"
 #: The detuned start: the beam at y = 0.8 mm, y' = −1.5 mrad (module docstring).
 START = SteeringPlant(noise=False).min_norm_setting(0.8, -1.5)
@@ -204,52 +203,9 @@ def assert_safe_writes(writes: list[dict[str, Any]], *, max_step: float = MAX_ST
 
 
 # ------------------------------------------------------------------ configs
-def config_dict(prefix: str = "", **machine: Any) -> dict[str, Any]:
-    """The test run (module docstring). max_age 0.5 s = 50 scan periods: never reached by
-    the live IOC, short enough for the stale test; readback tolerance 1e-9: the readback is
-    the double that was written (exact), 1e-9 only absorbs a float32 PV; write and
-    readback timeouts 2 s (the defaults): a put answers in ms, 2 s covers a loaded host."""
-    m = {
-        "prefix": prefix,
-        "settle": 0.0,
-        "n_average": 2,
-        "max_age": 0.5,
-        "max_retries": 3,
-        "connect_timeout": 5.0,
-        "write_timeout": 2.0,
-        "readback_timeout": 2.0,
-    }
-    m.update(machine)
-    return {
-        "machine": m,
-        "parameter": [
-            {
-                "setpoint": k,
-                "readback": k + ":RBV",
-                "lower": -1.0,
-                "upper": 1.0,
-                "max_step": MAX_STEP,
-                "tolerance": 1e-9,
-                "unit": "1",
-            }
-            for k in KNOBS
-        ],
-        "measurement": [
-            {"name": "I_b", "pv": I_B, "unit": "mA"},
-            {"name": "I_c", "pv": I_C, "unit": "mA"},
-        ],
-        "objective": {"J": "I_b", "h": "10 * (0.5 + I_c)", "h_floor": -3.0, "J_unit": "mA"},
-        "es": {
-            "dt": 0.0359,
-            "a": 0.01,
-            "k": 0.002,
-            "omega_f": 10.0,
-            "omegas": [10.0, 13.75, 17.5],
-            "c": 1.0,
-            "m_plus": 1e4,
-            "warmup_steps": 35,
-        },
-    }
+#: The test run: :func:`cbf_tune.epics.testing.steering_config` (its docstring: why these
+#: timeouts, tolerances and gains), ``config_dict(prefix, **machine)``.
+config_dict = steering_config
 
 
 def _toml_value(v: Any) -> str:

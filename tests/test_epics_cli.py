@@ -44,13 +44,20 @@ def _running(proc, journal, log, n: int) -> None:
     wait_until(ready, f"{n} steps in {journal.name}")
 
 
+def _tuning(spawn, fresh, tmp_path, name: str, n: int, *extra: str):
+    """``cbf-tune tune`` (5000 steps) in the background once it has made ``n`` steps:
+    (process, journal, its output, the TOML config)."""
+    toml = write_toml(config_dict(), tmp_path / f"{name}.toml")
+    journal, log = tmp_path / f"{name}.jsonl", tmp_path / f"{name}.log"
+    args = ["tune", "--config", str(toml), "--steps", "5000", "--journal", str(journal)]
+    proc = spawn([*args, *extra], fresh.port, log)
+    _running(proc, journal, log, n)
+    return proc, journal, log, toml
+
+
 @epics
 def test_sigkill_leaves_a_record_readable_up_to_the_last_completed_step(fresh, tmp_path, spawn):
-    cfg = write_toml(config_dict(), tmp_path / "run.toml")
-    journal, log = tmp_path / "killed.jsonl", tmp_path / "tune.log"
-    proc = spawn(["tune", "--config", str(cfg), "--steps", "5000", "--journal", str(journal),
-                  "--quiet"], fresh.port, log)  # fmt: skip
-    _running(proc, journal, log, 8)
+    proc, journal, _, _ = _tuning(spawn, fresh, tmp_path, "killed", 8, "--quiet")
     proc.kill()
     proc.wait(timeout=60)
     complete = journal_lines(journal)
@@ -154,11 +161,7 @@ def _per_pv(values: list[list[float]]) -> dict[str, list[float]]:
 
 @epics
 def test_after_kill_9_restore_ramps_back_to_the_start_from_the_journal(fresh, tmp_path, spawn):
-    toml = write_toml(config_dict(), tmp_path / "run.toml")
-    journal, log = tmp_path / "k9.jsonl", tmp_path / "tune.log"
-    proc = spawn(["tune", "--config", str(toml), "--steps", "5000", "--journal", str(journal),
-                  "--quiet"], fresh.port, log)  # fmt: skip
-    _running(proc, journal, log, 30)
+    proc, journal, _, toml = _tuning(spawn, fresh, tmp_path, "k9", 30, "--quiet")
     proc.kill()
     proc.wait(timeout=60)
     left = fresh.setpoints()
@@ -246,11 +249,7 @@ def test_restore_refuses_when_the_journal_and_the_machine_do_not_match(fresh, tm
 
 @epics
 def test_restore_refuses_while_the_run_is_still_going(fresh, tmp_path, spawn):
-    toml = write_toml(config_dict(), tmp_path / "run.toml")
-    journal, log = tmp_path / "live.jsonl", tmp_path / "tune.log"
-    proc = spawn(["tune", "--config", str(toml), "--steps", "5000", "--journal", str(journal),
-                  "--quiet"], fresh.port, log)  # fmt: skip
-    _running(proc, journal, log, 3)
+    proc, journal, _, _ = _tuning(spawn, fresh, tmp_path, "live", 3, "--quiet")
     with pytest.raises(EPICSError, match=rf"process {proc.pid} .* is still running"):
         restore_from_journal(journal)
     assert proc.poll() is None

@@ -173,6 +173,12 @@ def test_bad_readings_hold_then_stop_and_roll_back(fresh, started, fault, reason
     holds = events(tuner.journal_path, "hold")
     assert len(holds) == 4  # max_retries = 3: the first attempt and 3 retries, all held
     assert all(reason in h["reason"] and h["action"] == "held" for h in holds)
+    if fault == "stale":
+        # no fresh update comes, so each retry waits max_age = 0.5 s after the attempt
+        # before: a stale signal is held through for about (max_retries + 1)·max_age;
+        # 2 ms less for the millisecond resolution of the two journal times
+        t = np.array([datetime.fromisoformat(h["time"]).timestamp() for h in holds])
+        assert np.diff(t).min() >= 0.5 - 0.002, np.diff(t)
     assert read_journal(tuner.journal_path).steps[-1]["step"] == 2  # nothing fed to ES
     written = fresh.writes_since(fresh.mark)
     assert len(written) == 4 * 3  # 3 steps + the held one: one write each, no re-write
@@ -180,21 +186,6 @@ def test_bad_readings_hold_then_stop_and_roll_back(fresh, started, fault, reason
     tuner.close(stop_reason="bad_readings")
     np.testing.assert_array_equal(fresh.setpoints(), START)
     assert_safe_writes(fresh.writes_since(fresh.mark))
-
-
-@epics
-def test_retries_of_a_stale_reading_wait_max_age_so_it_is_tolerated_that_long(fresh, started):
-    """A stale signal is held through for about (max_retries + 1)·max_age (= 2 s here)."""
-    tuner = started("stale_wait")
-    fresh.put("FAULT", "stale")
-    with pytest.raises(BadReadingError, match="stale"):
-        tuner.step()
-    holds = events(tuner.journal_path, "hold")
-    assert len(holds) == 4
-    t = np.array([datetime.fromisoformat(h["time"]).timestamp() for h in holds])
-    # no fresh update comes, so each retry waits max_age = 0.5 s after the attempt before;
-    # 2 ms less for the millisecond resolution of the two journal times
-    assert np.diff(t).min() >= 0.5 - 0.002, np.diff(t)
 
 
 @epics

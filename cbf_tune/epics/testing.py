@@ -25,8 +25,12 @@ from pathlib import Path
 from typing import IO, Any
 
 from ..errors import EPICSError
+from .ioc import MACHINE_SIGNALS, READBACK_SUFFIX
 
-__all__ = ["SoftIOC", "ca_env", "free_port"]
+__all__ = ["STEERING_KNOBS", "SoftIOC", "ca_env", "free_port", "steering_config"]
+
+#: The steering IOC's setpoint PVs (``cbf-tune ioc steering``), in the order of θ.
+STEERING_KNOBS = ("TBSM402P01", "TBSM502P01", "TBSM602P01")
 
 
 def free_port() -> int:
@@ -180,3 +184,62 @@ class SoftIOC:
 
     def __exit__(self, *exc: Any) -> None:
         self.stop()
+
+
+def steering_config(prefix: str = "", *, max_step: float = 0.01, **machine: Any) -> dict:
+    """A machine config (a mapping for :func:`~cbf_tune.epics.parse_config`) for the
+    steering soft IOC, as the tests and ``comparisons/bench_epics.py`` run it.
+
+    ``[machine]``: settle 0, n_average 2, max_age 0.5 s (50 periods of a 10 ms scan: never
+    reached by the live IOC, short enough for a stale test), max_retries 3, the default
+    2 s write and readback timeouts (a put answers in ms; 2 s covers a loaded host);
+    ``machine`` overrides any of them. Parameters: the three steerers in [-1, 1], readback
+    tolerance 1e-9 (a double PV reads back the double written; 1e-9 absorbs a float32
+    one). J = I_b, h = 10 (0.5 + I_c) [mA], h_floor -3. ES: dt = 0.0359 s with every
+    rate ×10 (ω = 10·(1, 1.375, 1.75) rad/s, ω_f = 10 rad/s): the Euler dynamics depend
+    only on ω·dt, ω_f·dt and k·ω_f·dt, so this is the discrete loop of the paper's
+    dt = 0.359 s ten times faster; a = 0.01, k = 0.002, stable on this surrogate (the
+    paper's a = 0.1, k = 0.03 are not: ``plants/steering.py``, "Known limit").
+    """
+    m = {
+        "prefix": prefix,
+        "settle": 0.0,
+        "n_average": 2,
+        "max_age": 0.5,
+        "max_retries": 3,
+        "connect_timeout": 5.0,
+        "write_timeout": 2.0,
+        "readback_timeout": 2.0,
+        **machine,
+    }
+    signals = MACHINE_SIGNALS["steering"]
+    return {
+        "machine": m,
+        "parameter": [
+            {
+                "setpoint": k,
+                "readback": k + READBACK_SUFFIX,
+                "lower": -1.0,
+                "upper": 1.0,
+                "max_step": max_step,
+                "tolerance": 1e-9,
+                "unit": "1",
+            }
+            for k in STEERING_KNOBS
+        ],
+        "measurement": [
+            {"name": "I_b", "pv": signals["I_b"], "unit": "mA"},
+            {"name": "I_c", "pv": signals["I_c"], "unit": "mA"},
+        ],
+        "objective": {"J": "I_b", "h": "10 * (0.5 + I_c)", "h_floor": -3.0, "J_unit": "mA"},
+        "es": {
+            "dt": 0.0359,
+            "a": 0.01,
+            "k": 0.002,
+            "omega_f": 10.0,
+            "omegas": [10.0, 13.75, 17.5],
+            "c": 1.0,
+            "m_plus": 1e4,
+            "warmup_steps": 35,
+        },
+    }
