@@ -15,7 +15,11 @@ CA overhead = write + readback + delivery
     what the Channel Access path adds to a step;
 read wait
     from asking for a fresh reading to having it: delivery plus the wait for the IOC's
-    next scan (up to one scan period: the machine's pace, not CA's).
+    next scan (up to one scan period: the machine's pace, not CA's);
+intent
+    the journal's intent line (written and fsync'ed before the puts are sent, so that a
+    ``kill -9`` leaves the values that may be on the machine in the journal): not CA,
+    but on the step's critical path, so also printed as CA total + intent.
 
 Usage::
 
@@ -70,15 +74,17 @@ def main(argv: list[str] | None = None) -> int:
         np.array([max(r["received"] - r["timestamp"] for r in s["readings"]) for s in steps]) * 1e3
     )
     ca = ms["write"] + ms["readback"] + ms["delivery"]
+    ms["intent"] = np.array([s["timing"].get("intent", np.nan) for s in steps]) * 1e3
     print(
         f"CA path per Safe ES step, {len(steps)} steps, soft IOC on loopback (scan "
         f"{args.scan * 1e3:g} ms), settle 0, n_average 1, 3 setpoints + 3 readbacks + 2 readings"
     )
     load = os.getloadavg()
     print(f"  load average {load[0]:.2f} on {os.cpu_count()} CPUs (CPU contention inflates this)")
-    for k in ("write", "readback", "delivery", "read wait"):
+    for k in ("write", "readback", "delivery", "read wait", "intent"):
         print(f"  {k:<10} {stats(ms[k])}")
     print(f"  {'CA total':<10} {stats(ca)}   (write + readback + delivery, per step)")
+    print(f"  {'+ intent':<10} {stats(ca + ms['intent'])}   (CA total + the intent line)")
     r50, r95 = np.median(ca) / (PAPER_STEP * 1e3), np.percentile(ca, 95) / (PAPER_STEP * 1e3)
     print(
         f"  against the paper's {PAPER_STEP:g} s step: {100 * r50:.2f} % (median), "
