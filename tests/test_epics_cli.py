@@ -26,7 +26,7 @@ from epics_support import (
 )
 
 from cbf_tune import load_record
-from cbf_tune.epics import MachineTuner, UnknownPVError, parse_config
+from cbf_tune.epics import MachineTuner, UnknownPVError, parse_config, summarize
 from cbf_tune.epics.restore import restore_from_journal
 from cbf_tune.errors import ConfigError, EPICSError, MachineSafetyError, RecordError
 from cbf_tune.runs.journal import read_journal
@@ -166,6 +166,9 @@ def test_after_kill_9_restore_ramps_back_to_the_start_from_the_journal(fresh, tm
     proc.wait(timeout=60)
     left = fresh.setpoints()
     assert np.abs(left - START).max() > 1e-4  # the dither moved them (a = 0.01)
+    # the summary of the killed run says what to do
+    killed = summarize(load_record(journal), journal=journal)
+    assert f"cbf-tune restore --journal {journal}" in killed
     # every write was journaled as an intent before it was sent: the IOC received, per
     # PV, the journal's intended values in order (all of them, or all but the last, whose
     # puts the kill may have stopped), each after its intent line (one host clock; 1 ms

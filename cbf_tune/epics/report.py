@@ -89,18 +89,20 @@ def _h_line(result: Any, h_floor: Any) -> str:
 
 
 def _holds_line(meta: Mapping[str, Any]) -> str:
-    holds = int(meta.get("holds", 0) or 0)
-    if not holds:
+    held = [e for e in meta.get("events", []) if e.get("event") == "hold"]
+    if not held:
         return "held attempts: none (no bad reading)"
-    steps = {e.get("step") for e in meta.get("events", []) if e.get("event") == "hold"}
+    steps = {e.get("step") for e in held}
     return (
-        f"held attempts: {holds} in {len(steps)} step(s) (a NaN, INVALID, stale or "
+        f"held attempts: {len(held)} in {len(steps)} step(s) (a NaN, INVALID, stale or "
         f"disconnected reading is collected again without writing; the journal's hold "
         f"events say why)"
     )
 
 
 def _overruns_line(result: Any, meta: Mapping[str, Any], dt: Any) -> str:
+    if "overruns" not in meta:
+        return "overruns: unknown (the run did not finish: its journal has no footer)"
     over = int(meta.get("overruns", 0) or 0)
     work = meta.get("step_work_s") or {}
     dt_s = f"dt = {dt:g} s" if dt else "dt"
@@ -131,6 +133,11 @@ def _rollback_line(result: Any, meta: Mapping[str, Any], journal: str) -> list[s
     keep = "to keep a tuned result, run with --no-rollback or set [machine] rollback = false"
     if meta.get("dry_run"):
         return ["rollback: none needed (dry run: nothing was written)"]
+    if "rollback" not in meta:
+        return [
+            "rollback: none: the run did not finish (killed?), so the setpoints may be where "
+            f"its last step put them; {restore} ramps them back to the start"
+        ]
     if rb.startswith("ok (") or rb == "disabled (nothing was written)":
         return [f"rollback: none needed (nothing was written); {keep}"]
     if rb == "ok":
