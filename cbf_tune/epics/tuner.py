@@ -31,8 +31,11 @@ One step of :class:`MachineTuner`
 Stopping (the end, the hard floor, a violation, repeated bad readings, a refusal, a
 readback failure, Ctrl-C, any exception) puts the parameters back to the values they
 had at the start, ramped in increments within ``max_step`` at the step period (unless
-``rollback = false``), and journals what was done — or that it failed (e.g. the IOC is
-gone), with the values to set by hand.
+``rollback = false``): a run undoes its own tuning, and says so at its start
+(:meth:`MachineTuner.rollback_note`). It journals what was done — or that it failed
+(e.g. the IOC is gone), with the values to set by hand. SIGINT and SIGTERM raise
+``KeyboardInterrupt`` (hence the rollback) inside
+:func:`~cbf_tune.epics.signals.stop_on_signals`, which ``cbf-tune tune`` uses.
 
 Journal (``.jsonl``, :mod:`cbf_tune.runs.journal`): the header (config, knob and
 constraint names, measurement names, θ₀, units, meta), one ``step`` line per completed
