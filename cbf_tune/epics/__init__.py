@@ -6,21 +6,28 @@
 ...     result = tuner.run(steps=100)                            # rolls back at the end
 
 * :mod:`cbf_tune.epics.config` — the TOML run description (PVs, bounds, step limits,
-  J and h as safe arithmetic expressions, ES and filter parameters), validated before any
-  PV is touched;
+  J and h, ES and filter parameters), validated before any PV is touched;
+* :mod:`cbf_tune.epics.expression` — J and h as safe arithmetic expressions (no ``eval``);
+* :mod:`cbf_tune.epics.readings` — readings, measurements and rollback reports;
 * :mod:`cbf_tune.epics.client` — :class:`Machine`: the checked, verified Channel Access
   side, usable by any optimizer;
 * :mod:`cbf_tune.epics.tuner` — :class:`MachineTuner`: Safe ES on a :class:`Machine`,
-  journaled, with rollback;
+  journaled (every write as an intent before it is sent), with rollback;
+* :mod:`cbf_tune.epics.report` — :func:`summarize`: the summary of a machine run;
+* :mod:`cbf_tune.epics.restore` — ``cbf-tune restore``: back to a run's start values from
+  its journal, after a ``kill -9``;
+* :mod:`cbf_tune.epics.signals` — :func:`stop_on_signals`: SIGINT and SIGTERM stop a run
+  (with its rollback) however the process was started;
+* :mod:`cbf_tune.epics.testing` — :class:`~cbf_tune.epics.testing.SoftIOC`: the soft IOC
+  in a subprocess on a free loopback port;
 * :mod:`cbf_tune.epics.ioc` — ``cbf-tune ioc PLANT``: any registered plant as a caproto
   soft IOC with fault injection;
-* :mod:`cbf_tune.epics.cli` — the ``ioc`` and ``tune`` commands.
+* :mod:`cbf_tune.epics.cli` — the ``ioc``, ``tune`` and ``restore`` commands.
 """
 
 from ..errors import HardFloorError, SafetyViolationError, UnknownPVError
-from .client import Machine, Measured, Reading, RollbackReport
+from .client import Machine
 from .config import (
-    Expression,
     MachineConfig,
     MachineSettings,
     MeasurementSpec,
@@ -28,7 +35,12 @@ from .config import (
     load_config,
     parse_config,
 )
-from .tuner import MachineTuner, StepOutcome, summarize
+from .expression import Expression
+from .readings import Measured, Reading, RollbackReport
+from .report import summarize
+from .restore import RestoreResult, restore_from_journal
+from .signals import stop_on_signals
+from .tuner import MachineTuner, StepOutcome
 
 __all__ = [
     "Expression",
@@ -41,11 +53,14 @@ __all__ = [
     "MeasurementSpec",
     "ParameterSpec",
     "Reading",
+    "RestoreResult",
     "RollbackReport",
     "SafetyViolationError",
     "StepOutcome",
     "UnknownPVError",
     "load_config",
     "parse_config",
+    "restore_from_journal",
+    "stop_on_signals",
     "summarize",
 ]

@@ -21,8 +21,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -38,168 +37,11 @@ from ..errors import (
     UnknownPVError,
 )
 from .config import MachineConfig
+from .readings import INVALID, MAJOR, Measured, RollbackReport, _Monitor
 
-__all__ = ["Machine", "Measured", "Reading", "RollbackReport"]
+__all__ = ["Machine"]
 
 log = logging.getLogger(__name__)
-
-#: CA alarm severities.
-NO_ALARM, MINOR, MAJOR, INVALID = 0, 1, 2, 3
-SEVERITY_NAMES = {NO_ALARM: "NO_ALARM", MINOR: "MINOR", MAJOR: "MAJOR", INVALID: "INVALID"}
-
-
-@dataclass(frozen=True, slots=True)
-class Reading:
-    """One monitor update of a measurement PV.
-
-    Attributes
-    ----------
-    pv, name : str
-        PV name and measurement name.
-    value : float
-        Value [the measurement's unit].
-    severity, status : int
-        CA alarm severity (0 NO_ALARM, 1 MINOR, 2 MAJOR, 3 INVALID) and status.
-    timestamp : float
-        The IOC's timestamp (POSIX seconds).
-    received : float
-        Client time (``time.time()``) when it arrived.
-    """
-
-    pv: str
-    name: str
-    value: float
-    severity: int
-    status: int
-    timestamp: float
-    received: float
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "pv": self.pv,
-            "name": self.name,
-            "value": self.value,
-            "severity": self.severity,
-            "status": self.status,
-            "timestamp": self.timestamp,
-            "received": self.received,
-        }
-
-
-@dataclass
-class Measured:
-    """What :meth:`Machine.measure` collected.
-
-    Attributes
-    ----------
-    readings : list of Reading
-        Every reading collected, in arrival order per PV.
-    values : dict
-        Mean value per measurement name (NaN where incomplete).
-    J : float
-    h : ndarray, shape (m,)
-    problem : str or None
-        Why the readings are bad (``nan``, ``invalid``, ``stale``, ``disconnected``,
-        ``not finite``), None if good.
-    violation : str or None
-        MAJOR severity on a safety measurement (the run must stop).
-    wait_s : float
-        Time spent collecting [s].
-    """
-
-    readings: list[Reading]
-    values: dict[str, float]
-    J: float
-    h: np.ndarray
-    problem: str | None = None
-    violation: str | None = None
-    wait_s: float = 0.0
-
-    @property
-    def ok(self) -> bool:
-        return self.problem is None and self.violation is None
-
-
-@dataclass
-class RollbackReport:
-    """Result of putting the parameters back.
-
-    Attributes
-    ----------
-    ok : bool
-        Every setpoint is back within its tolerance of the target (read back from the
-        machine after the ramp).
-    target, start, final : list of float
-        Values aimed at, found before, and read after the ramp (final None if unread).
-    increments : int
-        Writes made (each within max_step).
-    error : str or None
-    note : str
-        E.g. "nothing was written" (then there was nothing to restore).
-    """
-
-    ok: bool
-    target: list[float]
-    start: list[float] | None
-    final: list[float] | None
-    increments: int
-    error: str | None = None
-    note: str = ""
-
-
-class _Monitor:
-    """Samples of one PV from a CA subscription, guarded by the machine's condition."""
-
-    def __init__(self, name: str, pv: str, cond: threading.Condition) -> None:
-        self.name = name
-        self.pv = pv
-        self.cond = cond
-        self.connected = False
-        self.latest: Reading | None = None
-        self.max_ts = -math.inf
-        self.last_advance = time.monotonic()
-        self.used_ts = -math.inf
-        self.collect: list[Reading] | None = None
-        self.collect_after = 0.0
-        self.want = 0
-
-    def on_connection(self, pv: Any, state: str) -> None:
-        with self.cond:
-            self.connected = state == "connected"
-            if self.connected:
-                self.last_advance = time.monotonic()
-            self.cond.notify_all()
-
-    def on_sample(self, sub: Any, resp: Any) -> None:
-        now_wall, now = time.time(), time.monotonic()
-        md = resp.metadata
-        try:
-            value = float(resp.data[0])
-        except (TypeError, ValueError, IndexError):
-            value = math.nan
-        r = Reading(
-            self.pv,
-            self.name,
-            value,
-            int(md.severity),
-            int(md.status),
-            float(md.timestamp),
-            now_wall,
-        )
-        with self.cond:
-            self.latest = r
-            if r.timestamp > self.max_ts:
-                self.max_ts = r.timestamp
-                self.last_advance = now
-            c = self.collect
-            if (
-                c is not None
-                and now >= self.collect_after
-                and len(c) < self.want
-                and r.timestamp > (c[-1].timestamp if c else self.used_ts)
-            ):
-                c.append(r)
-            self.cond.notify_all()
 
 
 class Machine:
@@ -210,6 +52,11 @@ class Machine:
     config : MachineConfig
     dry_run : bool
         Never write (:meth:`write` and :meth:`restore` refuse).
+    on_intent : callable(values, previous), optional
+        Called by every :meth:`write` after the check and before the first put is sent,
+        with the checked setpoints and the previous ones (None if unknown): the place to
+        journal a write before it can happen, so that after a ``kill -9`` the journal
+        names the values that may be on the machine. If it raises, nothing is written.
 
     Notes
     -----
@@ -220,9 +67,16 @@ class Machine:
     each scan): an update with an old timestamp does not count as new.
     """
 
-    def __init__(self, config: MachineConfig, *, dry_run: bool = False) -> None:
+    def __init__(
+        self,
+        config: MachineConfig,
+        *,
+        dry_run: bool = False,
+        on_intent: Callable[[np.ndarray, np.ndarray | None], None] | None = None,
+    ) -> None:
         self.config = config
         self.dry_run = bool(dry_run)
+        self.on_intent = on_intent
         self._cond = threading.Condition()
         self._ctx: Any = None
         self._sp: list[Any] = []
@@ -465,6 +319,8 @@ class Machine:
         prev = self.last_written if previous is None else previous
         arr = self.check(theta, previous=prev)
         ms = self.config.machine
+        if self.on_intent is not None:
+            self.on_intent(arr.copy(), None if prev is None else np.asarray(prev, dtype=float))
         t0 = time.perf_counter()
         # from here on the machine may have changed: the rollback starts from a read
         self.last_written = arr.copy()
@@ -640,10 +496,17 @@ class Machine:
     def acquire(self, *, on_hold: Any = None) -> Measured:
         """:meth:`measure`, holding and retrying on bad readings (``max_retries`` times).
 
+        Between two attempts it waits until every measurement has posted a fresh update
+        (a later timestamp), or ``max_age`` seconds (:meth:`wait_fresh`). So a stale or
+        disconnected signal, which posts nothing new, is held through for about
+        ``(max_retries + 1)·max_age`` seconds; NaN or INVALID readings, which keep
+        arriving, for ``max_retries + 1`` fresh readings.
+
         Parameters
         ----------
         on_hold : callable(attempt, Measured), optional
-            Called for every held attempt (the bad readings and why).
+            Called for every held attempt (1, 2, ..., ``max_retries + 1``; the bad
+            readings and why), before the wait.
 
         Returns
         -------
@@ -674,11 +537,38 @@ class Machine:
                 on_hold(attempt, meas)
             if attempt > retries:
                 exc = BadReadingError(
-                    f"{attempt} bad readings in a row (max_retries = {retries}); last: "
-                    f"{meas.problem}"
+                    f"{attempt} bad attempts in a row (the first and max_retries = {retries} "
+                    f"retries); last: {meas.problem}"
                 )
                 exc.measured = meas  # type: ignore[attr-defined]
                 raise exc
+            total += self.wait_fresh()
+
+    def wait_fresh(self, timeout: float | None = None) -> float:
+        """Wait until every measurement PV has a later timestamp than now, or ``timeout``.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            At most this long [s] (default ``max_age``).
+
+        Returns
+        -------
+        float
+            The time waited [s].
+        """
+        self._require()
+        wait = self.config.machine.max_age if timeout is None else float(timeout)
+        t0 = time.monotonic()
+        with self._cond:
+            seen = [mon.max_ts for mon in self._meas_mon]
+            self._cond.wait_for(
+                lambda: all(
+                    mon.connected and mon.max_ts > ts for mon, ts in zip(self._meas_mon, seen)
+                ),
+                timeout=wait,
+            )
+        return time.monotonic() - t0
 
     def evaluate(self, theta: Any, *, previous: Any = None) -> Measured:
         """One safe evaluation for any optimizer: check, write, verify, settle, measure.
@@ -708,6 +598,22 @@ class Machine:
         return self.acquire()
 
     # --------------------------------------------------------------- restore
+    def ramp(self, start: Any, target: Any) -> list[np.ndarray]:
+        """The settings of a ramp from ``start`` to ``target`` (``target`` last).
+
+        ``floor(max_i |Δ_i|/max_step_i) + 1`` equal increments, so each is strictly below
+        every step limit despite rounding; none if every parameter is already within its
+        tolerance of the target.
+        """
+        cfg = self.config
+        cur = np.asarray(start, dtype=float)
+        tgt = np.asarray(target, dtype=float)
+        delta = tgt - cur
+        if np.all(np.abs(delta) <= cfg.tolerance):
+            return []
+        steps = math.floor(float(np.max(np.abs(delta) / cfg.max_step))) + 1
+        return [tgt if j == steps else cur + delta * (j / steps) for j in range(1, steps + 1)]
+
     def restore(self, target: Any = None, *, pause: float = 0.0) -> RollbackReport:
         """Ramp the setpoints to ``target`` (default: their start values).
 
@@ -727,18 +633,13 @@ class Machine:
             self._require()
             cur = self.read_setpoints()
             report.start = cur.tolist()
-            delta = tgt - cur
-            ratio = float(np.max(np.abs(delta) / cfg.max_step))
-            within = np.all(np.abs(delta) <= cfg.tolerance)
-            # floor(ratio) + 1 increments: each strictly below max_step despite rounding
-            steps = 0 if within else math.floor(ratio) + 1
+            path = self.ramp(cur, tgt)
             prev = cur
-            for j in range(1, steps + 1):
-                v = tgt if j == steps else cur + delta * (j / steps)
+            for j, v in enumerate(path, start=1):
                 self.write(v, previous=prev)
                 prev = v
                 report.increments = j
-                if pause > 0 and j < steps:
+                if pause > 0 and j < len(path):
                     time.sleep(pause)
             final = self.read_setpoints()
             report.final = final.tolist()
@@ -748,5 +649,5 @@ class Machine:
         except (CBFTuneError, OSError) as exc:
             report.error = f"{type(exc).__name__}: {exc}"
         except KeyboardInterrupt:
-            report.error = "interrupted (Ctrl-C during the rollback)"
+            report.error = "interrupted during the ramp (a second signal or Ctrl-C)"
         return report

@@ -21,9 +21,9 @@ One step of :class:`MachineTuner`
    after the settle time, each with a timestamp later than the previous reading used.
    A reading is **bad** if it is NaN/inf, has INVALID severity, is stale (its timestamp
    has not advanced for ``max_age`` seconds), or its PV is disconnected; then the step
-   **holds** (nothing new is written, the controller is not told) and collects again,
-   up to ``max_retries`` times, after which the run stops
-   (:class:`~cbf_tune.errors.BadReadingError`). MAJOR severity on a *safety*
+   **holds** (nothing new is written, the controller is not told) and collects again
+   after a fresh update (or ``max_age``), up to ``max_retries`` times, after which the
+   run stops (:class:`~cbf_tune.errors.BadReadingError`). MAJOR severity on a *safety*
    measurement (one used in h) is a **violation**: the run stops.
 6. J and h from the averaged values; ``es.tell(J, h)``. If any h < ``h_floor`` the step
    is recorded and the run stops.
@@ -31,8 +31,11 @@ One step of :class:`MachineTuner`
 Stopping (the end, the hard floor, a violation, repeated bad readings, a refusal, a
 readback failure, Ctrl-C, any exception) puts the parameters back to the values they
 had at the start, ramped in increments within ``max_step`` at the step period (unless
-``rollback = false``), and journals what was done — or that it failed (e.g. the IOC is
-gone), with the values to set by hand.
+``rollback = false``): a run undoes its own tuning, and says so at its start
+(:meth:`MachineTuner.rollback_note`). It journals what was done — or that it failed
+(e.g. the IOC is gone), with the values to set by hand. SIGINT and SIGTERM raise
+``KeyboardInterrupt`` (hence the rollback) inside
+:func:`~cbf_tune.epics.signals.stop_on_signals`, which ``cbf-tune tune`` uses.
 
 Journal (``.jsonl``, :mod:`cbf_tune.runs.journal`): the header (config, knob and
 constraint names, measurement names, θ₀, units, meta), one ``step`` line per completed
@@ -40,17 +43,22 @@ step with the schema variables of :func:`~cbf_tune.runs.schema.step_row` (``t, t
 theta_hat, J, h, G_J, eta_J, G_h, eta_h, correction, safety_active, filter_status``), the
 signals and the machine fields (``proposal``, ``written``, ``readback``, ``readings`` —
 every reading with pv, value, severity, status, timestamp —, ``action``, ``reason``,
-``timing``), ``event`` lines for holds, refusals, violations and the rollback, and a
-``footer`` (with ``theta_hat_final``). :func:`cbf_tune.load_record` reads it back (up
-to the last complete step if the tuner was killed).
+``timing``), ``event`` lines for holds, refusals, violations and the rollback, an
+``intent`` event before every write is sent (``values``, ``previous``, ``purpose``
+``step``/``rollback``, fsync'ed first: after a ``kill -9`` the setpoints are at the last
+intent or the one before, and ``cbf-tune restore --journal J`` ramps them back, see
+:mod:`cbf_tune.epics.restore`), and a ``footer`` (with ``theta_hat_final``).
+:func:`cbf_tune.load_record` reads it back (up to the last complete step if the tuner
+was killed).
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import socket
 import time
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -69,10 +77,12 @@ from ..errors import (
 )
 from ..runs.schema import step_row
 from ..validation import integer
-from .client import Machine, Measured, Reading, RollbackReport
+from .client import Machine
 from .config import MachineConfig
+from .readings import Measured, Reading, RollbackReport
+from .report import stats
 
-__all__ = ["MachineTuner", "StepOutcome", "summarize"]
+__all__ = ["MachineTuner", "StepOutcome"]
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +105,23 @@ class StepOutcome:
     readings: list[Reading]
     holds: int
     timing: dict[str, float] = field(default_factory=dict)
+
+
+#: The record's stop reason for each error that stops a run (the first that matches).
+_STOP_REASONS: tuple[tuple[type[CBFTuneError], str], ...] = (
+    (HardFloorError, "h_floor"),
+    (SafetyViolationError, "safety_violation"),
+    (BadReadingError, "bad_readings"),
+    (ReadbackError, "readback"),
+    (MachineSafetyError, "refused"),
+    (EPICSError, "epics_error"),
+    (CBFTuneError, "error"),
+)
+
+
+def _interrupted(exc: KeyboardInterrupt) -> str:
+    """``interrupted (SIGTERM)``: the signal named by :func:`~.signals.stop_on_signals`."""
+    return f"interrupted ({str(exc) or 'Ctrl-C'})"
 
 
 def _now_iso() -> str:
@@ -159,7 +186,9 @@ class MachineTuner:
         self.journal_path = Path(journal)
         self.dry_run = bool(dry_run)
         self.rollback_enabled = config.machine.rollback if rollback is None else bool(rollback)
-        self.machine = Machine(config, dry_run=dry_run)
+        self.machine = Machine(config, dry_run=dry_run, on_intent=self._intent)
+        self._purpose = "step"
+        self._intent_s = 0.0
         self.controller = controller
         self._custom_controller = controller is not None
         self._overwrite = overwrite
@@ -172,6 +201,9 @@ class MachineTuner:
         self._last_setpoint: np.ndarray | None = None
         self._wrote = False
         self.holds = 0
+        self.stop_step: int | None = None
+        self._requested: int | None = None
+        self._work: list[float] = []  # seconds of work of each recorded step
         self.overruns = 0
         self.rollback_report: RollbackReport | None = None
         self.stop_reason: str | None = None
@@ -248,6 +280,8 @@ class MachineTuner:
                 "ioc_limits": self.machine.ioc_limits,
                 "readbacks0": self.machine.readbacks().tolist(),
                 "pvs": [pv for pv, _ in cfg.pv_names()],
+                "pid": os.getpid(),
+                "host": socket.gethostname(),
             },
         }
 
@@ -280,11 +314,46 @@ class MachineTuner:
         self._t_start = self._next_start = time.monotonic()
         self._event("start", theta0=theta0.tolist(), dry_run=self.dry_run)
         log.info(
-            "started%s: %s at %s",
+            "started%s: %s at %s; %s",
             " (dry run)" if self.dry_run else "",
             self.config.knob_names,
             theta0.tolist(),
+            self.rollback_note(),
         )
+
+    def rollback_note(self) -> str:
+        """What happens to the parameters when this run stops (said at its start)."""
+        if self.dry_run:
+            return "a dry run writes nothing, so there is nothing to roll back"
+        if self.rollback_enabled:
+            return (
+                "when the run stops, the parameters are ramped back to these start values "
+                "(rollback): the tuning is undone; to keep the tuned result, run with "
+                "--no-rollback or set [machine] rollback = false (rollback=False in Python)"
+            )
+        return (
+            "rollback disabled: the parameters stay where the run ends; cbf-tune restore "
+            f"--journal {self.journal_path} ramps them back to these start values"
+        )
+
+    def _intent(self, values: np.ndarray, previous: np.ndarray | None) -> None:
+        """Journal a write before it is sent (:class:`Machine` ``on_intent``).
+
+        A step's write that cannot be journaled is not sent (the error propagates); a
+        rollback's write is sent anyway (logged): it goes back to the known start.
+        """
+        t0 = time.perf_counter()
+        step = self._i if self._purpose == "step" else None
+        prev = None if previous is None else previous.tolist()
+        try:
+            self._event(
+                "intent", purpose=self._purpose, step=step, values=values.tolist(), previous=prev
+            )
+        except (OSError, CBFTuneError) as exc:
+            if self._purpose == "step":
+                raise
+            log.error("cannot journal the %s write (%s); writing it anyway", self._purpose, exc)
+        self._intent_s = time.perf_counter() - t0
 
     def _event(self, what: str, **fields: Any) -> None:
         if self._journal is not None:
@@ -322,6 +391,7 @@ class MachineTuner:
             t_begin = now
         self._next_start = t_begin + dt
         i = self._i
+        self.stop_step = i  # the step in flight, if it does not complete
         ctrl = self.controller
         t_i = float(getattr(ctrl, "t", i * dt))
         theta = np.array(ctrl.ask(), dtype=float).reshape(-1)
@@ -364,7 +434,7 @@ class MachineTuner:
             self._last_setpoint = theta.copy()
             written = theta.tolist()
             readback = w["readback"]
-            timing.update(write=w["write_s"], readback=w["readback_s"])
+            timing.update(intent=self._intent_s, write=w["write_s"], readback=w["readback_s"])
             action = "applied"
         if ms.settle > 0:
             time.sleep(ms.settle)
@@ -385,7 +455,15 @@ class MachineTuner:
                 readback=readback,
                 readings=[r.to_dict() for r in bad.readings],
             )
-            log.warning("step %d held (%d/%d): %s", i, attempt, ms.max_retries, bad.problem)
+            last = attempt > ms.max_retries
+            log.warning(
+                "step %d: bad reading, attempt %d of %d (%s); %s",
+                i,
+                attempt,
+                ms.max_retries + 1,
+                bad.problem,
+                "the run stops" if last else "retrying after a fresh update (or max_age)",
+            )
 
         try:
             meas = self.machine.acquire(on_hold=on_hold)
@@ -415,12 +493,15 @@ class MachineTuner:
         line = self._step_line(i, t_i, theta, state, info, J, h, meas, written, readback)
         reason = ""
         if floor_hit:
-            reason = f"h = {h.tolist()} below the hard floor {cfg.h_floor:g}: the run stops"
+            reason = f"h = {h.tolist()} below the hard floor h_floor = {cfg.h_floor:g}"
         elif holds:
             reason = f"applied after {holds} held attempt(s)"
         line.update(action=action, reason=reason, holds=holds, timing=timing)
         self._journal.append(line)
         self._i += 1
+        self._work.append(timing["total"])
+        if not floor_hit:
+            self.stop_step = None
         if floor_hit:
             raise HardFloorError(f"step {i}: {reason}")
         return StepOutcome(
@@ -482,32 +563,23 @@ class MachineTuner:
         )
         if on_error not in ("stop", "raise"):
             raise ConfigError(f"on_error must be 'stop' or 'raise', got {on_error!r}")
+        self._requested = n_steps
         self.start()
         reason, err, pending = "steps", None, None
         try:
             for _ in range(int(n_steps)):
                 self.step()
-        except HardFloorError as exc:
-            reason, err, pending = "h_floor", str(exc), exc
-        except SafetyViolationError as exc:
-            reason, err, pending = "safety_violation", str(exc), exc
-        except BadReadingError as exc:
-            reason, err, pending = "bad_readings", str(exc), exc
-        except ReadbackError as exc:
-            reason, err, pending = "readback", str(exc), exc
-        except MachineSafetyError as exc:
-            reason, err, pending = "refused", str(exc), exc
-        except EPICSError as exc:
-            reason, err, pending = "epics_error", str(exc), exc
         except CBFTuneError as exc:
-            reason, err, pending = "error", f"{type(exc).__name__}: {exc}", exc
+            reason = next(r for kind, r in _STOP_REASONS if isinstance(exc, kind))
+            err = f"{type(exc).__name__}: {exc}" if reason == "error" else str(exc)
+            pending = exc
         except KeyboardInterrupt as exc:
-            reason, err, pending = "interrupted", "interrupted (Ctrl-C or SIGTERM)", exc
+            reason, err, pending = "interrupted", _interrupted(exc), exc
         except Exception as exc:  # a bug or an unexpected library error: stop safely, re-raise
             self.close(stop_reason="exception", error=f"{type(exc).__name__}: {exc}")
             raise
         if err:
-            log.error("run stopped at step %d: %s", self._i, err)
+            log.error("run stopped: %s (%d step(s) recorded)", err, self._i)
         self.close(stop_reason=reason, error=err)
         if pending is not None and on_error == "raise":
             raise pending
@@ -517,30 +589,16 @@ class MachineTuner:
         """Ramp the parameters back to their start values now (journaled)."""
         if self.dry_run or not self._wrote:
             init = self.machine.initial
-            rep = RollbackReport(
-                True,
-                [] if init is None else init.tolist(),
-                None,
-                None,
-                0,
-                None,
-                note="nothing was written",
-            )
-            self._event("rollback", ok=True, increments=0, note=rep.note)
-            self.rollback_report = rep
-            return rep
-        rep = self.machine.restore(pause=self.config.es.dt)
+            target = [] if init is None else init.tolist()
+            rep = RollbackReport(True, target, None, None, 0, note="nothing was written")
+        else:
+            self._purpose = "rollback"
+            rep = self.machine.restore(pause=self.config.es.dt)
+            self._last_setpoint = None if rep.final is None else np.array(rep.final)
         self.rollback_report = rep
-        self._last_setpoint = None if rep.final is None else np.array(rep.final)
-        self._event(
-            "rollback",
-            ok=rep.ok,
-            target=rep.target,
-            start=rep.start,
-            final=rep.final,
-            increments=rep.increments,
-            error=rep.error,
-        )
+        self._event("rollback", **asdict(rep))
+        if rep.note:
+            return rep
         if rep.ok:
             log.warning(
                 "rolled back to the start values %s in %d increment(s)", rep.target, rep.increments
@@ -548,9 +606,10 @@ class MachineTuner:
         else:
             log.error(
                 "ROLLBACK FAILED (%s): the parameters may not be at their start values; set by "
-                "hand: %s",
+                "hand: %s, or once the machine answers: cbf-tune restore --journal %s",
                 rep.error,
                 self._by_hand(),
+                self.journal_path,
             )
         return rep
 
@@ -590,6 +649,9 @@ class MachineTuner:
                         steps=self._i,
                         holds=self.holds,
                         overruns=self.overruns,
+                        steps_requested=self._requested,
+                        stop_step=self.stop_step,
+                        step_work_s=stats(self._work),
                         rollback=rb,
                         rollback_report=None if rep is None else rep.__dict__,
                         set_by_hand=None if rep is None or rep.ok else self._by_hand(),
@@ -622,27 +684,6 @@ class MachineTuner:
         if exc is None:
             self.close(stop_reason=self.stop_reason or "closed")
         elif isinstance(exc, KeyboardInterrupt):
-            self.close(stop_reason="interrupted", error="interrupted (Ctrl-C or SIGTERM)")
+            self.close(stop_reason="interrupted", error=_interrupted(exc))
         else:
             self.close(stop_reason="exception", error=f"{exc_type.__name__}: {exc}")
-
-
-def summarize(result: Any) -> str:
-    """A short human summary of a machine run's record."""
-    meta: Mapping[str, Any] = result.meta
-    lines = [
-        f"steps: {result.n_steps} · stop: {result.stop_reason}"
-        + (f" ({meta.get('error')})" if meta.get("error") else "")
-    ]
-    if result.n_steps:
-        J, h = result.J[:, 0], result.h[:, 0]
-        lines.append(
-            f"J: {J[0]:.4g} -> {J[-1]:.4g} · min h {np.nanmin(h):.4g} · last h "
-            f"{np.round(h[-1], 4).tolist()}"
-        )
-    rb = meta.get("rollback", "unknown")
-    lines.append(f"rollback: {rb}")
-    if meta.get("set_by_hand"):
-        lines.append(f"SET BY HAND: {meta['set_by_hand']}")
-    lines.append(f"held attempts: {meta.get('holds', 0)} · overruns: {meta.get('overruns', 0)}")
-    return "\n".join(lines)
