@@ -410,7 +410,11 @@ class SafeES(_ESBase):
             )
         self.safety_filter = safety_filter
         self._m_plus = safety_filter.effective_m_plus(params.m_plus)
-        self._mode = "closed" if isinstance(safety_filter, ClosedFormFilter) else "external"
+        # the filter declares whether its law runs inside the compiled step (capability,
+        # not type: a ClosedFormFilter subclass that overrides solve() is called)
+        self._mode = "closed" if safety_filter.kernel_law == "closed-form" else "external"
+        self._ok_status = np.full(self.B, FilterStatus.OK, dtype=np.int8)
+        self._ok_status.flags.writeable = False
         safety_filter.reset()
 
     def tell(self, J: Any, h: Any) -> StepInfo:
@@ -456,7 +460,7 @@ class SafeES(_ESBase):
         if k == 0.0:
             return self._info(i, t, False, self._zeros_v, self._off, self._no_status, None)
         if res is None:  # closed form inside the kernel
-            status = self.safety_filter._ok_status(self.B)  # type: ignore[attr-defined]
+            status = self._ok_status
             if not self._batched:
                 return StepInfo(
                     i, t, True, kern.v_used[0].copy(), bool(kern.active[0] > 0), status[0], None

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ..filters import law
 from .codegen import compile_function, jit_enabled
 
 log = logging.getLogger(__name__)
@@ -70,13 +71,7 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     if mode == "closed":
         if m != 1:
             raise ValueError("the closed-form step handles one constraint")
-        g = Gh[0]
-        gg = ca.dot(g, g)
-        r = ca.dot(GJ, g) - c * eh[0]
-        # min{‖G_h‖⁻², M⁺}: the M⁺ branch wherever M⁺·‖G_h‖² ≤ 1 (no division by zero)
-        inv = ca.if_else(gg * m_plus <= 1.0, m_plus, 1.0 / ca.fmax(gg, 1.0 / m_plus))
-        Acoef = inv * ca.fmax(r, 0.0)
-        v = Acoef * g
+        v, Acoef = law.correction(GJ, Gh[0], eh[0], c, m_plus, law.casadi_ops())
         active = Acoef > 0
     elif mode == "external":
         v = v_in

@@ -15,6 +15,10 @@ whose solution is the paper's closed form (eq. sf_term_exact) ``A·G_h`` with
 
 Shapes inside a filter (always batched): ``G_J (B, n)``, ``G_h (B, m, n)``,
 ``eta_h (B, m)``, ``theta_hat (B, n)``.
+
+The filters only use ``G_J`` as "the nominal direction is −G_J": a controller with
+another nominal direction d (e.g. a Newton-type ES passing a preconditioned Γ̂·G_J) passes
+d in its place and gets the minimal correction of −d (rows, bounds and rate limits alike).
 """
 
 from __future__ import annotations
@@ -135,6 +139,13 @@ class SafetyFilter(ABC):
 
     def effective_m_plus(self, default: float = 1e4) -> float:
         return self.m_plus if self.m_plus is not None else default
+
+    @property
+    def kernel_law(self) -> str | None:
+        """A law the controller may evaluate inside its compiled step instead of calling
+        :meth:`solve` (``"closed-form"``: :func:`cbf_tune.filters.law.correction`), or None
+        (the default): :meth:`solve` is called every adapting step."""
+        return None
 
     @abstractmethod
     def solve(

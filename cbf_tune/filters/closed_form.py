@@ -5,10 +5,12 @@ r"""The paper's closed-form safety filter (eqs. th_dyn and sf_term_exact).
     v = A\,G_h,\qquad
     A = \min\{\|G_h\|^{-2}, M^+\}\,\max\{G_J^\top G_h - c\,\eta_h,\ 0\} \;\ge 0,
 
-with ‖G_h‖ = 0 read as the M⁺ branch (then v = 0). Where ‖G_h‖² ≥ 1/M⁺ this is
-exactly the minimizer of ‖v‖² subject to c·η_h + G_hᵀ(−G_J + v) ≥ 0; below, the
-cap keeps v finite (its norm is at most M⁺·|r|·‖G_h‖ with r = G_JᵀG_h − cη_h).
-Vectorized over B episodes; one safety constraint only (m = 1).
+the law of :mod:`cbf_tune.filters.law` (written there once, for numpy and for the
+controller's compiled step). With ‖G_h‖ = 0 read as the M⁺ branch (then v = 0). Where
+‖G_h‖² ≥ 1/M⁺ this is exactly the minimizer of ‖v‖² subject to
+c·η_h + G_hᵀ(−G_J + v) ≥ 0; below, the cap keeps v finite (its norm is at most
+M⁺·|r|·‖G_h‖ with r = G_JᵀG_h − cη_h). Vectorized over B episodes; one safety
+constraint only (m = 1).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ParameterError
+from . import law
 from .base import FilterResult, FilterStatus, SafetyFilter
 
 __all__ = ["ClosedFormFilter"]
@@ -66,14 +69,16 @@ class ClosedFormFilter(SafetyFilter):
                 f"ClosedFormFilter handles one safety constraint, got m = {G_h.shape[1]}; "
                 f"use QPFilter (several constraints are QP rows)"
             )
-        g = G_h[:, 0, :]
-        gg = np.einsum("bi,bi->b", g, g)
-        r = np.einsum("bi,bi->b", G_J, g) - c * eta_h[:, 0]
-        # min{‖G_h‖⁻², M⁺} without dividing by zero: the M⁺ branch wherever M⁺·‖G_h‖² ≤ 1
-        small = gg * m_plus <= 1.0
-        inv = np.where(small, m_plus, 1.0 / np.where(small, 1.0, gg))
-        A = inv * np.maximum(r, 0.0)
-        v = A[:, None] * g
+        v, A = law.correction(G_J, G_h[:, 0, :], eta_h[:, 0], c, m_plus)
         return FilterResult(
             v=v, active=A > 0, status=self._ok_status(G_J.shape[0]), solver=self.name
         )
+
+    @property
+    def kernel_law(self) -> str | None:
+        """``"closed-form"``: the controller evaluates this law inside its compiled step.
+
+        Only for this class's own :meth:`solve`: a subclass that overrides ``solve`` (or
+        ``kernel_law``) is called through ``solve`` like any other filter.
+        """
+        return "closed-form" if type(self).solve is ClosedFormFilter.solve else None

@@ -1,0 +1,94 @@
+r"""The paper's safety law with the M⁺ cap, written once for numpy and for CasADi.
+
+For one safety constraint with estimates G_J, G_h ∈ Rⁿ and η_h (paper eq. sf_term_exact,
+with the cap M⁺ of section "Implementation"):
+
+.. math::
+
+    r = G_J^\top G_h - c\,\eta_h, \qquad
+    A = \min\{\|G_h\|^{-2},\ M^+\}\,\max\{r,\ 0\} \;\ge 0, \qquad
+    v = A\,G_h,
+
+so that the filtered direction is −G_J + v. ``min{‖G_h‖⁻², M⁺}`` is evaluated without
+dividing by zero: the M⁺ branch is taken wherever ``M⁺·‖G_h‖² ≤ 1`` (so G_h = 0 gives
+v = 0). Where ‖G_h‖² ≥ 1/M⁺, v is exactly the minimizer of ‖v‖² subject to
+c·η_h + G_hᵀ(−G_J + v) ≥ 0 (the paper's QP1–QP2); below, the cap keeps v finite.
+
+The same functions build the numpy filter (:class:`~cbf_tune.filters.ClosedFormFilter`),
+the CasADi SX expression compiled into the controller's step (:mod:`cbf_tune.core.kernel`)
+and the right-hand side of the QP's normalized row (:func:`cbf_tune.filters.problem.pose`):
+they take the array operations as an :class:`ArrayOps` (:data:`NUMPY` or
+:func:`casadi_ops`), and apply them in the same order, so the numpy filter, the compiled
+step and the hand-written reference loop of the tests agree bit for bit.
+
+Nothing here depends on G_J being the gradient estimate: a controller that passes another
+nominal direction d (say a Newton step Γ̂·G_J, the nominal direction being −d) gets the
+minimal correction of −d.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["NUMPY", "ArrayOps", "casadi_ops", "coefficient", "correction"]
+
+
+@dataclass(frozen=True)
+class ArrayOps:
+    """The four operations the law needs, for one array namespace.
+
+    ``dot(a, b)`` is the inner product over the last axis; ``where(cond, a, b)`` selects
+    elementwise; ``maximum(a, b)`` is the elementwise maximum; ``scale(A, g)`` multiplies
+    each vector g by its coefficient A.
+    """
+
+    dot: Callable[[Any, Any], Any]
+    where: Callable[[Any, Any, Any], Any]
+    maximum: Callable[[Any, Any], Any]
+    scale: Callable[[Any, Any], Any]
+
+
+def _np_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("...i,...i->...", a, b)
+
+
+#: numpy arrays, batched over any leading axes (vectors along the last axis).
+NUMPY = ArrayOps(
+    dot=_np_dot,
+    where=np.where,
+    maximum=np.maximum,
+    scale=lambda A, g: A[..., None] * g,
+)
+
+
+def casadi_ops() -> ArrayOps:
+    """CasADi SX/MX column vectors (one episode). ``if_else`` evaluates to exactly the
+    selected branch (CasADi computes it as ``if_else_zero(c, a) + if_else_zero(!c, b)``)."""
+    import casadi as ca
+
+    return ArrayOps(dot=ca.dot, where=ca.if_else, maximum=ca.fmax, scale=lambda A, g: A * g)
+
+
+def coefficient(gg: Any, r: Any, m_plus: Any, ops: ArrayOps = NUMPY) -> Any:
+    """A = min{1/gg, M⁺}·max{r, 0} for gg = ‖G_h‖² and r = G_JᵀG_h − cη_h (≥ 0, finite)."""
+    small = gg * m_plus <= 1.0
+    inv = ops.where(small, m_plus, 1.0 / ops.where(small, 1.0, gg))
+    return inv * ops.maximum(r, 0.0)
+
+
+def correction(
+    G_J: Any, G_h: Any, eta_h: Any, c: Any, m_plus: Any, ops: ArrayOps = NUMPY
+) -> tuple[Any, Any]:
+    """The law for one constraint: returns ``(v, A)`` with v = A·G_h (module docstring).
+
+    Shapes: with :data:`NUMPY`, ``G_J, G_h (..., n)`` and ``eta_h (...)``; with
+    :func:`casadi_ops`, column vectors of length n and a scalar η_h.
+    """
+    gg = ops.dot(G_h, G_h)
+    r = ops.dot(G_J, G_h) - c * eta_h
+    A = coefficient(gg, r, m_plus, ops)
+    return ops.scale(A, G_h), A
