@@ -1,19 +1,9 @@
 r"""Safe ES and Classical ES controllers (paper, section ALGORITHM).
 
-Continuous-time dynamics (paper eqs. th_dyn–etah_dyn), with
-θ = θ̂ + S(t), S(t) = a⊙sin(ωt), M(t) = (2/a)⊙sin(ωt):
-
-.. math::
-
-    \dot{\hat\theta} &= k\omega_f\big(-G_J + \min\{\|G_h\|^{-2}, M^+\}
-                       \max\{G_J^\top G_h - c\,\eta_h, 0\}\,G_h\big) \\
-    \dot G_J &= -\omega_f\big(G_J - (J(\theta) - \eta_J)\,M(t)\big), \qquad
-    \dot\eta_J = -\omega_f(\eta_J - J(\theta)) \\
-    \dot G_h &= -\omega_f\big(G_h - (h(\theta) - \eta_h)\,M(t)\big), \qquad
-    \dot\eta_h = -\omega_f(\eta_h - h(\theta))
-
-Classical ES (eqs. th_dyn_classical–etaj_dyn_classical) drops the safety term
-and the h estimators: θ̂' = −kω_f G_J.
+The update equations (continuous time, paper eqs. th_dyn–etah_dyn, and their explicit
+Euler discretization) are written once, next to the code that runs them, in
+:mod:`cbf_tune.core.kernel`; the safety law in :mod:`cbf_tune.filters.law`. This module
+is the controllers' protocol around them.
 
 Discretization (exact contract of these classes)
 -------------------------------------------------
@@ -23,10 +13,12 @@ Steps i = 0, 1, 2, …, t_i = i·dt.
 * :meth:`tell` takes J_i = J(θ_i), h_i = h(θ_i). On the first tell,
   η_J ← J_0 and η_h ← h_0; G_J = G_h = 0 at the start.
 * Explicit Euler, every right-hand side evaluated at step i (old states):
-  x_{i+1} = x_i + dt·f(x_i, J_i, h_i, t_i), with M = M(t_i). The safety term
-  is the filter's correction v_i (the closed form above by default; a
-  :class:`~cbf_tune.filters.QPFilter` gives the same v where ‖G_h‖² ≥ 1/M⁺ and
-  adds bounds, rate limits and several constraints).
+  x_{i+1} = x_i + dt·f(x_i, J_i, h_i, t_i), with M = M(t_i) (:mod:`cbf_tune.core.kernel`).
+  The safety term is the filter's correction v_i (the paper's closed form by default,
+  evaluated inside the compiled step when the filter declares it,
+  :attr:`~cbf_tune.filters.SafetyFilter.kernel_law`; otherwise the filter's ``solve``,
+  e.g. a :class:`~cbf_tune.filters.QPFilter`, which gives the same v where
+  ‖G_h‖² ≥ 1/M⁺ and adds bounds, rate limits and several constraints).
 * Warm-up: for i < ``warmup_steps``, k = 0: θ̂ stays, only the estimators move
   (the filter is not evaluated).
 

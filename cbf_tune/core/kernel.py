@@ -1,15 +1,52 @@
-r"""The Euler step of the ES controllers as one compiled CasADi function.
+r"""The update equations of Safe ES and Classical ES, and the step that runs them.
 
-A Safe ES step on a 4-parameter problem is some 30 small vector operations;
-as numpy calls each costs about a microsecond of Python overhead, far more
-than the arithmetic. Here the whole step (estimators, the closed-form filter,
-θ̂ and the next dithered θ) is one CasADi SX function, mapped over B episodes,
-compiled to C once (:mod:`cbf_tune.core.codegen`, cached on disk) and evaluated
-through zero-copy buffers (``Function.buffer()``), so a step costs one call.
-If no C compiler works (or ``CBF_TUNE_JIT=0``), the same function runs in
-CasADi's SX virtual machine (slower, identical results up to rounding). The formulas are
-the paper's, written as the explicit Euler update of :mod:`cbf_tune.core.es`
-(tests compare both paths with a hand-written numpy loop).
+This is the one place the equations are written; :func:`_step_function` below is
+their code, line for line.
+
+**Continuous time** (paper, section ALGORITHM, eqs. th_dyn–etah_dyn), with the dither
+S(t) = a⊙sin(ωt), the demodulation signal M(t) = (2/a)⊙sin(ωt) and θ = θ̂ + S(t):
+
+.. math::
+
+    \dot{\hat\theta} &= k\omega_f\,(-G_J + v), \qquad
+    v = \min\{\|G_h\|^{-2}, M^+\}\,\max\{G_J^\top G_h - c\,\eta_h,\ 0\}\,G_h \\
+    \dot G_J &= -\omega_f\big(G_J - (J(\theta) - \eta_J)\,M(t)\big), \qquad
+    \dot\eta_J = -\omega_f\,(\eta_J - J(\theta)) \\
+    \dot G_h &= -\omega_f\big(G_h - (h(\theta) - \eta_h)\,M(t)\big), \qquad
+    \dot\eta_h = -\omega_f\,(\eta_h - h(\theta))
+
+where v is the safety term (eq. sf_term_exact with the cap M⁺ of "Implementation"; the
+law is written once in :mod:`cbf_tune.filters.law`). A QP filter
+(:class:`~cbf_tune.filters.QPFilter`) replaces v by the solution of the CBF-QP (QP1–QP2,
+several rows, bounds, rate limits), computed outside this step and passed in. Classical
+ES (eqs. th_dyn_classical–etaj_dyn_classical) has v = 0 and no h estimators.
+
+**Discretization** (explicit Euler; step i, t_i = i·dt; every right-hand side at step i):
+
+.. math::
+
+    \hat\theta_{i+1} &= \hat\theta_i + dt\cdot k\,\omega_f\,(-G_{J,i} + v_i) \\
+    G_{J,i+1} &= G_{J,i} + dt\cdot\big(-\omega_f\,(G_{J,i} - (J_i - \eta_{J,i})\,M(t_i))\big),
+    \qquad \eta_{J,i+1} = \eta_{J,i} + dt\cdot\big(-\omega_f\,(\eta_{J,i} - J_i)\big) \\
+    G_{h,i+1} &= G_{h,i} + dt\cdot\big(-\omega_f\,(G_{h,i} - (h_i - \eta_{h,i})\,M(t_i))\big),
+    \qquad \eta_{h,i+1} = \eta_{h,i} + dt\cdot\big(-\omega_f\,(\eta_{h,i} - h_i)\big) \\
+    \theta_{i+1} &= \hat\theta_{i+1} + S(t_{i+1})
+
+with J_i = J(θ_i), h_i = h(θ_i) measured at θ_i, and v_i the law evaluated on the
+step-i estimates (G_J,i, G_h,i, η_h,i). With m safety metrics each row of G_h and entry of
+η_h has its own estimator. The controllers (:mod:`cbf_tune.core.es`) set k = 0 during
+warm-up, η_J ← J_0 and η_h ← h_0 on the first measurement, and G_J = G_h = 0 at the
+start; Classical ES with a penalty w feeds J − w·Σⱼhⱼ in place of J.
+
+**Implementation.** A Safe ES step on a 4-parameter problem is some 30 small vector
+operations; as numpy calls each costs about a microsecond of Python overhead, far more
+than the arithmetic. Here the whole step (estimators, the closed-form filter, θ̂ and the
+next dithered θ) is one CasADi SX function, mapped over B episodes, compiled to C once
+(:mod:`cbf_tune.core.codegen`, cached on disk) and evaluated through zero-copy buffers
+(``Function.buffer()``), so a step costs one call. If no C compiler works (or
+``CBF_TUNE_JIT=0``), the same function runs in CasADi's SX virtual machine (slower,
+identical results up to rounding). Tests compare both paths with a hand-written numpy
+loop (``tests/reference.py``).
 
 Per episode the state is x = (θ̂ (n), G_J (n), η_J (1), G_h (m·n, row-major),
 η_h (m)); inputs (x, J, h (m), v (n), t_i, t_{i+1}, k, a (n), ω (n), ω_f, dt,
@@ -47,7 +84,8 @@ def state_size(n: int, m: int) -> int:
 
 @lru_cache(maxsize=16)
 def _step_function(n: int, m: int, mode: str) -> Any:
-    """The SX step function of one episode (design constants are inputs)."""
+    """The SX step function of one episode (design constants are inputs): the
+    discretized equations of the module docstring."""
     import casadi as ca
 
     nx = state_size(n, m)

@@ -4,8 +4,19 @@
 >>> ClosedFormFilter(m_plus=1e4).correction(G_J, G_h, eta_h, c)     # doctest: +SKIP
 >>> QPFilter(solver="osqp").correction(G_J, G_h, eta_h, c)          # doctest: +SKIP
 
-See :mod:`cbf_tune.filters.qp` for the QP, its M⁺ cap, bounds, rate limits and
-the infeasibility policy, and :func:`cross_check` to compare them all.
+Layout:
+
+* :mod:`~cbf_tune.filters.base`: the interface (SafetyFilter, FilterResult, FilterStatus);
+* :mod:`~cbf_tune.filters.law`: the paper's M⁺-capped closed form, written once (numpy
+  and CasADi); :mod:`~cbf_tune.filters.closed_form`: ClosedFormFilter;
+* :mod:`~cbf_tune.filters.problem`: the CBF-QP as posed (normalized rows, M⁺ cap, bounds,
+  rate limits, the relaxed problem); :mod:`~cbf_tune.filters.verify`: the check of
+  every solution (feasibility and KKT optimality);
+* :mod:`~cbf_tune.filters.qp`: QPFilter and the infeasibility policy;
+  :mod:`~cbf_tune.filters.cvxpy_filter`: CvxpyFilter;
+* :mod:`~cbf_tune.filters.backends`: one module per QP backend (osqp, daqp, qpsolvers,
+  cvxpy), each returning a QPSolution;
+* :mod:`~cbf_tune.filters.crosscheck`: compare them all (:func:`cross_check`).
 """
 
 from .base import FilterResult, FilterStatus, SafetyFilter

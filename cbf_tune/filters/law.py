@@ -18,8 +18,11 @@ The same functions build the numpy filter (:class:`~cbf_tune.filters.ClosedFormF
 the CasADi SX expression compiled into the controller's step (:mod:`cbf_tune.core.kernel`)
 and the right-hand side of the QP's normalized row (:func:`cbf_tune.filters.problem.pose`):
 they take the array operations as an :class:`ArrayOps` (:data:`NUMPY` or
-:func:`casadi_ops`), and apply them in the same order, so the numpy filter, the compiled
-step and the hand-written reference loop of the tests agree bit for bit.
+:func:`casadi_ops`) and apply them in the same order. The only freedom left is the order of
+the sums inside the two dot products: CasADi adds the n products one after the other (the
+compiled step is bit for bit the formula of the tests' hand-written reference loop with a
+sequential dot product), numpy's ``einsum`` may pair them, so the numpy filter agrees with
+the compiled step to a few units in the last place.
 
 Nothing here depends on G_J being the gradient estimate: a controller that passes another
 nominal direction d (say a Newton step Γ̂·G_J, the nominal direction being −d) gets the

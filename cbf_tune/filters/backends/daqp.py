@@ -1,0 +1,66 @@
+"""DAQP's dense dual active-set solver, called directly (the in-loop dense path).
+
+Exact to rounding where it succeeds (an active-set method solves the KKT system of the
+final active set). Arrays are preallocated per problem shape and reused every step.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import daqp
+import numpy as np
+
+from ..problem import StackedQP
+from .base import INF, Backend, SolveStatus
+
+__all__ = ["DEFAULTS", "DaqpBackend"]
+
+#: DAQP settings for high accuracy (its dual and primal tolerances at rounding level).
+DEFAULTS: dict[str, Any] = {"primal_tol": 1e-12, "dual_tol": 1e-12}
+
+_EXIT_INFEASIBLE = -1  # DAQP_EXIT_INFEASIBLE
+
+
+class DaqpBackend(Backend):
+    """``daqp.solve`` per episode: ``min ½xᵀHx s.t. lo ≤ x ≤ hi, l ≤ A x``."""
+
+    name = "daqp"
+
+    def __init__(self, solver: str = "daqp", options: dict[str, Any] | None = None) -> None:
+        super().__init__("daqp", {**DEFAULTS, **(options or {})})
+        self._bufs: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
+
+    def _buffers(self, qp: StackedQP) -> tuple[np.ndarray, ...]:
+        key = (qp.m, qp.nv, qp.weights.tobytes())
+        bufs = self._bufs.get(key)
+        if bufs is None:
+            nv, m = qp.nv, qp.m
+            bufs = self._bufs[key] = (
+                np.diag(qp.hessian_diagonal()),
+                np.zeros(nv),
+                np.zeros((m, nv)),
+                np.full(nv + m, INF),
+                np.full(nv + m, -INF),
+                np.zeros(nv + m, dtype=np.int32),
+            )
+        return bufs
+
+    def solve_episode(
+        self, qp: StackedQP, j: int, key: int
+    ) -> tuple[np.ndarray | None, SolveStatus, int]:
+        H, f, A, bu, bl, sense = self._buffers(qp)
+        nv = qp.nv
+        A[:] = qp.A[j]
+        # the first nv entries of the bound vectors are simple bounds on x, then the rows
+        np.clip(qp.hi[j], -INF, INF, out=bu[:nv])
+        np.clip(qp.lo[j], -INF, INF, out=bl[:nv])
+        np.clip(qp.rhs[j], -INF, INF, out=bl[nv:])
+        sense[:] = 0
+        x, _fval, exitflag, info = daqp.solve(H, f, A, bu, bl, sense, **self.options)
+        iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+        if exitflag == _EXIT_INFEASIBLE:
+            return None, SolveStatus.INFEASIBLE, iters
+        if exitflag < 1:
+            return None, SolveStatus.FAILED, iters
+        return np.asarray(x, dtype=float), SolveStatus.SOLVED, iters

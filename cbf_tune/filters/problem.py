@@ -1,0 +1,227 @@
+r"""The CBF-QP the QP filters pose: normalized rows, the M⁺ cap, bounds, rate limits.
+
+For each episode, in the correction v ∈ Rⁿ (Δθ̂ = κ(−G_J + v), step gain κ = dt·k·ω_f):
+
+.. math::
+
+    \min_v\ \|v\|^2 \quad\text{s.t.}\quad
+    \hat g_j^\top v \ \ge\ \hat r_j \quad (j = 1..m), \qquad
+    \ell \le v \le u.
+
+* Row j is the paper's c·η_h,j + G_h,jᵀ(−G_J + v) ≥ 0 (QP1–QP2), normalized by
+  ‖G_h,j‖: ĝ_j = G_h,j/‖G_h,j‖ and, with r_j = G_h,jᵀG_J − c·η_h,j,
+  r̂_j = r_j/‖G_h,j‖ (same solution, better conditioning).
+* **M⁺ cap** (``m_plus`` given): where r_j > 0 the right-hand side is
+  r̂_j = A_j·‖G_h,j‖ with A_j the coefficient of the paper's law
+  (:func:`cbf_tune.filters.law.coefficient`, the one definition of the capped closed form),
+  and a row with G_h,j = 0 is dropped. For m = 1 without box the QP's solution
+  max{r̂, 0}·ĝ is then the closed form A·G_h everywhere; where ‖G_h‖² ≥ 1/M⁺,
+  A·‖G_h‖ = r/‖G_h‖ and the QP is QP1–QP2 verbatim. ``m_plus=None``: QP1–QP2 verbatim
+  everywhere (rows with ‖G_h,j‖² < 1e-300 count as zero rows; G_h,j = 0 with r_j > 0 is
+  then infeasible).
+* The box ℓ ≤ v ≤ u carries bounds on θ̂ after the step,
+  ``lower ≤ θ̂ + Δθ̂ ≤ upper`` ⇔ ``(lower − θ̂)/κ + G_J ≤ v ≤ (upper − θ̂)/κ + G_J``,
+  and a rate limit ``|Δθ̂_i| ≤ max_step_i`` ⇔ ``G_J − max_step/κ ≤ v ≤ G_J + max_step/κ``.
+
+If v = 0 satisfies every row it is the unique minimizer and no solver is called. Rows
+with 0 < r̂_j ≤ 1e-10 (units of G_J) count as satisfied by v = 0: the exact solution there
+has ‖v‖ ≤ 1e-10, and interior-point backends lose accuracy on such degenerate rows.
+
+The **relaxed problem** of the "slack" policy,
+``min ‖v‖² + ρ‖s‖²`` s.t. ``ĝ_jᵀv + s_j ≥ r̂_j``, ``s ≥ 0``, the box hard, is handed to
+the solvers divided by ρ (``‖v‖²/ρ + ‖s‖²``): the same minimizer, but multipliers of
+order ‖s‖ instead of ρ‖s‖; with ρ = 1e6 the unscaled form made OSQP stop at its iteration
+limit (issue 10, item 5) where the scaled one converges and polishes in a few hundred.
+
+:class:`StackedQP` is the form every backend and :func:`cbf_tune.filters.verify.verify`
+read: ``min Σᵢ wᵢxᵢ²  s.t.  A x ≥ l,  lo ≤ x ≤ hi`` with x = v (n) or (v, s) (n + m).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ParameterError
+from . import law
+
+__all__ = ["QPBatch", "StackedQP", "build_qp_batch", "stack"]
+
+_TINY = 1e-300  # ‖G_h,j‖² below this: a zero row
+ZERO_RHS = 1e-10  # r̂ at or below this: v = 0 (error at most this, see the module docstring)
+
+
+@dataclass
+class QPBatch:
+    """The normalized QP data of a batch of B episodes (module docstring).
+
+    Attributes
+    ----------
+    rows : ndarray (B, m, n)
+        ĝ_j (zero for a dropped row).
+    rhs : ndarray (B, m)
+        r̂_j (−∞ for a dropped row).
+    lb, ub : ndarray (B, n) or None
+        Box on v (None without bounds and rate limits).
+    zero_ok : ndarray of bool (B,)
+        v = 0 satisfies every row (then v = 0 is the solution).
+    box_empty : ndarray of bool (B,)
+        lb > ub somewhere: even the hard rows cannot hold.
+    """
+
+    rows: np.ndarray
+    rhs: np.ndarray
+    lb: np.ndarray | None
+    ub: np.ndarray | None
+    zero_ok: np.ndarray
+    box_empty: np.ndarray
+
+
+def build_qp_batch(
+    G_J: np.ndarray,
+    G_h: np.ndarray,
+    eta_h: np.ndarray,
+    c: float,
+    *,
+    m_plus: float | None,
+    theta_hat: np.ndarray | None = None,
+    gain: float | None = None,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
+    max_step: np.ndarray | None = None,
+) -> QPBatch:
+    """Pose the CBF-QP of every episode (``m_plus=None``: no M⁺ cap)."""
+    gg = law.NUMPY.dot(G_h, G_h)
+    r = law.NUMPY.dot(G_h, G_J[:, None, :]) - c * eta_h
+    zero = gg < _TINY
+    norm = np.sqrt(np.where(zero, 1.0, gg))
+    rows = np.where(zero[..., None], 0.0, G_h / norm[..., None])
+    if m_plus is not None:
+        # where r > 0: r̂ = A·‖G_h‖ with A the law's coefficient; a zero row is dropped
+        rhs = np.where(r > 0, law.coefficient(gg, r, m_plus) * norm, r / norm)
+        rhs = np.where(zero, -np.inf, rhs)
+    else:  # without the cap a zero row keeps its r: 0ᵀv ≥ r is infeasible if r > 0
+        rhs = np.where(zero & (r <= 0), -np.inf, r / norm)
+    lb = ub = None
+    if lower is not None or upper is not None or max_step is not None:
+        if theta_hat is None or gain is None or gain <= 0:
+            raise ParameterError(
+                "a QP filter with bounds or a rate limit needs theta_hat and gain = dt·k·ω_f > 0"
+            )
+        B, n = G_J.shape
+        lb = np.full((B, n), -np.inf)
+        ub = np.full((B, n), np.inf)
+        if lower is not None:
+            lb = np.maximum(lb, (lower - theta_hat) / gain + G_J)
+        if upper is not None:
+            ub = np.minimum(ub, (upper - theta_hat) / gain + G_J)
+        if max_step is not None:
+            lb = np.maximum(lb, G_J - max_step / gain)
+            ub = np.minimum(ub, G_J + max_step / gain)
+    zero_ok = np.all(rhs <= ZERO_RHS, axis=1)
+    box_empty = np.zeros(G_J.shape[0], dtype=bool)
+    if lb is not None:
+        zero_ok &= np.all((lb <= 0) & (ub >= 0), axis=1)
+        box_empty = np.any(lb > ub, axis=1)
+    return QPBatch(rows=rows, rhs=rhs, lb=lb, ub=ub, zero_ok=zero_ok, box_empty=box_empty)
+
+
+@dataclass(frozen=True)
+class StackedQP:
+    """k episodes' QPs in the form the backends solve (module docstring).
+
+    ``min Σᵢ weights_i·x_i²  s.t.  A x ≥ l,  lo ≤ x ≤ hi`` per episode.
+
+    Attributes
+    ----------
+    weights : ndarray (nv,)
+        Objective weights: 1 on v, ρ on s (relaxed problem).
+    A : ndarray (k, m, nv)
+        Rows (ĝ_j, and the unit entry of s_j in the relaxed problem).
+    rhs : ndarray (k, m)
+        l: r̂_j; −∞ marks a dropped row.
+    lo, hi : ndarray (k, nv)
+        Variable bounds (±∞ for none; s ≥ 0 in the relaxed problem).
+    n : int
+        Number of v variables (x[:, :n] is v).
+    has_box : bool
+        Some variable bound is finite (the relaxed problem always has s ≥ 0).
+    """
+
+    weights: np.ndarray
+    A: np.ndarray
+    rhs: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    n: int
+    has_box: bool
+
+    @property
+    def k(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        return int(self.A.shape[1])
+
+    @property
+    def nv(self) -> int:
+        return int(self.weights.shape[0])
+
+    @property
+    def relaxed(self) -> bool:
+        return self.nv > self.n
+
+    def hessian_diagonal(self, divide_by: str = "max") -> np.ndarray:
+        """diag(P) of ½xᵀPx as handed to a solver: 2·weights/max(weights) (default) or
+        2·weights/min(weights) (``divide_by="min"``).
+
+        Both have the minimizer of Σ wᵢxᵢ². For the relaxed problem, "max" (‖v‖²/ρ + ‖s‖²)
+        keeps the multipliers of order ‖s‖, which OSQP, ProxQP and the interior-point
+        solvers need (module docstring); HiGHS, whose QP solver has absolute tolerances
+        of about 1e-7, needs "min" (‖v‖² + ρ‖s‖²), else it stops at a vertex."""
+        w = self.weights
+        return 2.0 * w / (w.max() if divide_by == "max" else w.min())
+
+    def scale(self) -> np.ndarray:
+        """σ (k,): the largest |l_j| or violation of a bound by x = 0, per episode.
+
+        A lower bound of ‖x*‖∞ for unit rows; the QP in y = x/σ has data of order 1."""
+        with np.errstate(invalid="ignore"):
+            sig = np.where(np.isfinite(self.rhs), np.abs(self.rhs), 0.0).max(axis=1, initial=0.0)
+            if self.has_box:
+                lo = np.where(np.isfinite(self.lo), self.lo, 0.0)
+                hi = np.where(np.isfinite(self.hi), -self.hi, 0.0)
+                sig = np.maximum(sig, np.maximum(lo, hi).max(axis=1, initial=0.0))
+        return np.where(sig > _TINY, sig, 1.0)
+
+    def scaled(self, sigma: np.ndarray) -> StackedQP:
+        """The same QPs in y = x/σ (σ (k,) > 0): the minimizer is x*/σ."""
+        sg = sigma[:, None]
+        return StackedQP(
+            self.weights, self.A, self.rhs / sg, self.lo / sg, self.hi / sg, self.n, self.has_box
+        )
+
+
+def stack(q: QPBatch, idx: np.ndarray, *, slack_weight: float | None = None) -> StackedQP:
+    """The episodes ``idx`` of ``q`` as a :class:`StackedQP`: the hard problem, or with
+    ``slack_weight = ρ`` the relaxed one (variables (v, s), box still hard)."""
+    rows, rhs = q.rows[idx], q.rhs[idx]
+    k, m, n = rows.shape
+    box = q.lb is not None
+    lo = q.lb[idx] if box else np.full((k, n), -np.inf)
+    hi = q.ub[idx] if box else np.full((k, n), np.inf)
+    if slack_weight is None:
+        return StackedQP(np.ones(n), rows, rhs, lo, hi, n, box)
+    eye = np.broadcast_to(np.eye(m), (k, m, m))
+    weights = np.concatenate([np.ones(n), np.full(m, float(slack_weight))])
+    return StackedQP(
+        weights,
+        np.concatenate([rows, eye], axis=2),
+        rhs,
+        np.concatenate([lo, np.zeros((k, m))], axis=1),
+        np.concatenate([hi, np.full((k, m), np.inf)], axis=1),
+        n,
+        True,
+    )
