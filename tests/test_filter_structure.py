@@ -252,3 +252,33 @@ def test_osqp_polish_message_is_silenced(capfd):
         assert res.status[0] == FilterStatus.OK
     out, _ = capfd.readouterr()
     assert out == ""
+
+
+def test_float_and_vectorized_verification_agree():
+    """verify() evaluates a few one-row, box-free episodes in Python floats and larger
+    batches with numpy: the same conditions, so the same verdicts. Points: the optimum,
+    and perturbations along and across the row's normal straddling the tolerance."""
+    rng = np.random.default_rng(5)
+    k = 400
+    G_h = rng.standard_normal((k, 1, 3)) * 10 ** rng.uniform(-3, 1, (k, 1, 1))
+    q = build_qp_batch(
+        rng.standard_normal((k, 3)), G_h, rng.standard_normal((k, 1)), 1.0, m_plus=M_PLUS
+    )
+    qp = stack(q, np.arange(k))
+    x = np.maximum(qp.rhs[:, 0], 0.0)[:, None] * qp.A[:, 0]  # the optimum r̂⁺·ĝ
+    x = x + rng.standard_normal((k, 3)) * 10 ** rng.uniform(-12, -7, (k, 1))
+    x[::50] = np.nan
+    batch = verify(qp, x, feasibility_tol=1e-9, optimality_tol=1e-9)  # vectorized (k > 4)
+    assert 50 < batch.ok.sum() < 350  # both verdicts occur
+    for j in range(k):
+        one = verify(_take_one(qp, j), x[j : j + 1], feasibility_tol=1e-9, optimality_tol=1e-9)
+        assert one.ok[0] == batch.ok[j], j
+        # the dot products are summed in another order: the measures agree to rounding
+        for a, b in ((one.primal, batch.primal), (one.dual, batch.dual)):
+            assert a[0] == b[j] or abs(a[0] - b[j]) <= 1e-12 * (1 + abs(b[j])), j
+
+
+def _take_one(qp, j):
+    from cbf_tune.filters.problem import StackedQP
+
+    return StackedQP(qp.weights, qp.A[j : j + 1], qp.rhs[j : j + 1], None, None, qp.n)

@@ -31,28 +31,30 @@ minimal correction of −d.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-__all__ = ["NUMPY", "ArrayOps", "casadi_ops", "coefficient", "correction"]
+__all__ = ["NUMPY", "PYTHON", "ArrayOps", "casadi_ops", "coefficient", "correction"]
 
 
 @dataclass(frozen=True)
 class ArrayOps:
-    """The four operations the law needs, for one array namespace.
+    """The operations the law and the QP's row need, for one array namespace.
 
     ``dot(a, b)`` is the inner product over the last axis; ``where(cond, a, b)`` selects
     elementwise; ``maximum(a, b)`` is the elementwise maximum; ``scale(A, g)`` multiplies
-    each vector g by its coefficient A.
+    each vector g by its coefficient A; ``sqrt`` the elementwise square root.
     """
 
     dot: Callable[[Any, Any], Any]
     where: Callable[[Any, Any, Any], Any]
     maximum: Callable[[Any, Any], Any]
     scale: Callable[[Any, Any], Any]
+    sqrt: Callable[[Any], Any]
 
 
 def _np_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -65,6 +67,26 @@ NUMPY = ArrayOps(
     where=np.where,
     maximum=np.maximum,
     scale=lambda A, g: A[..., None] * g,
+    sqrt=np.sqrt,
+)
+
+
+def _py_dot(a: list[float], b: list[float]) -> float:
+    s = 0.0
+    for x, y in zip(a, b, strict=True):
+        s += x * y
+    return s
+
+
+#: Python floats and lists of floats (one episode): numpy's per-call overhead (about a
+#: microsecond) exceeds the arithmetic of one small episode, so the in-loop QP path poses
+#: its row with these.
+PYTHON = ArrayOps(
+    dot=_py_dot,
+    where=lambda c, a, b: a if c else b,
+    maximum=max,
+    scale=lambda A, g: [A * x for x in g],
+    sqrt=math.sqrt,
 )
 
 
@@ -73,7 +95,9 @@ def casadi_ops() -> ArrayOps:
     selected branch (CasADi computes it as ``if_else_zero(c, a) + if_else_zero(!c, b)``)."""
     import casadi as ca
 
-    return ArrayOps(dot=ca.dot, where=ca.if_else, maximum=ca.fmax, scale=lambda A, g: A * g)
+    return ArrayOps(
+        dot=ca.dot, where=ca.if_else, maximum=ca.fmax, scale=lambda A, g: A * g, sqrt=ca.sqrt
+    )
 
 
 def coefficient(gg: Any, r: Any, m_plus: Any, ops: ArrayOps = NUMPY) -> Any:

@@ -34,12 +34,13 @@ order ‖s‖ instead of ρ‖s‖; with ρ = 1e6 the unscaled form made OSQP st
 limit (issue 10, item 5) where the scaled one converges and polishes in a few hundred.
 
 :class:`StackedQP` is the form every backend and :func:`cbf_tune.filters.verify.verify`
-read: ``min Σᵢ wᵢxᵢ²  s.t.  A x ≥ l,  lo ≤ x ≤ hi`` with x = v (n) or (v, s) (n + m).
+read: ``min Σᵢ wᵢxᵢ²  s.t.  A x ≥ rhs,  lo ≤ x ≤ hi`` with x = v (n) or (v, s) (n + m).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -78,6 +79,54 @@ class QPBatch:
     box_empty: np.ndarray
 
 
+def row_rhs(gg: Any, r: Any, m_plus: float | None, ops: law.ArrayOps) -> tuple[Any, Any]:
+    """``(‖G_h‖, r̂)`` of a row from gg = ‖G_h‖² and r = G_hᵀG_J − cη_h (module docstring),
+    in any namespace of :mod:`~cbf_tune.filters.law`; ĝ = G_h/‖G_h‖ (0 for a zero row).
+
+    r̂ = −∞ drops a row: a zero row with the cap, or one with r ≤ 0 without it (a zero row
+    with r > 0 and no cap keeps r̂ = r > 0: 0ᵀv ≥ r, infeasible)."""
+    zero = gg < _TINY
+    norm = ops.sqrt(ops.where(zero, 1.0, gg))
+    if m_plus is None:
+        return norm, ops.where(zero & (r <= 0), -np.inf, r / norm)
+    # where r > 0: r̂ = A·‖G_h‖ with A the law's coefficient; a zero row is dropped
+    rhat = ops.where(r > 0, law.coefficient(gg, r, m_plus, ops) * norm, r / norm)
+    return norm, ops.where(zero, -np.inf, rhat)
+
+
+def pose_rows(
+    G_J: np.ndarray, G_h: np.ndarray, eta_h: np.ndarray, c: float, *, m_plus: float | None
+) -> tuple[list[int], StackedQP | None, list[int]]:
+    """One row and no box per episode, posed in Python floats (:data:`~.law.PYTHON`; the
+    in-loop case, where numpy's per-call overhead would dominate): the same definitions
+    as :func:`build_qp_batch`. Returns the episodes to solve with their
+    :class:`StackedQP` (None if none), and those whose row is infeasible (0ᵀv ≥ r > 0
+    without the cap). The others need no correction (v = 0)."""
+    ops = law.PYTHON
+    solve: list[int] = []
+    infeasible: list[int] = []
+    ghat: list[list[float]] = []
+    rhat: list[float] = []
+    for b in range(G_J.shape[0]):
+        g = G_h[b, 0].tolist()
+        gg = ops.dot(g, g)
+        norm, rh = row_rhs(gg, ops.dot(G_J[b].tolist(), g) - c * float(eta_h[b, 0]), m_plus, ops)
+        if rh <= ZERO_RHS:
+            continue
+        if gg < _TINY:
+            infeasible.append(b)
+            continue
+        solve.append(b)
+        ghat.append([x / norm for x in g])
+        rhat.append(rh)
+    if not solve:
+        return solve, None, infeasible
+    n = G_J.shape[1]
+    A = np.array(ghat).reshape(len(solve), 1, n)
+    qp = StackedQP(np.ones(n), A, np.array(rhat).reshape(-1, 1), None, None, n)
+    return solve, qp, infeasible
+
+
 def build_qp_batch(
     G_J: np.ndarray,
     G_h: np.ndarray,
@@ -94,15 +143,8 @@ def build_qp_batch(
     """Pose the CBF-QP of every episode (``m_plus=None``: no M⁺ cap)."""
     gg = law.NUMPY.dot(G_h, G_h)
     r = law.NUMPY.dot(G_h, G_J[:, None, :]) - c * eta_h
-    zero = gg < _TINY
-    norm = np.sqrt(np.where(zero, 1.0, gg))
-    rows = np.where(zero[..., None], 0.0, G_h / norm[..., None])
-    if m_plus is not None:
-        # where r > 0: r̂ = A·‖G_h‖ with A the law's coefficient; a zero row is dropped
-        rhs = np.where(r > 0, law.coefficient(gg, r, m_plus) * norm, r / norm)
-        rhs = np.where(zero, -np.inf, rhs)
-    else:  # without the cap a zero row keeps its r: 0ᵀv ≥ r is infeasible if r > 0
-        rhs = np.where(zero & (r <= 0), -np.inf, r / norm)
+    norm, rhs = row_rhs(gg, r, m_plus, law.NUMPY)
+    rows = np.where((gg < _TINY)[..., None], 0.0, G_h / norm[..., None])
     lb = ub = None
     if lower is not None or upper is not None or max_step is not None:
         if theta_hat is None or gain is None or gain <= 0:
@@ -131,7 +173,7 @@ def build_qp_batch(
 class StackedQP:
     """k episodes' QPs in the form the backends solve (module docstring).
 
-    ``min Σᵢ weights_i·x_i²  s.t.  A x ≥ l,  lo ≤ x ≤ hi`` per episode.
+    ``min Σᵢ weights_i·x_i²  s.t.  A x ≥ rhs,  lo ≤ x ≤ hi`` per episode.
 
     Attributes
     ----------
@@ -140,22 +182,24 @@ class StackedQP:
     A : ndarray (k, m, nv)
         Rows (ĝ_j, and the unit entry of s_j in the relaxed problem).
     rhs : ndarray (k, m)
-        l: r̂_j; −∞ marks a dropped row.
-    lo, hi : ndarray (k, nv)
-        Variable bounds (±∞ for none; s ≥ 0 in the relaxed problem).
+        r̂_j; −∞ marks a dropped row.
+    lo, hi : ndarray (k, nv) or None
+        Variable bounds (±∞ for none; s ≥ 0 in the relaxed problem); None without box.
     n : int
         Number of v variables (x[:, :n] is v).
-    has_box : bool
-        Some variable bound is finite (the relaxed problem always has s ≥ 0).
     """
 
     weights: np.ndarray
     A: np.ndarray
     rhs: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
+    lo: np.ndarray | None
+    hi: np.ndarray | None
     n: int
-    has_box: bool
+
+    @property
+    def has_box(self) -> bool:
+        """Variable bounds are given (the relaxed problem always has s ≥ 0)."""
+        return self.lo is not None
 
     @property
     def k(self) -> int:
@@ -190,7 +234,7 @@ class StackedQP:
         A lower bound of ‖x*‖∞ for unit rows; the QP in y = x/σ has data of order 1."""
         with np.errstate(invalid="ignore"):
             sig = np.where(np.isfinite(self.rhs), np.abs(self.rhs), 0.0).max(axis=1, initial=0.0)
-            if self.has_box:
+            if self.lo is not None and self.hi is not None:
                 lo = np.where(np.isfinite(self.lo), self.lo, 0.0)
                 hi = np.where(np.isfinite(self.hi), -self.hi, 0.0)
                 sig = np.maximum(sig, np.maximum(lo, hi).max(axis=1, initial=0.0))
@@ -199,9 +243,9 @@ class StackedQP:
     def scaled(self, sigma: np.ndarray) -> StackedQP:
         """The same QPs in y = x/σ (σ (k,) > 0): the minimizer is x*/σ."""
         sg = sigma[:, None]
-        return StackedQP(
-            self.weights, self.A, self.rhs / sg, self.lo / sg, self.hi / sg, self.n, self.has_box
-        )
+        lo = None if self.lo is None else self.lo / sg
+        hi = None if self.hi is None else self.hi / sg
+        return StackedQP(self.weights, self.A, self.rhs / sg, lo, hi, self.n)
 
 
 def stack(q: QPBatch, idx: np.ndarray, *, slack_weight: float | None = None) -> StackedQP:
@@ -209,19 +253,18 @@ def stack(q: QPBatch, idx: np.ndarray, *, slack_weight: float | None = None) -> 
     ``slack_weight = ρ`` the relaxed one (variables (v, s), box still hard)."""
     rows, rhs = q.rows[idx], q.rhs[idx]
     k, m, n = rows.shape
-    box = q.lb is not None
-    lo = q.lb[idx] if box else np.full((k, n), -np.inf)
-    hi = q.ub[idx] if box else np.full((k, n), np.inf)
+    box = q.lb is not None and q.ub is not None
+    lo = q.lb[idx] if box else None
+    hi = q.ub[idx] if box else None
     if slack_weight is None:
-        return StackedQP(np.ones(n), rows, rhs, lo, hi, n, box)
+        return StackedQP(np.ones(n), rows, rhs, lo, hi, n)
     eye = np.broadcast_to(np.eye(m), (k, m, m))
     weights = np.concatenate([np.ones(n), np.full(m, float(slack_weight))])
     return StackedQP(
         weights,
         np.concatenate([rows, eye], axis=2),
         rhs,
-        np.concatenate([lo, np.zeros((k, m))], axis=1),
-        np.concatenate([hi, np.full((k, m), np.inf)], axis=1),
+        np.concatenate([lo if box else np.full((k, n), -np.inf), np.zeros((k, m))], axis=1),
+        np.concatenate([hi if box else np.full((k, n), np.inf), np.full((k, m), np.inf)], axis=1),
         n,
-        True,
     )

@@ -33,7 +33,7 @@ through ``qpsolvers.solve_problem``; :class:`~cbf_tune.filters.CvxpyFilter` thro
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -44,7 +44,7 @@ from .backends import make_backend
 from .backends.base import Backend, QPSolution, SolveStatus
 from .backends.qpsolvers import HIGH_ACCURACY, available_solvers
 from .base import FilterResult, FilterStatus, SafetyFilter
-from .problem import QPBatch, build_qp_batch, stack
+from .problem import QPBatch, StackedQP, build_qp_batch, pose_rows, stack
 from .verify import Verdict, verify
 
 __all__ = ["HIGH_ACCURACY", "QPBatch", "QPFilter", "available_solvers", "build_qp_batch"]
@@ -156,15 +156,20 @@ class _CBFQPFilter(SafetyFilter):
             arr.flags.writeable = False
         return arr
 
-    def _solve_verified(
-        self, q: QPBatch, idx: np.ndarray, slack_weight: float | None
-    ) -> tuple[QPSolution, Verdict]:
-        qp = stack(q, idx, slack_weight=slack_weight)
+    def _verified(self, qp: StackedQP, idx: Sequence[int]) -> tuple[QPSolution, Verdict]:
         sol = self._backend.solve(qp, idx)
         ver = verify(
             qp, sol.x, feasibility_tol=self.feasibility_tol, optimality_tol=self.optimality_tol
         )
         return sol, ver
+
+    def _pose(self, G_J, G_h, eta_h, c, m_plus, theta_hat, gain) -> QPBatch:
+        return build_qp_batch(
+            G_J, G_h, eta_h, c,
+            m_plus=m_plus if self.m_plus_cap else None,
+            theta_hat=theta_hat, gain=gain,
+            lower=self.lower, upper=self.upper, max_step=self.max_step,
+        )  # fmt: skip
 
     def solve(
         self,
@@ -178,35 +183,40 @@ class _CBFQPFilter(SafetyFilter):
         gain: float | None = None,
     ) -> FilterResult:
         B, m, n = G_h.shape
-        for nm, arr in (("lower", self.lower), ("upper", self.upper)):
-            if arr is not None and arr.shape != (n,):
-                raise ShapeError(
-                    f"{self.name} {nm} has shape {arr.shape}, the parameters are ({n},)"
-                )
-        q = build_qp_batch(
-            G_J, G_h, eta_h, c,
-            m_plus=m_plus if self.m_plus_cap else None,
-            theta_hat=theta_hat, gain=gain,
-            lower=self.lower, upper=self.upper, max_step=self.max_step,
-        )  # fmt: skip
+        why: dict[int, str] = {}
+        q: QPBatch | None = None
+        if m == 1 and not self.uses_theta:  # the in-loop case: rows posed in Python floats
+            cap = m_plus if self.m_plus_cap else None
+            need, qp, infeasible = pose_rows(G_J, G_h, eta_h, c, m_plus=cap)
+            why.update((b, "infeasible: G_h = 0 and r > 0 without the M⁺ cap") for b in infeasible)
+        else:
+            for nm, arr in (("lower", self.lower), ("upper", self.upper)):
+                if arr is not None and arr.shape != (n,):
+                    raise ShapeError(
+                        f"{self.name} {nm} has shape {arr.shape}, the parameters are ({n},)"
+                    )
+            q = self._pose(G_J, G_h, eta_h, c, m_plus, theta_hat, gain)
+            empty = np.flatnonzero(q.box_empty & ~q.zero_ok).tolist()
+            why.update((b, "the bounds/rate limit leave no admissible step") for b in empty)
+            need = np.flatnonzero(~(q.zero_ok | q.box_empty)).tolist()
+            qp = stack(q, np.array(need, dtype=np.intp)) if need else None
         v = np.zeros((B, n))
         iters = np.zeros(B, dtype=np.int64)
-        need = np.flatnonzero(~(q.zero_ok | q.box_empty))
-        why: dict[int, str] = {
-            int(b): "the bounds/rate limit leave no admissible step"
-            for b in np.flatnonzero(q.box_empty & ~q.zero_ok)
-        }
-        if need.size:
-            sol, ver = self._solve_verified(q, need, None)
-            iters[need] = sol.iterations
-            v[need[ver.ok]] = sol.x[ver.ok]
-            for j in np.flatnonzero(~ver.ok):
-                why[int(need[j])] = _failure(sol, ver, j)
+        if qp is not None:
+            sol, ver = self._verified(qp, need)
+            for j, b in enumerate(need):
+                iters[b] = sol.iterations[j]
+                if ver.ok[j]:
+                    v[b] = sol.x[j]
+                else:
+                    why[b] = _failure(sol, ver, j)
         if not why:
-            active = np.any(v != 0.0, axis=1)
+            active = np.any(v != 0.0, axis=1) if B > 1 else np.array([bool(v.any())])
             return FilterResult(
                 v=v, active=active, status=self._ok_status(B), iterations=iters, solver=self.name
             )
+        if q is None:  # the policy needs the whole batch posed (rows, bounds)
+            q = self._pose(G_J, G_h, eta_h, c, m_plus, theta_hat, gain)
         status = np.zeros(B, dtype=np.int8)
         slack = np.zeros((B, m))
         self._apply_policy(q, G_J, why, v, status, slack, iters)
@@ -234,7 +244,8 @@ class _CBFQPFilter(SafetyFilter):
         if self.on_infeasible == "slack":
             idx = np.array([b for b in held if not q.box_empty[b]], dtype=np.intp)
             if idx.size:
-                sol, ver = self._solve_verified(q, idx, self.slack_weight)
+                qp = stack(q, idx, slack_weight=self.slack_weight)
+                sol, ver = self._verified(qp, idx.tolist())
                 iters[idx] += sol.iterations
                 n = v.shape[1]
                 for j, b in enumerate(idx):

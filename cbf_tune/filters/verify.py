@@ -19,7 +19,8 @@ A backend's x for ``min Σᵢ wᵢxᵢ²  s.t.  A x ≥ l,  lo ≤ x ≤ hi`` (a
 The multipliers are not taken from the solver (their sign conventions and accuracy
 differ between backends): they are the nonnegative least-squares fit of the
 stationarity equation on the active rows and bounds (``scipy.optimize.nnls``; in
-closed form when a single row and no bound is active, the in-loop case), and the
+closed form when a single row and no bound is active, the in-loop case, which for a few
+one-row episodes is evaluated in Python floats, term by term the same), and the
 stationarity residual e = 2Wx − Aᵀλ − α + β is measured per block of variables
 (v, and s in the relaxed problem) relative to the terms it balances:
 
@@ -36,11 +37,13 @@ relative accuracy of v the check accepts. Its default per backend, and why, is i
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import nnls
 
+from . import law
 from .problem import StackedQP
 
 __all__ = ["Verdict", "verify"]
@@ -71,16 +74,17 @@ class Verdict:
 
 def _violation(x: np.ndarray, qp: StackedQP) -> np.ndarray:
     """max over rows and bounds of the relative violation (k,)."""
-    with np.errstate(invalid="ignore"):  # −∞ rows: inf − inf is never the max
-        ax = np.einsum("kmi,ki->km", qp.A, x)
-        fin = np.isfinite(qp.rhs)
-        rows = np.where(fin, (qp.rhs - ax) / (1.0 + np.abs(qp.rhs)), 0.0)
-        worst = rows.max(axis=1, initial=0.0)
-        if qp.has_box:
-            lo_fin, hi_fin = np.isfinite(qp.lo), np.isfinite(qp.hi)
-            low = np.where(lo_fin, (qp.lo - x) / (1.0 + np.abs(qp.lo)), 0.0)
-            high = np.where(hi_fin, (x - qp.hi) / (1.0 + np.abs(qp.hi)), 0.0)
-            worst = np.maximum(worst, np.maximum(low, high).max(axis=1, initial=0.0))
+    ax = np.einsum("kmi,ki->km", qp.A, x)
+    fin = np.isfinite(qp.rhs)
+    rhs = np.where(fin, qp.rhs, 0.0)  # −∞: a dropped row, never violated
+    worst = np.where(fin, (rhs - ax) / (1.0 + np.abs(rhs)), 0.0).max(axis=1, initial=0.0)
+    if qp.lo is not None and qp.hi is not None:
+        lo = np.where(np.isfinite(qp.lo), qp.lo, -np.inf)
+        hi = np.where(np.isfinite(qp.hi), qp.hi, np.inf)
+        with np.errstate(invalid="ignore"):  # ±inf/inf: an absent bound, never the max
+            low = np.nan_to_num((lo - x) / (1.0 + np.abs(lo)), nan=0.0, neginf=0.0)
+            high = np.nan_to_num((x - hi) / (1.0 + np.abs(hi)), nan=0.0, neginf=0.0)
+        worst = np.maximum(worst, np.maximum(low, high).max(axis=1, initial=0.0))
     return worst
 
 
@@ -101,13 +105,18 @@ def _stationarity(x: np.ndarray, qp: StackedQP, tol: float) -> tuple[np.ndarray,
     multiplier (≤ tol by construction: what the fit used)."""
     w = qp.weights
     g = 2.0 * w * x  # ∇ Σ w x²
-    with np.errstate(invalid="ignore"):
-        s_row = (np.einsum("kmi,ki->km", qp.A, x) - qp.rhs) / (1.0 + np.abs(qp.rhs))
-        s_lo = (x - qp.lo) / (1.0 + np.abs(qp.lo))
-        s_hi = (qp.hi - x) / (1.0 + np.abs(qp.hi))
-        act = np.isfinite(qp.rhs) & (s_row <= tol)
-        at_lo = np.isfinite(qp.lo) & (s_lo <= tol)
-        at_hi = np.isfinite(qp.hi) & (s_hi <= tol)
+    fin = np.isfinite(qp.rhs)
+    rhs = np.where(fin, qp.rhs, 0.0)
+    s_row = (np.einsum("kmi,ki->km", qp.A, x) - rhs) / (1.0 + np.abs(rhs))
+    act = fin & (s_row <= tol)
+    if qp.lo is not None and qp.hi is not None:
+        with np.errstate(invalid="ignore"):  # an absent bound: inf slack, never active
+            s_lo = np.where(np.isfinite(qp.lo), (x - qp.lo) / (1.0 + np.abs(qp.lo)), np.inf)
+            s_hi = np.where(np.isfinite(qp.hi), (qp.hi - x) / (1.0 + np.abs(qp.hi)), np.inf)
+        at_lo, at_hi = s_lo <= tol, s_hi <= tol
+    else:
+        s_lo = s_hi = np.full(x.shape, np.inf)
+        at_lo = at_hi = np.zeros(x.shape, dtype=bool)
     simple = (act.sum(axis=1) <= 1) & ~(at_lo | at_hi).any(axis=1)
     dual = np.empty(qp.k)
     comp = np.zeros(qp.k)
@@ -119,6 +128,8 @@ def _stationarity(x: np.ndarray, qp: StackedQP, tol: float) -> tuple[np.ndarray,
         dual[simple] = _residual_norm(g[simple], fit, np.abs(fit), qp.n)
         s_act = np.where(act[simple], s_row[simple], -np.inf).max(axis=1, initial=-np.inf)
         comp[simple] = np.where(lam > 0, np.maximum(s_act, 0.0), 0.0)
+    if simple.all():
+        return dual, comp
     eye = np.eye(qp.nv)
     isw = 1.0 / np.sqrt(w)  # fit in the W⁻¹ norm (the dual's natural scaling)
     for j in np.flatnonzero(~simple):  # rows and bounds active: nonnegative least squares
@@ -137,10 +148,40 @@ def _stationarity(x: np.ndarray, qp: StackedQP, tol: float) -> tuple[np.ndarray,
     return dual, comp
 
 
+def _one_row(x: list[float], a: list[float], rhs: float, tol: float) -> tuple[float, ...]:
+    """``(primal, dual, complementarity)`` of one episode with one row, no box and unit
+    weights: :func:`_violation` and :func:`_stationarity` for that case, term by term, in
+    Python floats (numpy's per-call overhead exceeds this arithmetic)."""
+    if not all(map(math.isfinite, x)):
+        return math.inf, math.inf, math.inf
+    ax = law.PYTHON.dot(a, x)
+    s = (ax - rhs) / (1.0 + abs(rhs)) if rhs > -math.inf else math.inf  # −∞: row dropped
+    lam = 0.0
+    if s <= tol:  # the row is a candidate: λ = max(aᵀg / aᵀa, 0) with g = 2x
+        aa = law.PYTHON.dot(a, a)
+        lam = max(2.0 * ax / (aa if aa > 0 else 1.0), 0.0)
+    err = scale = 0.0
+    for xi, ai in zip(x, a, strict=True):
+        gi, fi = 2.0 * xi, lam * ai
+        err = max(err, abs(gi - fi))
+        scale = max(scale, abs(gi), abs(fi))
+    return max(-s, 0.0), err / (1.0 + scale), max(s, 0.0) if lam > 0 else 0.0
+
+
+#: Up to this many episodes of one-row, box-free QPs are verified in Python floats.
+_FLOAT_EPISODES = 4
+
+
 def verify(
     qp: StackedQP, x: np.ndarray, *, feasibility_tol: float, optimality_tol: float
 ) -> Verdict:
     """Verify the solutions ``x (k, nv)`` of ``qp`` (module docstring); NaN rows fail."""
+    if qp.k <= _FLOAT_EPISODES and qp.m == 1 and qp.lo is None and not qp.relaxed:
+        xs, rows, rhs = x.tolist(), qp.A[:, 0].tolist(), qp.rhs[:, 0].tolist()
+        res = np.array([_one_row(xs[j], rows[j], rhs[j], optimality_tol) for j in range(qp.k)])
+        primal, dual, comp = res.T
+        ok = (primal <= feasibility_tol) & (dual <= optimality_tol)  # inf where not finite
+        return Verdict(ok=ok, primal=primal, dual=dual, complementarity=comp)
     finite = np.all(np.isfinite(x), axis=1)
     primal = np.full(qp.k, np.inf)
     dual = np.full(qp.k, np.inf)
@@ -157,6 +198,6 @@ def verify(
 def _take(qp: StackedQP, mask: np.ndarray) -> StackedQP:
     if mask.all():
         return qp
-    return StackedQP(
-        qp.weights, qp.A[mask], qp.rhs[mask], qp.lo[mask], qp.hi[mask], qp.n, qp.has_box
-    )
+    lo = None if qp.lo is None else qp.lo[mask]
+    hi = None if qp.hi is None else qp.hi[mask]
+    return StackedQP(qp.weights, qp.A[mask], qp.rhs[mask], lo, hi, qp.n)

@@ -18,7 +18,7 @@ import functools
 import io
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
@@ -144,37 +144,37 @@ class Backend:
         self.options = dict(options)
 
     # ----------------------------------------------------------------- solving
-    def solve(self, qp: StackedQP, episodes: np.ndarray) -> QPSolution:
+    def solve(self, qp: StackedQP, episodes: Sequence[int]) -> QPSolution:
         """Solve the k episodes of ``qp`` (``episodes`` are their indices in the batch,
         a key for backends that keep a problem per episode)."""
-        k, nv = qp.k, qp.nv
-        x = np.full((k, nv), np.nan)
-        status = np.full(k, SolveStatus.FAILED, dtype=np.int8)
-        iters = np.zeros(k, dtype=np.int64)
-        msgs = [""] * k
         sigma = qp.scale() if self.rescale else None
         posed = qp if sigma is None else qp.scaled(sigma)
-        quiet = quiet_stdout() if self.prints else contextlib.nullcontext()
-        with quiet:
-            for j in range(k):
+        none = np.full(qp.nv, np.nan)
+        xs, status, iters, msgs = [], [], [], []
+        with quiet_stdout() if self.prints else contextlib.nullcontext():
+            for j, key in enumerate(episodes):
                 try:
-                    xj, st, it = self.solve_episode(posed, j, int(episodes[j]))
+                    x, st, it = self.solve_episode(posed, j, key)
                 except CBFTuneError:
                     raise
                 except Exception as exc:  # backend errors are reported; the policy applies
                     log.debug("%s raised %r", self.name, exc)
-                    msgs[j] = f"{type(exc).__name__}: {exc}"
-                    continue
-                status[j], iters[j] = st, it
-                if st == SolveStatus.SOLVED and xj is not None:
-                    x[j] = xj
-                elif st == SolveStatus.SOLVED:
-                    status[j] = SolveStatus.FAILED
-                if status[j] != SolveStatus.SOLVED:
-                    msgs[j] = f"{self.name}: {SolveStatus(status[j]).name.lower()}"
+                    x, st, it = None, SolveStatus.FAILED, 0
+                    msg = f"{type(exc).__name__}: {exc}"
+                else:
+                    if st == SolveStatus.SOLVED and x is None:
+                        st = SolveStatus.FAILED
+                    msg = "" if st == SolveStatus.SOLVED else f"{self.name}: {st.name.lower()}"
+                xs.append(none if x is None else x)
+                status.append(st)
+                iters.append(it)
+                msgs.append(msg)
+        x_all = np.array(xs, dtype=float).reshape(qp.k, qp.nv)
         if sigma is not None:
-            x *= sigma[:, None]
-        return QPSolution(x, status, iters, tuple(msgs))
+            x_all *= sigma[:, None]
+        return QPSolution(
+            x_all, np.array(status, dtype=np.int8), np.array(iters, dtype=np.int64), tuple(msgs)
+        )
 
     def solve_episode(
         self, qp: StackedQP, j: int, key: int

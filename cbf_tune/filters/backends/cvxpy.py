@@ -59,7 +59,9 @@ class CvxpyBackend(Backend):
     def _problem(self, qp: StackedQP, j: int) -> tuple[Any, ...]:
         # the finite bounds are constraints, the others absent (no big-M stand-ins: an
         # interior-point method started against a bound of 1e8 stalls)
-        lo_fin, hi_fin = np.isfinite(qp.lo[j]), np.isfinite(qp.hi[j])
+        none = np.zeros(qp.nv, dtype=bool)
+        lo_fin = none if qp.lo is None else np.isfinite(qp.lo[j])
+        hi_fin = none if qp.hi is None else np.isfinite(qp.hi[j])
         key = (qp.m, qp.nv, qp.weights.tobytes(), lo_fin.tobytes(), hi_fin.tobytes())
         if key not in self._problems:
             x = cp.Variable(qp.nv)
@@ -84,9 +86,9 @@ class CvxpyBackend(Backend):
         keep = np.isfinite(qp.rhs[j])
         A.value = np.where(keep[:, None], qp.A[j], 0.0)
         b.value = np.where(keep, qp.rhs[j], -1.0)  # a dropped row reads 0 >= -1
-        if lo is not None:
+        if lo is not None and qp.lo is not None:
             lo.value = qp.lo[j][np.isfinite(qp.lo[j])]
-        if hi is not None:
+        if hi is not None and qp.hi is not None:
             hi.value = qp.hi[j][np.isfinite(qp.hi[j])]
         prob.solve(solver=self.solver, **self.options)
         if prob.status in ("infeasible", "infeasible_inaccurate"):

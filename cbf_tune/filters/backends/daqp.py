@@ -32,7 +32,7 @@ class DaqpBackend(Backend):
         self._bufs: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
 
     def _buffers(self, qp: StackedQP) -> tuple[np.ndarray, ...]:
-        key = (qp.m, qp.nv, qp.weights.tobytes())
+        key = (qp.m, qp.nv, qp.lo is not None, float(qp.weights[-1]))  # weights: 1 or (1, ρ)
         bufs = self._bufs.get(key)
         if bufs is None:
             nv, m = qp.nv, qp.m
@@ -53,10 +53,12 @@ class DaqpBackend(Backend):
         nv = qp.nv
         A[:] = qp.A[j]
         # the first nv entries of the bound vectors are simple bounds on x, then the rows
-        np.clip(qp.hi[j], -INF, INF, out=bu[:nv])
-        np.clip(qp.lo[j], -INF, INF, out=bl[:nv])
-        np.clip(qp.rhs[j], -INF, INF, out=bl[nv:])
-        sense[:] = 0
+        # (DAQP reads ±inf as no bound)
+        if qp.lo is not None and qp.hi is not None:
+            bu[:nv] = qp.hi[j]
+            bl[:nv] = qp.lo[j]
+        bl[nv:] = qp.rhs[j]
+        sense[:] = 0  # DAQP writes its active set here
         x, _fval, exitflag, info = daqp.solve(H, f, A, bu, bl, sense, **self.options)
         iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
         if exitflag == _EXIT_INFEASIBLE:

@@ -58,7 +58,7 @@ class OsqpBackend(Backend):
     def solve_episode(
         self, qp: StackedQP, j: int, key: int
     ) -> tuple[np.ndarray | None, SolveStatus, int]:
-        pkey = (key, qp.m, qp.nv, qp.has_box, qp.weights.tobytes())
+        pkey = (key, qp.m, qp.nv, qp.lo is not None, float(qp.weights[-1]))
         prob = self._probs.get(pkey)
         if prob is None:
             prob = self._probs[pkey] = self._setup(qp)
@@ -67,7 +67,7 @@ class OsqpBackend(Backend):
         Ax = (np.vstack([A, np.ones((1, qp.nv))]) if qp.has_box else A).T.ravel()
         lv = np.clip(qp.rhs[j], -INF, INF)
         uv = np.full(qp.m, INF)
-        if qp.has_box:
+        if qp.lo is not None and qp.hi is not None:
             lv = np.concatenate([lv, np.clip(qp.lo[j], -INF, INF)])
             uv = np.concatenate([uv, np.clip(qp.hi[j], -INF, INF)])
         s = getattr(prob, "_solver", None)

@@ -115,9 +115,9 @@ class QpsolversBackend(Backend):
         P: Any = np.diag(qp.hessian_diagonal(self.hessian_divide_by))
         G: Any = -A if A.shape[0] else None
         h = -b if A.shape[0] else None
-        lo, hi = qp.lo[j], qp.hi[j]
-        if qp.has_box:
-            lo, hi = np.clip(lo, -INF, INF), np.clip(hi, -INF, INF)
+        lo = hi = None
+        if qp.lo is not None and qp.hi is not None:
+            lo, hi = np.clip(qp.lo[j], -INF, INF), np.clip(qp.hi[j], -INF, INF)
         if self.sparse:
             P = sp.csc_matrix(P)
             G = sp.csc_matrix(G) if G is not None else None
@@ -126,8 +126,8 @@ class QpsolversBackend(Backend):
             np.zeros(qp.nv),
             G,
             h,
-            lb=lo if qp.has_box else None,
-            ub=hi if qp.has_box else None,
+            lb=lo,
+            ub=hi,
         )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
