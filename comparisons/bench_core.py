@@ -8,7 +8,8 @@ machine inflates them less):
 * µs per ``ask`` + ``tell`` for one episode (n = 4 and 6), closed-form filter;
 * µs per episode-step for B = 100 episodes advanced together;
 * µs per filter solve on states where the filter is active: the closed form,
-  the in-loop QP fast paths (persistent OSQP, direct DAQP), and plain
+  the in-loop QP fast paths (persistent OSQP, direct DAQP; one state per call, and 100
+  states in one call as for B = 100 episodes), and plain
   ``qpsolvers.solve_qp`` for every installed backend, with the largest
   difference to the closed form on the same states.
 
@@ -20,6 +21,7 @@ backend, at 1e-8 agreement.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 import warnings
 
@@ -27,6 +29,7 @@ import numpy as np
 
 from cbf_tune import ESParams, SafeES
 from cbf_tune.filters import ClosedFormFilter, QPFilter, available_solvers, random_states
+from cbf_tune.filters.backends import quiet_stdout
 from cbf_tune.filters.qp import HIGH_ACCURACY
 
 
@@ -105,6 +108,18 @@ def bench_filters(n: int, count: int, repeat: int) -> list[tuple[str, float, flo
                     *per_state(lambda i, f=f: f.solve(gj[i], gh[i], eh[i], 1.0, m_plus=1e4).v[0]),
                 )
             )
+    # B = 100 episodes in one call (as SafeES makes it with theta0 of shape (100, n))
+    B = min(100, count)
+    bj, bh, be = G_J[:B], G_h[:B, None, :], eta[:B, None]
+    for name in ("osqp", "daqp"):
+        if name in available_solvers():
+            f = QPFilter(name, m_plus=1e4)
+            us = best_of(lambda f=f: f.solve(bj, bh, be, 1.0, m_plus=1e4), 1, repeat) / B
+            v = f.solve(bj, bh, be, 1.0, m_plus=1e4).v
+            rows.append(
+                (f"QPFilter({name!r}).solve, B={B} in one call, per episode", us,
+                 float(np.abs(v - ref[:B]).max()))
+            )  # fmt: skip
     import qpsolvers
     import scipy.sparse as sp
 
@@ -115,12 +130,16 @@ def bench_filters(n: int, count: int, repeat: int) -> list[tuple[str, float, flo
         Pm = sp.csc_matrix(P) if sparse else P
         opts = HIGH_ACCURACY.get(name, {})
 
-        def solve(i, name=name, Pm=Pm, opts=opts, sparse=sparse):
+        # HiGHS and OSQP print from C / Python: silenced as the library does (the few µs
+        # this costs are below these solvers' timing noise)
+        quiet = quiet_stdout if name in ("highs", "osqp") else contextlib.nullcontext
+
+        def solve(i, name=name, Pm=Pm, opts=opts, sparse=sparse, quiet=quiet):
             g = G_h[i]
             r = g @ G_J[i] - eta[i]
             G = -g[None, :] / np.linalg.norm(g)
             h = np.array([-r / np.linalg.norm(g)])
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), quiet():
                 warnings.simplefilter("ignore")
                 x = qpsolvers.solve_qp(
                     Pm, q, sp.csc_matrix(G) if sparse else G, h, solver=name, **opts
