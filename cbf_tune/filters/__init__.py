@@ -19,11 +19,13 @@ Layout:
 * :mod:`~cbf_tune.filters.crosscheck`: compare them all (:func:`cross_check`).
 """
 
+from typing import Any
+
 from .base import FilterResult, FilterStatus, SafetyFilter
 from .closed_form import ClosedFormFilter
 from .crosscheck import CrossCheckReport, cross_check, random_states
 from .cvxpy_filter import CvxpyFilter
-from .qp import HIGH_ACCURACY, QPFilter, available_solvers
+from .qp import QPFilter, available_solvers
 
 __all__ = [
     "HIGH_ACCURACY",
@@ -39,6 +41,14 @@ __all__ = [
     "make_filter",
     "random_states",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "HIGH_ACCURACY":  # imported on demand: it imports qpsolvers (see .qp)
+        from .backends.qpsolvers import HIGH_ACCURACY
+
+        return HIGH_ACCURACY
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def make_filter(kind: str = "closed-form", solver: str | None = None, **options) -> SafetyFilter:

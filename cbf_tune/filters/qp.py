@@ -42,16 +42,32 @@ from ..errors import InfeasibleError, ParameterError, ShapeError
 from ..validation import finite_array, positive
 from .backends import make_backend
 from .backends.base import Backend, QPSolution, SolveStatus
-from .backends.qpsolvers import HIGH_ACCURACY, available_solvers
 from .base import FilterResult, FilterStatus, SafetyFilter
 from .problem import QPBatch, StackedQP, build_qp_batch, pose_rows, stack
 from .verify import Verdict, verify
 
-__all__ = ["HIGH_ACCURACY", "QPBatch", "QPFilter", "available_solvers", "build_qp_batch"]
+__all__ = ["QPBatch", "QPFilter", "available_solvers", "build_qp_batch"]  # and HIGH_ACCURACY
 
 log = logging.getLogger(__name__)
 
 _POLICIES = ("slack", "hold", "raise")
+
+
+def available_solvers() -> list[str]:
+    """QP solvers installed and usable through qpsolvers (sorted)."""
+    from .backends.qpsolvers import available_solvers as solvers
+
+    return solvers()
+
+
+def __getattr__(name: str) -> Any:
+    # HIGH_ACCURACY lives with the qpsolvers backend; importing it imports qpsolvers (and
+    # every solver it finds: about a second), so only when asked for
+    if name == "HIGH_ACCURACY":
+        from .backends.qpsolvers import HIGH_ACCURACY
+
+        return HIGH_ACCURACY
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _solver_options(options: Any) -> dict[str, Any]:

@@ -41,7 +41,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import nnls
 
 from . import law
 from .problem import StackedQP
@@ -130,6 +129,8 @@ def _stationarity(x: np.ndarray, qp: StackedQP, tol: float) -> tuple[np.ndarray,
         comp[simple] = np.where(lam > 0, np.maximum(s_act, 0.0), 0.0)
     if simple.all():
         return dual, comp
+    from scipy.optimize import nnls  # here: importing scipy.optimize takes a second
+
     eye = np.eye(qp.nv)
     isw = 1.0 / np.sqrt(w)  # fit in the W⁻¹ norm (the dual's natural scaling)
     for j in np.flatnonzero(~simple):  # rows and bounds active: nonnegative least squares
