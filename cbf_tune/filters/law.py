@@ -32,6 +32,7 @@ minimal correction of −d.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -72,10 +73,7 @@ NUMPY = ArrayOps(
 
 
 def _py_dot(a: list[float], b: list[float]) -> float:
-    s = 0.0
-    for x, y in zip(a, b, strict=True):
-        s += x * y
-    return s
+    return sum(map(operator.mul, a, b))  # left to right from 0, as CasADi sums
 
 
 #: Python floats and lists of floats (one episode): numpy's per-call overhead (about a

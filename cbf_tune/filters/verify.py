@@ -38,6 +38,7 @@ relative accuracy of v the check accepts. Its default per backend, and why, is i
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -161,11 +162,10 @@ def _one_row(x: list[float], a: list[float], rhs: float, tol: float) -> tuple[fl
     if s <= tol:  # the row is a candidate: λ = max(aᵀg / aᵀa, 0) with g = 2x
         aa = law.PYTHON.dot(a, a)
         lam = max(2.0 * ax / (aa if aa > 0 else 1.0), 0.0)
-    err = scale = 0.0
-    for xi, ai in zip(x, a, strict=True):
-        gi, fi = 2.0 * xi, lam * ai
-        err = max(err, abs(gi - fi))
-        scale = max(scale, abs(gi), abs(fi))
+    g = [2.0 * xi for xi in x]
+    fit = [lam * ai for ai in a]
+    err = max(map(abs, map(operator.sub, g, fit)))
+    scale = max(max(map(abs, g)), max(map(abs, fit)))
     return max(-s, 0.0), err / (1.0 + scale), max(s, 0.0) if lam > 0 else 0.0
 
 

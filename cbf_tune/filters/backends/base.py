@@ -149,32 +149,42 @@ class Backend:
         a key for backends that keep a problem per episode)."""
         sigma = qp.scale() if self.rescale else None
         posed = qp if sigma is None else qp.scaled(sigma)
-        none = np.full(qp.nv, np.nan)
-        xs, status, iters, msgs = [], [], [], []
-        with quiet_stdout() if self.prints else contextlib.nullcontext():
-            for j, key in enumerate(episodes):
-                try:
-                    x, st, it = self.solve_episode(posed, j, key)
-                except CBFTuneError:
-                    raise
-                except Exception as exc:  # backend errors are reported; the policy applies
-                    log.debug("%s raised %r", self.name, exc)
-                    x, st, it = None, SolveStatus.FAILED, 0
-                    msg = f"{type(exc).__name__}: {exc}"
-                else:
-                    if st == SolveStatus.SOLVED and x is None:
-                        st = SolveStatus.FAILED
-                    msg = "" if st == SolveStatus.SOLVED else f"{self.name}: {st.name.lower()}"
-                xs.append(none if x is None else x)
-                status.append(st)
-                iters.append(it)
-                msgs.append(msg)
-        x_all = np.array(xs, dtype=float).reshape(qp.k, qp.nv)
+        k = qp.k
+        x = np.empty((k, qp.nv))
+        status = np.empty(k, dtype=np.int8)
+        iters = np.empty(k, dtype=np.int64)
+        msgs = [""] * k
+        if self.prints:
+            with quiet_stdout():
+                self._each(posed, episodes, x, status, iters, msgs)
+        else:
+            self._each(posed, episodes, x, status, iters, msgs)
         if sigma is not None:
-            x_all *= sigma[:, None]
-        return QPSolution(
-            x_all, np.array(status, dtype=np.int8), np.array(iters, dtype=np.int64), tuple(msgs)
-        )
+            x *= sigma[:, None]
+        return QPSolution(x, status, iters, tuple(msgs))
+
+    def _each(self, qp, episodes, x, status, iters, msgs) -> None:
+        """The per-episode loop of :meth:`solve`: fills x (NaN where none), status, ..."""
+        solved = SolveStatus.SOLVED
+        for j, key in enumerate(episodes):
+            try:
+                xj, st, it = self.solve_episode(qp, j, key)
+            except CBFTuneError:
+                raise
+            except Exception as exc:  # backend errors are reported; the policy applies
+                log.debug("%s raised %r", self.name, exc)
+                xj, st, it = None, SolveStatus.FAILED, 0
+                msgs[j] = f"{type(exc).__name__}: {exc}"
+            if xj is None:
+                x[j] = np.nan
+                if st == solved:
+                    st = SolveStatus.FAILED
+            else:
+                x[j] = xj
+            status[j] = st
+            iters[j] = it
+            if st != solved and not msgs[j]:
+                msgs[j] = f"{self.name}: {SolveStatus(st).name.lower()}"
 
     def solve_episode(
         self, qp: StackedQP, j: int, key: int

@@ -30,6 +30,7 @@ class DaqpBackend(Backend):
     def __init__(self, solver: str = "daqp", options: dict[str, Any] | None = None) -> None:
         super().__init__("daqp", {**DEFAULTS, **(options or {})})
         self._bufs: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
+        self._last: tuple[Any, tuple[np.ndarray, ...]] = (None, ())
 
     def _buffers(self, qp: StackedQP) -> tuple[np.ndarray, ...]:
         key = (qp.m, qp.nv, qp.lo is not None, float(qp.weights[-1]))  # weights: 1 or (1, ρ)
@@ -49,8 +50,10 @@ class DaqpBackend(Backend):
     def solve_episode(
         self, qp: StackedQP, j: int, key: int
     ) -> tuple[np.ndarray | None, SolveStatus, int]:
-        H, f, A, bu, bl, sense = self._buffers(qp)
-        nv = qp.nv
+        if qp is not self._last[0]:  # one lookup per solve() call, not per episode
+            self._last = (qp, self._buffers(qp))
+        H, f, A, bu, bl, sense = self._last[1]
+        nv = H.shape[0]
         A[:] = qp.A[j]
         # the first nv entries of the bound vectors are simple bounds on x, then the rows
         # (DAQP reads ±inf as no bound)
