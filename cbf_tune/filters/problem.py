@@ -29,9 +29,11 @@ has ‖v‖ ≤ 1e-10, and interior-point backends lose accuracy on such degener
 
 The **relaxed problem** of the "slack" policy,
 ``min ‖v‖² + ρ‖s‖²`` s.t. ``ĝ_jᵀv + s_j ≥ r̂_j``, ``s ≥ 0``, the box hard, is handed to
-the solvers divided by ρ (``‖v‖²/ρ + ‖s‖²``): the same minimizer, but multipliers of
-order ‖s‖ instead of ρ‖s‖; with ρ = 1e6 the unscaled form made OSQP stop at its iteration
-limit (issue 10, item 5) where the scaled one converges and polishes in a few hundred.
+most solvers divided by ρ (``‖v‖²/ρ + ‖s‖²``): the same minimizer, but multipliers of
+order ‖s‖ instead of ρ‖s‖. With ρ = 1e6 the unscaled form made OSQP stop at its
+iteration limit (issue 10, item 5) where the scaled one converges and polishes in a few
+hundred iterations; HiGHS alone needs the unscaled form
+(:meth:`StackedQP.hessian_diagonal`).
 
 :class:`StackedQP` is the form every backend and :func:`cbf_tune.filters.verify.verify`
 read: ``min Σᵢ wᵢxᵢ²  s.t.  A x ≥ rhs,  lo ≤ x ≤ hi`` with x = v (n) or (v, s) (n + m).
