@@ -4,15 +4,28 @@
 >>> ClosedFormFilter(m_plus=1e4).correction(G_J, G_h, eta_h, c)     # doctest: +SKIP
 >>> QPFilter(solver="osqp").correction(G_J, G_h, eta_h, c)          # doctest: +SKIP
 
-See :mod:`cbf_tune.filters.qp` for the QP, its M⁺ cap, bounds, rate limits and
-the infeasibility policy, and :func:`cross_check` to compare them all.
+Layout:
+
+* :mod:`~cbf_tune.filters.base`: the interface (SafetyFilter, FilterResult, FilterStatus);
+* :mod:`~cbf_tune.filters.law`: the paper's M⁺-capped closed form, written once (numpy
+  and CasADi); :mod:`~cbf_tune.filters.closed_form`: ClosedFormFilter;
+* :mod:`~cbf_tune.filters.problem`: the CBF-QP as posed (normalized rows, M⁺ cap, bounds,
+  rate limits, the relaxed problem); :mod:`~cbf_tune.filters.verify`: the check of
+  every solution (feasibility and KKT optimality);
+* :mod:`~cbf_tune.filters.qp`: QPFilter and the infeasibility policy;
+  :mod:`~cbf_tune.filters.cvxpy_filter`: CvxpyFilter;
+* :mod:`~cbf_tune.filters.backends`: one module per QP backend (osqp, daqp, qpsolvers,
+  cvxpy), each returning a QPSolution;
+* :mod:`~cbf_tune.filters.crosscheck`: compare them all (:func:`cross_check`).
 """
+
+from typing import Any
 
 from .base import FilterResult, FilterStatus, SafetyFilter
 from .closed_form import ClosedFormFilter
 from .crosscheck import CrossCheckReport, cross_check, random_states
 from .cvxpy_filter import CvxpyFilter
-from .qp import HIGH_ACCURACY, QPFilter, available_solvers
+from .qp import QPFilter, available_solvers
 
 __all__ = [
     "HIGH_ACCURACY",
@@ -28,6 +41,14 @@ __all__ = [
     "make_filter",
     "random_states",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "HIGH_ACCURACY":  # imported on demand: it imports qpsolvers (see .qp)
+        from .backends.qpsolvers import HIGH_ACCURACY
+
+        return HIGH_ACCURACY
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def make_filter(kind: str = "closed-form", solver: str | None = None, **options) -> SafetyFilter:
