@@ -147,6 +147,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_teach(args: argparse.Namespace) -> int:
+    if args.serve:
+        return _serve_teach(args)
+    if args.plant is None:
+        raise ConfigError(
+            "name a plant (cbf-tune teach quadratic), or add --serve for the interactive page"
+        )
     from ..plant_api.registry import make_plant
     from ..runs import figures
     from ..runs.runner import RunConfig, run
@@ -172,6 +178,27 @@ def cmd_teach(args: argparse.Namespace) -> int:
             f"steps with h<0: {e.steps_unsafe}"
         )
     print("wrote " + ", ".join(str(f) for f in files))
+    return EXIT_OK
+
+
+def _serve_teach(args: argparse.Namespace) -> int:
+    from ..errors import UnknownOptionError
+    from ..teach import PAGE_STEPS, Settings, serve
+
+    params = parse_pairs(args.set, "--set")
+    sliders = ("c", "k", "a", "omega_f", "m_plus", "warmup_steps")
+    bad = sorted(set(params) - set(sliders))
+    if bad:
+        raise UnknownOptionError(
+            f"the page's sliders set {', '.join(sliders)}; --set {', '.join(bad)} is not one "
+            f"of them (dt and the dither frequencies stay the plant's)"
+        )
+    if args.port is not None and not 0 <= args.port <= 65535:
+        raise ConfigError(f"--port must be 0 (any free port) or 1..65535, got {args.port}")
+    settings = Settings.for_plant(
+        args.plant or "quadratic", steps=args.steps or PAGE_STEPS, **params
+    )
+    serve(settings, address=args.address, port=args.port or 0, open_browser=not args.no_open)
     return EXIT_OK
 
 
@@ -331,15 +358,31 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser(
         "teach",
         help="teaching picture of a 2-D plant: contours, barrier, "
-        "Safe vs Classical ES, the filter as a vector field",
+        "Safe vs Classical ES, the filter as a vector field (--serve: interactive page)",
         formatter_class=_Formatter,
         epilog="examples:\n  cbf-tune teach quadratic --out quad.png\n"
-        "  cbf-tune teach two_constraints --set c=5 --out two.png",
+        "  cbf-tune teach two_constraints --set c=5 --out two.png\n"
+        "  cbf-tune teach --serve                   (interactive page, opens the browser)\n"
+        "  cbf-tune teach --serve nonconvex --port 5006 --no-open\n\n"
+        "--serve: a local web page (loopback only unless --address) with sliders for c, k,\n"
+        "a, omega_f, M+ and the warm-up; a click sets the start; play/scrub the run; the\n"
+        "closed form or the QP; export PNG and the run config (TOML for cbf-tune run\n"
+        "--config). Needs the teach extra: pip install 'cbf-tune[teach]'.",
     )
-    sp.add_argument("plant", help="a 2-knob plant: quadratic, nonconvex, two_constraints")
+    sp.add_argument(
+        "plant",
+        nargs="?",
+        help="a 2-knob plant: quadratic, nonconvex, two_constraints (--serve: default quadratic)",
+    )
     sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override an ES parameter")
-    sp.add_argument("--steps", type=int, help="steps of each run (default: plant's)")
+    sp.add_argument("--steps", type=int, help="steps of each run (default: plant's; --serve 2000)")
     sp.add_argument("--out", default="teaching.png", help="output file (PNG and PDF)")
+    sp.add_argument("--serve", action="store_true", help="serve the interactive teaching page")
+    sp.add_argument("--port", type=int, help="--serve: TCP port (default: any free port)")
+    sp.add_argument(
+        "--address", default="127.0.0.1", help="--serve: interface to listen on (loopback)"
+    )
+    sp.add_argument("--no-open", action="store_true", help="--serve: do not open a browser")
     sp.set_defaults(func=cmd_teach)
 
     sp = sub.add_parser(

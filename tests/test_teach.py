@@ -1,0 +1,204 @@
+"""The teaching page's computations (cbf_tune.teach.lesson), its CLI entry and its page
+logic without a browser (the browser test is tests/test_teach_page.py)."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from cbf_tune import RunConfig, run
+from cbf_tune.cli.main import build_parser, main
+from cbf_tune.errors import CBFTuneError, ConfigError, ParameterError
+from cbf_tune.teach.lesson import (
+    Settings,
+    barrier_bound,
+    compute,
+    make_page_filter,
+    plane_view,
+    step_view,
+    teaching_plant,
+    vector_field,
+)
+
+STEPS = 600  # enough to pass the warm-up (≤ 250 steps) and let the filter act
+
+
+@pytest.fixture(scope="module")
+def quad() -> object:
+    return compute(Settings.for_plant("quadratic", steps=STEPS))
+
+
+@pytest.fixture(scope="module")
+def two() -> object:
+    return compute(Settings.for_plant("two_constraints", steps=STEPS))
+
+
+def test_settings_defaults_and_validation():
+    s = Settings.for_plant("quadratic")
+    assert (s.c, s.k, s.a, s.omega_f, s.m_plus, s.warmup_steps) == (1.0, 0.03, 0.05, 2.0, 1e4, 250)
+    assert s.filter == "closed-form" and s.steps == 2000
+    assert Settings.for_plant("two_constraints").filter == "qp"
+    with pytest.raises(ParameterError, match="c must be"):
+        s.replace(c=-1.0)
+    with pytest.raises(ParameterError, match="theta0 must be two finite"):
+        s.replace(theta0=(1.0, math.nan))
+    with pytest.raises(CBFTuneError, match="filter must be"):
+        s.replace(filter="cvxpy")
+    with pytest.raises(ConfigError, match="2-knob plant"):
+        teaching_plant("prad")
+    with pytest.raises(ParameterError, match="closed form handles one"):
+        compute(Settings.for_plant("two_constraints", filter="closed-form", steps=10))
+
+
+def test_runs_are_the_library_runs(quad):
+    """The page's Safe ES run is cbf_tune.run of its RunConfig; the batched exact values
+    along it equal the runner's per-step record_exact (same CasADi graph, same θ̂)."""
+    cfg = quad.settings.run_config("safe")
+    ref = run(RunConfig(**{**cfg.to_dict(), "record_exact": True}), progress=False)
+    np.testing.assert_array_equal(ref.theta_hat, quad.safe.theta_hat)
+    np.testing.assert_array_equal(ref.correction, quad.safe.correction)
+    # batched and per-step evaluations of one compiled graph: equal to rounding (1e-12
+    # relative leaves room for a different summation order in the mapped evaluation)
+    np.testing.assert_allclose(quad.exact.grad_J, ref.grad_J[:, 0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(quad.exact.h, ref.h_exact[:, 0], rtol=1e-12, atol=1e-12)
+    assert quad.classical.config["algo"] == "classical"
+    np.testing.assert_array_equal(quad.classical.theta_hat[0], quad.safe.theta_hat[0])
+
+
+def test_classical_run_reused_only_when_it_cannot_change(quad):
+    c2 = compute(quad.settings.replace(c=3.0), previous=quad)
+    assert c2.classical is quad.classical and c2.timings["classical"] == 0.0
+    assert not np.array_equal(c2.safe.theta_hat, quad.safe.theta_hat)
+    k2 = compute(quad.settings.replace(k=0.02), previous=quad)
+    assert k2.classical is not quad.classical
+    assert not np.array_equal(k2.classical.theta_hat, quad.classical.theta_hat)
+
+
+def test_barrier_bound_formula():
+    t = np.arange(10) * 0.5
+    h = np.linspace(2.0, 1.0, 10)[:, None]
+    b = barrier_bound(h, t, c=2.0, k=0.1, omega_f=3.0, warmup=4)
+    assert np.isnan(b[:4]).all()
+    np.testing.assert_allclose(b[4:, 0], h[4, 0] * np.exp(-0.6 * (t[4:] - t[4])), rtol=1e-15)
+
+
+def test_bound_holds_on_the_teaching_run(quad):
+    """Practical safety (paper eq. practical_safety_inequality) on the quadratic plant:
+    h(θ̂) stays above h(t_w)·e^{−ckω_f(t−t_w)} up to the theorem's O(δ). Measured: the
+    Safe ES run dips below the exponential by at most 0.0250 (at step 276, 26 steps after
+    the warm-up, while the estimates catch up with the moving θ̂); 0.03 is that plus 20 %.
+    Classical ES, from the same start, falls 0.76 below it within these 600 steps."""
+    w = quad.settings.warmup_steps
+    assert (quad.exact.h[w:, 0] - quad.bound[w:, 0]).min() > -0.03
+    assert (quad.h_classical[w:, 0] - quad.bound[w:, 0]).min() < -0.5
+
+
+def test_vector_field_is_the_filter_on_the_exact_gradients():
+    """On the quadratic plant r = ∇Jᵀ∇h − c·h = 3√2 + (2 − c)·h (module docstring of
+    plants.quadratic: ∇J = 2(θ − g), ∇h = −n), so with c = 5 the filter acts exactly where
+    h < √2; with c = 1 everywhere in the window (h > −3√2 there)."""
+    plant = teaching_plant("quadratic")
+    view = plane_view(plant)
+    h = view.arrow_exact.h[:, 0]
+    for c, acts in ((5.0, h < math.sqrt(2.0)), (1.0, np.ones_like(h, dtype=bool))):
+        s = Settings.for_plant("quadratic", c=c)
+        fld = vector_field(view, make_page_filter(s), c=c, m_plus=1e4)
+        clear = np.abs(h - math.sqrt(2.0)) > 1e-9  # no grid point sits on the switch line
+        np.testing.assert_array_equal(fld.active[clear], acts[clear])
+        # the filtered flow satisfies the CBF condition ∇hᵀ(−∇J + v) + c·h ≥ 0 (rounding:
+        # 1e-9 on terms of size ~10) and binds where the filter acts
+        gh = view.arrow_exact.grad_h[:, 0, :]
+        cond = np.einsum("bi,bi->b", gh, fld.filtered) + c * h
+        assert cond.min() > -1e-9
+        np.testing.assert_allclose(cond[fld.active], 0.0, atol=1e-9)
+        nom, filt = fld.segments(0.4)
+        np.testing.assert_allclose(np.linalg.norm(nom - fld.base, axis=1), 0.4, rtol=1e-12)
+        assert (np.linalg.norm(filt - fld.base, axis=1) <= 0.6 + 1e-12).all()
+
+
+def test_step_view_closed_form(quad):
+    s = quad.settings
+    warm = step_view(quad, 10)
+    assert not warm.adapting and not warm.v_recorded.any()
+    i = STEPS - 1
+    sv = step_view(quad, i)
+    assert sv.adapting and sv.active and sv.filter_name == "closed-form"
+    # the re-solve (numpy closed form) and the run's step (the CasADi kernel) agree to
+    # rounding on v of size ~1
+    np.testing.assert_allclose(sv.v, sv.v_recorded, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(sv.v, sv.A * sv.G_h[0], rtol=1e-12)
+    expected = min(1.0 / sv.gh_norm2[0], s.m_plus) * max(-sv.nominal_margin[0], 0.0)
+    assert pytest.approx(expected, rel=1e-12) == sv.A
+    assert sv.margin[0] == pytest.approx(0.0, abs=1e-12)  # active: the row binds
+    assert sv.active_rows == [0]
+    with pytest.raises(ParameterError, match="step must be in"):
+        step_view(quad, STEPS)
+
+
+def test_step_view_qp_two_rows(two):
+    """two_constraints with c = 1: both QP rows bind from the start of the adaptation
+    (plants.two_constraints docstring); on the estimates they do in most steps."""
+    s = two.settings
+    views = [step_view(two, i) for i in range(s.warmup_steps, STEPS, 25)]
+    both = [sv for sv in views if sv.active_rows == [0, 1]]
+    assert len(both) >= len(views) // 2
+    for sv in views:
+        assert sv.filter_name == "qp:daqp"
+        # verified QP solutions hold every row to the filter's feasibility_tol (1e-9, in
+        # units of G_J, relative to 1 + |r̂|)
+        assert (sv.margin > -1e-8 * (1 + np.abs(sv.nominal_margin))).all()
+        np.testing.assert_allclose(sv.v, sv.v_recorded, rtol=1e-9, atol=1e-10)
+        for row in sv.rows:
+            if row.binding:
+                assert abs(row.margin) <= 1e-7 * (1 + abs(row.r_hat))
+
+
+def test_toml_export_loads_in_cbf_tune_run(quad, tmp_path):
+    text = quad.settings.replace(theta0=(-1.0, -1.25)).to_toml()
+    d = tomllib.loads(text)
+    assert d["plant"] == "quadratic" and d["params"]["c"] == 1.0 and d["theta0"] == [-1.0, -1.25]
+    path = tmp_path / "teach.toml"
+    path.write_text(text, encoding="utf-8")
+    from cbf_tune.cli.main import _config_from_args
+
+    args = build_parser().parse_args(["run", "--config", str(path)])
+    cfg = _config_from_args(args)
+    want = quad.settings.replace(theta0=(-1.0, -1.25)).run_config("safe")
+    assert {**cfg.to_dict(), "record_exact": False} == want.to_dict()
+
+
+def test_cli_teach_errors(capsys):
+    assert main(["teach"]) == 2
+    assert "--serve" in capsys.readouterr().err
+    assert main(["teach", "--serve", "--set", "dt=0.1", "--no-open"]) == 2
+    assert "sliders set c, k, a" in capsys.readouterr().err
+    assert main(["teach", "--serve", "--port", "70000", "--no-open"]) == 2
+    assert main(["teach", "--serve", "prad", "--no-open"]) == 2
+    assert "2-knob plant" in capsys.readouterr().err
+
+
+# ------------------------------------------------------- the page, without a browser
+def test_page_callbacks():
+    pytest.importorskip("panel", reason="the teach extra (Panel) is not installed")
+    from cbf_tune.teach.page import TeachPage
+
+    page = TeachPage(Settings.for_plant("quadratic", steps=400))
+    first = page.lesson
+    assert page.figures.src["safe_path"].data["x"][0] == -1.5
+    page._on_tap(SimpleNamespace(x=-1.0, y=-2.0))
+    assert page.settings.theta0 == (-1.0, -2.0)
+    assert page.figures.src["start"].data == {"x": [-1.0], "y": [-2.0]}
+    page._on_tap(SimpleNamespace(x=9.0, y=0.0))  # outside the knob bounds [−5, 5]
+    assert page.settings.theta0 == (-1.0, -2.0) and "not applied" in page.status.object
+    page._on_filter(SimpleNamespace(new="QP"))
+    assert 'data-filter="qp:daqp"' in page.side.object and "active rows" in page.side.object
+    page._on_step(SimpleNamespace(new=100))
+    assert 'data-step="100"' in page.side.object and "warm-up" in page.side.object
+    page._on_plant(SimpleNamespace(new="two_constraints"))
+    assert page.w_filter.options == ["QP"] and page.lesson.plant.m == 2
+    assert page.lesson is not first
+    assert page._toml().read().startswith("# Safe ES run exported")
