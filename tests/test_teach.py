@@ -19,10 +19,11 @@ from cbf_tune.teach.lesson import (
     compute,
     make_page_filter,
     plane_view,
-    step_view,
     teaching_plant,
     vector_field,
 )
+from cbf_tune.teach.step import step_view
+from cbf_tune.teach.trace import trace
 
 STEPS = 600  # enough to pass the warm-up (≤ 250 steps) and let the filter act
 
@@ -54,26 +55,59 @@ def test_settings_defaults_and_validation():
         compute(Settings.for_plant("two_constraints", filter="closed-form", steps=10))
 
 
-def test_runs_are_the_library_runs(quad):
-    """The page's Safe ES run is cbf_tune.run of its RunConfig; the batched exact values
-    along it equal the runner's per-step record_exact (same CasADi graph, same θ̂)."""
+@pytest.mark.parametrize(
+    ("plant", "algo", "filt", "solver"),
+    [
+        ("quadratic", "safe", "closed-form", None),
+        ("quadratic", "classical", "closed-form", None),
+        ("two_constraints", "safe", "qp", "daqp"),
+        ("nonconvex", "safe", "qp", "osqp"),
+    ],
+)
+def test_trace_is_the_runner_bit_for_bit(plant, algo, filt, solver):
+    """The page's lean loop (teach.trace) records exactly what cbf_tune.run records."""
+    cfg = RunConfig(plant=plant, algo=algo, filter=filt, solver=solver, steps=400,
+                    params={"warmup_steps": 50}, record_exact=False)  # fmt: skip
+    tr = trace(cfg)
+    ref = run(cfg, progress=False)
+    assert tr.error is None and tr.n_steps == ref.n_steps == 400
+    for name in ("theta", "theta_hat", "J", "G_J", "correction"):
+        np.testing.assert_array_equal(getattr(tr, name), getattr(ref, name)[:, 0], err_msg=name)
+    np.testing.assert_array_equal(tr.t, ref.t)
+    np.testing.assert_array_equal(tr.h, ref.h[:, 0])
+    if algo == "safe":
+        np.testing.assert_array_equal(tr.G_h, ref.G_h[:, 0])
+        np.testing.assert_array_equal(tr.eta_h, ref.eta_h[:, 0])
+
+
+def test_trace_stops_like_the_runner():
+    cfg = RunConfig(plant="quadratic", algo="classical", steps=2000, record_exact=False,
+                    params={"k": 0.04})  # fmt: skip
+    tr, ref = trace(cfg), run(cfg, progress=False)
+    assert tr.n_steps == ref.n_steps < 2000
+    assert tr.error == ref.error and tr.error.startswith("BoundsError")
+    np.testing.assert_array_equal(tr.theta_hat, ref.theta_hat[:, 0])
+
+
+def test_lesson_exact_values_are_the_runners(quad):
+    """The batched exact values along the Safe ES path equal the runner's per-step
+    record_exact (one compiled CasADi graph, mapped or not: equal to rounding, 1e-12)."""
     cfg = quad.settings.run_config("safe")
     ref = run(RunConfig(**{**cfg.to_dict(), "record_exact": True}), progress=False)
-    np.testing.assert_array_equal(ref.theta_hat, quad.safe.theta_hat)
-    np.testing.assert_array_equal(ref.correction, quad.safe.correction)
-    # batched and per-step evaluations of one compiled graph: equal to rounding (1e-12
-    # relative leaves room for a different summation order in the mapped evaluation)
+    np.testing.assert_array_equal(ref.theta_hat[:, 0], quad.safe.theta_hat)
     np.testing.assert_allclose(quad.exact.grad_J, ref.grad_J[:, 0], rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(quad.exact.h, ref.h_exact[:, 0], rtol=1e-12, atol=1e-12)
-    assert quad.classical.config["algo"] == "classical"
+    assert quad.classical.config.algo == "classical"
     np.testing.assert_array_equal(quad.classical.theta_hat[0], quad.safe.theta_hat[0])
 
 
-def test_classical_run_reused_only_when_it_cannot_change(quad):
+def test_classical_run_and_field_reused_only_when_they_cannot_change(quad):
     c2 = compute(quad.settings.replace(c=3.0), previous=quad)
     assert c2.classical is quad.classical and c2.timings["classical"] == 0.0
     assert not np.array_equal(c2.safe.theta_hat, quad.safe.theta_hat)
+    assert c2.field is not quad.field  # the field depends on c
     k2 = compute(quad.settings.replace(k=0.02), previous=quad)
+    assert k2.field is quad.field  # … and not on k
     assert k2.classical is not quad.classical
     assert not np.array_equal(k2.classical.theta_hat, quad.classical.theta_hat)
 
@@ -202,3 +236,21 @@ def test_page_callbacks():
     assert page.w_filter.options == ["QP"] and page.lesson.plant.m == 2
     assert page.lesson is not first
     assert page._toml().read().startswith("# Safe ES run exported")
+
+
+def test_a_run_that_leaves_the_bounds_is_drawn_up_to_there(quad):
+    """With k = 0.04 Classical ES wanders out of the knob bounds [−5, 5] (its estimate's
+    ripple, see the G plots); the lesson keeps it up to the step it stopped at and says so."""
+    lesson = compute(quad.settings.replace(k=0.04, steps=2000), previous=quad)
+    assert lesson.classical.n_steps < 2000 and lesson.safe.n_steps == 2000
+    assert lesson.notes and lesson.notes[0].startswith("Classical ES stopped at step")
+    n = lesson.classical.n_steps
+    assert np.isnan(lesson.h_classical[n:]).all() and np.isfinite(lesson.h_classical[:n]).all()
+    sv = step_view(lesson, 1999)
+    pytest.importorskip("panel", reason="the teach extra (Panel) is not installed")
+    from cbf_tune.teach.draw import Figures
+
+    fig = Figures(lesson)
+    fig.draw(lesson)
+    fig.draw_step(lesson, sv)  # the Classical ES mark rests at its last step
+    assert fig.src["classical_now"].data["x"] == [lesson.classical.theta_hat[-1, 0]]

@@ -14,13 +14,8 @@ here: it launches /usr/bin/chromium.
 
 from __future__ import annotations
 
-import os
-import queue
 import re
 import shutil
-import subprocess
-import sys
-import threading
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,111 +24,37 @@ import numpy as np
 import pytest
 
 pytest.importorskip("panel", reason="the teach extra is not installed: pip install -e '.[teach]'")
-sync_api = pytest.importorskip(
-    "playwright.sync_api", reason="Playwright is not installed: pip install -e '.[browser]'"
+from cbf_tune.teach.browser import (
+    READY_JS,
+    TO_SCREEN_JS,
+    PageServer,
+    browser_missing,
+    launch_chromium,
+    source_data,
 )
-CHROMIUM = "/usr/bin/chromium"
-if not os.access(CHROMIUM, os.X_OK):
-    pytest.skip(
-        f"Debian's chromium is not installed ({CHROMIUM}): apt-get install -y chromium",
-        allow_module_level=True,
-    )
 
-from cbf_tune.cli.main import main  # noqa: E402
-from cbf_tune.runs.records import load_record  # noqa: E402
+if browser_missing():
+    pytest.skip(browser_missing(), allow_module_level=True)
+from playwright import sync_api
 
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+from cbf_tune.cli.main import main
+from cbf_tune.runs.records import load_record
+
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
-#: Generous waits for a shared 2-core machine: the first server start compiles the plant's
-#: CasADi graph (cached afterwards); a re-run of 2,000 steps takes well under a second.
-START_TIMEOUT_S = 180.0
+#: Generous wait for a shared 2-core machine (a re-run of 2,000 steps takes well under 1 s).
 WAIT_MS = 60_000
-
-READY_JS = """() => {
-  if (!window.Bokeh || Bokeh.documents.length === 0) return false;
-  const src = Bokeh.documents[0].get_model_by_name('safe_path');
-  return src != null && src.data.x.length > 0;
-}"""
-DATA_JS = """(name) => {
-  const src = Bokeh.documents[0].get_model_by_name(name);
-  const out = {};
-  for (const [k, v] of Object.entries(src.data)) out[k] = Array.from(v);
-  return out;
-}"""
-#: Screen position (page coordinates) of a data point of the plane, from Bokeh's own scales.
-TO_SCREEN_JS = """([x, y]) => {
-  const plane = Bokeh.documents[0].get_model_by_name('plane');
-  const view = Bokeh.index.find_one(plane);
-  const r = view.canvas_view.el.getBoundingClientRect();
-  return [r.left + view.frame.x_scale.compute(x), r.top + view.frame.y_scale.compute(y)];
-}"""
-
-
-def _serve(env: dict[str, str]) -> tuple[subprocess.Popen, str, list[str]]:
-    cmd = [sys.executable, "-m", "cbf_tune.cli", "teach", "--serve", "quadratic",
-           "--port", "0", "--no-open"]  # fmt: skip
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, bufsize=1
-    )
-    lines: list[str] = []
-    q: queue.Queue[str | None] = queue.Queue()
-
-    def pump() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            lines.append(line)
-            q.put(line)
-        q.put(None)
-
-    threading.Thread(target=pump, daemon=True).start()
-    return proc, _url(q, lines), lines
-
-
-def _url(q: queue.Queue, lines: list[str]) -> str:
-    while True:
-        try:
-            line = q.get(timeout=START_TIMEOUT_S)
-        except queue.Empty:
-            raise AssertionError(
-                f"no URL from the server in {START_TIMEOUT_S} s: {lines}"
-            ) from None
-        if line is None:
-            raise AssertionError(f"the server exited before serving: {''.join(lines)}")
-        m = re.search(r"serving the teaching page at (http://\S+)", line)
-        if m:
-            return m.group(1)
 
 
 @pytest.fixture(scope="module")
-def server() -> Iterator[tuple[str, list[str]]]:
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = None
-    try:
-        proc, url, lines = _serve(env)
-        yield url, lines
-    finally:
-        if proc is not None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=15)
+def server() -> Iterator[PageServer]:
+    with PageServer("quadratic") as srv:  # stopped on every way out of the block
+        yield srv
 
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[object]:
     with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        b = launch_chromium(p)
         try:
             yield b
         finally:
@@ -143,7 +64,6 @@ def browser() -> Iterator[object]:
 @pytest.fixture
 def page(server, browser, tmp_path) -> Iterator[object]:
     """A fresh session of the page, with its console errors and non-loopback requests."""
-    url, lines = server
     ctx = browser.new_context(viewport={"width": 1960, "height": 1100}, accept_downloads=True)
     pg = ctx.new_page()
     pg.problems = []
@@ -155,11 +75,11 @@ def page(server, browser, tmp_path) -> Iterator[object]:
         or r.url.startswith(("data:", "blob:")) else pg.problems.append(f"request {r.url}"),
     )  # fmt: skip
     try:
-        pg.goto(url)
+        pg.goto(server.url)
         pg.wait_for_function(READY_JS, timeout=WAIT_MS)
         yield pg
         assert pg.problems == [], pg.problems
-        assert "Traceback" not in "".join(lines), "".join(lines)
+        assert "Traceback" not in server.output, server.output
     finally:
         try:
             pg.screenshot(path=str(tmp_path / "last.png"), full_page=True)
@@ -168,7 +88,7 @@ def page(server, browser, tmp_path) -> Iterator[object]:
 
 
 def _data(pg, name: str) -> dict[str, list[float]]:
-    return pg.evaluate(DATA_JS, name)
+    return source_data(pg, name)
 
 
 def _wait_changed(pg, name: str, before: dict) -> dict:

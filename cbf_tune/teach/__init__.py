@@ -11,17 +11,10 @@ tested and benchmarked on its own); :mod:`cbf_tune.teach.draw` and
 >>> step_view(lesson, 1500).v                                     # doctest: +SKIP
 """
 
-from .lesson import (
-    PAGE_STEPS,
-    SLIDERS,
-    TEACHING_PLANTS,
-    Lesson,
-    Settings,
-    StepView,
-    compute,
-    step_view,
-)
+from .lesson import PAGE_STEPS, SLIDERS, TEACHING_PLANTS, Lesson, Settings, compute
 from .server import TeachExtraMissingError, serve
+from .step import StepView, step_view
+from .trace import Trace, trace
 
 __all__ = [
     "PAGE_STEPS",
@@ -31,7 +24,9 @@ __all__ = [
     "Settings",
     "StepView",
     "TeachExtraMissingError",
+    "Trace",
     "compute",
     "serve",
     "step_view",
+    "trace",
 ]

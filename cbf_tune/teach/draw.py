@@ -30,7 +30,8 @@ from bokeh.models import (
 )
 from bokeh.plotting import figure
 
-from .lesson import Lesson, StepView
+from .lesson import Lesson
+from .step import StepView
 
 __all__ = ["COLORS", "Figures", "panel_html"]
 
@@ -355,65 +356,65 @@ class Figures:
         )
 
     # ---------------------------------------------------------------- drawing
-    def draw(self, lesson: Lesson) -> None:
-        """Put a lesson's runs, field, h(t) and estimates into the sources."""
+    def draw(self, lesson: Lesson, previous: Lesson | None = None) -> None:
+        """Put a lesson's runs, field, h(t) and estimates into the sources.
+
+        With the ``previous`` lesson drawn, what it shares with it (the same Classical ES
+        run, the same field) is not sent to the browser again."""
         s = self.src
         view, fld = lesson.view, lesson.field
-        length = 0.8 * view.spacing
-        nom_end, filt_end = fld.segments(length)
-        act = fld.active
-        b = fld.base
-
-        def seg(mask):
-            return {"x0": b[mask, 0], "y0": b[mask, 1]}
-
-        s["field_nominal"].data = {**seg(act), "x1": nom_end[act, 0], "y1": nom_end[act, 1]}
-        s["field_filtered"].data = {**seg(act), "x1": filt_end[act, 0], "y1": filt_end[act, 1]}
-        s["field_free"].data = {**seg(~act), "x1": filt_end[~act, 0], "y1": filt_end[~act, 1]}
-        s["field_active"].data = {"x": b[act, 0], "y": b[act, 1]}
+        if previous is None or fld is not previous.field:
+            nom_end, filt_end = fld.segments(0.8 * view.spacing)
+            act = fld.active
+            b = fld.base
+            seg = {"x0": b[act, 0], "y0": b[act, 1]}
+            s["field_nominal"].data = {**seg, "x1": nom_end[act, 0], "y1": nom_end[act, 1]}
+            s["field_filtered"].data = {**seg, "x1": filt_end[act, 0], "y1": filt_end[act, 1]}
+            s["field_free"].data = {"x0": b[~act, 0], "y0": b[~act, 1],
+                                    "x1": filt_end[~act, 0], "y1": filt_end[~act, 1]}  # fmt: skip
+            s["field_active"].data = {"x": b[act, 0], "y": b[act, 1]}
         for algo, r in (("safe", lesson.safe), ("classical", lesson.classical)):
+            if previous is not None and algo == "classical" and r is previous.classical:
+                continue
             idx = _thin(r.n_steps)
-            s[f"{algo}_path"].data = {"x": r.theta_hat[idx, 0, 0], "y": r.theta_hat[idx, 0, 1]}
-            s[f"{algo}_dither"].data = {"x": r.theta[idx, 0, 0], "y": r.theta[idx, 0, 1]}
-        th0 = lesson.safe.theta_hat[0, 0]
+            s[f"{algo}_path"].data = {"x": r.theta_hat[idx, 0], "y": r.theta_hat[idx, 1]}
+            s[f"{algo}_dither"].data = {"x": r.theta[idx, 0], "y": r.theta[idx, 1]}
+        th0 = lesson.safe.theta_hat[0]
         s["start"].data = {"x": [th0[0]], "y": [th0[1]]}
         idx = _thin(lesson.n_steps)
         t = lesson.safe.t[idx]
         hcols: dict[str, np.ndarray] = {"t": t}
         for j in range(self.m):
-            hcols[f"meas{j}"] = lesson.safe.h[idx, 0, j]
+            hcols[f"meas{j}"] = lesson.safe.h[idx, j]
             hcols[f"safe{j}"] = lesson.exact.h[idx, j]
             hcols[f"bound{j}"] = lesson.bound[idx, j]
             hcols[f"classical{j}"] = lesson.h_classical[idx, j]
         s["time_h"].data = hcols
         gcols: dict[str, np.ndarray] = {"t": t}
-        es = lesson.safe.meta["es_params"]
-        window = round(2 * math.pi / min(es["omegas"]) / es["dt"])
+        es = lesson.safe.params
+        window = round(2 * math.pi / min(es.omegas) / es.dt)
         for i in range(lesson.plant.n):
-            gcols[f"GJ{i}"] = lesson.safe.G_J[idx, 0, i]
-            gcols[f"mGJ{i}"] = _running_mean(lesson.safe.G_J[:, 0, i], window)[idx]
+            gcols[f"GJ{i}"] = lesson.safe.G_J[idx, i]
+            gcols[f"mGJ{i}"] = _running_mean(lesson.safe.G_J[:, i], window)[idx]
             gcols[f"dJ{i}"] = lesson.exact.grad_J[idx, i]
             for j in range(self.m):
-                gcols[f"Gh{j}_{i}"] = lesson.safe.G_h[idx, 0, j, i]
-                gcols[f"mGh{j}_{i}"] = _running_mean(lesson.safe.G_h[:, 0, j, i], window)[idx]
+                gcols[f"Gh{j}_{i}"] = lesson.safe.G_h[idx, j, i]
+                gcols[f"mGh{j}_{i}"] = _running_mean(lesson.safe.G_h[:, j, i], window)[idx]
                 gcols[f"dh{j}_{i}"] = lesson.exact.grad_h[idx, j, i]
         s["time_g"].data = gcols
 
     def draw_step(self, lesson: Lesson, sv: StepView) -> None:
         """Mark step ``sv.step``: θ̂ and θ of both runs, the dither trail, the filter's
         correction at the estimates (arrows −G_J, v, −G_J + v at θ̂), the time cursors."""
-        s, i = self.src, sv.step
-        p = lesson.safe
-        es = p.meta["es_params"]
-        trail = math.ceil(_TRAIL_PERIODS * 2 * math.pi / min(es["omegas"]) / es["dt"])
-        lo = max(0, i - trail)
+        s = self.src
+        es = lesson.safe.params
+        trail = math.ceil(_TRAIL_PERIODS * 2 * math.pi / min(es.omegas) / es.dt)
         for algo, r in (("safe", lesson.safe), ("classical", lesson.classical)):
-            s[f"{algo}_now"].data = {"x": [r.theta_hat[i, 0, 0]], "y": [r.theta_hat[i, 0, 1]]}
-            s[f"{algo}_now_theta"].data = {"x": [r.theta[i, 0, 0]], "y": [r.theta[i, 0, 1]]}
-            s[f"{algo}_trail"].data = {
-                "x": r.theta[lo : i + 1, 0, 0],
-                "y": r.theta[lo : i + 1, 0, 1],
-            }
+            i = min(sv.step, r.n_steps - 1)  # a run that stopped early rests at its last step
+            lo = max(0, i - trail)
+            s[f"{algo}_now"].data = {"x": [r.theta_hat[i, 0]], "y": [r.theta_hat[i, 1]]}
+            s[f"{algo}_now_theta"].data = {"x": [r.theta[i, 0]], "y": [r.theta[i, 1]]}
+            s[f"{algo}_trail"].data = {"x": r.theta[lo : i + 1, 0], "y": r.theta[lo : i + 1, 1]}
         # arrows at θ̂_i, scaled so that the nominal −G_J has 2.5 arrow-grid spacings
         nrm = float(np.linalg.norm(sv.G_J))
         scale = 2.5 * lesson.view.spacing / nrm if nrm > 0 else 0.0

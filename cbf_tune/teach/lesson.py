@@ -5,11 +5,13 @@ model plant), the sliders c, k, a, ω_f, M⁺ and the warm-up, the number of ste
 θ̂₀ (set by a click) and the safety filter (the paper's closed form, or the CBF-QP with a
 qpsolvers backend). :func:`compute` turns it into a :class:`Lesson`:
 
-* two runs through the library's own runner, :func:`cbf_tune.run` with a
-  :class:`~cbf_tune.RunConfig` (:meth:`Settings.run_config`): Safe ES with the chosen filter
-  and Classical ES, from the same start, with the same dither. The exact values along the
-  Safe ES path come from one batched call of ``plant.exact`` (CasADi's algorithmic
-  derivatives) after the run, which gives the same numbers as ``record_exact`` per step;
+* two runs of the library's controllers on the plant, each built from a
+  :class:`~cbf_tune.RunConfig` (:meth:`Settings.run_config`) by the runner's ``build`` and
+  stepped by :func:`cbf_tune.teach.trace.trace` (the same arrays as :func:`cbf_tune.run`):
+  Safe ES with the chosen filter and Classical ES, from the same start, with the same
+  dither. The exact values along the Safe ES path come from one batched call of
+  ``plant.exact`` (CasADi's algorithmic derivatives) after the run, the same numbers as
+  the runner's ``record_exact``;
 * the barrier bound of the paper's practical-safety theorem (eq. practical_safety_inequality),
   drawn from the end of the warm-up t_w, when θ̂ starts to move, for each safety row j:
 
@@ -19,10 +21,7 @@ qpsolvers backend). :func:`compute` turns it into a :class:`Lesson`:
   nominal direction −∇J and the filtered direction −∇J + v, with v from the selected
   :mod:`cbf_tune.filters` filter evaluated at the exact ∇J, ∇h, h and the current c and M⁺.
 
-:func:`step_view` explains one step i of the Safe ES run: the estimates G_J, G_h, η_h at
-that step, the filter re-solved at them (the correction v, equal to the recorded one), each
-CBF row c·η_h + G_hᵀ(−G_J + v) ≥ 0, and for the QP the normalized rows ĝⱼᵀv ≥ r̂ⱼ of
-:func:`cbf_tune.filters.qp.build_qp_batch` with the ones that bind (the active rows).
+:func:`cbf_tune.teach.step.step_view` explains one step of the Safe ES run.
 """
 
 from __future__ import annotations
@@ -36,13 +35,12 @@ from typing import Any, Literal
 import numpy as np
 
 from ..errors import ConfigError, ParameterError, UnknownNameError
-from ..filters import FilterStatus, SafetyFilter, make_filter
-from ..filters.qp import build_qp_batch
+from ..filters import SafetyFilter, make_filter
 from ..plant_api.base import Exact, Plant
 from ..plant_api.registry import make_plant
-from ..runs.records import RunResult
-from ..runs.runner import RunConfig, default_params, run
+from ..runs.runner import RunConfig, default_params
 from ..validation import integer, positive
+from .trace import Trace, trace
 
 __all__ = [
     "PAGE_STEPS",
@@ -51,14 +49,13 @@ __all__ = [
     "Field",
     "Lesson",
     "PlaneView",
-    "RowView",
     "Settings",
     "SliderSpec",
-    "StepView",
     "barrier_bound",
     "compute",
+    "make_page_filter",
     "plane_view",
-    "step_view",
+    "teaching_plant",
     "vector_field",
 ]
 
@@ -66,11 +63,6 @@ __all__ = [
 TEACHING_PLANTS = ("quadratic", "nonconvex", "two_constraints")
 #: Default run length on the page: 2,000 steps (20 s of the teaching plants' dt = 0.01 s).
 PAGE_STEPS = 2000
-#: Tolerance for "this QP row binds": |ĝᵀv − r̂| ≤ BIND_TOL·(1 + |r̂|). The filters return
-#: solutions verified to 1e-9 (QPFilter's feasibility_tol); 1e-7 leaves room for the
-#: backends' own accuracy (OSQP polishes to about 1e-9) while a row that is slack by more
-#: than 1e-7 in units of G_J is clearly not binding.
-BIND_TOL = 1e-7
 
 
 @dataclass(frozen=True)
@@ -421,30 +413,33 @@ class Lesson:
     settings : Settings
     plant : Plant
     view : PlaneView
-    safe, classical : RunResult
-        The two runs (arrays have an episode axis of length 1).
+    safe, classical : Trace
+        The two runs.
     exact : Exact
         Exact J, h, ∇J, ∇h at the Safe ES θ̂ of every step (batched over steps).
     h_classical : ndarray (N, m)
-        Exact h at the Classical ES θ̂.
+        Exact h at the Classical ES θ̂ (NaN after its last step if it stopped early).
     bound : ndarray (N, m)
         :func:`barrier_bound` of the Safe ES run.
     field : Field
     timings : dict
         Wall time [s] of each part of :func:`compute` (``safe``, ``classical`` (0 when
         reused), ``exact``, ``field``).
+    notes : list of str
+        Why a run stopped before its last step (it is drawn up to there).
     """
 
     settings: Settings
     plant: Plant
     view: PlaneView
-    safe: RunResult
-    classical: RunResult
+    safe: Trace
+    classical: Trace
     exact: Exact
     h_classical: np.ndarray
     bound: np.ndarray
     field: Field
     timings: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
     @property
     def n_steps(self) -> int:
@@ -456,12 +451,23 @@ def _classical_key(s: Settings) -> tuple:
     return (s.plant, s.k, s.a, s.omega_f, s.warmup_steps, s.steps, s.theta0)
 
 
-def _check_run(result: RunResult, label: str) -> None:
-    if result.error:
+def _field_key(s: Settings) -> tuple:
+    # the field is the filter at the exact gradients: it sees c, M⁺ and the filter only
+    return (s.plant, s.c, s.m_plus, s.filter, s.solver)
+
+
+def _stopped(result: Trace, label: str) -> str | None:
+    """A run that stopped early (a setting left the knob bounds, ...) is kept up to its
+    last completed step, as the runner records it; this says why, or raises if nothing is
+    left to draw."""
+    if not result.error:
+        return None
+    if result.n_steps < 2:
         raise ParameterError(
-            f"the {label} run stopped at step {result.n_steps}: {result.error}. Change the "
-            f"start or the sliders (a smaller k or a keeps θ̂ inside the knob bounds)"
+            f"the {label} run stopped at its first step: {result.error}. Choose another "
+            f"start (a click inside the knob bounds) or smaller k or a"
         )
+    return f"{label} stopped at step {result.n_steps}: {result.error}"
 
 
 def compute(
@@ -473,8 +479,12 @@ def compute(
     """Run Safe ES and Classical ES for ``settings`` and derive what the page draws.
 
     ``previous`` lets a lesson reuse the Classical ES run (when only c, M⁺ or the filter
-    changed) and the plane view (same plant). Raises a :class:`~cbf_tune.errors.CBFTuneError`
-    if a run fails (its message says what to change).
+    changed), the vector field (when none of those changed) and the plane view (same
+    plant). A run that stops early (the runner's
+    ``on_error="stop"``: e.g. Classical ES wandering out of the knob bounds) is kept up to
+    its last step and explained in :attr:`Lesson.notes`. Raises a
+    :class:`~cbf_tune.errors.CBFTuneError` for bad settings (the message says what to
+    change).
     """
     t0 = time.perf_counter()
     plant = teaching_plant(settings.plant)
@@ -488,20 +498,25 @@ def compute(
         view = previous.view if same_plant else plane_view(plant)
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    safe = run(settings.run_config("safe"), progress=False)
+    safe = trace(settings.run_config("safe"))
     timings["safe"] = time.perf_counter() - t
-    _check_run(safe, "Safe ES")
+    notes = [n for n in [_stopped(safe, "Safe ES")] if n]
     t = time.perf_counter()
     if same_plant and _classical_key(previous.settings) == _classical_key(settings):
         classical = previous.classical
         timings["classical"] = 0.0
     else:
-        classical = run(settings.run_config("classical"), progress=False)
+        classical = trace(settings.run_config("classical"))
         timings["classical"] = time.perf_counter() - t
-        _check_run(classical, "Classical ES")
+    note = _stopped(classical, "Classical ES")
+    if note:
+        notes.append(note)
     t = time.perf_counter()
-    ex = plant.exact(safe.theta_hat[:, 0, :])
-    _, h_cl, _ = plant.values(classical.theta_hat[:, 0, :])
+    ex = plant.exact(safe.theta_hat)
+    _, h_cl, _ = plant.values(classical.theta_hat)
+    h_classical = np.full((safe.n_steps, plant.m), np.nan)
+    n_cl = min(classical.n_steps, safe.n_steps)
+    h_classical[:n_cl] = np.asarray(h_cl).reshape(classical.n_steps, plant.m)[:n_cl]
     bound = barrier_bound(
         ex.h,
         safe.t,
@@ -512,7 +527,10 @@ def compute(
     )
     timings["exact"] = time.perf_counter() - t
     t = time.perf_counter()
-    fld = vector_field(view, make_page_filter(settings), c=settings.c, m_plus=settings.m_plus)
+    if same_plant and _field_key(previous.settings) == _field_key(settings):
+        fld = previous.field
+    else:
+        fld = vector_field(view, make_page_filter(settings), c=settings.c, m_plus=settings.m_plus)
     timings["field"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     return Lesson(
@@ -522,151 +540,9 @@ def compute(
         safe=safe,
         classical=classical,
         exact=ex,
-        h_classical=np.asarray(h_cl).reshape(classical.n_steps, plant.m),
+        h_classical=h_classical,
         bound=bound,
         field=fld,
         timings=timings,
-    )
-
-
-# -------------------------------------------------------------- one step, explained
-@dataclass(frozen=True)
-class RowView:
-    """One normalized CBF row of the QP, ĝᵀv ≥ r̂, at one step.
-
-    ``margin`` = ĝᵀv − r̂ (≥ 0 when the row holds; 0 when it binds). A row with G_h = 0 is
-    dropped by the M⁺ cap (``dropped``, margin NaN).
-    """
-
-    index: int
-    name: str
-    g_hat: np.ndarray
-    r_hat: float
-    margin: float
-    binding: bool
-    dropped: bool
-
-
-@dataclass(frozen=True)
-class StepView:
-    """Step i of the Safe ES run, explained (what the side panel shows).
-
-    Attributes
-    ----------
-    step, t : int, float
-        Index and time [s].
-    adapting : bool
-        k > 0 at this step (False during the warm-up: the filter is not applied).
-    theta_hat, theta : ndarray (2,)
-        θ̂_i and the dithered θ_i = θ̂_i + a·sin(ω t_i).
-    G_J : ndarray (n,)
-    G_h : ndarray (m, n)
-    eta_h : ndarray (m,)
-        The estimates at step i (before its update).
-    grad_J, grad_h, h : ndarray
-        The exact ∇J, ∇h, h at θ̂_i.
-    filter_name : str
-        ``"closed-form"`` or ``"qp:<backend>"``.
-    v : ndarray (n,)
-        The filter re-solved at the estimates of step i.
-    v_recorded : ndarray (n,)
-        The correction the run applied at step i (zeros during the warm-up).
-    active : bool
-        v ≠ 0.
-    status : str
-        :class:`~cbf_tune.filters.FilterStatus` name of the re-solve.
-    nominal_margin : ndarray (m,)
-        c·η_h − G_hᵀG_J: the CBF row at v = 0 (negative: the nominal step breaks it).
-    margin : ndarray (m,)
-        c·η_h + G_hᵀ(−G_J + v) ≥ 0: the CBF row with the correction (0 where it binds).
-    gh_norm2 : ndarray (m,)
-        ‖G_h,j‖².
-    capped : ndarray of bool (m,)
-        ‖G_h,j‖²·M⁺ ≤ 1: the closed form uses M⁺ instead of ‖G_h‖⁻².
-    A : float
-        The closed form's multiplier, v = A·G_h (m = 1; NaN otherwise).
-    rows : tuple of RowView
-        The QP rows (``build_qp_batch``), with the binding ones marked.
-    """
-
-    step: int
-    t: float
-    adapting: bool
-    theta_hat: np.ndarray
-    theta: np.ndarray
-    G_J: np.ndarray
-    G_h: np.ndarray
-    eta_h: np.ndarray
-    grad_J: np.ndarray
-    grad_h: np.ndarray
-    h: np.ndarray
-    filter_name: str
-    v: np.ndarray
-    v_recorded: np.ndarray
-    active: bool
-    status: str
-    nominal_margin: np.ndarray
-    margin: np.ndarray
-    gh_norm2: np.ndarray
-    capped: np.ndarray
-    A: float
-    rows: tuple[RowView, ...]
-
-    @property
-    def active_rows(self) -> list[int]:
-        """Indices of the binding QP rows."""
-        return [r.index for r in self.rows if r.binding]
-
-
-def step_view(lesson: Lesson, step: int) -> StepView:
-    """Explain step ``step`` of the lesson's Safe ES run (see :class:`StepView`)."""
-    N = lesson.n_steps
-    i = integer("step", step, minimum=0)
-    if i >= N:
-        raise ParameterError(f"step must be in 0..{N - 1}, got {step}")
-    s, r = lesson.settings, lesson.safe
-    G_J = r.G_J[i, 0]
-    G_h = r.G_h[i, 0]
-    eta_h = r.eta_h[i, 0]
-    filt = make_page_filter(s)
-    res = filt.solve(G_J[None], G_h[None], eta_h[None], s.c, m_plus=s.m_plus)
-    v = res.v[0]
-    gg = np.einsum("mi,mi->m", G_h, G_h)
-    nominal = s.c * eta_h - G_h @ G_J
-    margin = s.c * eta_h + G_h @ (-G_J + v)
-    A = float(v @ G_h[0] / gg[0]) if G_h.shape[0] == 1 and gg[0] > 0 else math.nan
-    q = build_qp_batch(G_J[None], G_h[None], eta_h[None], s.c, m_plus=s.m_plus)
-    rows = []
-    names = lesson.safe.constraint_names
-    active = bool(np.any(v != 0.0))
-    for j in range(G_h.shape[0]):
-        rhat = float(q.rhs[0, j])
-        ghat = q.rows[0, j]
-        dropped = not math.isfinite(rhat)
-        mg = math.nan if dropped else float(ghat @ v - rhat)
-        binding = active and not dropped and abs(mg) <= BIND_TOL * (1.0 + abs(rhat))
-        rows.append(RowView(j, names[j], ghat.copy(), rhat, mg, binding, dropped))
-    return StepView(
-        step=i,
-        t=float(r.t[i]),
-        adapting=i >= s.warmup_steps and s.k > 0,
-        theta_hat=r.theta_hat[i, 0].copy(),
-        theta=r.theta[i, 0].copy(),
-        G_J=G_J.copy(),
-        G_h=G_h.copy(),
-        eta_h=eta_h.copy(),
-        grad_J=lesson.exact.grad_J[i].copy(),
-        grad_h=lesson.exact.grad_h[i].copy(),
-        h=lesson.exact.h[i].copy(),
-        filter_name=filt.name,
-        v=v.copy(),
-        v_recorded=r.correction[i, 0].copy(),
-        active=active,
-        status=FilterStatus(int(res.status[0])).name,
-        nominal_margin=nominal,
-        margin=margin,
-        gh_norm2=gg,
-        capped=gg * s.m_plus <= 1.0,
-        A=A,
-        rows=tuple(rows),
+        notes=notes,
     )

@@ -19,6 +19,7 @@ reported in the status line and the page keeps the last good lesson.
 
 from __future__ import annotations
 
+import html
 import io
 import logging
 import time
@@ -30,7 +31,8 @@ from bokeh.layouts import column
 from ..errors import CBFTuneError
 from ..filters import available_solvers
 from .draw import Figures, panel_html
-from .lesson import SLIDERS, TEACHING_PLANTS, Lesson, Settings, compute, step_view
+from .lesson import SLIDERS, TEACHING_PLANTS, Lesson, Settings, compute
+from .step import step_view
 
 __all__ = ["M_PLUS_OPTIONS", "TeachPage"]
 
@@ -192,11 +194,11 @@ class TeachPage:
         finally:
             self._quiet = False
 
-    def _draw(self) -> None:
+    def _draw(self, previous: Lesson | None = None) -> None:
         t = time.perf_counter()
         L = self.lesson
         with pn.io.hold():
-            self.figures.draw(L)
+            self.figures.draw(L, previous)
             self._set_quietly(self.player, end=L.n_steps - 1, value=L.n_steps - 1)
             self._show_step(L.n_steps - 1)
             self._status(draw_s=time.perf_counter() - t)
@@ -220,13 +222,15 @@ class TeachPage:
         lines = []
         for label, r, h in (
             ("Safe ES", L.safe, L.exact.h),
-            ("Classical ES", L.classical, L.h_classical),
+            ("Classical ES", L.classical, L.h_classical[: L.classical.n_steps]),
         ):
             lines.append(
-                f"<b>{label}</b>: J {r.J[0, 0]:.3g} → {r.J[-1, 0]:.3g}, "
+                f"<b>{label}</b>: J {r.J[0]:.3g} → {r.J[-1]:.3g}, "
                 f"min h(θ̂) {h.min():.3g}, end h(θ̂) {h[-1].min():.3g}"
             )
-        err = f"<div style='color:#b00'><b>not applied:</b> {error}</div>" if error else ""
+        err = "".join(f"<div style='color:#a60'>{html.escape(n)}</div>" for n in L.notes)
+        if error:
+            err += f"<div style='color:#b00'><b>not applied:</b> {html.escape(error)}</div>"
         self.status.object = (
             f"<div class='teach-status-inner' data-run='{id(L)}' style='font-size:12px'>"
             + "<br>".join(lines)
@@ -241,8 +245,8 @@ class TeachPage:
             log.info("teaching page: %s", exc)
             self._status(error=str(exc))
             return False
-        self.settings, self.lesson = new, lesson
-        self._draw()
+        previous, self.settings, self.lesson = self.lesson, new, lesson
+        self._draw(previous)
         return True
 
     # --------------------------------------------------------------- callbacks
