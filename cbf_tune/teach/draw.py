@@ -35,7 +35,13 @@ from .step import StepView
 
 __all__ = ["COLORS", "Figures", "panel_html"]
 
-COLORS = {"safe": "#1f77b4", "classical": "#d62728", "bound": "#2ca02c", "v": "#ff7f0e"}
+COLORS = {
+    "safe": "#1f77b4",
+    "classical": "#d62728",
+    "bound": "#2ca02c",
+    "v": "#ff7f0e",
+    "step": "#6a3d9a",
+}
 _COMP = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd")
 #: Dithered θ drawn behind the current step: the last two periods of the slowest dither.
 _TRAIL_PERIODS = 2.0
@@ -189,7 +195,7 @@ class Figures:
         for name, color, label in (
             ("now_nominal", "#7f7f7f", "  −G_J (nominal)"),
             ("now_v", COLORS["v"], "  v (filter's correction)"),
-            ("now_filtered", COLORS["safe"], "  −G_J + v (the step)"),
+            ("now_filtered", COLORS["step"], "  −G_J + v (the step)"),
         ):
             items.append((label, key(color, 3.5)))
             s[name] = _src(name, x0=[], y0=[], x1=[], y1=[])
@@ -438,6 +444,12 @@ class Figures:
             sp.location = sv.t
 
 
+_TABLE = (
+    "<table style='border-collapse:separate;border-spacing:8px 1px;"
+    "font-family:monospace;font-size:12px'>"
+)
+
+
 def _vec(x: np.ndarray) -> str:
     return "(" + ", ".join(f"{float(v):.4g}" for v in np.ravel(x)) + ")"
 
@@ -453,7 +465,7 @@ def panel_html(sv: StepView, *, c: float, m_plus: float, warmup: int) -> str:
         'style="font-size:13px;line-height:1.35">',
         f"<h3 style='margin:2px 0'>Step {sv.step} &nbsp; t = {sv.t:.2f} s</h3>",
         f"<div>{e(phase)}</div>",
-        "<table style='border-collapse:collapse;font-family:monospace;font-size:12px'>",
+        _TABLE,
         "<tr><th></th><th>estimate</th><th>exact at θ̂</th></tr>",
         f"<tr><td>θ̂ / θ</td><td>{_vec(sv.theta_hat)}</td><td>θ = {_vec(sv.theta)}</td></tr>",
         f"<tr><td>G_J / ∇J</td><td>{_vec(sv.G_J)}</td><td>{_vec(sv.grad_J)}</td></tr>",
@@ -489,7 +501,7 @@ def panel_html(sv: StepView, *, c: float, m_plus: float, warmup: int) -> str:
         out += [
             f"<h4 style='margin:6px 0 2px'>CBF-QP ({e(sv.filter_name[3:])}): "
             "min ‖v‖² s.t. ĝⱼᵀv ≥ r̂ⱼ</h4>",
-            "<table style='border-collapse:collapse;font-family:monospace;font-size:12px'>",
+            _TABLE,
             "<tr><th>row</th><th>ĝⱼ</th><th>r̂ⱼ</th><th>ĝⱼᵀv − r̂ⱼ</th><th>active</th></tr>",
         ]
         for row in sv.rows:
@@ -504,14 +516,18 @@ def panel_html(sv: StepView, *, c: float, m_plus: float, warmup: int) -> str:
             f"status {e(sv.status)}</div>",
             f"<div style='font-family:monospace;font-size:12px'>v = {_vec(sv.v)}</div>",
         ]
-    cond = "; ".join(
-        f"{e(row.name)}: {sv.nominal_margin[j]:.3g} → {sv.margin[j]:.3g}"
+    rows = "".join(
+        f"<tr><td>{e(row.name)}</td><td>{sv.nominal_margin[j]:.4g}</td><td>{sv.margin[j]:.4g}"
+        f"</td><td>{'binds (= 0)' if row.binding else 'holds'}</td></tr>"
         for j, row in enumerate(sv.rows)
     )
     applied = _vec(sv.v_recorded) if sv.adapting else "none (warm-up)"
     out += [
         "<h4 style='margin:6px 0 2px'>CBF condition c·η_h + G_hᵀ(−G_J + v) ≥ 0</h4>",
-        f"<div style='font-family:monospace;font-size:12px'>v = 0 → with v: {cond}</div>",
+        _TABLE,
+        "<tr><th></th><th>at v = 0</th><th>with v</th><th></th></tr>",
+        rows,
+        "</table>",
         f"<div>correction the run applied at this step: <b>{applied}</b></div>",
         "</div>",
     ]
