@@ -63,6 +63,15 @@ def _running_mean(x: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
+def _arrows(fig, source: ColumnDataSource, color: str, width: float, *, head: int) -> None:
+    """Arrows from (x0, y0) to (x1, y1) of ``source`` (heads of ``head`` pixels)."""
+    end = VeeHead(size=head, fill_color=color, line_color=color)
+    fig.add_layout(
+        Arrow(source=source, x_start="x0", y_start="y0", x_end="x1", y_end="y1",
+              line_color=color, line_width=width, end=end)
+    )  # fmt: skip
+
+
 def _src(name: str, **cols) -> ColumnDataSource:
     return ColumnDataSource(data={k: list(v) for k, v in cols.items()}, name=name)
 
@@ -122,18 +131,7 @@ class Figures:
             ("field_nominal", "#b0b0b0", 1.2),
             ("field_filtered", "#08519c", 1.6),
         ):
-            p.add_layout(
-                Arrow(
-                    source=s[name],
-                    x_start="x0",
-                    y_start="y0",
-                    x_end="x1",
-                    y_end="y1",
-                    line_color=color,
-                    line_width=width,
-                    end=VeeHead(size=6, fill_color=color, line_color=color),
-                )
-            )
+            _arrows(p, s[name], color, width, head=6)
         r_active = p.scatter("x", "y", source=s["field_active"], size=3, color=COLORS["v"])
 
         def key(color: str, width: float):  # a legend entry for arrows (annotations have none)
@@ -199,18 +197,7 @@ class Figures:
         ):
             items.append((label, key(color, 3.5)))
             s[name] = _src(name, x0=[], y0=[], x1=[], y1=[])
-            p.add_layout(
-                Arrow(
-                    source=s[name],
-                    x_start="x0",
-                    y_start="y0",
-                    x_end="x1",
-                    y_end="y1",
-                    line_color=color,
-                    line_width=3.5,
-                    end=VeeHead(size=11, fill_color=color, line_color=color),
-                )
-            )
+            _arrows(p, s[name], color, 3.5, head=11)
         # on the right: a legend below the plane would be aligned with (and squeeze) the bottom
         # plot of the right-hand column, which the GridPlot aligns with the plane's bottom
         p.add_layout(
@@ -226,32 +213,22 @@ class Figures:
         )
 
         # ------------------------------------------------------------ time plots
-        self.hplot = figure(
-            width=480,
-            height=230,
-            tools="pan,wheel_zoom,reset",
-            name="hplot",
-            title="h(θ̂(t)) and the barrier bound h(t_w)·e^(−c·k·ω_f·(t−t_w))",
-            x_axis_label="t [s]",
-            y_axis_label="h",
-        )
-        self.gjplot = figure(
-            width=480,
-            height=165,
-            tools="pan,wheel_zoom,reset",
-            name="gjplot",
-            title="Safe ES: G_J (raw faint, one-period mean solid) vs ∇J(θ̂) (dashed)",
+        def time_plot(name: str, title: str, height: int, **kw):
+            return figure(width=480, height=height, tools="pan,wheel_zoom,reset", name=name,
+                          title=title, **kw)  # fmt: skip
+
+        self.hplot = time_plot(
+            "hplot", "h(θ̂(t)) and the barrier bound h(t_w)·e^(−c·k·ω_f·(t−t_w))", 230,
+            x_axis_label="t [s]", y_axis_label="h",
+        )  # fmt: skip
+        self.gjplot = time_plot(
+            "gjplot", "Safe ES: G_J (raw faint, one-period mean solid) vs ∇J(θ̂) (dashed)", 165,
             x_range=self.hplot.x_range,
-        )
-        self.ghplot = figure(
-            width=480,
-            height=165,
-            tools="pan,wheel_zoom,reset",
-            name="ghplot",
-            title="Safe ES: G_h (raw faint, one-period mean solid) vs ∇h(θ̂) (dashed)",
-            x_range=self.hplot.x_range,
-            x_axis_label="t [s]",
-        )
+        )  # fmt: skip
+        self.ghplot = time_plot(
+            "ghplot", "Safe ES: G_h (raw faint, one-period mean solid) vs ∇h(θ̂) (dashed)", 165,
+            x_range=self.hplot.x_range, x_axis_label="t [s]",
+        )  # fmt: skip
         h = self.hplot
         h.add_layout(BoxAnnotation(top=0.0, fill_color="#d62728", fill_alpha=0.08))
         h.add_layout(Span(location=0.0, dimension="width", line_color="black", line_width=1))
@@ -263,26 +240,13 @@ class Figures:
         hitems = []
         for j in range(self.m):
             dash = "solid" if j == 0 else "dotdash"
-            rm = h.line("t", f"meas{j}", source=s["time_h"], color=COLORS["safe"], alpha=0.2)
-            rs = h.line(
-                "t", f"safe{j}", source=s["time_h"], color=COLORS["safe"], width=2, line_dash=dash
-            )
-            rb = h.line(
-                "t",
-                f"bound{j}",
-                source=s["time_h"],
-                color=COLORS["bound"],
-                width=2,
-                line_dash="dashed",
-            )
-            rc = h.line(
-                "t",
-                f"classical{j}",
-                source=s["time_h"],
-                color=COLORS["classical"],
-                width=1.5,
-                line_dash=dash,
-            )
+            src = s["time_h"]
+            rm = h.line("t", f"meas{j}", source=src, color=COLORS["safe"], alpha=0.2)
+            rs = h.line("t", f"safe{j}", source=src, color=COLORS["safe"], width=2, line_dash=dash)
+            rb = h.line("t", f"bound{j}", source=src, color=COLORS["bound"], width=2,
+                        line_dash="dashed")  # fmt: skip
+            rc = h.line("t", f"classical{j}", source=src, color=COLORS["classical"], width=1.5,
+                        line_dash=dash)  # fmt: skip
             hitems += [
                 (f"Safe ES {names[j]}(θ̂) (measured faint)", [rs, rm]),
                 (f"bound {names[j]}", [rb]),
