@@ -18,8 +18,12 @@ plant with the closed form, and on two_constraints with the QP (DAQP):
   the whole loop a student waits for: websocket, server, the new data, Bokeh's render.
 
 Each repeat alternates between two slider values, so every change really re-runs. The
-table gives the median, min and max over the repeats, and the machine's load average (the
-machine is shared: a busy one inflates all numbers). Target (issue 14): < 300 ms.
+table gives the median, min and max over the repeats of the wall time, and of the CPU time
+the change cost (user + system; in process: ``time.process_time``; with the browser: the
+server process and every chromium process, from ``/proc/PID/stat``, at the kernel's clock
+tick of 10 ms), and the server's part of it. On a shared machine the wall time grows with
+the load average (printed); the CPU time does not wait for a busy core and shows the work
+itself. Target (issue 14): < 300 ms.
 """
 
 from __future__ import annotations
@@ -61,30 +65,67 @@ SLIDE_JS = """async ([cls, value]) => {
 
 
 def _stats(ms: list[float]) -> str:
-    return f"{statistics.median(ms):7.0f} | {min(ms):5.0f} | {max(ms):5.0f}"
+    return f"{statistics.median(ms):5.0f} | {min(ms):5.0f} | {max(ms):5.0f}"
 
 
-def bench_server(repeats: int) -> list[tuple[str, str, str, list[float]]]:
+def _cpu_ms(pids: list[int]) -> float:
+    """CPU time (user + system) of these processes so far [ms], from /proc/PID/stat."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:  # a process that ended
+            continue
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15)
+    return 1e3 * total / tick
+
+
+def _descendants(root: int) -> list[int]:
+    """``root`` and every process below it (the browser's renderer, GPU, ... processes)."""
+    parent: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat", encoding="ascii") as f:
+                    parent[int(d)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                continue
+    out, todo = [], [root]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo.extend(c for c, pp in parent.items() if pp == p)
+    return out
+
+
+#: plant, filter, slider, wall [ms], CPU [ms], of which the server's [ms]
+Row = tuple[str, str, str, list[float], list[float], list[float]]
+
+
+def bench_server(repeats: int) -> list[Row]:
     from cbf_tune.teach.page import TeachPage
 
     rows = []
     for plant, filt, name, values in CASES:
         page = TeachPage(Settings.for_plant(plant, steps=STEPS, filter=filt))
         widget = page.sliders[name]
-        times = []
+        wall, cpu = [], []
         for i in range(repeats + 1):
             value = values[(i + 1) % 2]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             page._on_slider(SimpleNamespace(obj=widget, new=value))
-            dt = (time.perf_counter() - t0) * 1e3
+            dt, dc = (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
             assert getattr(page.settings, name) == value, page.status.object
             if i:  # the first change warms the caches (compiled graphs, solvers)
-                times.append(dt)
-        rows.append((plant, filt, name, times))
+                wall.append(dt)
+                cpu.append(dc)
+        rows.append((plant, filt, name, wall, cpu, cpu))
     return rows
 
 
-def bench_browser(repeats: int) -> list[tuple[str, str, str, list[float]]]:
+def bench_browser(repeats: int) -> list[Row]:
     from playwright.sync_api import sync_playwright
 
     from cbf_tune.teach.browser import READY_JS, PageServer, launch_chromium
@@ -98,16 +139,25 @@ def bench_browser(repeats: int) -> list[tuple[str, str, str, list[float]]]:
                     page = browser.new_page(viewport={"width": 1960, "height": 1100})
                     page.goto(srv.url)
                     page.wait_for_function(READY_JS, timeout=120_000)
+                    # the server and every chromium process (Playwright's driver is a child
+                    # of this process; the browser's processes are below it)
+                    server = [srv._proc.pid]
+                    browser_procs = [
+                        q for q in _descendants(os.getpid()) if q not in (os.getpid(), *server)
+                    ]
                     for plant_, filt, name, values in CASES:
                         if plant_ != plant:
                             continue
-                        times = []
+                        wall, cpu, cpu_server = [], [], []
                         for i in range(repeats + 1):
                             value = values[(i + 1) % 2]
+                            s0, b0 = _cpu_ms(server), _cpu_ms(browser_procs)
                             ms = page.evaluate(SLIDE_JS, [f"teach-slider-{name}", value])
                             if i:
-                                times.append(ms)
-                        rows.append((plant, filt, name, times))
+                                wall.append(ms)
+                                cpu_server.append(_cpu_ms(server) - s0)
+                                cpu.append(cpu_server[-1] + _cpu_ms(browser_procs) - b0)
+                        rows.append((plant, filt, name, wall, cpu, cpu_server))
                     page.close()
         finally:
             browser.close()
@@ -133,11 +183,17 @@ def main(argv: list[str] | None = None) -> None:
         f"\nslider change → redraw, {STEPS}-step runs, {args.repeats} changes each; "
         f"{os.cpu_count()} cores, load average {load0:.1f} → {os.getloadavg()[0]:.1f}\n"
     )
-    print("| measured | plant | filter | slider | median ms | min | max |")
-    print("|---|---|---|---|---:|---:|---:|")
+    print(
+        "| measured | plant | filter | slider | wall median ms | min | max "
+        "| CPU median ms | min | max | of which server (median) |"
+    )
+    print("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for label, rows in parts:
-        for plant, filt, name, times in rows:
-            print(f"| {label} | {plant} | {filt} | {name} | {_stats(times)} |")
+        for plant, filt, name, wall, cpu, srv in rows:
+            print(
+                f"| {label} | {plant} | {filt} | {name} | {_stats(wall)} | {_stats(cpu)} "
+                f"| {statistics.median(srv):.0f} |"
+            )
 
 
 if __name__ == "__main__":

@@ -254,3 +254,16 @@ def test_a_run_that_leaves_the_bounds_is_drawn_up_to_there(quad):
     fig.draw(lesson)
     fig.draw_step(lesson, sv)  # the Classical ES mark rests at its last step
     assert fig.src["classical_now"].data["x"] == [lesson.classical.theta_hat[-1, 0]]
+
+
+def test_serve_reports_a_port_in_use(capsys):
+    pytest.importorskip("panel", reason="the teach extra (Panel) is not installed")
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.listen()
+        port = sock.getsockname()[1]
+        code = main(["teach", "--serve", "--port", str(port), "--no-open", "--steps", "300"])
+    assert code == 2
+    assert f"cannot listen on 127.0.0.1:{port}" in capsys.readouterr().err

@@ -6,7 +6,7 @@ import ipaddress
 import logging
 import webbrowser
 
-from ..errors import CBFTuneError
+from ..errors import CBFTuneError, ConfigError
 from .lesson import Settings, compute
 
 __all__ = ["TeachExtraMissingError", "serve"]
@@ -57,6 +57,8 @@ def serve(
     ------
     TeachExtraMissingError
         If Panel (the ``teach`` extra) is not installed.
+    ConfigError
+        If the address and port cannot be listened on.
     """
     try:
         from panel.io.server import get_server
@@ -77,16 +79,22 @@ def serve(
 
     # a pattern without a port matches any port (bokeh.server.util.match_host)
     origins = [address, "localhost", "127.0.0.1"] if loopback else [address]
-    server = get_server(
-        {"/": app},
-        port=port,
-        address=address,
-        websocket_origin=origins,
-        show=False,
-        start=False,
-        title="cbf-tune teach",
-        location=False,
-    )
+    try:
+        server = get_server(
+            {"/": app},
+            port=port,
+            address=address,
+            websocket_origin=origins,
+            show=False,
+            start=False,
+            title="cbf-tune teach",
+            location=False,
+        )
+    except OSError as exc:  # port taken, address not on this machine
+        raise ConfigError(
+            f"cannot listen on {address}:{port} ({exc}); choose another --port (0: any free "
+            f"one) or --address"
+        ) from exc
     server.start()
     host = f"[{address}]" if ":" in address else address
     url = f"http://{host}:{server.port}/"
