@@ -6,8 +6,9 @@ start are exactly those of ``cbf-tune run --config``) and then steps them as
 :func:`cbf_tune.tune` does: θ_i = ``ask()``, measure at θ_i and t_i, ``tell(J_i, h_i)``,
 recording each step with the runner's :func:`~cbf_tune.runs.schema.step_row` (the state
 *before* the step: θ̂_i, G_J, G_h, η_h; the step's correction v_i).
-It records only what the page draws (no exact model per step, no record metadata), which
-makes a 2,000-step re-run about half as long as :func:`cbf_tune.run`.
+It records only what the page draws (no exact model per step, no record metadata such as
+the dependency versions), which makes a 2,000-step re-run shorter than :func:`cbf_tune.run`
+(measured 270 against 318 ms, median of 5, quadratic plant, closed form, load average 15).
 ``tests/test_teach.py`` checks that every array equals the runner's, bit for bit.
 
 A :class:`~cbf_tune.errors.CBFTuneError` mid-run (a setting out of the knob bounds)
