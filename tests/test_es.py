@@ -1,6 +1,7 @@
 """Safe ES / Classical ES controllers: agreement with the paper's equations, shapes, bad input."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -230,6 +231,24 @@ def test_closed_form_rejects_several_constraints():
         ({"warmup_steps": -1}, "warmup_steps"),
         ({"warmup_steps": 1.5}, "warmup_steps"),
         ({"dt": 0.2}, "aliases"),  # 17 rad/s · 0.2 s = 3.4 >= π
+        # issue 10, item 1: the estimators diverge at ω_f·dt >= 2 (2.4 here; 2 exactly too)
+        ({"omega_f": 240.0}, "ω_f·dt"),
+        ({"omega_f": 200.0}, "ω_f·dt"),
+        ({"warmup_steps": math.nan}, "warmup_steps"),
+        ({"warmup_steps": math.inf}, "warmup_steps"),
+        ({"omegas": [9.0, 9.0 + 1e-12, 17.0]}, "resolvable"),
+        ({"omegas": [9.0, 13.0, 13.1]}, "resolvable"),  # 0.1 < 1 % of 13.1
+        ({"dt": True}, "dt must be a number"),
+        ({"k": "0.05"}, "k must be a number"),
+        ({"a": [0.05, True, 0.05]}, r"a\[1\] must be a number"),
+        ({"omega_f": "2"}, "omega_f must be a number"),
+        ({"omegas": [9.0, "13", 17.0]}, r"omegas\[1\] must be a number"),
+        ({"omegas": "9,13,17"}, "sequence"),
+        ({"omegas": [[9.0, 13.0, 17.0]]}, "sequence"),
+        ({"c": False}, "c must be a number"),
+        ({"m_plus": "1e4"}, "m_plus must be a number"),
+        ({"penalty": True}, "penalty must be a number"),
+        ({"warmup_steps": True}, "warmup_steps"),
     ],
 )
 def test_esparams_validation(change, match):
@@ -241,6 +260,33 @@ def test_esparams_k_zero_allowed_and_coarse_dt_warns():
     ESParams(**{**KW, "k": 0.0})
     with pytest.warns(CBFTuneWarning, match="samples per dither period"):
         ESParams(**{**KW, "dt": 0.1})  # 17·0.1 = 1.7 > 1
+
+
+def test_esparams_omega_f_dt_warns_above_one():
+    """1 < ω_f·dt < 2: stable but the estimators alternate in sign (factor 1 − ω_f·dt < 0)."""
+    with pytest.warns(CBFTuneWarning, match="ω_f·dt = 1.5 > 1"):
+        ESParams(**{**KW, "omega_f": 150.0})  # 150 · 0.01 = 1.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # exactly 1: no warning
+        ESParams(**{**KW, "omega_f": 100.0})
+
+
+def test_resolvable_frequencies_accept_the_paper_sets():
+    """The 1 % criterion keeps every frequency set of the paper and the studies."""
+    for om in ([5, 7, 11, 13], [5, 7, 12, 13], [5, 7, 11, 13, 17, 19], [1.0, 1.375, 1.75]):
+        ESParams(dt=0.01, a=0.01, k=0.01, omega_f=1.0, omegas=om)
+    ESParams(**{**KW, "omegas": [9.0, 13.0, 13.14]})  # 0.14 > 1 % of 13.14
+
+
+def test_from_mapping_checks_sequences():
+    """`--set omegas=7,11` reaches from_mapping as the string '7,11' (issue 10, item 10)."""
+    with pytest.raises(ParameterError, match="sequence"):
+        ESParams.from_mapping({**KW, "omegas": "9,13,17"})
+    with pytest.raises(ParameterError, match="a must be a number"):
+        ESParams.from_mapping({**KW, "a": "0.05"})
+    p = ESParams.from_mapping({**KW, "omegas": np.array([9.0, 13.0, 17.0]), "a": [0.1] * 3})
+    assert p.omegas == (9.0, 13.0, 17.0) and p.a == (0.1, 0.1, 0.1)
+    assert ESParams.from_mapping({**KW, "omegas": 9.0}).omegas == (9.0,)
 
 
 def test_frequency_count_checked_by_controller():

@@ -12,18 +12,61 @@ from typing import Any
 import numpy as np
 
 from ..errors import CBFTuneWarning, ParameterError
-from ..validation import integer, positive, reject_unknown
+from ..validation import integer, number, reject_unknown
 
 __all__ = ["ESParams"]
 
 
+def _real(name: str, value: Any, *, nonneg: bool = False, fix: str = "") -> float:
+    """A real number > 0 (>= 0 with ``nonneg``); bools, strings and NaN/inf are refused."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    return number(name, value, positive=not nonneg, nonneg=nonneg, fix=fix)
+
+
+def _sequence(name: str, value: Any, what: str) -> tuple[Any, ...]:
+    """The elements of a 1-D list/tuple/array (a string or a nested list is refused)."""
+    if isinstance(value, str | bytes) or np.ndim(value) != 1 or len(value) == 0:
+        raise ParameterError(
+            f"{name} must be a non-empty sequence of {what}, e.g. [5, 7, 11, 13], got {value!r}"
+        )
+    return tuple(value)
+
+
 def _float_or_tuple(name: str, value: Any) -> float | tuple[float, ...]:
-    if np.ndim(value) == 0:
-        return positive(name, value)
-    vals = tuple(positive(f"{name}[{i}]", v) for i, v in enumerate(np.asarray(value).ravel()))
-    if not vals:
-        raise ParameterError(f"{name} must be a positive float or a non-empty sequence of them")
-    return vals
+    if not isinstance(value, list | tuple | np.ndarray) or np.ndim(value) == 0:
+        return _real(name, value)
+    vals = _sequence(name, value, "positive amplitudes")
+    return tuple(_real(f"{name}[{i}]", v) for i, v in enumerate(vals))
+
+
+#: Two dither frequencies closer than this fraction of the larger one are refused.
+MIN_FREQUENCY_SEPARATION = 0.01
+
+
+def _check_resolvable(om: tuple[float, ...]) -> None:
+    """Refuse dither frequencies that cannot be demodulated apart.
+
+    Criterion: the product of the dithers at ωᵢ and ωⱼ, which the demodulation must
+    average away, beats at |ωᵢ − ωⱼ|; it averages to zero only over a beat period
+    2π/|ωᵢ − ωⱼ|. Frequencies closer than 1 % of the larger one
+    (|ωᵢ − ωⱼ| < 0.01·max(ωᵢ, ωⱼ)) have a beat period longer than 100 periods of the
+    faster dither, longer than any tuning run, so the two gradient components cannot be
+    told apart. The paper's sets are 10–40 % apart (5, 7, 11, 13: 2/13 = 15 %).
+    """
+    for i in range(len(om)):
+        for j in range(i + 1, len(om)):
+            dw = abs(om[i] - om[j])
+            if dw < MIN_FREQUENCY_SEPARATION * max(om[i], om[j]):
+                beat = math.inf if dw == 0 else 2 * math.pi / dw
+                raise ParameterError(
+                    f"omegas must be distinct and resolvable: omegas[{i}] = {om[i]:.12g} and "
+                    f"omegas[{j}] = {om[j]:.12g} rad/s differ by {dw:.3g} rad/s, less than 1 % "
+                    f"of the larger, so their beat period 2π/|Δω| = {beat:.3g} s is too long "
+                    f"for the demodulation to tell the two gradient components apart. Give "
+                    f"each parameter its own frequency, at least 1 % apart (the paper uses "
+                    f"5, 7, 11, 13 rad/s)"
+                )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,10 +99,15 @@ class ESParams:
 
     Notes
     -----
-    Validation (at construction): every value finite; dt, a, ω_f, ωᵢ, c, M⁺ > 0;
-    k ≥ 0; distinct frequencies. Sampling: with ω·dt > 1 (fewer than ~6 samples
-    per dither period) a :class:`~cbf_tune.errors.CBFTuneWarning` is issued, and
-    ω·dt ≥ π (the dither aliases) is an error. The number of frequencies (and of
+    Validation (at construction): every value a real number (not a bool or a
+    string) and finite; dt, a, ω_f, ωᵢ, c, M⁺ > 0; k, penalty ≥ 0; warmup_steps an
+    integer ≥ 0. Frequencies must be resolvable: any two at least 1 % apart (see
+    :func:`_check_resolvable`: closer ones beat too slowly to be demodulated apart).
+    Sampling: with ω·dt > 1 (fewer than ~6 samples per dither period) a
+    :class:`~cbf_tune.errors.CBFTuneWarning` is issued, and ω·dt ≥ π (the dither
+    aliases) is an error. Estimators: each Euler step multiplies their error by
+    1 − ω_f·dt, so ω_f·dt ≥ 2 (divergence) is an error and ω_f·dt > 1 (sign
+    alternation) a warning. The number of frequencies (and of
     amplitudes, if a is a sequence) must equal the number of parameters; the
     controllers check that.
     """
@@ -76,31 +124,18 @@ class ESParams:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "dt", positive("dt", self.dt, hint="dt is the time step in seconds."))
+        set_(self, "dt", _real("dt", self.dt, fix="dt is the time step in seconds"))
         set_(self, "a", _float_or_tuple("a", self.a))
-        set_(
-            self,
-            "k",
-            positive("k", self.k, allow_zero=True, hint="k = 0 runs only the estimators."),
-        )
-        set_(self, "omega_f", positive("omega_f", self.omega_f))
-        if np.ndim(self.omegas) != 1 or len(self.omegas) == 0:
-            raise ParameterError(
-                f"omegas must be a sequence of positive frequencies [rad/s], one per parameter, "
-                f"got {self.omegas!r}"
-            )
-        om = tuple(positive(f"omegas[{i}]", w) for i, w in enumerate(self.omegas))
-        if len(set(om)) != len(om):
-            dup = sorted({w for w in om if om.count(w) > 1})
-            raise ParameterError(
-                f"omegas must be distinct (each parameter needs its own dither frequency to be "
-                f"demodulated), got repeated {dup} in {list(om)}"
-            )
+        set_(self, "k", _real("k", self.k, nonneg=True, fix="k = 0 runs only the estimators"))
+        set_(self, "omega_f", _real("omega_f", self.omega_f))
+        freqs = _sequence("omegas", self.omegas, "positive frequencies [rad/s], one per parameter")
+        om = tuple(_real(f"omegas[{i}]", w) for i, w in enumerate(freqs))
+        _check_resolvable(om)
         set_(self, "omegas", om)
-        set_(self, "c", positive("c", self.c))
-        set_(self, "m_plus", positive("m_plus", self.m_plus))
+        set_(self, "c", _real("c", self.c))
+        set_(self, "m_plus", _real("m_plus", self.m_plus))
         set_(self, "warmup_steps", integer("warmup_steps", self.warmup_steps, minimum=0))
-        set_(self, "penalty", positive("penalty", self.penalty, allow_zero=True))
+        set_(self, "penalty", _real("penalty", self.penalty, nonneg=True))
         wdt = max(om) * self.dt
         if wdt >= math.pi:
             raise ParameterError(
@@ -113,6 +148,25 @@ class ESParams:
                 f"ω·dt = {wdt:.3g} > 1 for ω = {max(om):g} rad/s and dt = {self.dt:g} s: fewer "
                 f"than ~6 samples per dither period; the gradient estimate will be poor. "
                 f"Use dt <= {1 / max(om):.4g} s",
+                CBFTuneWarning,
+                stacklevel=3,
+            )
+        # each estimator step is x ← x − ω_f·dt·(x − input): the factor 1 − ω_f·dt must
+        # lie in (−1, 1) for the explicit Euler estimators to be stable
+        fdt = self.omega_f * self.dt
+        if fdt >= 2.0:
+            raise ParameterError(
+                f"ω_f·dt = {self.omega_f:g} rad/s · {self.dt:g} s = {fdt:.3g} >= 2: the "
+                f"explicit-Euler estimators (G_J, η_J, G_h, η_h) diverge, since each step "
+                f"multiplies their error by 1 − ω_f·dt = {1 - fdt:.3g}. Use "
+                f"omega_f < {2 / self.dt:.4g} rad/s (ideally <= {1 / self.dt:.4g}) or a "
+                f"smaller dt"
+            )
+        if fdt > 1.0:
+            warnings.warn(
+                f"ω_f·dt = {fdt:.3g} > 1 for ω_f = {self.omega_f:g} rad/s and dt = "
+                f"{self.dt:g} s: the estimators overshoot and alternate in sign every step "
+                f"(factor 1 − ω_f·dt = {1 - fdt:.3g}). Use omega_f <= {1 / self.dt:.4g} rad/s",
                 CBFTuneWarning,
                 stacklevel=3,
             )
@@ -133,10 +187,13 @@ class ESParams:
         merged = {**values, **overrides}
         reject_unknown("ES parameter", merged, cls.field_names())
         kw = dict(merged)
-        if "omegas" in kw:
-            kw["omegas"] = tuple(np.atleast_1d(np.asarray(kw["omegas"], dtype=float)).tolist())
-        if "a" in kw and np.ndim(kw["a"]) > 0:
-            kw["a"] = tuple(np.asarray(kw["a"], dtype=float).ravel().tolist())
+        om = kw.get("omegas")
+        if isinstance(om, int | float | np.integer | np.floating) and not isinstance(om, bool):
+            kw["omegas"] = (om,)  # one parameter, one frequency
+        elif isinstance(om, list | np.ndarray):
+            kw["omegas"] = tuple(om)
+        if isinstance(kw.get("a"), list | np.ndarray):
+            kw["a"] = tuple(kw["a"])
         return cls(**kw)
 
     def replace(self, **changes: Any) -> ESParams:
