@@ -1,5 +1,6 @@
 """Safe ES / Classical ES controllers: agreement with the paper's equations, shapes, bad input."""
 
+import dataclasses
 import math
 import warnings
 
@@ -14,6 +15,7 @@ from cbf_tune.errors import (
     NonFiniteError,
     ParameterError,
     ShapeError,
+    SolverError,
     UnknownOptionError,
 )
 from cbf_tune.filters import ClosedFormFilter, QPFilter
@@ -188,7 +190,12 @@ def test_tell_rejects_bad_input_and_keeps_state():
         (np.array([1.0, 2.0]), 0.5, ShapeError),
         (1.0, np.ones((2, 2)), ShapeError),
         (1.0, [0.5, 0.6], ShapeError),  # m fixed to 1 by the first tell
-        ("abc", 0.5, (ShapeError, ValueError)),
+        ("abc", 0.5, ShapeError),  # issue 10, item 10: was a raw ValueError
+        (1.0, "abc", ShapeError),
+        (None, 0.5, ShapeError),
+        (True, 0.5, ShapeError),  # a bool is not a measurement
+        (1.0, [0.5, "x"], ShapeError),
+        ([[1.0], [2.0, 3.0]], 0.5, ShapeError),  # ragged
     ]:
         with pytest.raises(err):
             es.tell(J, h)
@@ -196,11 +203,163 @@ def test_tell_rejects_bad_input_and_keeps_state():
     assert after.step == before.step
     np.testing.assert_array_equal(after.theta_hat, before.theta_hat)
     np.testing.assert_array_equal(after.G_h, before.G_h)
-    batch = SafeES(ESParams(**KW), np.zeros((3, 3)))
+    batch = SafeES(ESParams(**KW), np.zeros((3, 3)), on_nonfinite="stop")
     with pytest.raises(ShapeError, match=r"\(3,\)"):
         batch.tell(np.ones(2), np.ones(3))
     with pytest.raises(NonFiniteError, match="index"):
         batch.tell(np.array([1.0, np.nan, 2.0]), np.ones(3))
+    assert batch.step == 0 and batch.n_constraints is None
+    with pytest.raises(ParameterError, match="on_nonfinite"):
+        SafeES(ESParams(**KW), THETA0, on_nonfinite="skip")
+
+
+class _Raising(ClosedFormFilter):
+    """A filter solved outside the kernel that fails on chosen calls."""
+
+    def __init__(self, fail_on: set[int]):
+        super().__init__()
+        self.calls, self.fail_on = 0, fail_on
+
+    def solve(self, *args, **kwargs):
+        self.calls += 1
+        if self.calls in self.fail_on:
+            raise SolverError("backend crashed")
+        return super().solve(*args, **kwargs)
+
+
+def _state_equal(a, b):
+    assert a.step == b.step and a.initialized == b.initialized
+    for name in ("theta_hat", "G_J", "eta_J", "G_h", "eta_h"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+@pytest.mark.parametrize("fail_on", [{1}, {3}], ids=["first tell", "fourth tell"])
+def test_rejected_tell_leaves_everything_untouched(fail_on):
+    """Issue 10, item 2: the filter raising (first tell or later) leaves no trace: η_J, η_h,
+    m, the step are as before, and the run goes on exactly as one that never failed."""
+    filt = _Raising(fail_on)
+    es = SafeES(ESParams(**KW), THETA0, safety_filter=filt)
+    ref = SafeES(ESParams(**KW), THETA0, safety_filter=_Raising(set()))
+    es._mode = ref._mode = "external"  # the correction computed by the filter object
+    for _ in range(6):
+        th = es.ask()
+        before = es.get_state()
+        m_before = es.n_constraints
+        try:
+            es.tell(J_test(th), h_test(th))
+        except SolverError:
+            _state_equal(es.get_state(), before)
+            assert es.n_constraints == m_before
+            np.testing.assert_array_equal(es.ask(), th)
+            es.tell(J_test(th), h_test(th))  # the same measurement, told again
+        ref.tell(J_test(th), h_test(th))
+        _state_equal(es.get_state(), ref.get_state())
+
+
+def test_set_state_validates():
+    """Issue 10, item 3: set_state refuses a bad state and keeps the controller as it was."""
+    es = SafeES(ESParams(**KW), np.zeros((2, 3)))
+    es.tell(np.ones(2), np.ones(2))
+    good = es.get_state()
+    bad_G_h = good.G_h.copy()
+    bad_G_h[0, 0, 1] = np.nan
+    for change, err, match in [
+        (dict(G_h=bad_G_h), NonFiniteError, "state.G_h"),
+        (dict(step=-1), ParameterError, "state.step"),
+        (dict(step=2.5), ParameterError, "state.step"),
+        (dict(theta_hat=np.zeros((3, 3))), ShapeError, "state.theta_hat"),
+        (dict(G_J=np.zeros((2, 4))), ShapeError, "state.G_J"),
+        (dict(eta_J=np.zeros(3)), ShapeError, "state.eta_J"),
+        (dict(G_h=np.zeros((2, 3))), ShapeError, "state.G_h"),
+        (dict(G_h=np.zeros((2, 2, 3)), eta_h=np.zeros((2, 2))), ShapeError, "2 safety metric"),
+        (dict(eta_h=np.zeros((2, 2))), ShapeError, "state.eta_h"),
+        (dict(eta_J=np.array([1.0, np.inf])), NonFiniteError, "state.eta_J"),
+        (dict(initialized="yes"), ParameterError, "initialized"),
+        (dict(pending=np.ones(3, dtype=bool)), ShapeError, "pending"),
+    ]:
+        with pytest.raises(err, match=match):
+            es.set_state(dataclasses.replace(good, **change))
+        _state_equal(es.get_state(), good)
+    with pytest.raises(ParameterError, match="ESState"):
+        es.set_state({"step": 0})
+    two = dataclasses.replace(good, G_h=np.zeros((2, 2, 3)), eta_h=np.zeros((2, 2)))
+    with pytest.raises(ParameterError, match="QPFilter"):  # m not fixed yet: the filter decides
+        SafeES(ESParams(**KW), np.zeros((2, 3))).set_state(two)
+    es.set_state(good)
+    _state_equal(es.get_state(), good)
+
+
+def _batch_run(es, steps, poison):
+    """Run a 3-episode batch; ``poison(i)`` gives the episodes whose J is NaN at step i.
+    Returns each step's StepInfo and the state before it."""
+    infos, states = [], []
+    for i in range(steps):
+        thb = es.ask()
+        J = np.array([J_test(t) for t in thb])
+        h = np.array([h_test(t) for t in thb])
+        J[list(poison(i))] = np.nan
+        states.append(es.get_state())
+        infos.append(es.tell(J, h))
+    return infos, states
+
+
+@pytest.mark.parametrize("first", [False, True], ids=["mid-run", "at the first tell"])
+def test_nonfinite_episode_is_held_and_the_others_go_on(first):
+    """Issue 10, item 4: a NaN from episode 1 holds that episode (θ̂ and its estimators
+    frozen, the measurement unused); episodes 0 and 2 are exactly as if alone."""
+    p = ESParams(**KW, warmup_steps=10)
+    starts = np.array([[0.1, 0.2, 0.3], [0.5, -0.2, 0.0], [-0.3, 0.1, 0.4]])
+    bad = range(40) if first else range(200, 240)
+    es = SafeES(p, starts)
+    infos, states = _batch_run(es, 400, lambda i: [1] if i in bad else [])
+    for b in (0, 2):
+        alone = SafeES(p, starts[b])
+        _run(alone, 400)
+        np.testing.assert_array_equal(es.theta_hat[b], alone.theta_hat)
+        np.testing.assert_array_equal(es.G_h[b], alone.G_h)
+    held = np.array([info.nonfinite for info in infos])
+    assert held[:, 1].tolist() == [i in bad for i in range(400)]
+    assert not held[:, [0, 2]].any()
+    # while held, episode 1 did not move: its state after the bad steps is the one before
+    before, after = states[bad[0]], states[bad[-1] + 1]
+    for name in ("theta_hat", "G_J", "G_h"):
+        np.testing.assert_array_equal(getattr(after, name)[1], getattr(before, name)[1])
+    assert not np.any([infos[i].correction[1] for i in bad])
+    if first:  # its estimators start at its first finite measurement, as a late start
+        assert after.pending.tolist() == [False, True, False] and after.eta_J[1] == 0.0
+        assert states[bad[-1] + 2].pending is None
+        k = bad[-1] + 1  # η_J ← J_k, and the Euler step keeps it: η_J + dt·ω_f·(J_k − η_J)
+        th = after.theta_hat[1] + KW["a"] * np.sin(np.array(KW["omegas"]) * k * KW["dt"])
+        # 1e-12: the kernel's sin and numpy's may differ in the last bit
+        assert states[k + 1].eta_J[1] == pytest.approx(J_test(th), rel=1e-12)
+    else:
+        assert after.pending is None and after.eta_J[1] == before.eta_J[1]
+    assert np.isfinite(es.theta_hat).all() and np.isfinite(es.G_J).all()
+    assert np.any(es.theta_hat[1] != starts[1])  # and it went on afterwards
+
+
+def test_held_state_round_trips_and_classical_holds_too():
+    p = ESParams(**KW, warmup_steps=10)
+    es = SafeES(p, np.zeros((3, 3)))
+    _batch_run(es, 5, lambda i: [2])
+    assert es.get_state().pending.tolist() == [False, False, True]
+    copy = SafeES(p, np.zeros((3, 3)))
+    copy.set_state(es.get_state())
+    _batch_run(es, 5, lambda i: [])
+    _batch_run(copy, 5, lambda i: [])
+    _state_equal(es.get_state(), copy.get_state())
+    cl = ClassicalES(p, np.zeros((3, 3)))
+    infos = []
+    for _ in range(30):
+        thb = cl.ask()
+        J = np.array([J_test(t) for t in thb])
+        J[0] = np.inf
+        infos.append(cl.tell(J))
+    assert all(info.nonfinite.tolist() == [True, False, False] for info in infos)
+    np.testing.assert_array_equal(cl.theta_hat[0], 0.0)
+    assert np.isfinite(cl.G_J).all() and np.any(cl.theta_hat[1] != 0.0)
+    with pytest.raises(NonFiniteError):
+        ClassicalES(p, np.zeros((3, 3)), on_nonfinite="stop").tell(np.array([1, np.nan, 1]))
 
 
 def test_closed_form_rejects_several_constraints():

@@ -34,6 +34,20 @@ With m safety metrics, G_h has one row and η_h one entry per metric
 (QP filters only). B episodes (θ̂₀ of shape (B, n)) advance together with the
 same dither; each has its own state.
 
+Bad measurements
+----------------
+A ``tell`` that raises (wrong shape, a non-numeric value, a filter error) leaves the
+controller exactly as it was. A NaN or inf J or h:
+
+* one episode (θ̂₀ of shape (n,)): :class:`~cbf_tune.errors.NonFiniteError`;
+* a batch, ``on_nonfinite="hold"`` (default): that episode is **held** for this step:
+  its θ̂, G_J, η_J, G_h, η_h stay as they were and its measurement is not used, while
+  the other episodes take their Euler step; ``StepInfo.nonfinite`` marks it (its
+  correction is reported as 0). An episode held at its first tell starts its
+  estimators (η ← its measurement, G = 0) at its first finite measurement.
+* a batch, ``on_nonfinite="stop"``: :class:`~cbf_tune.errors.NonFiniteError` and no
+  episode moves (the behaviour of one episode).
+
 Implementation: the step is one CasADi SX function evaluated through
 zero-copy buffers (:mod:`cbf_tune.core.kernel`); a QP filter's correction is
 computed outside it and passed in.
@@ -43,68 +57,26 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ..errors import ParameterError, ShapeError
-from ..filters.base import FilterResult, FilterStatus, SafetyFilter
+from ..filters.base import FilterStatus, SafetyFilter
 from ..filters.closed_form import ClosedFormFilter
-from ..validation import as_float_array, finite_array, integer, require_finite
+from ..validation import finite_array, integer, require_finite
 from .kernel import StepKernel
 from .params import ESParams
+from .state import KEEP as _KEEP
+from .state import ESState, StepInfo, check_state
+from .state import measurement as _measurement
 
 __all__ = ["ClassicalES", "ESState", "SafeES", "StepInfo"]
 
 log = logging.getLogger(__name__)
 
 
-@dataclass(slots=True)
-class StepInfo:
-    """What :meth:`SafeES.tell` did at one step.
-
-    Attributes
-    ----------
-    step : int
-        Index i of the step just completed.
-    t : float
-        t_i = i·dt [s].
-    adapting : bool
-        k > 0 at this step (False during warm-up).
-    correction : ndarray, shape (n,) or (B, n)
-        Filter correction v applied (zeros when not adapting or for Classical ES).
-    safety_active : ndarray of bool, shape () or (B,)
-        The filter changed the nominal step.
-    status : ndarray of int8, shape () or (B,)
-        :class:`~cbf_tune.filters.FilterStatus` per episode.
-    filter_result : FilterResult or None
-        The filter's full output (slack, iterations, solver).
-    """
-
-    step: int
-    t: float
-    adapting: bool
-    correction: np.ndarray
-    safety_active: np.ndarray
-    status: np.ndarray
-    filter_result: FilterResult | None = None
-
-
-@dataclass(frozen=True)
-class ESState:
-    """A copy of a controller's state (always batched shapes) to save or restore."""
-
-    step: int
-    theta_hat: np.ndarray  # (B, n)
-    G_J: np.ndarray  # (B, n)
-    eta_J: np.ndarray  # (B,)
-    G_h: np.ndarray  # (B, m, n)
-    eta_h: np.ndarray  # (B, m)
-    initialized: bool
-
-
-_KEEP = "The state is unchanged; skip or repeat this measurement."
+_ON_NONFINITE = ("hold", "stop")
 
 
 def _n_rows(h: np.ndarray | float) -> int:
@@ -116,7 +88,19 @@ class _ESBase:
 
     _mode = "closed"
 
-    def __init__(self, params: ESParams, theta0: Any, *, n_constraints: int | None = None) -> None:
+    def __init__(
+        self,
+        params: ESParams,
+        theta0: Any,
+        *,
+        n_constraints: int | None = None,
+        on_nonfinite: str = "hold",
+    ) -> None:
+        if on_nonfinite not in _ON_NONFINITE:
+            raise ParameterError(
+                f"on_nonfinite must be 'hold' (hold an episode whose J or h is NaN/inf, the "
+                f"others go on) or 'stop' (raise, nothing moves), got {on_nonfinite!r}"
+            )
         if not isinstance(params, ESParams):
             raise TypeError(
                 f"params must be an ESParams, got {type(params).__name__}; build one with "
@@ -150,6 +134,10 @@ class _ESBase:
         self._zeros_v.flags.writeable = False
         self._off = np.zeros(self.B, dtype=bool)
         self._off.flags.writeable = False
+        self.on_nonfinite = on_nonfinite
+        # hold bad episodes (batches only: one episode has nothing to go on without it)
+        self._hold = self._batched and on_nonfinite == "hold"
+        self._pending: np.ndarray | None = None  # (B,) estimators not started yet
 
     # ------------------------------------------------------------- the kernel
     def _kernel_m(self, m: int) -> int:
@@ -249,7 +237,7 @@ class _ESBase:
             if not math.isfinite(J):
                 require_finite("J", np.asarray(J, dtype=float), hint=_KEEP)
             return float(J)
-        arr = np.asarray(J, dtype=np.float64)
+        arr = _measurement("J", J)
         if self._batched:
             if arr.shape != (self.B,):
                 raise ShapeError(
@@ -258,7 +246,7 @@ class _ESBase:
         elif arr.size != 1:
             raise ShapeError(f"J must be a scalar for one episode, got shape {arr.shape}")
         arr = arr.reshape(self.B)
-        if not np.isfinite(arr).all():
+        if not self._hold and not np.isfinite(arr).all():
             require_finite("J", arr, hint=_KEEP)
         return arr
 
@@ -272,7 +260,7 @@ class _ESBase:
             if not math.isfinite(h):
                 require_finite("h", np.asarray(h, dtype=float), hint=_KEEP)
             return float(h)
-        arr = as_float_array("h", h)
+        arr = _measurement("h", h)
         B = self.B
         if self._batched:
             if arr.shape == (B,):
@@ -292,9 +280,90 @@ class _ESBase:
         if self._m is not None and m != self._m:
             raise ShapeError(f"h has {m} safety metric(s) but this controller has {self._m}")
         arr = arr.reshape(B, m)
-        if not np.isfinite(arr).all():
+        if not self._hold and not np.isfinite(arr).all():
             require_finite("h", arr, hint=_KEEP)
         return arr
+
+    def _bad(self, J: np.ndarray, h: np.ndarray | None) -> np.ndarray | None:
+        """(B,) mask of the episodes whose J or h is NaN/inf, or None if there are none."""
+        if np.isfinite(J).all() and (h is None or np.isfinite(h).all()):
+            return None
+        bad = ~np.isfinite(J)
+        if h is not None:
+            bad |= ~np.isfinite(h).all(axis=1)
+        return bad
+
+    def _prepare_held(
+        self, J: np.ndarray, h: np.ndarray | None, bad: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Copies of J, h with finite placeholders in the held rows (restored after the step)."""
+        J = J.copy()
+        J[bad] = 0.0
+        if h is not None:
+            h = h.copy()
+            h[bad] = 0.0
+        return J, h
+
+    def _begin(
+        self, J: np.ndarray | float, h: np.ndarray | float | None, bad: np.ndarray | None
+    ) -> tuple[StepKernel, Any]:
+        """The kernel ready for this step, and how to undo that if the step is rejected.
+
+        Starts the kernel on the first tell; starts the estimators of pending episodes
+        that now have a finite measurement (η ← J_i, h_i).
+        """
+        kern = self._kernel
+        if kern is None:
+            undo = ("new", self._m)
+            kern = self._start(J, h)
+            if bad is not None:
+                self._pending = bad.copy()
+            return kern, undo
+        pend = self._pending
+        if pend is None:
+            return kern, None
+        start = pend if bad is None else pend & ~bad
+        undo = ("rows", start, kern.eta_J[start].copy(), None)
+        kern.eta_J[start] = J[start]
+        if h is not None and kern.m:
+            undo = ("rows", start, undo[2], kern.eta_h[start].copy())
+            kern.eta_h[start] = h[start]
+        return kern, undo
+
+    def _undo(self, undo: Any) -> None:
+        """Put back what :meth:`_begin` changed (a rejected tell leaves no trace)."""
+        if undo is None:
+            return
+        if undo[0] == "new":
+            self._kernel, self._m, self._pending = None, undo[1], None
+            return
+        _, start, eta_J, eta_h = undo
+        kern = self._kernel
+        kern.eta_J[start] = eta_J
+        if eta_h is not None:
+            kern.eta_h[start] = eta_h
+
+    def _advance(self, kern: StepKernel, t: float, k: float, bad: np.ndarray | None) -> None:
+        """The Euler step; held episodes (``bad``) keep their state."""
+        i = self._i
+        t_next = (i + 1) * self.params.dt
+        if bad is None:
+            kern.step(t, t_next, k)
+            self._i = i + 1
+            self._pending = None  # every episode has a finite measurement: all started
+            return
+        x_old = kern.x[bad]
+        kern.step(t, t_next, k)
+        kern.x[bad] = x_old
+        kern.theta[bad] = x_old[:, : self.n] + self._a * np.sin(self._w * t_next)
+        kern.v_used[bad] = 0.0
+        kern.active[bad] = 0.0
+        if self._pending is not None:
+            self._pending = self._pending & bad
+            if not self._pending.any():
+                self._pending = None
+        self._i = i + 1
+        log.debug("step %d: held episode(s) %s (J or h NaN/inf)", i, np.flatnonzero(bad))
 
     def _start(self, J: np.ndarray | float, h: np.ndarray | float | None) -> StepKernel:
         """Build the kernel on the first tell: η_J ← J_0, η_h ← h_0, G_J = G_h = 0."""
@@ -335,20 +404,24 @@ class _ESBase:
             G_h=k.G_h.copy() if has_h else np.zeros((self.B, m, self.n)),
             eta_h=k.eta_h.copy() if has_h else np.zeros((self.B, m)),
             initialized=True,
+            pending=None if self._pending is None else self._pending.copy(),
         )
 
     def set_state(self, state: ESState) -> None:
-        """Restore a state from :meth:`get_state` (shapes must match)."""
-        if state.theta_hat.shape != (self.B, self.n):
-            raise ShapeError(
-                f"state has theta_hat {state.theta_hat.shape}, controller ({self.B}, {self.n})"
-            )
+        """Restore a state from :meth:`get_state`.
+
+        Every field is checked first (an :class:`ESState`; step an integer >= 0; the
+        arrays finite and of this controller's shapes; m consistent with the
+        controller's), so a bad state raises and leaves the controller unchanged.
+        """
+        m = check_state(state, self.B, self.n)
+        self._check_m(m)
         self._i = int(state.step)
         if not state.initialized:
             self._kernel = None
-            self._theta0 = state.theta_hat.copy()
+            self._pending = None
+            self._theta0 = np.array(state.theta_hat, dtype=float)
             return
-        m = state.G_h.shape[1]
         if self._m is None:
             self._m = m
         kern = self._make_kernel(m)
@@ -360,6 +433,13 @@ class _ESBase:
             kern.eta_h[:] = state.eta_h
         kern.theta[:] = state.theta_hat + self._a * np.sin(self._w * (self._i * self.params.dt))
         self._kernel = kern
+        pend = None if state.pending is None else np.array(state.pending, dtype=bool)
+        self._pending = pend if pend is not None and pend.any() else None
+
+    def _check_m(self, m: int) -> None:
+        """A restored state's number of safety metrics must suit this controller."""
+        if self._m is not None and m != self._m:
+            raise ShapeError(f"state has {m} safety metric(s) but this controller has {self._m}")
 
 
 class SafeES(_ESBase):
@@ -378,6 +458,9 @@ class SafeES(_ESBase):
         constraints, bounds or rate limits.
     n_constraints : int, optional
         m, the number of safety metrics (default: fixed by the first ``tell``).
+    on_nonfinite : {"hold", "stop"}
+        A batch's episode whose J or h is NaN/inf: hold it, the others go on
+        (default), or raise and move none (module docstring, "Bad measurements").
 
     Examples
     --------
@@ -394,8 +477,9 @@ class SafeES(_ESBase):
         *,
         safety_filter: SafetyFilter | None = None,
         n_constraints: int | None = None,
+        on_nonfinite: str = "hold",
     ) -> None:
-        super().__init__(params, theta0, n_constraints=n_constraints)
+        super().__init__(params, theta0, n_constraints=n_constraints, on_nonfinite=on_nonfinite)
         if safety_filter is None:
             safety_filter = ClosedFormFilter()
         if not isinstance(safety_filter, SafetyFilter):
@@ -413,6 +497,14 @@ class SafeES(_ESBase):
         self._mode = "closed" if isinstance(safety_filter, ClosedFormFilter) else "external"
         safety_filter.reset()
 
+    def _check_m(self, m: int) -> None:
+        super()._check_m(m)
+        if m > 1 and not self.safety_filter.supports_multiple_constraints:
+            raise ParameterError(
+                f"state has {m} safety metrics but {type(self.safety_filter).__name__} "
+                f"handles one; use QPFilter"
+            )
+
     def tell(self, J: Any, h: Any) -> StepInfo:
         """Advance one Euler step with the measurements at θ_i = :meth:`ask`.
 
@@ -426,48 +518,68 @@ class SafeES(_ESBase):
         Raises
         ------
         ShapeError, NonFiniteError
-            Wrong shape or NaN/inf; the state is left untouched.
+            Wrong shape, not numeric, or NaN/inf (one episode, or ``on_nonfinite =
+            "stop"``); the state is left untouched, as it is when the filter raises.
         """
         Jv = self._check_J(J)
         hv = self._check_h(h)
-        kern = self._kernel
-        if kern is None:
-            if _n_rows(hv) > 1 and not self.safety_filter.supports_multiple_constraints:
+        bad = self._bad(Jv, hv) if self._hold else None
+        if bad is not None:
+            Jv, hv = self._prepare_held(Jv, hv, bad)
+        if self._kernel is None and _n_rows(hv) > 1:
+            if not self.safety_filter.supports_multiple_constraints:
                 raise ParameterError(
                     f"h has {_n_rows(hv)} safety metrics but {type(self.safety_filter).__name__} "
                     f"handles one; use QPFilter"
                 )
-            kern = self._start(Jv, hv)
         p = self.params
         i = self._i
         t = i * p.dt
         k = self._k_now()
+        kern, undo = self._kernel, None
+        if kern is None or self._pending is not None:
+            kern, undo = self._begin(Jv, hv, bad)
         res = None
         if k > 0.0 and self._mode == "external":
             gain = p.dt * k * p.omega_f
             th = kern.theta_hat if self.safety_filter.uses_theta else None
-            res = self.safety_filter.solve(
-                kern.G_J, kern.G_h, kern.eta_h, p.c, m_plus=self._m_plus, theta_hat=th, gain=gain
-            )
-            kern.v[:] = res.v
+            try:
+                res = self.safety_filter.solve(
+                    kern.G_J, kern.G_h, kern.eta_h, p.c, m_plus=self._m_plus, theta_hat=th,
+                    gain=gain,
+                )  # fmt: skip
+                kern.v[:] = res.v
+            except BaseException:
+                self._undo(undo)
+                raise
         kern.set_measurement(Jv, hv)
-        kern.step(t, (i + 1) * p.dt, k)
-        self._i = i + 1
+        if bad is None:  # the all-finite path, inlined
+            kern.step(t, (i + 1) * p.dt, k)
+            self._i = i + 1
+            self._pending = None
+        else:
+            self._advance(kern, t, k, bad)
+        held = self._off if bad is None else bad
         if k == 0.0:
-            return self._info(i, t, False, self._zeros_v, self._off, self._no_status, None)
+            return self._info(i, t, False, self._zeros_v, self._off, self._no_status, None, held)
         if res is None:  # closed form inside the kernel
             status = self.safety_filter._ok_status(self.B)  # type: ignore[attr-defined]
             if not self._batched:
                 return StepInfo(
-                    i, t, True, kern.v_used[0].copy(), bool(kern.active[0] > 0), status[0], None
-                )
-            return StepInfo(i, t, True, kern.v_used.copy(), kern.active > 0, status, None)
-        return self._info(i, t, True, res.v, res.active, res.status, res)
+                    i, t, True, kern.v_used[0].copy(), bool(kern.active[0] > 0), status[0], None,
+                    False,
+                )  # fmt: skip
+            return StepInfo(i, t, True, kern.v_used.copy(), kern.active > 0, status, None, held)
+        v, active = res.v, res.active
+        if bad is not None:  # a held episode's correction was not applied
+            v, active = v.copy(), active.copy()
+            v[bad], active[bad] = 0.0, False
+        return self._info(i, t, True, v, active, res.status, res, held)
 
-    def _info(self, i, t, adapting, v, active, status, res) -> StepInfo:
+    def _info(self, i, t, adapting, v, active, status, res, held) -> StepInfo:
         if self._batched:
-            return StepInfo(i, t, adapting, v, active, status, res)
-        return StepInfo(i, t, adapting, v[0], active[0], status[0], res)
+            return StepInfo(i, t, adapting, v, active, status, res, held)
+        return StepInfo(i, t, adapting, v[0], active[0], status[0], res, False)
 
 
 class ClassicalES(_ESBase):
@@ -482,8 +594,8 @@ class ClassicalES(_ESBase):
 
     _mode = "classical"
 
-    def __init__(self, params: ESParams, theta0: Any) -> None:
-        super().__init__(params, theta0)
+    def __init__(self, params: ESParams, theta0: Any, *, on_nonfinite: str = "hold") -> None:
+        super().__init__(params, theta0, on_nonfinite=on_nonfinite)
         self.penalty = params.penalty
 
     def _kernel_m(self, m: int) -> int:
@@ -492,6 +604,7 @@ class ClassicalES(_ESBase):
     def tell(self, J: Any, h: Any = None) -> StepInfo:
         """Advance one Euler step with J (and h when a penalty is set) measured at θ_i."""
         Jv = self._check_J(J)
+        hv = None
         if self.penalty > 0:
             if h is None:
                 raise ParameterError(
@@ -499,18 +612,24 @@ class ClassicalES(_ESBase):
                     f"call tell(J, h)"
                 )
             hv = self._check_h(h)
+        elif h is not None:
+            hv = self._check_h(h)  # validated, then ignored (Classical ES has no safety term)
+        bad = self._bad(Jv, hv) if self._hold else None  # batched: J, h are arrays
+        if bad is not None:
+            Jv, hv = self._prepare_held(Jv, hv, bad)
+        if self.penalty > 0:
             self._m = _n_rows(hv)
             Jv = Jv - self.penalty * (hv if isinstance(hv, float) else hv.sum(axis=1))
-        elif h is not None:
-            self._check_h(h)  # validated, then ignored (Classical ES has no safety term)
-        kern = self._kernel or self._start(Jv, None)
         p = self.params
         i = self._i
         t = i * p.dt
         k = self._k_now()
+        kern = self._kernel
+        if kern is None or self._pending is not None:
+            kern, _ = self._begin(Jv, None, bad)
         kern.set_measurement(Jv, None)
-        kern.step(t, (i + 1) * p.dt, k)
-        self._i = i + 1
+        self._advance(kern, t, k, bad)
         if self._batched:
-            return StepInfo(i, t, k > 0.0, self._zeros_v, self._off, self._no_status, None)
+            held = self._off if bad is None else bad
+            return StepInfo(i, t, k > 0.0, self._zeros_v, self._off, self._no_status, None, held)
         return StepInfo(i, t, k > 0.0, self._zeros_v[0], self._off[0], self._no_status[0], None)
