@@ -9,19 +9,19 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import shutil
+import os
 import sys
 import tempfile
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from .._version import __version__
 from ..comparisons.cli import add_reproduce_command
 from ..epics.cli import add_epics_commands
-from ..errors import CBFTuneError, ConfigError
-from ..validation import parse_pairs
+from ..errors import CBFTuneError, ConfigError, RecordError
+from ..validation import integer, number, parse_pairs
 
 log = logging.getLogger("cbf_tune.cli")
 
@@ -50,16 +50,31 @@ def cmd_plants(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _table(base: Mapping[str, Any], key: str, pairs: list[str] | None, flag: str) -> Any:
+    """A config file's table ``key`` updated with ``--flag KEY=VALUE`` pairs."""
+    table = base.get(key, {})
+    if not isinstance(table, Mapping):
+        raise ConfigError(
+            f"{key} in the config file must be a table ([{key}] with KEY = VALUE lines), "
+            f"got {table!r:.60}"
+        )
+    return {**table, **parse_pairs(pairs, flag)}
+
+
+def _read_toml(path: str) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read config {path}: {exc}") from exc
+
+
 def _config_from_args(args: argparse.Namespace):
     from ..runs.runner import RunConfig
 
     base: dict[str, Any] = {}
     if args.config:
-        try:
-            with open(args.config, "rb") as f:
-                base = tomllib.load(f)
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError(f"cannot read config {args.config}: {exc}") from exc
+        base = _read_toml(args.config)
         base.pop("out", None)
     if args.plant is not None:
         base["plant"] = args.plant
@@ -74,6 +89,7 @@ def _config_from_args(args: argparse.Namespace):
         "spread",
         "goal",
         "h_floor",
+        "on_nonfinite",
     ):
         val = getattr(args, key, None)
         if val is not None:
@@ -82,65 +98,105 @@ def _config_from_args(args: argparse.Namespace):
         base["respect_bounds"] = True
     if args.no_exact:
         base["record_exact"] = False
-    params = dict(base.get("params", {}))
-    params.update(parse_pairs(args.set, "--set"))
-    base["params"] = params
-    popts = dict(base.get("plant_options", {}))
-    popts.update(parse_pairs(args.option, "--option"))
-    base["plant_options"] = popts
-    fopts = dict(base.get("filter_options", {}))
-    fopts.update(parse_pairs(args.filter_option, "--filter-option"))
-    base["filter_options"] = fopts
+    base["params"] = _table(base, "params", args.set, "--set")
+    base["plant_options"] = _table(base, "plant_options", args.option, "--option")
+    base["filter_options"] = _table(base, "filter_options", args.filter_option, "--filter-option")
     if "plant" not in base:
         raise ConfigError("name a plant (cbf-tune run PLANT) or set plant in the config file")
     return RunConfig.from_mapping(base)
 
 
+#: The files ``cbf-tune run`` writes into its ``--out`` directory.
+RUN_FILES = ("record.nc", "run.png", "run.pdf", "summary.txt", "config.json")
+
+
+def _writable_dir(path: Path, what: str) -> None:
+    """Create ``path`` (a directory) if needed and check a file can be written in it."""
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{what} {path} is a file, not a directory; choose a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"cannot write into {what} {path}: {exc}") from exc
+
+
+def prepare_out(out: Path, *, overwrite: bool) -> None:
+    """Check ``--out`` before the run: a writable directory, holding no earlier record
+    unless ``overwrite``. Removes the ``*.part`` files a run killed while saving left."""
+    if out.is_dir():
+        earlier = [f for f in RUN_FILES if (out / f).exists()]
+        if earlier and not overwrite:
+            raise ConfigError(
+                f"--out {out} already holds a run ({', '.join(earlier)}); choose a new "
+                f"directory, or pass --overwrite to replace it"
+            )
+    _writable_dir(out, "--out")
+    for f in RUN_FILES:
+        (out / (f + ".part")).unlink(missing_ok=True)
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write a text file atomically (``NAME.part``, then renamed)."""
+    tmp = path.with_name(path.name + ".part")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise RecordError(f"cannot write {path}: {exc}") from exc
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from ..runs import figures
     from ..runs.runner import build, tune
+    from ..runs.signals import SignalGuard
 
     config = _config_from_args(args)
     plant, ctrl, steps = build(config)  # validates everything before a file is touched
     out = Path(args.out)
-    result = tune(
-        plant,
-        ctrl,
-        steps,
-        record_exact=config.record_exact,
-        goal=config.goal,
-        h_floor=config.h_floor,
-        progress=False if args.quiet else None,
-        config=config.to_dict(),
-    )
-    summary = result.summary(plant, optimum=plant.has_exact and result.n_episodes <= 10)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        result.save(tmp / "record.nc")
-        fig = figures.plot_run(result)
-        figures.save(fig, tmp / "run")
-        (tmp / "summary.txt").write_text(str(summary) + "\n", encoding="utf-8")
-        (tmp / "config.json").write_text(
-            json.dumps(config.to_dict(), indent=2) + "\n", encoding="utf-8"
+    prepare_out(out, overwrite=args.overwrite)
+    # signals that arrive after the run (while the record is written) wait for the save
+    with SignalGuard(armed=False) as guard:
+        result = tune(
+            plant,
+            ctrl,
+            steps,
+            record_exact=config.record_exact,
+            goal=config.goal,
+            h_floor=config.h_floor,
+            progress=False if args.quiet else None,
+            config=config.to_dict(),
         )
-        out.mkdir(parents=True, exist_ok=True)
-        for f in tmp.iterdir():
-            f.replace(out / f.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        summary = result.summary(plant, optimum=plant.has_exact and result.n_episodes <= 10)
+        result.save(out / "record.nc")
+        _write_text(out / "summary.txt", str(summary) + "\n")
+        _write_text(out / "config.json", json.dumps(result.config, indent=2) + "\n")
+        figures.save(figures.plot_run(result), out / "run")
     print(summary)
-    print(f"wrote {out / 'record.nc'}, {out / 'run.png'}, {out / 'run.pdf'}, {out / 'summary.txt'}")
-    return EXIT_RUN_ERROR if result.error else EXIT_OK
+    print(f"wrote {', '.join(str(out / f) for f in RUN_FILES)}")
+    signame = result.meta.get("signal")
+    if signame is not None or guard.received is not None:
+        import signal
+
+        signum = guard.received or int(signal.Signals[signame])
+        print(f"cbf-tune run: {result.stop_reason}; the completed steps are saved", file=sys.stderr)
+        return 128 + signum
+    if result.error:
+        print(f"cbf-tune run: error: {result.error}", file=sys.stderr)
+        return EXIT_RUN_ERROR
+    return EXIT_OK
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from ..runs import figures
     from ..runs.records import load_record
 
+    out = Path(args.out) if args.out else Path(args.record).with_suffix("")
+    _writable_dir(out.parent, "the folder of --out")
     res = load_record(args.record)
     fig = figures.plot_run(res)
-    out = Path(args.out) if args.out else Path(args.record).with_suffix("")
     files = figures.save(fig, out)
     print("wrote " + ", ".join(str(f) for f in files))
     return EXIT_OK
@@ -152,6 +208,12 @@ def cmd_teach(args: argparse.Namespace) -> int:
     from ..runs.runner import RunConfig, run
 
     plant = make_plant(args.plant)
+    if plant.n != 2:
+        raise ConfigError(
+            f"teach draws a 2-knob plant; {plant.name!r} has {plant.n} knobs. Choose "
+            f"quadratic, nonconvex or two_constraints"
+        )
+    _writable_dir(Path(args.out).parent, "the folder of --out")
     results = {}
     params = parse_pairs(args.set, "--set")
     for algo, label in (("safe", "Safe ES"), ("classical", "Classical ES")):
@@ -180,6 +242,10 @@ def cmd_crosscheck(args: argparse.Namespace) -> int:
 
     from ..filters import cross_check, random_states
 
+    states = integer("--states", args.states, minimum=1, error=ConfigError)
+    n = integer("--n", args.n, minimum=1, error=ConfigError)
+    c = number("--c", args.c, positive=True, fix="c is the CBF rate > 0", error=ConfigError)
+    m_plus = number("--m-plus", args.m_plus, positive=True, error=ConfigError)
     if args.record:
         from ..runs.records import load_record
 
@@ -193,16 +259,15 @@ def cmd_crosscheck(args: argparse.Namespace) -> int:
         G_J = res.G_J[evaluated]
         G_h = res.G_h[evaluated][:, 0, :]
         eta = res.eta_h[evaluated][:, 0]
-        if G_J.shape[0] > args.states:
-            pick = np.random.default_rng(args.seed).choice(G_J.shape[0], args.states, replace=False)
+        if G_J.shape[0] > states:
+            pick = np.random.default_rng(args.seed).choice(G_J.shape[0], states, replace=False)
             G_J, G_h, eta = G_J[pick], G_h[pick], eta[pick]
         es = res.meta.get("es_params", {})
-        c, m_plus = float(es.get("c", args.c)), float(es.get("m_plus", args.m_plus))
+        c, m_plus = float(es.get("c", c)), float(es.get("m_plus", m_plus))
         print(f"{G_J.shape[0]} states visited by {args.record} (after warm-up), c = {c:g}")
         rep = cross_check(G_J, G_h, eta, c=c, m_plus=m_plus)
     else:
-        states = random_states(args.n, args.states, rng=args.seed)
-        rep = cross_check(*states, c=args.c, m_plus=args.m_plus)
+        rep = cross_check(*random_states(n, states, rng=args.seed), c=c, m_plus=m_plus)
     print(rep)
     return EXIT_OK
 
@@ -230,8 +295,11 @@ RUN_EXAMPLES = """examples:
 
 defaults: the paper's parameters for that plant (cbf-tune plants lists them); --set overrides
 one ES parameter (dt, a, k, omega_f, omegas, c, m_plus, warmup_steps, penalty).
-writes DIR/record.nc (NetCDF), DIR/run.png and run.pdf, DIR/summary.txt, DIR/config.json.
-exit status: 0 done, 1 the run stopped on an error (its record is still written), 2 bad usage."""
+writes DIR/record.nc (NetCDF), DIR/run.png and run.pdf, DIR/summary.txt, DIR/config.json;
+DIR is checked before the run, and a DIR holding an earlier run needs --overwrite.
+exit status: 0 done; 1 the run stopped on an error (the completed steps are written);
+2 bad usage (nothing is run or written); 130 / 143 interrupted by SIGINT / SIGTERM (the
+completed steps are written, config.json has steps = the completed steps)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -311,8 +379,18 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument(
         "--no-exact", action="store_true", help="do not record the model's exact gradients"
     )
+    sp.add_argument(
+        "--on-nonfinite",
+        dest="on_nonfinite",
+        choices=["hold", "stop"],
+        help="an episode of a batch measures NaN/inf: hold it, the others go on (default), "
+        "or stop the run",
+    )
     sp.add_argument("--config", help="TOML file with the run options (flags override it)")
     sp.add_argument("--out", default="runs/latest", help="output directory")
+    sp.add_argument(
+        "--overwrite", action="store_true", help="replace an earlier run in the --out directory"
+    )
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_run)
 
@@ -381,10 +459,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CBFTuneError as exc:
         print(f"cbf-tune {args.command}: error: {exc}", file=sys.stderr)
         usage = (ConfigError, ValueError, TypeError, LookupError, ImportError)
+        if isinstance(exc, RecordError) and args.command in _READS_RECORDS:
+            return EXIT_USAGE  # the record given on the command line cannot be read
         return EXIT_USAGE if isinstance(exc, usage) else EXIT_RUN_ERROR
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug: one line here, the traceback with -vv
+        log.debug("traceback", exc_info=True)
+        print(
+            f"cbf-tune {args.command}: internal error: {type(exc).__name__}: {exc} (this is a "
+            f"bug in cbf_tune or in a plant; run with -vv for the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_RUN_ERROR
+
+
+#: Commands whose RecordError means the record named on the command line is unreadable.
+_READS_RECORDS = ("plot", "crosscheck")
 
 
 if __name__ == "__main__":  # pragma: no cover

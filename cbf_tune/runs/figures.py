@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import ParameterError, RecordError
+
 __all__ = ["plot_run", "plot_teaching", "save"]
 
 _COLORS = {"safe": "#1f77b4", "classical": "#d62728", "penalty": "#ff7f0e"}
@@ -28,13 +30,23 @@ def _mpl():
 
 
 def save(fig, path: str | os.PathLike, *, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
-    """Save ``fig`` as ``path`` with each suffix in ``formats``; returns the files written."""
+    """Save ``fig`` as ``path`` with each suffix in ``formats``; returns the files written.
+
+    Each file is written atomically (``NAME.part``, then renamed); a file that cannot be
+    written raises :class:`~cbf_tune.errors.RecordError`.
+    """
     base = Path(path)
     base = base.with_suffix("") if base.suffix in (".png", ".pdf", ".svg") else base
     out = []
     for fmt in formats:
         p = base.with_suffix("." + fmt)
-        fig.savefig(p, dpi=150 if fmt == "png" else None, bbox_inches="tight")
+        tmp = p.with_name(p.name + ".part")
+        try:
+            fig.savefig(tmp, format=fmt, dpi=150 if fmt == "png" else None, bbox_inches="tight")
+            os.replace(tmp, p)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise RecordError(f"cannot write figure {p}: {exc}") from exc
         out.append(p)
     return out
 
@@ -190,7 +202,7 @@ def plot_teaching(
 
     plt = _mpl()
     if plant.n != 2:
-        raise ValueError(f"teaching pictures need a 2-knob plant, {plant.name!r} has {plant.n}")
+        raise ParameterError(f"teaching pictures need a 2-knob plant, {plant.name!r} has {plant.n}")
     if lim is None:
         d = plant.default
         pts = [d]

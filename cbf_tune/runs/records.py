@@ -4,9 +4,12 @@ A record holds a run's configuration (enough to replay it), the library and
 dependency versions, and every per-step array of :data:`~cbf_tune.runs.schema.SCHEMA`.
 
 NetCDF (``.nc``, via xarray + h5netcdf)
-    for simulated runs, written once at the end (atomically): a standard
-    self-describing format (ncdump, xarray, netCDF4, MATLAB and most analysis tools
-    read it).
+    for simulated runs, written once at the end (atomically: into ``NAME.part``, then
+    renamed; a process killed while saving leaves at most that visible ``.part`` file,
+    which the next save to the same name replaces): a standard self-describing format
+    (ncdump, xarray, netCDF4, MATLAB and most analysis tools read it). It carries its
+    ``format_version`` and a checksum of its content, both checked on load
+    (:mod:`cbf_tune.runs.integrity`).
 Journal (``.jsonl``, JSON Lines, :mod:`cbf_tune.runs.journal`)
     for runs on a real machine, appended and flushed after every step, readable up to
     the last completed step after any crash.
@@ -30,7 +33,8 @@ import numpy as np
 
 from ..errors import RecordError
 from ..filters.base import FilterStatus
-from .journal import Journal, read_journal
+from .integrity import CHECKSUM_ATTR, check_dataset, content_digest
+from .journal import Journal, journal_arrays, read_journal
 from .schema import FORMAT_VERSION, SCHEMA, SIGNAL_PREFIX, STEP_ARRAYS, _unjson, dumps
 from .summary import EpisodeSummary, RunSummary
 
@@ -50,7 +54,9 @@ class RunResult:
     length B (also for one episode): ``theta (N, B, n)``, ``J (N, B)``,
     ``h (N, B, m)``, ``G_h (N, B, m, n)``, ...; see :data:`cbf_tune.runs.schema.SCHEMA`
     for every variable and its units. ``theta_hat_final (B, n)`` is θ̂ after the
-    last step. Exact-model arrays are None when not recorded.
+    last step. Exact-model arrays are None when not recorded. ``nonfinite (N, B)``
+    marks the steps at which an episode was held for a NaN/inf measurement (all False
+    when read from a version-1 record, which did not have it).
     """
 
     config: dict[str, Any]
@@ -73,9 +79,14 @@ class RunResult:
     h_exact: np.ndarray | None = None
     grad_J: np.ndarray | None = None
     grad_h: np.ndarray | None = None
+    nonfinite: np.ndarray | None = None
     signals: dict[str, np.ndarray] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
     units: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.nonfinite is None:
+            self.nonfinite = np.zeros(np.shape(self.J), dtype=bool)
 
     @property
     def n_steps(self) -> int:
@@ -100,8 +111,13 @@ class RunResult:
         episode's start."""
         N, B = self.J.shape
         hmin_step = self.h.min(axis=2) if self.h.size else np.zeros((N, B))
+        held = np.asarray(self.nonfinite, dtype=bool)
         eps = []
         for b in range(B):
+            # an episode held for a NaN/inf: its start, end and minimum are those of its
+            # finite measurements (the held steps are counted in steps_nonfinite)
+            ok_J = np.flatnonzero(np.isfinite(self.J[:, b]))
+            ok_h = np.flatnonzero(np.isfinite(hmin_step[:, b]))
             dist = None
             if optimum and plant is not None and plant.has_exact and N:
                 try:
@@ -113,15 +129,16 @@ class RunResult:
             eps.append(
                 EpisodeSummary(
                     episode=b,
-                    J_start=float(self.J[0, b]) if N else math.nan,
-                    J_end=float(self.J[-1, b]) if N else math.nan,
-                    h_start=float(hmin_step[0, b]) if N else math.nan,
-                    h_end=float(hmin_step[-1, b]) if N else math.nan,
-                    h_min=float(hmin_step[:, b].min()) if N else math.nan,
+                    J_start=float(self.J[ok_J[0], b]) if ok_J.size else math.nan,
+                    J_end=float(self.J[ok_J[-1], b]) if ok_J.size else math.nan,
+                    h_start=float(hmin_step[ok_h[0], b]) if ok_h.size else math.nan,
+                    h_end=float(hmin_step[ok_h[-1], b]) if ok_h.size else math.nan,
+                    h_min=float(hmin_step[ok_h, b].min()) if ok_h.size else math.nan,
                     steps_unsafe=int((hmin_step[:, b] < 0).sum()),
                     dist_to_optimum=dist,
                     steps_relaxed=int((self.filter_status[:, b] == FilterStatus.RELAXED).sum()),
                     steps_held=int((self.filter_status[:, b] == FilterStatus.HELD).sum()),
+                    steps_nonfinite=int(held[:, b].sum()) if held.size else 0,
                 )
             )
         return RunSummary(
@@ -188,7 +205,9 @@ class RunResult:
             "meta_json": dumps(self.meta),
             "units_json": dumps(self.units),
         }
-        return xr.Dataset(data_vars, coords=coords, attrs=attrs)
+        ds = xr.Dataset(data_vars, coords=coords, attrs=attrs)
+        ds.attrs[CHECKSUM_ATTR] = content_digest(ds)
+        return ds
 
     @classmethod
     def from_xarray(cls, ds) -> RunResult:
@@ -213,9 +232,15 @@ class RunResult:
             **{name: get(name) for name in STEP_ARRAYS},
         )
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write a NetCDF record (atomically: a complete file or none)."""
+    def save(self, path: str | os.PathLike, *, overwrite: bool = True) -> Path:
+        """Write a NetCDF record (atomically: a complete file or none).
+
+        With ``overwrite=False`` an existing file at ``path`` is an error
+        (:class:`~cbf_tune.errors.RecordError`) instead of being replaced.
+        """
         path = Path(path)
+        if not overwrite and path.exists():
+            raise RecordError(f"{path} exists; choose another path or pass overwrite=True")
         tmp = path.with_name(path.name + ".part")
         try:
             self.to_xarray().to_netcdf(tmp, engine="h5netcdf")
@@ -227,51 +252,32 @@ class RunResult:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> RunResult:
-        """Read a NetCDF record written by :meth:`save`."""
+        """Read a NetCDF record written by :meth:`save`, checking its format version, its
+        variables and its checksum (:func:`~cbf_tune.runs.integrity.check_dataset`)."""
         import xarray as xr
 
         try:
             with xr.open_dataset(path, engine="h5netcdf") as ds:
                 ds.load()
-                if ds.attrs.get("format") != "cbf_tune run record":
-                    raise RecordError(f"{path} is not a cbf_tune run record")
+                check_dataset(ds, path)
                 return cls.from_xarray(ds)
-        except (OSError, ValueError, KeyError, ImportError) as exc:
-            raise RecordError(f"cannot read record {path}: {exc}") from exc
+        except RecordError:
+            raise
+        except Exception as exc:  # a damaged file can fail anywhere in HDF5 or the decoders
+            raise RecordError(f"cannot read record {path}: {type(exc).__name__}: {exc}") from exc
 
     @classmethod
     def from_journal(cls, journal: Journal) -> RunResult:
-        """Assemble a result from a machine-run journal (:func:`~.journal.read_journal`)."""
+        """Assemble a result from a machine-run journal (:func:`~.journal.read_journal`).
+
+        Raises :class:`~cbf_tune.errors.RecordError` naming the journal line of any value
+        that is not what the schema says (a string for J, a wrong length, ...).
+        """
         hd = journal.header
         knobs, cons = hd["knob"], hd["constraint"]
-        n, m = len(knobs), len(cons)
+        n = len(knobs)
         steps = journal.steps
-        N = len(steps)
-
-        def stack(name: str) -> np.ndarray:
-            spec = SCHEMA[name]
-            shape = tuple({"knob": n, "constraint": m}[d] for d in spec.dims[1:])
-            dtype = np.dtype(spec.dtype)
-            arr = np.full((N, 1, *shape), np.nan if dtype.kind == "f" else 0, dtype=dtype)
-            for i, s in enumerate(steps):
-                if s.get(name) is not None:
-                    arr[i, 0] = np.asarray(s[name], dtype=dtype).reshape(shape)
-            return arr
-
-        sig_names = hd.get("signals", [])
-        signals = {
-            nm: np.array([[float(s.get("signals", {}).get(nm, np.nan))] for s in steps]).reshape(
-                N, 1
-            )
-            for nm in sig_names
-        }
-        # θ̂ after the last step is in the footer; a journal cut short (no footer) ends
-        # at the θ̂ of its last completed step, or at the start if it has none
-        final = np.asarray(hd.get("theta0", [np.nan] * n), dtype=float)[None]
-        if journal.footer and journal.footer.get("theta_hat_final") is not None:
-            final = np.asarray(journal.footer["theta_hat_final"], dtype=float).reshape(1, n)
-        elif steps and steps[-1].get("theta_hat") is not None:
-            final = np.asarray(steps[-1]["theta_hat"], dtype=float).reshape(1, n)
+        arrays = journal_arrays(journal)
         meta = dict(hd.get("meta", {}))
         meta["events"] = journal.events
         meta["torn_tail"] = journal.torn_tail
@@ -279,13 +285,25 @@ class RunResult:
             meta.update(journal.footer)
         else:
             meta.setdefault("stop_reason", "interrupted (no footer: the run did not finish)")
+        # θ̂ after the last step is in the footer; a journal cut short (no footer) ends
+        # at the θ̂ of its last completed step, or at the start if it has none
+        if journal.footer and journal.footer.get("theta_hat_final") is not None:
+            final = arrays.pop("theta_hat_final")
+        elif steps:
+            final = arrays["theta_hat"][-1]
+        else:
+            final = arrays.pop("theta0", np.full((1, n), np.nan))
+        arrays.pop("theta0", None)
+        arrays.pop("theta_hat_final", None)
+        t = arrays.pop("t")
+        signals = arrays.pop("signals")
         return cls(
             config=hd.get("config", {}),
             knob_names=list(knobs),
             constraint_names=list(cons),
-            t=np.array([s.get("t", np.nan) for s in steps], dtype=float),
-            **{name: stack(name) for name in STEP_ARRAYS if not SCHEMA[name].optional},
-            theta_hat_final=final,
+            t=t,
+            **arrays,
+            theta_hat_final=np.asarray(final, dtype=float).reshape(1, n),
             signals=signals,
             meta=meta,
             units=hd.get("units", {}),

@@ -13,16 +13,25 @@ or, with objects you built yourself::
 A :class:`RunConfig` is everything needed to rebuild the run (plant and its
 options, algorithm, ES parameters, filter and solver, starts, seed), so a
 record made by :func:`run` can be replayed exactly (:func:`replay`).
+
+A run never loses its completed steps: whatever stops it — a cbf_tune error, any
+exception from the plant or the callback, a measurement of the wrong shape, SIGINT or
+SIGTERM (:mod:`cbf_tune.runs.signals`) — :func:`tune` returns the steps done so far with
+``stop_reason`` ``"error"`` or ``"interrupted (SIGTERM)"`` and the cause in
+``meta["error"]``. The config stored in such a record has ``steps`` = the completed
+steps (``meta["steps_requested"]`` keeps what was asked), so it replays exactly.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import logging
 import math
 import os
 import sys
 import time
+import traceback
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -33,13 +42,22 @@ import numpy as np
 from .._version import __version__
 from ..core.es import ClassicalES, SafeES, _ESBase
 from ..core.params import ESParams
-from ..errors import CBFTuneError, ConfigError, ParameterError, RecordError, UnknownNameError
-from ..filters import make_filter
+from ..errors import (
+    CBFTuneError,
+    ConfigError,
+    NonFiniteError,
+    ParameterError,
+    PlantError,
+    RecordError,
+    UnknownNameError,
+)
+from ..filters import ClosedFormFilter, CvxpyFilter, QPFilter, make_filter
 from ..plant_api.base import Plant
 from ..plant_api.registry import make_plant
-from ..validation import integer, reject_unknown
+from ..validation import integer, number, reject_unknown
 from .records import RunResult
 from .schema import SIGNAL_PREFIX, allocate, step_row, versions
+from .signals import RunInterrupted, SignalGuard, signal_name
 
 __all__ = [
     "ALGORITHMS",
@@ -55,6 +73,46 @@ log = logging.getLogger(__name__)
 
 ALGORITHMS = ("safe", "classical", "penalty")
 FILTERS = ("closed-form", "qp", "cvxpy")
+_FILTER_CLASSES = {"closed-form": ClosedFormFilter, "qp": QPFilter, "cvxpy": CvxpyFilter}
+ON_NONFINITE = ("hold", "stop")
+
+
+def _filter_option_names(kind: str) -> list[str]:
+    """The keyword options of a filter's constructor (what ``filter_options`` may hold)."""
+    sig = inspect.signature(_FILTER_CLASSES[kind].__init__)
+    return [
+        name
+        for name, par in sig.parameters.items()
+        if par.kind is inspect.Parameter.KEYWORD_ONLY and name != "solver"
+    ]
+
+
+def _flag(name: str, value: Any) -> bool:
+    """A true boolean (a TOML ``true``/``false``, unquoted); "no" or 1 is refused."""
+    if not isinstance(value, bool | np.bool_):
+        raise ConfigError(
+            f"{name} must be true or false (a boolean, unquoted in TOML), got {value!r}; "
+            f'a string such as "no" or "false" is not a boolean'
+        )
+    return bool(value)
+
+
+def _seed(name: str, value: Any) -> int | None:
+    if value is None:
+        return None
+    return integer(name, value, minimum=0, fix="e.g. seed = 4 (TOML) or --seed 4", error=ConfigError)
+
+
+def _mapping(name: str, value: Any) -> dict[str, Any]:
+    if not isinstance(value, Mapping) or not all(isinstance(k, str) for k in value):
+        raise ConfigError(
+            f"{name} must be a table of KEY = VALUE (a dict with string keys), got {value!r:.80}"
+        )
+    return dict(value)
+
+
+def _optional_number(name: str, value: Any) -> float | None:
+    return None if value is None else number(name, value, error=ConfigError)
 
 
 def default_params(plant: Plant, **overrides: Any) -> ESParams:
@@ -110,6 +168,13 @@ class RunConfig:
         Stop early when every episode has J ≤ goal.
     h_floor : float, optional
         Stop when any measured h falls below this floor (the higher-level shutdown).
+    on_nonfinite : {"hold", "stop"}
+        An episode of a batch measured NaN/inf: hold it, the others go on (default), or
+        stop the run with an error. One episode always stops (a NaN raises).
+
+    Every field is checked at construction (:class:`~cbf_tune.errors.ConfigError`,
+    naming the field and the expected form): names among their choices, counts integers,
+    flags true booleans, numbers finite, tables dicts; unknown keys are refused.
     """
 
     plant: str = "quadratic"
@@ -129,8 +194,11 @@ class RunConfig:
     record_exact: bool = True
     goal: float | None = None
     h_floor: float | None = None
+    on_nonfinite: Literal["hold", "stop"] = "hold"
 
     def __post_init__(self) -> None:
+        if not isinstance(self.plant, str) or not self.plant:
+            raise ConfigError(f"plant must be a plant name (cbf-tune plants), got {self.plant!r}")
         if self.algo not in ALGORITHMS:
             raise UnknownNameError(
                 f"unknown algorithm {self.algo!r}; choose one of {', '.join(ALGORITHMS)}"
@@ -141,12 +209,33 @@ class RunConfig:
             )
         if self.start not in ("default", "random"):
             raise ConfigError(f"start must be 'default' or 'random', got {self.start!r}")
+        if self.on_nonfinite not in ON_NONFINITE:
+            raise ConfigError(f"on_nonfinite must be 'hold' or 'stop', got {self.on_nonfinite!r}")
+        self.plant_options = _mapping("plant_options", self.plant_options)
+        if "seed" in self.plant_options:
+            self.plant_options["seed"] = _seed("plant_options.seed", self.plant_options["seed"])
+        self.params = _mapping("params", self.params)
+        self.filter_options = _mapping("filter_options", self.filter_options)
+        if self.solver is not None and not isinstance(self.solver, str):
+            raise ConfigError(f"solver must be a solver name, got {self.solver!r}")
+        self.respect_bounds = _flag("respect_bounds", self.respect_bounds)
+        self.record_exact = _flag("record_exact", self.record_exact)
         self.episodes = integer("episodes", self.episodes, minimum=1, error=ConfigError)
         if self.steps is not None:
             self.steps = integer("steps", self.steps, minimum=1, error=ConfigError)
-        if not (isinstance(self.spread, (int, float)) and 0 <= self.spread < 1):
+        spread = number("spread", self.spread, nonneg=True, error=ConfigError)
+        if not spread < 1:
             raise ConfigError(f"spread must be a number in [0, 1), got {self.spread!r}")
-        if self.algo == "penalty" and not float(self.params.get("penalty", 0)) > 0:
+        self.seed = _seed("seed", self.seed)
+        self.goal = _optional_number("goal", self.goal)
+        self.h_floor = _optional_number("h_floor", self.h_floor)
+        if self.theta0 is not None:
+            if isinstance(self.theta0, str) or np.ndim(self.theta0) not in (1, 2):
+                raise ConfigError(
+                    f"theta0 must be a list of numbers (one start) or a list of such lists, "
+                    f"got {self.theta0!r:.80}"
+                )
+        if self.algo == "penalty" and not _is_positive(self.params.get("penalty", 0)):
             raise ConfigError(
                 "algo 'penalty' (Classical ES on J − w·h) needs a weight: set params "
                 "penalty=W (CLI: --set penalty=0.07)"
@@ -154,6 +243,13 @@ class RunConfig:
         if self.algo != "safe" and (self.filter != "closed-form" or self.solver):
             raise ConfigError(f"algo {self.algo!r} has no safety filter; drop --filter/--solver")
         reject_unknown("ES parameter", self.params, ESParams.field_names())
+        valid = _filter_option_names(self.filter)
+        if self.respect_bounds:
+            valid = [v for v in valid if v not in ("lower", "upper")]
+        try:
+            reject_unknown(f"{self.filter} filter option", self.filter_options, valid)
+        except CBFTuneError as exc:
+            raise ConfigError(f"{exc} (see cbf_tune.filters for what each filter takes)") from exc
 
     @classmethod
     def field_names(cls) -> list[str]:
@@ -167,6 +263,10 @@ class RunConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def _is_positive(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and value > 0
 
 
 def build(config: RunConfig) -> tuple[Plant, _ESBase, int]:
@@ -191,9 +291,15 @@ def build(config: RunConfig) -> tuple[Plant, _ESBase, int]:
             fopts.setdefault("lower", plant.lower + a)
             fopts.setdefault("upper", plant.upper - a)
         filt = make_filter(config.filter, config.solver, **fopts)
-        ctrl: _ESBase = SafeES(params, theta0, safety_filter=filt, n_constraints=plant.m)
+        ctrl: _ESBase = SafeES(
+            params,
+            theta0,
+            safety_filter=filt,
+            n_constraints=plant.m,
+            on_nonfinite=config.on_nonfinite,
+        )
     else:
-        ctrl = ClassicalES(params, theta0)
+        ctrl = ClassicalES(params, theta0, on_nonfinite=config.on_nonfinite)
     return plant, ctrl, steps
 
 
@@ -201,7 +307,7 @@ def starts(plant: Plant, config: RunConfig) -> np.ndarray:
     """The start(s) θ̂₀ of a config: (n,) for one episode, (B, n) for several."""
     B = config.episodes
     if config.theta0 is not None:
-        th = np.asarray(config.theta0, dtype=float)
+        th = _measured_array("theta0", config.theta0, ConfigError)
         if th.ndim == 1:
             th = np.repeat(th[None], B, axis=0) if B > 1 else th
         elif th.shape[0] != B:
@@ -238,6 +344,40 @@ def _progress(total: int, enabled: bool):
     return prog, task
 
 
+def _measured_array(name: str, value: Any, error: type[CBFTuneError] = PlantError) -> np.ndarray:
+    """``value`` as a float array, refusing None, strings, bools and objects."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise error(f"{name} = {value!r:.80} is not an array of numbers") from exc
+    if arr.dtype.kind not in "fiu":
+        raise error(f"{name} = {value!r:.80} is not a number or an array of numbers")
+    return arr.astype(float)
+
+
+def _measurement(plant: Plant, meas: Any, B: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """J (B,) and h (B, m) of a plant's measurement, or a PlantError naming what is wrong."""
+    where = f"plant {plant.name!r}: measure()"
+    if not (hasattr(meas, "J") and hasattr(meas, "h") and hasattr(meas, "signals")):
+        raise PlantError(
+            f"{where} returned {meas!r:.80}, not a Measurement (with J, h and signals)"
+        )
+    J = _measured_array(f"{where}.J", meas.J)
+    h = _measured_array(f"{where}.h", meas.h)
+    if J.size != B or h.size != B * m:
+        raise PlantError(
+            f"{where} returned J of shape {J.shape} and h of shape {h.shape}; expected "
+            f"{B} value(s) of J and {B}×{m} of h for {B} episode(s) and {m} safety metric(s)"
+        )
+    return J.reshape(B), h.reshape(B, m)
+
+
+def _finite_min(x: np.ndarray) -> float:
+    """The smallest finite value of ``x`` (inf if none: held episodes measure NaN)."""
+    low = float(x.min())
+    return low if math.isfinite(low) else float(np.min(x, initial=np.inf, where=np.isfinite(x)))
+
+
 def tune(
     plant: Plant,
     controller: _ESBase,
@@ -269,15 +409,27 @@ def tune(
     progress : bool, optional
         Show a progress bar (default: only when stderr is a terminal).
     on_error : {"stop", "raise"}
-        On a cbf_tune error mid-run (a setting out of bounds, a NaN measurement, ...):
-        return the steps completed so far with ``stop_reason = "error"`` (default),
-        or raise.
+        On an error mid-run — a cbf_tune error (a setting out of bounds, a NaN
+        measurement, ...), any exception from the plant or the callback, a measurement
+        of the wrong shape: return the steps completed so far with
+        ``stop_reason = "error"`` and the cause in ``meta["error"]`` (default), or raise.
+        SIGINT/SIGTERM always return the completed steps (``stop_reason =
+        "interrupted (SIGTERM)"``, ``meta["signal"]``).
     callback : callable(step, measurement, info), optional
         Called after every step.
     config : mapping, optional
-        Stored in the result (a :class:`RunConfig`'s dict makes it replayable).
+        Stored in the result (a :class:`RunConfig`'s dict makes it replayable). If the
+        run stops on an error or a signal, its ``steps`` is set to the completed steps.
     """
     steps = integer("steps", steps, minimum=1)
+    goal = None if goal is None else number("goal", goal)
+    h_floor = None if h_floor is None else number("h_floor", h_floor)
+    if not isinstance(record_exact, bool):
+        raise ParameterError(f"record_exact must be True or False, got {record_exact!r}")
+    if on_error not in ("stop", "raise"):
+        raise ParameterError(f"on_error must be 'stop' or 'raise', got {on_error!r}")
+    if callback is not None and not callable(callback):
+        raise ParameterError(f"callback must be callable(step, meas, info), got {callback!r}")
     B, n, m = controller.B, controller.n, plant.m
     if n != plant.n:
         raise ParameterError(f"controller has {n} parameters, plant {plant.name!r} has {plant.n}")
@@ -289,59 +441,79 @@ def tune(
     show = progress if progress is not None else sys.stderr.isatty()
     bar = _progress(steps, bool(show))
     t0 = time.perf_counter()
-    stop_reason, error = "steps", None
-    done = 0
+    stop_reason, error, trace, signum = "steps", None, None, None
+    done, st, st_step = 0, None, -1
+    guard = SignalGuard(armed=False)
     try:
-        for i in range(steps):
-            ti = controller.t
-            theta = np.asarray(controller.ask()).reshape(B, n)
-            st = controller.get_state()
-            meas = plant.measure(theta, t=ti)
-            J = np.asarray(meas.J, dtype=float).reshape(B)
-            h = np.asarray(meas.h, dtype=float).reshape(B, m)
-            if exact:
-                ex = plant.exact(st.theta_hat, t=ti)
-            info = controller.tell(
-                J if controller.batched else float(J[0]), h if controller.batched else h[0]
-            )
-            t[i] = ti
-            for name, val in step_row(theta, J, h, st, info).items():
-                arr[name][i] = val
-            if exact:
-                arr["J_exact"][i] = ex.J
-                arr["h_exact"][i] = ex.h
-                arr["grad_J"][i] = ex.grad_J
-                arr["grad_h"][i] = ex.grad_h
-            for k, v in meas.signals.items():
-                if k not in signals:
-                    signals[k] = np.full((steps, B), nan)
-                signals[k][i] = np.asarray(v, dtype=float).reshape(B)
-            done = i + 1
-            if callback is not None:
-                callback(i, meas, info)
-            if bar is not None and (i % 25 == 0 or i == steps - 1):
-                bar[0].update(
-                    bar[1],
-                    completed=done,
-                    J=f"{np.median(J):.4g}",
-                    hmin=f"{np.nanmin(arr['h'][:done]):.4g}",
+        with guard:
+            guard.armed = True
+            for i in range(steps):
+                ti = controller.t
+                theta = np.asarray(controller.ask()).reshape(B, n)
+                st = controller.get_state()
+                st_step = i
+                meas = plant.measure(theta, t=ti)
+                J, h = _measurement(plant, meas, B, m)
+                if exact:
+                    ex = plant.exact(st.theta_hat, t=ti)
+                info = controller.tell(
+                    J if controller.batched else float(J[0]), h if controller.batched else h[0]
                 )
-            if h_floor is not None and float(h.min()) < h_floor:
-                stop_reason = f"h below floor {h_floor:g} at step {i}"
-                break
-            if goal is not None and float(J.max()) <= goal:
-                stop_reason = f"goal J <= {goal:g} reached at step {i}"
-                break
-    except CBFTuneError as exc:
+                t[i] = ti
+                for name, val in step_row(theta, J, h, st, info).items():
+                    arr[name][i] = val
+                if exact:
+                    arr["J_exact"][i] = ex.J
+                    arr["h_exact"][i] = ex.h
+                    arr["grad_J"][i] = ex.grad_J
+                    arr["grad_h"][i] = ex.grad_h
+                for k, v in meas.signals.items():
+                    if k not in signals:
+                        signals[k] = np.full((steps, B), nan)
+                    signals[k][i] = np.asarray(v, dtype=float).reshape(B)
+                done = i + 1
+                if callback is not None:
+                    callback(i, meas, info)
+                if bar is not None and (i % 25 == 0 or i == steps - 1):
+                    bar[0].update(
+                        bar[1],
+                        completed=done,
+                        J=f"{np.nanmedian(J):.4g}" if np.isfinite(J).any() else "nan",
+                        hmin=f"{np.nanmin(arr['h'][:done]):.4g}",
+                    )
+                if arr["nonfinite"][i].all():
+                    raise NonFiniteError(
+                        f"step {i}: the J or h of every episode was NaN/inf (all {B} held); "
+                        f"the plant gives no usable measurement"
+                    )
+                if h_floor is not None and _finite_min(h) < h_floor:
+                    stop_reason = f"h below floor {h_floor:g} at step {i}"
+                    break
+                if goal is not None and float(J.max()) <= goal:
+                    stop_reason = f"goal J <= {goal:g} reached at step {i}"
+                    break
+            guard.armed = False
+    except KeyboardInterrupt as exc:  # SIGINT/SIGTERM (RunInterrupted), or Ctrl-C elsewhere
+        signum = exc.signum if isinstance(exc, RunInterrupted) else 2
+        stop_reason = f"interrupted ({signal_name(signum)})"
+        error = f"interrupted by {signal_name(signum)} at step {done}"
+        log.warning("run %s after %d completed step(s)", stop_reason, done)
+    except Exception as exc:
+        guard.armed = False
         if on_error == "raise":
             raise
         stop_reason, error = "error", f"{type(exc).__name__}: {exc}"
+        if not isinstance(exc, CBFTuneError):  # a bug in a plant or callback: keep where
+            trace = traceback.format_exc()
+            log.debug("run stopped at step %d:\n%s", done, trace)
         log.error("run stopped at step %d: %s", done, error)
-    except KeyboardInterrupt:
-        stop_reason = "interrupted"
     finally:
         if bar is not None:
             bar[0].stop()
+    if signum is None and guard.received is not None:  # a signal after the last step
+        signum = guard.received
+        stop_reason = f"interrupted ({signal_name(signum)})"
+        error = f"interrupted by {signal_name(signum)} after the last step"
     wall = time.perf_counter() - t0
     units = {
         "theta": plant.knobs[0].unit
@@ -366,16 +538,29 @@ def tune(
         "es_params": controller.params.to_dict(),
         "controller": type(controller).__name__,
         "filter": None if filt is None else filt.describe(),
+        "steps_completed": done,
     }
+    if trace is not None:
+        meta["traceback"] = trace
+    if signum is not None:
+        meta["signal"] = signal_name(signum)
+    cfg = {"plant": plant.name, "algo": type(controller).__name__}
+    if config is not None:
+        cfg = dict(config)
+    if error is not None and done >= 1 and config is not None:
+        meta["steps_requested"] = steps
+        cfg["steps"] = done  # the record replays exactly what was done
+    # θ̂ after the last completed step: a step cut short (a signal inside tell) may have
+    # moved the controller, so take the state saved before that step
+    final = st.theta_hat if st is not None and st_step == done else controller.theta_hat
+    final = np.asarray(final).reshape(B, n).copy()
     cut = slice(0, done)
     return RunResult(
-        config=dict(config)
-        if config is not None
-        else {"plant": plant.name, "algo": type(controller).__name__},
+        config=cfg,
         knob_names=plant.knob_names,
         constraint_names=[s.name for s in plant.safety],
         t=t[cut],
-        theta_hat_final=np.asarray(controller.theta_hat).reshape(B, n),
+        theta_hat_final=final,
         signals={k: v[cut] for k, v in signals.items()},
         meta=meta,
         units=units,
@@ -404,10 +589,15 @@ def replay(record: RunResult | str | os.PathLike) -> tuple[RunResult, float]:
     """Re-run a record's config; return the new result and the largest difference in θ̂, J, h.
 
     Needs a record made by :func:`run` (its config names the plant, parameters and seed).
+    A run stopped by an error or a signal replays its completed steps (its config's
+    ``steps``). The difference is ``inf`` when the two differ in length; NaN (held
+    measurements) equals NaN.
     """
     from .records import load_record
 
     res = record if isinstance(record, RunResult) else load_record(record)
+    if res.n_steps == 0:
+        raise RecordError(f"this record has no completed step to replay ({res.stop_reason})")
     cfg = dict(res.config)
     try:
         config = RunConfig.from_mapping(cfg)
@@ -421,5 +611,8 @@ def replay(record: RunResult | str | os.PathLike) -> tuple[RunResult, float]:
         a, b = getattr(res, name), getattr(new, name)
         if a.shape != b.shape:
             return new, math.inf
-        diffs.append(float(np.nanmax(np.abs(a - b))) if a.size else 0.0)
+        if not np.array_equal(np.isnan(a), np.isnan(b)):
+            return new, math.inf
+        d = np.abs(a - b)
+        diffs.append(float(d[~np.isnan(d)].max(initial=0.0)))
     return new, max(diffs)

@@ -26,6 +26,7 @@ from ..filters.base import FilterStatus
 
 __all__ = [
     "FORMAT_VERSION",
+    "READABLE_VERSIONS",
     "SCHEMA",
     "SIGNAL_PREFIX",
     "STEP_ARRAYS",
@@ -36,7 +37,12 @@ __all__ = [
     "versions",
 ]
 
-FORMAT_VERSION = 1
+#: Version of the record format written. 2: the ``nonfinite`` variable, and NetCDF records
+#: carry a checksum of their content. Readers accept every version in
+#: :data:`READABLE_VERSIONS` (a version-1 record loads without the checksum check and with
+#: ``nonfinite`` all False).
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -73,6 +79,13 @@ SCHEMA: dict[str, VarSpec] = {
     ),
     "filter_status": VarSpec(
         ("episode",), "1", "FilterStatus: 0 OK, 1 RELAXED, 2 HELD, 3 WARMUP", "int8", fill=3
+    ),
+    "nonfinite": VarSpec(
+        ("episode",),
+        "1",
+        "J or h was NaN/inf: the episode was held (θ̂ and estimators kept, measurement unused)",
+        "bool",
+        fill=0,
     ),
     "J_exact": VarSpec(("episode",), "J", "exact J(θ̂_i) from the model", optional=True),
     "h_exact": VarSpec(("episode", "constraint"), "h", "exact h(θ̂_i)", optional=True),
@@ -181,16 +194,17 @@ def step_row(
     state : ESState, optional
         The controller's state *before* ``tell`` (θ̂_i, G_J, η_J, G_h, η_h); None for a
         controller without ``get_state`` (the estimator variables are then NaN). Before
-        the first ``tell`` η_J, η_h are recorded as the measurement they start at.
+        the first ``tell`` (of an episode: ``state.pending``) η_J, η_h are recorded as the
+        measurement they start at.
     info : StepInfo, optional
         What ``tell`` did; None if it was not called (the step is recorded as WARMUP
-        with no correction).
+        with no correction). ``info.nonfinite`` marks the episodes held for a NaN/inf.
 
     Returns
     -------
     dict
         ``theta, theta_hat, J, h, G_J, eta_J, G_h, eta_h, correction, safety_active,
-        filter_status``, each with a leading episode axis.
+        filter_status, nonfinite``, each with a leading episode axis.
     """
     B, n = theta.shape
     m = h.shape[1]
@@ -207,10 +221,21 @@ def step_row(
     else:
         row["theta_hat"] = state.theta_hat
         row["G_J"] = state.G_J
-        row["eta_J"] = state.eta_J if state.initialized else J
+        pending = getattr(state, "pending", None)
+        if not state.initialized:
+            row["eta_J"] = J
+        elif pending is None:
+            row["eta_J"] = state.eta_J
+        else:  # episodes whose estimators start at this measurement
+            row["eta_J"] = np.where(pending, J, state.eta_J)
         if state.G_h.shape[1] == m:  # Classical ES keeps no (or other) h estimators
             row["G_h"] = state.G_h
-            row["eta_h"] = state.eta_h if state.initialized else h
+            if not state.initialized:
+                row["eta_h"] = h
+            elif pending is None:
+                row["eta_h"] = state.eta_h
+            else:
+                row["eta_h"] = np.where(pending[:, None], h, state.eta_h)
         else:
             row["G_h"] = np.full((B, m, n), nan)
             row["eta_h"] = np.full((B, m), nan)
@@ -218,8 +243,11 @@ def step_row(
         row["correction"] = np.zeros((B, n))
         row["safety_active"] = np.zeros(B, dtype=bool)
         row["filter_status"] = np.full(B, FilterStatus.WARMUP, dtype=np.int8)
+        row["nonfinite"] = np.zeros(B, dtype=bool)
     else:
         row["correction"] = np.asarray(info.correction, dtype=float).reshape(B, n)
         row["safety_active"] = np.asarray(info.safety_active, dtype=bool).reshape(B)
         row["filter_status"] = np.asarray(info.status, dtype=np.int8).reshape(B)
+        held = getattr(info, "nonfinite", False)
+        row["nonfinite"] = np.broadcast_to(np.asarray(held, dtype=bool), (B,))
     return row

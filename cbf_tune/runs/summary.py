@@ -1,4 +1,5 @@
-"""Summaries of a run: per-episode start and end values, the minimum h, QP steps relaxed or held.
+"""Summaries of a run: per-episode start and end values, the minimum h, QP steps relaxed or
+held, and steps held for a NaN/inf measurement (over the finite measurements).
 
 :meth:`cbf_tune.runs.records.RunResult.summary` builds a :class:`RunSummary`; ``str()`` of it
 is the table ``cbf-tune run`` prints, :meth:`RunSummary.to_pandas` a DataFrame.
@@ -26,6 +27,7 @@ class EpisodeSummary:
     dist_to_optimum: float | None = None
     steps_relaxed: int = 0
     steps_held: int = 0
+    steps_nonfinite: int = 0
 
 
 @dataclass
@@ -46,13 +48,15 @@ class RunSummary:
         return pd.DataFrame([dataclasses.asdict(e) for e in self.episodes]).set_index("episode")
 
     def aggregate(self) -> dict[str, float]:
-        """Batch aggregates: median end J, worst min h, episodes ending safe."""
+        """Batch aggregates: median end J, worst min h, episodes ending safe (over the
+        episodes with a finite measurement: one held at every step has none)."""
         hmin = np.array([e.h_min for e in self.episodes])
         hend = np.array([e.h_end for e in self.episodes])
         jend = np.array([e.J_end for e in self.episodes])
+        jend, hmin = jend[np.isfinite(jend)], hmin[np.isfinite(hmin)]
         return {
-            "median_J_end": float(np.median(jend)),
-            "worst_h_min": float(hmin.min()),
+            "median_J_end": float(np.median(jend)) if jend.size else float("nan"),
+            "worst_h_min": float(hmin.min()) if hmin.size else float("nan"),
             "ending_safe": int((hend >= 0).sum()),
             "ending_safe_2pct": int((hend >= -0.02).sum()),
             "episodes": len(self.episodes),
@@ -84,6 +88,15 @@ class RunSummary:
             lines.append(
                 f"safety QP: {relaxed} step(s) relaxed (infeasible: slack used), {held} held "
                 f"(no admissible step: θ̂ kept); see filter_status in the record"
+            )
+        bad = [e for e in self.episodes if e.steps_nonfinite]
+        if bad:
+            which = ", ".join(f"{e.episode} ({e.steps_nonfinite})" for e in bad[:10])
+            more = f" and {len(bad) - 10} more" if len(bad) > 10 else ""
+            lines.append(
+                f"NaN/inf measurements: {sum(e.steps_nonfinite for e in bad)} step(s) held in "
+                f"{len(bad)} episode(s), episode (steps): {which}{more}; θ̂ and the estimators "
+                f"were kept at those steps and the others went on (nonfinite in the record)"
             )
         if len(self.episodes) > 1:
             agg = self.aggregate()

@@ -1,0 +1,68 @@
+"""SIGINT and SIGTERM during a run: stop between steps, keep the record, say why.
+
+:class:`SignalGuard` installs its own handler for SIGINT and SIGTERM (also when the
+process started with SIGINT ignored, as a background job of a non-interactive shell
+does, where Python installs no KeyboardInterrupt handler). While the guard is
+``armed`` a signal raises :class:`RunInterrupted` (a ``KeyboardInterrupt``) at once, so
+the run loop stops after the last completed step; while it is not armed (building the
+result, writing the record) the signal is only remembered, so the record is still
+written whole. ``received`` holds the first signal number; ``128 + received`` is the
+conventional exit status. The previous handlers are restored on exit. Outside the
+main thread (where Python allows no handlers) the guard does nothing.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from types import FrameType
+from typing import Any
+
+__all__ = ["RunInterrupted", "SignalGuard", "signal_name"]
+
+_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def signal_name(signum: int) -> str:
+    """``"SIGTERM"`` for 15, etc."""
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """Raised in the run loop by SIGINT or SIGTERM; ``signum`` is the signal."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal_name(signum))
+        self.signum = signum
+
+
+class SignalGuard:
+    """Context manager: SIGINT/SIGTERM raise :class:`RunInterrupted` while ``armed``,
+    and are remembered in ``received`` otherwise (module docstring)."""
+
+    def __init__(self, *, armed: bool = True) -> None:
+        self.armed = armed
+        self.received: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: FrameType | None) -> None:
+        if self.received is None:
+            self.received = signum
+        if self.armed:
+            self.armed = False  # a second signal while stopping must not cut the save
+            raise RunInterrupted(signum)
+
+    def __enter__(self) -> SignalGuard:
+        if threading.current_thread() is threading.main_thread():
+            for s in _SIGNALS:
+                self._old[s] = signal.signal(s, self._handler)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.armed = False
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old.clear()
