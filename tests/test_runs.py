@@ -1,12 +1,17 @@
 """Runner, run records (NetCDF and journal), replay, and the CLI end to end."""
 
+import dataclasses
 import json
+import math
 import os
+import signal
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+import run_helpers
+from run_helpers import cli_process, wait_for
 
 import cbf_tune
 from cbf_tune import ESParams, RunConfig, SafeES, load_record, replay, run, tune
@@ -278,3 +283,198 @@ def test_runs_see_plant_drift():
     dy = runs["drift"].signals["y"][-1, 0] - runs["still"].signals["y"][-1, 0]
     # y = y0 + A·kick: with the knobs frozen (k = 0) the centroid moves by the drift alone
     assert dy == pytest.approx(rate[0] * t_end, rel=1e-9)
+
+
+# ------------------------------------------------ crash safety (issue 10, items 4, 7, 8)
+def _faulty(fault, after=10):
+    """A quadratic plant whose measure() goes wrong from its ``after``-th call on."""
+    base = type(cbf_tune.make_plant("quadratic"))
+
+    class Faulty(base):
+        calls = 0
+
+        def measure(self, theta, *, t=0.0):
+            Faulty.calls += 1
+            m = super().measure(theta, t=t)
+            return fault(m) if Faulty.calls > after else m
+
+    return Faulty()
+
+
+def _raise(exc):
+    def fault(m):
+        raise exc
+
+    return fault
+
+
+P_QUAD = dict(dt=0.01, a=0.05, k=1.0, omega_f=4.0, omegas=[7.0, 11.0])
+
+
+PlantError = cbf_tune.errors.PlantError
+
+
+@pytest.mark.parametrize(
+    "fault, exc, message",
+    [
+        (_raise(RuntimeError("sensor driver")), RuntimeError, "RuntimeError: sensor driver"),
+        (_raise(ZeroDivisionError("bug")), ZeroDivisionError, "ZeroDivisionError: bug"),
+        (lambda m: None, PlantError, "not a Measurement"),
+        (lambda m: dataclasses.replace(m, J=np.ones(3)), PlantError, "J of shape (3,)"),
+        (lambda m: dataclasses.replace(m, J=None), PlantError, "not a number"),
+        (lambda m: dataclasses.replace(m, h="abc"), PlantError, "not a number"),
+    ],
+    ids=["RuntimeError", "a bug", "None", "wrong shape", "J None", "h a string"],
+)
+def test_any_plant_failure_keeps_the_completed_steps(fault, exc, message):
+    """Issue 10, item 7: whatever the plant does wrong, the 10 completed steps are kept
+    and the record says why the run stopped."""
+    res = tune(_faulty(fault), SafeES(ESParams(**P_QUAD), [0.0, 0.0]), 100, progress=False)
+    assert res.stop_reason == "error" and res.n_steps == 10
+    assert message in res.error
+    assert np.isfinite(res.theta_hat).all() and res.theta_hat_final.shape == (1, 2)
+    with pytest.raises(exc):
+        tune(_faulty(fault), SafeES(ESParams(**P_QUAD), [0.0, 0.0]), 100, on_error="raise")
+
+
+def test_callback_failure_keeps_the_completed_steps():
+    def callback(i, meas, info):
+        if i == 4:
+            raise KeyError("logbook")
+
+    plant = cbf_tune.make_plant("quadratic")
+    res = tune(plant, SafeES(ESParams(**P_QUAD), plant.default), 50, callback=callback)
+    assert res.stop_reason == "error" and res.n_steps == 5 and "KeyError" in res.error
+    assert "Traceback" in res.meta["traceback"]  # where the bug is, for its author
+
+
+def test_tune_and_config_refuse_bad_goal_before_running():
+    plant = cbf_tune.make_plant("quadratic")
+    es = SafeES(ESParams(**P_QUAD), plant.default)
+    for goal in ("abc", math.nan, True):
+        with pytest.raises(cbf_tune.errors.ParameterError, match="goal"):
+            tune(plant, es, 10, goal=goal)
+        with pytest.raises(ConfigError, match="goal"):
+            RunConfig(plant="quadratic", goal=goal)
+    with pytest.raises(cbf_tune.errors.ParameterError, match="h_floor"):
+        tune(plant, es, 10, h_floor="low")
+    assert es.step == 0
+
+
+def test_error_stop_replays_its_completed_steps(tmp_path):
+    """The config of a run stopped early says steps = the completed steps: replay is exact."""
+    from cbf_tune.runs import runner
+
+    cfg = RunConfig(plant="quadratic", steps=300, seed=3)
+    plant, ctrl, steps = runner.build(cfg)
+    plant.measure = _faulty(lambda m: None, after=120).measure
+    res = tune(plant, ctrl, steps, config=cfg.to_dict())
+    assert res.n_steps == 120 and res.config["steps"] == 120
+    assert res.meta["steps_requested"] == 300
+    new, diff = replay(res.save(tmp_path / "r.nc"))
+    assert diff == 0.0 and new.n_steps == 120
+
+
+def _nan_episode(episode, steps):
+    base = type(cbf_tune.make_plant("quadratic"))
+
+    class NaNEpisode(base):
+        calls = 0
+
+        def measure(self, theta, *, t=0.0):
+            m = super().measure(theta, t=t)
+            NaNEpisode.calls += 1
+            if NaNEpisode.calls in steps:
+                J = np.array(m.J, dtype=float)
+                J[episode] = np.nan
+                m = dataclasses.replace(m, J=J)
+            return m
+
+    return NaNEpisode()
+
+
+def test_one_bad_episode_does_not_stop_the_batch(tmp_path):
+    """Issue 10, item 4: NaN from episode 1 at steps 100-109: held, marked in the record
+    and the summary; the other episodes are exactly those of a clean run."""
+    starts = np.array([[1.0, 0.5], [0.8, 0.7], [0.9, 0.2]])
+    p = ESParams(**{**P_QUAD, "k": 0.05})
+    clean = tune(cbf_tune.make_plant("quadratic"), SafeES(p, starts), 300, progress=False)
+    res = tune(_nan_episode(1, range(101, 111)), SafeES(p, starts), 300, progress=False)
+    assert res.stop_reason == "steps" and res.n_steps == 300
+    assert res.nonfinite[:, 1].sum() == 10 and res.nonfinite[100:110, 1].all()
+    assert not res.nonfinite[:, [0, 2]].any()
+    for b in (0, 2):
+        np.testing.assert_array_equal(res.theta_hat[:, b], clean.theta_hat[:, b])
+    assert (res.theta_hat[100:111, 1] == res.theta_hat[100, 1]).all()  # frozen while held
+    s = res.summary()
+    assert s.episodes[1].steps_nonfinite == 10 and np.isfinite(s.episodes[1].J_end)
+    assert "NaN/inf measurements: 10 step(s) held in 1 episode(s)" in str(s)
+    back = load_record(res.save(tmp_path / "held.nc"))
+    np.testing.assert_array_equal(back.nonfinite, res.nonfinite)
+    stop = tune(_nan_episode(1, range(101, 111)), SafeES(p, starts, on_nonfinite="stop"), 300)
+    assert stop.stop_reason == "error" and stop.n_steps == 100 and "NaN" in stop.error
+
+
+def test_every_episode_bad_stops_the_run():
+    starts = np.array([[1.0, 0.5], [0.8, 0.7]])
+    plant = _faulty(lambda m: dataclasses.replace(m, J=np.full(2, np.nan)), after=20)
+    res = tune(plant, SafeES(ESParams(**P_QUAD), starts), 100, progress=False)
+    assert res.stop_reason == "error" and "every episode" in res.error
+    assert res.n_steps == 21 and res.nonfinite[20].all()  # the held step is recorded
+
+
+def test_run_config_on_nonfinite_reaches_the_controller():
+    assert RunConfig(plant="quadratic", on_nonfinite="stop").on_nonfinite == "stop"
+    with pytest.raises(ConfigError, match="on_nonfinite"):
+        RunConfig(plant="quadratic", on_nonfinite="skip")
+    from cbf_tune.runs.runner import build
+
+    _, ctrl, _ = build(RunConfig(plant="quadratic", episodes=2, on_nonfinite="stop"))
+    assert ctrl.on_nonfinite == "stop"
+
+
+@pytest.mark.parametrize(
+    "sig, sigint_ignored, code",
+    [
+        (signal.SIGTERM, False, 143),
+        (signal.SIGINT, False, 130),
+        (signal.SIGINT, True, 130),  # a background job: SIGINT starts ignored
+    ],
+    ids=["SIGTERM", "SIGINT", "SIGINT in a background job"],
+)
+def test_signal_stops_the_run_and_keeps_the_record(tmp_path, sig, sigint_ignored, code):
+    """Issue 10, item 7: a signal mid-run writes the completed steps, exits 128 + signal, and
+    config.json (steps = completed) and replay make sense."""
+    out, marker = tmp_path / "out", tmp_path / "marker"
+    args = ["run", "marked", "--steps", "200000", "--out", str(out), "--quiet"]
+    env = {"CBF_TUNE_TEST_MARKER": str(marker)}
+    with cli_process(args, env=env, sigint_ignored=sigint_ignored) as proc:
+        wait_for(lambda: marker.exists() or proc.poll() is not None, 120, "the run to start")
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+    assert proc.returncode == code, err
+    assert "interrupted" in err and "Traceback" not in err
+    rec = load_record(out / "record.nc")
+    assert 50 <= rec.n_steps < 200000 and rec.stop_reason.startswith("interrupted")
+    assert rec.meta["signal"] == signal.Signals(sig).name
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["steps"] == rec.n_steps and rec.meta["steps_requested"] == 200000
+    run_helpers.register()
+    new, diff = replay(out / "record.nc")
+    assert diff == 0.0 and new.n_steps == rec.n_steps
+
+
+def test_sigkill_while_saving_leaves_no_hidden_folder(tmp_path):
+    """Issue 10, item 8: a SIGKILL while the record is saved leaves no hidden temporary
+    folder; what it leaves (record.nc.part, visible) the next run into --out removes."""
+    out = tmp_path / "out"
+    args = ["run", "marked", "--steps", "30", "--out", str(out), "--quiet"]
+    with cli_process(args, env={"CBF_TUNE_TEST_KILL_ON_SAVE": "1"}) as proc:
+        proc.communicate(timeout=300)
+    assert proc.returncode == -signal.SIGKILL
+    left = sorted(p.name for p in tmp_path.rglob("*"))
+    assert not [n for n in left if n.startswith(".")], left
+    assert left == ["out", "record.nc.part"]
+    run_helpers.register()
+    assert main(["run", "marked", "--steps", "30", "--out", str(out), "--quiet"]) == 0
+    assert not list(out.glob("*.part")) and load_record(out / "record.nc").n_steps == 30
