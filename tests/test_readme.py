@@ -1,12 +1,49 @@
-"""The README's Python examples run as written (a new user copies them)."""
+"""The README's examples run as written (a new user copies them), and the numbers it states
+are the numbers they produce: each is read from the README's text, so a README edited
+without re-measuring fails here."""
 
+import importlib
 import re
+import shlex
 from pathlib import Path
 
 import pytest
 
+from cbf_tune import load_record
+from cbf_tune.cli.main import main
+
 README = Path(__file__).resolve().parent.parent / "README.md"
-BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(encoding="utf-8"), flags=re.S)
+TEXT = README.read_text(encoding="utf-8")
+BLOCKS = re.findall(r"```python\n(.*?)```", TEXT, flags=re.S)
+
+
+def _section(title: str) -> str:
+    """The README's text under ``## title`` (up to the next heading of that level)."""
+    match = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## )", TEXT, flags=re.S | re.M)
+    assert match, f"README has no section {title!r}"
+    return match.group(1)
+
+
+def _number(text: str) -> float:
+    return float(text.replace("−", "-").replace(",", ""))
+
+
+def _stated(text: str, pattern: str) -> tuple[str, ...]:
+    """The groups of ``pattern`` in ``text`` (the README must still say it)."""
+    match = re.search(pattern, text, flags=re.S)
+    assert match, f"the README no longer says {pattern!r}; update this test with it"
+    return match.groups()
+
+
+def _as_stated(measured: float, stated: str) -> bool:
+    """``measured`` written with the digits of ``stated`` (1.2e-4, −0.155, 35) is ``stated``."""
+    s = stated.replace("−", "-")
+    if "e" in s:
+        mant, exp = s.split("e")
+        decimals = len(mant.split(".")[1]) if "." in mant else 0
+        return f"{measured:.{decimals}e}" == f"{float(mant):.{decimals}f}e{int(exp):+03d}"
+    decimals = len(s.split(".")[1]) if "." in s else 0
+    return f"{measured:.{decimals}f}" == f"{float(s):.{decimals}f}"
 
 
 def test_readme_has_python_examples():
@@ -17,3 +54,52 @@ def test_readme_has_python_examples():
 def test_readme_example_runs(index, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # examples may write files (prad.nc)
     exec(compile(BLOCKS[index], f"README.md example {index + 1}", "exec"), {})
+
+
+def test_readme_main_job_numbers(tmp_path, monkeypatch, capsys):
+    """Section "Two commands": the main job's command (taken from the README's bash block) gives
+    the steps, the unsafe start, the beam loss and the fall of J that the text states."""
+    text = _section("Two commands")
+    command = _stated(text, r"```bash\n[^\n]*?&& (cbf-tune run [^\n]*)\n```")[0]
+    argv = shlex.split(command)[1:]
+    monkeypatch.chdir(tmp_path)
+    assert main([*argv, "--quiet"]) == 0
+    out = Path(argv[argv.index("--out") + 1])
+    rec = load_record(out / "record.nc")
+    (steps,) = _stated(text, r"for ([\d,]+) steps")
+    spread, seed = _stated(text, r"a ±(\d+) % random start, seed (\d+)")
+    assert rec.n_steps == _number(steps)
+    assert rec.config["spread"] == _number(spread) / 100 and rec.config["seed"] == int(seed)
+    assert f"--seed {seed}" in command and "--start random" in command
+    b0, h0, loss = _stated(text, r"h = b − ([\d.]+) = (−?[\d.]+), i\.e\. ([\d.]+) % beam loss")
+    h_start = float(rec.h[0, 0, 0])
+    assert _as_stated(h_start, h0), (h_start, h0)
+    # h = b − b₀ with b the transmitted fraction: the loss is 1 − b = 1 − (h + b₀)
+    assert _as_stated(100 * (1 - (h_start + _number(b0))), loss)
+    J0, J1 = _stated(text, r"J falls from ([\d.]+e-\d+) to ([\d.]+e-\d+) m²")
+    assert _as_stated(float(rec.J[0, 0]), J0) and _as_stated(float(rec.J[-1, 0]), J1)
+    # "climbs back to h ≈ 0": within the dither's own swing of h (|h| < 0.01 here)
+    assert "climbs back to h ≈ 0" in text and abs(float(rec.h[-1, 0, 0])) < 0.01
+    printed = capsys.readouterr().out
+    assert "prad · safe · 2500 steps · stop: steps" in printed
+
+
+def test_readme_states_the_test_command_ci_runs():
+    """Section "Two commands": the test command is lint, format check, then pytest."""
+    text = _section("Two commands")
+    assert "ruff check . && ruff format --check . && pytest" in text
+
+
+def test_readme_bad_input_claims_use_the_real_exit_codes():
+    """Section "Bad input and failures" quotes exit codes and names: they are the CLI's."""
+    cli = importlib.import_module("cbf_tune.cli.main")
+    text = _section("Bad input and failures")
+    assert "exits 2" in text and cli.EXIT_USAGE == 2
+    assert "exit 1" in text and cli.EXIT_RUN_ERROR == 1
+    assert "exit 130 or 143" in text  # 128 + SIGINT, 128 + SIGTERM
+    for name in ("ParameterError", "ConfigError", "RecordError", "NonFiniteError", "ShapeError"):
+        assert name in text
+    assert "less than 1 % apart" in text
+    from cbf_tune.core.params import MIN_FREQUENCY_SEPARATION
+
+    assert MIN_FREQUENCY_SEPARATION == 0.01
