@@ -47,7 +47,7 @@ def test_saved_record_carries_version_and_checksum(record):
     res, path = record
     with xr.open_dataset(path, engine="h5netcdf") as ds:
         assert ds.attrs["format_version"] == FORMAT_VERSION == 2
-        assert ds.attrs["checksum"].startswith("blake2b-160:")
+        assert ds.attrs["checksum"].startswith("crc32:")
     _same(load_record(path), res)
 
 

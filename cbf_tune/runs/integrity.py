@@ -10,15 +10,18 @@ or that lacks a variable of :data:`~cbf_tune.runs.schema.SCHEMA`. So a corrupted
 either fails to load with a :class:`~cbf_tune.errors.RecordError`, or loads with exactly
 the content that was saved (a flipped byte in unused file space changes nothing).
 
-The hash is BLAKE2b (160 bits, :mod:`hashlib`): a check against corruption, not a
-signature against tampering (anyone can recompute it).
+The checksum is CRC-32 (:func:`zlib.crc32`, the check of zip, PNG and Ethernet) over
+that content: it detects every error confined to 4 consecutive bytes (so every
+single-byte flip) and misses a random larger corruption with probability 2⁻³², at about
+1 GB/s, the arrays hashed in place. It guards against damage, not against tampering
+(anyone can recompute it).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
+import zlib
 from typing import Any
 
 import numpy as np
@@ -29,7 +32,20 @@ from .schema import READABLE_VERSIONS, SCHEMA, STEP_ARRAYS
 __all__ = ["CHECKSUM_ATTR", "check_dataset", "content_digest"]
 
 CHECKSUM_ATTR = "checksum"
-_ALGO = "blake2b-160"
+_ALGO = "crc32"
+
+
+class _CRC32:
+    """zlib's CRC-32 with hashlib's ``update``/``hexdigest`` interface."""
+
+    def __init__(self) -> None:
+        self.value = 0
+
+    def update(self, data: bytes | memoryview) -> None:
+        self.value = zlib.crc32(data, self.value)
+
+    def hexdigest(self) -> str:
+        return f"{self.value:08x}"
 
 
 def _attr_bytes(value: Any) -> bytes:
@@ -43,24 +59,28 @@ def _attr_bytes(value: Any) -> bytes:
     if isinstance(value, float | np.floating):
         return b"f" + repr(float(value)).encode()
     if isinstance(value, np.ndarray | list | tuple):
-        return b"a" + _array_bytes(np.asarray(value))
+        arr = np.asarray(value)
+        return b"a" + json.dumps([arr.shape, arr.dtype.str, arr.tolist()], default=str).encode()
     return b"r" + repr(value).encode("utf-8")
 
 
-def _array_bytes(arr: np.ndarray) -> bytes:
-    """Shape, kind and values of an array, independent of its byte order and string type."""
-    head = json.dumps(list(arr.shape)).encode()
+def _put_array(h: Any, arr: np.ndarray) -> None:
+    """Shape, kind and values of an array, independent of its byte order and string type;
+    numeric arrays are hashed in place (no copy when already contiguous little-endian)."""
+    h.update(json.dumps(list(arr.shape)).encode())
     if arr.dtype.kind in "OUS":  # names (coordinates): as text
-        return head + b"U" + json.dumps([str(x) for x in arr.ravel()]).encode("utf-8")
+        h.update(b"U" + json.dumps([str(x) for x in arr.ravel()]).encode("utf-8"))
+        return
     if arr.dtype.kind == "b":
-        return head + b"b" + np.ascontiguousarray(arr, dtype=np.uint8).tobytes()
+        arr = arr.view(np.uint8) if arr.flags.c_contiguous else arr.astype(np.uint8)
     dt = arr.dtype.newbyteorder("<")
-    return head + dt.str.encode() + np.ascontiguousarray(arr, dtype=dt).tobytes()
+    h.update(dt.str.encode())
+    h.update(memoryview(np.ascontiguousarray(arr, dtype=dt)).cast("B"))
 
 
 def content_digest(ds: Any) -> str:
     """The checksum of an ``xarray.Dataset``'s content (every attribute but the checksum)."""
-    h = hashlib.blake2b(digest_size=20)
+    h = _CRC32()
 
     def put(b: bytes) -> None:
         h.update(len(b).to_bytes(8, "little"))
@@ -77,7 +97,7 @@ def content_digest(ds: Any) -> str:
         for key in sorted(var.attrs):
             put(key.encode("utf-8"))
             put(_attr_bytes(var.attrs[key]))
-        put(_array_bytes(np.asarray(var.values)))
+        _put_array(h, np.asarray(var.values))
     return f"{_ALGO}:{h.hexdigest()}"
 
 

@@ -100,7 +100,8 @@ def _flag(name: str, value: Any) -> bool:
 def _seed(name: str, value: Any) -> int | None:
     if value is None:
         return None
-    return integer(name, value, minimum=0, fix="e.g. seed = 4 (TOML) or --seed 4", error=ConfigError)
+    fix = "e.g. seed = 4 (TOML) or --seed 4"
+    return integer(name, value, minimum=0, fix=fix, error=ConfigError)
 
 
 def _mapping(name: str, value: Any) -> dict[str, Any]:
