@@ -150,7 +150,7 @@ def _write_text(path: Path, text: str) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from ..runs import figures
-    from ..runs.runner import build, tune
+    from ..runs.runner import build, run
     from ..runs.signals import SignalGuard
 
     config = _config_from_args(args)
@@ -159,16 +159,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     prepare_out(out, overwrite=args.overwrite)
     # signals that arrive after the run (while the record is written) wait for the save
     with SignalGuard(armed=False) as guard:
-        result = tune(
-            plant,
-            ctrl,
-            steps,
-            record_exact=config.record_exact,
-            goal=config.goal,
-            h_floor=config.h_floor,
-            progress=False if args.quiet else None,
-            config=config.to_dict(),
-        )
+        progress = False if args.quiet else None
+        result = run(config, progress=progress, built=(plant, ctrl, steps))
         summary = result.summary(plant, optimum=plant.has_exact and result.n_episodes <= 10)
         result.save(out / "record.nc")
         _write_text(out / "summary.txt", str(summary) + "\n")

@@ -569,11 +569,20 @@ def tune(
     )
 
 
-def run(config: RunConfig | Mapping[str, Any], *, progress: bool | None = None) -> RunResult:
-    """Build everything from ``config`` and :func:`tune`; the result is replayable."""
+def run(
+    config: RunConfig | Mapping[str, Any],
+    *,
+    progress: bool | None = None,
+    built: tuple[Plant, _ESBase, int] | None = None,
+) -> RunResult:
+    """Build everything from ``config`` and :func:`tune`; the result is replayable.
+
+    ``built``: the ``(plant, controller, steps)`` of :func:`build` (config), if the
+    caller built them already (to check more before the run starts).
+    """
     if not isinstance(config, RunConfig):
         config = RunConfig.from_mapping(config)
-    plant, ctrl, steps = build(config)
+    plant, ctrl, steps = build(config) if built is None else built
     return tune(
         plant,
         ctrl,
