@@ -245,8 +245,6 @@ class RunConfig:
             raise ConfigError(f"algo {self.algo!r} has no safety filter; drop --filter/--solver")
         reject_unknown("ES parameter", self.params, ESParams.field_names())
         valid = _filter_option_names(self.filter)
-        if self.respect_bounds:
-            valid = [v for v in valid if v not in ("lower", "upper")]
         try:
             reject_unknown(f"{self.filter} filter option", self.filter_options, valid)
         except CBFTuneError as exc:
@@ -506,8 +504,8 @@ def tune(
         stop_reason, error = "error", f"{type(exc).__name__}: {exc}"
         if not isinstance(exc, CBFTuneError):  # a bug in a plant or callback: keep where
             trace = traceback.format_exc()
-            log.debug("run stopped at step %d:\n%s", done, trace)
-        log.error("run stopped at step %d: %s", done, error)
+            log.debug("run stopped after %d completed step(s):\n%s", done, trace)
+        log.error("run stopped after %d completed step(s): %s", done, error)
     finally:
         if bar is not None:
             bar[0].stop()
