@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 import tempfile
 import tomllib
@@ -170,10 +171,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"wrote {', '.join(str(out / f) for f in RUN_FILES)}")
     signame = result.meta.get("signal")
     if signame is not None or guard.received is not None:
-        import signal
-
-        signum = guard.received or int(signal.Signals[signame])
-        print(f"cbf-tune run: {result.stop_reason}; the completed steps are saved", file=sys.stderr)
+        signum = int(signal.Signals[signame]) if signame else guard.received
+        print(
+            f"cbf-tune run: interrupted by {signal.Signals(signum).name} after "
+            f"{result.n_steps} completed step(s); they are saved",
+            file=sys.stderr,
+        )
         return 128 + signum
     if result.error:
         print(f"cbf-tune run: error: {result.error}", file=sys.stderr)
