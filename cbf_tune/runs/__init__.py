@@ -2,7 +2,9 @@
 
 * :mod:`cbf_tune.runs.runner` — :class:`RunConfig`, :func:`run`, :func:`tune`, :func:`replay`;
 * :mod:`cbf_tune.runs.records` — :data:`SCHEMA`, :class:`RunResult`, NetCDF records and the
-  crash-safe JSON-lines journal;
+  crash-safe JSON-lines journal; :mod:`cbf_tune.runs.integrity` checks a record read back
+  (format version, variables, checksum);
+* :mod:`cbf_tune.runs.signals` — SIGINT/SIGTERM stop a run between steps, its record kept;
 * :mod:`cbf_tune.runs.figures` — the run figure and the teaching pictures.
 """
 
