@@ -152,7 +152,7 @@ def _write_text(path: Path, text: str) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from ..runs import figures
     from ..runs.runner import build, run
-    from ..runs.signals import SignalGuard
+    from ..signals import SignalGuard
 
     config = _config_from_args(args)
     plant, ctrl, steps = build(config)  # validates everything before a file is touched

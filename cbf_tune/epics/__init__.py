@@ -16,7 +16,7 @@
 * :mod:`cbf_tune.epics.report` — :func:`summarize`: the summary of a machine run;
 * :mod:`cbf_tune.epics.restore` — ``cbf-tune restore``: back to a run's start values from
   its journal, after a ``kill -9``;
-* :mod:`cbf_tune.epics.signals` — :func:`stop_on_signals`: SIGINT and SIGTERM stop a run
+* :class:`cbf_tune.signals.SignalGuard` (``once=False``): SIGINT and SIGTERM stop a run
   (with its rollback) however the process was started;
 * :mod:`cbf_tune.epics.testing` — :class:`~cbf_tune.epics.testing.SoftIOC`: the soft IOC
   in a subprocess on a free loopback port;
@@ -39,7 +39,6 @@ from .expression import Expression
 from .readings import Measured, Reading, RollbackReport
 from .report import summarize
 from .restore import RestoreResult, restore_from_journal
-from .signals import stop_on_signals
 from .tuner import MachineTuner, StepOutcome
 
 __all__ = [
@@ -61,6 +60,5 @@ __all__ = [
     "load_config",
     "parse_config",
     "restore_from_journal",
-    "stop_on_signals",
     "summarize",
 ]

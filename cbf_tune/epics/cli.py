@@ -13,8 +13,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from ..signals import SignalGuard
 from .ioc import IOC_EPILOG, add_ioc_arguments, cmd_ioc
-from .signals import stop_on_signals
 
 __all__ = ["RESTORE_EPILOG", "TUNE_EPILOG", "add_epics_commands", "cmd_restore", "cmd_tune"]
 
@@ -75,7 +75,7 @@ def cmd_restore(args: argparse.Namespace) -> int:
     from .restore import restore_from_journal
 
     try:
-        with stop_on_signals():
+        with SignalGuard(once=False):
             res = restore_from_journal(
                 args.journal, config=args.config, dry_run=args.dry_run, pause=args.pause
             )
@@ -119,7 +119,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     )
 
     # a signal at any point (also between start and run) closes the tuner: rollback
-    with stop_on_signals(), tuner:
+    with SignalGuard(once=False), tuner:
         names = cfg.knob_names
         start = tuner.machine.initial
         mode = "DRY RUN (nothing is written)" if args.dry_run else "tuning"

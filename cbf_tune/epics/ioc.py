@@ -633,7 +633,7 @@ def ioc_from_args(args: argparse.Namespace) -> PlantIOC:
 
 def cmd_ioc(args: argparse.Namespace) -> int:
     """``cbf-tune ioc``: build and serve (blocks until SIGINT or SIGTERM)."""
-    from .signals import stop_on_signals
+    from ..signals import SignalGuard
 
     ioc = ioc_from_args(args)
     interfaces = args.interface or ["127.0.0.1"]
@@ -642,7 +642,7 @@ def cmd_ioc(args: argparse.Namespace) -> int:
     print(ioc.describe(), flush=True)
     print(f"serving on {', '.join(interfaces)} port {shown} (Ctrl-C to stop)", flush=True)
 
-    with contextlib.suppress(KeyboardInterrupt), stop_on_signals():
+    with contextlib.suppress(KeyboardInterrupt), SignalGuard(once=False):
         run_ioc(ioc, interfaces=interfaces, port=port)
     return 0
 

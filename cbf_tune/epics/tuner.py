@@ -35,7 +35,7 @@ had at the start, ramped in increments within ``max_step`` at the step period (u
 (:meth:`MachineTuner.rollback_note`). It journals what was done — or that it failed
 (e.g. the IOC is gone), with the values to set by hand. SIGINT and SIGTERM raise
 ``KeyboardInterrupt`` (hence the rollback) inside
-:func:`~cbf_tune.epics.signals.stop_on_signals`, which ``cbf-tune tune`` uses.
+:class:`~cbf_tune.signals.SignalGuard` (``once=False``), which ``cbf-tune tune`` uses.
 
 Journal (``.jsonl``, :mod:`cbf_tune.runs.journal`): the header (config, knob and
 constraint names, measurement names, θ₀, units, meta), one ``step`` line per completed
@@ -120,7 +120,7 @@ _STOP_REASONS: tuple[tuple[type[CBFTuneError], str], ...] = (
 
 
 def _interrupted(exc: KeyboardInterrupt) -> str:
-    """``interrupted (SIGTERM)``: the signal named by :func:`~.signals.stop_on_signals`."""
+    """``interrupted (SIGTERM)``: the signal named by :class:`~cbf_tune.signals.SignalGuard`."""
     return f"interrupted ({str(exc) or 'Ctrl-C'})"
 
 

@@ -4,7 +4,7 @@
 * :mod:`cbf_tune.runs.records` — :data:`SCHEMA`, :class:`RunResult`, NetCDF records and the
   crash-safe JSON-lines journal; :mod:`cbf_tune.runs.integrity` checks a record read back
   (format version, variables, checksum);
-* :mod:`cbf_tune.runs.signals` — SIGINT/SIGTERM stop a run between steps, its record kept;
+* :mod:`cbf_tune.signals` — SIGINT/SIGTERM stop a run between steps, its record kept;
 * :mod:`cbf_tune.runs.figures` — the run figure and the teaching pictures.
 """
 

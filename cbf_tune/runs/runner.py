@@ -16,7 +16,7 @@ record made by :func:`run` can be replayed exactly (:func:`replay`).
 
 A run never loses its completed steps: whatever stops it — a cbf_tune error, any
 exception from the plant or the callback, a measurement of the wrong shape, SIGINT or
-SIGTERM (:mod:`cbf_tune.runs.signals`) — :func:`tune` returns the steps done so far with
+SIGTERM (:mod:`cbf_tune.signals`) — :func:`tune` returns the steps done so far with
 ``stop_reason`` ``"error"`` or ``"interrupted (SIGTERM)"`` and the cause in
 ``meta["error"]``. The config stored in such a record has ``steps`` = the completed
 steps (``meta["steps_requested"]`` keeps what was asked), so it replays exactly.
@@ -54,10 +54,10 @@ from ..errors import (
 from ..filters import ClosedFormFilter, CvxpyFilter, QPFilter, make_filter
 from ..plant_api.base import Plant
 from ..plant_api.registry import get_plant_class, make_plant
+from ..signals import RunInterrupted, SignalGuard, signal_name
 from ..validation import integer, number, reject_unknown
 from .records import RunResult
 from .schema import SIGNAL_PREFIX, allocate, step_row, versions
-from .signals import RunInterrupted, SignalGuard, signal_name
 
 __all__ = [
     "ALGORITHMS",
@@ -173,6 +173,8 @@ class RunConfig:
         An episode of a batch measured NaN/inf: hold it, the others go on (default), or
         stop the run with an error. One episode always stops (a NaN raises).
 
+    Notes
+    -----
     Every field is checked at construction (:class:`~cbf_tune.errors.ConfigError`,
     naming the field and the expected form): names among their choices, counts integers,
     flags true booleans, numbers finite, tables dicts; unknown keys are refused.

@@ -1,4 +1,4 @@
-"""SIGINT and SIGTERM during a run: stop between steps, keep the record, say why.
+"""SIGINT and SIGTERM during a run (simulated or on a machine): stop, keep the record, say why.
 
 :class:`SignalGuard` installs its own handler for SIGINT and SIGTERM (also when the
 process started with SIGINT ignored, as a background job of a non-interactive shell
@@ -9,6 +9,11 @@ result, writing the record) the signal is only remembered, so the record is stil
 written whole. ``received`` holds the first signal number; ``128 + received`` is the
 conventional exit status. The previous handlers are restored on exit. Outside the
 main thread (where Python allows no handlers) the guard does nothing.
+
+By default (``once=True``) only the first signal raises: a second one while the run stops
+(writing the record) is remembered, not raised. The machine tuner uses ``once=False``:
+every signal raises, so a second Ctrl-C also stops a rollback in progress (the journal
+says so, and ``cbf-tune restore`` finishes it).
 """
 
 from __future__ import annotations
@@ -43,8 +48,9 @@ class SignalGuard:
     """Context manager: SIGINT/SIGTERM raise :class:`RunInterrupted` while ``armed``,
     and are remembered in ``received`` otherwise (module docstring)."""
 
-    def __init__(self, *, armed: bool = True) -> None:
+    def __init__(self, *, armed: bool = True, once: bool = True) -> None:
         self.armed = armed
+        self.once = once
         self.received: int | None = None
         self._old: dict[int, Any] = {}
 
@@ -52,7 +58,8 @@ class SignalGuard:
         if self.received is None:
             self.received = signum
         if self.armed:
-            self.armed = False  # a second signal while stopping must not cut the save
+            if self.once:
+                self.armed = False  # a second signal while stopping must not cut the save
             raise RunInterrupted(signum)
 
     def __enter__(self) -> SignalGuard:
