@@ -246,7 +246,7 @@ def test_restore_refuses_when_the_journal_and_the_machine_do_not_match(fresh, tm
     # not a machine journal
     bogus = tmp_path / "bogus.jsonl"
     bogus.write_text('{"kind": "header", "format_version": 1}\n')
-    with pytest.raises(RecordError, match="not the journal of a machine run|header.s .knob."):
+    with pytest.raises(RecordError, match=r"not the journal of a machine run|header's 'knob'"):
         restore_from_journal(bogus)
 
 
