@@ -18,6 +18,7 @@ import os
 
 import casadi as ca
 import cbf_tune.plants.lebt as lebt
+import cbf_tune.plants.lebt_lattice as lattice
 import numpy as np
 import pytest
 from cbf_tune.comparisons.baselines import numpy_lebt
@@ -83,11 +84,11 @@ def test_constants_match_the_data_sheet():
     # data sheet: Bρ = 0.12523 T·m, βγ = 0.039970, K ≈ 1.50e-5, total length 6.69 m; the
     # data sheet rounds to the digits compared here
     assert pytest.approx(0.12523, abs=5e-6) == lebt.BRHO
-    assert pytest.approx(0.039970, abs=5e-7) == lebt.BETA_GAMMA
+    assert pytest.approx(0.039970, abs=5e-7) == lattice.BETA_GAMMA
     assert pytest.approx(1.50e-5, rel=5e-3) == lebt.PERVEANCE
-    assert pytest.approx(6.69, abs=5e-3) == lebt.LINE_LENGTH
+    assert pytest.approx(6.69, abs=5e-3) == lattice.LINE_LENGTH
     # knob scale converts the default setting back to the stored gradient exactly
-    for k, g in zip(LEBTPlant.knobs, lebt.TUNED_GRADIENTS):
+    for k, g in zip(LEBTPlant.knobs, lattice.TUNED_GRADIENTS):
         assert k.default * k.scale == pytest.approx(g, rel=1e-14)
         assert k.lower == pytest.approx(k.default - 0.15 * abs(k.default), rel=1e-14)
         assert k.upper == pytest.approx(k.default + 0.15 * abs(k.default), rel=1e-14)
@@ -233,8 +234,8 @@ def test_zero_current_no_quads_follows_drift_formula():
     env = p.envelope(p.default)
     s = env.s
     for sig, (a, b, e) in (
-        (env.sigma_x, (lebt.ALPHA_X, lebt.BETA_X, lebt.EMIT_X)),
-        (env.sigma_y, (lebt.ALPHA_Y, lebt.BETA_Y, lebt.EMIT_Y)),
+        (env.sigma_x, (lattice.ALPHA_X, lattice.BETA_X, lattice.EMIT_X)),
+        (env.sigma_y, (lattice.ALPHA_Y, lattice.BETA_Y, lattice.EMIT_Y)),
     ):
         # σ(s)² = σ₀₀ + 2σ₀₁ s + σ₁₁ s² with σ₀₀ = βε, σ₀₁ = −αε, σ₁₁ = γε
         exact = b * e - 2 * a * e * s + (1 + a * a) / b * e * s * s
@@ -259,11 +260,11 @@ def test_zero_current_matches_beam_matrix_transport():
     p = _vm_plant(current=0.0)
     env = p.envelope(p.default)
     grads = dict(FIXED_QUADS)
-    grads.update(zip(lebt.CHANNELS, lebt.TUNED_GRADIENTS))
+    grads.update(zip(lebt.CHANNELS, lattice.TUNED_GRADIENTS))
     out = []
     for a, b, e in (
-        (lebt.ALPHA_X, lebt.BETA_X, lebt.EMIT_X),
-        (lebt.ALPHA_Y, lebt.BETA_Y, lebt.EMIT_Y),
+        (lattice.ALPHA_X, lattice.BETA_X, lattice.EMIT_X),
+        (lattice.ALPHA_Y, lattice.BETA_Y, lattice.EMIT_Y),
     ):
         out.append(e * np.array([[b, -a], [-a, (1 + a * a) / b]]))
     Sx, Sy = out
@@ -333,7 +334,7 @@ def test_drift_offsets_shift_the_applied_setting(plant):
 
 def test_envelope_and_elements(plant):
     env = plant.envelope(plant.default)
-    assert env.s[0] == 0.0 and env.s[-1] == pytest.approx(lebt.LINE_LENGTH, abs=1e-12)
+    assert env.s[0] == 0.0 and env.s[-1] == pytest.approx(lattice.LINE_LENGTH, abs=1e-12)
     assert np.all(np.diff(env.s) > 0) and np.max(np.diff(env.s)) <= 0.01 + 1e-12
     assert env.sigma_x.shape == env.s.shape == env.aperture.shape
     # 10 mm at TDBA01 and at the DTL entrance, 25.4 mm elsewhere
@@ -403,9 +404,9 @@ def _cvodes_J_h(plant: LEBTPlant, theta: np.ndarray) -> tuple[float, float]:
     sc = q[1] / (x[0] + x[2])
     ode = q[2] * ca.vertcat(
         x[1],
-        -q[0] * x[0] + sc + lebt.EMIT_X**2 / x[0] ** 3,
+        -q[0] * x[0] + sc + lattice.EMIT_X**2 / x[0] ** 3,
         x[3],
-        q[0] * x[2] + sc + lebt.EMIT_Y**2 / x[2] ** 3,
+        q[0] * x[2] + sc + lattice.EMIT_Y**2 / x[2] ** 3,
     )
     integ = ca.integrator(
         "lebt_cvodes",
@@ -418,7 +419,11 @@ def _cvodes_J_h(plant: LEBTPlant, theta: np.ndarray) -> tuple[float, float]:
     k = np.where(
         g.quad >= 0, -lebt.DVM_TO_T_PER_M * theta[np.maximum(g.quad, 0)] / lebt.BRHO, g.kfix
     )
-    c = np.where(g.region == 0, lebt.F_BEFORE_TBEM04, lebt.F_AFTER_TBEM04) * plant.perveance / 2
+    c = (
+        np.where(g.region == 0, lattice.F_BEFORE_TBEM04, lattice.F_AFTER_TBEM04)
+        * plant.perveance
+        / 2
+    )
     station_nodes = {i: r for _, i, r in g.stations}
     state = lebt.initial_envelope()
     b, i, N = 1.0, 0, g.h.shape[0]
@@ -430,8 +435,8 @@ def _cvodes_J_h(plant: LEBTPlant, theta: np.ndarray) -> tuple[float, float]:
         if j in station_nodes:
             b *= lebt.transmission(state[0], state[2], station_nodes[j])
         i = j
-    J = lebt.W_J * ((100 * state[0]) ** 2 + (100 * state[2]) ** 2)
-    return J, lebt.W_H * (b - lebt.B_MIN)
+    J = lattice.W_J * ((100 * state[0]) ** 2 + (100 * state[2]) ** 2)
+    return J, lattice.W_H * (b - lattice.B_MIN)
 
 
 def test_agrees_with_cvodes(plant):
