@@ -117,7 +117,7 @@ def test_reduced_run(tmp_path):
     assert {m for m, _ in run.results} == set(METHODS)
     for r in run.results.values():
         assert r.theta_end.shape == (REDUCED.episodes, 4)
-        assert np.all(r.n_evals <= REDUCED.budget) and np.all(r.n_evals > 0)
+        assert np.all(r.n_evals <= REDUCED.steps) and np.all(r.n_evals > 0)
         row = r.row()
         assert 0.0 <= row["end_unsafe"] <= 1.0
         assert row["us_per_eval"] > 0
@@ -128,7 +128,7 @@ def test_reduced_run(tmp_path):
     np.testing.assert_allclose(a.theta_end, b.theta_end, rtol=0, atol=1e-9)
     # ES methods use the whole budget
     for m in ("safe", "classical", "cernml", "xopt-es", "xopt-safe"):
-        assert np.all(run.results[(m, True)].n_evals == REDUCED.budget)
+        assert np.all(run.results[(m, True)].n_evals == REDUCED.steps)
     text = markdown_table(run.rows())
     assert text.count("\n") == 2 + len(METHODS)
     figure(run.results, tmp_path / "peers.png")

@@ -36,6 +36,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cbf_tune.comparisons.studies import prad_episodes
+from cbf_tune.comparisons.studies.prad_episodes import PRACTICAL_H, Size
 
 from cbf_tune import default_params, make_plant
 from cbf_tune.plant_api import Plant
@@ -50,7 +52,7 @@ __all__ = [
     "NOISE",
     "REDUCED",
     "MethodResult",
-    "PeerSize",
+    "Size",
     "available_methods",
     "figure",
     "load_results",
@@ -64,28 +66,16 @@ log = logging.getLogger(__name__)
 
 #: Per-evaluation noise (σ_J [m²], σ_h [1]) of the noisy runs.
 NOISE = {False: (0.0, 0.0), True: (1e-5, 2e-3)}
-#: "Practically safe" margin of the prad-episodes study.
-PRACTICAL_H = -0.02
-
-
-@dataclass(frozen=True)
-class PeerSize:
-    """Episodes (the first ones of the study's 100 starts) and evaluations per episode."""
-
-    episodes: int
-    budget: int
-
-
-FULL = PeerSize(episodes=100, budget=2500)
+#: The study's full size (100 episodes × 2,500 evaluations); in the peers, a step is one
+#: evaluation of the plant (``Size.steps`` is the budget).
+FULL = prad_episodes.FULL
 #: A few episodes and steps: enough to run every method end to end in a test.
-REDUCED = PeerSize(episodes=2, budget=320)
+REDUCED = Size(episodes=2, steps=320)
 
 
 def prad_starts(episodes: int = 100, *, seed: int = 0) -> np.ndarray:
     """The first ``episodes`` starts of the ``prad-episodes`` study (shape (episodes, 4))."""
-    from cbf_tune.comparisons.studies.prad_episodes import episode_config
-
-    cfg = episode_config("safe", reduced=False, seed=seed)
+    cfg = prad_episodes.episode_config("safe", reduced=False, seed=seed)
     th = starts(make_plant("prad"), cfg)
     if episodes > th.shape[0]:
         raise ValueError(f"the study has {th.shape[0]} starts, asked for {episodes}")
@@ -176,7 +166,7 @@ def run_episodes(
     method: str,
     noise: bool,
     *,
-    size: PeerSize = FULL,
+    size: Size = FULL,
     seed: int = 0,
     journal: Path | None = None,
 ) -> MethodResult:
@@ -197,12 +187,12 @@ def run_episodes(
                 done.add(rec["episode"])
     # Untimed warm-up (imports, compiled kernels, solver set-up) so that the first timed
     # episode does not carry one-off costs.
-    run_episode(method, plant, th0[0], min(size.budget, 5), params, gains)
+    run_episode(method, plant, th0[0], min(size.steps, 5), params, gains)
     for e in range(size.episodes):
         if e in done:
             continue
         plant.rng = np.random.default_rng([seed, e])
-        ep = run_episode(method, plant, th0[e], size.budget, params, gains)
+        ep = run_episode(method, plant, th0[e], size.steps, params, gains)
         eps.append(ep)
         if journal is not None:
             with open(journal, "a", encoding="utf-8") as f:
@@ -210,8 +200,8 @@ def run_episodes(
         log.info("%s noise=%s episode %d: %d evals, %.2f s", method, noise, e, ep.n_evals,
                  ep.t_total)  # fmt: skip
     if journal is not None:
-        return load_results(journal, budget=size.budget)[(method, noise)]
-    return _result(method, noise, size.budget, th0, eps)
+        return load_results(journal, budget=size.steps)[(method, noise)]
+    return _result(method, noise, size.steps, th0, eps)
 
 
 def _result(
@@ -245,7 +235,7 @@ def _read_journal(path: Path) -> Iterable[dict[str, Any]]:
 
 
 def load_results(
-    paths: Path | Iterable[Path], *, budget: int = FULL.budget
+    paths: Path | Iterable[Path], *, budget: int = FULL.steps
 ) -> dict[tuple[str, bool], MethodResult]:
     """Assemble (method, noise) → :class:`MethodResult` from journals of :func:`run_episodes`."""
     paths = [paths] if isinstance(paths, str | Path) else list(paths)
@@ -275,7 +265,7 @@ def load_results(
 class PeerRun:
     """The results of :func:`run_peers`, with what could not run and the time it took."""
 
-    size: PeerSize
+    size: Size
     results: dict[tuple[str, bool], MethodResult]
     gains: PeerGains
     skipped: dict[str, str] = field(default_factory=dict)
@@ -288,7 +278,7 @@ class PeerRun:
 def run_peers(
     *,
     reduced: bool = False,
-    size: PeerSize | None = None,
+    size: Size | None = None,
     methods: Iterable[str] | None = None,
     noise: Iterable[bool] = (False, True),
     seed: int = 0,

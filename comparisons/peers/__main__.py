@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
                 journal = args.out / f"{m}_{'noisy' if nz else 'clean'}.jsonl"
                 run_episodes(m, nz, size=size, journal=journal)
                 logging.info("%s noise=%s: %.1f s", m, nz, time.perf_counter() - t0)
-    res = load_results(sorted(args.out.glob("*.jsonl")), budget=size.budget)
+    res = load_results(sorted(args.out.glob("*.jsonl")), budget=size.steps)
     order = [(m, nz) for nz in (False, True) for m in METHODS if (m, nz) in res]
     rows = [res[k].row() for k in order]
     (args.out / "table.md").write_text(markdown_table(rows), encoding="utf-8")
