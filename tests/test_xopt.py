@@ -152,7 +152,14 @@ def test_dump_halfway_resumes_bit_for_bit(fmt, two_rows):
 
 
 def test_registered_with_xopt():
+    """Registered by name; its defaults read as Badger reads them (get_generator_defaults)."""
+    from xopt.generators import get_generator_defaults
+
     assert get_generator("cbf_tune_safe_es") is SafeESGenerator
+    d = get_generator_defaults("cbf_tune_safe_es")
+    assert d["params"]["k"] == 0.03 and d["filter_options"] == {} and d["filter"] == "auto"
+    a, b = SafeESGenerator(vocs=_ok_vocs()), SafeESGenerator(vocs=_ok_vocs())
+    assert a.filter_options is not b.filter_options  # defaults are not shared
 
 
 def test_several_constraints_match_safe_es_with_qp_filter():

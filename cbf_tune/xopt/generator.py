@@ -212,21 +212,23 @@ class SafeESGenerator(SequentialGenerator):
     algorithm: Literal["safe", "classical"] = Field(
         "safe", description="safe: Safe ES (CBF filter); classical: Classical ES"
     )
+    # plain defaults (not factories): Badger reads them through get_generator_defaults;
+    # pydantic copies a mutable default for every instance
     params: SafeESParams = Field(
-        default_factory=SafeESParams, description="ES parameters [normalized coordinates]"
+        SafeESParams(), description="ES parameters [normalized coordinates]"
     )
     filter: Literal["auto", "closed-form", "qp", "cvxpy"] = Field(
         "auto", description="safety filter; auto: closed form for one row, QP otherwise"
     )
     solver: str | None = Field(None, description="QP backend (default daqp) or cvxpy solver")
     filter_options: dict[str, Any] = Field(
-        default_factory=dict, description="safety filter options [normalized units]"
+        {}, description="safety filter options [normalized units]"
     )
     respect_bounds: bool = Field(
         False, description="keep the dithered point inside the VOCS bounds (QP bound rows)"
     )
     constraint_scales: dict[str, _Pos] = Field(
-        default_factory=dict, description="scale of h per constraint [output unit]"
+        {}, description="scale of h per constraint [output unit]"
     )
     initial_point: dict[str, _Finite] | None = Field(
         None, description="start θ̂₀ [variable units]; default: the last evaluated point"
