@@ -439,6 +439,17 @@ def test_maximize_and_scales():
         pr.measurement({"f": 3.0, "c": 1.0})
 
 
+def test_classical_with_two_rows_resumes():
+    """Classical ES ignores h; its dumped state (1-row zero G_h) loads back with 2 VOCS rows."""
+    vocs = steering_vocs(constraints={"I_c": ["BOUNDS", -0.5, 0.0]})
+    X = steering_xopt(SteeringPlant(noise=False), vocs=vocs, algorithm="classical")
+    _run(X, 10)
+    d = yaml.safe_load(X.yaml())
+    d["evaluator"] = evaluator(SteeringPlant(noise=False))
+    Y = Xopt(**d)
+    assert np.array_equal(_run(X, 5), _run(Y, 5))
+
+
 def test_classical_matches_cbf_tune_run():
     plant = SteeringPlant(noise=False)
     u0 = detuned_start("unsafe")

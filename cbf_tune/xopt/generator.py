@@ -372,15 +372,17 @@ class SafeESGenerator(SequentialGenerator):
                 f"filter_options {opts!r} rejected by the {kind} filter: {exc}"
             ) from exc
 
-    @staticmethod
-    def _check_state(problem: Problem, st: ESStateModel) -> None:
+    def _check_state(self, problem: Problem, st: ESStateModel) -> None:
         n, m = problem.n, max(problem.m, 1)
+        # Classical ES keeps no h estimates: its G_h, η_h are zeros with 1 row, or m rows
+        # once a penalty has told it h
+        rows = {m} if self.algorithm == "safe" else {1, m}
         ok = (
             len(st.theta_hat) == n
             and len(st.G_J) == n
-            and len(st.G_h) == m
+            and len(st.G_h) in rows
             and all(len(r) == n for r in st.G_h)
-            and len(st.eta_h) == m
+            and len(st.eta_h) == len(st.G_h)
         )
         if not ok:
             raise ConfigError(
@@ -520,8 +522,8 @@ class SafeESGenerator(SequentialGenerator):
         ctrl = rt.controller
         if isinstance(ctrl, SafeES):
             info = ctrl.tell(J, h)
-        else:
-            info = ctrl.tell(J, h if rt.problem.m else None)
+        else:  # Classical ES reads h only to form its penalty J − w·Σh
+            info = ctrl.tell(J, h if rt.params.penalty > 0 else None)
         rt.pending = False
         self._last_info = info
         self._store_state(ctrl)
