@@ -17,6 +17,7 @@ from cbf_tune.comparisons.peers import (
     REDUCED,
     figure,
     markdown_table,
+    prad_episodes,
     prad_starts,
     run_peers,
 )
@@ -28,7 +29,6 @@ from cbf_tune.comparisons.peers.gains import (
     match_gains,
     xopt_omegas,
 )
-from cbf_tune.comparisons.studies.prad_episodes import episode_config
 
 from cbf_tune import default_params, make_plant
 from cbf_tune.runs.runner import starts
@@ -106,7 +106,7 @@ def test_xopt_es_drift_matches_derived_rate():
 
 
 def test_starts_are_the_studys():
-    cfg = episode_config("safe", reduced=False, seed=0)
+    cfg = prad_episodes.episode_config("safe", reduced=False, seed=0)
     np.testing.assert_array_equal(prad_starts(100), starts(make_plant("prad"), cfg))
     assert prad_starts(100).shape == (100, 4)
 

@@ -1,7 +1,7 @@
 r"""Safe ES against its peers on the pRad episodes (compute code of ``reproduce peers``).
 
 On the 100 random pRad starts of the ``prad-episodes`` study (its
-:func:`~cbf_tune.comparisons.studies.prad_episodes.episode_config` with
+:func:`episode_config` (in ``studies/common/prad.py`` after the study refactor) with
 :func:`cbf_tune.runs.runner.starts`), each method gets the same budget of 2,500
 evaluations per episode, noise-free and with noise (σ_J = 1e-5 m², σ_h = 2e-3 per
 evaluation), one episode at a time:
@@ -36,8 +36,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from cbf_tune.comparisons.studies import prad_episodes
-from cbf_tune.comparisons.studies.prad_episodes import PRACTICAL_H, Size
 
 from cbf_tune import default_params, make_plant
 from cbf_tune.plant_api import Plant
@@ -45,6 +43,14 @@ from cbf_tune.runs.runner import starts
 
 from .gains import PeerGains, match_gains
 from .methods import METHODS, SCIPY_OPTIONS, Episode, run_episode
+
+try:  # the pRad episodes' shared definitions, after the study refactor (studies/common/)
+    from cbf_tune.comparisons.studies.common import prad as prad_episodes
+except ImportError:  # before it, in the prad-episodes study itself
+    from cbf_tune.comparisons.studies import prad_episodes  # type: ignore[no-redef]
+
+PRACTICAL_H = prad_episodes.PRACTICAL_H
+Size = prad_episodes.Size
 
 __all__ = [
     "FULL",
