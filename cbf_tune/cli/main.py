@@ -21,6 +21,7 @@ from .._version import __version__
 from ..comparisons.cli import add_reproduce_command
 from ..epics.cli import add_epics_commands
 from ..errors import CBFTuneError, ConfigError
+from ..sweep.cli import add_plot_sweep_options, add_sweep_command
 from ..validation import parse_pairs
 
 log = logging.getLogger("cbf_tune.cli")
@@ -137,7 +138,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_plot(args: argparse.Namespace) -> int:
     from ..runs import figures
     from ..runs.records import load_record
+    from ..sweep import cli as sweep_cli
 
+    if sweep_cli.is_sweep(args.record):
+        return sweep_cli.cmd_plot_sweep(args)
+    sweep_cli.check_options(args)
     res = load_record(args.record)
     fig = figures.plot_run(res)
     out = Path(args.out) if args.out else Path(args.record).with_suffix("")
@@ -318,14 +323,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser(
         "plot",
-        help="redraw the figure of a record",
+        help="redraw the figure of a record, or draw a sweep's summary",
         formatter_class=_Formatter,
-        epilog="example:\n  cbf-tune plot runs/quad/record.nc --out quad.png",
+        epilog="examples:\n  cbf-tune plot runs/quad/record.nc --out quad.png\n"
+        "  cbf-tune plot lebt_c.sweep --x params.c --y seed    (a sweep folder or sweep.nc)",
     )
-    sp.add_argument("record", help="record file (.nc or .jsonl)")
+    sp.add_argument("record", help="record file (.nc or .jsonl), or a sweep (folder, sweep.nc)")
     sp.add_argument(
         "--out", help="output file (PNG and PDF are written); default beside the record"
     )
+    add_plot_sweep_options(sp)
     sp.set_defaults(func=cmd_plot)
 
     sp = sub.add_parser(
@@ -368,6 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_reproduce_command(sub, _Formatter)
     add_epics_commands(sub, _Formatter)
+    add_sweep_command(sub, _Formatter)
     return p
 
 
