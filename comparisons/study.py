@@ -56,7 +56,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,7 +65,7 @@ from typing import Any
 
 from cbf_tune import RunConfig, RunResult, run
 from cbf_tune.errors import RecordError, UnknownNameError
-from cbf_tune.plant_api import get_plant_class
+from cbf_tune.sweep import plant_version as sweep_plant_version
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +75,7 @@ __all__ = [
     "Check",
     "StudyContext",
     "StudyResult",
+    "find_record",
     "load_or_run",
     "load_study",
     "markdown_table",
@@ -352,29 +353,19 @@ def _same_config(a: dict[str, Any], b: dict[str, Any]) -> bool:
 
 def plant_version(cfg: RunConfig) -> Any:
     """The ``version`` of the plant class a config runs (None if the class has none)."""
-    factory: Callable[..., Any] = get_plant_class(cfg.plant)
-    cls = factory if isinstance(factory, type) else type(factory(**cfg.plant_options))
-    return getattr(cls, "version", None)
+    return sweep_plant_version(cfg.plant, cfg.plant_options)
 
 
-def load_or_run(
-    cfg: RunConfig, filename: str, search: Sequence[Path] = (), *, save_to: Path | None = None
-) -> tuple[RunResult, str]:
-    """A run's record: loaded from the first folder of ``search`` that holds it with the same
-    config, the same plant version and no error, else run here (and saved into ``save_to``).
+def find_record(
+    cfg: RunConfig, filename: str, search: Sequence[Path] = ()
+) -> tuple[RunResult, str] | None:
+    """The record of ``cfg`` from the first folder of ``search`` that holds ``filename`` with
+    the same config, the same plant version and no error, with ``"loaded <path>"``; else None.
 
-    Studies share runs this way (``filters`` reuses ``prad-episodes``' records, ``lebt-w``
-    and ``lebt-envelope`` reuse ``lebt-c``'s) while each still works on its own. A record is
-    reused only if its ``meta["plant_version"]`` equals the ``version`` of the plant class
-    it names: a model that changed since the record was made is run again (a record without
-    the key, from before plants had versions, counts as unknown and is reused only by a
-    plant class without a version).
-
-    Returns
-    -------
-    record : RunResult
-    source : str
-        ``"loaded <path>"`` or ``"run here (<s> s)"``, for the report.
+    A record is reused only if its ``meta["plant_version"]`` equals the ``version`` of the
+    plant class it names: a model that changed since the record was made is run again (a
+    record without the key, from before plants had versions, counts as unknown and is reused
+    only by a plant class without a version).
     """
     version: Any = ...  # looked up once, at the first record found
     for folder in search:
@@ -402,6 +393,28 @@ def load_or_run(
             continue
         log.info("reusing %s", path)
         return rec, f"loaded {path}"
+    return None
+
+
+def load_or_run(
+    cfg: RunConfig, filename: str, search: Sequence[Path] = (), *, save_to: Path | None = None
+) -> tuple[RunResult, str]:
+    """A run's record: loaded from the first folder of ``search`` that holds it with the same
+    config, the same plant version and no error (:func:`find_record`), else run here (and
+    saved into ``save_to``).
+
+    Studies share runs this way (``filters`` reuses ``prad-episodes``' records, ``lebt-w``
+    and ``lebt-envelope`` reuse ``lebt-c``'s) while each still works on its own.
+
+    Returns
+    -------
+    record : RunResult
+    source : str
+        ``"loaded <path>"`` or ``"run here (<s> s)"``, for the report.
+    """
+    found = find_record(cfg, filename, search)
+    if found is not None:
+        return found
     t0 = time.perf_counter()
     rec = run(cfg, progress=False)
     if rec.error:

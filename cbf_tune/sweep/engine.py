@@ -138,7 +138,15 @@ class SweepResult:
             )
         return RunResult.from_xarray(d)
 
+    def error(self, cell: Cell) -> str | None:
+        """The error of a failed or stopped cell (None: none)."""
+        d = self._data.get(cell.key)
+        if d is not None:
+            return d.attrs.get("sweep_error") or None
+        return self._failures.get(cell.key)
+
     def status(self, cell: Cell) -> str:
+        """done, stopped, failed or missing (:mod:`cbf_tune.sweep.store`)."""
         d = self._data.get(cell.key)
         if d is not None:
             return str(d.attrs.get("sweep_status", "done"))

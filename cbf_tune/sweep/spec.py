@@ -258,6 +258,29 @@ class Sweep:
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from exc
 
+    @classmethod
+    def from_configs(cls, configs: Sequence[RunConfig], *, traces: bool = False) -> Sweep:
+        """A list sweep of complete run configs: one cell per config, in order.
+
+        The base is ``RunConfig()``; each cell sets the fields (and table keys, ``params.c``)
+        where its config differs from it, so the swept axes are the paths that some config
+        sets.
+        """
+        if isinstance(configs, RunConfig) or not all(isinstance(c, RunConfig) for c in configs):
+            raise ConfigError("configs must be a sequence of RunConfig")
+        default = RunConfig().to_dict()
+        cells = []
+        for cfg in configs:
+            d = json.loads(canonical_json(cfg.to_dict()))
+            over: dict[str, Any] = {}
+            for k, v in d.items():
+                if k in DICT_FIELDS:
+                    over.update({f"{k}.{sub}": val for sub, val in v.items()})
+                elif v != default[k]:
+                    over[k] = v
+            cells.append(over)
+        return cls(base=default, cells=cells, traces=traces)
+
     def to_dict(self) -> dict[str, Any]:
         """The sweep as a table (what :meth:`from_mapping` reads)."""
         return {

@@ -55,6 +55,7 @@ from cbf_tune.comparisons.studies.common.lebt import (
     safety_stats,
     trajectory,
 )
+from cbf_tune.comparisons.studies.common.sweeps import PlannedRun, sweep_runs
 from cbf_tune.comparisons.study import Check, StudyContext, markdown_table, pyplot
 
 from cbf_tune import RunResult, make_plant
@@ -214,7 +215,8 @@ def _rate_figure(
 
 # ------------------------------------------------------------------------ study
 def compute(ctx: StudyContext) -> dict[str, Any]:
-    """Run Safe ES with every c of :data:`C_VALUES` and Classical ES; measure the approach.
+    """Run Safe ES with every c of :data:`C_VALUES` and Classical ES (one sweep:
+    :func:`~cbf_tune.comparisons.studies.common.sweeps.sweep_runs`); measure the approach.
 
     Saves ``safe_c1.nc`` and ``classical_w0.nc`` (the runs ``lebt-w`` and ``lebt-envelope``
     reuse).
@@ -228,20 +230,32 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     a = float(es["a"])
     log.info("start: draw %d, b = %.4f, J = %.4f", start.index, start.b, start.J)
 
+    # one sweep: Safe ES for every c, and Classical ES from the same start (the c → ∞ limit,
+    # no filter; lebt-w reuses it as w = 0); records are saved only where another study reuses
+    # them (a record is about 7 MB at full size)
+    runs = [
+        PlannedRun(
+            run_cfg("safe", start.theta, size.steps, c=cv, seed=seed),
+            record_name("safe", c=cv),
+            save_to=ctx.out if cv == 1.0 else None,
+        )
+        for cv in C_VALUES
+    ]
+    runs.append(
+        PlannedRun(
+            run_cfg("classical", start.theta, size.steps, w=0.0, seed=seed),
+            record_name("classical", w=0.0),
+            save_to=ctx.out,
+        )
+    )
+    with ctx.timed(f"{len(runs)} runs of {size.steps} steps (one sweep)"):
+        *recs, rec_cl = sweep_runs(ctx, runs)
     trs: dict[float, Trajectory] = {}
     quality: dict[float, dict[str, float]] = {}
-    with ctx.timed(f"{len(C_VALUES) + 1} runs of {size.steps} steps"):
-        for cv in C_VALUES:
-            cfg = run_cfg("safe", start.theta, size.steps, c=cv, seed=seed)
-            # saved only where another study reuses it (a record is about 7 MB at full size)
-            keep = ctx.out if cv == 1.0 else None
-            rec = ctx.load_or_run(cfg, record_name("safe", c=cv), save_to=keep)
-            trs[cv] = trajectory(plant, rec)
-            quality[cv] = estimate_quality(plant, rec, cv, warmup)
-        # Classical ES from the same start: the c → ∞ limit (no filter); lebt-w reuses it (w = 0)
-        cfg = run_cfg("classical", start.theta, size.steps, w=0.0, seed=seed)
-        rec = ctx.load_or_run(cfg, record_name("classical", w=0.0), save_to=ctx.out)
-        classical = trajectory(plant, rec)
+    for cv, rec in zip(C_VALUES, recs):
+        trs[cv] = trajectory(plant, rec)
+        quality[cv] = estimate_quality(plant, rec, cv, warmup)
+    classical = trajectory(plant, rec_cl)
 
     stats = {cv: safety_stats(plant, tr, a) for cv, tr in trs.items()}
     rates = {cv: approach_rate(tr, warmup, dt) for cv, tr in trs.items()}

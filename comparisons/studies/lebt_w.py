@@ -52,6 +52,7 @@ from cbf_tune.comparisons.studies.common.lebt import (
     safety_stats,
     trajectory,
 )
+from cbf_tune.comparisons.studies.common.sweeps import PlannedRun, sweep_runs
 from cbf_tune.comparisons.study import Check, StudyContext, markdown_table, pyplot
 
 from cbf_tune import make_plant
@@ -157,20 +158,33 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     warmup, a = int(es["warmup_steps"]), float(es["a"])
     search = [ctx.sibling("lebt-c")]
 
-    with ctx.timed(f"{len(ws) + 1} runs of {size.steps} steps"):
-        cfg = run_cfg("safe", start.theta, size.steps, c=1.0, seed=seed)
-        rec = ctx.load_or_run(cfg, record_name("safe", c=1.0), search, save_to=ctx.out)
-        safe_tr = trajectory(plant, rec)
-        trs: dict[float, Trajectory] = {}
-        for w in ws:
-            cfg = run_cfg("classical", start.theta, size.steps, w=w, seed=seed)
-            name = record_name("classical", w=w)
-            if w == 0.0:
-                rec = ctx.load_or_run(cfg, name, search, save_to=ctx.out)
-            else:
-                rec = ctx.load_or_run(cfg, name)
-            trs[w] = trajectory(plant, rec)
-            log.info("w = %g: b end %.4f, J end %.4f", w, trs[w].b_end, trs[w].J_end)
+    # one sweep: Safe ES (c = 1) and every w; the runs lebt-c saved (Safe ES, w = 0) are
+    # loaded from there and saved here, the others are not saved (about 7 MB each)
+    runs = [
+        PlannedRun(
+            run_cfg("safe", start.theta, size.steps, c=1.0, seed=seed),
+            record_name("safe", c=1.0),
+            search,
+            save_to=ctx.out,
+        )
+    ]
+    for w in ws:
+        shared = w == 0.0
+        runs.append(
+            PlannedRun(
+                run_cfg("classical", start.theta, size.steps, w=w, seed=seed),
+                record_name("classical", w=w),
+                search if shared else (),
+                save_to=ctx.out if shared else None,
+            )
+        )
+    with ctx.timed(f"{len(runs)} runs of {size.steps} steps (one sweep)"):
+        rec_safe, *recs = sweep_runs(ctx, runs)
+    safe_tr = trajectory(plant, rec_safe)
+    trs: dict[float, Trajectory] = {}
+    for w, rec in zip(ws, recs):
+        trs[w] = trajectory(plant, rec)
+        log.info("w = %g: b end %.4f, J end %.4f", w, trs[w].b_end, trs[w].J_end)
 
     safe_st = safety_stats(plant, safe_tr, a)
     safe = {"b_end": safe_tr.b_end, "J_end": safe_tr.J_end, "J_start": start.J, **safe_st}
