@@ -7,14 +7,18 @@ with traces), on a local process pool of every core, or on the Dask cluster of
 ``$DASK_SCHEDULER_ADDRESS`` when it is set. Each run is rebuilt from its config in its own
 process with its own seed, so its record is the one :func:`cbf_tune.run` makes in this process
 (the studies' numbers do not depend on where the runs ran). Records are saved where asked.
+
+:func:`run_parts` does the same for a study made of parts (:class:`Deferred`: the configs of a
+part's runs and the measurement of their records): every part's runs are cells of one sweep.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Generic, TypeVar
 
 from cbf_tune.comparisons.study import StudyContext, find_record
 
@@ -22,9 +26,11 @@ from cbf_tune import RunConfig, RunResult
 from cbf_tune.errors import PlantError
 from cbf_tune.sweep import Sweep, run_sweep
 
-__all__ = ["PlannedRun", "sweep_runs"]
+__all__ = ["Deferred", "PlannedRun", "run_parts", "sweep_runs"]
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -98,3 +104,35 @@ def sweep_runs(
                 ctx.sources[r.filename] = f"run here ({wall:.1f} s, a cell of a sweep)"
             records[i] = rec
     return [r for r in records if r is not None]
+
+
+@dataclass
+class Deferred(Generic[T]):
+    """Runs planned now and measured after one sweep of every part's runs (:func:`run_parts`).
+
+    Attributes
+    ----------
+    configs : list of RunConfig
+        The part's runs.
+    analyze : callable(list of RunResult) -> T
+        Its measurement, given the records of ``configs`` in order.
+    """
+
+    configs: list[RunConfig]
+    analyze: Callable[[list[RunResult]], T]
+
+
+def run_parts(
+    ctx: StudyContext | None, parts: Mapping[str, Deferred[Any]], *, stopped: str = "raise"
+) -> dict[str, Any]:
+    """Run the configs of every part as one sweep (:func:`sweep_runs`), then each part's
+    ``analyze`` on its records: part name → its result."""
+    flat = [PlannedRun(cfg) for p in parts.values() for cfg in p.configs]
+    recs = sweep_runs(ctx, flat, stopped=stopped)
+    out: dict[str, Any] = {}
+    i = 0
+    for name, p in parts.items():
+        n = len(p.configs)
+        out[name] = p.analyze(recs[i : i + n])
+        i += n
+    return out

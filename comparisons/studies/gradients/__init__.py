@@ -68,6 +68,7 @@ from cbf_tune.comparisons.studies.common.steering import (
     steering_plant,
     to_units,
 )
+from cbf_tune.comparisons.studies.common.sweeps import run_parts
 from cbf_tune.comparisons.study import Check, StudyContext
 
 from cbf_tune import default_params, make_plant
@@ -78,6 +79,7 @@ from .experiments import (
     PRAD_SETS,
     REDUCED,
     SET_LABEL,
+    PlantSetup,
     RunErrors,
     Size,
     Sweep,
@@ -86,9 +88,9 @@ from .experiments import (
     omega_f_sweep,
     paper_value,
     ramp_lag,
-    run_errors,
+    set_errors,
     small_gradient,
-    tune_run,
+    steering_setup,
     warmup_effect,
 )
 from .plots import figures
@@ -127,18 +129,62 @@ BIAS_TOL = 0.5
 def compute(ctx: StudyContext) -> dict[str, Any]:
     """The four parts: along runs, frozen θ̂ against a, ω_f and the lag, the warm-up."""
     size, seed = ctx.size, ctx.seed
-    # ------------------------------------------------------ 1. along runs
-    with ctx.timed("1. along runs"):
-        errs, notes = along_runs(size, seed)
+    prad = make_plant("prad")
+    par_p = default_params(prad)
+    st = steering_plant(SCALED_UNIT_MRAD, noise=False, seed=seed)
+    par_s = default_params(st)
+    q = make_plant("quadratic")
+    q_par = default_params(q)
+    # ------------------------- 1, 3, 4: every Safe ES run as a cell of one sweep
+    prad_c = PlantSetup("prad", {"out_of_bounds": "clip"}, seed)
+    th_w = prad_c.make().random_starts(size.prad_episodes, rng=np.random.default_rng(seed))
+    B_s = size.steering_episodes
+    parts = {
+        "along": along_runs(size, seed),
+        "omega_f prad": omega_f_sweep(
+            prad_c, par_p, th_w, size.omega_f_factors, size.omega_f_adapt_steps["prad"]
+        ),
+        "omega_f quadratic": omega_f_sweep(
+            PlantSetup("quadratic", {"out_of_bounds": "clip"}, seed),
+            q_par,
+            q.default,
+            size.omega_f_factors,
+            size.omega_f_adapt_steps["quadratic"],
+        ),
+        "sets": set_errors(
+            prad_c, par_p, th_w, tuple(k for k in size.prad_sets if k != "paper"), size.prad_steps
+        ),
+        "warm-up pRad": warmup_effect(prad_c, par_p, th_w, size.warmup_periods),
+        "warm-up steering": warmup_effect(
+            steering_setup(True, seed),
+            par_s,
+            np.repeat(to_units(detuned_start("unsafe"), SCALED_UNIT_MRAD)[None], B_s, 0),
+            size.warmup_periods,
+        ),
+        "warm-up quadratic": warmup_effect(
+            PlantSetup("quadratic", {}, seed), q_par, q.default[None], size.warmup_periods
+        ),
+    }
+    n_runs = sum(len(p.configs) for p in parts.values())
+    with ctx.timed(f"1, 3, 4: {n_runs} Safe ES runs (one sweep) and their errors"):
+        done = run_parts(ctx, parts)
+    errs, notes = done["along"]
+    wf = {"prad": done["omega_f prad"], "quadratic": done["omega_f quadratic"]}
+    set_errs: dict[str, RunErrors] = {
+        key: errs["prad"] if key == "paper" else done["sets"][key] for key in size.prad_sets
+    }
+    eff = {
+        "pRad": done["warm-up pRad"],
+        "steering, noise on": done["warm-up steering"],
+        "quadratic": done["warm-up quadratic"],
+    }
 
     # ---------------------------------------------------- 2. frozen θ̂, a
     with ctx.timed("2. frozen θ̂: a sweep, small ∇h"):
-        prad = make_plant("prad")
         rng = np.random.default_rng(seed + 1)
         th_p = np.vstack(
             [prad.default[None], prad.random_starts(size.prad_points - 1, rng=rng, spread=0.1)]
         )
-        par_p = default_params(prad)
         sweeps: dict[str, Sweep] = {}
         for key in size.prad_sets:
             sweeps[f"prad_{key}"] = a_sweep(
@@ -150,8 +196,6 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
                 size.window_periods,
                 second_order=key != "resonant",
             )
-        st = steering_plant(SCALED_UNIT_MRAD, noise=False, seed=seed)
-        par_s = default_params(st)
         u_star, _ = manual_optimum()
         # u* and 3 settings within ±0.2 unit (0.2 mrad per steerer) of it
         th_s = to_units(u_star, SCALED_UNIT_MRAD)[None] + np.random.default_rng(seed + 2).uniform(
@@ -161,8 +205,6 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
         sweeps["steering"] = a_sweep(
             "steering (1 mrad/unit)", st, th_s, par_s, size.a_factors, size.window_periods
         )
-        q = make_plant("quadratic")
-        q_par = default_params(q)
         th_q = q.default[None] + np.random.default_rng(seed + 3).uniform(-1, 1, (4, 2))
         sweeps["quadratic"] = a_sweep(
             "quadratic", q, th_q, q_par, (0.25, 1.0, 4.0), size.window_periods
@@ -172,70 +214,34 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
             "noise on": small_gradient(True, seed, size.window_periods),
         }
 
-    # ------------------------------------------- 3. ω_f and frequency sets
-    with ctx.timed("3. ω_f, frequency sets, ramp"):
-        prad_c = make_plant("prad", out_of_bounds="clip")
-        th_w = prad_c.random_starts(size.prad_episodes, rng=np.random.default_rng(seed))
-        wf = {
-            "prad": omega_f_sweep(
-                prad_c, par_p, th_w, size.omega_f_factors, size.omega_f_adapt_steps["prad"]
-            ),
-            "quadratic": omega_f_sweep(
-                make_plant("quadratic", out_of_bounds="clip"),
-                q_par,
-                q.default,
-                size.omega_f_factors,
-                size.omega_f_adapt_steps["quadratic"],
-            ),
-        }
-        set_errs: dict[str, RunErrors] = {}
-        for key in size.prad_sets:
-            par_k = par_p.replace(omegas=PRAD_SETS[key])
-            if key == "paper":
-                e = errs["prad"]
-            else:
-                e = run_errors(
-                    key, tune_run(prad_c, par_k, th_w, size.prad_steps), par_k, ("m²", "1")
-                )
-            set_errs[key] = e
+    # ------------------------------- 3. the lag on an open-loop ramp (not a RunConfig)
+    with ctx.timed("3. ramp"):
         # ramp 0.1 knob unit per s: ∇J = 2(θ − g) changes by 0.2 per s, well above the residual
         # ripple of a 20 s Hann-weighted fit
         lag = ramp_lag(q, q_par, np.zeros(2), np.full(2, 0.1), size.ramp_factors)
 
-    # ----------------------------------------------------------- 4. warm-up
-    with ctx.timed("4. warm-up"):
-        curves: dict[str, dict[str, Any]] = {}
-        floors: dict[str, float] = {}
-        for key, name, par_k, wsteps in (
-            ("prad_paper", "pRad", par_p, par_p.warmup_steps),
-            ("steering", "steering", par_s, par_s.warmup_steps),
-            ("quadratic", "quadratic", q_par, q_par.warmup_steps),
-        ):
-            s = sweeps[key]
-            fr = s.frozen_paper
-            if fr is None or s.grad_paper is None:
-                continue
-            T = 2 * math.pi / min(par_k.omegas) / par_k.dt  # steps per slowest period
-            n_max = min(fr.G_J_steps.shape[0], int(5 * T))
-            err = np.nanmedian(rel_err(fr.G_J_steps, s.gain * s.grad_paper[None]), axis=1)
-            curves[name] = {
-                "x": np.arange(n_max) / T,
-                "err": err[:n_max],
-                "rate": par_k.omega_f * T * par_k.dt,  # ω_f per period
-                "warmup": wsteps / T,
-            }
-            floors[name] = float(np.median(err[fr.n_transient :]))
-        B_s = size.steering_episodes
-        eff = {
-            "pRad": warmup_effect(prad_c, par_p, th_w, size.warmup_periods),
-            "steering, noise on": warmup_effect(
-                steering_plant(SCALED_UNIT_MRAD, noise=True, seed=seed),
-                par_s,
-                np.repeat(to_units(detuned_start("unsafe"), SCALED_UNIT_MRAD)[None], B_s, 0),
-                size.warmup_periods,
-            ),
-            "quadratic": warmup_effect(q, q_par, q.default[None], size.warmup_periods),
+    # ---------------------------------- 4. warm-up curves of the frozen estimates
+    curves: dict[str, dict[str, Any]] = {}
+    floors: dict[str, float] = {}
+    for key, name, par_k, wsteps in (
+        ("prad_paper", "pRad", par_p, par_p.warmup_steps),
+        ("steering", "steering", par_s, par_s.warmup_steps),
+        ("quadratic", "quadratic", q_par, q_par.warmup_steps),
+    ):
+        s = sweeps[key]
+        fr = s.frozen_paper
+        if fr is None or s.grad_paper is None:
+            continue
+        T = 2 * math.pi / min(par_k.omegas) / par_k.dt  # steps per slowest period
+        n_max = min(fr.G_J_steps.shape[0], int(5 * T))
+        err = np.nanmedian(rel_err(fr.G_J_steps, s.gain * s.grad_paper[None]), axis=1)
+        curves[name] = {
+            "x": np.arange(n_max) / T,
+            "err": err[:n_max],
+            "rate": par_k.omega_f * T * par_k.dt,  # ω_f per period
+            "warmup": wsteps / T,
         }
+        floors[name] = float(np.median(err[fr.n_transient :]))
 
     descent = {k: float(np.nanmean(e.cosJ[np.isfinite(e.cosJ)] < 1.0)) for k, e in errs.items()}
     rel_med = {

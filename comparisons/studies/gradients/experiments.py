@@ -2,12 +2,19 @@
 
 Each function runs Safe ES (or its estimator alone) on a model plant and measures the estimates
 against the exact values at θ̂ (``record_exact``); :class:`Size` sets how much of each is run.
+
+The parts made of Safe ES runs of registered plants (:func:`along_runs`, :func:`omega_f_sweep`,
+:func:`set_errors`, :func:`warmup_effect`) return their run configs and their measurement
+(:class:`~cbf_tune.comparisons.studies.common.sweeps.Deferred`): the study runs them all as the
+cells of one sweep. The others are not runs of a :class:`~cbf_tune.RunConfig`: the frozen-θ̂
+estimates (:func:`a_sweep`, :func:`small_gradient`) run the estimator alone at fixed settings
+(:func:`~.estimators.frozen_estimate`), and the open-loop ramp (:func:`ramp_lag`) runs on a plant
+object seen through a moving setting (:class:`Shifted`), which no registered plant name builds.
 """
 
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -19,9 +26,19 @@ from cbf_tune.comparisons.studies.common.steering import (
     steering_plant,
     to_units,
 )
+from cbf_tune.comparisons.studies.common.sweeps import Deferred
 from cbf_tune.plants.steering import COLL_OFFSET, SteeringPlant
 
-from cbf_tune import ESParams, RunResult, SafeES, default_params, make_plant, plant_names, tune
+from cbf_tune import (
+    ESParams,
+    RunConfig,
+    RunResult,
+    SafeES,
+    default_params,
+    make_plant,
+    plant_names,
+    tune,
+)
 from cbf_tune.plant_api import Exact, Measurement, Plant
 
 from .estimators import (
@@ -40,6 +57,7 @@ __all__ = [
     "PRAD_SETS",
     "REDUCED",
     "SET_LABEL",
+    "PlantSetup",
     "RunErrors",
     "Shifted",
     "Size",
@@ -50,7 +68,9 @@ __all__ = [
     "paper_value",
     "ramp_lag",
     "run_errors",
+    "set_errors",
     "small_gradient",
+    "steering_setup",
     "tune_run",
     "warmup_effect",
 ]
@@ -180,67 +200,105 @@ def run_errors(label: str, res: RunResult, params: ESParams, units: tuple[str, s
 
 
 def tune_run(plant: Plant, params: ESParams, theta0: np.ndarray, steps: int) -> RunResult:
-    """A recorded Safe ES run; a run that stops early (a setting out of bounds) raises."""
+    """A recorded Safe ES run of a plant object (the open-loop ramp's :class:`Shifted`, which
+    is no registered plant); a run that stops early (a setting out of bounds) raises."""
     return tune(
         plant, SafeES(params, theta0), steps, record_exact=True, progress=False, on_error="raise"
     )
 
 
-def along_runs(size: Size, seed: int) -> tuple[dict[str, RunErrors], dict[str, str]]:
-    """Safe ES runs with the paper's (plant's) parameters on each model plant."""
-    out: dict[str, RunErrors] = {}
-    notes: dict[str, str] = {}
+@dataclass(frozen=True)
+class PlantSetup:
+    """A plant of the study by name and options, so that its runs are run configs (cells of
+    the study's sweep, :func:`cbf_tune.comparisons.studies.common.sweeps.run_parts`)."""
+
+    name: str
+    options: dict[str, Any]
+    seed: int = 0
+
+    def make(self) -> Plant:
+        """The plant, as :func:`cbf_tune.runs.runner.build` makes it for a config."""
+        return make_plant(self.name, **{"seed": self.seed, **self.options})
+
+    def config(self, theta0: np.ndarray, steps: int, **params: Any) -> RunConfig:
+        """Safe ES (closed-form filter) from ``theta0`` for ``steps`` steps, recording the
+        exact values at θ̂; ``params`` override the plant's ES parameters."""
+        th = np.asarray(theta0, dtype=float)
+        return RunConfig(
+            plant=self.name,
+            plant_options=dict(self.options),
+            params={k: (list(v) if isinstance(v, tuple) else v) for k, v in params.items()},
+            steps=int(steps),
+            episodes=th.shape[0] if th.ndim == 2 else 1,
+            theta0=th.tolist(),
+            seed=self.seed,
+            record_exact=True,
+        )
+
+
+def steering_setup(noise: bool, seed: int) -> PlantSetup:
+    """:func:`~cbf_tune.comparisons.studies.common.steering.steering_plant` in 1 mrad/unit."""
+    opts = {"noise": noise, "out_of_bounds": "clip", "kick_per_unit": SCALED_UNIT_MRAD}
+    return PlantSetup("steering", opts, seed)
+
+
+def along_runs(size: Size, seed: int) -> Deferred[tuple[dict[str, RunErrors], dict[str, str]]]:
+    """Safe ES runs with the paper's (plant's) parameters on each model plant (deferred: run
+    as cells of the study's sweep)."""
     rng = np.random.default_rng(seed)
-    prad = make_plant("prad", out_of_bounds="clip")
-    par = default_params(prad)
-    th = prad.random_starts(size.prad_episodes, rng=rng)
-    t0 = time.perf_counter()
-    out["prad"] = run_errors("pRad", tune_run(prad, par, th, size.prad_steps), par, ("m²", "1"))
-    notes["prad"] = (
-        f"{size.prad_episodes} random starts (±20 %, b ≥ 0.2), {size.prad_steps} steps, "
-        f"{time.perf_counter() - t0:.1f} s"
-    )
+    plan: list[tuple[str, str, tuple[str, str], str, RunConfig, ESParams]] = []
+    prad = PlantSetup("prad", {"out_of_bounds": "clip"}, seed)
+    par = default_params(prad.make())
+    th = prad.make().random_starts(size.prad_episodes, rng=rng)
+    note = f"{size.prad_episodes} random starts (±20 %, b ≥ 0.2), {size.prad_steps} steps"
+    plan.append(("prad", "pRad", ("m²", "1"), note, prad.config(th, size.prad_steps), par))
     for noise in (False, True):
         key = f"steering_noise_{'on' if noise else 'off'}"
-        st = steering_plant(SCALED_UNIT_MRAD, noise=noise, seed=seed)
-        par = default_params(st)
+        st = steering_setup(noise, seed)
+        par = default_params(st.make())
         th = np.repeat(
             to_units(detuned_start("unsafe"), SCALED_UNIT_MRAD)[None], size.steering_episodes, 0
         )
-        t0 = time.perf_counter()
-        res = tune_run(st, par, th, size.steering_steps)
-        out[key] = run_errors(f"steering, noise {'on' if noise else 'off'}", res, par, ("mA", "1"))
-        notes[key] = (
+        note = (
             f"1 mrad/unit, unsafe detuned start, {size.steering_episodes} episodes, "
-            f"{size.steering_steps} steps, {time.perf_counter() - t0:.1f} s"
+            f"{size.steering_steps} steps"
         )
-    q = make_plant("quadratic")
-    par = default_params(q)
-    t0 = time.perf_counter()
-    out["quadratic"] = run_errors(
-        "quadratic", tune_run(q, par, q.default, size.quadratic_steps), par, ("1", "1")
-    )
-    notes["quadratic"] = (
-        f"default start, {size.quadratic_steps} steps, {time.perf_counter() - t0:.1f} s"
-    )
+        label = f"steering, noise {'on' if noise else 'off'}"
+        plan.append((key, label, ("mA", "1"), note, st.config(th, size.steering_steps), par))
+    q = PlantSetup("quadratic", {}, seed)
+    qp = q.make()
+    note = f"default start, {size.quadratic_steps} steps"
+    cfg = q.config(qp.default, size.quadratic_steps)
+    plan.append(("quadratic", "quadratic", ("1", "1"), note, cfg, default_params(qp)))
+    notes: dict[str, str] = {}
     if "lebt" in plant_names():
-        lebt = make_plant("lebt", out_of_bounds="clip")
-        par = default_params(lebt)
+        lebt = PlantSetup("lebt", {"out_of_bounds": "clip"}, seed)
+        lp = lebt.make()
         B = size.lebt_episodes
         th = (
-            lebt.default
+            lp.default
             if B == 1
-            else np.vstack([lebt.default[None], lebt.random_starts(B - 1, rng=rng, spread=0.05)])
+            else np.vstack([lp.default[None], lp.random_starts(B - 1, rng=rng, spread=0.05)])
         )
-        t0 = time.perf_counter()
-        out["lebt"] = run_errors("LEBT", tune_run(lebt, par, th, size.lebt_steps), par, ("1", "1"))
-        notes["lebt"] = (
+        note = (
             f"default start{' and ' + str(B - 1) + ' random ±5 % starts' if B > 1 else ''}, "
-            f"{size.lebt_steps} steps, {time.perf_counter() - t0:.1f} s"
+            f"{size.lebt_steps} steps"
+        )
+        plan.append(
+            ("lebt", "LEBT", ("1", "1"), note, lebt.config(th, size.lebt_steps), default_params(lp))
         )
     else:
         notes["lebt"] = "not registered in this installation (cbf_tune.plant_names()): skipped"
-    return out, notes
+
+    def analyze(recs: list[RunResult]) -> tuple[dict[str, RunErrors], dict[str, str]]:
+        out: dict[str, RunErrors] = {}
+        for (key, label, units, note, _, par), rec in zip(plan, recs):
+            out[key] = run_errors(label, rec, par, units)
+            notes[key] = f"{note}, {float(rec.meta.get('wall_time_s', math.nan)):.1f} s"
+        order = [p[0] for p in plan] + [k for k in notes if k not in out]
+        return out, {k: notes[k] for k in order}
+
+    return Deferred([p[4] for p in plan], analyze)
 
 
 # ---------------------------------------------------------------- part 2: a
@@ -316,9 +374,9 @@ def a_sweep(
 
 # ------------------------------------------------------------- part 3: ω_f
 def omega_f_sweep(
-    plant: Plant, params: ESParams, theta0: np.ndarray, factors: tuple[float, ...], steps: int
-) -> dict[str, np.ndarray]:
-    """Closed-loop errors against ω_f at the paper's adaptation rate k·ω_f.
+    setup: PlantSetup, params: ESParams, theta0: np.ndarray, factors: tuple[float, ...], steps: int
+) -> Deferred[dict[str, np.ndarray]]:
+    """Closed-loop errors against ω_f at the paper's adaptation rate k·ω_f (deferred).
 
     The warm-up is max(paper's, 10/ω_f s) so the start-up transient (e^{−ω_f t}) is gone for
     every ω_f; ``steps`` adapting steps follow. A plant made with ``out_of_bounds="clip"``
@@ -326,28 +384,49 @@ def omega_f_sweep(
     counts those settings (steps × episodes).
     """
     kw = params.k * params.omega_f
-    keys = ("omega_f", "rel", "rel_c", "cos", "cos_c", "gain_min", "lag_pred", "clipped")
-    out: dict[str, list[float]] = {k: [] for k in keys}
-    n = theta0.shape[-1]
+    n = np.asarray(theta0).shape[-1]
+    plan: list[tuple[float, int, ESParams]] = []
+    configs = []
     for f in factors:
         wf = params.omega_f * f
         warm = max(params.warmup_steps, math.ceil(10.0 / (wf * params.dt)))
-        par = params.replace(omega_f=wf, k=kw / wf, warmup_steps=warm)
-        res = tune_run(plant, par, theta0, warm + steps)
-        gam = demod_gain(par.frequencies(n), wf, par.dt)
-        G, g = res.G_J[warm:], res.grad_J[warm:]
-        out["omega_f"].append(wf)
-        out["rel"].append(float(np.nanmedian(rel_err(G, g))))
-        out["rel_c"].append(float(np.nanmedian(rel_err(G, gam * g))))
-        out["cos"].append(float(np.nanmedian(cos_err(G, g))))
-        out["cos_c"].append(float(np.nanmedian(cos_err(G, gam * g))))
-        out["gain_min"].append(float(gam.min()))
-        # error a lag of 1/ω_f alone would cause: (1/ω_f)·‖d∇J/dt‖/‖∇J‖ along the run
-        dg = np.diff(res.grad_J[warm:], axis=0) / par.dt
-        out["lag_pred"].append(float(np.nanmedian(rel_err(g[:-1] + dg / wf, g[:-1]))))
-        outside = (res.theta < plant.lower) | (res.theta > plant.upper)
-        out["clipped"].append(float(outside.any(axis=-1).sum()))
-    return {k: np.array(v) for k, v in out.items()}
+        plan.append((wf, warm, params.replace(omega_f=wf, k=kw / wf, warmup_steps=warm)))
+        configs.append(setup.config(theta0, warm + steps, omega_f=wf, k=kw / wf, warmup_steps=warm))
+
+    def analyze(recs: list[RunResult]) -> dict[str, np.ndarray]:
+        plant = setup.make()
+        keys = ("omega_f", "rel", "rel_c", "cos", "cos_c", "gain_min", "lag_pred", "clipped")
+        out: dict[str, list[float]] = {k: [] for k in keys}
+        for (wf, warm, par), res in zip(plan, recs):
+            gam = demod_gain(par.frequencies(n), wf, par.dt)
+            G, g = res.G_J[warm:], res.grad_J[warm:]
+            out["omega_f"].append(wf)
+            out["rel"].append(float(np.nanmedian(rel_err(G, g))))
+            out["rel_c"].append(float(np.nanmedian(rel_err(G, gam * g))))
+            out["cos"].append(float(np.nanmedian(cos_err(G, g))))
+            out["cos_c"].append(float(np.nanmedian(cos_err(G, gam * g))))
+            out["gain_min"].append(float(gam.min()))
+            # error a lag of 1/ω_f alone would cause: (1/ω_f)·‖d∇J/dt‖/‖∇J‖ along the run
+            dg = np.diff(res.grad_J[warm:], axis=0) / par.dt
+            out["lag_pred"].append(float(np.nanmedian(rel_err(g[:-1] + dg / wf, g[:-1]))))
+            outside = (res.theta < plant.lower) | (res.theta > plant.upper)
+            out["clipped"].append(float(outside.any(axis=-1).sum()))
+        return {k: np.array(v) for k, v in out.items()}
+
+    return Deferred(configs, analyze)
+
+
+def set_errors(
+    setup: PlantSetup, params: ESParams, theta0: np.ndarray, keys: tuple[str, ...], steps: int
+) -> Deferred[dict[str, RunErrors]]:
+    """Errors along runs with each frequency set of :data:`PRAD_SETS` (deferred)."""
+    pars = {key: params.replace(omegas=PRAD_SETS[key]) for key in keys}
+    configs = [setup.config(theta0, steps, omegas=PRAD_SETS[key]) for key in keys]
+
+    def analyze(recs: list[RunResult]) -> dict[str, RunErrors]:
+        return {k: run_errors(k, r, pars[k], ("m²", "1")) for k, r in zip(keys, recs)}
+
+    return Deferred(configs, analyze)
 
 
 class Shifted(Plant):
@@ -422,28 +501,37 @@ def ramp_lag(
 
 # ----------------------------------------------------------- part 4: warm-up
 def warmup_effect(
-    plant: Plant, params: ESParams, theta0: np.ndarray, periods: tuple[float, ...]
-) -> dict[str, np.ndarray]:
-    """The first adapting dither period after a warm-up of W slowest periods (W in ``periods``).
+    setup: PlantSetup, params: ESParams, theta0: np.ndarray, periods: tuple[float, ...]
+) -> Deferred[dict[str, np.ndarray]]:
+    """The first adapting dither period after a warm-up of W slowest periods (W in ``periods``;
+    deferred).
 
     Measured over the first slowest period after the warm-up: median 1 − cos(G_J, ∇J), the
     largest single step of θ̂ (a poor G_h with h < 0 is amplified by min{‖G_h‖⁻², M⁺}), and the
     lowest h(θ̂) over two periods relative to the start.
+
+    Each run is a cell of its own with the setup's seed, so on a noisy plant every W sees the
+    same noise draws (before the runs were cells of a sweep they drew, one after the other,
+    from one plant's noise stream: the runs after the first saw other draws).
     """
     T = round(2 * math.pi / min(params.omegas) / params.dt)
-    h0 = np.asarray(plant.exact(theta0).h)[:, 0]
-    out: dict[str, list[float]] = {k: [] for k in ("W", "cos", "step", "dh", "h0_min")}
-    for W in periods:
-        w = round(W * T)
-        res = tune_run(plant, params.replace(warmup_steps=w), theta0, w + 2 * T)
-        s = slice(w, w + T)
-        out["W"].append(W)
-        out["cos"].append(float(np.nanmedian(cos_err(res.G_J[s], res.grad_J[s]))))
-        steps = np.linalg.norm(np.diff(res.theta_hat[w : w + T + 1], axis=0), axis=-1)
-        out["step"].append(float(steps.max()))
-        out["dh"].append(float((res.h_exact[w:, :, 0].min(axis=0) - h0).min()))
-        out["h0_min"].append(float(h0.min()))
-    return {k: np.array(v) for k, v in out.items()}
+    ws = [round(W * T) for W in periods]
+    configs = [setup.config(theta0, w + 2 * T, warmup_steps=w) for w in ws]
+
+    def analyze(recs: list[RunResult]) -> dict[str, np.ndarray]:
+        h0 = np.asarray(setup.make().exact(theta0).h)[:, 0]
+        out: dict[str, list[float]] = {k: [] for k in ("W", "cos", "step", "dh", "h0_min")}
+        for W, w, res in zip(periods, ws, recs):
+            s = slice(w, w + T)
+            out["W"].append(W)
+            out["cos"].append(float(np.nanmedian(cos_err(res.G_J[s], res.grad_J[s]))))
+            steps = np.linalg.norm(np.diff(res.theta_hat[w : w + T + 1], axis=0), axis=-1)
+            out["step"].append(float(steps.max()))
+            out["dh"].append(float((res.h_exact[w:, :, 0].min(axis=0) - h0).min()))
+            out["h0_min"].append(float(h0.min()))
+        return {k: np.array(v) for k, v in out.items()}
+
+    return Deferred(configs, analyze)
 
 
 def small_gradient(noise: bool, seed: int, n_periods: int) -> dict[str, np.ndarray]:
