@@ -343,9 +343,10 @@ def run_sweep(
             if store is not None:
                 store.write_failure(cell, outcome)
         else:
+            ds = cell_dataset(cell, outcome, traces=traces)
             if store is not None:
-                store.write_cell(cell, outcome, traces=traces)
-            res._data[cell.key] = cell_dataset(cell, outcome, traces=traces)
+                store.write_cell(cell, ds, traces=traces)
+            res._data[cell.key] = ds
             if keep_records and outcome.record is not None:
                 res.records[cell.key] = outcome.record
         bar.advance(cell, outcome)

@@ -8,6 +8,8 @@ Layout of ``OUT/``::
     failed/KEY.json         a cell that raised: its error and traceback (run again next time)
     sweep.nc                the assembled Dataset (:func:`assemble`), written at the end
 
+A cell file holds the summaries as one variable ``summary`` (episode, summary_stat) and the
+cell's status, error, steps, stop reason and run time as attributes (:func:`cell_dataset`).
 Every file is written atomically (to ``NAME.part``, then renamed), so a cell file is complete
 or absent. A cell counts as finished when its file exists (a ``.traces.nc`` file also serves a
 sweep without traces); its name is the cell's key (:func:`~cbf_tune.sweep.spec.cell_key`), so a
@@ -78,8 +80,6 @@ SUMMARY: dict[str, tuple[str, str]] = {
     "steps_relaxed": ("1", "steps where the safety QP was infeasible and relaxed"),
     "steps_held": ("1", "steps where the safety QP held θ̂ (no admissible step)"),
 }
-#: Per-cell variables besides the summaries.
-CELL_VARS = ("status", "error", "n_steps", "stop_reason", "wall_time_s")
 
 
 @dataclass
@@ -136,30 +136,45 @@ def summarize(rec: RunResult) -> dict[str, Any]:
 
 # -------------------------------------------------------------- one cell
 def cell_dataset(cell: Cell, outcome: CellOutcome, *, traces: bool) -> xr.Dataset:
-    """A finished cell as a Dataset: summaries (dim ``episode``), and the record's arrays."""
+    """A finished cell as a Dataset: its summaries as one variable ``summary`` (dims
+    ``episode``, ``summary_stat``: the names of :data:`SUMMARY`, in ``attrs``), the cell's
+    numbers in ``attrs``, and with ``traces`` the record's arrays (a run record).
+
+    One variable, not one per number: a NetCDF variable costs a few ms to write (HDF5).
+    """
     import xarray as xr
 
     sm = outcome.summary
+    table = np.stack([np.asarray(sm[name], dtype=float) for name in SUMMARY], axis=-1)
     units = sm.get("units", {})
-    ds = outcome.record.to_xarray() if traces and outcome.record is not None else xr.Dataset()
-    for name, (unit, desc) in SUMMARY.items():
-        ds[name] = ("episode", np.asarray(sm[name], dtype=float))
-        ds[name].attrs = {"units": units.get(unit, unit), "description": desc}
-    ds["n_steps"] = ((), int(sm["n_steps"]))
-    ds["stop_reason"] = ((), str(sm["stop_reason"]))
-    ds["wall_time_s"] = ((), float(sm["wall_time_s"]), {"units": "s"})
-    attrs = dict(ds.attrs) if traces else {"format": CELL_FORMAT}
+    summary = xr.Variable(
+        ("episode", "summary_stat"),
+        table,
+        {
+            "description": "per-episode summaries, columns named by summary_stats_json",
+            "summary_stats_json": json.dumps(list(SUMMARY)),
+            "units_json": json.dumps({k: units.get(u, u) for k, (u, _) in SUMMARY.items()}),
+        },
+    )
+    attrs: dict[str, Any] = {} if traces else {"format": CELL_FORMAT}
     attrs.update(
         sweep_key=cell.key,
         sweep_status=outcome.status,
         sweep_error=outcome.error or "",
+        sweep_n_steps=int(sm["n_steps"]),
+        sweep_stop_reason=str(sm["stop_reason"]),
+        sweep_wall_time_s=float(sm["wall_time_s"]),
         sweep_config_json=canonical_json(cell.config.to_dict()),
         sweep_plant_version=json.dumps(outcome.plant_version),
         sweep_cbf_tune_version=str(outcome.cbf_tune_version),
         sweep_worker=outcome.worker,
     )
-    ds.attrs = attrs
-    return ds
+    if traces and outcome.record is not None:
+        ds = outcome.record.to_xarray()
+        ds = ds.assign(summary=summary)
+        ds.attrs.update(attrs)
+        return ds
+    return xr.Dataset({"summary": summary}, attrs=attrs)
 
 
 def _write_atomic(path: Path, write: Any) -> Path:
@@ -211,9 +226,9 @@ class SweepStore:
         short = self.cell_path(key, traces=False)
         return short if not traces and short.exists() else None
 
-    def write_cell(self, cell: Cell, outcome: CellOutcome, *, traces: bool) -> Path:
-        """Write a finished cell atomically and drop an older failure of it."""
-        ds = cell_dataset(cell, outcome, traces=traces)
+    def write_cell(self, cell: Cell, ds: xr.Dataset, *, traces: bool) -> Path:
+        """Write a finished cell's Dataset (:func:`cell_dataset`) atomically and drop an older
+        failure of it."""
         path = self.cell_path(cell.key, traces=traces)
         _write_atomic(path, lambda p: ds.to_netcdf(p, engine="h5netcdf"))
         (self.failed_dir / f"{cell.key}.json").unlink(missing_ok=True)
@@ -308,7 +323,7 @@ def assemble(
     n_steps = np.zeros(n, dtype=np.int64)
     stop = np.empty(n, dtype=object)
     wall = np.full(n, np.nan)
-    attrs_of: dict[str, dict[str, Any]] = {}
+    units_of: dict[str, str] = {}
     for i, c in enumerate(cells):
         d = data.get(c.key)
         if d is None:
@@ -317,15 +332,19 @@ def assemble(
             error[i] = (failures.get(c.key) or "") if failed else ""
             stop[i] = ""
             continue
-        status[i] = d.attrs.get("sweep_status", "done")
-        error[i] = d.attrs.get("sweep_error", "")
-        b = d.sizes.get("episode", 0)
-        for name in SUMMARY:
-            per_ep[name][i, :b] = d[name].values
-            attrs_of.setdefault(name, dict(d[name].attrs))
-        n_steps[i] = int(d["n_steps"].values)
-        stop[i] = str(d["stop_reason"].values)
-        wall[i] = float(d["wall_time_s"].values)
+        at = d.attrs
+        status[i] = at.get("sweep_status", "done")
+        error[i] = at.get("sweep_error", "")
+        table = d["summary"].values
+        names = json.loads(d["summary"].attrs["summary_stats_json"])
+        units = json.loads(d["summary"].attrs.get("units_json", "{}"))
+        for k, name in enumerate(names):
+            if name in per_ep:
+                per_ep[name][i, : table.shape[0]] = table[:, k]
+                units_of.setdefault(name, units.get(name, ""))
+        n_steps[i] = int(at["sweep_n_steps"])
+        stop[i] = str(at["sweep_stop_reason"])
+        wall[i] = float(at["sweep_wall_time_s"])
     coords: dict[str, Any] = {
         "cell": np.arange(n),
         "key": ("cell", np.array([c.key for c in cells], dtype=object)),
@@ -340,7 +359,7 @@ def assemble(
         "wall_time_s": ("cell", wall, {"units": "s", "description": "run time of the cell"}),
     }
     for name, (unit, desc) in SUMMARY.items():
-        a = attrs_of.get(name, {"units": unit, "description": desc})
+        a = {"units": units_of.get(name, unit), "description": desc}
         data_vars[name] = (("cell", "episode"), per_ep[name], a)
     ds = xr.Dataset(data_vars, coords={**coords, "episode": np.arange(B)})
     if traces and data:
@@ -364,12 +383,11 @@ def _with_traces(ds: xr.Dataset, cells: Sequence[Cell], data: Mapping[str, xr.Da
     """Add the record arrays of every cell that has them (dims cell, step, ...)."""
     import xarray as xr
 
-    drop = set(SUMMARY) | {"n_steps", "stop_reason", "wall_time_s"}
     parts, idx = [], []
     for i, c in enumerate(cells):
         d = data.get(c.key)
         if d is not None and "step" in d.dims:
-            parts.append(d.drop_vars([v for v in d.data_vars if v in drop]).drop_attrs())
+            parts.append(d.drop_vars("summary").drop_attrs())
             idx.append(i)
     if not parts:
         return ds
