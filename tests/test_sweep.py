@@ -273,3 +273,17 @@ def test_plot_draws_lines_for_one_axis_and_heat_maps_for_two(tmp_path):
     assert len(fig.axes) == 3 and fig.axes[0].get_xlabel() == "params.c"
     with pytest.raises(ConfigError, match="not an axis"):
         plot_sweep(ds, x="nope")
+
+
+def test_the_readme_sweep_file_is_valid_and_is_the_benchmarks_sweep():
+    import re
+    import tomllib
+
+    from cbf_tune.comparisons.bench_sweep import lebt_sweep
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
+    (block,) = re.findall(r"```toml\n(.*?)```", readme, flags=re.S)
+    sw = Sweep.from_mapping(tomllib.loads(block))
+    cells = sw.expand(validate=False)
+    assert len(cells) == 16
+    assert [c.key for c in cells] == [c.key for c in lebt_sweep(2000).expand(validate=False)]
