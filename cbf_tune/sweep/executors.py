@@ -4,10 +4,10 @@ Each backend submits :func:`cbf_tune.sweep.engine.run_cell` for a cell and yield
 finished futures as they complete; the driver (:func:`cbf_tune.sweep.engine.run_sweep`) writes
 each result as it arrives, in the calling process, so workers need no shared file system.
 
-* :class:`LocalPool` — :class:`concurrent.futures.ProcessPoolExecutor` with ``spawn``ed
-  processes that ignore SIGINT (the driver handles it and ends them) and print no log. A
-  worker that dies breaks the pool: the pool is started again and the unfinished cells are
-  submitted again.
+* :class:`LocalPool` — :class:`concurrent.futures.ProcessPoolExecutor` with processes
+  started by ``spawn`` that ignore SIGINT (the driver handles it and ends them) and print no
+  log. A worker that dies breaks the pool: the pool is started again and the unfinished
+  cells are submitted again.
 * :class:`DaskBackend` — a :class:`distributed.Client`: connected to a running scheduler
   (``tcp://HOST:8786``), or to a :class:`distributed.LocalCluster` of N worker processes
   that it starts and stops. A worker that dies mid-cell is replaced by the cluster and the
