@@ -179,6 +179,29 @@ def test_rerun_runs_only_missing_and_changed_cells(tmp_path, monkeypatch):
     assert run_sweep(small(), out, processes=1).ran == 4
 
 
+def test_sigint_while_a_cell_is_written_leaves_no_partial_file(tmp_path, monkeypatch):
+    """SIGINT can arrive while the driver writes a cell: the temporary file goes too."""
+    from cbf_tune.sweep import store
+
+    sw = small()
+    cell = sw.expand()[0]
+    st = SweepStore(tmp_path / "s")
+    st.prepare(sw, [cell])
+
+    def interrupted(self, path, **kw):
+        Path(path).write_bytes(b"half a file")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(xr.Dataset, "to_netcdf", interrupted)
+    outcome = store.CellOutcome(key=cell.key, status="done", summary=store.summarize(
+        run(cell.config, progress=False)
+    ))  # fmt: skip
+    with pytest.raises(KeyboardInterrupt):
+        st.write_cell(cell, store.cell_dataset(cell, outcome, traces=False), traces=False)
+    assert list((tmp_path / "s" / "cells").iterdir()) == []
+    assert st.finished(cell.key, traces=False) is None
+
+
 def test_traces_wanted_reruns_cells_stored_without_them(tmp_path):
     out = tmp_path / "s"
     run_sweep(small(), out, processes=1)
@@ -287,3 +310,21 @@ def test_the_readme_sweep_file_is_valid_and_is_the_benchmarks_sweep():
     cells = sw.expand(validate=False)
     assert len(cells) == 16
     assert [c.key for c in cells] == [c.key for c in lebt_sweep(2000).expand(validate=False)]
+
+
+def test_backend_choice(monkeypatch):
+    from cbf_tune.sweep.executors import InProcess, LocalPool, make_backend
+
+    monkeypatch.delenv("DASK_SCHEDULER_ADDRESS", raising=False)
+    assert isinstance(make_backend(n_cells=1), InProcess)  # one cell: no pool to start
+    pool = make_backend(n_cells=5, processes=2)
+    try:
+        assert isinstance(pool, LocalPool) and pool.workers == 2
+    finally:
+        pool.close()
+    # an explicit pool size wins over the environment's scheduler (nothing is contacted)
+    monkeypatch.setenv("DASK_SCHEDULER_ADDRESS", "tcp://127.0.0.1:1")
+    assert isinstance(make_backend(n_cells=5, processes=1), InProcess)
+    for bad in ({"processes": 0}, {"workers": 1.5}, {"workers": 2, "scheduler": "tcp://x:1"}):
+        with pytest.raises(ConfigError):
+            make_backend(n_cells=5, **bad)

@@ -112,7 +112,7 @@ def test_killing_a_worker_mid_sweep_loses_no_finished_cell(tmp_path, cluster):
 SIGINT_TOML = """
 [base]
 plant = "quadratic"
-steps = 4000
+steps = 3000
 episodes = 2
 start = "random"
 [grid]

@@ -377,8 +377,5 @@ def run_sweep(
     res.done, res.stopped = statuses.count("done"), statuses.count("stopped")
     res.failed = statuses.count("failed")
     if store is not None:
-        ds = res.dataset
-        tmp = store.dataset_path.with_name(store.dataset_path.name + ".part")
-        ds.to_netcdf(tmp, engine="h5netcdf")
-        os.replace(tmp, store.dataset_path)
+        store.write_dataset(res.dataset)
     return res

@@ -235,8 +235,9 @@ def make_backend(
     client: Any = None,
 ) -> Backend:
     """The backend for a sweep: a client, a scheduler address (also from
-    ``DASK_SCHEDULER_ADDRESS``), a local Dask cluster of ``workers``, else a local pool of
-    ``processes`` (default every core; at most one per cell; in this process for one)."""
+    ``DASK_SCHEDULER_ADDRESS`` unless ``processes`` is given), a local Dask cluster of
+    ``workers``, else a local pool of ``processes`` (default every core; at most one per
+    cell; in this process for one)."""
     if sum(x is not None for x in (client, scheduler, workers)) > 1:
         raise ConfigError("give one of client, scheduler and workers (Dask), not several")
     if processes is not None and (client is not None or scheduler or workers is not None):
@@ -247,7 +248,7 @@ def make_backend(
     if client is not None or scheduler or workers is not None:
         return DaskBackend(scheduler=scheduler, workers=workers, client=client)
     env = os.environ.get("DASK_SCHEDULER_ADDRESS")
-    if env:
+    if env and processes is None:  # an explicit pool size means the local pool
         return DaskBackend(scheduler=env)
     n = min(processes or os.cpu_count() or 1, max(n_cells, 1))
     return InProcess() if n == 1 else LocalPool(n)

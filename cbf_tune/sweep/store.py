@@ -178,6 +178,8 @@ def cell_dataset(cell: Cell, outcome: CellOutcome, *, traces: bool) -> xr.Datase
 
 
 def _write_atomic(path: Path, write: Any) -> Path:
+    """``write(tmp)`` then rename ``tmp`` to ``path``: the file is complete or absent. The
+    temporary file is removed on any exception, SIGINT (KeyboardInterrupt) included."""
     tmp = path.with_name(path.name + ".part")
     try:
         write(tmp)
@@ -185,6 +187,9 @@ def _write_atomic(path: Path, write: Any) -> Path:
     except (OSError, ValueError, TypeError) as exc:
         tmp.unlink(missing_ok=True)
         raise RecordError(f"cannot write {path}: {exc}") from exc
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
@@ -233,6 +238,10 @@ class SweepStore:
         _write_atomic(path, lambda p: ds.to_netcdf(p, engine="h5netcdf"))
         (self.failed_dir / f"{cell.key}.json").unlink(missing_ok=True)
         return path
+
+    def write_dataset(self, ds: xr.Dataset) -> Path:
+        """Write the assembled Dataset to ``sweep.nc`` atomically."""
+        return _write_atomic(self.dataset_path, lambda p: ds.to_netcdf(p, engine="h5netcdf"))
 
     def write_failure(self, cell: Cell, outcome: CellOutcome) -> Path:
         """Record a failed cell's error (it runs again on the next run of the sweep)."""
