@@ -155,16 +155,22 @@ def add_sweep_command(sub: Any, formatter_class: Any) -> None:
         epilog=EXAMPLES,
     )
     sp.add_argument("file", help="sweep file (TOML; see below)")
-    sp.add_argument("--out", help="sweep folder (default: FILE with the suffix .sweep)")
+    sp.add_argument(
+        "--out", metavar="DIR", help="sweep folder (default: FILE with the suffix .sweep)"
+    )
     where = sp.add_mutually_exclusive_group()
     where.add_argument(
-        "--processes", type=int, help="size of the local process pool (default: every core)"
+        "--processes",
+        type=int,
+        metavar="N",
+        help="size of the local process pool (default: every core)",
     )
     where.add_argument(
-        "--workers", type=int, help="start a local Dask cluster of N worker processes"
+        "--workers", type=int, metavar="N", help="start a local Dask cluster of N worker processes"
     )
     where.add_argument(
         "--scheduler",
+        metavar="ADDRESS",
         help="address of a Dask scheduler, tcp://HOST:8786 (default $DASK_SCHEDULER_ADDRESS)",
     )
     sp.add_argument("--traces", action="store_true", help="keep every step of every cell")
