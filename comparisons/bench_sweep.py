@@ -13,9 +13,12 @@ in one process, each a fresh sweep folder (every cell runs and is written):
 * with ``--dask``: a local Dask cluster of 1 and 2 workers (the cluster's start excluded,
   timed apart).
 
-Speedup = time on 1 worker / time on 2. Overhead per cell = (sweep time × workers − direct
-time) / 16: what a cell costs beyond its run (process start, pickling, writing its file),
-from wall-clock times on a machine that may be shared (the load average is printed).
+Speedup = time on 1 worker / time on 2. "Σ cell runs" adds up the cells' own run times (each
+measured in its worker): when the 2-worker sum grows by as much as the speedup falls short of
+2, the CPU time was not there (other jobs on the machine), not lost in the executor.
+Overhead per cell = (sweep time × workers − direct time) / 16: what a cell costs beyond its
+run (process start, pickling, writing its file), from wall-clock times on a machine that may
+be shared (the load average is printed).
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     n = len(cells)
     print(f"{n} cells of {args.steps} LEBT steps; {os.cpu_count()} cores; load {load()}")
     times: dict[str, float] = {}
+    cell_s: dict[str, float] = {}  # Σ of the cells' own run times (measured in the workers)
     run(cells[0].config, progress=False)  # compile/load the kernels once, outside the timings
     t0 = time.perf_counter()
     for c in cells:
@@ -72,6 +76,7 @@ def main(argv: list[str] | None = None) -> None:
             res = run_sweep(sweep, Path(d) / label.replace(" ", "_"), progress=False, **kw)
             times[label] = time.perf_counter() - t0
             assert res.done == n, (label, res.done, res.failed)
+            cell_s[label] = float(res.dataset["wall_time_s"].sum())
 
         timed("in process", processes=1)
         for k in (1, 2):
@@ -96,13 +101,18 @@ def main(argv: list[str] | None = None) -> None:
                     client.close()
                     cluster.close()
     workers = {"direct": 1, "in process": 1, "pool 1": 1, "pool 2": 2, "dask 1": 1, "dask 2": 2}
-    print(f"{'':14s} {'s':>7s} {'s/cell':>7s} {'overhead/cell':>14s}")
+    print(f"{'':14s} {'s':>7s} {'s/cell':>7s} {'overhead/cell':>14s} {'Σ cell runs':>12s}")
     for label, t in times.items():
         if label.endswith("start"):
             print(f"{label:14s} {t:7.2f}   (cluster start, not in the sweep times)")
             continue
         over = (t * workers[label] - times["direct"]) / n
-        print(f"{label:14s} {t:7.2f} {t / n:7.3f} {over:+13.3f} s")
+        runs = f"{cell_s[label]:10.2f} s" if label in cell_s else ""
+        print(f"{label:14s} {t:7.2f} {t / n:7.3f} {over:+13.3f} s {runs:>12s}")
+    print(
+        "Σ cell runs: the cells' own run times added up; on 2 workers about 2× the sweep's time "
+        "when both really run at once, and about the 1-worker Σ unless the CPU is shared"
+    )
     print(f"speedup, pool 1 → pool 2: {times['pool 1'] / times['pool 2']:.2f}×  (target ≥ 1.7×)")
     if args.dask:
         print(f"speedup, dask 1 → dask 2: {times['dask 1'] / times['dask 2']:.2f}×")
