@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import signal
 import sys
 from pathlib import Path
@@ -86,6 +88,16 @@ def _table(res: Any) -> str:
     return "\n".join(lines)
 
 
+def _quiet_dask() -> None:
+    """Dask logs its clusters' start and stop at INFO (its logging config, applied when it is
+    imported): the command shows them only with -vv."""
+    try:
+        import distributed  # noqa: F401  (configures its loggers; lower them after)
+    except ImportError:
+        return
+    logging.getLogger("distributed").setLevel(logging.WARNING)
+
+
 def default_out(path: Path) -> Path:
     """``sweeps/lebt_c.toml`` → ``sweeps/lebt_c.sweep``."""
     return path.with_suffix(".sweep")
@@ -100,6 +112,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     # system's kill) end the sweep the same way: running cells stop, finished ones are kept
     signal.signal(signal.SIGINT, _raise_interrupt)
     signal.signal(signal.SIGTERM, _raise_interrupt)
+    dask = args.workers or args.scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
+    if dask and args.processes is None and getattr(args, "verbose", 0) < 2:
+        _quiet_dask()
     path = Path(args.file)
     sweep = Sweep.from_toml(path)
     if args.traces:

@@ -59,6 +59,11 @@ def run_cell(key: str, config: dict[str, Any], traces: bool) -> CellOutcome:
     """Run one cell (on a worker) and return its outcome; never raises for the cell's own
     failure (module docstring, "Failure policy")."""
     worker = f"{socket.gethostname()}:{os.getpid()}"
+    lib = logging.getLogger("cbf_tune")
+    level = lib.level
+    # the run's own log records (e.g. "run stopped at step ...") are not printed by the
+    # worker: the outcome carries the error, which the driver logs and stores
+    lib.setLevel(logging.CRITICAL)
     try:
         rec = run(RunConfig.from_mapping(config), progress=False)
     except Exception as exc:  # any failure of this cell is its outcome, not the sweep's
@@ -69,6 +74,8 @@ def run_cell(key: str, config: dict[str, Any], traces: bool) -> CellOutcome:
             worker=worker,
             traceback=traceback.format_exc(),
         )
+    finally:
+        lib.setLevel(level)
     if rec.stop_reason == "interrupted":
         return CellOutcome(key=key, status="failed", error="interrupted", worker=worker)
     return CellOutcome(

@@ -5,9 +5,9 @@ finished futures as they complete; the driver (:func:`cbf_tune.sweep.engine.run_
 each result as it arrives, in the calling process, so workers need no shared file system.
 
 * :class:`LocalPool` — :class:`concurrent.futures.ProcessPoolExecutor` with processes
-  started by ``spawn`` that ignore SIGINT (the driver handles it and ends them) and print no
-  log. A worker that dies breaks the pool: the pool is started again and the unfinished
-  cells are submitted again.
+  started by ``spawn`` that ignore SIGINT (the driver handles it and ends them). A worker
+  that dies breaks the pool: the pool is started again and the unfinished cells are
+  submitted again.
 * :class:`DaskBackend` — a :class:`distributed.Client`: connected to a running scheduler
   (``tcp://HOST:8786``), or to a :class:`distributed.LocalCluster` of N worker processes
   that it starts and stops. A worker that dies mid-cell is replaced by the cluster and the
@@ -85,11 +85,8 @@ class InProcess(Backend):
 
 
 def _worker_init() -> None:
-    """Pool worker initializer: SIGINT is the driver's to handle (it ends the workers); the
-    log records of a run are not printed (a cell's error is in its outcome, which the driver
-    logs and stores), so they do not break into the progress bar."""
+    """Pool worker initializer: SIGINT is the driver's to handle (it ends the workers)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    logging.disable(logging.ERROR)
 
 
 class LocalPool(Backend):
