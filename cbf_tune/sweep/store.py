@@ -44,6 +44,7 @@ import numpy as np
 
 from .._version import __version__
 from ..errors import RecordError
+from ..runs.integrity import CHECKSUM_ATTR, content_digest
 from ..runs.records import RunResult
 from .spec import Cell, Sweep, canonical_json
 
@@ -173,6 +174,8 @@ def cell_dataset(cell: Cell, outcome: CellOutcome, *, traces: bool) -> xr.Datase
         ds = outcome.record.to_xarray()
         ds = ds.assign(summary=summary)
         ds.attrs.update(attrs)
+        # still a run record: its checksum covers the summary and the sweep attributes too
+        ds.attrs[CHECKSUM_ATTR] = content_digest(ds)
         return ds
     return xr.Dataset({"summary": summary}, attrs=attrs)
 
