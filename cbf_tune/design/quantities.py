@@ -1,0 +1,144 @@
+r"""Local model quantities the gain rules need: values, gradients and Hessians in scaled units.
+
+For a :class:`~cbf_tune.plant_api.CasadiPlant` the Hessians are CasADi's exact second
+derivatives of the plant's own symbolic graph (:func:`casadi_hessians`); for any other
+plant with :meth:`~cbf_tune.plant_api.Plant.exact`, central differences of the exact
+gradient (:func:`fd_hessians`). Everything is returned in the scaled coordinates of a
+:class:`~cbf_tune.core.scaling.Scaling` (u, J_u, h_u).
+
+Hook for phase B: ``CasadiPlant`` has no public Hessian method; :func:`casadi_hessians`
+reads ``plant._graphs()["sym"]`` (the symbolic θ, p, J, h the base class already keeps).
+A public ``CasadiPlant.hessians(theta, *, t=0.0) -> (H_J (B,n,n), H_h (B,m,n,n))`` built the
+same way (it reuses the base's private batched evaluator ``_FastEval`` and ``compile_function``)
+would replace that private access.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..core.codegen import compile_function
+from ..core.scaling import Scaling
+from ..errors import PlantError
+from ..plant_api.base import CasadiPlant, Plant, _FastEval
+
+__all__ = ["LocalData", "casadi_hessians", "evaluate", "fd_hessians", "hessians"]
+
+
+def _hessian_function(plant: CasadiPlant) -> Any:
+    """(θ, p) → (∇²J, ∇²h_1 … ∇²h_m), compiled once (disk cache) and batched, kept with the
+    plant's graphs."""
+    import casadi as ca
+
+    g = plant._graphs()
+    f = g.get("design_hessians")
+    if f is None:
+        th, p, J, h = g["sym"]
+        outs = [ca.densify(ca.hessian(J, th)[0])]
+        outs += [ca.densify(ca.hessian(h[j], th)[0]) for j in range(h.shape[0])]
+        fun = ca.Function(f"{plant.name}_hessians", [th, p], outs)
+        f = _FastEval(compile_function(fun) or fun, plant.n, g["n_p"])
+        g["design_hessians"] = f
+    return f
+
+
+def casadi_hessians(plant: CasadiPlant, theta: Any, *, t: float = 0.0) -> tuple[np.ndarray, ...]:
+    """Exact Hessians of J and h from the plant's CasADi graph at settings ``theta`` (B, n).
+
+    Returns
+    -------
+    H_J : ndarray (B, n, n)
+    H_h : ndarray (B, m, n, n)
+    """
+    th = np.ascontiguousarray(np.atleast_2d(np.asarray(theta, dtype=float)))
+    mats = _hessian_function(plant)(th, plant._p_at(t))
+    return mats[0], np.stack(mats[1:], axis=1)
+
+
+def fd_hessians(
+    plant: Plant, theta: Any, *, t: float = 0.0, eps: float = 1e-5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hessians by central differences of the exact gradient (any plant with ``exact``).
+
+    The error is O(eps²·|∂⁴|) plus rounding ~1e-16·|∇|/eps; eps is in the plant's knob
+    units.
+    """
+    th = np.atleast_2d(np.asarray(theta, dtype=float))
+    B, n = th.shape
+    E = np.eye(n) * eps
+    pts = np.concatenate([th[:, None, :] + E[None], th[:, None, :] - E[None]], axis=1)
+    ex = plant.exact(pts.reshape(-1, n), t=t)
+    gJ = np.asarray(ex.grad_J).reshape(B, 2, n, n)
+    gh = np.asarray(ex.grad_h).reshape(B, 2, n, -1, n)
+    HJ = (gJ[:, 0] - gJ[:, 1]) / (2 * eps)  # [b, i(direction), j]
+    Hh = (gh[:, 0] - gh[:, 1]) / (2 * eps)  # [b, i, m, j]
+    HJ = 0.5 * (HJ + np.swapaxes(HJ, 1, 2))
+    Hh = np.transpose(Hh, (0, 2, 1, 3))
+    Hh = 0.5 * (Hh + np.swapaxes(Hh, 2, 3))
+    return HJ, Hh
+
+
+def hessians(plant: Plant, theta: Any, *, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Exact (CasADi) Hessians for a CasadiPlant, finite differences for other model plants."""
+    if isinstance(plant, CasadiPlant):
+        return casadi_hessians(plant, theta, t=t)
+    if not plant.has_exact:
+        raise PlantError(
+            f"plant {plant.name!r} has no model (no exact()); design its gains from a probe "
+            f"(cbf_tune.design.design_from_probe)"
+        )
+    return fd_hessians(plant, theta, t=t)
+
+
+@dataclass(frozen=True)
+class LocalData:
+    """Model quantities at P points, in scaled units (u, J_u, h_u).
+
+    Attributes
+    ----------
+    u : (P, n)
+    J : (P,)
+    h : (P, m)
+    grad_J : (P, n)
+    grad_h : (P, m, n)
+    H_J : (P, n, n)
+    H_h : (P, m, n, n)
+    """
+
+    u: np.ndarray
+    J: np.ndarray
+    h: np.ndarray
+    grad_J: np.ndarray
+    grad_h: np.ndarray
+    H_J: np.ndarray
+    H_h: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return self.u.shape[0]
+
+    def take(self, idx: Any) -> LocalData:
+        """The points selected by ``idx`` (an index array or boolean mask)."""
+        return LocalData(*(np.asarray(getattr(self, f))[idx] for f in self.__dataclass_fields__))
+
+
+def evaluate(plant: Plant, scaling: Scaling, u: Any, *, t: float = 0.0) -> LocalData:
+    """J, h, gradients and Hessians at scaled settings ``u`` (P, n), in scaled units."""
+    uu = np.atleast_2d(np.asarray(u, dtype=float))
+    th = np.clip(scaling.to_raw(uu), plant.lower, plant.upper)
+    ex = plant.exact(th, t=t)
+    HJ, Hh = hessians(plant, th, t=t)
+    m = np.asarray(ex.h).reshape(uu.shape[0], -1).shape[1]
+    hs = np.broadcast_to(np.array(scaling.h_scale), (m,))
+    return LocalData(
+        u=uu,
+        J=np.asarray(scaling.J_to_scaled(np.asarray(ex.J).reshape(-1))),
+        h=np.asarray(scaling.h_to_scaled(np.asarray(ex.h).reshape(uu.shape[0], m))),
+        grad_J=scaling.grad_J_to_scaled(np.asarray(ex.grad_J).reshape(uu.shape)),
+        grad_h=scaling.grad_h_to_scaled(np.asarray(ex.grad_h).reshape(uu.shape[0], m, -1)),
+        H_J=scaling.hessian_to_scaled(HJ),
+        H_h=np.stack([scaling.hessian_to_scaled(Hh[:, j], hs[j]) for j in range(m)], axis=1),
+    )

@@ -1,0 +1,302 @@
+r"""The gain rules: from local model quantities (a model or a probe) to (a, k, ω, ω_f, c, M⁺, W).
+
+Everything is in the controller's scaled units (:class:`~cbf_tune.core.scaling.Scaling`).
+Notation: β = dt·ω_f, g = dt·k·ω_f (the Euler gain of θ̂), Γ the demodulation gains
+(:mod:`cbf_tune.core.demod`), λ(·) eigenvalues.
+
+The averaged loop and its stability
+-----------------------------------
+Linearized about a minimizer, with G tracking Γ⊙∇J through its filter, each eigenmode μ
+of the loop matrix (``"safe"``: Γ^½∇²JΓ^½; ``"compensated"``: ∇²J; ``"newton"``: P∇²J)
+obeys e' = e − g·G, G' = (1 − β)G + βμe, whose poles z² − (2 − β)z + 1 − β + βgμ = 0 lie
+inside the unit circle iff g·μ < 1 (for 0 < β < 2): the **Euler limit** k·ω_f·dt·μ < 1.
+The rules keep g·μ_max ≤ ``euler`` (default 0.5, a factor 2) over the whole path. In
+continuous time the same loop has natural frequency ω_n = ω_f·√(kμ); averaging (the
+theory behind ES) needs θ̂ to move slower than the dither, so ω_n ≤ ω_min/``separation``
+(default 3). Where the filter is active the barrier value obeys the same loop with μ = c_eff
+(c for compensated estimates; c·∇hᵀΓ∇h/∇hᵀΓ²∇h for the paper's): c is chosen so that
+k·c_eff = ``barrier_damping`` (default ¼: the critically damped approach, no overshoot
+into the unsafe side), and the barrier loop then also meets the Euler and separation limits.
+
+The other rules
+---------------
+* **Speed**: while θ̂ moves, η (a low-pass) lags J, and J − η carries the trend
+  J̇/ω_f; demodulated by (2/a)·sin ω_i t it is an error at the dither frequency that the
+  G filter does not remove, and θ̂'s response to it acts as an extra dither. Measured
+  (pRad, 100 episodes, compensated): designs with k·ω_f·‖d‖/(a·ω_min) ≤ 4 along the path
+  ended safe and converged, one at 5.8 diverged in a third of the episodes; the default
+  limit ``speed`` = 2 keeps a factor 3 (d is the nominal direction: Γ⊙∇J, ∇J or P∇J). It
+  binds far from the optimum, where ‖∇J‖ is large.
+* **Frequencies**: candidate sets (:func:`choose_frequencies`: the given ratios if
+  collision-free, consecutive odd integers, or for Newton
+  :func:`~cbf_tune.core.demod.non_resonant_ratios`), scaled so that ω_max·dt = ``omega_dt``
+  unless ``omega_max`` caps them; each is tried with each ω_f candidate.
+* **ω_f** ≤ Δ₁ = min|ω_i − ω_j| (ripple of the demodulated gradient at the slowest beat
+  attenuated by at least 1/√2), Γ_min ≥ ``min_gamma`` for the compensated controllers; the
+  candidates Δ₁·{1, ½, ¼} are tried and the one with the fewest predicted steps kept.
+* **a** is the largest amplitude whose dither dip of h, a·Σ|∂ᵢh| + ½a²·max(0, −λ_min(∇²h)),
+  stays within ``dip`` below max(h, 0) at every point of the paths from safe starts (a safe
+  start never measures h < −dip) and above ``h_floor`` on the paths from unsafe starts,
+  capped at ``a_max``.
+* **Noise** (white, σ_J per measurement): the demodulated gradient has noise
+  σ_G = (σ_J/a)·√(2β/(2 − β)) per knob; a mode with Euler gain g·p (p = 1 for gradient ES,
+  P's eigenvalue for Newton) then sits at an excess E[J] − J* = g·p·σ_J²/(2a²). With
+  ``J_noise`` given, g (gradient ES) or P's largest eigenvalue 1/λ_lo (Newton) is limited
+  so that r modes (r = rank of ∇²J) stay within it.
+* **M⁺** = ``m_plus_factor``/min‖Γ⊙∇h‖² over the path: the cap binds only where G_h is
+  ten times smaller than anywhere the loop goes.
+* **Warm-up** W = max(⌈ln(1/settle)/β⌉, one period of the slowest dither) (Newton without
+  a designed Hessian: also ⌈ln(1/settle)/(dt·ω_H)⌉).
+* **Newton**: ω_H = min(ω_f, Δ/2) with Δ the smallest gap of {ω_i} ∪ {2ω_i, ω_i ± ω_j};
+  ω_r = ω_H; k from the same Euler, separation and speed limits with μ = λ(P₀∇²J) along
+  the path; max_condition ∈ {10, 100} is a candidate like ω_f. The demodulated
+  Hessian carries a ripple 8‖∇J‖/a at beats as slow as the smallest gap Δ; where its
+  ratio to ‖∇²J‖ (after the ω_H filter) exceeds ``hessian_ripple`` on the path, the
+  estimate cannot be followed there and ω_r is set so that P moves less than 5 % from the
+  designed P₀ over the horizon (a designed start Hessian is then required).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..core.demod import check_frequencies, demod_gain, non_resonant_ratios
+from ..errors import ParameterError
+
+__all__ = ["DesignLimits", "Margin", "choose_frequencies", "local_rates"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class DesignLimits:
+    """The stated margins of the gain rules (module docstring), all in scaled units.
+
+    Attributes
+    ----------
+    euler : float
+        Largest Euler number k·ω_f·dt·μ along the path (limit 1).
+    separation : float
+        Smallest ω_min/ω_n.
+    speed : float
+        Largest θ̂ speed k·ω_f·‖d‖ in dither amplitudes per radian of the slowest dither,
+        k·ω_f·‖d‖/(a·ω_min) (d the nominal direction).
+    barrier_damping : float
+        k·c_eff (¼ = critically damped barrier approach).
+    dip : float
+        Largest dither dip of h below max(h, 0) at safe path points [units of h].
+    h_floor : float
+        Measured h must stay above this where the path is unsafe (−inf: no floor).
+    J_noise : float or None
+        Allowed noise-driven excess of J [units of J]; None: no noise rule.
+    a_max : float
+        Largest dither amplitude [scaled units].
+    omega_dt : float
+        ω_max·dt of the chosen frequencies.
+    omega_max : float or None
+        Largest allowed dither frequency [rad/s] (a machine's actuator bandwidth).
+    min_gamma : float
+        Smallest demodulation gain accepted by the compensated controllers.
+    settle : float
+        Warm-up: the estimators' start-up transient decays below this fraction.
+    m_plus_factor : float
+        M⁺·min‖Γ⊙∇h‖² along the path.
+    hessian_ripple : float
+        Newton: largest ripple-to-signal of the demodulated Hessian for the Riccati filter to
+        follow it; above, P stays near its designed start.
+    """
+
+    euler: float = 0.5
+    separation: float = 3.0
+    speed: float = 2.0
+    barrier_damping: float = 0.25
+    dip: float = 0.01
+    h_floor: float = -math.inf
+    J_noise: float | None = None
+    a_max: float = 0.05
+    omega_dt: float = 0.8
+    omega_max: float | None = None
+    min_gamma: float = 0.3
+    settle: float = 0.05
+    m_plus_factor: float = 100.0
+    hessian_ripple: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in (
+            "euler", "separation", "speed", "barrier_damping", "dip", "a_max", "omega_dt",
+        ):  # fmt: skip
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ParameterError(f"design limit {name} must be a positive number, got {v!r}")
+        if self.euler >= 1.0:
+            raise ParameterError(f"euler must be < 1 (the Euler limit itself), got {self.euler}")
+        if self.omega_dt >= math.pi / 2:
+            raise ParameterError(
+                f"omega_dt = {self.omega_dt} leaves 2ω_max·dt ≥ π (the Hessian terms alias); "
+                f"use < {math.pi / 2:.3f}"
+            )
+        if not 0 < self.settle < 1:
+            raise ParameterError(f"settle must be in (0, 1), got {self.settle}")
+
+
+@dataclass(frozen=True)
+class Margin:
+    """One row of the design table: a margin, its value, its limit and whether it holds."""
+
+    name: str
+    value: float
+    limit: float
+    ok: bool
+    kind: str = "≤"
+    note: str = ""
+    binding: bool = field(default=False, compare=False)
+
+
+def choose_frequencies(
+    n: int, dt: float, limits: DesignLimits, *, omegas: Any = None, hessian: bool = False
+) -> list[tuple[np.ndarray, str]]:
+    """Candidate dither frequency sets [rad/s], each with how it was chosen.
+
+    All are scaled to ω_max = min(omega_dt/dt, omega_max). Given ``omegas``: their ratios
+    when collision-free (first order; for Newton also the Hessian's conditions). Newton:
+    the non-resonant integer ratios. Gradient ES also tries consecutive odd integers
+    (2j + 1, …, 2j + 2n − 1) for j = n − 1, …, 2n − 1 — every sum, difference and double
+    of odd numbers is even, so they never collide at first order, and a larger j raises
+    ω_min/ω_max (a faster speed limit) at the price of a smaller Δ₁ (a slower ω_f).
+    """
+    w_top = limits.omega_dt / dt
+    if limits.omega_max is not None:
+        w_top = min(w_top, float(limits.omega_max))
+    out: list[tuple[np.ndarray, str]] = []
+    if omegas is not None:
+        w = np.asarray(omegas, dtype=float)
+        if w.shape != (n,):
+            raise ParameterError(f"omegas must have {n} entries, got {w.shape}")
+        if check_frequencies(w, dt).ok(hessian=hessian):
+            out.append((w * (w_top / w.max()), "given ratios, scaled to ω_max"))
+    if hessian:
+        r = np.asarray(non_resonant_ratios(n, hessian=True), dtype=float)
+        out.append((r * (w_top / r.max()), f"non-resonant ratios {tuple(int(x) for x in r)}"))
+        return out
+    for j in range(max(n - 1, 0), 2 * n):
+        r = 2.0 * np.arange(j, j + n) + 1.0
+        out.append((r * (w_top / r.max()), f"odd ratios {tuple(int(x) for x in r)}"))
+    return out
+
+
+def min_beat(omegas: np.ndarray) -> float:
+    """Δ₁ = min |ω_i − ω_j| [rad/s] (inf for one knob): the slowest ripple of G."""
+    w = np.sort(np.asarray(omegas, dtype=float))
+    return float(np.diff(w).min()) if w.size > 1 else math.inf
+
+
+def local_rates(
+    algo: str,
+    H_J: np.ndarray,
+    grad_h: np.ndarray,
+    gamma: np.ndarray,
+    *,
+    P0: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Loop eigenvalue μ_max and the barrier factor ρ = c_eff/c at each point.
+
+    Parameters
+    ----------
+    algo : {"safe", "compensated", "newton"}
+    H_J : (P, n, n)
+    grad_h : (P, m, n)
+    gamma : (n,)
+    P0 : (n, n) or (P, n, n), optional
+        Newton's preconditioner (default: the regularized inverse at each point, μ = 1).
+
+    Returns
+    -------
+    mu_max : (P,)
+        Largest eigenvalue of the loop matrix (≥ 0; negative curvature is not a limit).
+    rho : (P,)
+        c_eff/c: 1 for compensated estimates; ∇hᵀΓ∇h/∇hᵀΓ²∇h ≥ 1 for the paper's (first
+        metric).
+    """
+    H = 0.5 * (H_J + np.swapaxes(H_J, 1, 2))
+    if algo == "safe":
+        sg = np.sqrt(gamma)
+        mu = np.linalg.eigvalsh(sg[:, None] * H * sg[None, :]).max(axis=1)
+        gh = grad_h[:, 0, :]
+        num = np.einsum("pi,i,pi->p", gh, gamma, gh)
+        den = np.einsum("pi,i,pi->p", gh, gamma**2, gh)
+        rho = np.where(den > 0, num / np.where(den > 0, den, 1.0), 1.0 / gamma.min())
+    elif algo == "compensated":
+        mu = np.linalg.eigvalsh(H).max(axis=1)
+        rho = np.ones(H.shape[0])
+    elif algo == "newton":
+        if P0 is None:
+            mu = np.ones(H.shape[0])
+        else:
+            Pb = np.broadcast_to(P0, H.shape)
+            L = np.linalg.cholesky(0.5 * (Pb + np.swapaxes(Pb, 1, 2)))
+            mu = np.linalg.eigvalsh(np.swapaxes(L, 1, 2) @ H @ L).max(axis=1)
+        rho = np.ones(H.shape[0])
+    else:
+        raise ParameterError(f"unknown algo {algo!r}")
+    return np.maximum(mu, 0.0), rho
+
+
+def dither_dip(a: float, grad_h: np.ndarray, H_h: np.ndarray) -> np.ndarray:
+    """a·Σ|∂ᵢh| + ½a²·max(0, −λ_min(∇²h)) per point and metric, shape (P, m)."""
+    s1 = np.abs(grad_h).sum(axis=-1)
+    lam_min = np.linalg.eigvalsh(0.5 * (H_h + np.swapaxes(H_h, -1, -2)))[..., 0]
+    return a * s1 + 0.5 * a * a * grad_h.shape[-1] * np.maximum(0.0, -lam_min)
+
+
+def dip_room(h: np.ndarray, limits: DesignLimits, safe_origin: Any = None) -> np.ndarray:
+    """Room for the dither dip at each point (P, m), ≥ 0.
+
+    On the path of a safe start (``safe_origin`` True, the default) the measured h may dip
+    at most ``dip`` below max(h, 0); on the path of an unsafe start it must stay above
+    ``h_floor`` (the hard floor of the machine).
+    """
+    so = np.ones(h.shape[0], dtype=bool) if safe_origin is None else np.asarray(safe_origin)
+    so = so.reshape((-1,) + (1,) * (h.ndim - 1))
+    room = np.where(so, limits.dip + np.maximum(h, 0.0), h - limits.h_floor)
+    return np.maximum(room, 0.0)
+
+
+def max_amplitude(
+    h: np.ndarray,
+    grad_h: np.ndarray,
+    H_h: np.ndarray,
+    limits: DesignLimits,
+    safe_origin: Any = None,
+) -> float:
+    """Largest a whose dither dip meets ``dip`` (safe points) and ``h_floor`` (unsafe points).
+
+    Solves a·S₁ + ½a²·n·C₂ ≤ room per point (room = dip + h where h ≥ 0, h − h_floor where
+    h < 0) for the largest a, then takes the minimum over points and ``a_max``.
+    """
+    n = grad_h.shape[-1]
+    s1 = np.abs(grad_h).sum(axis=-1)
+    lam_min = np.linalg.eigvalsh(0.5 * (H_h + np.swapaxes(H_h, -1, -2)))[..., 0]
+    c2 = 0.5 * n * np.maximum(0.0, -lam_min)
+    room = dip_room(h, limits, safe_origin)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        quad = np.where(
+            c2 > 0,
+            (-s1 + np.sqrt(s1 * s1 + 4 * c2 * room)) / (2 * np.where(c2 > 0, c2, 1.0)),
+            np.where(s1 > 0, room / np.where(s1 > 0, s1, 1.0), math.inf),
+        )
+    return float(min(limits.a_max, np.nanmin(quad)))
+
+
+def gains_for(omegas: np.ndarray, omega_f: float, dt: float) -> np.ndarray:
+    """Γ for the frequencies (shorthand)."""
+    return demod_gain(omegas, omega_f, dt)
+
+
+def warmup_steps(omega_f: float, dt: float, omegas: np.ndarray, settle: float) -> int:
+    """W = max(⌈ln(1/settle)/β⌉, ⌈2π/(ω_min·dt)⌉)."""
+    beta = omega_f * dt
+    return int(
+        max(math.ceil(math.log(1.0 / settle) / beta), math.ceil(2 * math.pi / (omegas.min() * dt)))
+    )
