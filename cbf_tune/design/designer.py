@@ -180,9 +180,11 @@ def design_gains(
     hessian0: np.ndarray | None = None,
     source: str = "model",
     goal: np.ndarray | None = None,
-    start_grad: np.ndarray | None = None,
+    start: LocalData | None = None,
+    noise_h: Any = 0.0,
     safe_origin: np.ndarray | None = None,
     origin: np.ndarray | None = None,
+    mu_floor: float = 0.0,
 ) -> GainDesign:
     """The rules of :mod:`cbf_tune.design.rules` on the path quantities; the fastest ω_f wins.
 
@@ -209,12 +211,16 @@ def design_gains(
     source : str
     goal : ndarray, optional
         Raw J goal per start (for the report).
-    start_grad : (B, n), optional
-        ∇J at the starts (scaled) for the signal-to-noise margin (default: path point 0).
+    start : LocalData, optional
+        Quantities at the starts, for the signal-to-noise margins (default: path point 0).
+    noise_h : float or (m,)
+        σ of one measurement of each h, scaled units.
     safe_origin : (P,) bool, optional
         Whether each path point lies on the path of a safe start (default all).
     origin : (P,) int, optional
         Index of the start whose path each point is on (for per-start ``hessian0``).
+    mu_floor : float
+        Lower bound on μ_max for the k rules (a probe's curvature bound).
     """
     if algo not in ALGOS:
         raise ParameterError(f"algo must be one of {ALGOS}, got {algo!r}")
@@ -239,9 +245,25 @@ def design_gains(
                 continue
             P0 = _start_inverse(hessian0, kappa, origin, path.size)
             cand = _candidate(
-                algo, dt, w, wf, a, path, limits, noise_J, P0, hessian0, fc, kappa, horizon
+                algo,
+                dt,
+                w,
+                wf,
+                a,
+                path,
+                limits,
+                noise_J,
+                P0,
+                hessian0,
+                fc,
+                kappa,
+                horizon,
+                mu_floor,
             )
             cand.update(w=w, w_note=w_note, fc=fc)
+            st_d = path.take([0]) if start is None else start
+            cand["snr"] = _snr(w, wf, dt, a, st_d, noise_J, noise_h)
+            cand["snr_ok"] = cand["snr"][1] >= limits.snr_h
             if simulate is not None:
                 run = simulate(cand["params"], cand["initial_hessian"])
                 st = run.steps_to_target
@@ -255,9 +277,9 @@ def design_gains(
             f"no ω_f candidate keeps Γ ≥ {limits.min_gamma}; use algo 'safe' or lower "
             f"DesignLimits.min_gamma"
         )
-    best = min(cands, key=lambda c: c["score"])
+    best = min(cands, key=lambda c: (not c["snr_ok"], c["score"]))
     w, fc = best["w"], best["fc"]
-    margins = _margins(algo, dt, w, best, a, path, limits, noise_J, fc, start_grad, safe_origin)
+    margins = _margins(algo, dt, w, best, a, path, limits, noise_J, fc, safe_origin)
     run = best.get("run")
     notes = [f"frequencies: {best['w_note']}", *best.get("notes", [])]
     if algo == "safe":
@@ -313,11 +335,24 @@ def _hessian_ripple(path, a, w, wh, fc) -> float:
 
 
 def _candidate(
-    algo, dt, w, wf, a, path, limits, noise_J, P0, hessian0, fc, kappa=None, horizon=0
+    algo,
+    dt,
+    w,
+    wf,
+    a,
+    path,
+    limits,
+    noise_J,
+    P0,
+    hessian0,
+    fc,
+    kappa=None,
+    horizon=0,
+    mu_floor=0.0,
 ) -> dict[str, Any]:
     gam = demod_gain(w, wf, dt)
     mu, rho = local_rates(algo, path.H_J, path.grad_h, gam, P0=P0)
-    mu_max = max(float(mu.max()), 1e-300)
+    mu_max = max(float(mu.max()), mu_floor if algo != "newton" else 0.0, 1e-300)
     rho_max = float(rho.max())
     w_min = float(w.min())
     n = w.size
@@ -412,9 +447,29 @@ def _direction_norm(algo, path, gam, P0, kappa=None) -> float:
     return float(np.linalg.norm(d, axis=1).max())
 
 
-def _margins(
-    algo, dt, w, cand, a, path, limits, noise_J, fc, start_grad, safe_origin
-) -> list[Margin]:
+def _snr(w, wf, dt, a, start: LocalData, noise_J, noise_h) -> tuple[float, float]:
+    """Signal-to-noise of the demodulated gradients at the starts (worst start).
+
+    ‖Γ⊙∇q‖/(σ_G·√n) with σ_G = (σ_q/a)·√(2β/(2 − β)) (white noise through M and G's filter);
+    inf without noise.
+    """
+    beta = dt * wf
+    gam = demod_gain(w, wf, dt)
+    fac = math.sqrt(2 * beta / (2 - beta)) * math.sqrt(w.size) / a
+    sJ = float(noise_J)
+    snr_J = math.inf
+    if sJ > 0:
+        snr_J = float(np.min(np.linalg.norm(gam * start.grad_J, axis=-1)) / (sJ * fac))
+    sh = np.broadcast_to(np.asarray(noise_h, dtype=float), (start.grad_h.shape[1],))
+    snr_h = math.inf
+    if (sh > 0).any():
+        num = np.linalg.norm(gam * start.grad_h, axis=-1)  # (B, m)
+        with np.errstate(divide="ignore"):
+            snr_h = float(np.min(np.where(sh > 0, num / (sh * fac), math.inf)))
+    return snr_J, snr_h
+
+
+def _margins(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) -> list[Margin]:
     p = cand["params"]
     wf, k, c = p.omega_f, p.k, p.c
     gam = demod_gain(w, wf, dt)
@@ -506,17 +561,14 @@ def _margins(
             note=f"dip limit {limits.dip:g}",
         )
     )
+    snr_J, snr_h = cand["snr"]
+    if math.isfinite(snr_J):
+        out.append(Margin("SNR of G_J at the start", snr_J, 1.0, snr_J >= 1.0, kind="≥"))
+    if math.isfinite(snr_h):
+        out.append(
+            Margin("SNR of G_h at the start", snr_h, limits.snr_h, snr_h >= limits.snr_h, kind="≥")
+        )
     if noise_J > 0:
-        sig_g = noise_J / a * math.sqrt(2 * beta / (2 - beta))
-        g0 = (
-            path.grad_J[0] if start_grad is None else np.median(np.linalg.norm(start_grad, axis=-1))
-        )
-        snr = (
-            float(np.linalg.norm(gam * g0) / (sig_g * math.sqrt(w.size)))
-            if np.ndim(g0)
-            else float(g0 * gam.mean() / (sig_g * math.sqrt(w.size)))
-        )
-        out.append(Margin("SNR of G_J at the start", snr, 1.0, snr >= 1.0, kind="≥"))
         if limits.J_noise is not None:
             gp = dt * k * wf * (1.0 if algo != "newton" else 1.0 / max(p.curvature_floor, 1e-300))
             exc = w.size * gp * noise_J**2 / (2 * a * a)
@@ -558,8 +610,10 @@ def design_from_model(
     J_goal: Any = None,
     goal_fraction: float = 0.05,
     noise_J: float | None = None,
+    noise_h: Any = None,
     newton_hessian0: str | None = "per-start",
     path_points: int = 12,
+    mu_floor: float = 0.0,
 ) -> GainDesign:
     """Design gains for ``plant`` (a model with ``exact``) from ``starts`` (raw units).
 
@@ -583,12 +637,16 @@ def design_from_model(
         IPOPT's constrained optimum from each start.
     noise_J : float, optional
         σ of one measurement of J [raw units] (default: the plant's noise_J/√n_average).
+    noise_h : float or (m,), optional
+        σ of one measurement of h [raw units] (default: the plant's noise_h/√n_average).
     newton_hessian0 : {"per-start", "mean", None}
         Newton: the start Hessian from the model at each start (passed per episode as
         ``GainDesign.initial_hessian``; one start: ``params.hessian0``), their mean, or
         none (P from the warm-up's estimate).
     path_points : int
         Points per straight start-to-optimum segment of the first path.
+    mu_floor : float
+        Lower bound on the loop curvature μ_max the k rules use (scaled units).
     """
     lim = limits or DesignLimits()
     sc = scaling or Scaling.for_plant(plant)
@@ -602,6 +660,13 @@ def design_from_model(
     else:
         nJ = float(noise_J)
     nJ_u = nJ / sc.J_scale
+    if noise_h is None:
+        nh = np.asarray(getattr(plant, "noise_h", 0.0), dtype=float) / math.sqrt(
+            getattr(plant, "n_average", 1)
+        )
+    else:
+        nh = np.asarray(noise_h, dtype=float)
+    nh_u = np.asarray(sc.h_to_scaled(np.atleast_1d(nh)))
     u0 = sc.to_scaled(th0)
     opts = [plant.optimum(t) for t in th0]
     u_opt = sc.to_scaled(np.array([o.theta for o in opts]))
@@ -634,8 +699,8 @@ def design_from_model(
     origin = np.repeat(np.arange(len(th0)), path_points)
     design = design_gains(
         algo=algo, dt=dt, path=path, scaling=sc, limits=lim, noise_J=nJ_u, simulate=simulate,
-        horizon=horizon, omegas=om, hessian0=H0, goal=goal, start_grad=start_data.grad_J,
-        safe_origin=safe0[origin], origin=origin,
+        horizon=horizon, omegas=om, hessian0=H0, goal=goal, start=start_data, noise_h=nh_u,
+        safe_origin=safe0[origin], origin=origin, mu_floor=mu_floor,
     )  # fmt: skip
     run = simulate(design.params, design.initial_hessian)
     idx = np.unique(np.linspace(0, run.u.shape[0] - 1, path_points * 4).astype(int))
@@ -644,6 +709,6 @@ def design_from_model(
     origin2 = np.concatenate([np.tile(ids, idx.size), ids])
     return design_gains(
         algo=algo, dt=dt, path=path2, scaling=sc, limits=lim, noise_J=nJ_u, simulate=simulate,
-        horizon=horizon, omegas=om, hessian0=H0, goal=goal, start_grad=start_data.grad_J,
-        safe_origin=safe0[origin2], origin=origin2,
+        horizon=horizon, omegas=om, hessian0=H0, goal=goal, start=start_data, noise_h=nh_u,
+        safe_origin=safe0[origin2], origin=origin2, mu_floor=mu_floor,
     )  # fmt: skip

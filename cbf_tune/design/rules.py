@@ -43,6 +43,10 @@ The other rules
   P's eigenvalue for Newton) then sits at an excess E[J] − J* = g·p·σ_J²/(2a²). With
   ``J_noise`` given, g (gradient ES) or P's largest eigenvalue 1/λ_lo (Newton) is limited
   so that r modes (r = rank of ∇²J) stay within it.
+* **Signal vs noise**: SNR_q = ‖Γ⊙∇q‖/(σ_G·√n) at the starts, σ_G as above; the filter
+  acts on Ĝ_h, so candidates with SNR_h < ``snr_h`` (default 5) rank last (measured on
+  steering: a design with SNR_h ≈ 3 let I_c fall below its start value while η_h < 0,
+  because Ĝ_h pointed the wrong way).
 * **M⁺** = ``m_plus_factor``/min‖Γ⊙∇h‖² over the path: the cap binds only where G_h is
   ten times smaller than anywhere the loop goes.
 * **Warm-up** W = max(⌈ln(1/settle)/β⌉, one period of the slowest dither) (Newton without
@@ -103,6 +107,8 @@ class DesignLimits:
         Warm-up: the estimators' start-up transient decays below this fraction.
     m_plus_factor : float
         M⁺·min‖Γ⊙∇h‖² along the path.
+    snr_h : float
+        Smallest signal-to-noise of the demodulated ∇h at the starts (the filter acts on it).
     hessian_ripple : float
         Newton: largest ripple-to-signal of the demodulated Hessian for the Riccati filter to
         follow it; above, P stays near its designed start.
@@ -122,6 +128,7 @@ class DesignLimits:
     settle: float = 0.05
     m_plus_factor: float = 100.0
     hessian_ripple: float = 0.3
+    snr_h: float = 5.0
 
     def __post_init__(self) -> None:
         for name in (

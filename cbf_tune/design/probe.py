@@ -1,0 +1,423 @@
+r"""Gains from probe data, without a model.
+
+A *probe* dithers the machine around its current setting θ₀ with k = 0 (Safe ES's own
+dither and estimators, nothing adapts), for N steps. From the recorded θ_i = θ₀ + S_i and
+the measured J_i, h_i this module estimates, by demodulation over the window (Hann
+weights w_i, Σw = 1, which suppress the leakage of the other frequencies):
+
+.. math::
+
+    \bar J = \sum_i w_i J_i, \qquad
+    \hat g_k = \sum_i w_i (J_i - \bar J)\,M_k(t_i), \qquad
+    \hat H_{kl} = \sum_i w_i (J_i - \bar J)\,N_{kl}(t_i),
+
+with M and N the first- and second-harmonic demodulation signals of Newton-based ES
+(:func:`cbf_tune.core.demod.hessian_signal`; N_kk demodulates the second harmonic 2ω_k,
+giving the per-knob curvature), the same for h, and the noise from the residual of the
+local quadratic model, σ̂_J² = Σ r_i²/(N − p), r_i = J_i − (J̄₀ + ĝᵀS_i + ½S_iᵀĤS_i),
+p = 1 + n + n(n+1)/2 (J̄₀ = J̄ − ¼Σ_k a_k²Ĥ_kk, the quadratic's value at θ₀). The standard
+error of each estimate is σ̂·√(Σ_i w_i²X_i²) with X the demodulation signal (white noise).
+
+The same rules as the model design then run on the local quadratic model
+(:class:`ProbeModel`, a CasADi plant, so its Hessians and its optimum come for free),
+restricted to a trust region around θ₀, with the curvature enlarged by
+``curvature_margin`` (the probe sees the curvature at θ₀ only; along the path it grows —
+steering: 129 at the detuned start, 480 at the optimum).
+
+:func:`simulate_probe` runs such a probe on a simulated plant (``SafeES`` with k = 0);
+the machine orchestration (bounds, step limits, h floor, hold/stop/rollback, journal) is
+the EPICS layer's job.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ..core.demod import hessian_signal
+from ..core.es import SafeES
+from ..core.params import ESParams
+from ..core.scaling import Scaling
+from ..errors import ParameterError, ShapeError
+from ..plant_api.base import CasadiPlant, Knob, Plant, SignalInfo
+from ..validation import finite_array, integer
+from .designer import GainDesign, design_from_model
+from .rules import DesignLimits
+
+__all__ = [
+    "ProbeEstimate",
+    "ProbeModel",
+    "design_from_probe",
+    "estimate_from_record",
+    "estimate_probe",
+    "probe_amplitude",
+    "simulate_probe",
+]
+
+
+@dataclass(frozen=True)
+class ProbeEstimate:
+    """What a probe measured (raw units of the machine).
+
+    Attributes
+    ----------
+    theta : (n,)
+        The probed setting θ₀.
+    J, h : float, (m,)
+        J and h at θ₀ (the quadratic model's value there).
+    grad_J, grad_h : (n,), (m, n)
+    hessian_J, hessian_h : (n, n), (m, n, n)
+        Full Hessians by second-harmonic and cross demodulation; ``curvature`` is the
+        diagonal of ``hessian_J``.
+    se_grad_J, se_hessian_J, se_hessian_h : (n,), (n, n), (m, n, n)
+        Standard errors (white measurement noise).
+    noise_J, noise_h : float, (m,)
+        σ of one measurement (residual of the quadratic model).
+    a, omegas : (n,), (n,)
+        Probe dither amplitude [raw units] and frequencies [rad/s].
+    dt : float
+    samples : int
+    """
+
+    theta: np.ndarray
+    J: float
+    h: np.ndarray
+    grad_J: np.ndarray
+    grad_h: np.ndarray
+    hessian_J: np.ndarray
+    hessian_h: np.ndarray
+    se_grad_J: np.ndarray
+    se_hessian_J: np.ndarray
+    se_hessian_h: np.ndarray
+    noise_J: float
+    noise_h: np.ndarray
+    a: np.ndarray
+    omegas: np.ndarray
+    dt: float
+    samples: int
+
+    @property
+    def curvature(self) -> np.ndarray:
+        """Per-knob curvature ∂²J/∂θ_k² (the second-harmonic estimate), shape (n,)."""
+        return np.diag(self.hessian_J).copy()
+
+    def summary(self) -> str:
+        """A few lines: gradients, curvature with standard errors, noise."""
+        lines = [
+            f"probe at θ₀ = {np.round(self.theta, 6).tolist()} ({self.samples} samples)",
+            f"  J = {self.J:.6g}, h = {np.round(self.h, 6).tolist()}",
+            f"  ∇J = {np.round(self.grad_J, 6).tolist()} ± {np.round(self.se_grad_J, 6).tolist()}",
+            f"  curvature = {np.round(self.curvature, 4).tolist()} ± "
+            f"{np.round(np.diag(self.se_hessian_J), 4).tolist()}",
+            f"  eig ∇²J = {np.round(np.linalg.eigvalsh(self.hessian_J), 4).tolist()}",
+            f"  σ_J = {self.noise_J:.4g}, σ_h = {np.round(self.noise_h, 6).tolist()}",
+        ]
+        return "\n".join(lines)
+
+
+def _demodulate(y: np.ndarray, w: np.ndarray, S: np.ndarray, t: np.ndarray, a, om):
+    """(ȳ₀, ĝ, Ĥ, residual, se_g, se_H) of one measured series y (N,)."""
+    N, n = S.shape
+    ybar = float(w @ y)
+    dev = y - ybar
+    M = 2.0 * S / a**2  # (2/a) sin = 2 S / a²
+    g = w @ (dev[:, None] * M)
+    Ns = np.stack([hessian_signal(ti, a, om) for ti in t])  # (N, n, n)
+    H = np.einsum("i,i,ikl->kl", w, dev, Ns)
+    H = 0.5 * (H + H.T)
+    y0 = ybar - 0.25 * float(np.sum(a**2 * np.diag(H)))
+    model = y0 + S @ g + 0.5 * np.einsum("ik,kl,il->i", S, H, S)
+    r = y - model
+    p = 1 + n + n * (n + 1) // 2
+    sig = float(np.sqrt(np.sum(r**2) / max(N - p, 1)))
+    se_g = sig * np.sqrt(w**2 @ M**2)
+    se_H = sig * np.sqrt(np.einsum("i,ikl->kl", w**2, Ns**2))
+    return y0, g, H, sig, se_g, se_H
+
+
+def estimate_probe(
+    theta: Any,
+    theta_hat: Any,
+    J: Any,
+    h: Any,
+    *,
+    a: Any,
+    omegas: Any,
+    t: Any,
+    dt: float,
+) -> ProbeEstimate:
+    """Estimates from one probe episode (module docstring).
+
+    Parameters
+    ----------
+    theta : (N, n)
+        Measured settings θ_i = θ₀ + S(t_i).
+    theta_hat : (n,) or (N, n)
+        θ₀ (constant during a probe).
+    J : (N,)
+    h : (N,) or (N, m)
+    a : float or (n,)
+        Dither amplitude [raw units].
+    omegas : (n,)
+        Dither frequencies [rad/s].
+    t : (N,)
+        Times t_i [s].
+    dt : float
+
+    Raises
+    ------
+    ShapeError
+        Inconsistent shapes.
+    ParameterError
+        θ̂ moved (not a probe), or too few samples for the quadratic model.
+    """
+    th = finite_array("theta", theta)
+    if th.ndim != 2:
+        raise ShapeError(f"theta must be (N, n), got {th.shape}")
+    N, n = th.shape
+    th0 = finite_array("theta_hat", theta_hat)
+    if th0.ndim == 2:
+        if np.ptp(th0, axis=0).max() > 1e-12 * max(1.0, np.abs(th0).max()):
+            raise ParameterError("theta_hat moved during the probe (k must be 0 for a probe)")
+        th0 = th0[0]
+    Jv = finite_array("J", J).reshape(N)
+    hv = finite_array("h", h).reshape(N, -1)
+    tv = finite_array("t", t).reshape(N)
+    om = finite_array("omegas", omegas).reshape(n)
+    av = np.broadcast_to(finite_array("a", a), (n,)).astype(float)
+    p = 1 + n + n * (n + 1) // 2
+    if np.less(N, 4 * p):
+        raise ParameterError(
+            f"a probe of {N} samples is too short for {p} model terms; use ≥ {4 * p}"
+        )
+    S = th - th0
+    w = np.hanning(N + 2)[1:-1]
+    w /= w.sum()
+    J0, g, H, sJ, se_g, se_H = _demodulate(Jv, w, S, tv, av, om)
+    hs = [_demodulate(hv[:, j], w, S, tv, av, om) for j in range(hv.shape[1])]
+    return ProbeEstimate(
+        theta=th0.copy(),
+        J=J0,
+        h=np.array([x[0] for x in hs]),
+        grad_J=g,
+        grad_h=np.array([x[1] for x in hs]),
+        hessian_J=H,
+        hessian_h=np.array([x[2] for x in hs]),
+        se_grad_J=se_g,
+        se_hessian_J=se_H,
+        se_hessian_h=np.array([x[5] for x in hs]),
+        noise_J=sJ,
+        noise_h=np.array([x[3] for x in hs]),
+        a=av,
+        omegas=om,
+        dt=float(dt),
+        samples=N,
+    )
+
+
+def estimate_from_record(record: Any, *, episode: int = 0, skip: int = 0) -> ProbeEstimate:
+    """:func:`estimate_probe` on a run record (``RunResult``) of a probe (k = 0).
+
+    a and ω are taken from the record's ``meta["es_params"]``; ``skip`` drops the first
+    samples.
+    """
+    par = record.meta.get("es_params", {})
+    if float(par.get("k", 0.0)) != 0.0 and int(par.get("warmup_steps", 0)) < record.t.size:
+        raise ParameterError("this record adapted θ̂ (k > 0 after its warm-up); it is not a probe")
+    sl = slice(skip, None)
+    dt = float(par["dt"])
+    return estimate_probe(
+        record.theta[sl, episode],
+        record.theta_hat[sl, episode],
+        record.J[sl, episode],
+        record.h[sl, episode],
+        a=par["a"],
+        omegas=par["omegas"],
+        t=record.t[sl],
+        dt=dt,
+    )
+
+
+def probe_amplitude(est: ProbeEstimate, *, h_floor: float, share: float = 0.5) -> float:
+    """The dither amplitude [raw units] of a second probe that keeps measured h above the floor.
+
+    From a first, small probe: a = share·(h₀ − h_floor − 4σ_h)/Σ_k|∂_k h| (first metric with the
+    least room), so the first-order dither dip uses at most ``share`` of the room left
+    above the floor after four noise standard deviations.
+
+    Raises
+    ------
+    ParameterError
+        If h₀ is already within 4σ_h of the floor.
+    """
+    room = est.h - h_floor - 4.0 * est.noise_h
+    s1 = np.abs(est.grad_h).sum(axis=1)
+    if not (room > 0).all():
+        raise ParameterError(
+            f"h = {np.round(est.h, 4).tolist()} is within 4σ_h of the floor {h_floor:g}: no probe "
+            f"amplitude is safe here"
+        )
+    return float(share * np.min(room / np.maximum(s1, 1e-300)))
+
+
+def simulate_probe(
+    plant: Plant,
+    theta0: Any,
+    *,
+    a: Any,
+    omegas: Any,
+    dt: float,
+    steps: int,
+) -> Any:
+    """A probe on a simulated plant: ``SafeES`` with k = 0 for ``steps`` steps (a RunResult).
+
+    a is in raw units. The plant's own noise and seed apply.
+    """
+    from ..runs.runner import tune
+
+    steps = integer("steps", steps, minimum=1)
+    par = ESParams(dt=dt, a=tuple(np.broadcast_to(np.asarray(a, float), (plant.n,))), k=0.0,
+                   omega_f=1.0 / dt, omegas=tuple(omegas))  # fmt: skip
+    return tune(plant, SafeES(par, np.asarray(theta0, dtype=float)), steps, progress=False,
+                record_exact=False)  # fmt: skip
+
+
+def significant(H: np.ndarray, se: np.ndarray, z: float = 2.0) -> np.ndarray:
+    """H with the entries below z standard errors set to 0."""
+    return np.where(np.abs(H) >= z * se, H, 0.0)
+
+
+def curvature_bound(est: ProbeEstimate, scaling: Scaling, margin: float) -> float:
+    """An upper bound on the loop curvature for the k rules [scaled units]:
+    margin·(max|λ(Ĥ_J)| + 2·‖se(Ĥ_J)‖₂) in the scaled coordinates."""
+    H = scaling.hessian_to_scaled(est.hessian_J)
+    se = scaling.hessian_to_scaled(est.se_hessian_J)
+    return float(margin * (np.abs(np.linalg.eigvalsh(H)).max() + 2.0 * np.linalg.norm(se, 2)))
+
+
+class ProbeModel(CasadiPlant):
+    """The local quadratic model of a probe as a plant (noise-free), inside a trust region.
+
+    J(θ) = J₀ + ĝᵀΔ + ½ΔᵀĤΔ and h_j(θ) = h₀ⱼ + ĝ_{h,j}ᵀΔ + ½ΔᵀĤ_{h,j}Δ, Δ = θ − θ₀, with
+    the Hessian of J multiplied by ``curvature_margin``; Hessian entries smaller than twice
+    their standard error are set to 0 (not distinguishable from the noise); knob bounds
+    are the given bounds intersected with θ₀ ± ``trust``.
+    """
+
+    name: ClassVar[str] = "probe_model"
+    title: ClassVar[str] = "local quadratic model of a probe"
+
+    def __init__(
+        self,
+        est: ProbeEstimate,
+        lower: Any,
+        upper: Any,
+        *,
+        trust: Any,
+        curvature_margin: float = 2.0,
+        names: Any = None,
+    ) -> None:
+        self.est = est
+        self.margin = float(curvature_margin)
+        lo = np.maximum(finite_array("lower", lower), est.theta - trust)
+        hi = np.minimum(finite_array("upper", upper), est.theta + trust)
+        nm = list(names) if names is not None else [f"k{i}" for i in range(est.theta.size)]
+        self.knobs = tuple(
+            Knob(nm[i], "1", float(est.theta[i]), float(lo[i]), float(hi[i]))
+            for i in range(est.theta.size)
+        )
+        self.cost = SignalInfo("J", "", "quadratic model of the probed J")
+        self.safety = tuple(SignalInfo(f"h{j}", "", "quadratic model") for j in range(est.h.size))
+        super().__init__()
+
+    def _model_key(self) -> tuple[Any, ...]:
+        return ("probe_model", id(self))
+
+    def _build_model(self) -> Any:
+        import casadi as ca
+
+        e = self.est
+        n = e.theta.size
+        th = ca.SX.sym("theta", n)
+        p = ca.SX.sym("p", 0)
+        d = th - ca.DM(e.theta)
+        J = (
+            e.J
+            + ca.dot(ca.DM(e.grad_J), d)
+            + 0.5 * ca.bilin(ca.DM(self.margin * e.hessian_J), d, d)
+        )
+        hs = [
+            e.h[j] + ca.dot(ca.DM(e.grad_h[j]), d) + 0.5 * ca.bilin(ca.DM(e.hessian_h[j]), d, d)
+            for j in range(e.h.size)
+        ]
+        return ca.Function("probe_model", [th, p], [J, ca.vertcat(*hs), ca.SX(0, 1)])
+
+
+def design_from_probe(
+    est: ProbeEstimate,
+    *,
+    lower: Any,
+    upper: Any,
+    algo: str = "compensated",
+    scaling: Scaling | None = None,
+    limits: DesignLimits | None = None,
+    trust: float = 0.5,
+    curvature_margin: float = 2.0,
+    horizon: int = 1000,
+    J_goal: float | None = None,
+    omegas: Any = None,
+    names: Any = None,
+) -> GainDesign:
+    """Gains from a probe: the model design on :class:`ProbeModel` (module docstring).
+
+    Parameters
+    ----------
+    est : ProbeEstimate
+    lower, upper : (n,)
+        The machine's knob bounds [raw units].
+    algo : {"safe", "compensated", "newton"}
+    scaling : Scaling, optional
+        Default half the bound range (of ``lower``, ``upper``).
+    limits : DesignLimits, optional
+    trust : float
+        Half-width of the trust region in scaled units (× the scale of each knob).
+    curvature_margin : float
+        Factor on the probed curvature of J (≥ 1).
+    horizon : int
+        Prediction horizon [steps].
+    J_goal : float, optional
+        Raw J to count steps to (default: 5 % of the way from J₀ to the model's optimum).
+    omegas : array_like, optional
+        Frequency ratios to keep (default: the probe's).
+    names : sequence of str, optional
+        Knob names.
+    """
+    if not curvature_margin >= 1.0:
+        raise ParameterError(f"curvature_margin must be >= 1, got {curvature_margin}")
+    sc = scaling or Scaling.from_bounds(lower, upper)
+    model = ProbeModel(
+        est, lower, upper, trust=trust * sc.s, curvature_margin=curvature_margin, names=names
+    )
+    model.es_defaults = {"dt": est.dt, "omegas": tuple(est.omegas), "steps": horizon}
+    d = design_from_model(
+        model,
+        est.theta,
+        algo=algo,
+        dt=est.dt,
+        scaling=sc,
+        limits=limits,
+        omegas=est.omegas if omegas is None else omegas,
+        horizon=horizon,
+        J_goal=J_goal,
+        noise_J=est.noise_J,
+        noise_h=est.noise_h,
+        mu_floor=curvature_bound(est, sc, curvature_margin),
+    )
+    notes = (
+        *d.notes,
+        f"from a probe of {est.samples} samples; curvature × {curvature_margin:g}, trust region "
+        f"± {trust:g} scaled units",
+    )
+    return replace(d, source="probe", notes=notes)
