@@ -40,6 +40,8 @@ seeking", Automatica 48(8), 2012), discretized the same way
   P ← P + dt·ω_r(P − P·H_r·P), then symmetrized and its eigenvalues clipped to
   [1/λ_hi, 1/λ_lo] (a projection that keeps P positive definite and bounded; the
   discrete Riccati map is locally stable for dt·ω_r < 2 and its fixed point is H_r⁻¹).
+* ``omega_r = 0``: P stays at its designed start P₀ (a fixed preconditioner; Ĥ is not
+  estimated and only the first-order frequency conditions are checked).
 * P's start, at the first adapting step: ``hessian0`` (a designed Hessian, P₀ =
   H_r(hessian0)⁻¹) or, without it, H_r⁻¹ of the warm-up's estimate (so ``warmup_steps``
   ≥ 1 is then required). The Riccati filter runs on adapting steps only (Ĥ runs from
@@ -97,6 +99,9 @@ class NewtonParams(ESParams):
         Rate of the Hessian estimator ω_H [rad/s] (default ω_f).
     omega_r : float, optional
         Rate of the Riccati filter ω_r [rad/s] (default ω_H); dt·ω_r < 2 required.
+        ``0`` keeps P at its designed start P₀ (a fixed preconditioner: no Hessian
+        estimate is needed, so only the first-order frequency conditions apply; needs
+        ``hessian0`` or the controller's ``initial_hessian``).
     curvature_floor : float
         Smallest curvature used [J per knob unit²] (absolute floor λ_lo); ≥ 0.
     max_condition : float
@@ -122,7 +127,7 @@ class NewtonParams(ESParams):
         if self.omega_h is not None:
             set_(self, "omega_h", positive("omega_h", self.omega_h))
         if self.omega_r is not None:
-            set_(self, "omega_r", positive("omega_r", self.omega_r))
+            set_(self, "omega_r", positive("omega_r", self.omega_r, allow_zero=True))
         if self.dt * self.rate_r >= 2.0:
             raise ParameterError(
                 f"dt·omega_r = {self.dt * self.rate_r:.3g} >= 2: the discrete Riccati filter is "
@@ -465,19 +470,25 @@ class NewtonSafeES(_NumpyES):
             )
         super().__init__(params, theta0, safety_filter=safety_filter, n_constraints=n_constraints)
         fc = self.frequency_check
-        if strict_frequencies and not fc.ok(hessian=True):
+        self._fixed = params.rate_r == 0.0
+        if strict_frequencies and not fc.ok(hessian=not self._fixed):
             raise ParameterError(
                 "dither frequencies collide for the Hessian estimate: "
                 + "; ".join(fc.first_order + fc.second_order + fc.aliased)
                 + ". Choose ω_i = ω₀·r_i with r from cbf_tune.core.demod.non_resonant_ratios"
             )
         self.gamma_h = hessian_gain(self._w, params.omega_f, params.dt)
-        if (self.gamma_h < MIN_GAIN).any():
+        if not self._fixed and (self.gamma_h < MIN_GAIN).any():
             raise ParameterError(
                 f"Hessian demodulation gain min Γ_H = {self.gamma_h.min():.3g} < {MIN_GAIN}: "
                 f"a difference frequency |ω_i − ω_j| is too slow for ω_f = {params.omega_f:g}"
             )
-        if params.hessian0 is None and initial_hessian is None and params.warmup_steps < 1:
+        if self._fixed and params.hessian0 is None and initial_hessian is None:
+            raise ParameterError(
+                "omega_r = 0 keeps P at its designed start: give hessian0 or initial_hessian"
+            )
+        no_h0 = params.hessian0 is None and initial_hessian is None
+        if no_h0 and params.k > 0 and params.warmup_steps < 1:
             raise ParameterError(
                 "NewtonSafeES needs hessian0 (a designed Hessian) or warmup_steps >= 1 (P then "
                 "starts from the warm-up's Hessian estimate)"
@@ -531,6 +542,8 @@ class NewtonSafeES(_NumpyES):
 
     def _advance_extra(self, dev_J: np.ndarray, t: float, adapting: bool) -> None:
         p = self.params
+        if self._fixed:  # a fixed preconditioner: no Hessian estimate, no Riccati filter
+            return
         if adapting:  # the Riccati filter runs while adapting (P is set by _direction)
             Hr, lo = self._regularize(self.curvature())
             self._P = riccati_step(self._P, Hr, lo, p.dt * p.rate_r, p.curvature_cap)

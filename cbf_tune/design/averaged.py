@@ -172,7 +172,7 @@ def averaged_run(
                              theta_hat=th_f, gain=g)  # fmt: skip
             step = g * (res.v - d)
             a_i = res.active
-            if newton:
+            if newton and p.rate_r > 0:
                 Hr, lo = _reg(Hh / gam_h, p)
                 P = riccati_step(P, Hr, lo, p.dt * p.rate_r, p.curvature_cap)
         if newton and track and i % every == 0:  # exact Hessian held for `every` steps

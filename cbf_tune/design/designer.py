@@ -42,7 +42,7 @@ from .rules import (
     warmup_steps,
 )
 
-__all__ = ["GainDesign", "design_from_model", "design_gains"]
+__all__ = ["GainDesign", "design_from_model", "design_gains", "es_run"]
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +71,9 @@ class GainDesign:
     notes : tuple of str
     candidates : tuple of dict
         Each (ω, ω_f, max_condition) tried, its k and predicted median steps.
+    verified_steps : ndarray or None
+        Steps to the goal per design start of the real controller on the noise-free model
+        (−1: not within the horizon); candidates were ranked by it.
     initial_hessian : ndarray (B, n, n) or None
         Newton designed per start: the start Hessians (scaled) to pass to
         ``NewtonSafeES(..., initial_hessian=...)`` (one start: in ``params.hessian0``).
@@ -86,6 +89,7 @@ class GainDesign:
     notes: tuple[str, ...] = ()
     candidates: tuple[dict[str, Any], ...] = field(default=(), repr=False)
     initial_hessian: np.ndarray | None = field(default=None, repr=False)
+    verified_steps: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -121,6 +125,14 @@ class GainDesign:
             head.append(
                 f"predicted (averaged loop): goal reached from {hit.size}/{ps.size} starts, "
                 f"median {med} steps (warm-up included)"
+            )
+        if self.verified_steps is not None:
+            vs = self.verified_steps
+            hit = vs[vs >= 0]
+            med = f"{np.median(hit):.0f}" if hit.size else "-"
+            head.append(
+                f"verified (the controller on the noise-free model): goal reached from "
+                f"{hit.size}/{vs.size} starts, median {med} steps"
             )
         return "\n".join(head + lines + [f"note: {n}" for n in self.notes])
 
@@ -185,6 +197,7 @@ def design_gains(
     safe_origin: np.ndarray | None = None,
     origin: np.ndarray | None = None,
     mu_floor: float = 0.0,
+    verify: Simulator | None = None,
 ) -> GainDesign:
     """The rules of :mod:`cbf_tune.design.rules` on the path quantities; the fastest ω_f wins.
 
@@ -221,6 +234,10 @@ def design_gains(
         Index of the start whose path each point is on (for per-start ``hessian0``).
     mu_floor : float
         Lower bound on μ_max for the k rules (a probe's curvature bound).
+    verify : callable(params, initial_hessian) -> steps (B,), optional
+        Runs the real controller (dither, estimators, filter) on the noise-free model and
+        returns the steps to the goal per start; when given, candidates are ranked by it
+        (it sees the ripple and the estimator transients the averaged loop leaves out).
     """
     if algo not in ALGOS:
         raise ParameterError(f"algo must be one of {ALGOS}, got {algo!r}")
@@ -233,33 +250,34 @@ def design_gains(
             "floor or at the barrier with dip = 0); raise DesignLimits.dip or start safer"
         )
     cands = []
-    for w, w_note in choose_frequencies(n, dt, limits, omegas=omegas, hessian=newton):
+    families = [
+        (w, nt, newton)
+        for w, nt in choose_frequencies(n, dt, limits, omegas=omegas, hessian=newton)
+    ]
+    if newton and hessian0 is not None:  # fixed P₀ (ω_r = 0) needs only first-order sets
+        families += [
+            (w, nt + ", P fixed", False)
+            for w, nt in choose_frequencies(n, dt, limits, omegas=omegas)
+        ]
+    for w, w_note, track in families:
         fc = check_frequencies(w, dt)
         d1 = min_beat(w)
         w_min = float(w.min())
         kappas = (10.0, 100.0) if newton else (None,)
         for frac, kappa in itertools.product((1.0, 0.5, 0.25), kappas):
-            wf = min(d1, w_min) * frac
+            wf = min(d1 * limits.ripple, w_min) * frac
             gam = demod_gain(w, wf, dt)
             if algo != "safe" and gam.min() < limits.min_gamma:
                 continue
             P0 = _start_inverse(hessian0, kappa, origin, path.size)
-            cand = _candidate(
-                algo,
-                dt,
-                w,
-                wf,
-                a,
-                path,
-                limits,
-                noise_J,
-                P0,
-                hessian0,
-                fc,
-                kappa,
-                horizon,
-                mu_floor,
-            )
+            try:
+                cand = _candidate(
+                    algo, dt, w, wf, a, path, limits, noise_J, P0, hessian0, fc,
+                    kappa=kappa, horizon=horizon, mu_floor=mu_floor, track=track,
+                )  # fmt: skip
+            except ParameterError as exc:  # e.g. a Hessian the Riccati filter cannot follow
+                log.info("candidate ω_f = %.4g skipped: %s", wf, exc)
+                continue
             cand.update(w=w, w_note=w_note, fc=fc)
             st_d = path.take([0]) if start is None else start
             cand["snr"] = _snr(w, wf, dt, a, st_d, noise_J, noise_h)
@@ -269,13 +287,18 @@ def design_gains(
                 st = run.steps_to_target
                 cand["run"] = run
                 cand["score"] = float(np.median(np.where(st >= 0, st, horizon + 1)))
+            if verify is not None:
+                vs = verify(cand["params"], cand["initial_hessian"])
+                cand["verified"] = vs
+                cand["score"] = float(np.median(np.where(vs >= 0, vs, horizon + 1)))
             else:
                 cand["score"] = cand["params"].warmup_steps + 1.0 / (dt * cand["k"] * wf)
             cands.append(cand)
     if not cands:
         raise ParameterError(
-            f"no ω_f candidate keeps Γ ≥ {limits.min_gamma}; use algo 'safe' or lower "
-            f"DesignLimits.min_gamma"
+            f"no candidate passes: Γ < {limits.min_gamma} for every ω_f (use algo 'safe' or lower "
+            f"DesignLimits.min_gamma), or (Newton) the Hessian cannot be tracked and no start "
+            f"Hessian was given"
         )
     best = min(cands, key=lambda c: (not c["snr_ok"], c["score"]))
     w, fc = best["w"], best["fc"]
@@ -291,6 +314,7 @@ def design_gains(
         margins=tuple(margins),
         predicted_steps=None if run is None else run.steps_to_target,
         initial_hessian=best["initial_hessian"],
+        verified_steps=best.get("verified"),
         goal=goal,
         source=source,
         notes=tuple(notes),
@@ -349,6 +373,7 @@ def _candidate(
     kappa=None,
     horizon=0,
     mu_floor=0.0,
+    track=True,
 ) -> dict[str, Any]:
     gam = demod_gain(w, wf, dt)
     mu, rho = local_rates(algo, path.H_J, path.grad_h, gam, P0=P0)
@@ -361,7 +386,7 @@ def _candidate(
         "separation ω_min/ω_n": (w_min / (limits.separation * wf)) ** 2 / mu_max,
     }
     dn = _direction_norm(algo, path, gam, P0, kappa)
-    limits_k["speed k·ω_f·‖d‖/(a·ω_min)"] = limits.speed * a * w_min / (wf * max(dn, 1e-300))
+    limits_k["speed k·ω_f·∇Jᵀd/(‖∇J‖·a·ω_min)"] = limits.speed * a * w_min / (wf * max(dn, 1e-300))
     if noise_J > 0 and limits.J_noise is not None and algo != "newton":
         limits_k["noise excess of J"] = 2 * a * a * limits.J_noise / (n * noise_J**2 * dt * wf)
     bind = min(limits_k, key=limits_k.get)
@@ -384,19 +409,17 @@ def _candidate(
         floor = 0.0
         if noise_J > 0 and limits.J_noise is not None:
             floor = dt * k * wf * n * noise_J**2 / (2 * a * a * limits.J_noise)
-        ripple = _hessian_ripple(path, a, w, wh, fc)
-        if ripple > limits.hessian_ripple:
-            if hessian0 is None:
+        if not track:  # a fixed designed P₀: no Hessian estimate to follow
+            wr = 0.0
+            notes.append("P fixed at the designed start (ω_r = 0): first-order frequencies")
+        else:
+            ripple = _hessian_ripple(path, a, w, wh, fc)
+            if ripple > limits.hessian_ripple:
                 raise ParameterError(
                     f"the Hessian is not resolvable by demodulation on this path (ripple/signal "
-                    f"{ripple:.3g} > {limits.hessian_ripple}); give a start Hessian (a model or "
-                    f"a probe) or use algo 'compensated'"
+                    f"{ripple:.3g} > {limits.hessian_ripple}); give a start Hessian (a model or a "
+                    f"probe) to keep P fixed, or use algo 'compensated'"
                 )
-            wr = 0.05 / max(horizon * dt, dt)  # P moves < 5 % from P₀ over the horizon
-            notes.append(
-                f"Hessian ripple/signal {ripple:.3g} > {limits.hessian_ripple}: P stays near the "
-                f"designed start (ω_r = {wr:.3g} rad/s)"
-            )
         if hessian0 is None:
             W = max(W, math.ceil(math.log(1.0 / limits.settle) / (dt * wh)))
         H0 = None if hessian0 is None else np.asarray(hessian0, dtype=float)
@@ -430,9 +453,12 @@ def _candidate(
 
 
 def _direction_norm(algo, path, gam, P0, kappa=None) -> float:
-    """max ‖d‖ over the path: d = Γ⊙∇J (safe), ∇J (compensated), P∇J (Newton).
+    """max over the path of ∇Jᵀd/‖∇J‖: the speed of θ̂ along the gradient per unit k·ω_f.
 
-    Newton without a designed P₀: P = H_r⁻¹ of the local Hessian (it tracks the estimate).
+    d = Γ⊙∇J (safe), ∇J (compensated), P∇J (Newton; without a designed P₀, P = H_r⁻¹ of
+    the local Hessian, as it would track the estimate). J̇ = k·ω_f·∇Jᵀd is what leaks
+    through J − η into the demodulated gradient, so motion along directions where J does
+    not change (the null directions of P's large eigenvalues) does not count.
     """
     g = path.grad_J
     if algo == "safe":
@@ -444,7 +470,9 @@ def _direction_norm(algo, path, gam, P0, kappa=None) -> float:
         d = np.einsum("pij,pj->pi", P0, g)
     else:
         d = g
-    return float(np.linalg.norm(d, axis=1).max())
+    gn = np.linalg.norm(g, axis=1)
+    proj = np.einsum("pi,pi->p", g, d) / np.where(gn > 0, gn, 1.0)
+    return float(np.max(np.abs(proj)))
 
 
 def _snr(w, wf, dt, a, start: LocalData, noise_J, noise_h) -> tuple[float, float]:
@@ -499,7 +527,12 @@ def _margins(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) -> li
     )
     d1 = min_beat(w)
     out.append(
-        Margin("ripple ω_f/Δ₁", wf / d1 if math.isfinite(d1) else 0.0, 1.0, wf <= d1 * (1 + 1e-12))
+        Margin(
+            "ripple ω_f/Δ₁",
+            wf / d1 if math.isfinite(d1) else 0.0,
+            limits.ripple,
+            wf <= limits.ripple * d1 * (1 + 1e-12),
+        )
     )
     eul = dt * k * wf * mu
     out.append(
@@ -525,7 +558,7 @@ def _margins(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) -> li
     sp = k * wf * cand["d_max"] / (a * float(w.min()))
     out.append(
         Margin(
-            "speed k·ω_f·‖d‖/(a·ω_min) (path)",
+            "speed k·ω_f·∇Jᵀd/(‖∇J‖·a·ω_min) (path)",
             sp,
             limits.speed,
             sp <= limits.speed * (1 + 1e-9),
@@ -592,6 +625,50 @@ def _margins(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) -> li
     return out
 
 
+def es_run(
+    plant: Plant,
+    scaling: Scaling,
+    algo: str,
+    params: ESParams,
+    u0: np.ndarray,
+    steps: int,
+    goal: np.ndarray,
+    initial_hessian: Any = None,
+) -> np.ndarray:
+    """Steps to J(θ̂) ≤ goal of the real controller on the noise-free model (−1: never).
+
+    The dither, estimators, filter and Euler step are the controller's own; the plant is
+    evaluated by ``plant.values`` (no noise) at the dithered setting, clipped to the bounds.
+    """
+    from ..core.es import SafeES
+    from ..core.fast_es import CompensatedSafeES, NewtonSafeES
+
+    B = u0.shape[0]
+    if algo == "safe":
+        ctrl: Any = SafeES(params, u0)
+    elif algo == "compensated":
+        ctrl = CompensatedSafeES(params, u0)
+    else:
+        ctrl = NewtonSafeES(params, u0, initial_hessian=initial_hessian)
+    lo, hi = plant.lower, plant.upper
+    reached = np.full(B, -1)
+    with np.errstate(all="ignore"):
+        for i in range(steps):
+            th = np.clip(scaling.to_raw(ctrl.ask()), lo, hi)
+            J, h, _ = plant.values(th)
+            Jv = np.asarray(J, dtype=float).reshape(B)
+            hv = np.asarray(h, dtype=float).reshape(B, -1)
+            if not (np.isfinite(Jv).all() and np.isfinite(hv).all()):
+                break
+            ctrl.tell(scaling.J_to_scaled(Jv), scaling.h_to_scaled(hv))
+            Jh = np.asarray(plant.values(np.clip(scaling.to_raw(ctrl.theta_hat), lo, hi))[0])
+            new = (reached < 0) & np.less_equal(Jh.reshape(B), goal)
+            reached[new] = i + 1
+            if (reached >= 0).all():
+                break
+    return reached
+
+
 def _line_path(u0: np.ndarray, u_opt: np.ndarray, points: int) -> np.ndarray:
     s = np.linspace(0.0, 1.0, points)
     return (u0[:, None, :] + s[None, :, None] * (u_opt - u0)[:, None, :]).reshape(-1, u0.shape[1])
@@ -614,6 +691,8 @@ def design_from_model(
     newton_hessian0: str | None = "per-start",
     path_points: int = 12,
     mu_floor: float = 0.0,
+    hessian_method: str = "auto",
+    verify: bool = True,
 ) -> GainDesign:
     """Design gains for ``plant`` (a model with ``exact``) from ``starts`` (raw units).
 
@@ -647,6 +726,11 @@ def design_from_model(
         Points per straight start-to-optimum segment of the first path.
     mu_floor : float
         Lower bound on the loop curvature μ_max the k rules use (scaled units).
+    hessian_method : {"auto", "casadi", "fd"}
+        How Hessians are computed (:func:`cbf_tune.design.quantities.hessians`).
+    verify : bool
+        Rank the final candidates by the real controller on the noise-free model
+        (:func:`es_run`) rather than by the averaged loop.
     """
     lim = limits or DesignLimits()
     sc = scaling or Scaling.for_plant(plant)
@@ -677,7 +761,7 @@ def design_from_model(
         if J_goal is None
         else np.broadcast_to(np.asarray(J_goal, float), J0.shape)
     )
-    start_data = evaluate(plant, sc, u0)
+    start_data = evaluate(plant, sc, u0, method=hessian_method)
     H0 = None
     if algo == "newton" and newton_hessian0 is not None:
         if newton_hessian0 not in ("per-start", "mean"):
@@ -695,7 +779,7 @@ def design_from_model(
         )  # fmt: skip
 
     safe0 = (np.asarray(plant.exact(th0).h).reshape(len(th0), -1) >= 0).all(axis=1)
-    path = evaluate(plant, sc, _line_path(u0, u_opt, path_points))
+    path = evaluate(plant, sc, _line_path(u0, u_opt, path_points), method=hessian_method)
     origin = np.repeat(np.arange(len(th0)), path_points)
     design = design_gains(
         algo=algo, dt=dt, path=path, scaling=sc, limits=lim, noise_J=nJ_u, simulate=simulate,
@@ -704,11 +788,21 @@ def design_from_model(
     )  # fmt: skip
     run = simulate(design.params, design.initial_hessian)
     idx = np.unique(np.linspace(0, run.u.shape[0] - 1, path_points * 4).astype(int))
-    path2 = evaluate(plant, sc, np.concatenate([run.u[idx].reshape(-1, u0.shape[1]), u_opt]))
+    path2 = evaluate(
+        plant,
+        sc,
+        np.concatenate([run.u[idx].reshape(-1, u0.shape[1]), u_opt]),
+        method=hessian_method,
+    )
     ids = np.arange(len(th0))
     origin2 = np.concatenate([np.tile(ids, idx.size), ids])
+
+    def check(par: ESParams, init_h: Any = None) -> np.ndarray:
+        return es_run(plant, sc, algo, par, u0, horizon, goal, init_h)
+
     return design_gains(
         algo=algo, dt=dt, path=path2, scaling=sc, limits=lim, noise_J=nJ_u, simulate=simulate,
         horizon=horizon, omegas=om, hessian0=H0, goal=goal, start=start_data, noise_h=nh_u,
         safe_origin=safe0[origin2], origin=origin2, mu_floor=mu_floor,
+        verify=check if verify else None,
     )  # fmt: skip

@@ -343,15 +343,12 @@ class ProbeModel(CasadiPlant):
         th = ca.SX.sym("theta", n)
         p = ca.SX.sym("p", 0)
         d = th - ca.DM(e.theta)
-        J = (
-            e.J
-            + ca.dot(ca.DM(e.grad_J), d)
-            + 0.5 * ca.bilin(ca.DM(self.margin * e.hessian_J), d, d)
-        )
-        hs = [
-            e.h[j] + ca.dot(ca.DM(e.grad_h[j]), d) + 0.5 * ca.bilin(ca.DM(e.hessian_h[j]), d, d)
-            for j in range(e.h.size)
-        ]
+        HJ = self.margin * significant(e.hessian_J, e.se_hessian_J)
+        J = e.J + ca.dot(ca.DM(e.grad_J), d) + 0.5 * ca.bilin(ca.DM(HJ), d, d)
+        hs = []
+        for j in range(e.h.size):
+            Hh = significant(e.hessian_h[j], e.se_hessian_h[j])
+            hs.append(e.h[j] + ca.dot(ca.DM(e.grad_h[j]), d) + 0.5 * ca.bilin(ca.DM(Hh), d, d))
         return ca.Function("probe_model", [th, p], [J, ca.vertcat(*hs), ca.SX(0, 1)])
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..core.codegen import compile_function
 from ..core.scaling import Scaling
-from ..errors import PlantError
+from ..errors import ParameterError, PlantError
 from ..plant_api.base import CasadiPlant, Plant, _FastEval
 
 __all__ = ["LocalData", "casadi_hessians", "evaluate", "fd_hessians", "hessians"]
@@ -81,8 +81,17 @@ def fd_hessians(
     return HJ, Hh
 
 
-def hessians(plant: Plant, theta: Any, *, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Exact (CasADi) Hessians for a CasadiPlant, finite differences for other model plants."""
+def hessians(
+    plant: Plant, theta: Any, *, t: float = 0.0, method: str = "auto"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hessians of J and h at ``theta``: ``"casadi"`` (exact; the default for a CasadiPlant),
+    or ``"fd"`` (central differences of the exact gradient; the default otherwise, and the
+    cheaper choice for very large graphs such as the LEBT's integrator).
+    """
+    if method not in ("auto", "casadi", "fd"):
+        raise ParameterError(f"method must be 'auto', 'casadi' or 'fd', got {method!r}")
+    if method == "fd" and plant.has_exact:
+        return fd_hessians(plant, theta, t=t)
     if isinstance(plant, CasadiPlant):
         return casadi_hessians(plant, theta, t=t)
     if not plant.has_exact:
@@ -125,12 +134,15 @@ class LocalData:
         return LocalData(*(np.asarray(getattr(self, f))[idx] for f in self.__dataclass_fields__))
 
 
-def evaluate(plant: Plant, scaling: Scaling, u: Any, *, t: float = 0.0) -> LocalData:
-    """J, h, gradients and Hessians at scaled settings ``u`` (P, n), in scaled units."""
+def evaluate(
+    plant: Plant, scaling: Scaling, u: Any, *, t: float = 0.0, method: str = "auto"
+) -> LocalData:
+    """J, h, gradients and Hessians at scaled settings ``u`` (P, n), in scaled units
+    (``method``: see :func:`hessians`)."""
     uu = np.atleast_2d(np.asarray(u, dtype=float))
     th = np.clip(scaling.to_raw(uu), plant.lower, plant.upper)
     ex = plant.exact(th, t=t)
-    HJ, Hh = hessians(plant, th, t=t)
+    HJ, Hh = hessians(plant, th, t=t, method=method)
     m = np.asarray(ex.h).reshape(uu.shape[0], -1).shape[1]
     hs = np.broadcast_to(np.array(scaling.h_scale), (m,))
     return LocalData(

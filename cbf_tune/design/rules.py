@@ -22,18 +22,25 @@ The other rules
 ---------------
 * **Speed**: while θ̂ moves, η (a low-pass) lags J, and J − η carries the trend
   J̇/ω_f; demodulated by (2/a)·sin ω_i t it is an error at the dither frequency that the
-  G filter does not remove, and θ̂'s response to it acts as an extra dither. Measured
-  (pRad, 100 episodes, compensated): designs with k·ω_f·‖d‖/(a·ω_min) ≤ 4 along the path
-  ended safe and converged, one at 5.8 diverged in a third of the episodes; the default
-  limit ``speed`` = 2 keeps a factor 3 (d is the nominal direction: Γ⊙∇J, ∇J or P∇J). It
-  binds far from the optimum, where ‖∇J‖ is large.
+  G filter does not remove, and θ̂'s response to it acts as an extra dither. The rule
+  bounds the speed of θ̂ along the gradient, k·ω_f·∇Jᵀd/‖∇J‖ (d the nominal direction:
+  Γ⊙∇J, ∇J or P∇J; J̇ = k·ω_f·∇Jᵀd), in dither amplitudes per radian of the slowest
+  dither: k·ω_f·∇Jᵀd/(‖∇J‖·a·ω_min) ≤ ``speed``. Measured (pRad, 100 episodes,
+  compensated): designs up to 4 ended safe and converged, one at 5.8 diverged in a third
+  of the episodes; the default ``speed`` = 2 keeps a factor 3. It binds far from the
+  optimum, where ‖∇J‖ is large.
 * **Frequencies**: candidate sets (:func:`choose_frequencies`: the given ratios if
   collision-free, consecutive odd integers, or for Newton
   :func:`~cbf_tune.core.demod.non_resonant_ratios`), scaled so that ω_max·dt = ``omega_dt``
   unless ``omega_max`` caps them; each is tried with each ω_f candidate.
-* **ω_f** ≤ Δ₁ = min|ω_i − ω_j| (ripple of the demodulated gradient at the slowest beat
-  attenuated by at least 1/√2), Γ_min ≥ ``min_gamma`` for the compensated controllers; the
-  candidates Δ₁·{1, ½, ¼} are tried and the one with the fewest predicted steps kept.
+* **ω_f** ≤ ``ripple``·Δ₁, Δ₁ = min|ω_i − ω_j| (the default 1 attenuates the ripple of the
+  demodulated gradient at the slowest beat by at least 1/√2), Γ_min ≥ ``min_gamma`` for the
+  compensated controllers; the candidates ``ripple``·Δ₁·{1, ½, ¼} are tried and the one
+  with the fewest predicted steps kept. The ripple also biases the barrier rate: the
+  filter constrains Ĝ_h, whose ripple correlates with the correction, so while the filter
+  is active h falls at 0.55–0.63 × c·k·ω_f with ω_f = Δ₁/4·(7/4) … and within 11–16 % of it
+  with ω_f = Δ₁/2 (measured on the quadratic plant, ``comparisons/scratch_gains/gamma_rate.py``);
+  ``ripple`` = 0.25 is the choice when Theorem 2's rate matters.
 * **a** is the largest amplitude whose dither dip of h, a·Σ|∂ᵢh| + ½a²·max(0, −λ_min(∇²h)),
   stays within ``dip`` below max(h, 0) at every point of the paths from safe starts (a safe
   start never measures h < −dip) and above ``h_floor`` on the paths from unsafe starts,
@@ -85,8 +92,8 @@ class DesignLimits:
     separation : float
         Smallest ω_min/ω_n.
     speed : float
-        Largest θ̂ speed k·ω_f·‖d‖ in dither amplitudes per radian of the slowest dither,
-        k·ω_f·‖d‖/(a·ω_min) (d the nominal direction).
+        Largest speed of θ̂ along the gradient in dither amplitudes per radian of the
+        slowest dither, k·ω_f·∇Jᵀd/(‖∇J‖·a·ω_min) (d the nominal direction).
     barrier_damping : float
         k·c_eff (¼ = critically damped barrier approach).
     dip : float
@@ -103,6 +110,8 @@ class DesignLimits:
         Largest allowed dither frequency [rad/s] (a machine's actuator bandwidth).
     min_gamma : float
         Smallest demodulation gain accepted by the compensated controllers.
+    ripple : float
+        Largest ω_f/Δ₁ (Δ₁ = min|ω_i − ω_j|, the slowest ripple of the demodulated gradient).
     settle : float
         Warm-up: the estimators' start-up transient decays below this fraction.
     m_plus_factor : float
@@ -125,6 +134,7 @@ class DesignLimits:
     omega_dt: float = 0.8
     omega_max: float | None = None
     min_gamma: float = 0.3
+    ripple: float = 1.0
     settle: float = 0.05
     m_plus_factor: float = 100.0
     hessian_ripple: float = 0.3
