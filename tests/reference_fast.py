@@ -66,7 +66,11 @@ def reference_fast(
         N = np.empty((n, n))
         for p in range(n):
             for q in range(n):
-                N[p, q] = 16 / a[p] ** 2 * (s[p] ** 2 - 0.5) if p == q else 4 / (a[p] * a[q]) * s[p] * s[q]
+                N[p, q] = (
+                    16 / a[p] ** 2 * (s[p] ** 2 - 0.5)
+                    if p == q
+                    else 4 / (a[p] * a[q]) * s[p] * s[q]
+                )
         kk = 0.0 if i < warmup else k
         dtheta = np.zeros(n)
         P_new = P

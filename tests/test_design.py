@@ -5,25 +5,25 @@ import tomllib
 
 import numpy as np
 import pytest
+from cbf_tune.comparisons.studies.steering import detuned_start
+from cbf_tune.plants.steering import SteeringPlant
 from hypothesis import given
 from hypothesis import strategies as st
 
 from cbf_tune import ESParams, make_plant, tune
-from cbf_tune.comparisons.studies.steering import detuned_start
 from cbf_tune.core.fast_es import CompensatedSafeES
 from cbf_tune.core.scaling import ScaledController, Scaling
 from cbf_tune.design import DesignLimits, averaged_run, design_from_model, evaluate, hessians
 from cbf_tune.design.probe import (
     ProbeModel,
     design_from_probe,
-    significant,
     estimate_from_record,
     estimate_probe,
+    significant,
     simulate_probe,
 )
-from cbf_tune.design.rules import dither_dip, dip_room, max_amplitude
+from cbf_tune.design.rules import dip_room, dither_dip, max_amplitude
 from cbf_tune.errors import ParameterError
-from cbf_tune.plants.steering import SteeringPlant
 
 
 @given(st.floats(0.01, 1.9), st.floats(0.01, 100.0))
@@ -104,7 +104,7 @@ def test_probe_estimates_on_a_noisy_quadratic(rng):
     # rate per entry), the quadratic's leakage under the Hann window being far smaller
     assert (np.abs(est.grad_J - g) <= 4 * est.se_grad_J + 1e-6).all()
     assert (np.abs(est.hessian_J - H) <= 4 * est.se_hessian_J + 1e-3).all()
-    assert est.J == pytest.approx(1.0, abs=4 * sigma / math.sqrt(N) * 3)
+    assert pytest.approx(1.0, abs=4 * sigma / math.sqrt(N) * 3) == est.J
     # noise level from the residual: within 10 % for 3000 samples (its relative sd is 1.3 %)
     assert est.noise_J == pytest.approx(sigma, rel=0.1)
     np.testing.assert_allclose(est.curvature, np.diag(est.hessian_J))

@@ -127,7 +127,7 @@ def test_demodulation_gains_match_frozen_estimates():
     par = NewtonParams(dt=0.01, a=0.02, k=0.0, omega_f=3.0, omegas=(8.0, 10.0, 14.0), omega_h=3.0)
     es = NewtonSafeES(par, np.zeros(3))
     T0 = 2 * np.pi / 2.0  # the fundamental of (8, 10, 14): 2 rad/s
-    n_tr, n_win = 2000, int(round(10 * T0 / 0.01))
+    n_tr, n_win = 2000, round(10 * T0 / 0.01)
     GJ, HH = [], []
     for i in range(n_tr + n_win):
         th = es.ask()
@@ -136,7 +136,9 @@ def test_demodulation_gains_match_frozen_estimates():
             HH.append(es._H[0].copy())
         es.tell(g @ th + 0.5 * th @ H @ th, 1.0)
     # window of 10 whole fundamental periods: ripple averages out to ~1e-3 of the signal
-    np.testing.assert_allclose(np.mean(GJ, axis=0), demod_gain(par.omegas, 3.0, 0.01) * g, rtol=2e-3)
+    np.testing.assert_allclose(
+        np.mean(GJ, axis=0), demod_gain(par.omegas, 3.0, 0.01) * g, rtol=2e-3
+    )
     np.testing.assert_allclose(np.mean(HH, axis=0), hessian_gain(par.omegas, 3.0, 0.01) * H,
                                rtol=5e-3, atol=5e-3)  # fmt: skip
 

@@ -1,16 +1,16 @@
-"""Scaled coordinates: transforms, identity is bit for bit, a scaled run equals a re-united plant."""
+"""Scaled coordinates: transforms, identity bit for bit, a scaled run equals a re-united plant."""
 
 import numpy as np
 import pytest
+from cbf_tune.comparisons.studies.steering import KnobUnitPlant, detuned_start
+from cbf_tune.plants.steering import SteeringPlant
 from hypothesis import given
 from hypothesis import strategies as st
 
 from cbf_tune import SafeES, default_params, make_plant, tune
-from cbf_tune.comparisons.studies.steering import KnobUnitPlant, detuned_start
 from cbf_tune.core.fast_es import NewtonParams, NewtonSafeES
 from cbf_tune.core.scaling import ScaledController, Scaling, scales_from_estimates
 from cbf_tune.errors import ParameterError, ShapeError, UnknownOptionError
-from cbf_tune.plants.steering import SteeringPlant
 
 finite = st.floats(-10, 10, allow_nan=False)
 pos = st.floats(0.01, 10)
@@ -92,7 +92,7 @@ def test_newton_state_converts_and_restores():
     sc = Scaling(ref=(1.0, -1.0), scale=(2.0, 0.5), J_scale=3.0, h_scale=4.0)
     par = NewtonParams(dt=0.01, a=0.05, k=0.1, omega_f=1.0, omegas=(8.0, 10.0), warmup_steps=20)
     c1 = ScaledController(NewtonSafeES(par, [0.1, 0.2]), sc)
-    for i in range(60):
+    for _ in range(60):
         th = c1.ask()
         c1.tell(float(th @ th), 1.0 - 0.1 * th[0])
     st1 = c1.get_state()

@@ -60,7 +60,8 @@ class SteeringStats:
         return (
             f"{label}: I_b ≤ −1.75 by step 150 in {self.recovered_by_150}/{fr.size} seeds "
             f"(first step median {med}, range {fr.min()}–{fr.max()}); I_c(θ̂) end of warm-up "
-            f"{self.Ic_end_warmup.min():.3f}; min after warm-up {self.Ic_min_after_warmup.min():.3f}; "
+            f"{self.Ic_end_warmup.min():.3f}; min after warm-up "
+            f"{self.Ic_min_after_warmup.min():.3f}; "
             f"min after first reaching −0.55: {np.nanmin(self.Ic_min_after_safe):.3f}; steps below "
             f"the start value {int(self.below_start.sum())}; end I_b {np.median(self.Ib_end):.3f}, "
             f"I_c {np.median(self.Ic_end):.3f} (median); min measured h {self.h_meas_min:.2f}"
@@ -114,5 +115,6 @@ def fmt_prad(label: str, s: dict) -> str:
     return (
         f"{label:<34} median J {s['median_J']:.2e}  q90 {s['q90_J']:.2e}  end unsafe "
         f"{s['end_unsafe']:>3}  min h(θ̂) end {s['min_h_end']:+.4f}  safe starts below −0.02: "
-        f"{s['safe_starts_below_-0.02']}/{s['safe_starts']} (min measured {s['safe_start_min_meas_h']:+.4f})"
+        f"{s['safe_starts_below_-0.02']}/{s['safe_starts']} "
+        f"(min measured {s['safe_start_min_meas_h']:+.4f})"
     )

@@ -1,4 +1,4 @@
-"""Steering, a setting suboptimal only along the flat valley: Newton Safe ES against gradient descent.
+"""Steering, suboptimal only along the flat valley: Newton Safe ES against gradient descent.
 
 The start is the smallest-norm setting that puts the centroid at y = 1.12 mm, y' = 0
 (SteeringPlant.min_norm_setting): I_b = −1.57 mA, h = 1.07 (safe), ∇²J eigenvalues
@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import I_B_RECOVERED, run_scaled, timed  # noqa: E402
+from cbf_tune.plants.steering import SteeringPlant
+from common import I_B_RECOVERED, run_scaled, timed
 
-from cbf_tune.core.fast_es import CompensatedSafeES, NewtonSafeES  # noqa: E402
-from cbf_tune.design import DesignLimits, design_from_model, hessians  # noqa: E402
-from cbf_tune.plants.steering import SteeringPlant  # noqa: E402
+from cbf_tune.core.fast_es import CompensatedSafeES, NewtonSafeES
+from cbf_tune.design import DesignLimits, design_from_model, hessians
 
 B, STEPS = 10, 400
 Y_START = 1.12
@@ -56,8 +56,11 @@ def main() -> None:
     u0 = exact.min_norm_setting(Y_START, 0.0)
     e0 = exact.exact(u0)
     lam0 = np.linalg.eigvalsh(hessians(exact, u0)[0][0])
-    print(f"start u0 = {np.round(u0, 4).tolist()}: I_b = {float(e0.J):.3f} mA, h = {float(e0.h[0]):.3f}, "
-          f"eig ∇²J = {np.round(lam0, 2).tolist()}")
+    print(
+        f"start u0 = {np.round(u0, 4).tolist()}: I_b = {float(e0.J):.3f} mA, "
+        f"h = {float(e0.h[0]):.3f}, "
+        f"eig ∇²J = {np.round(lam0, 2).tolist()}"
+    )
     # the largest curvature met: along the straight path to the nearest optimal setting
     u_opt = exact.min_norm_setting(0.6367, 0.0)
     path = u0 + np.linspace(0, 1, 21)[:, None] * (u_opt - u0)
@@ -65,13 +68,21 @@ def main() -> None:
     print(f"λ_max on the path to the constrained optimum: {lam_max:.1f} mA per unit²")
     for fac in (1.0, 1.9):
         n, u = gradient_descent(exact, u0, fac / lam_max)
-        print(f"exact gradient descent, α = {fac:g}/λ_max: I_b ≤ −1.75 after {n} steps "
-              f"(h there {float(exact.exact(u).h[0]):.3f})")
+        print(
+            f"exact gradient descent, α = {fac:g}/λ_max: I_b ≤ −1.75 after {n} steps "
+            f"(h there {float(exact.exact(u).h[0]):.3f})"
+        )
     th0 = np.repeat(u0[None], B, axis=0)
     for algo, cls in (("newton", NewtonSafeES), ("compensated", CompensatedSafeES)):
         with timed(f"design {algo}"):
-            d = design_from_model(SteeringPlant(noise=True), u0, algo=algo, limits=LIMITS,
-                                  J_goal=I_B_RECOVERED, horizon=STEPS)  # fmt: skip
+            d = design_from_model(
+                SteeringPlant(noise=True),
+                u0,
+                algo=algo,
+                limits=LIMITS,
+                J_goal=I_B_RECOVERED,
+                horizon=STEPS,
+            )
         print(d.table())
         for noise in (True, False):
             plant = SteeringPlant(noise=noise, seed=0, out_of_bounds="clip")
@@ -79,11 +90,13 @@ def main() -> None:
             fr = first_reached(res)
             hit = fr[fr >= 0]
             Ic = res.h_exact[:, :, 0] / 10 - 0.5
-            print(f"designed {cls.__name__}, noise {'on' if noise else 'off'}: I_b ≤ −1.75 reached "
-                  f"in {hit.size}/{fr.size} runs, first step median "
-                  f"{np.median(hit) if hit.size else float('nan'):.0f} (range "
-                  f"{fr.min()}–{fr.max()}); end I_b {np.median(res.J_exact[-1]):.3f}, min I_c(θ̂) "
-                  f"{Ic.min():.3f}")
+            print(
+                f"designed {cls.__name__}, noise {'on' if noise else 'off'}: I_b ≤ −1.75 reached "
+                f"in {hit.size}/{fr.size} runs, first step median "
+                f"{np.median(hit) if hit.size else float('nan'):.0f} (range "
+                f"{fr.min()}–{fr.max()}); end I_b {np.median(res.J_exact[-1]):.3f}, min I_c(θ̂) "
+                f"{Ic.min():.3f}"
+            )
 
 
 if __name__ == "__main__":

@@ -41,17 +41,20 @@ def main() -> None:
     th0 = plant.default
     cases = {
         # the paper's advice "ω_f of the order of ω_i": Γ = 0.50, 0.71
-        "ω_f = ω_1 = 7": ESParams(dt=0.01, a=0.05, k=0.03, omega_f=7.0, omegas=(7.0, 11.0), c=1.0,
-                                  warmup_steps=250),
+        "ω_f = ω_1 = 7": ESParams(
+            dt=0.01, a=0.05, k=0.03, omega_f=7.0, omegas=(7.0, 11.0), c=1.0, warmup_steps=250
+        ),
         # Γ far from 1 but the beat |ω_1 − ω_2| = 33 ≫ ω_f: little ripple
-        "ω = 7, 40, ω_f = 7": ESParams(dt=0.01, a=0.05, k=0.03, omega_f=7.0, omegas=(7.0, 40.0),
-                                       c=1.0, warmup_steps=250),
+        "ω = 7, 40, ω_f = 7": ESParams(
+            dt=0.01, a=0.05, k=0.03, omega_f=7.0, omegas=(7.0, 40.0), c=1.0, warmup_steps=250
+        ),
         "plant defaults (ω_f = 2)": ESParams.from_mapping(
             {k: v for k, v in plant.es_defaults.items() if k != "steps"}
         ),
-    }  # fmt: skip
-    d = design_from_model(plant, th0, algo="compensated", limits=DesignLimits(dip=0.1, ripple=0.25),
-                          horizon=STEPS)  # fmt: skip
+    }
+    d = design_from_model(
+        plant, th0, algo="compensated", limits=DesignLimits(dip=0.1, ripple=0.25), horizon=STEPS
+    )
     print(d.table())
     # designed gains are in scaled units (half the ±5 bound range): run them through the scaling
     from cbf_tune.core.scaling import ScaledController
@@ -62,17 +65,25 @@ def main() -> None:
         for cls in (SafeES, CompensatedSafeES):
             res = tune(plant, cls(par, th0), STEPS, progress=False)
             r, n = decay_rate(res)
-            print(f"{label:<26} Γ = {np.round(gam, 3).tolist()}  {cls.__name__:<18} measured rate "
-                  f"{r:.4f} /s = {r / rate:.3f} × c·k·ω_f ({rate:.4f} /s), {n} steps fitted")  # fmt: skip
+            print(
+                f"{label:<26} Γ = {np.round(gam, 3).tolist()}  {cls.__name__:<18} measured rate "
+                f"{r:.4f} /s = {r / rate:.3f} × c·k·ω_f ({rate:.4f} /s), {n} steps fitted"
+            )
     par = d.params
     gam = demod_gain(par.omegas, par.omega_f, par.dt)
     rate = par.c * par.k * par.omega_f
     for cls in (SafeES, CompensatedSafeES):
-        res = tune(plant, ScaledController(cls(par, d.scaling.to_scaled(th0)), d.scaling),
-                   STEPS, progress=False)  # fmt: skip
+        res = tune(
+            plant,
+            ScaledController(cls(par, d.scaling.to_scaled(th0)), d.scaling),
+            STEPS,
+            progress=False,
+        )
         r, n = decay_rate(res)
-        print(f"{'designed':<26} Γ = {np.round(gam, 3).tolist()}  {cls.__name__:<18} measured rate "
-              f"{r:.4f} /s = {r / rate:.3f} × c·k·ω_f ({rate:.4f} /s), {n} steps fitted")  # fmt: skip
+        print(
+            f"{'designed':<26} Γ = {np.round(gam, 3).tolist()}  {cls.__name__:<18} measured rate "
+            f"{r:.4f} /s = {r / rate:.3f} × c·k·ω_f ({rate:.4f} /s), {n} steps fitted"
+        )
 
 
 if __name__ == "__main__":

@@ -22,12 +22,12 @@ import numpy as np
 from scipy.optimize import minimize
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import fmt_prad, prad_summary, timed  # noqa: E402
+from common import fmt_prad, prad_summary, timed
 
-from cbf_tune import SafeES, default_params, make_plant, tune  # noqa: E402
-from cbf_tune.core.fast_es import CompensatedSafeES, NewtonSafeES  # noqa: E402
-from cbf_tune.core.scaling import ScaledController  # noqa: E402
-from cbf_tune.design import DesignLimits, design_from_model, evaluate  # noqa: E402
+from cbf_tune import SafeES, default_params, make_plant, tune
+from cbf_tune.core.fast_es import CompensatedSafeES, NewtonSafeES
+from cbf_tune.core.scaling import ScaledController
+from cbf_tune.design import DesignLimits, design_from_model, evaluate
 
 STEPS = 2500
 #: COBYLA's first trust radius [knob units]: 0.05 reproduces the issue's COBYLA numbers (19 of
@@ -66,8 +66,13 @@ def cobyla(plant, starts, budget):
                 cache[key] = meas(x)
             return cache[key][1]
 
-        res = minimize(f, th0, method="COBYLA", constraints=[{"type": "ineq", "fun": g}],
-                       options={"maxiter": budget, "rhobeg": RHOBEG})  # fmt: skip
+        res = minimize(
+            f,
+            th0,
+            method="COBYLA",
+            constraints=[{"type": "ineq", "fun": g}],
+            options={"maxiter": budget, "rhobeg": RHOBEG},
+        )
         finals.append(np.clip(res.x, plant.lower, plant.upper))
         hs.append(np.array(seen))
     return np.array(finals), hs
@@ -85,16 +90,25 @@ def main() -> None:
         for algo in ("safe", "compensated", "newton"):
             with timed(f"design {algo}"):
                 designs[algo] = design_from_model(
-                    make_plant("prad", out_of_bounds="clip", **noise), dstarts, algo=algo,
-                    limits=LIMITS[label], J_goal=1e-6, horizon=STEPS,
-                )  # fmt: skip
+                    make_plant("prad", out_of_bounds="clip", **noise),
+                    dstarts,
+                    algo=algo,
+                    limits=LIMITS[label],
+                    J_goal=1e-6,
+                    horizon=STEPS,
+                )
             print(designs[algo].table())
         rows = []
         plant = make_plant("prad", out_of_bounds="clip", seed=5, **noise)
-        res = tune(plant, SafeES(default_params(plant), starts), STEPS, progress=False,
-                   record_exact=False)  # fmt: skip
+        res = tune(
+            plant, SafeES(default_params(plant), starts), STEPS, progress=False, record_exact=False
+        )
         rows.append(("paper's gains, SafeES", prad_summary(plant, res, starts)))
-        for algo, cls in (("safe", SafeES), ("compensated", CompensatedSafeES), ("newton", NewtonSafeES)):
+        for algo, cls in (
+            ("safe", SafeES),
+            ("compensated", CompensatedSafeES),
+            ("newton", NewtonSafeES),
+        ):
             d = designs[algo]
             sc = d.scaling
             u0 = sc.to_scaled(starts)
@@ -103,8 +117,13 @@ def main() -> None:
                 kw["initial_hessian"] = evaluate(base, sc, u0).H_J
             plant = make_plant("prad", out_of_bounds="clip", seed=5, **noise)
             with timed(f"run {algo}"):
-                res = tune(plant, ScaledController(cls(d.params, u0, **kw), sc), STEPS,
-                           progress=False, record_exact=False)  # fmt: skip
+                res = tune(
+                    plant,
+                    ScaledController(cls(d.params, u0, **kw), sc),
+                    STEPS,
+                    progress=False,
+                    record_exact=False,
+                )
             rows.append((f"designed, {cls.__name__}", prad_summary(plant, res, starts)))
         plant = make_plant("prad", out_of_bounds="clip", seed=5, **noise)
         with timed("COBYLA"):
@@ -113,12 +132,20 @@ def main() -> None:
         safe0 = h0 >= 0
         hmin = np.array([x.min() for x in hs])
         nev = np.array([x.size for x in hs])
-        rows.append((f"COBYLA (≤ {STEPS} evaluations)", {
-            "median_J": float(np.median(Je)), "q90_J": float(np.quantile(Je, 0.9)),
-            "end_unsafe": int((he[:, 0] < 0).sum()), "min_h_end": float(he[:, 0].min()),
-            "safe_starts": int(safe0.sum()), "safe_start_min_meas_h": float(hmin[safe0].min()),
-            "safe_starts_below_-0.02": int((hmin[safe0] < -0.02).sum()),
-        }))  # fmt: skip
+        rows.append(
+            (
+                f"COBYLA (≤ {STEPS} evaluations)",
+                {
+                    "median_J": float(np.median(Je)),
+                    "q90_J": float(np.quantile(Je, 0.9)),
+                    "end_unsafe": int((he[:, 0] < 0).sum()),
+                    "min_h_end": float(he[:, 0].min()),
+                    "safe_starts": int(safe0.sum()),
+                    "safe_start_min_meas_h": float(hmin[safe0].min()),
+                    "safe_starts_below_-0.02": int((hmin[safe0] < -0.02).sum()),
+                },
+            )
+        )
         print(f"COBYLA evaluations per episode: median {np.median(nev):.0f}, max {nev.max()}")
         print(f"\n{label}: final J and h at θ̂ (model), measured h over the run")
         for name, s in rows:

@@ -18,20 +18,20 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import run_scaled, steering_stats, timed  # noqa: E402
+from cbf_tune.comparisons.studies.steering import detuned_start
+from cbf_tune.plants.steering import SteeringPlant
+from common import run_scaled, steering_stats, timed
 
-from cbf_tune import SafeES, default_params  # noqa: E402
-from cbf_tune.comparisons.studies.steering import detuned_start  # noqa: E402
-from cbf_tune.core.fast_es import CompensatedSafeES  # noqa: E402
-from cbf_tune.core.scaling import Scaling  # noqa: E402
-from cbf_tune.design import DesignLimits, design_from_model  # noqa: E402
-from cbf_tune.design.probe import (  # noqa: E402
+from cbf_tune import SafeES, default_params
+from cbf_tune.core.fast_es import CompensatedSafeES
+from cbf_tune.core.scaling import Scaling
+from cbf_tune.design import DesignLimits, design_from_model
+from cbf_tune.design.probe import (
     design_from_probe,
     estimate_from_record,
     probe_amplitude,
     simulate_probe,
 )
-from cbf_tune.plants.steering import SteeringPlant  # noqa: E402
 
 B, STEPS = 10, 300
 #: Stated margins: the measured h may dip 0.5 (I_c −0.55 mA) below the barrier on a safe
@@ -47,16 +47,23 @@ def main() -> None:
     th0 = np.repeat(u0[None], B, axis=0)
     plant = SteeringPlant(noise=True, seed=0, out_of_bounds="clip")
     sc = Scaling.for_plant(plant)
-    print(f"start u0 = {np.round(u0, 4).tolist()}, scaling {sc.to_dict()} (identity: {sc.is_identity})")
+    print(
+        f"start u0 = {np.round(u0, 4).tolist()}, scaling {sc.to_dict()} "
+        f"(identity: {sc.is_identity})"
+    )
     par = default_params(plant)
     with timed("paper's gains"):
-        res = run_scaled(SteeringPlant(noise=True, seed=0, out_of_bounds="clip"), SafeES, par, th0, STEPS, sc)
+        res = run_scaled(
+            SteeringPlant(noise=True, seed=0, out_of_bounds="clip"), SafeES, par, th0, STEPS, sc
+        )
         print(steering_stats(res, par.warmup_steps).line("paper's gains (SafeES)"))
     for algo, cls in (("safe", SafeES), ("compensated", CompensatedSafeES)):
         with timed(f"model design {algo}"):
             d = design_from_model(plant, u0, algo=algo, limits=LIMITS, J_goal=-1.75, horizon=STEPS)
         print(d.table())
-        res = run_scaled(SteeringPlant(noise=True, seed=0, out_of_bounds="clip"), cls, d.params, th0, STEPS, sc)
+        res = run_scaled(
+            SteeringPlant(noise=True, seed=0, out_of_bounds="clip"), cls, d.params, th0, STEPS, sc
+        )
         print(steering_stats(res, d.params.warmup_steps).line(f"model-designed {cls.__name__}"))
     # probe: a small one sizes the second, both at the start (k = 0), on their own noise seeds
     with timed("probes"):
@@ -68,15 +75,27 @@ def main() -> None:
         p2 = SteeringPlant(noise=True, seed=102, out_of_bounds="clip")
         rec = simulate_probe(p2, u0, a=a_probe, omegas=PROBE_OMEGAS, dt=par.dt, steps=400)
         est = estimate_from_record(rec)
-    print(f"probe 1: a = 0.002, 100 steps; probe 2: a = {a_probe:.4g}, 400 steps, min measured h "
-          f"{rec.h.min():.3f} (floor −2)")
+    print(
+        f"probe 1: a = 0.002, 100 steps; probe 2: a = {a_probe:.4g}, 400 steps, min measured h "
+        f"{rec.h.min():.3f} (floor −2)"
+    )
     print(est.summary())
     for algo, cls in (("safe", SafeES), ("compensated", CompensatedSafeES)):
         with timed(f"probe design {algo}"):
-            d = design_from_probe(est, lower=plant.lower, upper=plant.upper, algo=algo, limits=LIMITS,
-                                  horizon=STEPS, J_goal=-1.75, names=plant.knob_names)  # fmt: skip
+            d = design_from_probe(
+                est,
+                lower=plant.lower,
+                upper=plant.upper,
+                algo=algo,
+                limits=LIMITS,
+                horizon=STEPS,
+                J_goal=-1.75,
+                names=plant.knob_names,
+            )
         print(d.table())
-        res = run_scaled(SteeringPlant(noise=True, seed=0, out_of_bounds="clip"), cls, d.params, th0, STEPS, sc)
+        res = run_scaled(
+            SteeringPlant(noise=True, seed=0, out_of_bounds="clip"), cls, d.params, th0, STEPS, sc
+        )
         print(steering_stats(res, d.params.warmup_steps).line(f"probe-designed {cls.__name__}"))
 
 
