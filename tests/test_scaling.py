@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from cbf_tune.comparisons.studies.steering import KnobUnitPlant, detuned_start
+from cbf_tune.comparisons.studies.steering import detuned_start
 from cbf_tune.plants.steering import SteeringPlant
 from hypothesis import given
 from hypothesis import strategies as st
@@ -69,22 +69,23 @@ def test_identity_scaling_is_bit_for_bit():
 
 
 def test_scaled_run_equals_the_plant_in_other_units():
-    """ES in scaled units u = θ·f on the raw plant = ES on the plant whose knob unit is 1/f.
+    """ES in scaled units on the raw plant = ES on the plant whose knob unit is smaller.
 
-    The study's KnobUnitPlant(5 mrad → 1 mrad) multiplies settings by f = 5; a Scaling with
-    scale 1/5 makes the controller see the same numbers, so the runs agree to rounding (a
-    multiply and a divide per conversion: ~1e-15 relative, grown by the loop to < 1e-10).
+    SteeringPlant(kick_per_unit=1) takes settings θ' = 5·θ (1 mrad instead of 5 mrad per
+    unit); a Scaling with scale 1/5 makes the controller see the same numbers, so the runs
+    agree to rounding (a multiply and a divide per conversion: ~1e-15 relative, grown by the
+    closed loop to < 1e-10 over 200 steps).
     """
     u0 = detuned_start("unsafe")
     base = SteeringPlant(noise=False)
-    unit = KnobUnitPlant(SteeringPlant(noise=False), 1.0)
+    unit = SteeringPlant(noise=False, kick_per_unit=1.0)
     par = default_params(base)
-    a = tune(unit, SafeES(par, unit.from_base(u0)), 200, progress=False, record_exact=False)
+    a = tune(unit, SafeES(par, 5.0 * u0), 200, progress=False, record_exact=False)
     sc = Scaling(ref=(0.0, 0.0, 0.0), scale=(0.2, 0.2, 0.2))
     b = tune(base, ScaledController(SafeES(par, sc.to_scaled(u0)), sc), 200, progress=False,
              record_exact=False)  # fmt: skip
-    np.testing.assert_allclose(unit.to_base(a.theta_hat), b.theta_hat, rtol=0, atol=1e-10)
-    # recorded gradients are ∂/∂θ in the raw unit in both
+    np.testing.assert_allclose(a.theta_hat / 5.0, b.theta_hat, rtol=0, atol=1e-10)
+    # recorded gradients are ∂/∂θ in each plant's own unit: a factor 5 between them
     np.testing.assert_allclose(a.G_J * 5.0, b.G_J, rtol=1e-8, atol=1e-10)
 
 

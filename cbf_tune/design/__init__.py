@@ -10,9 +10,10 @@
 * :func:`averaged_run` — the averaged ES loop on a model (what predictions come from).
 """
 
-from .averaged import ALGOS, AveragedRun, averaged_run
-from .designer import GainDesign, design_from_model, design_gains
+from .averaged import ALGOS, AveragedRun, averaged_run, es_run
+from .designer import design_from_model, design_gains
 from .quantities import LocalData, casadi_hessians, evaluate, fd_hessians, hessians
+from .report import GainDesign
 from .rules import DesignLimits, Margin
 
 __all__ = [
@@ -26,6 +27,7 @@ __all__ = [
     "casadi_hessians",
     "design_from_model",
     "design_gains",
+    "es_run",
     "evaluate",
     "fd_hessians",
     "hessians",

@@ -37,7 +37,7 @@ from ..filters.closed_form import ClosedFormFilter
 from ..plant_api.base import Plant
 from .quantities import hessians
 
-__all__ = ["ALGOS", "AveragedRun", "averaged_run"]
+__all__ = ["ALGOS", "AveragedRun", "averaged_run", "es_run"]
 
 #: Controllers the designer knows: the paper's Safe ES, Γ-compensated, Newton-based.
 ALGOS = ("safe", "compensated", "newton")
@@ -206,3 +206,55 @@ def averaged_run(
 
 def _reg(Hc: np.ndarray, p: NewtonParams) -> tuple[np.ndarray, np.ndarray]:
     return regularize_curvature(Hc, p.curvature_floor, p.max_condition, p.curvature_cap)
+
+
+def es_run(
+    plant: Plant,
+    scaling: Scaling,
+    algo: str,
+    params: ESParams,
+    u0: np.ndarray,
+    steps: int,
+    goal: np.ndarray,
+    initial_hessian: Any = None,
+    *,
+    h_min: Any = -np.inf,
+) -> np.ndarray:
+    """Steps to J(θ̂) ≤ goal of the real controller on the noise-free model (−1: failed).
+
+    The dither, estimators, filter and Euler step are the controller's own; the plant is
+    evaluated by ``plant.values`` (no noise) at the dithered setting, clipped to the bounds.
+    The whole horizon is run: an episode counts as failed (−1) unless J(θ̂) is still ≤ goal
+    at the end and the measured h never fell below ``h_min`` (per start, raw units; e.g.
+    −dip for safe starts) — a run that touches the goal and then loses it does not count.
+    """
+    from ..core.es import SafeES
+    from ..core.fast_es import CompensatedSafeES, NewtonSafeES
+
+    B = u0.shape[0]
+    if algo == "safe":
+        ctrl: Any = SafeES(params, u0)
+    elif algo == "compensated":
+        ctrl = CompensatedSafeES(params, u0)
+    else:
+        ctrl = NewtonSafeES(params, u0, initial_hessian=initial_hessian)
+    lo, hi = plant.lower, plant.upper
+    hmin = np.broadcast_to(np.asarray(h_min, dtype=float), (B,))
+    reached = np.full(B, -1)
+    ok = np.ones(B, dtype=bool)
+    Jh = np.full(B, np.inf)
+    with np.errstate(all="ignore"):
+        for i in range(steps):
+            th = np.clip(scaling.to_raw(ctrl.ask()), lo, hi)
+            J, h, _ = plant.values(th)
+            Jv = np.asarray(J, dtype=float).reshape(B)
+            hv = np.asarray(h, dtype=float).reshape(B, -1)
+            if not (np.isfinite(Jv).all() and np.isfinite(hv).all()):
+                return np.full(B, -1)
+            ok &= hv.min(axis=1) >= hmin
+            ctrl.tell(scaling.J_to_scaled(Jv), scaling.h_to_scaled(hv))
+            Jh = np.asarray(plant.values(np.clip(scaling.to_raw(ctrl.theta_hat), lo, hi))[0])
+            Jh = Jh.reshape(B)
+            new = (reached < 0) & np.less_equal(Jh, goal)
+            reached[new] = i + 1
+    return np.where(ok & np.less_equal(Jh, goal), reached, -1)

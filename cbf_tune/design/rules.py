@@ -76,9 +76,21 @@ from typing import Any
 import numpy as np
 
 from ..core.demod import check_frequencies, demod_gain, non_resonant_ratios
+from ..core.fast_es import regularize_curvature, spd_inverse
 from ..errors import ParameterError
+from .quantities import LocalData
 
-__all__ = ["DesignLimits", "Margin", "choose_frequencies", "local_rates"]
+__all__ = [
+    "DesignLimits",
+    "Margin",
+    "choose_frequencies",
+    "direction_norm",
+    "hessian_ripple",
+    "local_rates",
+    "margins_table",
+    "signal_to_noise",
+    "start_inverse",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -172,7 +184,13 @@ class Margin:
 
 
 def choose_frequencies(
-    n: int, dt: float, limits: DesignLimits, *, omegas: Any = None, hessian: bool = False
+    n: int,
+    dt: float,
+    limits: DesignLimits,
+    *,
+    omegas: Any = None,
+    hessian: bool = False,
+    search: bool = True,
 ) -> list[tuple[np.ndarray, str]]:
     """Candidate dither frequency sets [rad/s], each with how it was chosen.
 
@@ -182,6 +200,7 @@ def choose_frequencies(
     (2j + 1, …, 2j + 2n − 1) for j = n − 1, …, 2n − 1 — every sum, difference and double
     of odd numbers is even, so they never collide at first order, and a larger j raises
     ω_min/ω_max (a faster speed limit) at the price of a smaller Δ₁ (a slower ω_f).
+    ``search=False`` keeps only the given ratios when they are collision-free.
     """
     w_top = limits.omega_dt / dt
     if limits.omega_max is not None:
@@ -193,6 +212,8 @@ def choose_frequencies(
             raise ParameterError(f"omegas must have {n} entries, got {w.shape}")
         if check_frequencies(w, dt).ok(hessian=hessian):
             out.append((w * (w_top / w.max()), "given ratios, scaled to ω_max"))
+            if not search:
+                return out
     if hessian:
         r = np.asarray(non_resonant_ratios(n, hessian=True), dtype=float)
         out.append((r * (w_top / r.max()), f"non-resonant ratios {tuple(int(x) for x in r)}"))
@@ -317,3 +338,203 @@ def warmup_steps(omega_f: float, dt: float, omegas: np.ndarray, settle: float) -
     return int(
         max(math.ceil(math.log(1.0 / settle) / beta), math.ceil(2 * math.pi / (omegas.min() * dt)))
     )
+
+
+def start_inverse(hessian0, kappa, origin, n_points) -> np.ndarray | None:
+    """P₀ = H_r⁻¹ of the start Hessian(s) at each path point (P, n, n), or None."""
+    if hessian0 is None or kappa is None:
+        return None
+    H = np.asarray(hessian0, dtype=float)
+    H = H[None] if H.ndim == 2 else H
+    P = spd_inverse(regularize_curvature(H, 0.0, kappa, math.inf)[0])
+    if P.shape[0] == 1:
+        return np.broadcast_to(P[0], (n_points, *P.shape[1:]))
+    if origin is None:
+        raise ParameterError("per-start hessian0 needs the origin of each path point")
+    return P[np.asarray(origin)]
+
+
+def hessian_ripple(path, a, w, wh, fc) -> float:
+    """Ripple-to-signal of the demodulated Hessian: 8‖∇J‖/(a‖∇²J‖)·|LPF_H(Δ)| (path max).
+
+    The first-order term a·∂_kJ·sin ω_k t times N_ii ~ (8/a²)cos 2ω_i t is a ripple of
+    amplitude (8/a)|∂J| in Ĥ at beats as slow as the smallest gap Δ of the frequency set,
+    attenuated by the Hessian filter to ω_H/√(ω_H² + Δ²).
+    """
+    gn = np.linalg.norm(path.grad_J, axis=1)
+    hn = np.abs(np.linalg.eigvalsh(path.H_J)).max(axis=1)
+    att = wh / math.hypot(wh, fc.min_gap)
+    return float(np.max(8 * gn / (a * np.maximum(hn, 1e-300))) * att)
+
+
+def direction_norm(algo, path, gam, P0, kappa=None) -> float:
+    """max over the path of ∇Jᵀd/‖∇J‖: the speed of θ̂ along the gradient per unit k·ω_f.
+
+    d = Γ⊙∇J (safe), ∇J (compensated), P∇J (Newton; without a designed P₀, P = H_r⁻¹ of
+    the local Hessian, as it would track the estimate). J̇ = k·ω_f·∇Jᵀd is what leaks
+    through J − η into the demodulated gradient, so motion along directions where J does
+    not change (the null directions of P's large eigenvalues) does not count.
+    """
+    g = path.grad_J
+    if algo == "safe":
+        d = g * gam
+    elif algo == "newton":
+        if P0 is None:
+            Hr, _ = regularize_curvature(path.H_J, 0.0, kappa or 1e3, math.inf)
+            P0 = spd_inverse(Hr)
+        d = np.einsum("pij,pj->pi", P0, g)
+    else:
+        d = g
+    gn = np.linalg.norm(g, axis=1)
+    proj = np.einsum("pi,pi->p", g, d) / np.where(gn > 0, gn, 1.0)
+    return float(np.max(np.abs(proj)))
+
+
+def signal_to_noise(w, wf, dt, a, start: LocalData, noise_J, noise_h) -> tuple[float, float]:
+    """Signal-to-noise of the demodulated gradients at the starts (worst start).
+
+    ‖Γ⊙∇q‖/(σ_G·√n) with σ_G = (σ_q/a)·√(2β/(2 − β)) (white noise through M and G's filter);
+    inf without noise.
+    """
+    beta = dt * wf
+    gam = demod_gain(w, wf, dt)
+    fac = math.sqrt(2 * beta / (2 - beta)) * math.sqrt(w.size) / a
+    sJ = float(noise_J)
+    snr_J = math.inf
+    if sJ > 0:
+        snr_J = float(np.min(np.linalg.norm(gam * start.grad_J, axis=-1)) / (sJ * fac))
+    sh = np.broadcast_to(np.asarray(noise_h, dtype=float), (start.grad_h.shape[1],))
+    snr_h = math.inf
+    if (sh > 0).any():
+        num = np.linalg.norm(gam * start.grad_h, axis=-1)  # (B, m)
+        with np.errstate(divide="ignore"):
+            snr_h = float(np.min(np.where(sh > 0, num / (sh * fac), math.inf)))
+    return snr_J, snr_h
+
+
+def margins_table(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) -> list[Margin]:
+    p = cand["params"]
+    wf, k, c = p.omega_f, p.k, p.c
+    gam = demod_gain(w, wf, dt)
+    mu, rho = cand["mu_max"], cand["rho_max"]
+    beta = dt * wf
+    out = [
+        Margin(
+            "frequency collisions (first order)",
+            len(fc.first_order) + len(fc.aliased),
+            0,
+            not (fc.first_order or fc.aliased),
+        ),
+    ]
+    if algo == "newton":
+        out.append(
+            Margin("frequency collisions (Hessian)", len(fc.second_order), 0, not fc.second_order)
+        )
+    out.append(Margin("ω_max·dt", float(w.max() * dt), limits.omega_dt * (1 + 1e-12), True))
+    out.append(
+        Margin(
+            "Γ_min (demodulation gain)",
+            float(gam.min()),
+            limits.min_gamma if algo != "safe" else 0.0,
+            algo == "safe" or gam.min() >= limits.min_gamma,
+            kind="≥",
+        )
+    )
+    d1 = min_beat(w)
+    out.append(
+        Margin(
+            "ripple ω_f/Δ₁",
+            wf / d1 if math.isfinite(d1) else 0.0,
+            limits.ripple,
+            wf <= limits.ripple * d1 * (1 + 1e-12),
+        )
+    )
+    eul = dt * k * wf * mu
+    out.append(
+        Margin(
+            "Euler k·ω_f·dt·μ_max (path)",
+            eul,
+            limits.euler,
+            eul <= limits.euler * (1 + 1e-9),
+            binding=cand["bind"].startswith("Euler"),
+        )
+    )
+    wn = wf * math.sqrt(k * mu)
+    out.append(
+        Margin(
+            "separation ω_min/ω_n (path)",
+            float(w.min()) / wn,
+            limits.separation,
+            float(w.min()) / wn >= limits.separation * (1 - 1e-9),
+            kind="≥",
+            binding=cand["bind"].startswith("separation"),
+        )
+    )
+    sp = k * wf * cand["d_max"] / (a * float(w.min()))
+    out.append(
+        Margin(
+            "speed k·ω_f·∇Jᵀd/(‖∇J‖·a·ω_min) (path)",
+            sp,
+            limits.speed,
+            sp <= limits.speed * (1 + 1e-9),
+            binding=cand["bind"].startswith("speed"),
+        )
+    )
+    kce = k * c * rho
+    out.append(
+        Margin(
+            "barrier loop k·c_eff",
+            kce,
+            limits.barrier_damping,
+            kce <= limits.barrier_damping * (1 + 1e-9),
+        )
+    )
+    out.append(
+        Margin(
+            "barrier loop Euler k·ω_f·dt·c_eff",
+            beta * kce,
+            limits.euler,
+            beta * kce <= limits.euler,
+        )
+    )
+    dip = dither_dip(a, path.grad_h, path.H_h)
+    room = dip_room(path.h, limits, safe_origin)
+    worst = float((dip - room).max())
+    out.append(
+        Margin(
+            "dither dip − room (path, h units)",
+            worst,
+            0.0,
+            worst <= 1e-12,
+            note=f"dip limit {limits.dip:g}",
+        )
+    )
+    snr_J, snr_h = cand["snr"]
+    if math.isfinite(snr_J):
+        out.append(Margin("SNR of G_J at the start", snr_J, 1.0, snr_J >= 1.0, kind="≥"))
+    if math.isfinite(snr_h):
+        out.append(
+            Margin("SNR of G_h at the start", snr_h, limits.snr_h, snr_h >= limits.snr_h, kind="≥")
+        )
+    if noise_J > 0:
+        if limits.J_noise is not None:
+            gp = dt * k * wf * (1.0 if algo != "newton" else 1.0 / max(p.curvature_floor, 1e-300))
+            exc = w.size * gp * noise_J**2 / (2 * a * a)
+            out.append(
+                Margin(
+                    "noise excess of J (scaled)",
+                    exc,
+                    limits.J_noise,
+                    exc <= limits.J_noise * (1 + 1e-9),
+                    binding=cand["bind"].startswith("noise"),
+                )
+            )
+    out.append(
+        Margin(
+            "warm-up settle (1−β)^W",
+            (1 - beta) ** p.warmup_steps,
+            limits.settle,
+            (1 - beta) ** p.warmup_steps <= limits.settle,
+        )
+    )
+    return out

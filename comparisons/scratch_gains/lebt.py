@@ -59,6 +59,7 @@ def main() -> None:
                 limits=LIMITS,
                 horizon=STEPS,
                 hessian_method="fd",
+                search_frequencies=False,
                 path_points=6,
             )
         print(d.table())

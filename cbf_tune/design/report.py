@@ -1,0 +1,144 @@
+"""The result of a gain design: the gains, every margin, a table and an ``[es]`` TOML block."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..core.params import ESParams
+from ..core.scaling import Scaling
+from .rules import Margin
+
+__all__ = ["GainDesign"]
+
+
+@dataclass(frozen=True)
+class GainDesign:
+    """A recommended gain set, in the controller's scaled units, and why.
+
+    Attributes
+    ----------
+    algo : str
+        ``"safe"`` (the paper's SafeES), ``"compensated"`` or ``"newton"``.
+    params : ESParams or NewtonParams
+        The gains (scaled units; ``hessian0`` for Newton when designed from one start).
+    scaling : Scaling
+    margins : tuple of Margin
+        Every margin with value, limit and pass/fail; ``binding`` marks the one that set k.
+    predicted_steps : ndarray or None
+        Averaged-loop steps to the goal per design start (−1: not within the horizon).
+    goal : ndarray or None
+        The J (raw units) the prediction counts to, per start.
+    source : str
+        ``"model"`` or ``"probe"``.
+    notes : tuple of str
+    candidates : tuple of dict
+        Each (ω, ω_f, max_condition) tried, its k and predicted median steps.
+    verified_steps : ndarray or None
+        Steps to the goal per design start of the real controller on the noise-free model
+        (−1: not within the horizon); candidates were ranked by it.
+    initial_hessian : ndarray (B, n, n) or None
+        Newton designed per start: the start Hessians (scaled) to pass to
+        ``NewtonSafeES(..., initial_hessian=...)`` (one start: in ``params.hessian0``).
+    """
+
+    algo: str
+    params: ESParams
+    scaling: Scaling
+    margins: tuple[Margin, ...]
+    predicted_steps: np.ndarray | None = None
+    goal: np.ndarray | None = None
+    source: str = "model"
+    notes: tuple[str, ...] = ()
+    candidates: tuple[dict[str, Any], ...] = field(default=(), repr=False)
+    initial_hessian: np.ndarray | None = field(default=None, repr=False)
+    verified_steps: np.ndarray | None = None
+
+    @property
+    def ok(self) -> bool:
+        """Every margin holds."""
+        return all(m.ok for m in self.margins)
+
+    @property
+    def binding(self) -> str:
+        """The margin that set k (or ``""``)."""
+        return next((m.name for m in self.margins if m.binding), "")
+
+    def table(self) -> str:
+        """A readable table: margin, value, limit, pass/fail."""
+        rows = [("margin", "value", "limit", "")]
+        for m in self.margins:
+            tag = "pass" if m.ok else "FAIL"
+            if m.binding:
+                tag += " (binds)"
+            rows.append((m.name, _fmt(m.value), f"{m.kind} {_fmt(m.limit)}", tag))
+        w = [max(len(r[i]) for r in rows) for i in range(4)]
+        lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)).rstrip() for r in rows]
+        lines.insert(1, "  ".join("-" * x for x in w))
+        p = self.params
+        head = [
+            f"design ({self.source}, {self.algo}): a = {_fmt(p.a)}, k = {_fmt(p.k)}, "
+            f"ω = {[round(w, 4) for w in p.omegas]} rad/s, ω_f = {_fmt(p.omega_f)} rad/s, "
+            f"c = {_fmt(p.c)}, M⁺ = {_fmt(p.m_plus)}, warm-up {p.warmup_steps} steps",
+        ]
+        if self.predicted_steps is not None:
+            ps = self.predicted_steps
+            hit = ps[ps >= 0]
+            med = f"{np.median(hit):.0f}" if hit.size else "-"
+            head.append(
+                f"predicted (averaged loop): goal reached from {hit.size}/{ps.size} starts, "
+                f"median {med} steps (warm-up included)"
+            )
+        if self.verified_steps is not None:
+            vs = self.verified_steps
+            hit = vs[vs >= 0]
+            med = f"{np.median(hit):.0f}" if hit.size else "-"
+            head.append(
+                f"verified (the controller on the noise-free model): goal reached from "
+                f"{hit.size}/{vs.size} starts, median {med} steps"
+            )
+        return "\n".join(head + lines + [f"note: {n}" for n in self.notes])
+
+    def to_toml(self) -> str:
+        """An ``[es]`` block (and ``[scaling]``) that a run or machine config can read."""
+        d = self.params.to_dict()
+        d["algo"] = self.algo
+        lines = [f"# designed by cbf_tune.design ({self.source}); gains in scaled units", "[es]"]
+        for key in ("algo", *[k for k in d if k != "algo"]):
+            v = d[key]
+            if v is None or (key == "penalty" and not v):
+                continue
+            lines.append(f"{key} = {_toml(v)}")
+        lines += ["", "[scaling]"]
+        for key, v in self.scaling.to_dict().items():
+            lines.append(f"{key} = {_toml(v)}")
+        return "\n".join(lines) + "\n"
+
+
+def _fmt(x: Any) -> str:
+    if isinstance(x, tuple | list):
+        return "[" + ", ".join(_fmt(v) for v in x) + "]"
+    if isinstance(x, bool | np.bool_):
+        return str(bool(x))
+    x = float(x)
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return f"{x:.4g}"
+
+
+def _toml(v: Any) -> str:
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    x = float(v)
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return repr(x)
