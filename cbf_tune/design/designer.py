@@ -264,7 +264,8 @@ def _candidate(
     notes: list[str] = []
     init_h = None
     if algo == "newton":
-        wh = min(wf, fc.min_gap / 2)
+        # ω_H matters only while P tracks the estimate (a fixed P₀ needs no Hessian filter)
+        wh = min(wf, fc.min_gap / 2) if track else wf
         wr = wh
         floor = 0.0
         if noise_J > 0 and limits.J_noise is not None:
