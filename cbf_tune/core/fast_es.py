@@ -364,27 +364,10 @@ class _NumpyES(_ESBase):
     # ------------------------------------------------------------- save/load
     def get_state(self) -> ESState:
         """A copy of the state (batched shapes); G_J, G_h are the paper's raw estimator states."""
-        m = self._m or 1
         s = self._state
-        if s is None:
-            return ESState(
-                step=self._i,
-                theta_hat=self._theta0.copy(),
-                G_J=np.zeros((self.B, self.n)),
-                eta_J=np.zeros(self.B),
-                G_h=np.zeros((self.B, m, self.n)),
-                eta_h=np.zeros((self.B, m)),
-                initialized=False,
-            )
-        return ESState(
-            step=self._i,
-            theta_hat=s["theta_hat"].copy(),
-            G_J=s["G_J"].copy(),
-            eta_J=s["eta_J"].copy(),
-            G_h=s["G_h"].copy(),
-            eta_h=s["eta_h"].copy(),
-            initialized=True,
-        )
+        if s is None:  # before the first tell: the base's zero state (no kernel exists here)
+            return super().get_state()
+        return ESState(step=self._i, initialized=True, **{k: v.copy() for k, v in s.items()})
 
     def set_state(self, state: ESState) -> None:
         """Restore a state from :meth:`get_state` (shapes must match)."""

@@ -84,22 +84,17 @@ class GainDesign:
             f"ω = {[round(w, 4) for w in p.omegas]} rad/s, ω_f = {_fmt(p.omega_f)} rad/s, "
             f"c = {_fmt(p.c)}, M⁺ = {_fmt(p.m_plus)}, warm-up {p.warmup_steps} steps",
         ]
-        if self.predicted_steps is not None:
-            ps = self.predicted_steps
-            hit = ps[ps >= 0]
-            med = f"{np.median(hit):.0f}" if hit.size else "-"
-            head.append(
-                f"predicted (averaged loop): goal reached from {hit.size}/{ps.size} starts, "
-                f"median {med} steps (warm-up included)"
-            )
-        if self.verified_steps is not None:
-            vs = self.verified_steps
-            hit = vs[vs >= 0]
-            med = f"{np.median(hit):.0f}" if hit.size else "-"
-            head.append(
-                f"verified (the controller on the noise-free model): goal reached from "
-                f"{hit.size}/{vs.size} starts, median {med} steps"
-            )
+        for label, steps in (
+            ("predicted (averaged loop)", self.predicted_steps),
+            ("verified (the controller on the noise-free model)", self.verified_steps),
+        ):
+            if steps is not None:
+                hit = steps[steps >= 0]
+                med = f"{np.median(hit):.0f}" if hit.size else "-"
+                head.append(
+                    f"{label}: goal reached from {hit.size}/{steps.size} starts, median {med} "
+                    f"steps (warm-up included)"
+                )
         return "\n".join(head + lines + [f"note: {n}" for n in self.notes])
 
     def to_toml(self) -> str:
