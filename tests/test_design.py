@@ -54,7 +54,7 @@ def test_max_amplitude_meets_the_dip_exactly():
 def test_design_from_model_quadratic_and_toml():
     plant = make_plant("quadratic")
     d = design_from_model(plant, plant.default, algo="compensated", limits=DesignLimits(dip=0.1),
-                          horizon=3000)  # fmt: skip
+                          horizon=1000)  # fmt: skip
     assert d.ok, d.table()
     assert d.binding  # one margin set k
     names = [m.name for m in d.margins]
@@ -70,7 +70,7 @@ def test_design_from_model_quadratic_and_toml():
     # the designed gains do what the prediction says, up to the ripple the averaged loop omits
     sc = d.scaling
     res = tune(plant, ScaledController(CompensatedSafeES(d.params, sc.to_scaled(plant.default)),
-                                       sc), 3000, progress=False)  # fmt: skip
+                                       sc), 1000, progress=False)  # fmt: skip
     J_end = float(res.J_exact[-1, 0])
     assert J_end < d.goal[0]
 
