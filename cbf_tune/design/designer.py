@@ -202,6 +202,7 @@ def design_gains(
         predicted_steps=None if run is None else run.steps_to_target,
         initial_hessian=best["initial_hessian"],
         verified_steps=best.get("verified"),
+        speed_factor=best["d_max"] if algo == "newton" else None,
         goal=goal,
         source=source,
         notes=tuple(notes),

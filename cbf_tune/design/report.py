@@ -56,6 +56,36 @@ class GainDesign:
     candidates: tuple[dict[str, Any], ...] = field(default=(), repr=False)
     initial_hessian: np.ndarray | None = field(default=None, repr=False)
     verified_steps: np.ndarray | None = None
+    speed_factor: float | None = None
+
+    def start_hessians(self, H_J: Any, grad_J: Any) -> np.ndarray:
+        """Newton: start Hessians (scaled units) for new starts, by the design's speed rule.
+
+        The model Hessian at each start, H_b, gives P₀ = H_r(H_b)⁻¹ (``max_condition`` of
+        the design); where its speed factor s_b = ∇Jᵀ P₀ ∇J/‖∇J‖ exceeds the designed
+        one (the path maximum the k rule used), H_b is multiplied by s_b/s_design, so that
+        k·ω_f·s_b/(a·ω_min) stays within the speed limit at every start, not only at the
+        design starts.
+
+        Parameters
+        ----------
+        H_J : (B, n, n)
+            ∇²J at the starts, scaled units.
+        grad_J : (B, n)
+            ∇J at the starts, scaled units.
+        """
+        from ..core.fast_es import regularize_curvature, spd_inverse
+
+        if self.algo != "newton" or self.speed_factor is None:
+            raise ValueError("start_hessians is for a Newton design")
+        H = np.asarray(H_J, dtype=float)
+        g = np.asarray(grad_J, dtype=float)
+        p = self.params
+        P = spd_inverse(regularize_curvature(H, p.curvature_floor, p.max_condition, math.inf)[0])
+        gn = np.linalg.norm(g, axis=1)
+        s = np.einsum("bi,bij,bj->b", g, P, g) / np.where(gn > 0, gn, 1.0)
+        f = np.maximum(1.0, s / self.speed_factor)
+        return H * f[:, None, None]
 
     @property
     def ok(self) -> bool:

@@ -113,8 +113,9 @@ def main() -> None:
             sc = d.scaling
             u0 = sc.to_scaled(starts)
             kw = {}
-            if algo == "newton":  # the designed P₀ of each episode: the model Hessian at its start
-                kw["initial_hessian"] = evaluate(base, sc, u0).H_J
+            if algo == "newton":  # P₀ of each episode: the model Hessian at its start, capped
+                ld = evaluate(base, sc, u0)  # by the design's speed rule (start_hessians)
+                kw["initial_hessian"] = d.start_hessians(ld.H_J, ld.grad_J)
             plant = make_plant("prad", out_of_bounds="clip", seed=5, **noise)
             with timed(f"run {algo}"):
                 res = tune(
