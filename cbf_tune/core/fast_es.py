@@ -168,7 +168,7 @@ class NewtonParams(ESParams):
         return d
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class NewtonState(ESState):
     """:class:`~cbf_tune.core.es.ESState` plus the Hessian estimate and the Riccati state."""
 
