@@ -7,9 +7,11 @@ change only what the estimates are used for.
 Notation: β = dt·ω_f; s_i = sin(ω_i t_i); M, N and the demodulation gains Γ (per knob) and
 Γ_H (per Hessian entry) as in :mod:`cbf_tune.core.demod`; ⊘ is element-wise division.
 
-Exact discretization (steps i = 0, 1, …, t_i = i·dt; explicit Euler, every right-hand
-side evaluated at the old state of step i)
--------------------------------------------------------------------------------------
+Exact discretization
+--------------------
+Steps i = 0, 1, …, t_i = i·dt; explicit Euler, every right-hand side evaluated at the old
+state of step i.
+
 * ``ask`` returns θ_i = θ̂_i + a⊙sin(ω t_i); ``tell`` takes J_i = J(θ_i), h_i = h(θ_i).
   First tell: η_J ← J_0, η_h ← h_0; G_J = G_h = 0 (and Ĥ = 0).
 * Estimators, exactly the paper's (eqs. gj_dyn–etah_dyn):
@@ -27,9 +29,11 @@ With uniform Γ the compensated law is the paper's law with k/Γ and c·Γ; with
 Γ (0.2–0.8) the paper's filter lets h fall at about (c/Γ)·k·ω_f instead of Theorem 2's
 c·k·ω_f, and unequal Γ_i tilt the barrier condition. Compensation removes both.
 
-Newton-based Safe ES (Ghaffari, Krstić & Nešić, "Multivariable Newton-based extremum
-seeking", Automatica 48(8), 2012), discretized the same way
-------------------------------------------------------------------------------------
+Newton-based Safe ES
+--------------------
+After Ghaffari, Krstić & Nešić, "Multivariable Newton-based extremum seeking",
+Automatica 48(8), 2012, discretized the same way.
+
 * Hessian estimator, rate ω_H (``omega_h``), from Ĥ = Γ_H ⊙ ``hessian0`` (or 0):
   Ĥ ← Ĥ + dt·ω_H((J_i − η_J)N_i − Ĥ), with N_i = N(t_i); compensated and symmetrized
   H_c = ½(Ĥ ⊘ Γ_H + (Ĥ ⊘ Γ_H)ᵀ).

@@ -13,16 +13,16 @@ unit is 1 mrad.
 
 How every quantity transforms (chain rule, exact):
 
-=====================  =======================================  ===================
-quantity               scaled from raw                          raw from scaled
-=====================  =======================================  ===================
-setting                u = (θ − θ_ref) ⊘ s                      θ = θ_ref + s ⊙ u
-∇J, G_J                ∇_u J_u = s ⊙ ∇_θ J / σ_J                ∇_θ J = σ_J ∇_u J_u ⊘ s
-∇h_j, G_h              s ⊙ ∇_θ h_j / σ_h,j                      σ_h,j ∇_u h_u ⊘ s
-∇²J                    diag(s) ∇²_θ J diag(s) / σ_J             inverse
-bounds                 (lower − θ_ref) ⊘ s, (upper − θ_ref) ⊘ s
-step limit             max_step ⊘ s
-=====================  =======================================  ===================
+============  ==========================================  =========================
+quantity      scaled from raw                             raw from scaled
+============  ==========================================  =========================
+setting       u = (θ − θ_ref) ⊘ s                         θ = θ_ref + s ⊙ u
+∇J, G_J       ∇_u J_u = s ⊙ ∇_θ J / σ_J                   ∇_θ J = σ_J ∇_u J_u ⊘ s
+∇h_j, G_h     s ⊙ ∇_θ h_j / σ_h,j                         σ_h,j ∇_u h_u ⊘ s
+∇²J           diag(s) ∇²_θ J diag(s) / σ_J                inverse
+bounds        (lower − θ_ref) ⊘ s, (upper − θ_ref) ⊘ s    θ_ref + s ⊙ bound
+step limit    max_step ⊘ s                                s ⊙ step
+============  ==========================================  =========================
 
 The h scale changes neither the sign of h nor the CBF condition (it is homogeneous in
 h), only the meaning of M⁺ (a cap on ‖G_h‖⁻²) and of noise levels. The J scale only
