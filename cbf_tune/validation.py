@@ -33,6 +33,7 @@ __all__ = [
     "positive",
     "reject_unknown",
     "require_finite",
+    "rng_from_seed",
     "theta_batch",
 ]
 
@@ -202,3 +203,14 @@ def parse_pairs(items: Sequence[str] | None, what: str) -> dict[str, Any]:
         key, val = item.split("=", 1)
         out[key.strip()] = parse_value(val.strip())
     return out
+
+
+def rng_from_seed(name: str, seed: Any) -> np.random.Generator:
+    """A :class:`numpy.random.Generator` from ``seed``: None (fresh entropy), an integer
+    >= 0, or a Generator (used as is). A bool, a string, a float or a negative number
+    raises :class:`ParameterError` naming ``name``."""
+    if seed is None or isinstance(seed, np.random.Generator):
+        return np.random.default_rng(seed)
+    return np.random.default_rng(
+        integer(name, seed, minimum=0, fix="give an integer >= 0, a numpy Generator or None")
+    )

@@ -130,3 +130,14 @@ def test_filter_options_of_the_right_filter_are_accepted():
     RunConfig(plant="quadratic", filter_options={"m_plus": 1e3})
     # explicit bounds win over respect_bounds' (build uses setdefault)
     RunConfig(plant="quadratic", filter="qp", respect_bounds=True, filter_options={"lower": 0})
+
+
+@pytest.mark.parametrize("seed", ["abc", -1, 1.5, True])
+def test_make_plant_refuses_a_bad_seed(seed):
+    """A plant's seed is an integer >= 0, a numpy Generator or None (issue 10, item 10:
+    ``make_plant(seed="abc")`` raised numpy's own TypeError)."""
+    from cbf_tune import make_plant
+    from cbf_tune.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=r"seed must be an integer >= 0, got"):
+        make_plant("quadratic", seed=seed)

@@ -35,7 +35,7 @@ import numpy as np
 
 from ..core.codegen import compile_function
 from ..errors import BoundsError, ParameterError, PlantError, ShapeError
-from ..validation import finite_array, integer, positive, theta_batch
+from ..validation import finite_array, integer, positive, rng_from_seed, theta_batch
 from .datatypes import (
     DriftFn,
     Envelope,
@@ -108,7 +108,7 @@ class Plant(ABC):
         if out_of_bounds not in ("raise", "clip"):
             raise ParameterError(f"out_of_bounds must be 'raise' or 'clip', got {out_of_bounds!r}")
         self.out_of_bounds = out_of_bounds
-        self.rng = np.random.default_rng(seed)
+        self.rng = rng_from_seed("seed", seed)
 
     # ---------------------------------------------------------------- metadata
     @property
@@ -187,7 +187,7 @@ class Plant(ABC):
     # ------------------------------------------------------------ the protocol
     def reset(self, *, seed: int | np.random.Generator | None = None) -> None:
         """Re-seed the measurement noise (``seed=None`` draws fresh entropy)."""
-        self.rng = np.random.default_rng(seed)
+        self.rng = rng_from_seed("seed", seed)
 
     @abstractmethod
     def measure(self, theta: Any, *, t: float = 0.0) -> Measurement:
