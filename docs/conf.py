@@ -27,9 +27,18 @@ extensions = [
     "sphinx.ext.napoleon",
     "sphinx.ext.mathjax",
     "sphinx.ext.viewcode",
+    "myst_nb",
 ]
 
-exclude_patterns = ["_build", "README.md"]
+exclude_patterns = ["_build", "README.md", "**.ipynb_checkpoints"]
+
+# The tutorials (tutorials/*.ipynb, committed without outputs) are executed while the docs
+# build, so the rendered pages show their figures and checked numbers; a notebook that fails
+# fails the build (tests/test_tutorials.py runs the same notebooks in the test suite).
+nb_execution_mode = "auto"
+nb_execution_timeout = 600
+nb_execution_raise_on_error = True
+nb_execution_show_tb = True
 root_doc = "index"
 html_theme = "alabaster"
 html_static_path: list[str] = []
@@ -141,8 +150,23 @@ def _write(path: Path, text: str) -> None:
 _generated = Path(__file__).parent / "_generated"
 (_generated / "api").mkdir(parents=True, exist_ok=True)
 _modules = public_modules()
+for _stale in (_generated / "api").glob("*.rst"):  # a module that was removed or renamed
+    if _stale.stem not in _modules:
+        _stale.unlink()
 for _name in _modules:
     _write(_generated / "api" / f"{_name}.rst", module_page(_name))
+
+# the tutorials, copied in so that Sphinx (whose sources live under docs/) renders them
+_tutorials = sorted((Path(__file__).parents[1] / "tutorials").glob("[0-9]*.ipynb"))
+(_generated / "tutorials").mkdir(parents=True, exist_ok=True)
+for _nb in _tutorials:
+    _write(_generated / "tutorials" / _nb.name, _nb.read_text(encoding="utf-8"))
+_write(
+    _generated / "tutorials.rst",
+    "Tutorials\n=========\n\nExecuted when the docs are built; the notebooks live in "
+    "``tutorials/``.\n\n.. toctree::\n   :maxdepth: 1\n\n"
+    + "".join(f"   tutorials/{nb.stem}\n" for nb in _tutorials),
+)
 _write(
     _generated / "modules.rst",
     "Modules\n=======\n\n.. toctree::\n   :maxdepth: 1\n\n"
