@@ -14,6 +14,11 @@ By default (``once=True``) only the first signal raises: a second one while the 
 (writing the record) is remembered, not raised. The machine tuner uses ``once=False``:
 every signal raises, so a second Ctrl-C also stops a rollback in progress (the journal
 says so, and ``cbf-tune restore`` finishes it).
+
+A raise from a signal handler can land where Python swallows exceptions (a weakref
+callback or a ``__del__`` that ran between two bytecodes: "Exception ignored in ...").
+Loops therefore also call :meth:`SignalGuard.check` at their safe points: it raises the
+signal's :class:`RunInterrupted` again if it was received while armed and not yet taken.
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ class SignalGuard:
         self.armed = armed
         self.once = once
         self.received: int | None = None
+        self._pending: int | None = None
         self._old: dict[int, Any] = {}
 
     def _handler(self, signum: int, frame: FrameType | None) -> None:
@@ -60,6 +66,19 @@ class SignalGuard:
         if self.armed:
             if self.once:
                 self.armed = False  # a second signal while stopping must not cut the save
+            self._pending = signum
+            raise RunInterrupted(signum)
+
+    def check(self) -> None:
+        """Raise :class:`RunInterrupted` if a signal arrived while armed and its raise has
+        not been taken here yet (it may have been swallowed; module docstring).
+
+        Call it at a loop's safe points (after a completed step). Where the handler's own
+        raise already ended the loop, it is never reached; calling it again after it raised
+        does nothing.
+        """
+        signum, self._pending = self._pending, None
+        if signum is not None:
             raise RunInterrupted(signum)
 
     def __enter__(self) -> SignalGuard:

@@ -52,6 +52,11 @@ def test_readme_has_python_examples():
 
 @pytest.mark.parametrize("index", range(len(BLOCKS)))
 def test_readme_example_runs(index, tmp_path, monkeypatch):
+    # an example for an optional extra (xopt) skips where the extra is not installed; .ci/run
+    # runs this file again after installing the extras
+    for module in re.findall(r"^(?:from|import) (\w+)", BLOCKS[index], flags=re.M):
+        if module != "cbf_tune":
+            pytest.importorskip(module)
     monkeypatch.chdir(tmp_path)  # examples may write files (prad.nc)
     exec(compile(BLOCKS[index], f"README.md example {index + 1}", "exec"), {})
 

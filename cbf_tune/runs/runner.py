@@ -493,6 +493,7 @@ def tune(
                 if goal is not None and float(J.max()) <= goal:
                     stop_reason = f"goal J <= {goal:g} reached at step {i}"
                     break
+                guard.check()  # a signal whose raise was swallowed (signals module)
             guard.armed = False
     except KeyboardInterrupt as exc:  # SIGINT/SIGTERM (RunInterrupted), or Ctrl-C elsewhere
         signum = exc.signum if isinstance(exc, RunInterrupted) else 2

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -59,10 +58,6 @@ exit status: 0 every cell finished, 1 some cells failed (run again to retry them
 2 bad sweep file or option, 130 interrupted (finished cells are kept)."""
 
 
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt(signal.Signals(signum).name)
-
-
 def _table(res: Any) -> str:
     ds = res.dataset
     axes = list(res.sweep.axes)
@@ -104,14 +99,20 @@ def default_out(path: Path) -> Path:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    """``cbf-tune sweep``. SIGINT (set explicitly: a background job starts with it ignored)
+    and SIGTERM (a batch system's kill) end the sweep the same way: running cells stop,
+    finished ones are kept (exit 130/143 by the CLI's convention: 130 here)."""
+    from ..signals import SignalGuard
+
+    with SignalGuard() as guard:
+        return _sweep(args, guard)
+
+
+def _sweep(args: argparse.Namespace, guard: Any) -> int:
     from .engine import run_sweep
     from .spec import Sweep
     from .store import SweepStore
 
-    # SIGINT explicitly (a background job starts with it ignored) and SIGTERM (a batch
-    # system's kill) end the sweep the same way: running cells stop, finished ones are kept
-    signal.signal(signal.SIGINT, _raise_interrupt)
-    signal.signal(signal.SIGTERM, _raise_interrupt)
     dask = args.workers or args.scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
     if dask and args.processes is None and getattr(args, "verbose", 0) < 2:
         _quiet_dask()
@@ -138,6 +139,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             workers=args.workers,
             scheduler=args.scheduler,
             progress=False if args.quiet else None,
+            check=guard.check,
         )
     except KeyboardInterrupt:
         cells = sweep.expand(validate=False)

@@ -238,6 +238,7 @@ def _drive(
     cells: Sequence[Cell],
     traces: bool,
     on_outcome: Callable[[Cell, CellOutcome], None],
+    check: Callable[[], None] | None = None,
 ) -> None:
     """Submit every cell, hand each outcome to ``on_outcome``; restart a broken pool."""
     todo = list(cells)
@@ -259,6 +260,8 @@ def _drive(
                 )
             finished.add(cell.key)
             on_outcome(cell, _check_versions(cell, outcome))
+            if check is not None:
+                check()
         todo = [c for c in todo if c.key not in finished]
         if todo:
             restarts += 1
@@ -288,6 +291,7 @@ def run_sweep(
     backend: Backend | None = None,
     progress: bool | None = None,
     keep_records: bool = False,
+    check: Callable[[], None] | None = None,
 ) -> SweepResult:
     """Run every cell of ``sweep`` that is not finished in ``out``.
 
@@ -314,6 +318,10 @@ def run_sweep(
     keep_records : bool
         Keep the full record of every cell run now in :attr:`SweepResult.records` (needs
         ``sweep.traces``).
+    check : callable, optional
+        Called after each finished cell (its result already stored); what it raises ends
+        the sweep like a KeyboardInterrupt does (``cbf-tune sweep`` passes
+        :meth:`cbf_tune.signals.SignalGuard.check`).
 
     Raises
     ------
@@ -373,7 +381,7 @@ def run_sweep(
         t0 = time.perf_counter()
         clean = False
         try:
-            _drive(backend, todo, traces, on_outcome)
+            _drive(backend, todo, traces, on_outcome, check)
             clean = True
         finally:
             bar.close()
