@@ -82,3 +82,26 @@ def test_a_check_that_raises_ends_the_sweep_keeping_finished_cells(tmp_path):
         run_sweep(sweep, tmp_path / "s", processes=1, check=check)
     assert len(calls) == 1 and len(list((tmp_path / "s" / "cells").glob("*.nc"))) == 1
     assert run_sweep(sweep, tmp_path / "s", processes=1).ran == 2  # the rest, on a rerun
+
+
+def test_the_machine_tuner_step_raises_a_swallowed_signal_after_the_step():
+    """``cbf-tune tune`` wraps the tuner's step: the step completes (and is journaled), then
+    the signal stops the run, which rolls back as on any signal."""
+    from cbf_tune.epics.cli import _check_after_steps
+
+    class Tuner:
+        steps = 0
+
+        def step(self):
+            self.steps += 1
+            if self.steps == 3:
+                _swallowed_sigint()
+            return self.steps
+
+    tuner = Tuner()
+    with SignalGuard(once=False) as guard:
+        _check_after_steps(tuner, guard)
+        assert [tuner.step(), tuner.step()] == [1, 2]
+        with pytest.raises(RunInterrupted):
+            tuner.step()
+    assert tuner.steps == 3

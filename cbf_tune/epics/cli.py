@@ -119,7 +119,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     )
 
     # a signal at any point (also between start and run) closes the tuner: rollback
-    with SignalGuard(once=False), tuner:
+    with SignalGuard(once=False) as guard, tuner:
         names = cfg.knob_names
         start = tuner.machine.initial
         mode = "DRY RUN (nothing is written)" if args.dry_run else "tuning"
@@ -130,6 +130,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         )
         if not args.quiet:
             _print_steps(tuner)
+        _check_after_steps(tuner, guard)  # outermost: the step's line is printed first
         result = tuner.run(steps)
     print(summarize(result, journal=journal), flush=True)
     rep = tuner.rollback_report
@@ -146,6 +147,20 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if tuner.stop_reason == "interrupted":
         return 130
     return 1
+
+
+def _check_after_steps(tuner: Any, guard: SignalGuard) -> None:
+    """After each completed step, raise a signal whose own raise Python dropped (it landed
+    in a weakref callback or a ``__del__``; :meth:`SignalGuard.check`): the run stops and
+    rolls back as on any signal (wraps ``tuner.step``)."""
+    step = tuner.step
+
+    def checked_step() -> Any:
+        out = step()
+        guard.check()
+        return out
+
+    tuner.step = checked_step
 
 
 def _print_steps(tuner: Any) -> None:
