@@ -16,7 +16,7 @@ from ._version import __version__
 from .core.es import ClassicalES, ESState, SafeES, StepInfo
 from .core.params import ESParams
 from .errors import CBFTuneError, CBFTuneWarning
-from .plant_api.base import (
+from .plant_api import (
     CasadiPlant,
     Envelope,
     Exact,
@@ -27,9 +27,11 @@ from .plant_api.base import (
     Plant,
     SignalInfo,
     SineDrift,
+    check_plant,
+    make_plant,
+    plant_names,
+    register_plant,
 )
-from .plant_api.conformance import check_plant
-from .plant_api.registry import make_plant, plant_names, register_plant
 from .runs.records import RunResult, load_record
 from .runs.runner import RunConfig, default_params, replay, run, tune
 from .runs.summary import RunSummary

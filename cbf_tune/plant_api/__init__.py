@@ -16,19 +16,7 @@ A plant of your own imports only from here (and :mod:`cbf_tune.validation`,
 """
 
 from ..core.codegen import compile_function, jit_enabled
-from .base import (
-    CasadiPlant,
-    DriftFn,
-    Envelope,
-    Exact,
-    Knob,
-    LinearDrift,
-    Measurement,
-    Optimum,
-    Plant,
-    SignalInfo,
-    SineDrift,
-)
+from .base import CasadiPlant, Plant
 from .conformance import (
     CHECKS,
     CheckFailed,
@@ -37,6 +25,17 @@ from .conformance import (
     ConformanceReport,
     PlantCheck,
     check_plant,
+)
+from .datatypes import (
+    DriftFn,
+    Envelope,
+    Exact,
+    Knob,
+    LinearDrift,
+    Measurement,
+    Optimum,
+    SignalInfo,
+    SineDrift,
 )
 from .registry import get_plant_class, make_plant, plant_names, register_plant
 

@@ -36,31 +36,9 @@ import numpy as np
 from ..core.codegen import compile_function
 from ..errors import BoundsError, ParameterError, PlantError, ShapeError
 from ..validation import finite_array, integer, positive, rng_from_seed, theta_batch
-from .datatypes import (
-    DriftFn,
-    Envelope,
-    Exact,
-    Knob,
-    LinearDrift,
-    Measurement,
-    Optimum,
-    SignalInfo,
-    SineDrift,
-)
+from .datatypes import DriftFn, Envelope, Exact, Knob, Measurement, Optimum, SignalInfo
 
-__all__ = [
-    "CasadiPlant",
-    "DriftFn",
-    "Envelope",
-    "Exact",
-    "Knob",
-    "LinearDrift",
-    "Measurement",
-    "Optimum",
-    "Plant",
-    "SignalInfo",
-    "SineDrift",
-]
+__all__ = ["CasadiPlant", "Plant"]  # the value types: cbf_tune.plant_api.datatypes
 
 log = logging.getLogger(__name__)
 
@@ -343,8 +321,9 @@ class CasadiPlant(Plant):
     ----------
     drift : callable t -> array (n_p,), optional
         Offsets added to the nominal drift parameters at time t [s]
-        (see :class:`LinearDrift`, :class:`SineDrift`); the drift parameters of
-        each plant are listed in :attr:`drift_info`.
+        (see :class:`~cbf_tune.plant_api.datatypes.LinearDrift`,
+        :class:`~cbf_tune.plant_api.datatypes.SineDrift`); the drift parameters of each
+        plant are listed in :attr:`drift_info`.
     noise_J, noise_h : float or array_like
         Standard deviation of white Gaussian noise on one sample of J and of
         each h row (units of J and h). Default 0 (noise-free).

@@ -36,7 +36,8 @@ import numpy as np
 
 from ..errors import ConfigError, ParameterError, UnknownNameError
 from ..filters import SafetyFilter, make_filter
-from ..plant_api.base import Exact, Plant
+from ..plant_api.base import Plant
+from ..plant_api.datatypes import Exact
 from ..plant_api.registry import make_plant
 from ..runs.runner import RunConfig, default_params
 from ..validation import integer, positive
