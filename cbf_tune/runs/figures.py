@@ -353,26 +353,20 @@ def plot_teaching(
         background(ax)
         res = f.solve(ex.grad_J, ex.grad_h, ex.h, c, m_plus=m_plus)
         filt = nominal + res.v
-        ax.quiver(
-            pa[:, 0],
-            pa[:, 1],
-            nominal[:, 0] / scale,
-            nominal[:, 1] / scale,
-            color="0.6",
-            angles="xy",
-            width=0.004,
-            label="nominal −∇J",
-        )
-        ax.quiver(
-            pa[:, 0],
-            pa[:, 1],
-            filt[:, 0] / scale,
-            filt[:, 1] / scale,
-            color="#1f77b4",
-            angles="xy",
-            width=0.004,
-            label="filtered −∇J + v",
-        )
+        for vec, color, label in (
+            (nominal, "0.6", "nominal −∇J"),
+            (filt, "#1f77b4", "filtered −∇J + v"),
+        ):
+            ax.quiver(
+                pa[:, 0],
+                pa[:, 1],
+                vec[:, 0] / scale,
+                vec[:, 1] / scale,
+                color=color,
+                angles="xy",
+                width=0.004,
+                label=label,
+            )
         on = res.active
         ax.plot(pa[on, 0], pa[on, 1], ".", color="#ff7f0e", ms=3, label="filter active")
         ax.set_title(f"safety filter: {fname}, c = {c:g}")
