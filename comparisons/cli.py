@@ -22,13 +22,23 @@ studies: """
 each writes figures (PNG and PDF) and report.md into OUT/NAME/; a study that reuses another's
 records (prad-trajectory and filters: prad-episodes'; lebt-w and lebt-envelope: lebt-c's)
 looks for them in OUT/OTHER/ and runs them itself when they are not there.
+all runs every study but peers (it needs the extras [xopt,peers] and about half an hour:
+  cbf-tune reproduce peers --out studies/).
 to check that a change keeps every number of the reports:
   python -m cbf_tune.comparisons.diff_reports OLD_OUT NEW_OUT"""
 )
 
 
+def study_names(name: str) -> list[str]:
+    """The studies ``cbf-tune reproduce NAME`` runs: ``all`` is every study of
+    :data:`STUDIES` but those that set ``IN_ALL = False`` (they run only by name)."""
+    if name != "all":
+        return [name]
+    return [n for n in STUDIES if getattr(load_study(n), "IN_ALL", True)]
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    names = list(STUDIES) if args.name == "all" else [args.name]
+    names = study_names(args.name)
     mods = [load_study(n) for n in names]  # unknown names fail before any work
     out = Path(args.out)
     total = time.perf_counter()

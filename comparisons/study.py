@@ -19,6 +19,7 @@ registered in :data:`STUDIES`, that provides four parts::
         '''(STEM, matplotlib figure) pairs, best yielded one at a time.'''
 
     TIME_BUDGET_S = 60.0                   # optional: checked at full size
+    IN_ALL = False                         # optional: reproduce all leaves it out
 
 :func:`run_study` does everything else, the same way for every study: it makes the folder,
 calls the parts in the order compute, figures (saved as ``STEM.png`` and ``STEM.pdf``, then
@@ -96,6 +97,7 @@ STUDIES: dict[str, str] = {
     "steering": "cbf_tune.comparisons.studies.steering",
     "gradients": "cbf_tune.comparisons.studies.gradients",
     "filters": "cbf_tune.comparisons.studies.filters",
+    "peers": "cbf_tune.comparisons.studies.peers",
 }
 
 #: What a study module must define (see the module docstring).

@@ -142,6 +142,13 @@ def test_load_or_run_refuses_a_record_of_another_plant_version(tmp_path, monkeyp
     assert src.startswith("run here"), src
 
 
+def test_reproduce_all_leaves_out_the_peers_study_only():
+    from cbf_tune.comparisons.cli import study_names
+
+    assert study_names("all") == [n for n in STUDIES if n != "peers"]
+    assert study_names("peers") == ["peers"]
+
+
 def test_reproduce_help_has_examples_and_unknown_names_fail_first(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "cbf_tune.cli", "reproduce", "--help"],

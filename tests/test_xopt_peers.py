@@ -133,3 +133,20 @@ def test_reduced_run(tmp_path):
     assert text.count("\n") == 2 + len(METHODS)
     figure(run.results, tmp_path / "peers.png")
     assert (tmp_path / "peers.png").stat().st_size > 10_000
+
+
+def test_the_peers_study_at_reduced_size_and_its_rerun_reads_the_journals(tmp_path):
+    from cbf_tune.comparisons.study import run_study
+    from study_checks import assert_study_outputs
+
+    res = run_study("peers", tmp_path / "peers", reduced=True)
+    text = assert_study_outputs(res)
+    assert res.ok, [c for c in res.checks if not c.ok]
+    assert "| cbf_tune SafeESGenerator (Xopt.step) | off |" in text
+    journals = sorted(p.name for p in (tmp_path / "peers").glob("*.jsonl"))
+    assert journals == sorted(f"{m}_{n}.jsonl" for m in METHODS for n in ("clean", "noisy"))
+    # a rerun runs no episode again: every one is in the journals, the numbers the same
+    again = run_study("peers", tmp_path / "peers", reduced=True)
+    assert again.data["rows"] == res.data["rows"]
+    lines = (tmp_path / "peers" / "safe_clean.jsonl").read_text().splitlines()
+    assert len(lines) == REDUCED.episodes

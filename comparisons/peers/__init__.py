@@ -152,12 +152,16 @@ class MethodResult:
         }
 
 
-def _episode_json(method: str, noise: bool, e: int, th0: np.ndarray, ep: Episode) -> str:
+def _episode_json(
+    method: str, noise: bool, e: int, th0: np.ndarray, ep: Episode, *, budget: int, seed: int
+) -> str:
     return json.dumps(
         {
             "method": method,
             "noise": noise,
             "episode": e,
+            "budget": budget,
+            "seed": seed,
             "theta0": th0.tolist(),
             "theta_end": ep.theta_end.tolist(),
             "n_evals": ep.n_evals,
@@ -189,11 +193,12 @@ def run_episodes(
     done: set[int] = set()
     if journal is not None and journal.exists():  # resume a split or interrupted run
         for rec in _read_journal(journal):
-            if rec["method"] == method and rec["noise"] == noise:
+            if _same_run(rec, method, noise, size.steps, seed):
                 done.add(rec["episode"])
-    # Untimed warm-up (imports, compiled kernels, solver set-up) so that the first timed
-    # episode does not carry one-off costs.
-    run_episode(method, plant, th0[0], min(size.steps, 5), params, gains)
+    if len(done) < size.episodes:
+        # Untimed warm-up (imports, compiled kernels, solver set-up) so that the first timed
+        # episode does not carry one-off costs (COBYLA needs a budget of at least n + 2).
+        run_episode(method, plant, th0[0], min(size.steps, plant.n + 4), params, gains)
     for e in range(size.episodes):
         if e in done:
             continue
@@ -202,11 +207,16 @@ def run_episodes(
         eps.append(ep)
         if journal is not None:
             with open(journal, "a", encoding="utf-8") as f:
-                f.write(_episode_json(method, noise, e, th0[e], ep) + "\n")
+                f.write(
+                    _episode_json(method, noise, e, th0[e], ep, budget=size.steps, seed=seed) + "\n"
+                )
         log.info("%s noise=%s episode %d: %d evals, %.2f s", method, noise, e, ep.n_evals,
                  ep.t_total)  # fmt: skip
     if journal is not None:
-        return load_results(journal, budget=size.steps)[(method, noise)]
+        # the journal may hold more episodes (of a larger run): the first size.episodes
+        return load_results(journal, budget=size.steps, seed=seed, episodes=size.episodes)[
+            (method, noise)
+        ]
     return _result(method, noise, size.steps, th0, eps)
 
 
@@ -240,15 +250,33 @@ def _read_journal(path: Path) -> Iterable[dict[str, Any]]:
                 yield json.loads(line)
 
 
+def _same_run(rec: dict[str, Any], method: str, noise: bool, budget: int, seed: int) -> bool:
+    """A journal line of this method, noise, budget and seed."""
+    return (rec["method"], rec["noise"], rec["budget"], rec["seed"]) == (
+        method,
+        noise,
+        budget,
+        seed,
+    )
+
+
 def load_results(
-    paths: Path | Iterable[Path], *, budget: int = FULL.steps
+    paths: Path | Iterable[Path],
+    *,
+    budget: int = FULL.steps,
+    seed: int = 0,
+    episodes: int | None = None,
 ) -> dict[tuple[str, bool], MethodResult]:
-    """Assemble (method, noise) → :class:`MethodResult` from journals of :func:`run_episodes`."""
+    """Assemble (method, noise) → :class:`MethodResult` from journals of :func:`run_episodes`:
+    the episodes run with this ``budget`` and ``seed`` (the first ``episodes`` if given)."""
     paths = [paths] if isinstance(paths, str | Path) else list(paths)
     groups: dict[tuple[str, bool], dict[int, dict[str, Any]]] = {}
     for p in paths:
         for rec in _read_journal(Path(p)):
-            groups.setdefault((rec["method"], rec["noise"]), {})[rec["episode"]] = rec
+            if not _same_run(rec, rec["method"], rec["noise"], budget, seed):
+                continue
+            if episodes is None or rec["episode"] < episodes:
+                groups.setdefault((rec["method"], rec["noise"]), {})[rec["episode"]] = rec
     out = {}
     for key, recs in groups.items():
         order = sorted(recs)
@@ -359,7 +387,7 @@ def figure(results: dict[tuple[str, bool], MethodResult], path: Path | None = No
         ax.legend(fontsize=7, loc="lower right")
         data = [results[(m, nz)] for m in methods if (m, nz) in results]
         vals = [r.h_meas_min[r.safe_start] for r in data]
-        bx.boxplot(vals, vert=False, tick_labels=[r.label for r in data])
+        bx.boxplot(vals, orientation="horizontal", tick_labels=[r.label for r in data])
         bx.axvline(PRACTICAL_H, color="r", lw=0.8, ls="--", label="h = −0.02")
         bx.axvline(0.0, color="k", lw=0.8)
         bx.set_xscale("symlog", linthresh=0.05)

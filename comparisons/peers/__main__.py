@@ -5,6 +5,12 @@ Examples::
     python -m cbf_tune.comparisons.peers --out runs/peers --reduced
     python -m cbf_tune.comparisons.peers --out runs/peers --methods xopt-es --noise on
     python -m cbf_tune.comparisons.peers --out runs/peers --report
+
+The study ``cbf-tune reproduce peers --out studies`` keeps the same journals in
+studies/peers/ and runs the Xopt rows on their first 20 episodes; to give them all 100:
+
+    python -m cbf_tune.comparisons.peers --out studies/peers --methods xopt-es xopt-safe
+    cbf-tune reproduce peers --out studies     (reads every episode from the journals)
 """
 
 from __future__ import annotations
