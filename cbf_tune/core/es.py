@@ -63,7 +63,7 @@ from .state import KEEP as _KEEP
 from .state import ESState, StepInfo, check_state
 from .state import measurement as _measurement
 
-__all__ = ["ClassicalES", "ESState", "SafeES", "StepInfo"]
+__all__ = ["ClassicalES", "ESBase", "ESState", "SafeES", "StepInfo", "n_rows"]
 
 log = logging.getLogger(__name__)
 
@@ -71,14 +71,34 @@ log = logging.getLogger(__name__)
 _ON_NONFINITE = ("hold", "stop")
 
 
-def _n_rows(h: np.ndarray | float) -> int:
+def n_rows(h: np.ndarray | float) -> int:
+    """m, the number of safety metrics of a checked h (a float: 1; an array (B, m): m)."""
     return 1 if isinstance(h, float) else h.shape[1]
 
 
-class _ESBase:
-    """Shared machinery: validation, dither, the step kernel, shapes."""
+class ESBase:
+    """The public base of the ES controllers: validation, dither, shapes, the protocol.
+
+    What every controller of :mod:`cbf_tune.core` shares, and what a new one (e.g.
+    :mod:`cbf_tune.core.fast_es`) subclasses: the checks of ``params`` (an
+    :class:`~cbf_tune.core.params.ESParams`) and θ̂₀ (shape (n,) or (B, n)), the dither
+    a⊙sin(ω t_i) and step counter (:attr:`step`, :attr:`t`), the measurement checks
+    (``_check_J``, ``_check_h``), batched and unbatched read-outs, the step kernel of
+    :mod:`cbf_tune.core.kernel` and :meth:`get_state`/:meth:`set_state` of the paper's
+    estimator state. A subclass implements ``tell``.
+
+    Attributes
+    ----------
+    holds_nonfinite : bool
+        Class attribute: ``tell`` implements the ``on_nonfinite = "hold"`` policy of a
+        batch (module docstring, "Bad measurements"). A subclass whose ``tell`` does not
+        sets it False; then a NaN/inf measurement raises
+        :class:`~cbf_tune.errors.NonFiniteError` for a batch too (the "stop" policy), so
+        a bad value never enters the state.
+    """
 
     _mode = "closed"
+    holds_nonfinite: bool = True
 
     def __init__(
         self,
@@ -128,7 +148,7 @@ class _ESBase:
         self._off.flags.writeable = False
         self.on_nonfinite = on_nonfinite
         # hold bad episodes (batches only: one episode has nothing to go on without it)
-        self._hold = self._batched and on_nonfinite == "hold"
+        self._hold = self._batched and on_nonfinite == "hold" and self.holds_nonfinite
         self._pending: np.ndarray | None = None  # (B,) estimators not started yet
 
     # ------------------------------------------------------------- the kernel
@@ -359,7 +379,7 @@ class _ESBase:
 
     def _start(self, J: np.ndarray | float, h: np.ndarray | float | None) -> StepKernel:
         """Build the kernel on the first tell: η_J ← J_0, η_h ← h_0, G_J = G_h = 0."""
-        m = 1 if h is None else _n_rows(h)
+        m = 1 if h is None else n_rows(h)
         if self._m is None and h is not None:
             self._m = m
         kern = self._make_kernel(m)
@@ -434,7 +454,7 @@ class _ESBase:
             raise ShapeError(f"state has {m} safety metric(s) but this controller has {self._m}")
 
 
-class SafeES(_ESBase):
+class SafeES(ESBase):
     """Safe Extremum Seeking (paper eqs. th_dyn–etah_dyn), explicit Euler.
 
     See the module docstring for the exact discretization.
@@ -522,10 +542,10 @@ class SafeES(_ESBase):
         bad = self._bad(Jv, hv) if self._hold else None
         if bad is not None:
             Jv, hv = self._prepare_held(Jv, hv, bad)
-        if self._kernel is None and _n_rows(hv) > 1:
+        if self._kernel is None and n_rows(hv) > 1:
             if not self.safety_filter.supports_multiple_constraints:
                 raise ParameterError(
-                    f"h has {_n_rows(hv)} safety metrics but {type(self.safety_filter).__name__} "
+                    f"h has {n_rows(hv)} safety metrics but {type(self.safety_filter).__name__} "
                     f"handles one; use QPFilter"
                 )
         p = self.params
@@ -578,7 +598,7 @@ class SafeES(_ESBase):
         return StepInfo(i, t, adapting, v[0], active[0], status[0], res, False)
 
 
-class ClassicalES(_ESBase):
+class ClassicalES(ESBase):
     """Classical ES (paper eqs. th_dyn_classical–etaj_dyn_classical), explicit Euler.
 
     θ̂' = −kω_f G_J with the same estimator, dither and warm-up as
@@ -614,7 +634,7 @@ class ClassicalES(_ESBase):
         if bad is not None:
             Jv, hv = self._prepare_held(Jv, hv, bad)
         if self.penalty > 0:
-            self._m = _n_rows(hv)
+            self._m = n_rows(hv)
             Jv = Jv - self.penalty * (hv if isinstance(hv, float) else hv.sum(axis=1))
         p = self.params
         i = self._i
@@ -629,3 +649,8 @@ class ClassicalES(_ESBase):
             held = self._off if bad is None else bad
             return StepInfo(i, t, k > 0.0, self._zeros_v, self._off, self._no_status, None, held)
         return StepInfo(i, t, k > 0.0, self._zeros_v[0], self._off[0], self._no_status[0], None)
+
+
+#: The names phase A's :mod:`cbf_tune.core.fast_es` imported (kept for code written against them).
+_ESBase = ESBase
+_n_rows = n_rows

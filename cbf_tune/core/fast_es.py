@@ -75,7 +75,7 @@ from ..filters.base import FilterStatus, SafetyFilter
 from ..filters.closed_form import ClosedFormFilter
 from ..validation import finite_array, positive
 from .demod import check_frequencies, demod_gain, hessian_gain, hessian_signal
-from .es import ESState, StepInfo, _ESBase, _n_rows
+from .es import ESBase, ESState, StepInfo, n_rows
 from .params import ESParams
 
 __all__ = [
@@ -215,8 +215,10 @@ def riccati_step(
     return np.einsum("...ij,...j,...kj->...ik", V, lam, V)
 
 
-class _NumpyES(_ESBase):
+class _NumpyES(ESBase):
     """Compensated Safe ES machinery in numpy (state arrays, filter, protocol)."""
+
+    holds_nonfinite = False  # tell() has no hold: a NaN/inf raises (ESBase)
 
     def __init__(
         self,
@@ -252,7 +254,7 @@ class _NumpyES(_ESBase):
     # ------------------------------------------------------------- state
     def _new_state(self, J: Any, h: Any) -> dict[str, np.ndarray]:
         B, n = self.B, self.n
-        m = _n_rows(h)
+        m = n_rows(h)
         if self._m is None:
             self._m = m
         if m > 1 and not self.safety_filter.supports_multiple_constraints:
