@@ -5,12 +5,6 @@ derivatives of the plant's own symbolic graph (:func:`casadi_hessians`); for any
 plant with :meth:`~cbf_tune.plant_api.Plant.exact`, central differences of the exact
 gradient (:func:`fd_hessians`). Everything is returned in the scaled coordinates of a
 :class:`~cbf_tune.core.scaling.Scaling` (u, J_u, h_u).
-
-Hook for phase B: ``CasadiPlant`` has no public Hessian method; :func:`casadi_hessians`
-reads ``plant._graphs()["sym"]`` (the symbolic θ, p, J, h the base class already keeps).
-A public ``CasadiPlant.hessians(theta, *, t=0.0) -> (H_J (B,n,n), H_h (B,m,n,n))`` built the
-same way (it reuses the base's private batched evaluator ``_FastEval`` and ``compile_function``)
-would replace that private access.
 """
 
 from __future__ import annotations
@@ -20,42 +14,23 @@ from typing import Any
 
 import numpy as np
 
-from ..core.codegen import compile_function
 from ..core.scaling import Scaling
 from ..errors import ParameterError, PlantError
-from ..plant_api.base import CasadiPlant, Plant, _FastEval
+from ..plant_api.base import CasadiPlant, Plant
 
 __all__ = ["LocalData", "casadi_hessians", "evaluate", "fd_hessians", "hessians"]
 
 
-def _hessian_function(plant: CasadiPlant) -> Any:
-    """(θ, p) → (∇²J, ∇²h_1 … ∇²h_m), compiled once (disk cache) and batched, kept with the
-    plant's graphs."""
-    import casadi as ca
-
-    g = plant._graphs()
-    f = g.get("design_hessians")
-    if f is None:
-        th, p, J, h = g["sym"]
-        outs = [ca.densify(ca.hessian(J, th)[0])]
-        outs += [ca.densify(ca.hessian(h[j], th)[0]) for j in range(h.shape[0])]
-        fun = ca.Function(f"{plant.name}_hessians", [th, p], outs)
-        f = _FastEval(compile_function(fun) or fun, plant.n, g["n_p"])
-        g["design_hessians"] = f
-    return f
-
-
 def casadi_hessians(plant: CasadiPlant, theta: Any, *, t: float = 0.0) -> tuple[np.ndarray, ...]:
-    """Exact Hessians of J and h from the plant's CasADi graph at settings ``theta`` (B, n).
+    """Exact Hessians of J and h at settings ``theta`` (B, n):
+    :meth:`CasadiPlant.hessians <cbf_tune.plant_api.CasadiPlant.hessians>`, always batched.
 
     Returns
     -------
     H_J : ndarray (B, n, n)
     H_h : ndarray (B, m, n, n)
     """
-    th = np.ascontiguousarray(np.atleast_2d(np.asarray(theta, dtype=float)))
-    mats = _hessian_function(plant)(th, plant._p_at(t))
-    return mats[0], np.stack(mats[1:], axis=1)
+    return plant.hessians(np.atleast_2d(np.asarray(theta, dtype=float)), t=t)
 
 
 def fd_hessians(

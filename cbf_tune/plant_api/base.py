@@ -505,6 +505,42 @@ class CasadiPlant(Plant):
         J, h, dJ, dh = _unbatch(batched, J, h, dJ, dh)
         return Exact(J=J, h=h, grad_J=dJ, grad_h=dh, signals=signals, t=float(t))
 
+    def hessians(self, theta: Any, *, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Exact Hessians ∇²J and ∇²h at ``theta`` and time ``t`` [s], by CasADi.
+
+        Second derivatives of the plant's own symbolic graph (forward-over-reverse
+        algorithmic differentiation, ``casadi.hessian``), built once per model, compiled
+        to C like the Jacobian (:mod:`cbf_tune.core.codegen`, disk-cached) and batched.
+
+        Parameters
+        ----------
+        theta : array_like, shape (n,) or (B, n)
+            Settings [knob units].
+        t : float
+            Time [s] (drifting plants).
+
+        Returns
+        -------
+        H_J : ndarray, shape (n, n) or (B, n, n)
+            ∇²J [units of J per knob unit²].
+        H_h : ndarray, shape (m, n, n) or (B, m, n, n)
+            ∇²h_j for each safety metric j.
+        """
+        arr, batched = self.check_theta(theta)
+        g = self._graphs()
+        f = g.get("hessians")
+        if f is None:
+            import casadi as ca
+
+            th, p, J, h = g["sym"]
+            outs = [ca.densify(ca.hessian(J, th)[0])]
+            outs += [ca.densify(ca.hessian(h[j], th)[0]) for j in range(h.shape[0])]
+            fun = ca.Function(f"{self.name}_hessians", [th, p], outs)
+            f = g["hessians"] = _FastEval(compile_function(fun) or fun, self.n, g["n_p"])
+        mats = f(np.ascontiguousarray(arr), self._p_at(t))
+        H_J, H_h = mats[0], np.stack(mats[1:], axis=1)
+        return _unbatch(batched, H_J, H_h)
+
     def values(self, theta: Any, *, t: float = 0.0) -> tuple[np.ndarray, np.ndarray, dict]:
         """Noise-free J, h and diagnostics without gradients (cheaper than :meth:`exact`)."""
         arr, batched = self.check_theta(theta)
