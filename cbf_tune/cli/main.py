@@ -20,6 +20,8 @@ from typing import Any
 
 from .._version import __version__
 from ..comparisons.cli import add_reproduce_command
+from ..core.controllers import ALGORITHMS
+from ..design.cli import add_design_command
 from ..epics.cli import add_epics_commands
 from ..errors import CBFTuneError, ConfigError, RecordError
 from ..sweep.cli import add_plot_sweep_options, add_sweep_command
@@ -36,6 +38,7 @@ class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaults
 
 # ------------------------------------------------------------------ commands
 def cmd_plants(args: argparse.Namespace) -> int:
+    from ..core.scaling import Scaling
     from ..plant_api.registry import make_plant, plant_names
 
     for name in plant_names():
@@ -47,7 +50,9 @@ def cmd_plants(args: argparse.Namespace) -> int:
         print(plant.describe())
         if plant.es_defaults:
             d = ", ".join(f"{k}={v}" for k, v in plant.es_defaults.items())
-            print(f"  defaults: {d}")
+            print(f"  defaults (raw knob units): {d}")
+        sc = Scaling.for_plant(plant)
+        print(f'  scales (scaling = "bounds", θ = ref + scale·u): {sc.describe(plant.knob_names)}')
         print()
     return EXIT_OK
 
@@ -71,16 +76,31 @@ def _read_toml(path: str) -> dict[str, Any]:
         raise ConfigError(f"cannot read config {path}: {exc}") from exc
 
 
+def read_configs(paths: Sequence[str] | str | None) -> dict[str, Any]:
+    """TOML files merged in order: a later file's keys and tables replace an earlier's.
+
+    So ``--config machine.toml --config gains.toml`` takes the ``[es]`` and ``[scaling]``
+    tables of the gain file (``cbf-tune design --out``) and everything else from the first.
+    """
+    if paths is None:
+        return {}
+    merged: dict[str, Any] = {}
+    for path in [paths] if isinstance(paths, str) else paths:
+        merged.update(_read_toml(path))
+    return merged
+
+
 def _config_from_args(args: argparse.Namespace):
     from ..runs.runner import RunConfig
 
-    base: dict[str, Any] = {}
-    if args.config:
-        base = _read_toml(args.config)
-        base.pop("out", None)
+    base = read_configs(args.config)
+    base.pop("out", None)
     if args.plant is not None:
         base["plant"] = args.plant
+    if args.algo is not None and isinstance(base.get("es"), Mapping):
+        base["es"] = {k: v for k, v in base["es"].items() if k != "algo"}  # --algo wins
     for key in (
+        "scaling",
         "algo",
         "filter",
         "solver",
@@ -92,6 +112,7 @@ def _config_from_args(args: argparse.Namespace):
         "goal",
         "h_floor",
         "on_nonfinite",
+        "theta0",
     ):
         val = getattr(args, key, None)
         if val is not None:
@@ -139,7 +160,7 @@ def prepare_out(out: Path, *, overwrite: bool) -> None:
         (out / (f + ".part")).unlink(missing_ok=True)
 
 
-def _write_text(path: Path, text: str) -> None:
+def write_text_atomic(path: Path, text: str) -> None:
     """Write a text file atomically (``NAME.part``, then renamed)."""
     tmp = path.with_name(path.name + ".part")
     try:
@@ -165,8 +186,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         result = run(config, progress=progress, built=(plant, ctrl, steps))
         summary = result.summary(plant, optimum=plant.has_exact and result.n_episodes <= 10)
         result.save(out / "record.nc")
-        _write_text(out / "summary.txt", str(summary) + "\n")
-        _write_text(out / "config.json", json.dumps(result.config, indent=2) + "\n")
+        write_text_atomic(out / "summary.txt", str(summary) + "\n")
+        write_text_atomic(out / "config.json", json.dumps(result.config, indent=2) + "\n")
         figures.save(figures.plot_run(result), out / "run")
     print(summary)
     print(f"wrote {', '.join(str(out / f) for f in RUN_FILES)}")
@@ -308,6 +329,16 @@ def cmd_check_plant(args: argparse.Namespace) -> int:
     return EXIT_OK if rep.ok else EXIT_RUN_ERROR
 
 
+def float_list(text: str) -> list[float]:
+    """``X,Y,...`` → floats (an argparse type: a bad value is a usage error, exit 2)."""
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a comma-separated list of numbers (e.g. -0.11,0.5,0.21)"
+        ) from None
+
+
 # ------------------------------------------------------------------ parser
 RUN_EXAMPLES = """examples:
   cbf-tune run quadratic --out runs/quad
@@ -317,11 +348,19 @@ RUN_EXAMPLES = """examples:
   cbf-tune run lebt --algo penalty --set penalty=0.0007 --out runs/lebt-w
   cbf-tune run two_constraints --filter qp --solver daqp --out runs/two
   cbf-tune run steering --filter qp --respect-bounds --filter-option max_step=0.02 --out runs/steer
+  cbf-tune design steering --theta0=-0.1133,0.4966,0.2144 --out gains.toml
+  cbf-tune run steering --config gains.toml --theta0=-0.1133,0.4966,0.2144 --out runs/designed
   cbf-tune run --config run.toml            (keys: plant, algo, filter, solver, steps, episodes,
-                                             seed, start, spread, [params], [plant_options], ...)
+                                             seed, start, spread, scaling, [params],
+                                             [plant_options], [es], [scaling], ...)
 
-defaults: the paper's parameters for that plant (cbf-tune plants lists them); --set overrides
-one ES parameter (dt, a, k, omega_f, omegas, c, m_plus, warmup_steps, penalty).
+gains: the recommended way is cbf-tune design PLANT --out gains.toml (the margins it meets
+are printed), then --config gains.toml: its [es] table sets algo and the gains, in the
+scaled units of its [scaling] table. Without it: the paper's parameters for that plant, in
+its raw units (cbf-tune plants lists them); --set overrides one ES parameter (dt, a, k,
+omega_f, omegas, c, m_plus, warmup_steps, penalty; newton also omega_h, omega_r,
+curvature_floor, max_condition, curvature_cap, hessian0).
+--scaling bounds: run in scaled units u = (θ − centre)/(half range) per knob.
 writes DIR/record.nc (NetCDF), DIR/run.png and run.pdf, DIR/summary.txt, DIR/config.json;
 DIR is checked before the run, and a DIR holding an earlier run needs --overwrite.
 exit status: 0 done; 1 the run stopped on an error (the completed steps are written);
@@ -367,7 +406,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("plant", nargs="?", help="plant name (cbf-tune plants)")
     sp.add_argument(
-        "--algo", choices=["safe", "classical", "penalty"], help="algorithm (default safe)"
+        "--algo",
+        choices=list(ALGORITHMS),
+        help="algorithm (default safe, or the [es] algo of --config): the paper's Safe ES, "
+        "Classical ES, Classical ES with a penalty, Γ-compensated or Newton-based Safe ES",
     )
     sp.add_argument(
         "--filter",
@@ -413,7 +455,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="an episode of a batch measures NaN/inf: hold it, the others go on (default), "
         "or stop the run",
     )
-    sp.add_argument("--config", help="TOML file with the run options (flags override it)")
+    sp.add_argument(
+        "--scaling",
+        choices=["bounds"],
+        help="run in scaled units (half each knob's bound range); gains in those units",
+    )
+    sp.add_argument(
+        "--theta0",
+        type=float_list,
+        metavar="X,Y,...",
+        help="start θ̂₀ [raw knob units] (default: the plant's default or --start)",
+    )
+    sp.add_argument(
+        "--config",
+        action="append",
+        help="TOML file with the run options, e.g. a gain file of cbf-tune design (repeat "
+        "to merge: later files replace earlier tables; flags override them)",
+    )
     sp.add_argument("--out", default="runs/latest", help="output directory")
     sp.add_argument(
         "--overwrite", action="store_true", help="replace an earlier run in the --out directory"
@@ -489,6 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("plant")
     sp.set_defaults(func=cmd_check_plant)
 
+    add_design_command(sub, _Formatter)
     add_reproduce_command(sub, _Formatter)
     add_epics_commands(sub, _Formatter)
     add_sweep_command(sub, _Formatter)

@@ -145,6 +145,78 @@ class Scaling:
         return cls(ref=r, scale=s, J_scale=J_scale, h_scale=h_scale, source=source)
 
     @classmethod
+    def from_option(
+        cls, option: Any, lower: Any, upper: Any, *, where: str = "scaling"
+    ) -> Scaling | None:
+        """The scaling a config asks for (a run's ``scaling``, a machine's ``[scaling]``).
+
+        Parameters
+        ----------
+        option : None, "bounds" or mapping
+            None: no scaling (raw units, the paper's). ``"bounds"``: the default scales
+            (half the bound range, ref the box centre, σ_J = σ_h = 1). A mapping with any
+            of ``scale`` (a number, or one per knob, None entries keeping the default),
+            ``ref`` (likewise, default the box centre), ``J_scale``, ``h_scale`` (a number
+            or one per safety metric) and ``source`` (a label, as written by
+            ``cbf-tune design``).
+        lower, upper : array_like (n,)
+            The knob bounds [raw units].
+        where : str
+            The config key, for messages.
+
+        Raises
+        ------
+        ConfigError
+            Anything else, naming the key and the fix (unknown keys: did you mean).
+        """
+        from ..errors import CBFTuneError, ConfigError
+
+        if option is None:
+            return None
+        if isinstance(option, str):
+            if option != "bounds":
+                raise ConfigError(
+                    f'{where} = {option!r}: give "bounds" (half the bound range per knob) or a '
+                    f"table of scale, ref, J_scale, h_scale"
+                )
+            option = {}
+        if not isinstance(option, Mapping):
+            raise ConfigError(
+                f'{where} must be "bounds" or a table (scale, ref, J_scale, h_scale), got '
+                f"{option!r:.60}"
+            )
+        d = dict(option)
+        reject_unknown(f"{where} key", d, ("scale", "ref", "J_scale", "h_scale", "source"),
+                       error=ConfigError)  # fmt: skip
+        lo = np.asarray(lower, dtype=float)
+        try:
+            ref = d.get("ref")
+            if ref is not None:
+                half = 0.5 * (lo + np.asarray(upper, dtype=float))
+                refs = list(ref) if isinstance(ref, Sequence | np.ndarray) else [ref] * lo.size
+                if len(refs) != lo.size:
+                    raise ShapeError(f"ref must have {lo.size} entries, got {len(refs)}")
+                ref = [c if r is None else r for c, r in zip(half, refs)]
+            sc = cls.from_bounds(
+                lower, upper, ref=ref, scale=d.get("scale"),
+                J_scale=d.get("J_scale", 1.0), h_scale=d.get("h_scale", 1.0),
+            )  # fmt: skip
+        except (CBFTuneError, TypeError) as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
+        source = d.get("source", sc.source)
+        if not isinstance(source, str):
+            raise ConfigError(f"{where} source must be a string, got {source!r}")
+        return cls(ref=sc.ref, scale=sc.scale, J_scale=sc.J_scale, h_scale=sc.h_scale,
+                   source=source)  # fmt: skip
+
+    def describe(self, names: Sequence[str] | None = None) -> str:
+        """One line: each knob's scale and ref, J and h scales."""
+        nm = list(names) if names is not None else [f"θ{i + 1}" for i in range(self.n)]
+        knobs = ", ".join(f"{k} {s:.6g} (ref {r:.6g})" for k, s, r in zip(nm, self.scale, self.ref))
+        hs = ", ".join(f"{x:.6g}" for x in self.h_scale)
+        return f"{knobs}; J scale {self.J_scale:.6g}, h scale {hs} ({self.source})"
+
+    @classmethod
     def for_plant(cls, plant: Any, **options: Any) -> Scaling:
         """:meth:`from_bounds` with the plant's knob bounds."""
         return cls.from_bounds(plant.lower, plant.upper, **options)

@@ -240,12 +240,16 @@ def estimate_from_record(record: Any, *, episode: int = 0, skip: int = 0) -> Pro
     )
 
 
-def probe_amplitude(est: ProbeEstimate, *, h_floor: float, share: float = 0.5) -> float:
-    """The dither amplitude [raw units] of a second probe that keeps measured h above the floor.
+def probe_amplitude(
+    est: ProbeEstimate, *, h_floor: float, share: float = 0.5, scale: Any = None
+) -> float:
+    """The dither amplitude of a second probe that keeps measured h above the floor.
 
-    From a first, small probe: a = share·(h₀ − h_floor − 4σ_h)/Σ_k|∂_k h| (first metric with the
-    least room), so the first-order dither dip uses at most ``share`` of the room left
-    above the floor after four noise standard deviations.
+    From a first, small probe: a = share·(h₀ − h_floor − 4σ_h)/Σ_k|∂_k h|·s_k (the metric with
+    the least room), so the first-order dither dip uses at most ``share`` of the room left
+    above the floor after four noise standard deviations. ``scale`` (s, one per knob, PV
+    units per scaled unit) gives a in scaled units, the same for every knob (a_k = s_k·a in
+    PV units); without it s = 1 and a is in the knobs' raw units.
 
     Raises
     ------
@@ -253,7 +257,8 @@ def probe_amplitude(est: ProbeEstimate, *, h_floor: float, share: float = 0.5) -
         If h₀ is already within 4σ_h of the floor.
     """
     room = est.h - h_floor - 4.0 * est.noise_h
-    s1 = np.abs(est.grad_h).sum(axis=1)
+    s = np.ones(est.theta.size) if scale is None else np.asarray(scale, dtype=float)
+    s1 = (np.abs(est.grad_h) * s).sum(axis=1)
     if not (room > 0).all():
         raise ParameterError(
             f"h = {np.round(est.h, 4).tolist()} is within 4σ_h of the floor {h_floor:g}: no probe "

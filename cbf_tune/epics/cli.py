@@ -23,13 +23,18 @@ log = logging.getLogger(__name__)
 TUNE_EPILOG = """examples:
   cbf-tune tune --config run.toml --dry-run             read everything, write nothing
   cbf-tune tune --config run.toml --steps 100 --journal runs/lebt.jsonl
+  cbf-tune design --config run.toml --probe 500 --out gains.toml    gains from a probe
+  cbf-tune tune --config run.toml --config gains.toml --steps 150   tune with those gains
   cbf-tune tune --config run.toml --no-rollback         keep the tuned values at the end
   cbf-tune plot runs/lebt.jsonl                         figure of the run record
   cbf-tune restore --journal runs/lebt.jsonl            after a kill -9: back to the start
 
 config: a TOML file with [machine], [[parameter]] (setpoint, readback, lower, upper,
 max_step, tolerance), [[measurement]] (name, pv), [objective] (J, h, h_floor), [es] and
-[filter]; start from a copy of cbf_tune/epics/examples/steering.toml (the paper's LEBT).
+[filter]; start from a copy of cbf_tune/epics/examples/steering.toml (the paper's LEBT
+steerers, with gains designed by cbf-tune design). [es] algo picks "safe" (the paper's),
+"compensated" or "newton"; with [scaling] (or a scale per parameter) the gains are in
+scaled units θ = ref + scale·u, everything else in the PVs' units.
 
 each step: the proposal is checked (finite, inside the bounds, change <= max_step) before
 any write; puts wait for completion and the readbacks are verified; readings that are NaN,
@@ -96,7 +101,7 @@ def _default_journal() -> Path:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    """``cbf-tune tune``: Safe ES on the machine described by ``--config``."""
+    """``cbf-tune tune``: Safe ES on the machine described by ``--config`` (merged files)."""
     from .config import load_config
     from .report import summarize
     from .tuner import MachineTuner
@@ -185,7 +190,13 @@ def add_epics_commands(sub: Any, formatter_class: type[argparse.HelpFormatter]) 
         formatter_class=formatter_class,
         epilog=TUNE_EPILOG,
     )
-    sp.add_argument("--config", required=True, help="TOML machine config")
+    sp.add_argument(
+        "--config",
+        required=True,
+        action="append",
+        help="TOML machine config; repeat to merge (e.g. --config machine.toml --config "
+        "gains.toml: the gain file's [es] and [scaling] replace the machine file's)",
+    )
     sp.add_argument("--dry-run", dest="dry_run", action="store_true", help="write nothing")
     sp.add_argument("--steps", type=int, help="number of steps (default: [run] steps)")
     sp.add_argument(

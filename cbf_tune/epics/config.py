@@ -30,6 +30,7 @@ File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented examp
     max_step = 0.02           # largest change of the written value per step         (required)
     tolerance = 1e-6          # |readback − setpoint| accepted                        (required)
     unit = "1"
+    # scale = 1.0             # PV units per scaled unit (turns scaled coordinates on)
 
     [[measurement]]           # one table per measured PV
     name = "I_b"              # the name used in the expressions (a Python identifier)
@@ -42,9 +43,13 @@ File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented examp
     h = "10 * (0.5 + I_c)"    # safety metric(s), safe where >= 0 (a string or a list)
     h_floor = -2.0            # hard floor: the run stops when any h < h_floor (-inf: none)
 
-    [es]                      # cbf_tune.ESParams: dt [s] (also the step period), a, k,
-    dt = 0.359                # omega_f, omegas (one per parameter), c, m_plus, warmup_steps
-    ...
+    [es]                      # the gains (cbf-tune design --out writes this table):
+    algo = "compensated"      # "safe" (the paper's, default), "compensated", "newton"
+    dt = 0.359                # s, also the step period; then a, k, omega_f, omegas (one
+    ...                       # per parameter), c, m_plus, warmup_steps (NewtonParams' too)
+
+    [scaling]                 # optional: gains in scaled units θ = ref + scale ⊙ u
+    scale = [1.0, 1.0, 1.0]   # default half each bound range; J_scale, h_scale default 1
 
     [filter]                  # the CBF-QP (cbf_tune.filters.QPFilter)
     solver = "osqp"
@@ -54,7 +59,10 @@ File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented examp
     steps = 100               # default number of steps (cbf-tune tune --steps overrides)
 
 J and h are arithmetic on the measurement names, compiled without ``eval``
-(:class:`~cbf_tune.epics.expression.Expression`).
+(:class:`~cbf_tune.epics.expression.Expression`). The gains and the scaled coordinates:
+:mod:`cbf_tune.epics.gains`. :func:`load_config` merges several files in order (a later
+file's tables replace an earlier one's), so a gain file of ``cbf-tune design`` is used as
+it is: ``cbf-tune tune --config machine.toml --config gains.toml``.
 """
 
 from __future__ import annotations
@@ -69,9 +77,11 @@ from typing import Any
 import numpy as np
 
 from ..core.params import ESParams
+from ..core.scaling import Scaling
 from ..errors import CBFTuneError, ConfigError
 from ..validation import integer, number, reject_unknown
 from .expression import FUNCTIONS, Expression
+from .gains import parse_gains, raw_amplitudes
 
 __all__ = [
     "MachineConfig",
@@ -101,6 +111,9 @@ class ParameterSpec:
     tolerance : float
         Accepted |readback − written value| [PV units].
     unit : str
+    scale : float or None
+        PV units per scaled unit (None: the default, half the bound range, if scaled
+        coordinates are on at all; :mod:`cbf_tune.epics.gains`).
     """
 
     name: str
@@ -111,6 +124,7 @@ class ParameterSpec:
     max_step: float
     tolerance: float
     unit: str = ""
+    scale: float | None = None
 
 
 @dataclass(frozen=True)
@@ -164,7 +178,8 @@ class MachineConfig:
     h_floor : float
         The run stops when any measured h falls below it.
     es : ESParams
-        ``es.dt`` is also the wall-clock step period.
+        The gains of ``algo`` (NewtonParams for ``"newton"``), in scaled units when
+        ``scaling`` is set; ``es.dt`` is also the wall-clock step period.
     filter : dict
         Options of :class:`~cbf_tune.filters.QPFilter` (``solver``, ``on_infeasible``,
         ``slack_weight``); bounds and step limits come from the parameters.
@@ -175,6 +190,10 @@ class MachineConfig:
         Where the config came from.
     raw : dict
         The mapping it was parsed from (stored in the run record).
+    algo : str
+        ``"safe"``, ``"compensated"`` or ``"newton"`` (``[es] algo``).
+    scaling : Scaling or None
+        Scaled coordinates of the controller (None: the PVs' units).
     """
 
     machine: MachineSettings
@@ -191,6 +210,8 @@ class MachineConfig:
     h_unit: str = ""
     source: str = "<mapping>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    algo: str = "safe"
+    scaling: Scaling | None = None
 
     @property
     def n(self) -> int:
@@ -217,9 +238,13 @@ class MachineConfig:
     def tolerance(self) -> np.ndarray:
         return np.array([p.tolerance for p in self.parameters], dtype=float)
 
+    def dither_amplitude(self) -> np.ndarray:
+        """The dither amplitude of each parameter [PV units]: scale ⊙ a, or a unscaled."""
+        return raw_amplitudes(self.es, self.scaling, self.n)
+
     def dither_step(self) -> np.ndarray:
-        """Largest change of the dither a⊙sin(ωt) between two steps: 2a|sin(ω dt/2)|."""
-        a = self.es.amplitudes(self.n)
+        """Largest change of the dither a⊙sin(ωt) between two steps: 2a|sin(ω dt/2)| [PV units]."""
+        a = self.dither_amplitude()
         w = self.es.frequencies(self.n)
         return 2.0 * a * np.abs(np.sin(w * self.es.dt / 2.0))
 
@@ -249,14 +274,15 @@ class MachineConfig:
                 "J_unit": self.J_unit,
                 "h_unit": self.h_unit,
             },
-            "es": self.es.to_dict(),
+            "es": {"algo": self.algo, **self.es.to_dict()},
+            "scaling": None if self.scaling is None else self.scaling.to_dict(),
             "filter": dict(self.filter),
             "steps": self.steps,
         }
 
 
 # ------------------------------------------------------------------ parsing
-_SECTIONS = ("machine", "parameter", "measurement", "objective", "es", "filter", "run")
+_SECTIONS = ("machine", "parameter", "measurement", "objective", "es", "scaling", "filter", "run")
 _MACHINE_KEYS = tuple(
     sorted(
         {
@@ -273,7 +299,9 @@ _MACHINE_KEYS = tuple(
     )
 )
 _PARAM_KEYS = tuple(
-    sorted({"name", "setpoint", "readback", "lower", "upper", "max_step", "tolerance", "unit"})
+    sorted(
+        {"name", "setpoint", "readback", "lower", "upper", "max_step", "tolerance", "unit", "scale"}
+    )
 )
 _MEAS_KEYS = tuple(sorted({"name", "pv", "unit", "safety"}))
 _OBJ_KEYS = tuple(sorted({"J", "h", "h_names", "h_floor", "J_unit", "h_unit"}))
@@ -428,7 +456,10 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
         unit = t.get("unit", "")
         if not isinstance(unit, str):
             raise ConfigError(f"{where} unit must be a string, got {unit!r}")
-        params.append(ParameterSpec(name, sp, rb, lo, hi, ms, tol, unit))
+        scale = None
+        if "scale" in t:
+            scale = number(f"{where} scale", t["scale"], positive=True, error=ConfigError)
+        params.append(ParameterSpec(name, sp, rb, lo, hi, ms, tol, unit, scale))
     _no_duplicates("[[parameter]] name", [p.name for p in params])
     _no_duplicates("[[parameter]] setpoint", [p.setpoint for p in params])
 
@@ -497,20 +528,18 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
         measurements.append(MeasurementSpec(t["name"], pv, str(unit), safety))
 
     es_raw = _table(raw, "es", required=True)
-    try:
-        es = ESParams.from_mapping(es_raw)
-    except CBFTuneError as exc:
-        raise ConfigError(f"[es]: {exc}") from exc
-    except TypeError as exc:  # a required ES parameter is missing
-        raise ConfigError(
-            f"[es]: {exc}; give dt [s], a, k, omega_f [rad/s] and omegas (one per parameter)"
-        ) from exc
+    sc_raw = raw.get("scaling")
+    lows = [p.lower for p in params]
+    highs = [p.upper for p in params]
+    algo, es, scaling = parse_gains(es_raw, sc_raw, [p.scale for p in params], lows, highs)
     n = len(params)
     try:
-        a = es.amplitudes(n)
+        es.amplitudes(n)
         es.frequencies(n)
+        if scaling is not None:
+            scaling.h_to_scaled(np.zeros(len(h)))
     except CBFTuneError as exc:
-        raise ConfigError(f"[es]: {exc}") from exc
+        raise ConfigError(f"[es]/[scaling]: {exc}") from exc
 
     filt = _table(raw, "filter", required=False)
     reject_unknown("key in [filter]", filt, _FILTER_KEYS, error=ConfigError)
@@ -545,8 +574,10 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
         h_unit=str(h_unit),
         source=source,
         raw=dict(raw),
+        algo=algo,
+        scaling=scaling,
     )
-    _check_dither(cfg, a)
+    check_dither(cfg)
     return cfg
 
 
@@ -558,8 +589,9 @@ def _no_duplicates(what: str, values: Sequence[str]) -> None:
         seen.add(v)
 
 
-def _check_dither(cfg: MachineConfig, a: np.ndarray) -> None:
-    """The dither must fit in the bounds and, per step, in the step limit."""
+def check_dither(cfg: MachineConfig) -> None:
+    """The dither must fit in the bounds and, per step, in the step limit (ConfigError)."""
+    a = cfg.dither_amplitude()
     for i, p in enumerate(cfg.parameters):
         if 2 * a[i] >= p.upper - p.lower:
             raise ConfigError(
@@ -576,23 +608,28 @@ def _check_dither(cfg: MachineConfig, a: np.ndarray) -> None:
             )
 
 
-def load_config(path: str | os.PathLike) -> MachineConfig:
-    """Read and validate a TOML machine config.
+def load_config(path: str | os.PathLike | Sequence[str | os.PathLike]) -> MachineConfig:
+    """Read and validate a TOML machine config, or several merged in order.
+
+    A later file's top-level keys and tables replace an earlier file's (so
+    ``[machine.toml, gains.toml]`` takes ``[es]`` and ``[scaling]`` from the gain file).
 
     Raises
     ------
     ConfigError
-        The file cannot be read, is not TOML, or fails validation.
+        A file cannot be read, is not TOML, or the result fails validation.
     """
-    path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError(f"cannot read config {path}: {exc.strerror or exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path} is not valid TOML: {exc}") from exc
-    return parse_config(raw, source=str(path))
+    paths = [path] if isinstance(path, str | os.PathLike) else list(path)
+    raw: dict[str, Any] = {}
+    for p in map(Path, paths):
+        try:
+            with open(p, "rb") as f:
+                raw.update(tomllib.load(f))
+        except OSError as exc:
+            raise ConfigError(f"cannot read config {p}: {exc.strerror or exc}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p} is not valid TOML: {exc}") from exc
+    return parse_config(raw, source=" + ".join(str(p) for p in paths))
 
 
 def config_from_record(record: Mapping[str, Any]) -> MachineConfig:
@@ -619,6 +656,7 @@ def config_from_record(record: Mapping[str, Any]) -> MachineConfig:
                 **{k: p[k] for k in ("name", "lower", "upper", "max_step", "tolerance", "unit")},
                 "setpoint": local(p["setpoint"]),
                 "readback": local(p["readback"]),
+                **({} if p.get("scale") is None else {"scale": p["scale"]}),
             }
             for p in record["parameters"]
         ]
@@ -632,6 +670,10 @@ def config_from_record(record: Mapping[str, Any]) -> MachineConfig:
             "es": {k: v for k, v in record["es"].items() if v is not None},
             "filter": dict(record.get("filter") or {}),
         }
+        if record.get("scaling") is not None:  # the scales as used (each knob's, resolved)
+            raw["scaling"] = dict(record["scaling"])
+            for p in raw["parameter"]:
+                p.pop("scale", None)
     except (KeyError, TypeError, AttributeError) as exc:
         raise ConfigError(
             f"not the config of a machine run (MachineConfig.to_dict), missing or bad {exc}"

@@ -1,8 +1,10 @@
 r"""Safe ES on a real machine over EPICS Channel Access, with an operator's safety layer.
 
-:class:`MachineTuner` runs Safe ES (:class:`~cbf_tune.SafeES` with a
-:class:`~cbf_tune.filters.QPFilter` that keeps θ̂ inside the bounds shrunk by the dither
-and within the step limit) on a :class:`~cbf_tune.epics.client.Machine`, one step every
+:class:`MachineTuner` runs Safe ES (the config's algorithm, ``[es] algo``: the paper's
+:class:`~cbf_tune.SafeES`, Γ-compensated or Newton-based, in the config's scaled
+coordinates if any, with a :class:`~cbf_tune.filters.QPFilter` that keeps θ̂ inside the
+bounds shrunk by the dither and within the step limit: :mod:`cbf_tune.epics.setup`) on a
+:class:`~cbf_tune.epics.client.Machine`, one step every
 ``dt`` seconds, every step appended to a crash-safe journal
 (:class:`~cbf_tune.runs.journal.JournalWriter`), and a rollback when it stops.
 
@@ -55,11 +57,8 @@ was killed).
 from __future__ import annotations
 
 import logging
-import os
-import socket
 import time
 from dataclasses import asdict, dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -81,14 +80,11 @@ from .client import Machine
 from .config import MachineConfig
 from .readings import Measured, Reading, RollbackReport
 from .report import stats
+from .setup import build_controller, journal_header, now_iso
 
 __all__ = ["MachineTuner", "StepOutcome"]
 
 log = logging.getLogger(__name__)
-
-#: Relative margin by which the QP's bounds and step limit sit inside the checker's: far
-#: above the QP's verified feasibility tolerance (1e-9·(1 + |bound|)), far below a step.
-_QP_MARGIN = 1e-6
 
 
 @dataclass
@@ -124,10 +120,6 @@ def _interrupted(exc: KeyboardInterrupt) -> str:
     return f"interrupted ({str(exc) or 'Ctrl-C'})"
 
 
-def _now_iso() -> str:
-    return datetime.now(UTC).isoformat(timespec="milliseconds")
-
-
 class MachineTuner:
     """Safe ES on a machine over Channel Access (module docstring: the step, stopping).
 
@@ -144,10 +136,15 @@ class MachineTuner:
         Restore the start setpoints when the run stops (default: the config's).
     controller : object, optional
         Anything with ``ask() -> θ`` and ``tell(J, h)`` (and, to record the estimator
-        state, ``get_state()``); default: :class:`~cbf_tune.SafeES` with a
-        :class:`~cbf_tune.filters.QPFilter` built from the config.
+        state, ``get_state()``); default: the config's algorithm (``[es] algo``: Safe ES,
+        compensated or Newton-based) with a :class:`~cbf_tune.filters.QPFilter` built from
+        the config, in its scaled coordinates if it has any
+        (:func:`cbf_tune.epics.setup.build_controller`).
     overwrite : bool
         Replace an existing journal.
+    purpose : {"tune", "probe"}
+        Recorded in the journal (``meta["purpose"]``): a probe (``cbf-tune design
+        --probe``, k = 0) is journaled, checked and rolled back exactly like a tuning run.
 
     Examples
     --------
@@ -176,7 +173,11 @@ class MachineTuner:
         rollback: bool | None = None,
         controller: Any = None,
         overwrite: bool = False,
+        purpose: str = "tune",
     ) -> None:
+        if purpose not in ("tune", "probe"):
+            raise ConfigError(f"purpose must be 'tune' or 'probe', got {purpose!r}")
+        self.purpose = purpose
         if not isinstance(config, MachineConfig):
             raise TypeError(
                 f"config must be a MachineConfig (cbf_tune.epics.load_config), got "
@@ -210,81 +211,6 @@ class MachineTuner:
         self.error: str | None = None
 
     # ---------------------------------------------------------------- start
-    def _build_controller(self, theta0: np.ndarray) -> Any:
-        from ..core.es import SafeES
-        from ..filters import QPFilter
-
-        cfg = self.config
-        a = cfg.es.amplitudes(cfg.n)
-        lo, hi = cfg.lower, cfg.upper
-        margin = _QP_MARGIN * (hi - lo)
-        inner_lo, inner_hi = lo + a + margin, hi - a - margin
-        outside = (theta0 < inner_lo) | (theta0 > inner_hi)
-        if outside.any():
-            bad = ", ".join(
-                f"{p.name} = {v:g} (needs [{lo_:g}, {hi_:g}])"
-                for p, v, lo_, hi_, o in zip(cfg.parameters, theta0, inner_lo, inner_hi, outside)
-                if o
-            )
-            raise MachineSafetyError(
-                f"the machine starts within the dither amplitude a of a bound, so the dithered "
-                f"setpoint would leave the bounds: {bad}; move it inside or lower [es] a. "
-                f"Nothing was written"
-            )
-        max_step_hat = cfg.max_step - cfg.dither_step() - margin
-        filt = QPFilter(
-            cfg.filter.get("solver", "osqp"),
-            lower=inner_lo,
-            upper=inner_hi,
-            max_step=max_step_hat,
-            on_infeasible=cfg.filter.get("on_infeasible", "slack"),
-            **{k: cfg.filter[k] for k in ("slack_weight",) if k in cfg.filter},
-        )
-        return SafeES(cfg.es, theta0, safety_filter=filt, n_constraints=len(cfg.h))
-
-    def _header(self) -> dict[str, Any]:
-        from .._version import __version__
-        from ..runs.schema import SIGNAL_PREFIX, versions
-
-        cfg = self.config
-        units_k = {p.unit for p in cfg.parameters}
-        theta_unit = units_k.pop() if len(units_k) == 1 else "see knob_units"
-        units = {
-            "theta": theta_unit,
-            "theta_hat": theta_unit,
-            "J": cfg.J_unit,
-            "h": cfg.h_unit,
-            "knob_units": ",".join(p.unit for p in cfg.parameters),
-        }
-        for m in cfg.measurements:
-            units[SIGNAL_PREFIX + m.name] = m.unit
-        filt = getattr(self.controller, "safety_filter", None)
-        conf = cfg.to_dict()
-        conf.update(plant=f"epics:{Path(cfg.source).name}", algo="safe")
-        return {
-            "config": conf,
-            "knob": cfg.knob_names,
-            "constraint": list(cfg.h_names),
-            "signals": [m.name for m in cfg.measurements],
-            "theta0": self.machine.initial.tolist(),
-            "units": units,
-            "meta": {
-                "cbf_tune_version": __version__,
-                "versions": versions(),
-                "created": _now_iso(),
-                "dry_run": self.dry_run,
-                "rollback_enabled": self.rollback_enabled,
-                "controller": type(self.controller).__name__,
-                "filter": None if filt is None else filt.describe(),
-                "es_params": cfg.es.to_dict(),
-                "ioc_limits": self.machine.ioc_limits,
-                "readbacks0": self.machine.readbacks().tolist(),
-                "pvs": [pv for pv, _ in cfg.pv_names()],
-                "pid": os.getpid(),
-                "host": socket.gethostname(),
-            },
-        }
-
     def start(self) -> None:
         """Connect, read the start setpoints, build the controller, open the journal.
 
@@ -301,10 +227,10 @@ class MachineTuner:
             theta0 = self.machine.initial
             assert theta0 is not None
             if not self._custom_controller:
-                self.controller = self._build_controller(theta0)
+                self.controller = build_controller(self.config, theta0)
             self.journal_path.parent.mkdir(parents=True, exist_ok=True)
             self._journal = JournalWriter(
-                self.journal_path, self._header(), overwrite=self._overwrite
+                self.journal_path, journal_header(self), overwrite=self._overwrite
             )
         except BaseException:
             self.machine.close()
@@ -357,7 +283,7 @@ class MachineTuner:
 
     def _event(self, what: str, **fields: Any) -> None:
         if self._journal is not None:
-            self._journal.event(what, time=_now_iso(), **fields)
+            self._journal.event(what, time=now_iso(), **fields)
 
     # ----------------------------------------------------------------- step
     def step(self) -> StepOutcome:
@@ -526,7 +452,7 @@ class MachineTuner:
         row = step_row(
             theta[None, :], np.array([J]), np.asarray(h, dtype=float)[None, :], state, info
         )
-        line: dict[str, Any] = {"step": i, "t": t_i, "time": _now_iso()}
+        line: dict[str, Any] = {"step": i, "t": t_i, "time": now_iso()}
         line.update({name: val[0].tolist() for name, val in row.items()})
         line.update(
             signals=dict(meas.values),
@@ -656,7 +582,7 @@ class MachineTuner:
                         rollback_report=None if rep is None else rep.__dict__,
                         set_by_hand=None if rep is None or rep.ok else self._by_hand(),
                         wall_time_s=time.monotonic() - self._t_start,
-                        ended=_now_iso(),
+                        ended=now_iso(),
                         theta_hat_final=self._theta_hat_now(),
                     )
         finally:

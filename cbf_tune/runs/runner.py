@@ -11,7 +11,7 @@ or, with objects you built yourself::
     result = tune(plant, SafeES(params, plant.default), steps=2500)
 
 A :class:`RunConfig` is everything needed to rebuild the run (plant and its
-options, algorithm, ES parameters, filter and solver, starts, seed), so a
+options, algorithm, ES parameters, scaling, filter and solver, starts, seed), so a
 record made by :func:`run` can be replayed exactly (:func:`replay`).
 
 A run never loses its completed steps: whatever stops it — a cbf_tune error, any
@@ -24,8 +24,6 @@ steps (``meta["steps_requested"]`` keeps what was asked), so it replays exactly.
 
 from __future__ import annotations
 
-import dataclasses
-import inspect
 import logging
 import math
 import os
@@ -33,29 +31,20 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any, Literal
 
 import numpy as np
 
 from .._version import __version__
-from ..core.es import ClassicalES, SafeES, _ESBase
-from ..core.params import ESParams
-from ..errors import (
-    CBFTuneError,
-    ConfigError,
-    NonFiniteError,
-    ParameterError,
-    PlantError,
-    RecordError,
-    UnknownNameError,
-)
-from ..filters import ClosedFormFilter, CvxpyFilter, QPFilter, make_filter
+from ..core.controllers import ALGORITHMS
+from ..errors import CBFTuneError, NonFiniteError, ParameterError, PlantError, RecordError
 from ..plant_api.base import Plant
-from ..plant_api.registry import get_plant_class, make_plant
+from ..plant_api.registry import get_plant_class
 from ..signals import RunInterrupted, SignalGuard, signal_name
-from ..validation import integer, number, reject_unknown
+from ..validation import integer, number
+from .build import _measured_array, build, starts
+from .config import RunConfig, default_params
 from .records import RunResult
 from .schema import SIGNAL_PREFIX, allocate, step_row, versions
 
@@ -66,261 +55,11 @@ __all__ = [
     "default_params",
     "replay",
     "run",
+    "starts",
     "tune",
 ]
 
 log = logging.getLogger(__name__)
-
-ALGORITHMS = ("safe", "classical", "penalty")
-FILTERS = ("closed-form", "qp", "cvxpy")
-_FILTER_CLASSES = {"closed-form": ClosedFormFilter, "qp": QPFilter, "cvxpy": CvxpyFilter}
-ON_NONFINITE = ("hold", "stop")
-
-
-def _filter_option_names(kind: str) -> list[str]:
-    """The keyword options of a filter's constructor (what ``filter_options`` may hold)."""
-    sig = inspect.signature(_FILTER_CLASSES[kind].__init__)
-    return [
-        name
-        for name, par in sig.parameters.items()
-        if par.kind is inspect.Parameter.KEYWORD_ONLY and name != "solver"
-    ]
-
-
-def _flag(name: str, value: Any) -> bool:
-    """A true boolean (a TOML ``true``/``false``, unquoted); "no" or 1 is refused."""
-    if not isinstance(value, bool | np.bool_):
-        raise ConfigError(
-            f"{name} must be true or false (a boolean, unquoted in TOML), got {value!r}; "
-            f'a string such as "no" or "false" is not a boolean'
-        )
-    return bool(value)
-
-
-def _seed(name: str, value: Any) -> int | None:
-    if value is None:
-        return None
-    fix = "e.g. seed = 4 (TOML) or --seed 4"
-    return integer(name, value, minimum=0, fix=fix, error=ConfigError)
-
-
-def _mapping(name: str, value: Any) -> dict[str, Any]:
-    if not isinstance(value, Mapping) or not all(isinstance(k, str) for k in value):
-        raise ConfigError(
-            f"{name} must be a table of KEY = VALUE (a dict with string keys), got {value!r:.80}"
-        )
-    return dict(value)
-
-
-def _optional_number(name: str, value: Any) -> float | None:
-    return None if value is None else number(name, value, error=ConfigError)
-
-
-def default_params(plant: Plant, **overrides: Any) -> ESParams:
-    """ESParams from the plant's table of the paper's parameters, with overrides."""
-    table = {k: v for k, v in plant.es_defaults.items() if k != "steps"}
-    if not table and not overrides:
-        raise ConfigError(
-            f"plant {plant.name!r} has no default ES parameters; give them with --set "
-            f"(dt, a, k, omega_f, omegas) or a config file"
-        )
-    return ESParams.from_mapping(table, **overrides)
-
-
-@dataclass
-class RunConfig:
-    """Everything that defines a run (and lets it be replayed).
-
-    Attributes
-    ----------
-    plant : str
-        Registered plant name (``cbf-tune plants``).
-    plant_options : dict
-        Keyword options of the plant's constructor (e.g. noise, drift-free settings).
-    algo : {"safe", "classical", "penalty"}
-        Safe ES; Classical ES; Classical ES on J − w·Σh (set ``params["penalty"] = w``).
-    params : dict
-        ES parameters overriding the plant's table (keys of :class:`ESParams`).
-    filter : {"closed-form", "qp", "cvxpy"}
-        Safety filter of Safe ES.
-    solver : str, optional
-        QP backend (``qp``: a qpsolvers name, default osqp; ``cvxpy``: a cvxpy solver).
-    filter_options : dict
-        Options of the filter (``max_step``, ``on_infeasible``, ...).
-    respect_bounds : bool
-        Keep θ̂ within the plant's bounds shrunk by the dither amplitude (so the
-        measured θ = θ̂ + S stays inside): adds bound rows to a QP filter.
-    steps : int, optional
-        Number of steps (warm-up included); default the plant's table.
-    episodes : int
-        B, the number of episodes advanced together.
-    start : {"default", "random"}
-        Start at the plant's default, or at random starts (``plant.random_starts``
-        with ``spread``). ``theta0`` overrides both.
-    spread : float
-        Relative perturbation of random starts (0.2 = up to ±20 %).
-    theta0 : list, optional
-        Explicit start(s), shape (n,) or (B, n).
-    seed : int, optional
-        Seed of the plant's noise and of random starts.
-    record_exact : bool
-        Record the model's exact J, h, ∇J, ∇h at θ̂ each step (model plants).
-    goal : float, optional
-        Stop early when every episode has J ≤ goal.
-    h_floor : float, optional
-        Stop when any measured h falls below this floor (the higher-level shutdown).
-    on_nonfinite : {"hold", "stop"}
-        An episode of a batch measured NaN/inf: hold it, the others go on (default), or
-        stop the run with an error. One episode always stops (a NaN raises).
-
-    Notes
-    -----
-    Every field is checked at construction (:class:`~cbf_tune.errors.ConfigError`,
-    naming the field and the expected form): names among their choices, counts integers,
-    flags true booleans, numbers finite, tables dicts; unknown keys are refused.
-    """
-
-    plant: str = "quadratic"
-    plant_options: dict[str, Any] = field(default_factory=dict)
-    algo: Literal["safe", "classical", "penalty"] = "safe"
-    params: dict[str, Any] = field(default_factory=dict)
-    filter: Literal["closed-form", "qp", "cvxpy"] = "closed-form"
-    solver: str | None = None
-    filter_options: dict[str, Any] = field(default_factory=dict)
-    respect_bounds: bool = False
-    steps: int | None = None
-    episodes: int = 1
-    start: Literal["default", "random"] = "default"
-    spread: float = 0.2
-    theta0: list | None = None
-    seed: int | None = 0
-    record_exact: bool = True
-    goal: float | None = None
-    h_floor: float | None = None
-    on_nonfinite: Literal["hold", "stop"] = "hold"
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.plant, str) or not self.plant:
-            raise ConfigError(f"plant must be a plant name (cbf-tune plants), got {self.plant!r}")
-        if self.algo not in ALGORITHMS:
-            raise UnknownNameError(
-                f"unknown algorithm {self.algo!r}; choose one of {', '.join(ALGORITHMS)}"
-            )
-        if self.filter not in FILTERS:
-            raise UnknownNameError(
-                f"unknown filter {self.filter!r}; choose one of {', '.join(FILTERS)}"
-            )
-        if self.start not in ("default", "random"):
-            raise ConfigError(f"start must be 'default' or 'random', got {self.start!r}")
-        if self.on_nonfinite not in ON_NONFINITE:
-            raise ConfigError(f"on_nonfinite must be 'hold' or 'stop', got {self.on_nonfinite!r}")
-        self.plant_options = _mapping("plant_options", self.plant_options)
-        if "seed" in self.plant_options:
-            self.plant_options["seed"] = _seed("plant_options.seed", self.plant_options["seed"])
-        self.params = _mapping("params", self.params)
-        self.filter_options = _mapping("filter_options", self.filter_options)
-        if self.solver is not None and not isinstance(self.solver, str):
-            raise ConfigError(f"solver must be a solver name, got {self.solver!r}")
-        self.respect_bounds = _flag("respect_bounds", self.respect_bounds)
-        self.record_exact = _flag("record_exact", self.record_exact)
-        self.episodes = integer("episodes", self.episodes, minimum=1, error=ConfigError)
-        if self.steps is not None:
-            self.steps = integer("steps", self.steps, minimum=1, error=ConfigError)
-        spread = number("spread", self.spread, nonneg=True, error=ConfigError)
-        if not spread < 1:
-            raise ConfigError(f"spread must be a number in [0, 1), got {self.spread!r}")
-        self.seed = _seed("seed", self.seed)
-        self.goal = _optional_number("goal", self.goal)
-        self.h_floor = _optional_number("h_floor", self.h_floor)
-        if self.theta0 is not None:
-            if isinstance(self.theta0, str) or np.ndim(self.theta0) not in (1, 2):
-                raise ConfigError(
-                    f"theta0 must be a list of numbers (one start) or a list of such lists, "
-                    f"got {self.theta0!r:.80}"
-                )
-        if self.algo == "penalty" and not _is_positive(self.params.get("penalty", 0)):
-            raise ConfigError(
-                "algo 'penalty' (Classical ES on J − w·h) needs a weight: set params "
-                "penalty=W (CLI: --set penalty=0.07)"
-            )
-        if self.algo != "safe" and (self.filter != "closed-form" or self.solver):
-            raise ConfigError(f"algo {self.algo!r} has no safety filter; drop --filter/--solver")
-        reject_unknown("ES parameter", self.params, ESParams.field_names())
-        valid = _filter_option_names(self.filter)
-        try:
-            reject_unknown(f"{self.filter} filter option", self.filter_options, valid)
-        except CBFTuneError as exc:
-            raise ConfigError(f"{exc} (see cbf_tune.filters for what each filter takes)") from exc
-
-    @classmethod
-    def field_names(cls) -> list[str]:
-        return [f.name for f in dataclasses.fields(cls)]
-
-    @classmethod
-    def from_mapping(cls, d: Mapping[str, Any]) -> RunConfig:
-        """From a dict/TOML table; unknown keys are rejected naming the valid ones."""
-        reject_unknown("run option", d, cls.field_names())
-        return cls(**dict(d))
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def _is_positive(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and value > 0
-
-
-def build(config: RunConfig) -> tuple[Plant, _ESBase, int]:
-    """Build the plant, the controller and the step count from a config."""
-    opts = dict(config.plant_options)
-    if "seed" not in opts:
-        opts["seed"] = config.seed
-    plant = make_plant(config.plant, **opts)
-    params = default_params(plant, **config.params)
-    steps = config.steps if config.steps is not None else int(plant.es_defaults.get("steps", 0))
-    if steps < 1:
-        raise ConfigError(f"plant {plant.name!r} has no default episode length; give steps")
-    theta0 = starts(plant, config)
-    if config.algo == "safe":
-        fopts = dict(config.filter_options)
-        if config.respect_bounds:
-            if config.filter == "closed-form":
-                raise ConfigError(
-                    "respect_bounds adds bound rows to the QP: use filter 'qp' (or 'cvxpy')"
-                )
-            a = params.amplitudes(plant.n)
-            fopts.setdefault("lower", plant.lower + a)
-            fopts.setdefault("upper", plant.upper - a)
-        filt = make_filter(config.filter, config.solver, **fopts)
-        ctrl: _ESBase = SafeES(
-            params,
-            theta0,
-            safety_filter=filt,
-            n_constraints=plant.m,
-            on_nonfinite=config.on_nonfinite,
-        )
-    else:
-        ctrl = ClassicalES(params, theta0, on_nonfinite=config.on_nonfinite)
-    return plant, ctrl, steps
-
-
-def starts(plant: Plant, config: RunConfig) -> np.ndarray:
-    """The start(s) θ̂₀ of a config: (n,) for one episode, (B, n) for several."""
-    B = config.episodes
-    if config.theta0 is not None:
-        th = _measured_array("theta0", config.theta0, ConfigError)
-        if th.ndim == 1:
-            th = np.repeat(th[None], B, axis=0) if B > 1 else th
-        elif th.shape[0] != B:
-            raise ConfigError(f"theta0 has {th.shape[0]} starts but episodes = {B}")
-        plant.check_theta(th, name="theta0")
-        return th
-    if config.start == "random":
-        rng = np.random.default_rng(None if config.seed is None else config.seed + 7919)
-        th = plant.random_starts(B, rng=rng, spread=config.spread)
-        return th if B > 1 else th[0]
-    d = plant.default
-    return np.repeat(d[None], B, axis=0) if B > 1 else d
 
 
 # --------------------------------------------------------------------- running
@@ -343,17 +82,6 @@ def _progress(total: int, enabled: bool):
     prog.start()
     task = prog.add_task("run", total=total, J="-", hmin="-")
     return prog, task
-
-
-def _measured_array(name: str, value: Any, error: type[CBFTuneError] = PlantError) -> np.ndarray:
-    """``value`` as a float array, refusing None, strings, bools and objects."""
-    try:
-        arr = np.asarray(value)
-    except (TypeError, ValueError) as exc:
-        raise error(f"{name} = {value!r:.80} is not an array of numbers") from exc
-    if arr.dtype.kind not in "fiu":
-        raise error(f"{name} = {value!r:.80} is not a number or an array of numbers")
-    return arr.astype(float)
 
 
 def _measurement(plant: Plant, meas: Any, B: int, m: int) -> tuple[np.ndarray, np.ndarray]:
@@ -381,7 +109,7 @@ def _finite_min(x: np.ndarray) -> float:
 
 def tune(
     plant: Plant,
-    controller: _ESBase,
+    controller: Any,
     steps: int,
     *,
     record_exact: bool = True,
@@ -528,6 +256,7 @@ def tune(
     for s in plant.signal_info:
         units[SIGNAL_PREFIX + s.name] = s.unit
     filt = getattr(controller, "safety_filter", None)
+    scaling = getattr(controller, "scaling", None)
     meta = {
         "cbf_tune_version": __version__,
         "versions": versions(),
@@ -538,7 +267,8 @@ def tune(
         "plant_description": plant.describe(),
         "plant_version": type(plant).version,
         "es_params": controller.params.to_dict(),
-        "controller": type(controller).__name__,
+        "controller": type(getattr(controller, "inner", controller)).__name__,
+        "scaling": None if scaling is None else scaling.to_dict(),
         "filter": None if filt is None else filt.describe(),
         "steps_completed": done,
     }
@@ -546,7 +276,7 @@ def tune(
         meta["traceback"] = trace
     if signum is not None:
         meta["signal"] = signal_name(signum)
-    cfg = {"plant": plant.name, "algo": type(controller).__name__}
+    cfg = {"plant": plant.name, "algo": meta["controller"]}
     if config is not None:
         cfg = dict(config)
     if error is not None and done >= 1 and config is not None:
@@ -574,7 +304,7 @@ def run(
     config: RunConfig | Mapping[str, Any],
     *,
     progress: bool | None = None,
-    built: tuple[Plant, _ESBase, int] | None = None,
+    built: tuple[Plant, Any, int] | None = None,
 ) -> RunResult:
     """Build everything from ``config`` and :func:`tune`; the result is replayable.
 

@@ -156,9 +156,9 @@ def _check_path(what: str, path: str) -> None:
             f"{', '.join(DICT_FIELDS)} (e.g. 'params.c')"
         )
     if head == "params" and sub:
-        from ..core.params import ESParams
+        from ..core.fast_es import NewtonParams  # every ES parameter (the cell checks algo)
 
-        reject_unknown("ES parameter", [sub], ESParams.field_names(), error=ConfigError)
+        reject_unknown("ES parameter", [sub], NewtonParams.field_names(), error=ConfigError)
 
 
 def _apply(base: dict[str, Any], path: str, value: Any) -> None:
@@ -327,7 +327,7 @@ class Sweep:
                             opts = {"seed": cfg.seed, **cfg.plant_options}
                             plants[pkey] = make_plant(cfg.plant, **opts)
                     if validate:
-                        default_params(plants[pkey], **cfg.params)
+                        default_params(plants[pkey], algo=cfg.algo, **cfg.params)
                 except (CBFTuneError, TypeError) as exc:
                     raise ConfigError(f"cell {i} ({where or 'the base'}): {exc}") from exc
                 values = {a: _get(cfg, a) for a in axes if a != LABEL}

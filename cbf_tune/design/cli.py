@@ -1,0 +1,277 @@
+"""``cbf-tune design``: gains from a model, or from a probe of a machine without one.
+
+``cbf_tune.cli`` calls :func:`add_design_command`. Both ways print the margin table
+(:meth:`~cbf_tune.design.GainDesign.table`) and, with ``--out``, write an ``[es]`` and a
+``[scaling]`` table (:func:`design_file`) that ``cbf-tune run --config`` and ``cbf-tune
+tune --config`` read as they are. Nothing designed is applied to a machine: a probe ends
+rolled back, and only ``cbf-tune tune`` with the written file uses the gains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..validation import parse_pairs, reject_unknown
+
+__all__ = ["DESIGN_EPILOG", "add_design_command", "cmd_design", "design_file", "limits_from"]
+
+log = logging.getLogger(__name__)
+
+DESIGN_EPILOG = """examples:
+  cbf-tune design prad                          from the model at the plant's default start
+  cbf-tune design prad --start random --episodes 100 --spread 0.2 --seed 0 --out prad.toml
+  cbf-tune design steering --theta0=-0.1133,0.4966,0.2144 --goal -1.75 \\
+      --limit dip=0.5 --limit h_floor=-1.75 --limit omega_max=1.75 --limit J_noise=0.01 \\
+      --out steering-gains.toml       (the gains of cbf_tune/epics/examples/steering.toml)
+  cbf-tune run steering --config steering-gains.toml --theta0=-0.1133,0.4966,0.2144
+  cbf-tune design --config machine.toml --probe 500 --goal -1.75 --limit dip=0.5 \\
+      --out gains.toml                 a machine without a model: probe, design, roll back
+  cbf-tune tune --config machine.toml --config gains.toml      then tune with the gains
+
+from a model (PLANT): the margins of the rules (cbf_tune.design.rules) at the starts and
+along the averaged loop's path to IPOPT's constrained optimum, the fastest candidate kept
+(checked by the real controller on the noise-free model). --limit sets a stated margin
+(DesignLimits: euler, separation, speed, barrier_damping, dip, h_floor, J_noise, a_max,
+omega_dt, omega_max, min_gamma, ripple, settle, m_plus_factor, snr_h, hessian_ripple), in
+scaled units; --goal is the raw J the predicted steps count to.
+
+from a probe (--config machine.toml --probe N): the machine is dithered around its current
+setting with k = 0 in two stages (a small one sizes the second), inside the bounds, the
+step limits and the h floor, with the tuner's checks, holds, stop and rollback and its own
+journals (--journal X.jsonl: X-1.jsonl, X-2.jsonl); ∇J, ∇h, the Hessian (second-harmonic
+demodulation) and the noise are estimated, the same rules run on the local quadratic
+model, and the machine is rolled back. Defaults for a probe: h_floor = the config's floor
++ 4σ_h (measured), omega_max = the config's fastest ω.
+
+gains are in scaled units θ = ref + scale·u (default: half each bound range; the machine's
+[scaling] and scale keys, or --scale). Units: every --limit in scaled units of J and h
+(J_scale = h_scale = 1 unless --J-scale/--h-scale).
+exit status: 0 designed (and written), every margin holds; 1 written but a margin fails
+(the table says which), or the probe stopped (rolled back); 2 bad input (nothing run or
+written)."""
+
+
+def limits_from(pairs: list[str] | None, **defaults: Any) -> Any:
+    """:class:`~cbf_tune.design.rules.DesignLimits` from ``--limit KEY=VALUE`` over ``defaults``."""
+    import dataclasses
+
+    from .rules import DesignLimits
+
+    given = parse_pairs(pairs, "--limit")
+    names = [f.name for f in dataclasses.fields(DesignLimits)]
+    reject_unknown("design limit (--limit)", given, names, error=ConfigError)
+    return DesignLimits(**{**defaults, **given})
+
+
+def design_file(design: Any, header: list[str]) -> str:
+    """A gain file: comments (how it was made, the margin table), ``[es]``, ``[scaling]``."""
+    from .._version import __version__
+
+    stamp = datetime.now(UTC).isoformat(timespec="seconds")
+    lines = [*header, f"# cbf_tune {__version__}, {stamp}; the margin table:"]
+    lines += ["#   " + row for row in design.table().splitlines()]
+    return "\n".join(lines) + "\n\n" + design.to_toml()
+
+
+def _check_out(out: str | None, overwrite: bool) -> Path | None:
+    if out is None:
+        return None
+    path = Path(out)
+    if path.is_dir():
+        raise ConfigError(f"--out {path} is a directory; give a file name such as gains.toml")
+    if path.exists() and not overwrite:
+        raise ConfigError(f"--out {path} exists; choose another name or pass --overwrite")
+    if not path.parent.exists():
+        raise ConfigError(f"the folder of --out {path} does not exist")
+    return path
+
+
+def _command(args: argparse.Namespace) -> str:
+    """The command line that reproduces this design (for the file's header)."""
+    parts = ["cbf-tune", "design"]
+    if args.plant:
+        parts.append(args.plant)
+    for c in args.config or []:
+        parts += ["--config", c]
+    flags = (("probe", "--probe"), ("algo", "--algo"), ("start", "--start"),
+             ("episodes", "--episodes"), ("spread", "--spread"), ("seed", "--seed"),
+             ("goal", "--goal"), ("horizon", "--horizon"), ("J_scale", "--J-scale"),
+             ("h_scale", "--h-scale"))  # fmt: skip
+    for key, flag in flags:
+        v = getattr(args, key, None)
+        if v is not None:
+            parts += [flag, str(v)]
+    for key, flag in (("theta0", "--theta0"), ("scale", "--scale")):
+        v = getattr(args, key, None)
+        if v is not None:
+            parts.append(f"{flag}=" + ",".join(f"{x:g}" for x in v))
+    for flag, items in (("--option", args.option), ("--limit", args.limit)):
+        for item in items or []:
+            parts += [flag, item]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def _model_design(args: argparse.Namespace) -> Any:
+    from ..core.scaling import Scaling
+    from ..plant_api.registry import make_plant
+    from ..runs.build import starts
+    from ..runs.config import RunConfig
+    from .designer import design_from_model
+
+    if args.journal or args.probe_amplitude is not None:
+        raise ConfigError("--journal and --probe-amplitude are for a probe (--config --probe N)")
+    rc = RunConfig(
+        plant=args.plant, plant_options=parse_pairs(args.option, "--option"),
+        start=args.start or "default", spread=0.2 if args.spread is None else args.spread,
+        episodes=args.episodes or 1, seed=0 if args.seed is None else args.seed,
+        theta0=args.theta0,
+    )  # fmt: skip
+    plant = make_plant(rc.plant, **{"seed": rc.seed, **rc.plant_options})
+    th0 = np.atleast_2d(starts(plant, rc))
+    sc = Scaling.for_plant(
+        plant, scale=args.scale, J_scale=args.J_scale or 1.0, h_scale=args.h_scale or 1.0
+    )
+    newton_h0 = "per-start" if th0.shape[0] == 1 else "mean"  # one hessian0 in the file
+    design = design_from_model(
+        plant, th0, algo=args.algo, scaling=sc, limits=limits_from(args.limit),
+        horizon=args.horizon, J_goal=args.goal, newton_hessian0=newton_h0,
+    )  # fmt: skip
+    print(design.table())
+    head = [
+        "# Safe ES gains designed from the model of plant "
+        f"{plant.name!r} ({th0.shape[0]} start(s)) by:",
+        f"#   {_command(args)}",
+        f"# use: cbf-tune run {plant.name} --config THIS_FILE (same start(s))",
+    ]
+    return design, head
+
+
+def _probe_design(args: argparse.Namespace) -> Any:
+    from ..epics.config import load_config
+    from ..epics.probe import probe_machine
+    from ..signals import SignalGuard
+    from .probe import design_from_probe
+
+    if args.plant:
+        raise ConfigError("give either PLANT (a model) or --config with --probe (a machine)")
+    for flag, v in (("--start", args.start), ("--theta0", args.theta0),
+                    ("--episodes", args.episodes), ("--option", args.option),
+                    ("--scale", args.scale)):  # fmt: skip
+        if v is not None:
+            raise ConfigError(f"{flag} is for a model design; a probe starts where the machine is")
+    cfg = load_config(args.config)
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    journal = Path(args.journal) if args.journal else Path("runs") / f"probe-{stamp}.jsonl"
+    journal.parent.mkdir(parents=True, exist_ok=True)
+    limits_from(args.limit)  # a bad --limit is refused before the machine is touched
+    print(f"probing {', '.join(cfg.knob_names)} for {args.probe} steps of {cfg.es.dt:g} s "
+          f"with k = 0; journals {journal.stem}-1/-2; the machine is rolled back after "
+          f"each stage", flush=True)  # fmt: skip
+    with SignalGuard(once=False):
+        pr = probe_machine(
+            cfg, args.probe, journal, first_amplitude=args.probe_amplitude, overwrite=args.overwrite
+        )
+    est = pr.estimate
+    print(est.summary())
+    sc = cfg.scaling
+    hs = 1.0 if sc is None else float(np.min(sc.h_scale))
+    defaults = {
+        "h_floor": (cfg.h_floor + 4.0 * float(np.max(est.noise_h))) / hs,
+        "omega_max": float(max(cfg.es.omegas)),
+    }
+    from ..core.scaling import Scaling
+
+    design = design_from_probe(
+        est, lower=cfg.lower, upper=cfg.upper, algo=args.algo,
+        scaling=sc or Scaling.from_bounds(cfg.lower, cfg.upper),
+        limits=limits_from(args.limit, **defaults),
+        horizon=args.horizon or 1000, J_goal=args.goal, names=cfg.knob_names,
+    )  # fmt: skip
+    print(design.table())
+    head = [
+        f"# Safe ES gains designed from a probe of {cfg.source} by:",
+        f"#   {_command(args)}",
+        f"# probe: {args.probe} steps at θ₀ = {np.round(est.theta, 6).tolist()}, "
+        f"a = {np.round(pr.amplitudes[1], 6).tolist()} [PV units], ω = "
+        f"{np.round(pr.omegas, 4).tolist()} rad/s; lowest measured h {pr.h_min:.4g}; "
+        f"journals {pr.journals[0]}, {pr.journals[1]}; the machine was rolled back",
+        f"# use: cbf-tune tune --config {cfg.source.split(' + ')[0]} --config THIS_FILE",
+    ]
+    return design, head
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    """``cbf-tune design``: print the margin table, write the gain file (module docstring)."""
+    from ..cli.main import write_text_atomic
+
+    out = _check_out(args.out, args.overwrite)
+    if args.probe is not None:
+        if not args.config:
+            raise ConfigError("--probe N needs --config machine.toml (the machine to probe)")
+        design, head = _probe_design(args)
+    else:
+        if not args.plant:
+            raise ConfigError(
+                "name a plant (cbf-tune design steering: from its model), or probe a machine "
+                "(cbf-tune design --config machine.toml --probe 500)"
+            )
+        if args.config:
+            raise ConfigError("--config is for a probe: add --probe N (or drop --config)")
+        design, head = _model_design(args)
+    if out is not None:
+        write_text_atomic(out, design_file(design, head))
+        print(f"wrote {out}: [es] algo = {design.algo!r} and [scaling]; nothing was applied")
+    failed = [m.name for m in design.margins if not m.ok]
+    if failed:
+        print(f"cbf-tune design: margins that FAIL: {'; '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_design_command(sub: Any, formatter_class: type[argparse.HelpFormatter]) -> None:
+    """Add ``cbf-tune design`` to the ``cbf-tune`` subcommands."""
+    from ..cli.main import float_list as floats
+
+    sp = sub.add_parser(
+        "design",
+        help="design Safe ES gains (margin table, [es] TOML) from a model or a machine probe",
+        description="Recommend Safe ES gains (a, k, ω, ω_f, c, M⁺, warm-up) that meet stated "
+        "margins, from a plant's model or from a probe (k = 0) of a machine without one; "
+        "print each margin (value, limit, pass/fail, which binds) and write an [es] table.",
+        formatter_class=formatter_class,
+        epilog=DESIGN_EPILOG,
+    )
+    sp.add_argument("plant", nargs="?", help="plant with a model (cbf-tune plants)")
+    sp.add_argument(
+        "--algo", choices=["safe", "compensated", "newton"], default="compensated",
+        help="controller the gains are for: the paper's Safe ES, Γ-compensated, Newton-based",
+    )  # fmt: skip
+    sp.add_argument("--start", choices=["default", "random"], help="model: the start(s)")
+    sp.add_argument("--theta0", type=floats, metavar="X,Y,...", help="model: an explicit start")
+    sp.add_argument("--episodes", type=int, help="model: number of random starts (default 1)")
+    sp.add_argument("--spread", type=float, help="model: spread of random starts (0.2)")
+    sp.add_argument("--seed", type=int, help="model: seed of the random starts (0)")
+    sp.add_argument("--option", action="append", metavar="KEY=VALUE", help="plant option")
+    sp.add_argument("--limit", action="append", metavar="KEY=VALUE", help="a stated margin")
+    sp.add_argument("--goal", type=float, help="raw J the predicted steps count to")
+    sp.add_argument("--horizon", type=int, help="prediction horizon [steps]")
+    sp.add_argument("--scale", type=floats, metavar="S1,S2,...", help="model: knob scales")
+    sp.add_argument("--J-scale", dest="J_scale", type=float, help="model: scale of J")
+    sp.add_argument("--h-scale", dest="h_scale", type=float, help="model: scale of h")
+    sp.add_argument("--config", action="append", help="probe: TOML machine config(s), merged")
+    sp.add_argument("--probe", type=int, metavar="N", help="probe the machine for N steps")
+    sp.add_argument("--probe-amplitude", dest="probe_amplitude", type=float,
+                    help="probe: stage-1 amplitude [scaled units] (a fifth of [es] a)")  # fmt: skip
+    sp.add_argument("--journal", help="probe: journal name X.jsonl (X-1, X-2 are written)")
+    sp.add_argument("--out", help="write the [es] and [scaling] tables to this TOML file")
+    sp.add_argument("--overwrite", action="store_true", help="replace --out (and journals)")
+    sp.set_defaults(func=cmd_design)
