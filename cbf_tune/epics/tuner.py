@@ -131,7 +131,8 @@ class MachineTuner:
         The run journal (``.jsonl``) to create.
     dry_run : bool
         Read everything, write nothing (the controller runs on readings of the
-        unchanged machine, so the loop, the checker and the readings are exercised).
+        unchanged machine, so the loop, the checker and the readings are exercised; each
+        proposal's step limit is checked against the previous proposal, as in a real run).
     rollback : bool, optional
         Restore the start setpoints when the run stops (default: the config's).
     controller : object, optional
@@ -333,6 +334,9 @@ class MachineTuner:
             written = None
             readback = self.machine.readbacks().tolist()
             action = "dry_run"
+            # the next step's limit is checked against what this one would have written
+            # (the proposals of a real run), not against the unchanged machine
+            self._last_setpoint = theta.copy()
         else:
             # set first: an interrupt during the puts must still lead to the rollback
             self._wrote = True
