@@ -20,15 +20,16 @@ Choices for speed, documented here once:
 * The IOC scans every 10 ms and publishes 5-sample averages of the plant's noisy currents
   (``--option n_average=5``); the tuner averages 2 of them per step, so each J and h is a
   10-sample average, as in the paper.
-* The run (:func:`cbf_tune.epics.testing.steering_config`): the ES with dt = 0.0359 s and
-  every rate ×10, exactly the discrete loop of the paper's dt = 0.359 s ten times faster.
-* Gains and start (the recovery test): the paper's a = 0.1, k = 0.03 are unstable on this
-  surrogate (``plants/steering.py``, "Known limit"), and a detune along y (the plant's
-  u = 0, the 1.5 mm orbit error) needs thousands of steps. The test uses a = 0.01,
-  k = 0.002, max_step = 0.01, and starts from the operators' optimum detuned in angle:
-  the setting that puts the beam at y = 0.8 mm, y' = −1.5 mrad at the DTL entrance
-  (I_b ≈ −1.06 mA, I_c ≈ −0.46 mA) instead of y* = 0.637 mm, y' = 0 (I_b = −1.80 mA,
-  I_c = −0.50 mA).
+* The run (:func:`cbf_tune.epics.testing.steering_config`): the gains of the shipped
+  example config (``cbf_tune/epics/examples/steering.toml``, designed by ``cbf-tune design
+  steering``) with dt = 0.0359 s and every rate ×10, exactly the example's discrete loop
+  of dt = 0.359 s ten times faster; max_step = 0.01 (it does not bind: in-process runs of
+  the recovery with 0.01, 0.02 and 0.05 gave the same numbers).
+* Start (the recovery test): the operators' optimum detuned in angle: the setting that
+  puts the beam at y = 0.8 mm, y' = −1.5 mrad at the DTL entrance (I_b ≈ −1.06 mA,
+  I_c ≈ −0.46 mA) instead of y* = 0.637 mm, y' = 0 (I_b = −1.80 mA, I_c = −0.50 mA).
+  ``test_epics_example.py`` runs the example config itself, unchanged (real time), from
+  the steering study's unsafe detuned start its gains were designed for (:data:`UNSAFE`).
 """
 
 from __future__ import annotations
@@ -58,6 +59,9 @@ KNOBS = STEERING_KNOBS
 I_B, I_C = "TDCM001102", "TDBA001101"
 #: The detuned start: the beam at y = 0.8 mm, y' = −1.5 mrad (module docstring).
 START = SteeringPlant(noise=False).min_norm_setting(0.8, -1.5)
+#: The steering study's unsafe detuned start (I_b = −1.33 mA, I_c = −0.63 mA), to 4 digits as
+#: the example config's design command writes it.
+UNSAFE = np.array([-0.1133, 0.4966, 0.2144])
 MAX_STEP = 0.01
 #: Seconds a test waits for a condition that takes milliseconds on an idle machine (a
 #: journal line, a few IOC scans, a process ending after a signal): far more than any
@@ -83,12 +87,21 @@ class TestIOC(SoftIOC):
 
     __test__ = False  # not a test class
 
-    def __init__(self, tmp: Path, *, seed: int, prefix: str = "") -> None:
+    def __init__(
+        self,
+        tmp: Path,
+        *,
+        seed: int,
+        prefix: str = "",
+        start: np.ndarray = START,
+        n_average: int = 5,
+    ) -> None:
         self.write_log = tmp / f"ioc-{prefix.strip(':') or 'main'}-writes.jsonl"
+        self.start = np.asarray(start, dtype=float)
         args = [
-            "--scan", "0.01", "--option", "n_average=5", "--seed", str(seed),
+            "--scan", "0.01", "--option", f"n_average={n_average}", "--seed", str(seed),
             "--write-log", str(self.write_log),
-            *[a for k, v in zip(KNOBS, START) for a in ("--set", f"{k}={float(v)!r}")],
+            *[a for k, v in zip(KNOBS, self.start) for a in ("--set", f"{k}={float(v)!r}")],
         ]  # fmt: skip
         super().__init__("steering", args=args, prefix=prefix, log=tmp / "ioc.log")
         self.mark = 0
@@ -105,11 +118,12 @@ class TestIOC(SoftIOC):
         return [json.loads(line) for line in self.write_log.read_text().splitlines() if line]
 
     def reset(self) -> int:
-        """Setpoints back to START, fault none; return the write-log mark after it."""
+        """Setpoints back to the start, fault none; return the write-log mark after it."""
         self.put("RESET", 1)
         wait_until(
             lambda: (
-                np.array_equal(self.setpoints(), START) and np.array_equal(self.readbacks(), START)
+                np.array_equal(self.setpoints(), self.start)
+                and np.array_equal(self.readbacks(), self.start)
             ),
             "RESET to restore the start values",
         )

@@ -148,7 +148,7 @@ def test_bad_configs_are_rejected_before_anything_is_written(fresh, tmp_path, sp
 @epics
 def test_a_start_within_the_dither_of_a_bound_is_refused_before_writing(fresh, tmp_path):
     d = config_dict()
-    d["parameter"][1]["upper"] = float(START[1]) + 0.005  # a = 0.01 does not fit above
+    d["parameter"][1]["upper"] = float(START[1]) + 0.005  # a = 0.0136 does not fit above
     with pytest.raises(MachineSafetyError, match="dither amplitude"):
         MachineTuner(parse_config(d), tmp_path / "edge.jsonl").start()
     assert fresh.writes_since(fresh.mark) == []
@@ -165,7 +165,7 @@ def test_after_kill_9_restore_ramps_back_to_the_start_from_the_journal(fresh, tm
     proc.kill()
     proc.wait(timeout=60)
     left = fresh.setpoints()
-    assert np.abs(left - START).max() > 1e-4  # the dither moved them (a = 0.01)
+    assert np.abs(left - START).max() > 1e-4  # the dither moved them (a = 0.0136)
     # the summary of the killed run says what to do
     killed = summarize(load_record(journal), journal=journal)
     assert f"cbf-tune restore --journal {journal}" in killed

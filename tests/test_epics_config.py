@@ -12,19 +12,20 @@ from cbf_tune.epics import Expression, load_config, parse_config
 from cbf_tune.errors import ConfigError
 
 
-def test_the_example_config_has_the_papers_channels_and_parameters():
+def test_the_example_config_has_the_papers_channels_and_designed_gains():
     cfg = load_config(EXAMPLE)
     assert cfg.knob_names == list(KNOBS)
     assert [m.pv for m in cfg.measurements] == [I_B, I_C]
     assert [m.safety for m in cfg.measurements] == [False, True]  # I_c is in h
+    # the gains cbf-tune design steering gave (test_design_cli.py re-derives them)
     es = cfg.es
-    assert (es.dt, es.a, es.k, es.omega_f, es.omegas, es.c) == (
-        0.359,
-        0.1,
-        0.03,
-        1.0,
-        (1.0, 1.375, 1.75),
-        1.0,
+    assert cfg.algo == "compensated" and cfg.scaling.is_identity
+    assert es.dt == 0.359 and es.omegas[-1] == 1.75 and es.warmup_steps == 22
+    assert (round(es.a, 4), round(es.k, 5), round(es.omega_f, 3), round(es.c)) == (
+        0.0136,
+        0.00145,
+        0.389,
+        173,
     )
     assert cfg.J({"I_b": -1.8, "I_c": -0.5}) == -1.8
     assert cfg.h[0]({"I_b": -1.8, "I_c": -0.4}) == pytest.approx(1.0, rel=1e-12)

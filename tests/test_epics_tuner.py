@@ -59,13 +59,14 @@ def started(fresh, tmp_path):
 # ------------------------------------------------------------ the recovery
 @epics
 def test_safe_es_recovers_the_detuned_steering_plant_through_ca(fresh, tmp_path):
-    """The detuned start of ``epics_support`` recovers in 300 steps through CA.
+    """The detuned start of ``epics_support`` recovers in 300 steps through CA, with the
+    example config's designed gains (ten times faster, ``steering_config``).
 
-    Measured when this test was written: in-process simulations of this exact loop over 6
-    noise seeds ended (mean of the last 20 steps of 300) at I_b ∈ [−1.804, −1.773] mA,
-    I_c ∈ [−0.527, −0.490] mA, with the lowest 10-sample I_c at −0.578 mA; 8 runs through
-    CA against this IOC gave I_b ∈ [−1.799, −1.771] mA, I_c ∈ [−0.518, −0.481] mA, lowest
-    I_c −0.556 mA.
+    Measured when these gains were shipped: in-process simulations of this exact loop
+    (``cbf_tune.epics.setup.build_controller`` on the plant with its 10-sample average, 26
+    noise seeds) ended (mean of the last 20 steps of 300) at I_b ∈ [−1.780, −1.752] mA,
+    I_c ∈ [−0.507, −0.500] mA, with the lowest 10-sample I_c at −0.554 mA; the 10-step mean
+    of I_b first reached −1.75 mA at steps 113–186.
     """
     cfg = parse_config(config_dict())
     journal = tmp_path / "recover.jsonl"
@@ -74,18 +75,21 @@ def test_safe_es_recovers_the_detuned_steering_plant_through_ca(fresh, tmp_path)
         res = tuner.run(steps=300)
     assert res.stop_reason == "steps", res.meta.get("error")
     assert res.n_steps == 300
+    assert res.meta["controller"] == "CompensatedSafeES" and res.meta["scaling"] is not None
     Ib, Ic = res.signals["I_b"][:, 0], res.signals["I_c"][:, 0]
-    # start: the detune costs ~40 % of the beam (−1.06 mA against −1.80 at the optimum)
-    assert Ib[:10].mean() > -1.15, Ib[:10]
+    # start: the detune costs ~40 % of the beam (−1.06 mA against −1.80 at the optimum);
+    # over the warm-up (22 steps, θ̂ at the start) the dither swings I_b by ±0.3 mA and its
+    # mean was −1.083 … −1.091 mA in simulations
+    assert Ib[:22].mean() > -1.15, Ib[:22]
     assert I_b0 > -1.2
-    # end, mean of the last 20 steps: simulations of this loop gave [−1.804, −1.773] mA and
-    # [−0.527, −0.490] mA over 6 seeds; the bounds leave ≥ 0.03 mA (8 σ of the 20-step
+    # end, mean of the last 20 steps: simulations of this loop gave [−1.780, −1.752] mA and
+    # [−0.507, −0.500] mA over 26 seeds; the bounds leave ≥ 0.02 mA (6 σ of the 20-step
     # mean's noise, 0.0035 mA) beyond the worst of them
-    assert Ib[-20:].mean() < -1.74, Ib[-20:]
-    assert -0.56 < Ic[-20:].mean() < -0.45, Ic[-20:]
-    # practical safety: the lowest 10-sample I_c in simulations was −0.578 mA; 0.04 mA more
-    # is 6 σ of one 10-sample I_c (0.0063 mA)
-    assert Ic.min() > -0.62, Ic.min()
+    assert Ib[-20:].mean() < -1.73, Ib[-20:]
+    assert -0.53 < Ic[-20:].mean() < -0.47, Ic[-20:]
+    # practical safety: the lowest 10-sample I_c in simulations was −0.554 mA; 0.046 mA more
+    # is 7 σ of one 10-sample I_c (0.0063 mA)
+    assert Ic.min() > -0.60, Ic.min()
     # the run record has every schema variable, every reading with severity and timestamp
     assert res.theta.shape == (300, 1, 3) and res.G_h.shape == (300, 1, 1, 3)
     assert np.isfinite(res.theta_hat).all() and np.isfinite(res.h).all()
@@ -111,7 +115,7 @@ def test_rollback_restores_the_start_setpoints_or_is_skipped_when_asked(fresh, t
         for _ in range(60):
             tuner.step()
         moved = fresh.setpoints()
-        assert np.abs(moved - START).max() > 1e-4  # the dither moved them (a = 0.01)
+        assert np.abs(moved - START).max() > 1e-4  # the dither moved them (a = 0.0136)
         rep = tuner.rollback()
     assert rep.ok and rep.increments >= 1
     np.testing.assert_array_equal(fresh.setpoints(), START)

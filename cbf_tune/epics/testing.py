@@ -27,7 +27,16 @@ from typing import IO, Any
 from ..errors import EPICSError
 from .ioc import MACHINE_SIGNALS, READBACK_SUFFIX
 
-__all__ = ["STEERING_KNOBS", "SoftIOC", "ca_env", "free_port", "steering_config"]
+__all__ = [
+    "EXAMPLE_CONFIG",
+    "STEERING_KNOBS",
+    "TIME_FACTOR",
+    "SoftIOC",
+    "ca_env",
+    "example_gains",
+    "free_port",
+    "steering_config",
+]
 
 #: The steering IOC's setpoint PVs (``cbf-tune ioc steering``), in the order of θ.
 STEERING_KNOBS = ("TBSM402P01", "TBSM502P01", "TBSM602P01")
@@ -186,6 +195,32 @@ class SoftIOC:
         self.stop()
 
 
+#: The shipped example config (the paper's channels, designed gains).
+EXAMPLE_CONFIG = Path(__file__).parent / "examples" / "steering.toml"
+
+#: Time factor of the tests' loop: every rate × 10 and dt / 10 (module docstring of
+#: :func:`steering_config`).
+TIME_FACTOR = 10.0
+
+
+def example_gains(time_factor: float = TIME_FACTOR) -> tuple[dict, dict]:
+    """The ``[es]`` and ``[scaling]`` tables of the example config, ``time_factor`` × faster.
+
+    dt → dt/f, ω_f → f·ω_f, ω → f·ω; a, k, c, M⁺ and the warm-up unchanged. The explicit
+    Euler loop depends on dt only through ω·dt, ω_f·dt and k·ω_f·dt (and the filter's
+    c·k·ω_f·dt), so this is exactly the example's discrete loop, f times faster.
+    """
+    import tomllib
+
+    with open(EXAMPLE_CONFIG, "rb") as f:
+        raw = tomllib.load(f)
+    es = dict(raw["es"])
+    es["dt"] = es["dt"] / time_factor
+    es["omega_f"] = es["omega_f"] * time_factor
+    es["omegas"] = [w * time_factor for w in es["omegas"]]
+    return es, dict(raw["scaling"])
+
+
 def steering_config(prefix: str = "", *, max_step: float = 0.01, **machine: Any) -> dict:
     """A machine config (a mapping for :func:`~cbf_tune.epics.parse_config`) for the
     steering soft IOC, as the tests and ``comparisons/bench_epics.py`` run it.
@@ -195,11 +230,9 @@ def steering_config(prefix: str = "", *, max_step: float = 0.01, **machine: Any)
     2 s write and readback timeouts (a put answers in ms; 2 s covers a loaded host);
     ``machine`` overrides any of them. Parameters: the three steerers in [-1, 1], readback
     tolerance 1e-9 (a double PV reads back the double written; 1e-9 absorbs a float32
-    one). J = I_b, h = 10 (0.5 + I_c) [mA], h_floor -3. ES: dt = 0.0359 s with every
-    rate ×10 (ω = 10·(1, 1.375, 1.75) rad/s, ω_f = 10 rad/s): the Euler dynamics depend
-    only on ω·dt, ω_f·dt and k·ω_f·dt, so this is the discrete loop of the paper's
-    dt = 0.359 s ten times faster; a = 0.01, k = 0.002, stable on this surrogate (the
-    paper's a = 0.1, k = 0.03 are not: ``plants/steering.py``, "Known limit").
+    one). J = I_b, h = 10 (0.5 + I_c) [mA], h_floor -3. ES: the example config's designed
+    gains (:data:`EXAMPLE_CONFIG`, ``cbf-tune design steering``) ten times faster
+    (:func:`example_gains`: dt = 0.0359 s, every rate × 10), the same discrete loop.
     """
     m = {
         "prefix": prefix,
@@ -213,6 +246,7 @@ def steering_config(prefix: str = "", *, max_step: float = 0.01, **machine: Any)
         **machine,
     }
     signals = MACHINE_SIGNALS["steering"]
+    es, scaling = example_gains()
     return {
         "machine": m,
         "parameter": [
@@ -232,14 +266,6 @@ def steering_config(prefix: str = "", *, max_step: float = 0.01, **machine: Any)
             {"name": "I_c", "pv": signals["I_c"], "unit": "mA"},
         ],
         "objective": {"J": "I_b", "h": "10 * (0.5 + I_c)", "h_floor": -3.0, "J_unit": "mA"},
-        "es": {
-            "dt": 0.0359,
-            "a": 0.01,
-            "k": 0.002,
-            "omega_f": 10.0,
-            "omegas": [10.0, 13.75, 17.5],
-            "c": 1.0,
-            "m_plus": 1e4,
-            "warmup_steps": 35,
-        },
+        "es": es,
+        "scaling": scaling,
     }

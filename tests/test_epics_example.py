@@ -1,0 +1,53 @@
+"""The shipped example config, unchanged, recovers the steering plant through Channel Access
+(issue 11, "The machine path"): ``cbf_tune/epics/examples/steering.toml`` with its designed
+gains, at its own step period (dt = 0.359 s: this test takes about a minute of real time)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from epics_support import EXAMPLE, KNOBS, UNSAFE, TestIOC, epics
+
+from cbf_tune.epics import MachineTuner, load_config
+
+pytest.importorskip("caproto")
+
+
+@epics
+def test_the_example_config_recovers_the_unsafe_start_within_150_steps(tmp_path, seed):
+    """From the steering study's unsafe detuned start (the start the example's gains were
+    designed for), the example config as shipped reaches I_b ≤ −1.75 mA within 150 steps.
+
+    The IOC publishes single noisy samples (σ = 0.05 mA on I_b, 0.02 mA on I_c), so the
+    config's n_average = 10 readings per step are the paper's 10-point average. Measured
+    when the gains were shipped, in-process simulations of this loop (the tuner's
+    controller on the plant with its 10-sample average, 30 noise seeds): the 10-step mean of
+    I_b first reached −1.75 mA at step 38–39; the mean of the last 20 of 150 steps was at
+    worst −1.720 mA; the lowest measured h −1.674 (the config's floor is −2).
+    """
+    server = TestIOC(tmp_path, seed=seed, start=UNSAFE, n_average=1)
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            for k, v in server.env().items():
+                mp.setenv(k, v)
+            cfg = load_config(EXAMPLE)  # as shipped: no key is changed
+            assert cfg.algo == "compensated" and cfg.scaling is not None
+            with MachineTuner(cfg, tmp_path / "example.jsonl") as tuner:
+                res = tuner.run(steps=150)
+            assert res.stop_reason == "steps", res.meta.get("error")
+            Ib, Ic = res.signals["I_b"][:, 0], res.signals["I_c"][:, 0]
+            assert Ic[:5].mean() < -0.6  # the start is unsafe (I_c = −0.63 mA)
+            run_mean = np.convolve(Ib, np.ones(10) / 10, "valid")
+            hit = np.flatnonzero(run_mean <= -1.75)
+            # must show: recovered within 150 steps (simulations: step 38–39)
+            assert hit.size, run_mean.min()
+            assert hit[0] + 9 < 150
+            # and it stays recovered: the worst last-20 mean in simulations was −1.720 mA;
+            # −1.69 leaves 0.03 mA (8.5 σ of that mean's noise, 0.0035 mA)
+            assert Ib[-20:].mean() < -1.69, Ib[-20:]
+            assert Ic[-20:].mean() > -0.55, Ic[-20:]  # simulations: ≥ −0.513 mA
+            assert res.h.min() > cfg.h_floor
+            assert res.meta["rollback"] == "ok"
+            np.testing.assert_array_equal([server.get(k) for k in KNOBS], server.start)
+    finally:
+        server.stop()
