@@ -6,7 +6,7 @@ estimators have settled, by
 .. math::  \Delta\hat\theta_i = -\,dt\,k\,\omega_f\,\Gamma_i\,\partial_i J  \quad\text{per step},
 
 where Γᵢ = Re[1 − H(e^{jωᵢdt})] is the demodulation gain of the discrete estimator
-(:func:`cbf_tune.comparisons.studies.gradients.demod_gain`; pRad 0.19 to 0.64): G_J → Γ⊙∇J,
+(:func:`cbf_tune.core.demod.demod_gain`; pRad 0.19 to 0.64): G_J → Γ⊙∇J,
 not ∇J. This is the speed matched here ("the paper's descent speed" as its discretization
 realizes it; the ideal averaged law, Γ = 1, would be 1/mean(Γ) ≈ 2.3 times faster).
 
@@ -58,9 +58,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from cbf_tune.comparisons.studies.gradients import demod_gain
 
 from cbf_tune import ESParams
+from cbf_tune.core.demod import demod_gain
 
 __all__ = [
     "BOX_HALF",

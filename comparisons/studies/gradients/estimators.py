@@ -1,8 +1,9 @@
 r"""What the Safe ES estimator converges to, and the errors the gradients study measures.
 
 * :func:`demod_gain`: the demodulation gain Γ_i = Re[1 − H(e^{jω_i dt})] of the discrete
-  estimator; :func:`fundamental`: the common period of the dither; :func:`third_derivatives`:
-  the derivatives of the O(a²) bias term (derivation in
+  estimator (:func:`cbf_tune.core.demod.demod_gain`, re-exported here);
+  :func:`fundamental`: the common period of the dither; :func:`third_derivatives`: the
+  derivatives of the O(a²) bias term (derivation in
   :mod:`cbf_tune.comparisons.studies.gradients`).
 * :func:`frozen_estimate`: the estimator run at frozen θ̂ (k = 0) and averaged over whole
   dither periods.
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from cbf_tune import ESParams, SafeES
+from cbf_tune.core.demod import demod_gain
 from cbf_tune.plant_api import Plant
 
 __all__ = [
@@ -34,27 +36,6 @@ __all__ = [
     "rel_err",
     "third_derivatives",
 ]
-
-
-def demod_gain(omegas: Any, omega_f: float, dt: float) -> np.ndarray:
-    """Demodulation gain Γ_i = Re[1 − H(e^{jω_i dt})] of the discrete estimator.
-
-    η_{n+1} = η_n + dt·ω_f·(J_n − η_n) is the filter H(z) = dt·ω_f/(z − 1 + dt·ω_f); for
-    J_n = g·a·sin(ω_i t_n) the demodulated mean of (J_n − η_n)·(2/a)·sin(ω_i t_n) is
-    g·Re[1 − H(e^{jω_i dt})], and G's own filter passes the mean with gain 1.
-
-    Parameters
-    ----------
-    omegas : array_like
-        Dither frequencies [rad/s].
-    omega_f : float
-        Filter rate [rad/s].
-    dt : float
-        Step [s].
-    """
-    z = np.exp(1j * np.asarray(omegas, dtype=float) * dt)
-    H = dt * omega_f / (z - 1.0 + dt * omega_f)
-    return np.real(1.0 - H)
 
 
 def fundamental(omegas: Any) -> float:
