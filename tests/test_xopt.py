@@ -482,3 +482,42 @@ def test_readme_xopt_script_runs(tmp_path, monkeypatch):
     assert len(X.data) == 300
     assert X.data["I_b"].iloc[-1] < -1.75
     assert (tmp_path / "steering_xopt.yaml").exists()
+
+
+def test_designed_gains_run_compensated_safe_es_as_cbf_tune_run_does():
+    """The example config's ``[es]`` table (``cbf-tune design steering``, Γ-compensated,
+    scaling "bounds" = Xopt's normalized coordinates on the box [−1, 1]) given to the
+    generator as it is: the same θ̂ as ``cbf_tune.run`` with that table at every step (the
+    1e-12 of ``test_steering_matches_cbf_tune_run``, same reason), and a dump resumes it
+    bit for bit."""
+    import tomllib
+
+    from cbf_tune.epics.testing import EXAMPLE_CONFIG
+
+    table = tomllib.loads(EXAMPLE_CONFIG.read_text())
+    es = dict(table["es"])
+    algo = es.pop("algo")
+    u0 = detuned_start("unsafe")
+    ref = run(RunConfig.from_mapping({
+        "plant": "steering", "plant_options": {"noise": False}, "es": table["es"],
+        "scaling": table["scaling"], "theta0": u0.tolist(), "steps": 150, "seed": 0,
+        "record_exact": False,
+    }))  # fmt: skip
+    assert ref.meta["controller"] == "CompensatedSafeES"
+    X = steering_xopt(SteeringPlant(noise=False), algorithm=algo, params=es)
+    got = []
+    for _ in range(150):
+        X.step()
+        got.append(X.generator.theta_hat_normalized)
+    want = np.concatenate([ref.theta_hat[1:, 0], ref.theta_hat_final])
+    assert np.max(np.abs(np.array(got) - want)) <= 1e-12
+    # it recovers: the model at θ̂ has I_b ≤ −1.75 mA (the design's goal)
+    assert SteeringPlant(noise=False).exact(np.array(got[-1])).signals["I_b"] <= -1.75
+    # a dump of the compensated generator continues exactly
+    Y = steering_xopt(SteeringPlant(noise=False), algorithm=algo, params=es)
+    _run(Y, 40)
+    d = yaml.safe_load(Y.yaml())
+    assert d["generator"]["algorithm"] == "compensated"
+    d["evaluator"] = evaluator(SteeringPlant(noise=False))  # a closure: replaced (above)
+    Z = Xopt(**d)
+    np.testing.assert_array_equal(np.array(_run(Y, 20)), np.array(_run(Z, 20)))

@@ -1,11 +1,13 @@
 r"""``SafeESGenerator``: Safe ES as an Xopt ``SequentialGenerator`` (Xopt 3.x).
 
 Each ``Xopt.step()`` is one step of cbf_tune's :class:`~cbf_tune.SafeES` (or
-:class:`~cbf_tune.ClassicalES`): ``generate`` returns the point θ_i = θ̂_i + a⊙sin(ω t_i)
-of :meth:`~cbf_tune.SafeES.ask`, mapped from Xopt's normalized coordinates to the
-variables' units, and the evaluated row is passed to :meth:`~cbf_tune.SafeES.tell` as
-J and h (:mod:`cbf_tune.xopt.problem` gives every formula). The algorithm is not
-re-implemented here: the discretization is that of :mod:`cbf_tune.core.es`.
+:class:`~cbf_tune.ClassicalES`, or the Γ-compensated
+:class:`~cbf_tune.core.fast_es.CompensatedSafeES`): ``generate`` returns the point
+θ_i = θ̂_i + a⊙sin(ω t_i) of :meth:`~cbf_tune.SafeES.ask`, mapped from Xopt's normalized
+coordinates to the variables' units, and the evaluated row is passed to
+:meth:`~cbf_tune.SafeES.tell` as J and h (:mod:`cbf_tune.xopt.problem` gives every
+formula). The algorithm is not re-implemented here: the discretization is that of
+:mod:`cbf_tune.core.es` (and :mod:`cbf_tune.core.fast_es`).
 
 State. The controller's full state (step i, θ̂, G_J, η_J, G_h, η_h) is the field
 ``state``, refreshed after every step, so Xopt's YAML/JSON dump carries it and a loaded
@@ -35,7 +37,9 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 from xopt.errors import SeqGeneratorError
 from xopt.generators.sequential.sequential_generator import SequentialGenerator
 
+from ..core.controllers import make_controller
 from ..core.es import ClassicalES, ESState, SafeES, StepInfo
+from ..core.fast_es import CompensatedSafeES
 from ..core.params import ESParams
 from ..errors import BoundsError, CBFTuneError, ConfigError
 from ..filters import ClosedFormFilter, CvxpyFilter, QPFilter, make_filter
@@ -49,6 +53,8 @@ log = logging.getLogger(__name__)
 _Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 _NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 _Finite = Annotated[float, Field(allow_inf_nan=False)]
+#: The controllers the generator runs (``algorithm``).
+_Ctrl = SafeES | ClassicalES | CompensatedSafeES
 
 
 class CandidateMismatchError(CBFTuneError, ValueError, SeqGeneratorError):
@@ -156,7 +162,7 @@ class _Runtime:
     def __init__(self, problem: Problem, params: ESParams) -> None:
         self.problem = problem
         self.params = params
-        self.controller: SafeES | ClassicalES | None = None
+        self.controller: _Ctrl | None = None
         self.pending = False
 
 
@@ -175,10 +181,16 @@ class SafeESGenerator(SequentialGenerator):
     vocs : VOCS
         Continuous variables with finite bounds, one objective, GREATER_THAN /
         LESS_THAN / BOUNDS constraints (observables are recorded only).
-    algorithm : {"safe", "classical"}
-        Safe ES, or Classical ES (constraints ignored unless ``params.penalty`` > 0).
+    algorithm : {"safe", "classical", "compensated"}
+        Safe ES, Classical ES (constraints ignored unless ``params.penalty`` > 0), or
+        Γ-compensated Safe ES (:mod:`cbf_tune.core.controllers`). Newton-based Safe ES is
+        not offered here: its Hessian and Riccati state have no field in ``state``.
     params : SafeESParams or ESParams or dict
         ES parameters in normalized coordinates (default: the paper's steering set).
+        Xopt's normalized coordinates are the ``"bounds"`` scaling of
+        :class:`~cbf_tune.core.scaling.Scaling` (u = (x − mid)/(half range)), so the
+        ``[es]`` table of ``cbf-tune design`` (default scaling, J and h scales 1) is
+        given here as it is: ``algorithm = es.pop("algo"), params = es``.
     filter : {"auto", "closed-form", "qp", "cvxpy"}
         "auto": closed form for one row without bounds, else QP.
     solver : str, optional
@@ -209,8 +221,10 @@ class SafeESGenerator(SequentialGenerator):
     supports_single_objective: bool = True
     supports_constraints: bool = True
 
-    algorithm: Literal["safe", "classical"] = Field(
-        "safe", description="safe: Safe ES (CBF filter); classical: Classical ES"
+    algorithm: Literal["safe", "classical", "compensated"] = Field(
+        "safe",
+        description="safe: Safe ES (CBF filter); classical: Classical ES; compensated: "
+        "Γ-compensated Safe ES",
     )
     # plain defaults (not factories): Badger reads them through get_generator_defaults;
     # pydantic copies a mutable default for every instance
@@ -376,7 +390,7 @@ class SafeESGenerator(SequentialGenerator):
         n, m = problem.n, max(problem.m, 1)
         # Classical ES keeps no h estimates: its G_h, η_h are zeros with 1 row, or m rows
         # once a penalty has told it h
-        rows = {m} if self.algorithm == "safe" else {1, m}
+        rows = {1, m} if self.algorithm == "classical" else {m}
         ok = (
             len(st.theta_hat) == n
             and len(st.G_J) == n
@@ -391,24 +405,24 @@ class SafeESGenerator(SequentialGenerator):
                 f"it belongs to another problem. Drop it (state=None) to start afresh"
             )
 
-    def _make_controller(
-        self, problem: Problem, params: ESParams, st: ESStateModel
-    ) -> SafeES | ClassicalES:
-        theta = np.array(st.theta_hat, dtype=float)
-        if self.algorithm == "classical":
-            ctrl: SafeES | ClassicalES = ClassicalES(params, theta)
-        else:
-            ctrl = SafeES(
-                params,
-                theta,
-                safety_filter=self._make_filter(problem, params),
-                n_constraints=problem.m,
-            )
+    def _new_controller(self, problem: Problem, params: ESParams, theta: np.ndarray) -> _Ctrl:
+        """The controller of ``algorithm`` at θ̂ (normalized), as the runner builds it."""
+        safe = self.algorithm != "classical"
+        return make_controller(
+            self.algorithm,
+            params,
+            theta,
+            safety_filter=self._make_filter(problem, params) if safe else None,
+            n_constraints=problem.m if safe else None,
+        )
+
+    def _make_controller(self, problem: Problem, params: ESParams, st: ESStateModel) -> _Ctrl:
+        ctrl = self._new_controller(problem, params, np.array(st.theta_hat, dtype=float))
         ctrl.set_state(st.es_state())
         return ctrl
 
     # ---------------------------------------------------------------- state
-    def _store_state(self, ctrl: SafeES | ClassicalES) -> None:
+    def _store_state(self, ctrl: _Ctrl) -> None:
         # Written to __dict__ (not validated again: the values come from the controller).
         self.__dict__["state"] = ESStateModel.of(ctrl.get_state())
         self.__pydantic_fields_set__.add("state")
@@ -438,16 +452,7 @@ class SafeESGenerator(SequentialGenerator):
                 if not (lo <= x <= hi)
             ]
             raise BoundsError(f"the start ({where}) is outside the VOCS bounds: {'; '.join(bad)}")
-        theta0 = pr.to_normalized(x0)
-        if self.algorithm == "classical":
-            ctrl: SafeES | ClassicalES = ClassicalES(rt.params, theta0)
-        else:
-            ctrl = SafeES(
-                rt.params,
-                theta0,
-                safety_filter=self._make_filter(pr, rt.params),
-                n_constraints=pr.m,
-            )
+        ctrl = self._new_controller(pr, rt.params, pr.to_normalized(x0))
         rt.controller = ctrl
         self._store_state(ctrl)
         log.info("Safe ES starts at %s (%s)", dict(zip(pr.variables, x0.tolist())), where)
@@ -520,7 +525,7 @@ class SafeESGenerator(SequentialGenerator):
             )
         J, h = rt.problem.measurement(new_data.iloc[-1])
         ctrl = rt.controller
-        if isinstance(ctrl, SafeES):
+        if self.algorithm != "classical":
             info = ctrl.tell(J, h)
         else:  # Classical ES reads h only to form its penalty J − w·Σh
             info = ctrl.tell(J, h if rt.params.penalty > 0 else None)
@@ -540,7 +545,7 @@ class SafeESGenerator(SequentialGenerator):
 
     # ------------------------------------------------------------- read-outs
     @property
-    def controller(self) -> SafeES | ClassicalES | None:
+    def controller(self) -> _Ctrl | None:
         """The cbf_tune controller (normalized coordinates), None before the start."""
         return self._runtime().controller
 
