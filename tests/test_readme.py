@@ -103,3 +103,40 @@ def test_readme_bad_input_claims_use_the_real_exit_codes():
     from cbf_tune.core.params import MIN_FREQUENCY_SEPARATION
 
     assert MIN_FREQUENCY_SEPARATION == 0.01
+
+
+def test_readme_choosing_gains_commands_and_numbers(tmp_path, monkeypatch, capsys):
+    """Section "Choosing gains": its two model commands (taken from the README's first bash
+    block) run as written, and give the margins, gains and steps the text states."""
+    import numpy as np
+
+    text = _section("Choosing gains")
+    block = _stated(text, r"```bash\n(cbf-tune design steering [^\n]*)\n(cbf-tune run [^\n]*)\n```")
+    monkeypatch.chdir(tmp_path)
+    assert main(shlex.split(block[0])[1:]) == 0  # 0: every margin passes
+    printed = capsys.readouterr().out
+    rows = [r for r in printed.splitlines() if r.rstrip().endswith(("pass", "FAIL", "(binds)"))]
+    (n_pass,) = _stated(text, r"all (\d+)\s+pass")
+    assert len(rows) == int(n_pass) and not any("FAIL" in r for r in rows)
+    (binds,) = [r for r in rows if "(binds)" in r]
+    assert binds.startswith("separation ω_min/ω_n") and "≥ 3" in binds
+    (steps_check,) = _stated(text, r"noise-free model reaches I_b ≤ −1\.75 mA in (\d+) steps")
+    assert (
+        f"verified (the controller on the noise-free model): goal reached from 1/1 "
+        f"starts, median {steps_check} steps" in printed
+    )
+    import tomllib
+
+    es = tomllib.loads((tmp_path / "gains.toml").read_text())["es"]
+    algo, a, k = _stated(text, r"algo `(\w+)`, a = ([\d.]+), k = ([\d.]+) in scaled")
+    assert es["algo"] == algo and _as_stated(es["a"], a) and _as_stated(es["k"], k)
+    assert main([*shlex.split(block[1])[1:], "--quiet"]) == 0
+    rec = load_record(tmp_path / "runs" / "designed" / "record.nc")
+    assert rec.config["plant_options"] == {}  # the plant's noise is on by default
+    first, Ib, Ic = _stated(
+        text, r"≤ −1\.75 mA from step (\d+) and ends at I_b = (−[\d.]+) mA,\s+I_c = (−[\d.]+) mA"
+    )
+    Ib_hat = rec.J_exact[:, 0]  # the model's I_b at θ̂ (J = I_b)
+    Ic_hat = rec.h_exact[:, 0, 0] / 10.0 - 0.5  # h = 10 (0.5 + I_c)
+    assert int(np.flatnonzero(Ib_hat <= -1.75)[0]) == int(first)
+    assert _as_stated(Ib_hat[-1], Ib) and _as_stated(Ic_hat[-1], Ic)
