@@ -32,8 +32,10 @@ pytest.importorskip("caproto")
 def test_a_probe_designs_gains_rolls_back_and_its_file_tunes(fresh, tmp_path, capsys):
     machine = write_toml(config_dict(), tmp_path / "machine.toml")
     gains, journal = tmp_path / "gains.toml", tmp_path / "probe.jsonl"
+    # dip = 0.5: h may dip 0.5 (I_c 0.05 mA) below the barrier, as in the example config's
+    # design; the designed a is then large enough that the machine's max_step (0.01) binds
     argv = ["design", "--config", str(machine), "--probe", "300", "--goal", "-1.75",
-            "--journal", str(journal), "--out", str(gains)]  # fmt: skip
+            "--limit", "dip=0.5", "--journal", str(journal), "--out", str(gains)]  # fmt: skip
     code = main(argv)
     out = capsys.readouterr().out
     assert code in (0, 1), out  # 1: written, but a margin fails (printed)
@@ -53,8 +55,10 @@ def test_a_probe_designs_gains_rolls_back_and_its_file_tunes(fresh, tmp_path, ca
     table = tomllib.loads(gains.read_text())
     assert table["es"]["algo"] == "compensated" and set(table["scaling"]) >= {"scale", "ref"}
     # ... that the tuner reads as a second --config, on top of the machine config
-    cfg = load_config([machine, gains])
+    cfg = load_config([machine, gains])  # checks that the dither fits the step limits
     assert cfg.algo == "compensated"
+    # the dither takes at most half of each step limit (design.cli.machine_a_max)
+    assert (cfg.dither_step() <= 0.5 * cfg.max_step * (1 + 1e-12)).all()
     assert cfg.es.a == pytest.approx(table["es"]["a"], rel=0, abs=0)
     assert cfg.knob_names == list(KNOBS)
     fresh.mark = fresh.reset()

@@ -10,6 +10,7 @@ rolled back, and only ``cbf-tune tune`` with the written file uses the gains.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import shlex
 import sys
@@ -22,7 +23,14 @@ import numpy as np
 from ..errors import ConfigError
 from ..validation import parse_pairs, reject_unknown
 
-__all__ = ["DESIGN_EPILOG", "add_design_command", "cmd_design", "design_file", "limits_from"]
+__all__ = [
+    "DESIGN_EPILOG",
+    "add_design_command",
+    "cmd_design",
+    "design_file",
+    "limits_from",
+    "machine_a_max",
+]
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +58,9 @@ step limits and the h floor, with the tuner's checks, holds, stop and rollback a
 journals (--journal X.jsonl: X-1.jsonl, X-2.jsonl); ∇J, ∇h, the Hessian (second-harmonic
 demodulation) and the noise are estimated, the same rules run on the local quadratic
 model, and the machine is rolled back. Defaults for a probe: h_floor = the config's floor
-+ 4σ_h (measured), omega_max = the config's fastest ω.
++ 4σ_h (measured), omega_max = the config's fastest ω, a_max = the largest a whose dither
+takes at most half of each knob's max_step and of its room to the bounds (so tune accepts
+the file).
 
 gains are in scaled units θ = ref + scale·u (default: half each bound range; the machine's
 [scaling] and scale keys, or --scale). Units: every --limit in scaled units of J and h
@@ -62,14 +72,36 @@ written)."""
 
 def limits_from(pairs: list[str] | None, **defaults: Any) -> Any:
     """:class:`~cbf_tune.design.rules.DesignLimits` from ``--limit KEY=VALUE`` over ``defaults``."""
-    import dataclasses
-
     from .rules import DesignLimits
 
     given = parse_pairs(pairs, "--limit")
     names = [f.name for f in dataclasses.fields(DesignLimits)]
     reject_unknown("design limit (--limit)", given, names, error=ConfigError)
     return DesignLimits(**{**defaults, **given})
+
+
+#: Share of a machine's step limit (and of the room to its bounds) the designed dither may
+#: take; the rest is left for θ̂ to move.
+DITHER_SHARE = 0.5
+
+
+def machine_a_max(cfg: Any, theta0: np.ndarray, scaling: Any, limits: Any) -> float:
+    """The largest designed a [scaled units] whose dither fits the machine with room to spare.
+
+    At the fastest frequency the design may choose, ω_top = min(omega_dt/dt, omega_max), the
+    dither changes a setpoint by up to 2a·s_i·sin(ω_top·dt/2) per step: that must stay within
+    :data:`DITHER_SHARE` of each knob's ``max_step``, and a·s_i within that share of the room
+    from θ₀ to the nearer bound. Without this cap, ``cbf-tune tune`` would refuse the file
+    (the dither alone would leave θ̂ no step to move).
+    """
+    dt = float(cfg.es.dt)
+    w_top = limits.omega_dt / dt
+    if limits.omega_max is not None:
+        w_top = min(w_top, float(limits.omega_max))
+    s = np.asarray(scaling.s, dtype=float)
+    per_step = 2.0 * s * abs(np.sin(w_top * dt / 2.0))
+    room = np.minimum(theta0 - cfg.lower, cfg.upper - theta0) / s
+    return float(DITHER_SHARE * min(np.min(cfg.max_step / per_step), np.min(room)))
 
 
 def design_file(design: Any, header: list[str]) -> str:
@@ -190,10 +222,18 @@ def _probe_design(args: argparse.Namespace) -> Any:
     }
     from ..core.scaling import Scaling
 
+    sc = sc or Scaling.from_bounds(cfg.lower, cfg.upper)
+    limits = limits_from(args.limit, **defaults)
+    if "a_max" not in parse_pairs(args.limit, "--limit"):
+        fit = machine_a_max(cfg, est.theta, sc, limits)
+        if not fit > 0:
+            raise ConfigError(
+                f"no dither fits at θ₀ = {est.theta.tolist()}: a knob is at a bound or its "
+                f"max_step is 0; move the machine inside its bounds (nothing was designed)"
+            )
+        limits = dataclasses.replace(limits, a_max=min(limits.a_max, fit))
     design = design_from_probe(
-        est, lower=cfg.lower, upper=cfg.upper, algo=args.algo,
-        scaling=sc or Scaling.from_bounds(cfg.lower, cfg.upper),
-        limits=limits_from(args.limit, **defaults),
+        est, lower=cfg.lower, upper=cfg.upper, algo=args.algo, scaling=sc, limits=limits,
         horizon=args.horizon or 1000, J_goal=args.goal, names=cfg.knob_names,
     )  # fmt: skip
     print(design.table())
