@@ -93,3 +93,50 @@ def test_invalid_configs_name_the_key_and_the_fix(edit, match):
     edit(d)
     with pytest.raises(ConfigError, match=match):
         parse_config(d)
+
+
+# ------------------------------------------------------------ gains and scales (issue 11)
+def _no_scaling(**es) -> dict:
+    d = config_dict()
+    d.pop("scaling")
+    d["es"] = {**d["es"], **es}
+    return d
+
+
+def test_es_algo_selects_the_controller_and_its_parameters():
+    from cbf_tune.core.fast_es import NewtonParams
+
+    cfg = parse_config(_no_scaling(algo="newton", omega_h=0.5))
+    assert cfg.algo == "newton" and isinstance(cfg.es, NewtonParams) and cfg.scaling is None
+    with pytest.raises(ConfigError, match='algo = "newton"'):
+        parse_config(_no_scaling(omega_h=0.5))  # a Newton key with the default algo
+    with pytest.raises(ConfigError, match="safe algorithm"):
+        parse_config(_no_scaling(algo="classical"))
+
+
+def test_a_parameter_scale_turns_scaled_coordinates_on():
+    d = _no_scaling()
+    d["parameter"][0]["scale"] = 0.5  # the others: half their range [-1, 1], i.e. 1
+    cfg = parse_config(d)
+    assert cfg.scaling.scale == (0.5, 1.0, 1.0)
+    a = cfg.es.a
+    assert cfg.dither_amplitude().tolist() == [0.5 * a, a, a]  # PV units: scale ⊙ a
+
+
+def test_a_gain_file_with_the_same_scales_merges_with_parameter_scales(tmp_path):
+    """``tune --config machine.toml --config gains.toml``: the design file's [scaling] writes
+    every knob's scale; beside [[parameter]] scale keys it must agree with them."""
+    from epics_support import write_toml
+
+    d = _no_scaling()
+    for p in d["parameter"]:
+        p["scale"] = 1.0
+    machine = write_toml(d, tmp_path / "machine.toml")
+    es = config_dict()["es"]
+    for name, scale in (("ok", [1.0, 1.0, 1.0]), ("bad", [1.0, 2.0, 1.0])):
+        write_toml({"es": {"algo": "compensated", **es}, "scaling": {"scale": scale}},
+                   tmp_path / f"{name}.toml")  # fmt: skip
+    cfg = load_config([machine, tmp_path / "ok.toml"])
+    assert cfg.algo == "compensated" and cfg.scaling.scale == (1.0, 1.0, 1.0)
+    with pytest.raises(ConfigError, match="given twice and differ"):
+        load_config([machine, tmp_path / "bad.toml"])

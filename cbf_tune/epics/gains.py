@@ -81,14 +81,39 @@ def parse_gains(
         return algo, params, Scaling.from_option(scaling_raw, lower, upper, where="[scaling]")
     if given:
         if "scale" in table:
-            raise ConfigError(
-                "the knob scales are given twice, in [[parameter]] scale and in [scaling] scale; "
-                "keep one (a gain file's [scaling] table, or each parameter's scale)"
-            )
+            _check_same_scales(table["scale"], parameter_scales)
         table["scale"] = list(parameter_scales)
     sc = Scaling.from_option(table, lower, upper, where="[scaling]")
     assert sc is not None
     return algo, params, sc
+
+
+def _check_same_scales(table_scale: Any, parameter_scales: Sequence[float | None]) -> None:
+    """A ``[scaling] scale`` beside ``[[parameter]] scale`` keys must say the same.
+
+    A gain file of ``cbf-tune design`` writes every knob's scale as it used it, so with a
+    machine config that sets ``scale`` per parameter the two agree (to rounding, 1e-12
+    relative); a disagreement would put the gains in other units than they were made for.
+    """
+    n = len(parameter_scales)
+    try:
+        tab = np.broadcast_to(np.asarray(table_scale, dtype=float), (n,))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(
+            f"[scaling] scale = {table_scale!r}: give a number or one per parameter ({n})"
+        ) from exc
+    bad = [
+        f"parameter {i + 1}: scale {s:g}, [scaling] scale {t:g}"
+        for i, (s, t) in enumerate(zip(parameter_scales, tab))
+        if s is not None and not np.isclose(s, t, rtol=1e-12, atol=0.0)
+    ]
+    if bad:
+        raise ConfigError(
+            "the knob scales are given twice and differ ("
+            + "; ".join(bad)
+            + "): the gains of [es] are in the units of [scaling]; keep one (redesign the "
+            "gains with these scales, or drop the [[parameter]] scale keys)"
+        )
 
 
 def raw_amplitudes(params: ESParams, scaling: Scaling | None, n: int) -> np.ndarray:
