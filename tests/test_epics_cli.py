@@ -259,3 +259,26 @@ def test_restore_refuses_while_the_run_is_still_going(fresh, tmp_path, spawn):
     proc.terminate()
     assert proc.wait(timeout=WAIT) == 130
     assert load_record(journal).meta["rollback"] == "ok"
+
+
+@epics
+def test_tune_algo_overrides_the_configs_es_algo(fresh, tmp_path, capsys):
+    """``cbf-tune tune --algo safe`` runs the config's [es] gains (designed for compensated)
+    with the paper's Safe ES, and the journal records it; ``--algo newton`` with these
+    frequencies (they collide for the Hessian estimate) is refused before any write."""
+    from cbf_tune.cli.main import main
+
+    toml = write_toml(config_dict(), tmp_path / "run.toml")  # [es] algo = "compensated"
+    journal = tmp_path / "safe.jsonl"
+    argv = ["tune", "--config", str(toml), "--steps", "30", "--quiet"]
+    assert main([*argv, "--algo", "safe", "--journal", str(journal)]) == 0, capsys.readouterr()
+    rec = load_record(journal)
+    assert rec.meta["controller"] == "SafeES" and rec.n_steps == 30
+    assert_safe_writes(fresh.writes_since(fresh.mark))
+    np.testing.assert_array_equal(fresh.setpoints(), START)  # rolled back
+    mark = fresh.mark = fresh.reset()
+    assert main([*argv, "--algo", "newton", "--journal", str(tmp_path / "n.jsonl")]) == 2
+    assert "collide for the Hessian" in capsys.readouterr().err
+    assert fresh.writes_since(mark) == []
+    with pytest.raises(SystemExit):  # argparse: not a safe algorithm (usage error, exit 2)
+        main([*argv, "--algo", "classical"])

@@ -13,6 +13,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from ..core.controllers import SAFE_ALGORITHMS
 from ..signals import SignalGuard
 from .ioc import IOC_EPILOG, add_ioc_arguments, cmd_ioc
 
@@ -25,6 +26,7 @@ TUNE_EPILOG = """examples:
   cbf-tune tune --config run.toml --steps 100 --journal runs/lebt.jsonl
   cbf-tune design --config run.toml --probe 500 --out gains.toml    gains from a probe
   cbf-tune tune --config run.toml --config gains.toml --steps 150   tune with those gains
+  cbf-tune tune --config run.toml --algo newton --steps 150   another controller, same [es]
   cbf-tune tune --config run.toml --no-rollback         keep the tuned values at the end
   cbf-tune plot runs/lebt.jsonl                         figure of the run record
   cbf-tune restore --journal runs/lebt.jsonl            after a kill -9: back to the start
@@ -102,11 +104,15 @@ def _default_journal() -> Path:
 
 def cmd_tune(args: argparse.Namespace) -> int:
     """``cbf-tune tune``: Safe ES on the machine described by ``--config`` (merged files)."""
-    from .config import load_config
+    from .config import load_config, parse_config
     from .report import summarize
     from .tuner import MachineTuner
 
     cfg = load_config(args.config)
+    if args.algo is not None and args.algo != cfg.algo:  # --algo wins over [es] algo
+        raw = dict(cfg.raw)
+        raw["es"] = {**raw.get("es", {}), "algo": args.algo}
+        cfg = parse_config(raw, source=f"{cfg.source} + --algo {args.algo}")
     steps = args.steps if args.steps is not None else cfg.steps
     if steps is None:
         print(
@@ -196,6 +202,12 @@ def add_epics_commands(sub: Any, formatter_class: type[argparse.HelpFormatter]) 
         action="append",
         help="TOML machine config; repeat to merge (e.g. --config machine.toml --config "
         "gains.toml: the gain file's [es] and [scaling] replace the machine file's)",
+    )
+    sp.add_argument(
+        "--algo",
+        choices=list(SAFE_ALGORITHMS),
+        help="the controller (default: the config's [es] algo, else safe): the paper's Safe "
+        "ES, Γ-compensated or Newton-based Safe ES; the [es] gains are used as they are",
     )
     sp.add_argument("--dry-run", dest="dry_run", action="store_true", help="write nothing")
     sp.add_argument("--steps", type=int, help="number of steps (default: [run] steps)")
