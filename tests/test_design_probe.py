@@ -38,7 +38,9 @@ def test_a_probe_designs_gains_rolls_back_and_its_file_tunes(fresh, tmp_path, ca
             "--limit", "dip=0.5", "--journal", str(journal), "--out", str(gains)]  # fmt: skip
     code = main(argv)
     out = capsys.readouterr().out
-    assert code in (0, 1), out  # 1: written, but a margin fails (printed)
+    # every margin passes (exit 0; 1 would mean written, but a margin fails): measured for
+    # IOC noise seeds 0, 1 and 2 with this probe
+    assert code == 0, out
     assert "margin" in out and "pass" in out  # the margin table
     # the machine ends where it started: both stages rolled back, nothing applied
     np.testing.assert_array_equal(fresh.setpoints(), START)
@@ -63,7 +65,13 @@ def test_a_probe_designs_gains_rolls_back_and_its_file_tunes(fresh, tmp_path, ca
     assert cfg.knob_names == list(KNOBS)
     fresh.mark = fresh.reset()
     with MachineTuner(cfg, tmp_path / "tune.jsonl") as tuner:
-        res = tuner.run(steps=40)
+        res = tuner.run(steps=300)
     assert res.stop_reason == "steps", res.meta.get("error")
     assert res.meta["controller"] == "CompensatedSafeES"
     assert_safe_writes(fresh.writes_since(fresh.mark))
+    # the probe's gains tune: measured (this probe and run, IOC seeds 0, 1, 2) the mean I_b
+    # of the first 20 steps −1.081 … −1.086 mA, of the last 20 −1.803 … −1.792 mA, I_c there
+    # −0.502 … −0.507 mA; the bounds leave ≥ 0.04 mA (11 σ of a 20-step mean, 0.0035 mA)
+    Ib, Ic = res.signals["I_b"][:, 0], res.signals["I_c"][:, 0]
+    assert Ib[:20].mean() > -1.15 and Ib[-20:].mean() < -1.75, Ib[-20:]
+    assert -0.55 < Ic[-20:].mean() < -0.45, Ic[-20:]

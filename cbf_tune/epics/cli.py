@@ -24,7 +24,8 @@ log = logging.getLogger(__name__)
 TUNE_EPILOG = """examples:
   cbf-tune tune --config run.toml --dry-run             read everything, write nothing
   cbf-tune tune --config run.toml --steps 100 --journal runs/lebt.jsonl
-  cbf-tune design --config run.toml --probe 500 --out gains.toml    gains from a probe
+  cbf-tune design --config run.toml --probe 500 --limit dip=0.5 --out gains.toml
+                                                        gains from a probe
   cbf-tune tune --config run.toml --config gains.toml --steps 150   tune with those gains
   cbf-tune tune --config run.toml --algo newton --steps 150   another controller, same [es]
   cbf-tune tune --config run.toml --no-rollback         keep the tuned values at the end
