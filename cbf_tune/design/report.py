@@ -99,7 +99,7 @@ class GainDesign:
 
     def table(self) -> str:
         """A readable table: margin, value, limit, pass/fail."""
-        rows = [("margin", "value", "limit", "")]
+        rows = [("margin", "value", "limit", "pass/fail")]
         for m in self.margins:
             tag = "pass" if m.ok else "FAIL"
             if m.binding:
