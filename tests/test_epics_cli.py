@@ -148,7 +148,7 @@ def test_bad_configs_are_rejected_before_anything_is_written(fresh, tmp_path, sp
 @epics
 def test_a_start_within_the_dither_of_a_bound_is_refused_before_writing(fresh, tmp_path):
     d = config_dict()
-    d["parameter"][1]["upper"] = float(START[1]) + 0.005  # a = 0.01 does not fit above
+    d["parameter"][1]["upper"] = float(START[1]) + 0.005  # a = 0.0136 does not fit above
     with pytest.raises(MachineSafetyError, match="dither amplitude"):
         MachineTuner(parse_config(d), tmp_path / "edge.jsonl").start()
     assert fresh.writes_since(fresh.mark) == []
@@ -165,7 +165,7 @@ def test_after_kill_9_restore_ramps_back_to_the_start_from_the_journal(fresh, tm
     proc.kill()
     proc.wait(timeout=60)
     left = fresh.setpoints()
-    assert np.abs(left - START).max() > 1e-4  # the dither moved them (a = 0.01)
+    assert np.abs(left - START).max() > 1e-4  # the dither moved them (a = 0.0136)
     # the summary of the killed run says what to do
     killed = summarize(load_record(journal), journal=journal)
     assert f"cbf-tune restore --journal {journal}" in killed
@@ -259,3 +259,26 @@ def test_restore_refuses_while_the_run_is_still_going(fresh, tmp_path, spawn):
     proc.terminate()
     assert proc.wait(timeout=WAIT) == 130
     assert load_record(journal).meta["rollback"] == "ok"
+
+
+@epics
+def test_tune_algo_overrides_the_configs_es_algo(fresh, tmp_path, capsys):
+    """``cbf-tune tune --algo safe`` runs the config's [es] gains (designed for compensated)
+    with the paper's Safe ES, and the journal records it; ``--algo newton`` with these
+    frequencies (they collide for the Hessian estimate) is refused before any write."""
+    from cbf_tune.cli.main import main
+
+    toml = write_toml(config_dict(), tmp_path / "run.toml")  # [es] algo = "compensated"
+    journal = tmp_path / "safe.jsonl"
+    argv = ["tune", "--config", str(toml), "--steps", "30", "--quiet"]
+    assert main([*argv, "--algo", "safe", "--journal", str(journal)]) == 0, capsys.readouterr()
+    rec = load_record(journal)
+    assert rec.meta["controller"] == "SafeES" and rec.n_steps == 30
+    assert_safe_writes(fresh.writes_since(fresh.mark))
+    np.testing.assert_array_equal(fresh.setpoints(), START)  # rolled back
+    mark = fresh.mark = fresh.reset()
+    assert main([*argv, "--algo", "newton", "--journal", str(tmp_path / "n.jsonl")]) == 2
+    assert "collide for the Hessian" in capsys.readouterr().err
+    assert fresh.writes_since(mark) == []
+    with pytest.raises(SystemExit):  # argparse: not a safe algorithm (usage error, exit 2)
+        main([*argv, "--algo", "classical"])

@@ -12,19 +12,20 @@ from cbf_tune.epics import Expression, load_config, parse_config
 from cbf_tune.errors import ConfigError
 
 
-def test_the_example_config_has_the_papers_channels_and_parameters():
+def test_the_example_config_has_the_papers_channels_and_designed_gains():
     cfg = load_config(EXAMPLE)
     assert cfg.knob_names == list(KNOBS)
     assert [m.pv for m in cfg.measurements] == [I_B, I_C]
     assert [m.safety for m in cfg.measurements] == [False, True]  # I_c is in h
+    # the gains cbf-tune design steering gave (test_design_cli.py re-derives them)
     es = cfg.es
-    assert (es.dt, es.a, es.k, es.omega_f, es.omegas, es.c) == (
-        0.359,
-        0.1,
-        0.03,
-        1.0,
-        (1.0, 1.375, 1.75),
-        1.0,
+    assert cfg.algo == "compensated" and cfg.scaling.is_identity
+    assert es.dt == 0.359 and es.omegas[-1] == 1.75 and es.warmup_steps == 22
+    assert (round(es.a, 4), round(es.k, 5), round(es.omega_f, 3), round(es.c)) == (
+        0.0136,
+        0.00145,
+        0.389,
+        173,
     )
     assert cfg.J({"I_b": -1.8, "I_c": -0.5}) == -1.8
     assert cfg.h[0]({"I_b": -1.8, "I_c": -0.4}) == pytest.approx(1.0, rel=1e-12)
@@ -92,3 +93,50 @@ def test_invalid_configs_name_the_key_and_the_fix(edit, match):
     edit(d)
     with pytest.raises(ConfigError, match=match):
         parse_config(d)
+
+
+# ------------------------------------------------------------ gains and scales (issue 11)
+def _no_scaling(**es) -> dict:
+    d = config_dict()
+    d.pop("scaling")
+    d["es"] = {**d["es"], **es}
+    return d
+
+
+def test_es_algo_selects_the_controller_and_its_parameters():
+    from cbf_tune.core.fast_es import NewtonParams
+
+    cfg = parse_config(_no_scaling(algo="newton", omega_h=0.5))
+    assert cfg.algo == "newton" and isinstance(cfg.es, NewtonParams) and cfg.scaling is None
+    with pytest.raises(ConfigError, match='algo = "newton"'):
+        parse_config(_no_scaling(omega_h=0.5))  # a Newton key with the default algo
+    with pytest.raises(ConfigError, match="safe algorithm"):
+        parse_config(_no_scaling(algo="classical"))
+
+
+def test_a_parameter_scale_turns_scaled_coordinates_on():
+    d = _no_scaling()
+    d["parameter"][0]["scale"] = 0.5  # the others: half their range [-1, 1], i.e. 1
+    cfg = parse_config(d)
+    assert cfg.scaling.scale == (0.5, 1.0, 1.0)
+    a = cfg.es.a
+    assert cfg.dither_amplitude().tolist() == [0.5 * a, a, a]  # PV units: scale ⊙ a
+
+
+def test_a_gain_file_with_the_same_scales_merges_with_parameter_scales(tmp_path):
+    """``tune --config machine.toml --config gains.toml``: the design file's [scaling] writes
+    every knob's scale; beside [[parameter]] scale keys it must agree with them."""
+    from epics_support import write_toml
+
+    d = _no_scaling()
+    for p in d["parameter"]:
+        p["scale"] = 1.0
+    machine = write_toml(d, tmp_path / "machine.toml")
+    es = config_dict()["es"]
+    for name, scale in (("ok", [1.0, 1.0, 1.0]), ("bad", [1.0, 2.0, 1.0])):
+        write_toml({"es": {"algo": "compensated", **es}, "scaling": {"scale": scale}},
+                   tmp_path / f"{name}.toml")  # fmt: skip
+    cfg = load_config([machine, tmp_path / "ok.toml"])
+    assert cfg.algo == "compensated" and cfg.scaling.scale == (1.0, 1.0, 1.0)
+    with pytest.raises(ConfigError, match="given twice and differ"):
+        load_config([machine, tmp_path / "bad.toml"])
