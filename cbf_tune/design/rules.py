@@ -182,6 +182,17 @@ class Margin:
     note: str = ""
     binding: bool = field(default=False, compare=False)
 
+    @classmethod
+    def at_most(cls, name: str, value: float, limit: float, *, rel: float = 0.0, **kw) -> Margin:
+        """The margin value ≤ limit·(1 + rel) (``rel``: room for the rounding of a value the
+        design set exactly at its limit)."""
+        return cls(name, float(value), limit, bool(value <= limit * (1 + rel)), **kw)
+
+    @classmethod
+    def at_least(cls, name: str, value: float, limit: float, *, rel: float = 0.0, **kw) -> Margin:
+        """The margin value ≥ limit·(1 − rel)."""
+        return cls(name, float(value), limit, bool(value >= limit * (1 - rel)), kind="≥", **kw)
+
 
 def choose_frequencies(
     n: int,
@@ -450,53 +461,34 @@ def margins_table(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) 
         )
     )
     eul = dt * k * wf * mu
-    out.append(
-        Margin(
+    wn = wf * math.sqrt(k * mu)
+    sp = k * wf * cand["d_max"] / (a * float(w.min()))
+    kce = k * c * rho
+    out += [
+        Margin.at_most(
             "Euler k·ω_f·dt·μ_max (path)",
             eul,
             limits.euler,
-            eul <= limits.euler * (1 + 1e-9),
+            rel=1e-9,
             binding=cand["bind"].startswith("Euler"),
-        )
-    )
-    wn = wf * math.sqrt(k * mu)
-    out.append(
-        Margin(
+        ),
+        Margin.at_least(
             "separation ω_min/ω_n (path)",
             float(w.min()) / wn,
             limits.separation,
-            float(w.min()) / wn >= limits.separation * (1 - 1e-9),
-            kind="≥",
+            rel=1e-9,
             binding=cand["bind"].startswith("separation"),
-        )
-    )
-    sp = k * wf * cand["d_max"] / (a * float(w.min()))
-    out.append(
-        Margin(
+        ),
+        Margin.at_most(
             "speed k·ω_f·∇Jᵀd/(‖∇J‖·a·ω_min) (path)",
             sp,
             limits.speed,
-            sp <= limits.speed * (1 + 1e-9),
+            rel=1e-9,
             binding=cand["bind"].startswith("speed"),
-        )
-    )
-    kce = k * c * rho
-    out.append(
-        Margin(
-            "barrier loop k·c_eff",
-            kce,
-            limits.barrier_damping,
-            kce <= limits.barrier_damping * (1 + 1e-9),
-        )
-    )
-    out.append(
-        Margin(
-            "barrier loop Euler k·ω_f·dt·c_eff",
-            beta * kce,
-            limits.euler,
-            beta * kce <= limits.euler,
-        )
-    )
+        ),
+        Margin.at_most("barrier loop k·c_eff", kce, limits.barrier_damping, rel=1e-9),
+        Margin.at_most("barrier loop Euler k·ω_f·dt·c_eff", beta * kce, limits.euler),
+    ]
     dip = dither_dip(a, path.grad_h, path.H_h)
     room = dip_room(path.h, limits, safe_origin)
     worst = float((dip - room).max())
@@ -511,30 +503,22 @@ def margins_table(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) 
     )
     snr_J, snr_h = cand["snr"]
     if math.isfinite(snr_J):
-        out.append(Margin("SNR of G_J at the start", snr_J, 1.0, snr_J >= 1.0, kind="≥"))
+        out.append(Margin.at_least("SNR of G_J at the start", snr_J, 1.0))
     if math.isfinite(snr_h):
-        out.append(
-            Margin("SNR of G_h at the start", snr_h, limits.snr_h, snr_h >= limits.snr_h, kind="≥")
-        )
+        out.append(Margin.at_least("SNR of G_h at the start", snr_h, limits.snr_h))
     if noise_J > 0:
         if limits.J_noise is not None:
             gp = dt * k * wf * (1.0 if algo != "newton" else 1.0 / max(p.curvature_floor, 1e-300))
             exc = w.size * gp * noise_J**2 / (2 * a * a)
             out.append(
-                Margin(
+                Margin.at_most(
                     "noise excess of J (scaled)",
                     exc,
                     limits.J_noise,
-                    exc <= limits.J_noise * (1 + 1e-9),
+                    rel=1e-9,
                     binding=cand["bind"].startswith("noise"),
                 )
             )
-    out.append(
-        Margin(
-            "warm-up settle (1−β)^W",
-            (1 - beta) ** p.warmup_steps,
-            limits.settle,
-            (1 - beta) ** p.warmup_steps <= limits.settle,
-        )
-    )
+    settle = (1 - beta) ** p.warmup_steps
+    out.append(Margin.at_most("warm-up settle (1−β)^W", settle, limits.settle))
     return out
