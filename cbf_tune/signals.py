@@ -24,11 +24,12 @@ signal's :class:`RunInterrupted` again if it was received while armed and not ye
 from __future__ import annotations
 
 import signal
+import subprocess
 import threading
 from types import FrameType
 from typing import Any
 
-__all__ = ["RunInterrupted", "SignalGuard", "signal_name"]
+__all__ = ["RunInterrupted", "SignalGuard", "signal_name", "terminate"]
 
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -92,3 +93,16 @@ class SignalGuard:
         for s, old in self._old.items():
             signal.signal(s, old)
         self._old.clear()
+
+
+def terminate(proc: subprocess.Popen, *, timeout: float) -> None:
+    """End a child process: SIGTERM, then SIGKILL if it has not exited after ``timeout``
+    seconds (it is always reaped). Nothing happens if it has already exited."""
+    if proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=timeout)

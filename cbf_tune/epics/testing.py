@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from ..errors import EPICSError
+from ..signals import terminate
 from .ioc import MACHINE_SIGNALS, READBACK_SUFFIX
 
 __all__ = [
@@ -177,13 +178,7 @@ class SoftIOC:
 
     def stop(self) -> None:
         """SIGTERM, then SIGKILL after 10 s; idempotent."""
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
+        terminate(self.proc, timeout=10)
         if self._log is not None:
             self._log.close()
             self._log = None

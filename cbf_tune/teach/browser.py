@@ -22,6 +22,8 @@ import sys
 import threading
 from typing import Any
 
+from ..signals import terminate
+
 __all__ = [
     "CHROMIUM",
     "CHROMIUM_ARGS",
@@ -154,13 +156,7 @@ class PageServer:
 
     def stop(self) -> None:
         """Terminate the server (then kill it if it does not exit within 15 s)."""
-        if self._proc.poll() is None:
-            self._proc.terminate()
-            try:
-                self._proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait(timeout=15)
+        terminate(self._proc, timeout=15)
 
     def __enter__(self) -> PageServer:
         return self
