@@ -1,7 +1,8 @@
 """Every installed QP backend as a filter: shared by the filter tests.
 
-``BACKENDS`` lists (id, factory) for the in-loop osqp/daqp paths, each installed
-qpsolvers solver and cvxpy with Clarabel; a factory takes QPFilter options.
+``BACKENDS`` lists (id, factory) for the batched exact solver (QPFilter's default), the
+block-diagonal OSQP problem, the in-loop osqp/daqp paths, each installed qpsolvers solver
+and cvxpy with Clarabel; a factory takes QPFilter options.
 """
 
 from __future__ import annotations
@@ -17,6 +18,10 @@ SOLVERS = available_solvers()
 
 def _backends() -> list[tuple[str, Callable[..., SafetyFilter]]]:
     out: list[tuple[str, Callable[..., SafetyFilter]]] = [
+        ("batched", lambda **kw: QPFilter(**kw)),
+        ("osqp-block", lambda **kw: QPFilter("osqp-block", **kw)),
+    ]
+    out += [
         (f"{s}-fast", lambda s=s, **kw: QPFilter(s, fast=True, **kw))
         for s in ("osqp", "daqp")
         if s in SOLVERS

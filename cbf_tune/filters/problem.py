@@ -49,7 +49,7 @@ import numpy as np
 from ..errors import ParameterError
 from . import law
 
-__all__ = ["QPBatch", "StackedQP", "build_qp_batch", "stack"]
+__all__ = ["QPBatch", "StackedQP", "build_qp_batch", "pose_rows", "pose_rows_batch", "stack"]
 
 _TINY = 1e-300  # ‖G_h,j‖² below this: a zero row
 ZERO_RHS = 1e-10  # r̂ at or below this: v = 0 (error at most this, see the module docstring)
@@ -127,6 +127,27 @@ def pose_rows(
     A = np.array(ghat).reshape(len(solve), 1, n)
     qp = StackedQP(np.ones(n), A, np.array(rhat).reshape(-1, 1), None, None, n)
     return solve, qp, infeasible
+
+
+def pose_rows_batch(
+    G_J: np.ndarray, G_h: np.ndarray, eta_h: np.ndarray, c: float, *, m_plus: float | None
+) -> tuple[np.ndarray, StackedQP | None, np.ndarray]:
+    """:func:`pose_rows` vectorized with numpy (:data:`~.law.NUMPY`; for a batched
+    backend, where one numpy call per quantity beats a Python loop over the episodes):
+    the same definitions, returned as index arrays."""
+    ops = law.NUMPY
+    g = G_h[:, 0]
+    gg = ops.dot(g, g)
+    norm, rh = row_rhs(gg, ops.dot(G_J, g) - c * eta_h[:, 0], m_plus, ops)
+    need = rh > ZERO_RHS
+    zero = gg < _TINY
+    infeasible = np.flatnonzero(need & zero)
+    solve = np.flatnonzero(need & ~zero) if infeasible.size else np.flatnonzero(need)
+    if not solve.size:
+        return solve, None, infeasible
+    n = G_J.shape[1]
+    A = (g[solve] / norm[solve, None])[:, None, :]
+    return solve, StackedQP(np.ones(n), A, rh[solve, None], None, None, n), infeasible
 
 
 def build_qp_batch(

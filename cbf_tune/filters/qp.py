@@ -25,9 +25,12 @@ solver fails, or its x fails verification (never replaced by the nominal step):
     raise :class:`~cbf_tune.errors.InfeasibleError`.
 
 If v = 0 satisfies every row it is returned without a solver call (it is the unique
-minimizer). Backends: ``QPFilter("osqp")`` (persistent OSQP problems, warm-started),
-``QPFilter("daqp")`` (DAQP called directly), any other qpsolvers name (or ``fast=False``)
-through ``qpsolvers.solve_problem``; :class:`~cbf_tune.filters.CvxpyFilter` through cvxpy.
+minimizer). Backends: ``QPFilter()`` = ``QPFilter("batched")`` (the exact batched solver,
+every episode in one vectorized call; the default), ``QPFilter("osqp-block")`` (one
+block-diagonal OSQP problem for all episodes), ``QPFilter("osqp")`` (persistent OSQP
+problems per episode, warm-started), ``QPFilter("daqp")`` (DAQP called directly), any other
+qpsolvers name (or ``fast=False``) through ``qpsolvers.solve_problem``;
+:class:`~cbf_tune.filters.CvxpyFilter` through cvxpy.
 """
 
 from __future__ import annotations
@@ -43,7 +46,8 @@ from ..validation import finite_array, positive
 from .backends import make_backend
 from .backends.base import Backend, QPSolution, SolveStatus
 from .base import FilterResult, FilterStatus, SafetyFilter
-from .problem import QPBatch, StackedQP, build_qp_batch, pose_rows, stack
+from .problem import QPBatch, StackedQP, build_qp_batch, pose_rows, pose_rows_batch, stack
+from .verify import FLOAT_EPISODES as _FLOAT_EPISODES
 from .verify import Verdict, verify
 
 __all__ = ["QPBatch", "QPFilter", "available_solvers", "build_qp_batch"]  # and HIGH_ACCURACY
@@ -51,6 +55,10 @@ __all__ = ["QPBatch", "QPFilter", "available_solvers", "build_qp_batch"]  # and 
 log = logging.getLogger(__name__)
 
 _POLICIES = ("slack", "hold", "raise")
+#: Solver names with a backend of their own only (no qpsolvers route).
+_OWN_BACKENDS = ("batched", "osqp-block")
+#: Solver names with an in-loop backend (``fast=True``).
+_IN_LOOP = ("batched", "osqp-block", "osqp", "daqp")
 
 
 def available_solvers() -> list[str]:
@@ -201,10 +209,14 @@ class _CBFQPFilter(SafetyFilter):
         B, m, n = G_h.shape
         why: dict[int, str] = {}
         q: QPBatch | None = None
-        if m == 1 and not self.uses_theta:  # the in-loop case: rows posed in Python floats
+        backend = self._backend
+        if m == 1 and not self.uses_theta:  # the in-loop case: one row, no box
             cap = m_plus if self.m_plus_cap else None
-            need, qp, infeasible = pose_rows(G_J, G_h, eta_h, c, m_plus=cap)
-            why.update((b, "infeasible: G_h = 0 and r > 0 without the M⁺ cap") for b in infeasible)
+            # Python floats for a few episodes or a per-episode backend, numpy otherwise
+            pose = pose_rows_batch if backend.batched and B > _FLOAT_EPISODES else pose_rows
+            need, qp, infeasible = pose(G_J, G_h, eta_h, c, m_plus=cap)
+            for b in np.asarray(infeasible).tolist():
+                why[b] = "infeasible: G_h = 0 and r > 0 without the M⁺ cap"
         else:
             for nm, arr in (("lower", self.lower), ("upper", self.upper)):
                 if arr is not None and arr.shape != (n,):
@@ -212,20 +224,22 @@ class _CBFQPFilter(SafetyFilter):
                         f"{self.name} {nm} has shape {arr.shape}, the parameters are ({n},)"
                     )
             q = self._pose(G_J, G_h, eta_h, c, m_plus, theta_hat, gain)
-            empty = np.flatnonzero(q.box_empty & ~q.zero_ok).tolist()
-            why.update((b, "the bounds/rate limit leave no admissible step") for b in empty)
-            need = np.flatnonzero(~(q.zero_ok | q.box_empty)).tolist()
-            qp = stack(q, np.array(need, dtype=np.intp)) if need else None
+            for b in np.flatnonzero(q.box_empty & ~q.zero_ok).tolist():
+                why[b] = "the bounds/rate limit leave no admissible step"
+            need = np.flatnonzero(~(q.zero_ok | q.box_empty))
+            qp = stack(q, need) if need.size else None
         v = np.zeros((B, n))
         iters = np.zeros(B, dtype=np.int64)
         if qp is not None:
             sol, ver = self._verified(qp, need)
-            for j, b in enumerate(need):
-                iters[b] = sol.iterations[j]
-                if ver.ok[j]:
-                    v[b] = sol.x[j]
-                else:
-                    why[b] = _failure(sol, ver, j)
+            idx = np.asarray(need, dtype=np.intp)
+            iters[idx] = sol.iterations
+            if ver.ok.all():
+                v[idx] = sol.x
+            else:
+                v[idx[ver.ok]] = sol.x[ver.ok]
+                for j in np.flatnonzero(~ver.ok).tolist():
+                    why[int(idx[j])] = _failure(sol, ver, j)
         if not why:
             active = np.any(v != 0.0, axis=1) if B > 1 else np.array([bool(v.any())])
             return FilterResult(
@@ -299,9 +313,20 @@ class QPFilter(_CBFQPFilter):
     Parameters
     ----------
     solver : str
-        A qpsolvers backend name (``"osqp"`` default; ``"daqp"``, ``"quadprog"``,
-        ``"clarabel"``, ``"proxqp"``, ``"scs"``, ``"highs"``, ... whatever is
-        installed: :func:`available_solvers`).
+        ``"batched"`` (default): the exact batched solver, all episodes in one vectorized
+        call (:mod:`cbf_tune.filters.backends.batched`); ``"osqp-block"``: one
+        block-diagonal OSQP problem for all episodes, updated in place
+        (:mod:`cbf_tune.filters.backends.osqp_block`); ``"osqp"``: a persistent OSQP
+        problem per episode; ``"daqp"``: DAQP called per episode; any other qpsolvers
+        name (``"quadprog"``, ``"clarabel"``, ``"proxqp"``, ``"scs"``, ``"highs"``, ...
+        whatever is installed: :func:`available_solvers`) through
+        ``qpsolvers.solve_problem`` per episode. Why ``"batched"`` is the default: it is
+        exact (the KKT system of the final active set, solved directly; agrees with DAQP
+        to rounding, ``comparisons/bench_qp.py``), needs no tolerances, iteration limits
+        or compiled extension, and costs a few times the closed form where the per-episode
+        solvers cost tens of times (same benchmark). OSQP, the QP solver the project
+        started with, stays one word away and is cross-checked on every state of the
+        filters study.
     m_plus : float, optional
         M⁺ (default: the controller's ``ESParams.m_plus``; 1e4 standalone).
     m_plus_cap : bool
@@ -316,8 +341,10 @@ class QPFilter(_CBFQPFilter):
     slack_weight : float
         ρ, the penalty on the slack (in units of ‖v‖²).
     fast : bool
-        Use the in-loop backends for osqp/daqp (persistent OSQP problem; direct DAQP
-        call). ``False`` goes through qpsolvers every step.
+        For ``"osqp"`` and ``"daqp"``: use their in-loop backends (persistent OSQP
+        problems; direct DAQP calls); ``False`` goes through qpsolvers every step.
+        ``"batched"`` and ``"osqp-block"`` have no qpsolvers route (``fast=False`` is an
+        error).
     feasibility_tol : float
         A solver's x is accepted only if every row and bound holds to
         ``feasibility_tol·(1 + |r̂|)`` (normalized rows, units of G_J).
@@ -332,7 +359,7 @@ class QPFilter(_CBFQPFilter):
 
     def __init__(
         self,
-        solver: str = "osqp",
+        solver: str = "batched",
         *,
         m_plus: float | None = None,
         m_plus_cap: bool = True,
@@ -353,8 +380,17 @@ class QPFilter(_CBFQPFilter):
                 f"installed: {', '.join(available_solvers())}"
             )
         opts = _solver_options(solver_options)
-        self.fast = bool(fast) and solver in ("osqp", "daqp")
-        backend = make_backend(solver if self.fast else "qpsolvers", solver, **opts)
+        if solver in _OWN_BACKENDS and not fast:
+            raise ParameterError(
+                f"QPFilter({solver!r}) has no qpsolvers route (fast=False); use fast=True, "
+                f"or a qpsolvers name with fast=False (installed: "
+                f"{', '.join(available_solvers())})"
+            )
+        self.fast = bool(fast) and solver in _IN_LOOP
+        if solver in _OWN_BACKENDS:
+            backend = make_backend(solver, **opts)
+        else:
+            backend = make_backend(solver if self.fast else "qpsolvers", solver, **opts)
         self.solver = solver
         self.name = f"qp:{solver}"
         self._setup(

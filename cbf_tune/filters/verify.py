@@ -44,9 +44,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import law
+from .kkt import row_gram, solve_small
 from .problem import StackedQP
 
-__all__ = ["Verdict", "verify"]
+__all__ = ["FLOAT_EPISODES", "Verdict", "verify"]
 
 
 @dataclass(frozen=True)
@@ -130,11 +131,55 @@ def _stationarity(x: np.ndarray, qp: StackedQP, tol: float) -> tuple[np.ndarray,
         comp[simple] = np.where(lam > 0, np.maximum(s_act, 0.0), 0.0)
     if simple.all():
         return dual, comp
+    rest = np.flatnonzero(~simple)
+    d_c, c_c = _certificate(x[rest], g[rest], qp, rest, act[rest], s_row[rest],
+                            at_lo[rest], at_hi[rest], s_lo[rest], s_hi[rest])  # fmt: skip
+    dual[rest], comp[rest] = d_c, c_c
+    hard = rest[d_c > tol]  # no certificate from the least-squares fit: NNLS decides
+    if hard.size:
+        _nnls(x, g, qp, hard, act, s_row, at_lo, at_hi, s_lo, s_hi, dual, comp)
+    return dual, comp
+
+
+def _certificate(x, g, qp, idx, act, s_row, at_lo, at_hi, s_lo, s_hi):
+    """Multipliers for the episodes ``idx`` in one vectorized pass: λ of the candidate rows
+    by least squares on the free variables (those at no candidate bound; in the W⁻¹
+    norm, :mod:`cbf_tune.filters.kkt`), clipped at 0; then each candidate bound takes the
+    residual of its variable that has its sign (α ≥ 0 at a lower bound, β ≥ 0 at an
+    upper one). What is left is the stationarity residual. These multipliers are a valid
+    certificate whenever that residual is within the tolerance; where it is not (for
+    instance a negative λ from a rank-deficient fit), NNLS is tried."""
+    w = qp.weights
+    A = qp.A[idx]
+    free = ~(at_lo | at_hi)
+    G, Ah = row_gram(A, free / w, act)
+    lam = np.where(act, solve_small(G, np.where(act, np.einsum("kmi,ki->km", Ah, g), 0.0)), 0.0)
+    lam = np.maximum(lam, 0.0)
+    rows = np.einsum("km,kmi->ki", lam, A)
+    rho = g - rows
+    alpha = np.where(at_lo, np.maximum(rho, 0.0), 0.0)
+    beta = np.where(at_hi, np.maximum(-rho, 0.0), 0.0)
+    fit = rows + alpha - beta
+    terms = np.einsum("km,kmi->ki", lam, np.abs(A)) + alpha + beta
+    dual = _residual_norm(g, fit, terms, qp.n)
+    slacks = np.concatenate(
+        [np.where(lam > 0, s_row, -np.inf), np.where(alpha > 0, s_lo, -np.inf),
+         np.where(beta > 0, s_hi, -np.inf)], axis=1,
+    )  # fmt: skip
+    comp = np.maximum(slacks.max(axis=1, initial=-np.inf), 0.0)
+    return dual, comp
+
+
+def _nnls(x, g, qp, idx, act, s_row, at_lo, at_hi, s_lo, s_hi, dual, comp) -> None:
+    """Nonnegative least squares of the stationarity equation on the candidate rows and
+    bounds, one episode at a time (scipy), for the episodes ``idx``; keeps the smaller
+    residual of this fit and the one already in ``dual``."""
     from scipy.optimize import nnls  # here: importing scipy.optimize takes a second
 
+    w = qp.weights
     eye = np.eye(qp.nv)
     isw = 1.0 / np.sqrt(w)  # fit in the W⁻¹ norm (the dual's natural scaling)
-    for j in np.flatnonzero(~simple):  # rows and bounds active: nonnegative least squares
+    for j in idx.tolist():  # rows and bounds active: nonnegative least squares
         M = np.hstack([qp.A[j, act[j]].T, eye[:, at_lo[j]], -eye[:, at_hi[j]]])
         Ms, gs = M * isw[:, None], g[j] * isw
         mu, _ = nnls(Ms, gs)
@@ -144,10 +189,11 @@ def _stationarity(x: np.ndarray, qp: StackedQP, tol: float) -> tuple[np.ndarray,
             if np.all(ref > 0):
                 mu[pos] = ref
         terms = np.abs(M) @ mu
-        dual[j] = _residual_norm(g[j][None], (M @ mu)[None], terms[None], qp.n)[0]
-        slacks = np.concatenate([s_row[j, act[j]], s_lo[j, at_lo[j]], s_hi[j, at_hi[j]]])
-        comp[j] = max(float(np.max(slacks[mu > 0], initial=0.0)), 0.0)
-    return dual, comp
+        dj = _residual_norm(g[j][None], (M @ mu)[None], terms[None], qp.n)[0]
+        if dj < dual[j]:
+            slacks = np.concatenate([s_row[j, act[j]], s_lo[j, at_lo[j]], s_hi[j, at_hi[j]]])
+            dual[j] = dj
+            comp[j] = max(float(np.max(slacks[mu > 0], initial=0.0)), 0.0)
 
 
 def _one_row(x: list[float], a: list[float], rhs: float, tol: float) -> tuple[float, ...]:
@@ -170,14 +216,14 @@ def _one_row(x: list[float], a: list[float], rhs: float, tol: float) -> tuple[fl
 
 
 #: Up to this many episodes of one-row, box-free QPs are verified in Python floats.
-_FLOAT_EPISODES = 4
+FLOAT_EPISODES = 4
 
 
 def verify(
     qp: StackedQP, x: np.ndarray, *, feasibility_tol: float, optimality_tol: float
 ) -> Verdict:
     """Verify the solutions ``x (k, nv)`` of ``qp`` (module docstring); NaN rows fail."""
-    if qp.k <= _FLOAT_EPISODES and qp.m == 1 and qp.lo is None and not qp.relaxed:
+    if qp.k <= FLOAT_EPISODES and qp.m == 1 and qp.lo is None and not qp.relaxed:
         xs, rows, rhs = x.tolist(), qp.A[:, 0].tolist(), qp.rhs[:, 0].tolist()
         res = np.array([_one_row(xs[j], rows[j], rhs[j], optimality_tol) for j in range(qp.k)])
         primal, dual, comp = res.T

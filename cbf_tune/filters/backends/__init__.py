@@ -3,7 +3,10 @@
 ==============  ==========================================================  ==============
 backend         what it runs                                                ``pip install``
 ==============  ==========================================================  ==============
+``batched``     the exact batched solver: all episodes in one vectorized    (numpy only)
+                call (the default of ``QPFilter()``)
 ``osqp``        persistent OSQP problems updated in place (in-loop)         ``osqp``
+``osqp-block``  one block-diagonal OSQP problem for all episodes            ``osqp``
 ``daqp``        DAQP's dense dual active-set solver, called directly        ``daqp``
 ``qpsolvers``   any qpsolvers solver, one ``solve_problem`` per episode     ``qpsolvers``
 ``cvxpy``       the QP modelled in cvxpy (DPP), any cvxpy solver            ``cvxpy``
@@ -11,8 +14,8 @@ backend         what it runs                                                ``pi
 
 Every backend returns a :class:`~cbf_tune.filters.backends.base.QPSolution`; the filter
 verifies it and applies the infeasibility policy (:mod:`cbf_tune.filters.qp`). A new
-backend (for instance a batched exact solver) is one more module with a
-:class:`~cbf_tune.filters.backends.base.Backend` subclass and one line in ``_REGISTRY``.
+backend is one more module with a :class:`~cbf_tune.filters.backends.base.Backend`
+subclass and one line in ``_REGISTRY``.
 """
 
 from __future__ import annotations
@@ -35,7 +38,9 @@ __all__ = [
 
 #: name: (module, class, the package it needs, pip install name)
 _REGISTRY: dict[str, tuple[str, str, str, str]] = {
+    "batched": ("batched", "BatchedBackend", "numpy", "numpy"),
     "osqp": ("osqp", "OsqpBackend", "osqp", "osqp"),
+    "osqp-block": ("osqp_block", "OsqpBlockBackend", "osqp", "osqp"),
     "daqp": ("daqp", "DaqpBackend", "daqp", "daqp"),
     "qpsolvers": ("qpsolvers", "QpsolversBackend", "qpsolvers", "qpsolvers"),
     "cvxpy": ("cvxpy", "CvxpyBackend", "cvxpy", "cvxpy"),
@@ -69,9 +74,10 @@ def backend_class(name: str) -> type[Backend]:
 
 def make_backend(name: str, solver: Any = None, **options: Any) -> Backend:
     """An instance of backend ``name``; ``solver`` names the solver inside qpsolvers or
-    cvxpy (ignored by osqp and daqp); ``options`` are its settings."""
+    cvxpy (ignored by the others); ``options`` are its settings."""
     cls = backend_class(name)
-    return cls(name if solver is None and name in ("osqp", "daqp") else solver, options)
+    own = solver is None and name not in ("qpsolvers", "cvxpy")  # no inner solver to name
+    return cls(name if own else solver, options)
 
 
 def available_backends() -> list[str]:

@@ -126,6 +126,10 @@ class Backend:
         Hand the solver each episode's QP in y = x/σ (:meth:`StackedQP.scale`), data of
         order 1: solvers with absolute tolerances (interior-point, first-order, HiGHS)
         then reach the same relative accuracy on rows with r̂ = 1e-6 as on r̂ = 1.
+    batched : bool
+        :meth:`solve` handles all k episodes in vectorized code (no per-episode loop): the
+        filter then poses the QPs with numpy for more than a few episodes, and its cost
+        must not grow with a Python loop over the batch.
     accuracy : float
         Default ``optimality_tol`` of the filters using this backend: the relative KKT
         residual its solutions reach (measured: ``python tests/filter_floors.py``). 1e-9
@@ -137,6 +141,7 @@ class Backend:
     name = ""
     prints = False
     rescale = False
+    batched = False
     accuracy = 1e-9
 
     def __init__(self, solver: str, options: dict[str, Any]) -> None:
