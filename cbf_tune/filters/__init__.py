@@ -1,8 +1,9 @@
-"""Safety filters: the paper's closed form, and the CBF-QP through qpsolvers or cvxpy.
+"""Safety filters: the paper's closed form, and the CBF-QP (batched, OSQP, qpsolvers, cvxpy).
 
 >>> from cbf_tune.filters import ClosedFormFilter, QPFilter
 >>> ClosedFormFilter(m_plus=1e4).correction(G_J, G_h, eta_h, c)     # doctest: +SKIP
->>> QPFilter(solver="osqp").correction(G_J, G_h, eta_h, c)          # doctest: +SKIP
+>>> QPFilter().correction(G_J, G_h, eta_h, c)        # the batched exact solver  # doctest: +SKIP
+>>> QPFilter("osqp").correction(G_J, G_h, eta_h, c)  # OSQP per episode          # doctest: +SKIP
 
 Layout:
 
@@ -14,8 +15,11 @@ Layout:
   every solution (feasibility and KKT optimality);
 * :mod:`~cbf_tune.filters.qp`: QPFilter and the infeasibility policy;
   :mod:`~cbf_tune.filters.cvxpy_filter`: CvxpyFilter;
-* :mod:`~cbf_tune.filters.backends`: one module per QP backend (osqp, daqp, qpsolvers,
-  cvxpy), each returning a QPSolution;
+* :mod:`~cbf_tune.filters.backends`: one module per QP backend (batched, osqp,
+  osqp-block, daqp, qpsolvers, cvxpy), each returning a QPSolution;
+  :mod:`~cbf_tune.filters.kkt`: the small KKT linear algebra the batched solver and the
+  verification share; :mod:`~cbf_tune.filters.compiled`: the in-loop one-row path
+  (pose, solve, check) as compiled CasADi functions over B episodes;
 * :mod:`~cbf_tune.filters.crosscheck`: compare them all (:func:`cross_check`).
 """
 
@@ -52,8 +56,9 @@ def __getattr__(name: str) -> Any:
 
 
 def make_filter(kind: str = "closed-form", solver: str | None = None, **options) -> SafetyFilter:
-    """Build a filter by name: ``"closed-form"``, ``"qp"`` (qpsolvers backend ``solver``),
-    or ``"cvxpy"`` (cvxpy solver ``solver``)."""
+    """Build a filter by name: ``"closed-form"``, ``"qp"`` (:class:`QPFilter` with
+    ``solver``; default its default, the batched exact solver), or ``"cvxpy"`` (cvxpy
+    solver ``solver``)."""
     from ..errors import UnknownNameError
 
     if kind == "closed-form":
@@ -61,7 +66,7 @@ def make_filter(kind: str = "closed-form", solver: str | None = None, **options)
             raise UnknownNameError("the closed-form filter takes no solver; use --filter qp")
         return ClosedFormFilter(**options)
     if kind == "qp":
-        return QPFilter(solver or "osqp", **options)
+        return QPFilter(solver, **options) if solver else QPFilter(**options)
     if kind == "cvxpy":
         return CvxpyFilter(solver or "CLARABEL", **options)
     raise UnknownNameError(f"unknown filter {kind!r}; choose closed-form, qp or cvxpy")

@@ -44,11 +44,13 @@ __all__ = ["NUMPY", "PYTHON", "ArrayOps", "casadi_ops", "coefficient", "correcti
 
 @dataclass(frozen=True)
 class ArrayOps:
-    """The operations the law and the QP's row need, for one array namespace.
+    """The operations the law, the QP's row and its check need, for one array namespace.
 
     ``dot(a, b)`` is the inner product over the last axis; ``where(cond, a, b)`` selects
     elementwise; ``maximum(a, b)`` is the elementwise maximum; ``scale(A, g)`` multiplies
-    each vector g by its coefficient A; ``sqrt`` the elementwise square root.
+    each vector g by its coefficient A; ``sqrt`` and ``abs`` are elementwise; ``sub(a, b)``
+    is a − b for vectors; ``absmax(a)`` is ‖a‖∞ over the last axis; ``both(p, q)`` is the
+    logical and of two conditions.
     """
 
     dot: Callable[[Any, Any], Any]
@@ -56,6 +58,10 @@ class ArrayOps:
     maximum: Callable[[Any, Any], Any]
     scale: Callable[[Any, Any], Any]
     sqrt: Callable[[Any], Any]
+    abs: Callable[[Any], Any]
+    sub: Callable[[Any, Any], Any]
+    absmax: Callable[[Any], Any]
+    both: Callable[[Any, Any], Any]
 
 
 def _np_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -67,8 +73,12 @@ NUMPY = ArrayOps(
     dot=_np_dot,
     where=np.where,
     maximum=np.maximum,
-    scale=lambda A, g: A[..., None] * g,
+    scale=lambda A, g: np.multiply(A, g) if np.ndim(A) == 0 else A[..., None] * g,
     sqrt=np.sqrt,
+    abs=np.abs,
+    sub=np.subtract,
+    absmax=lambda a: np.abs(a).max(axis=-1),
+    both=np.logical_and,
 )
 
 
@@ -85,6 +95,10 @@ PYTHON = ArrayOps(
     maximum=max,
     scale=lambda A, g: [A * x for x in g],
     sqrt=math.sqrt,
+    abs=abs,
+    sub=lambda a, b: list(map(operator.sub, a, b)),
+    absmax=lambda a: max(map(abs, a)),
+    both=lambda p, q: p and q,
 )
 
 
@@ -94,7 +108,15 @@ def casadi_ops() -> ArrayOps:
     import casadi as ca
 
     return ArrayOps(
-        dot=ca.dot, where=ca.if_else, maximum=ca.fmax, scale=lambda A, g: A * g, sqrt=ca.sqrt
+        dot=ca.dot,
+        where=ca.if_else,
+        maximum=ca.fmax,
+        scale=lambda A, g: A * g,
+        sqrt=ca.sqrt,
+        abs=ca.fabs,
+        sub=lambda a, b: a - b,
+        absmax=lambda a: ca.mmax(ca.fabs(a)),
+        both=ca.logic_and,
     )
 
 

@@ -90,7 +90,7 @@ def row_rhs(gg: Any, r: Any, m_plus: float | None, ops: law.ArrayOps) -> tuple[A
     zero = gg < _TINY
     norm = ops.sqrt(ops.where(zero, 1.0, gg))
     if m_plus is None:
-        return norm, ops.where(zero & (r <= 0), -np.inf, r / norm)
+        return norm, ops.where(ops.both(zero, r <= 0), -np.inf, r / norm)
     # where r > 0: r̂ = A·‖G_h‖ with A the law's coefficient; a zero row is dropped
     rhat = ops.where(r > 0, law.coefficient(gg, r, m_plus, ops) * norm, r / norm)
     return norm, ops.where(zero, -np.inf, rhat)

@@ -43,6 +43,7 @@ import numpy as np
 
 from ..errors import InfeasibleError, ParameterError, ShapeError
 from ..validation import finite_array, positive
+from . import compiled
 from .backends import make_backend
 from .backends.base import Backend, QPSolution, SolveStatus
 from .base import FilterResult, FilterStatus, SafetyFilter
@@ -207,9 +208,13 @@ class _CBFQPFilter(SafetyFilter):
         gain: float | None = None,
     ) -> FilterResult:
         B, m, n = G_h.shape
+        backend = self._backend
+        if m == 1 and not self.uses_theta and backend.batched:
+            res = self._one_row(backend, G_J, G_h, eta_h, c, m_plus)
+            if res is not None:
+                return res
         why: dict[int, str] = {}
         q: QPBatch | None = None
-        backend = self._backend
         if m == 1 and not self.uses_theta:  # the in-loop case: one row, no box
             cap = m_plus if self.m_plus_cap else None
             # Python floats for a few episodes or a per-episode backend, numpy otherwise
@@ -255,6 +260,45 @@ class _CBFQPFilter(SafetyFilter):
             active=np.any(v != 0.0, axis=1),
             status=status,
             slack=slack,
+            iterations=iters,
+            solver=self.name,
+        )
+
+    def _one_row(self, backend, G_J, G_h, eta_h, c, m_plus) -> FilterResult | None:
+        """The compiled one-row path of a batched backend (:mod:`cbf_tune.filters.compiled`):
+        pose, the backend's solve (fused into the same call for the batched solver), the
+        verification. None where an episode is infeasible or not verified: :meth:`solve`
+        then takes the general path, which reports it and applies the policy."""
+        B, _, n = G_h.shape
+        paths = self.__dict__.setdefault("_paths", {})
+        path = paths.get((B, n))
+        if path is None:
+            path = paths[(B, n)] = compiled.OneRowPath(B, n, self.m_plus_cap)
+        ftol, otol = self.feasibility_tol, self.optimality_tol
+        if getattr(backend, "fuses_one_row", False):
+            path.fused(G_J, G_h, eta_h, c, m_plus, ftol, otol)
+            iters = (path.code == compiled.OK).astype(np.int64)
+        else:
+            path.pose(G_J, G_h, eta_h, c, m_plus)
+            if np.any(path.pose_code == compiled.INFEASIBLE):
+                return None
+            need = np.flatnonzero(path.pose_code == compiled.SOLVE)
+            x = np.zeros((B, n))
+            iters = np.zeros(B, dtype=np.int64)
+            if need.size:
+                A = path.ghat[need][:, None, :]
+                qp = StackedQP(np.ones(n), A, path.rhat[need][:, None], None, None, n)
+                sol = backend.solve(qp, need)
+                x[need] = sol.x
+                iters[need] = sol.iterations
+            path.check(x, ftol, otol)
+        code = path.code
+        if code.max(initial=0.0) > compiled.OK:
+            return None
+        return FilterResult(
+            v=path.v.copy(),
+            active=code == compiled.OK,
+            status=self._ok_status(B),
             iterations=iters,
             solver=self.name,
         )

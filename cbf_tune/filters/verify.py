@@ -38,8 +38,8 @@ relative accuracy of v the check accepts. Its default per backend, and why, is i
 from __future__ import annotations
 
 import math
-import operator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -47,7 +47,7 @@ from . import law
 from .kkt import row_gram, solve_small
 from .problem import StackedQP
 
-__all__ = ["FLOAT_EPISODES", "Verdict", "verify"]
+__all__ = ["FLOAT_EPISODES", "Verdict", "one_row_check", "verify"]
 
 
 @dataclass(frozen=True)
@@ -196,23 +196,32 @@ def _nnls(x, g, qp, idx, act, s_row, at_lo, at_hi, s_lo, s_hi, dual, comp) -> No
             comp[j] = max(float(np.max(slacks[mu > 0], initial=0.0)), 0.0)
 
 
+def one_row_check(x: Any, a: Any, rhs: Any, tol: Any, ops: law.ArrayOps) -> tuple[Any, Any, Any]:
+    """``(primal, dual, complementarity)`` of one-row, box-free QPs with unit weights:
+    :func:`_violation` and :func:`_stationarity` for that case, written once for every
+    namespace of :mod:`~cbf_tune.filters.law` (Python floats for a few episodes, numpy
+    for a batch, CasADi for the batched solver's compiled one-row path). x must be
+    finite; ``rhs = −∞`` is a dropped row (never violated, never a candidate)."""
+    ax = ops.dot(a, x)
+    kept = rhs > -np.inf
+    s = ops.where(kept, (ax - rhs) / (1.0 + ops.abs(rhs)), np.inf)
+    aa = ops.dot(a, a)
+    # the row is a candidate: λ = max(aᵀg / aᵀa, 0) with g = 2x; otherwise λ = 0
+    lam = ops.where(s <= tol, ops.maximum(2.0 * ax / ops.where(aa > 0, aa, 1.0), 0.0), 0.0)
+    g = ops.scale(2.0, x)
+    fit = ops.scale(lam, a)
+    err = ops.absmax(ops.sub(g, fit))
+    scale = ops.maximum(ops.absmax(g), ops.absmax(fit))
+    comp = ops.where(lam > 0, ops.maximum(s, 0.0), 0.0)
+    return ops.maximum(-s, 0.0), err / (1.0 + scale), comp
+
+
 def _one_row(x: list[float], a: list[float], rhs: float, tol: float) -> tuple[float, ...]:
-    """``(primal, dual, complementarity)`` of one episode with one row, no box and unit
-    weights: :func:`_violation` and :func:`_stationarity` for that case, term by term, in
-    Python floats (numpy's per-call overhead exceeds this arithmetic)."""
+    """:func:`one_row_check` for one episode in Python floats (numpy's per-call overhead
+    exceeds this arithmetic); inf for a non-finite x."""
     if not all(map(math.isfinite, x)):
         return math.inf, math.inf, math.inf
-    ax = law.PYTHON.dot(a, x)
-    s = (ax - rhs) / (1.0 + abs(rhs)) if rhs > -math.inf else math.inf  # −∞: row dropped
-    lam = 0.0
-    if s <= tol:  # the row is a candidate: λ = max(aᵀg / aᵀa, 0) with g = 2x
-        aa = law.PYTHON.dot(a, a)
-        lam = max(2.0 * ax / (aa if aa > 0 else 1.0), 0.0)
-    g = [2.0 * xi for xi in x]
-    fit = [lam * ai for ai in a]
-    err = max(map(abs, map(operator.sub, g, fit)))
-    scale = max(max(map(abs, g)), max(map(abs, fit)))
-    return max(-s, 0.0), err / (1.0 + scale), max(s, 0.0) if lam > 0 else 0.0
+    return one_row_check(x, a, rhs, tol, law.PYTHON)
 
 
 #: Up to this many episodes of one-row, box-free QPs are verified in Python floats.
@@ -223,10 +232,20 @@ def verify(
     qp: StackedQP, x: np.ndarray, *, feasibility_tol: float, optimality_tol: float
 ) -> Verdict:
     """Verify the solutions ``x (k, nv)`` of ``qp`` (module docstring); NaN rows fail."""
-    if qp.k <= FLOAT_EPISODES and qp.m == 1 and qp.lo is None and not qp.relaxed:
-        xs, rows, rhs = x.tolist(), qp.A[:, 0].tolist(), qp.rhs[:, 0].tolist()
-        res = np.array([_one_row(xs[j], rows[j], rhs[j], optimality_tol) for j in range(qp.k)])
-        primal, dual, comp = res.T
+    if qp.m == 1 and qp.lo is None and not qp.relaxed:  # one row, no box: one_row_check
+        if qp.k <= FLOAT_EPISODES:
+            xs, rows, rhs = x.tolist(), qp.A[:, 0].tolist(), qp.rhs[:, 0].tolist()
+            res = [_one_row(xs[j], rows[j], rhs[j], optimality_tol) for j in range(qp.k)]
+            primal, dual, comp = np.array(res).T
+        else:
+            finite = np.isfinite(x).all(axis=1)
+            xf = np.where(finite[:, None], x, 0.0)
+            with np.errstate(invalid="ignore"):  # (ax − rhs)/(1 + |rhs|) of a dropped row
+                primal, dual, comp = one_row_check(
+                    xf, qp.A[:, 0], qp.rhs[:, 0], optimality_tol, law.NUMPY
+                )
+            if not finite.all():
+                primal, dual, comp = (np.where(finite, q, np.inf) for q in (primal, dual, comp))
         ok = (primal <= feasibility_tol) & (dual <= optimality_tol)  # inf where not finite
         return Verdict(ok=ok, primal=primal, dual=dual, complementarity=comp)
     finite = np.all(np.isfinite(x), axis=1)

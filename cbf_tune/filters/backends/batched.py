@@ -86,6 +86,10 @@ class BatchedBackend(Backend):
     def solve(self, qp: StackedQP, episodes: Sequence[int]) -> QPSolution:
         return solve_batch(qp, max_iter=self.options["max_iter"])
 
+    #: The in-loop one-row solve x = r̂·ĝ can run inside the filter's compiled one-row
+    #: path (:mod:`cbf_tune.filters.compiled`): same solution as :func:`_one_row`.
+    fuses_one_row = True
+
     def solve_episode(
         self, qp: StackedQP, j: int, key: int
     ) -> tuple[np.ndarray | None, SolveStatus, int]:

@@ -11,11 +11,17 @@ solution; a block whose episode needs no solve this step gets free rows and boun
 OSQP's stopping test is on the ∞-norm of the stacked residuals, so every block meets the
 same absolute tolerances as a problem of its own; polishing solves the KKT system of the
 detected active set of the whole problem (exact to rounding where it succeeds, as for the
-per-episode backend :mod:`~cbf_tune.filters.backends.osqp`). If OSQP reports the stacked
-problem primal infeasible, its certificate δy is split by blocks: the blocks whose own part
-certifies infeasibility (Aᵦᵀδyᵦ ≈ 0, uᵦᵀδyᵦ⁺ + lᵦᵀδyᵦ⁻ < 0) are reported INFEASIBLE and the
-rest is solved again without them. A stacked solve that stops for another reason returns
-its point with status FAILED: the filter verifies every block and uses those that pass.
+per-episode backend :mod:`~cbf_tune.filters.backends.osqp`). ADMM stops at looser
+tolerances than the per-episode backend's (:data:`DEFAULTS`) and only has to find the
+active set; where polishing fails (or detects no active set), the stacked problem is solved
+again at the tight ones.
+If OSQP reports the stacked problem primal infeasible, its certificate δy is split by
+blocks: the blocks whose own part certifies infeasibility (Aᵦᵀδyᵦ ≈ 0,
+uᵦᵀδyᵦ⁺ + lᵦᵀδyᵦ⁻ < 0) are reported INFEASIBLE and the rest is solved again without them.
+If even the tight solve is not polished (hard relaxed problems of several rows and a box),
+each episode of that step is solved as its own OSQP problem (the per-episode backend). A
+stacked solve that stops for another reason returns its point with status FAILED: the
+filter verifies every block and uses those that pass.
 """
 
 from __future__ import annotations
@@ -29,9 +35,37 @@ import scipy.sparse as sp
 
 from ..problem import StackedQP
 from .base import INF, Backend, QPSolution, SolveStatus, quiet_stdout
-from .osqp import DEFAULTS
+from .osqp import DEFAULTS as EPISODE_DEFAULTS
+from .osqp import OsqpBackend
 
-__all__ = ["OsqpBlockBackend"]
+__all__ = ["DEFAULTS", "OsqpBlockBackend"]
+
+#: The per-episode settings (:data:`.osqp.DEFAULTS`) with ADMM stopped early: polishing
+#: solves the KKT system of the active set ADMM detects, so ADMM only has to find that
+#: set (measured on the bench_qp states: polishing succeeded in every stacked solve at
+#: 1e-5, with half the iterations of 1e-9). Where polishing fails or finds no active set
+#: (multipliers below its threshold: the relaxed problem's are of order 1e-7), the stacked
+#: problem is solved again at the per-episode tolerances (:data:`TIGHT`). No Ruiz scaling: the rows
+#: are normalized and P is diagonal already (:mod:`cbf_tune.filters.problem`), and with
+#: scaling every matrix update cost ~85 µs of rescaling at B = 100 (7 µs without).
+DEFAULTS: dict[str, Any] = {
+    **EPISODE_DEFAULTS,
+    "eps_abs": 1e-5,
+    "eps_rel": 1e-5,
+    "check_termination": 5,
+    "scaling": 0,
+}
+#: Ruiz scaling iterations for the relaxed problem (OSQP's default): its P = diag(2/ρ, 2)
+#: spans six decades, and without scaling ADMM stopped at the tight tolerances with v off
+#: by up to 0.65 where polishing failed (seeded random states, three rows and a rate limit).
+RELAXED_SCALING = 10
+#: The settings of the second solve where polishing failed.
+TIGHT = {"eps_abs": EPISODE_DEFAULTS["eps_abs"], "eps_rel": EPISODE_DEFAULTS["eps_rel"]}
+_POLISHED = 1  # info.status_polish: 1 polished, −1 failed, 2 no active set detected
+_INFEASIBLE = (
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
+)
 
 
 class _Block:
@@ -48,35 +82,53 @@ class _Block:
         A = sp.block_diag([sp.csc_matrix(blk)] * K, format="csc")
         self.l = np.full(K * self.rows, -INF)
         self.u = np.full(K * self.rows, INF)
+        # CSC data column by column: (A_1c .. A_mc, [1 for the box row of x_c]) per block
         self.Ax = np.zeros(A.nnz)
+        self.data = self.Ax.reshape(K, nv, m + (1 if box else 0))
+        if box:
+            self.data[:, :, m] = 1.0
         self.prob = osqp.OSQP()
         self.prob.setup(P, np.zeros(K * nv), A, self.l, self.u, **options)
-        self.ones = np.ones((K, 1, nv))
+        loose = {k: options[k] for k in TIGHT if k in options}
+        self.loose = loose if any(loose[k] > TIGHT[k] for k in loose) else None
+        self.tight_solves = 0  #: stacked solves repeated at TIGHT (not polished)
 
-    def solve(self, qp: StackedQP, slots: np.ndarray) -> tuple[int, np.ndarray, int, np.ndarray]:
+    def solve(
+        self, qp: StackedQP, slots: np.ndarray
+    ) -> tuple[int, np.ndarray, int, np.ndarray | None]:
         """Copy the episodes' data into their blocks (the others free), solve once:
-        ``(status_val, x (k, nv), iterations, prim_inf_cert (K, rows))``."""
+        ``(status_val, x (k, nv), iterations, prim_inf_cert (K, rows) or None)``."""
         K, m, nv, R = self.K, self.m, self.nv, self.rows
         lower = self.l.reshape(K, R)
-        upper = self.u.reshape(K, R)
         lower[:] = -INF
-        upper[:] = INF
         lower[slots, :m] = np.clip(qp.rhs, -INF, INF)
-        data = np.zeros((K, m + (1 if self.box else 0), nv))
-        data[slots, :m] = qp.A
+        if slots.size < K:
+            self.data[:, :, :m] = 0.0
+        self.data[slots, :, :m] = qp.A.transpose(0, 2, 1)
         if self.box:
+            upper = self.u.reshape(K, R)
+            upper[:] = INF
             lower[slots, m:] = np.clip(qp.lo, -INF, INF)
             upper[slots, m:] = np.clip(qp.hi, -INF, INF)
-            data[:, m] = 1.0
-        # CSC data column by column: (A_1c .. A_mc, [1 for the box row of x_c]) per block
-        self.Ax[:] = data.transpose(0, 2, 1).ravel()
         s = self.prob._solver
         s.update_data_vec(q=None, l=self.l, u=self.u)
         s.update_data_mat(P_x=None, P_i=None, A_x=self.Ax, A_i=None)
         s.solve()
-        x = np.array(s.solution.x).reshape(K, nv)[slots]
-        cert = np.asarray(s.solution.prim_inf_cert).reshape(K, R)
-        return s.info.status_val, x, int(s.info.iter), cert
+        iters = int(s.info.iter)
+        solved = s.info.status_val == osqp.SolverStatus.OSQP_SOLVED
+        if solved and s.info.status_polish != _POLISHED and self.loose is not None:
+            self.tight_solves += 1
+            self.prob.update_settings(**TIGHT)
+            s.solve()  # warm-started from the loose solution
+            iters += int(s.info.iter)
+            self.prob.update_settings(**self.loose)
+        status = s.info.status_val
+        self.polished = s.info.status_polish == _POLISHED
+        x = np.asarray(s.solution.x).reshape(K, nv)[slots]
+        cert = None
+        if status in _INFEASIBLE:
+            cert = np.asarray(s.solution.prim_inf_cert).reshape(K, R)
+        return status, x, iters, cert
 
 
 class OsqpBlockBackend(Backend):
@@ -88,13 +140,19 @@ class OsqpBlockBackend(Backend):
 
     def __init__(self, solver: str = "osqp-block", options: dict[str, Any] | None = None) -> None:
         super().__init__("osqp-block", {**DEFAULTS, **(options or {})})
+        self._given = set(options or {})
+        self._episode = OsqpBackend("osqp", {k: v for k, v in (options or {}).items()})
+        self.episode_solves = 0  #: episodes solved one by one (stacked solve not polished)
         self._blocks: dict[tuple[Any, ...], _Block] = {}
 
     def _block(self, qp: StackedQP, need: int) -> _Block:
         key = (qp.m, qp.nv, qp.has_box, float(qp.weights[-1]))
         blk = self._blocks.get(key)
         if blk is None or need > blk.K:
-            blk = self._blocks[key] = _Block(qp, need, self.options)
+            opts = self.options
+            if qp.relaxed and "scaling" not in self._given:
+                opts = {**opts, "scaling": RELAXED_SCALING}
+            blk = self._blocks[key] = _Block(qp, need, opts)
         return blk
 
     def solve(self, qp: StackedQP, episodes: Sequence[int]) -> QPSolution:
@@ -117,7 +175,7 @@ class OsqpBlockBackend(Backend):
             sub = _rows(qp, left)
             st, xs, it, cert = blk.solve(sub, slots[left])
             iters[left] += it
-            if st in (St.OSQP_PRIMAL_INFEASIBLE, St.OSQP_PRIMAL_INFEASIBLE_INACCURATE):
+            if st in _INFEASIBLE:
                 bad = _certified(sub, cert[slots[left]])
                 if not bad.any():  # no block certifies alone: the most negative one
                     bad[np.argmin(_cert_value(sub, cert[slots[left]]))] = True
@@ -127,8 +185,18 @@ class OsqpBlockBackend(Backend):
                 left = left[~bad]
                 continue
             x[left] = xs
-            if st == St.OSQP_SOLVED:
+            if st == St.OSQP_SOLVED and blk.polished:
                 status[left] = SolveStatus.SOLVED
+            elif st == St.OSQP_SOLVED or st == St.OSQP_MAX_ITER_REACHED:
+                # not polished even at the tight tolerances (hard relaxed problems of
+                # several rows and a box): each episode as its own OSQP problem, polished
+                # on its own (the per-episode backend)
+                self.episode_solves += left.size
+                one = self._episode.solve(sub, slots[left].tolist())
+                x[left], status[left] = one.x, one.status
+                iters[left] += one.iterations
+                for j, mj in zip(left.tolist(), one.messages):
+                    msgs[j] = mj
             else:
                 for j in left.tolist():
                     msgs[j] = f"osqp-block: stacked solve stopped with status {st}"
@@ -144,6 +212,7 @@ class OsqpBlockBackend(Backend):
 
     def reset(self) -> None:
         self._blocks.clear()
+        self._episode.reset()
 
 
 def _rows(qp: StackedQP, idx: np.ndarray) -> StackedQP:
