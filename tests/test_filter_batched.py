@@ -212,8 +212,8 @@ def test_batched_equals_per_episode(solver, box):
 
 def test_compiled_one_row_path_equals_the_numpy_path():
     """pose, check and fused (compiled, mapped over B) against pose_rows_batch, the
-    batched solver and verify(): same rows, same x, same verdicts (1e-14 relative: the
-    dot products are summed in another order)."""
+    batched solver and verify(): the same rows and x bit for bit (both sum the dot
+    products left to right), the same verdicts."""
     rng = np.random.default_rng(8)
     B = 40
     G_J = rng.standard_normal((B, N))
@@ -227,12 +227,12 @@ def test_compiled_one_row_path_equals_the_numpy_path():
         )
         np.testing.assert_array_equal(np.flatnonzero(path.pose_code == compiled.SOLVE), need)
         assert infeasible.size == 0
-        np.testing.assert_allclose(path.ghat[need], qp.A[:, 0], rtol=1e-14)
-        np.testing.assert_allclose(path.rhat[need], qp.rhs[:, 0], rtol=1e-14)
+        np.testing.assert_array_equal(path.ghat[need], qp.A[:, 0])
+        np.testing.assert_array_equal(path.rhat[need], qp.rhs[:, 0])
         sol = solve_batch(qp)
         path.fused(G_J, G_h, eta, 1.0, M_PLUS, 1e-9, 1e-9)
         assert np.all(path.code[need] == compiled.OK)
-        np.testing.assert_allclose(path.v[need], sol.x, rtol=1e-14, atol=1e-300)
+        np.testing.assert_array_equal(path.v[need], sol.x)
         np.testing.assert_array_equal(np.delete(path.v, need, axis=0), 0.0)
         # check() rejects what verify() rejects: x off the row's normal by 1e-6
         x = np.zeros((B, N))
@@ -242,6 +242,27 @@ def test_compiled_one_row_path_equals_the_numpy_path():
         np.testing.assert_array_equal(path.code[need] == compiled.OK, ver.ok)
         # the residual is a difference of terms of order ‖x‖ ≤ 10: rounding ~1e-15 absolute
         np.testing.assert_allclose(path.dual[need], ver.dual, rtol=0, atol=1e-14)
+
+
+def test_numpy_rows_are_the_float_rows_bit_for_bit():
+    """pose_rows_batch (numpy, dot products summed left to right) poses exactly the rows of
+    pose_rows (Python floats), so any backend may take either: the filters study's
+    numbers do not depend on which one the batch size picked."""
+    from cbf_tune.filters.problem import pose_rows
+
+    rng = np.random.default_rng(4)
+    for cap in (M_PLUS, None):
+        for n in (1, 3, 4, 7):
+            B = 300
+            G_J = rng.standard_normal((B, n)) * 10 ** rng.uniform(-3, 2, (B, 1))
+            G_h = rng.standard_normal((B, 1, n)) * 10 ** rng.uniform(-7, 1, (B, 1, 1))
+            G_h[::17] = 0.0
+            eta = rng.standard_normal((B, 1))
+            a = pose_rows(G_J, G_h, eta, 0.7, m_plus=cap)
+            b = pose_rows_batch(G_J, G_h, eta, 0.7, m_plus=cap)
+            assert list(a[0]) == b[0].tolist() and list(a[2]) == b[2].tolist()
+            np.testing.assert_array_equal(a[1].A, b[1].A)
+            np.testing.assert_array_equal(a[1].rhs, b[1].rhs)
 
 
 # ------------------------------------------------------------------ verification

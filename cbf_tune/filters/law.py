@@ -31,6 +31,7 @@ minimal correction of −d.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import operator
 from collections.abc import Callable
@@ -39,7 +40,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["NUMPY", "PYTHON", "ArrayOps", "casadi_ops", "coefficient", "correction"]
+__all__ = [
+    "NUMPY",
+    "NUMPY_SEQUENTIAL",
+    "PYTHON",
+    "ArrayOps",
+    "casadi_ops",
+    "coefficient",
+    "correction",
+]
 
 
 @dataclass(frozen=True)
@@ -80,6 +89,19 @@ NUMPY = ArrayOps(
     absmax=lambda a: np.abs(a).max(axis=-1),
     both=np.logical_and,
 )
+
+
+def _seq_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = a[..., 0] * b[..., 0]
+    for i in range(1, a.shape[-1]):
+        out = out + a[..., i] * b[..., i]
+    return out
+
+
+#: numpy arrays with the dot products summed left to right (one call per term): bit for
+#: bit the arithmetic of :data:`PYTHON` and of CasADi, batched. For the QP's rows, so that
+#: posing B episodes at once gives exactly the rows of posing them one by one in floats.
+NUMPY_SEQUENTIAL = dataclasses.replace(NUMPY, dot=_seq_dot)
 
 
 def _py_dot(a: list[float], b: list[float]) -> float:

@@ -132,10 +132,11 @@ def pose_rows(
 def pose_rows_batch(
     G_J: np.ndarray, G_h: np.ndarray, eta_h: np.ndarray, c: float, *, m_plus: float | None
 ) -> tuple[np.ndarray, StackedQP | None, np.ndarray]:
-    """:func:`pose_rows` vectorized with numpy (:data:`~.law.NUMPY`; for a batched
-    backend, where one numpy call per quantity beats a Python loop over the episodes):
-    the same definitions, returned as index arrays."""
-    ops = law.NUMPY
+    """:func:`pose_rows` vectorized with numpy, for more than a few episodes (one numpy
+    call per quantity beats a Python loop over them): the same definitions and, with the
+    dot products summed left to right (:data:`~.law.NUMPY_SEQUENTIAL`), the same rows bit
+    for bit; returned as index arrays."""
+    ops = law.NUMPY_SEQUENTIAL
     g = G_h[:, 0]
     gg = ops.dot(g, g)
     norm, rh = row_rhs(gg, ops.dot(G_J, g) - c * eta_h[:, 0], m_plus, ops)

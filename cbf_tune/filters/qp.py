@@ -217,8 +217,8 @@ class _CBFQPFilter(SafetyFilter):
         q: QPBatch | None = None
         if m == 1 and not self.uses_theta:  # the in-loop case: one row, no box
             cap = m_plus if self.m_plus_cap else None
-            # Python floats for a few episodes or a per-episode backend, numpy otherwise
-            pose = pose_rows_batch if backend.batched and B > _FLOAT_EPISODES else pose_rows
+            # Python floats for a few episodes, numpy otherwise (the same rows bit for bit)
+            pose = pose_rows_batch if B > _FLOAT_EPISODES else pose_rows
             need, qp, infeasible = pose(G_J, G_h, eta_h, c, m_plus=cap)
             for b in np.asarray(infeasible).tolist():
                 why[b] = "infeasible: G_h = 0 and r > 0 without the M⁺ cap"

@@ -45,6 +45,7 @@ verifies every returned x (:mod:`cbf_tune.filters.verify`) like any backend's.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -66,6 +67,7 @@ _DEPENDENT = 1e-9  # zᵀc_p ≤ this·c_pᵀH⁻¹c_p: c_p depends on the activ
 _POSITIVE = 1e-12  # r_j > this·(1 + ‖r‖∞): a candidate of the partial step
 _BROKEN = 1e-10  # the final x violates a constraint by this·(1 + |d|): not solved
 _REFINE = 2  # steps of iterative refinement of the final KKT solve
+_ENUMERATE = 4  # rows up to which the box-free problem enumerates its active sets
 _BLOWUP = 1e10  # multipliers above this·(1 + max|d|): the dual diverges (infeasible)
 
 
@@ -117,7 +119,64 @@ def solve_batch(qp: StackedQP, *, max_iter: int | None = None) -> QPSolution:
         for j, b in enumerate(i.tolist()):
             msgs[b] = sub.messages[j]
         return QPSolution(sol.x, sol.status, sol.iterations, tuple(msgs))
+    if qp.lo is None and not qp.relaxed and qp.m <= _ENUMERATE:
+        sol = _enumerate(qp)
+        redo = sol.status != SolveStatus.SOLVED  # no valid active set: GI decides
+        if redo.any():
+            i = np.flatnonzero(redo)
+            sub = _dual_active_set(_take(qp, i), max_iter)
+            sol.x[i], sol.status[i], sol.iterations[i] = sub.x, sub.status, sub.iterations
+            msgs = list(sol.messages)
+            for j, b in enumerate(i.tolist()):
+                msgs[b] = sub.messages[j]
+            sol = QPSolution(sol.x, sol.status, sol.iterations, tuple(msgs))
+        return sol
     return _dual_active_set(qp, max_iter)
+
+
+def _enumerate(qp: StackedQP) -> QPSolution:
+    """Several rows, no box: every active set S at once (2^m − 1 of them), each solved
+    exactly (x = H⁻¹A_Sᵀλ, G_S λ = l_S); the minimizer is x of the S whose λ ≥ 0 and whose
+    x meets every row (KKT). Episodes where no S qualifies (rows numerically dependent, or
+    the rows infeasible) are FAILED here and handed to Goldfarb–Idnani."""
+    k, m, nv = qp.k, qp.m, qp.nv
+    subsets = _subsets(m)  # (s, m) bool, smallest first
+    fin = np.isfinite(qp.rhs)
+    rhs = np.where(fin, qp.rhs, 0.0)
+    Hinv = 1.0 / qp.hessian_diagonal()
+    S = subsets[None, :, :] & fin[:, None, :]  # a dropped row is never active
+    A = np.broadcast_to(qp.A[:, None], (k, len(subsets), m, nv)).reshape(-1, m, nv)
+    Sf = S.reshape(-1, m)
+    G, Ah = row_gram(A, np.broadcast_to(Hinv, (A.shape[0], nv)), Sf)
+    b = np.where(Sf, np.repeat(rhs, len(subsets), axis=0), 0.0)
+    lam = np.where(Sf, solve_small(G, b), 0.0)
+    x = np.einsum("km,kmi->ki", lam, Ah).reshape(k, len(subsets), nv)
+    lam = lam.reshape(k, len(subsets), m)
+    scale = 1.0 + np.abs(rhs)
+    slack = (np.einsum("kmi,ksi->ksm", qp.A, x) - rhs[:, None, :]) / scale[:, None, :]
+    feasible = np.all(~fin[:, None, :] | (slack >= -_VIOLATED), axis=2)
+    dual_ok = np.all(lam >= -_VIOLATED * (1.0 + np.abs(lam).max(axis=2, keepdims=True)), axis=2)
+    valid = feasible & dual_ok & np.all(np.isfinite(x), axis=2)
+    pick = valid.argmax(axis=1)
+    ar = np.arange(k)
+    found = valid[ar, pick]
+    # one step of iterative refinement on the chosen set's rows (as in _exact)
+    Sp = S[ar, pick]
+    xp = x[ar, pick]
+    Gp = G.reshape(k, len(subsets), m, m)[ar, pick]
+    res = np.where(Sp, rhs - np.einsum("kmi,ki->km", qp.A, xp), 0.0)
+    xp = xp + Hinv * np.einsum("km,kmi->ki", np.where(Sp, solve_small(Gp, res), 0.0), qp.A)
+    out = np.where(found[:, None], xp, np.nan)
+    status = np.where(found, SolveStatus.SOLVED, SolveStatus.FAILED).astype(np.int8)
+    msgs = tuple("" if f else "batched: no active set qualified" for f in found.tolist())
+    return QPSolution(out, status, np.full(k, len(subsets), dtype=np.int64), msgs)
+
+
+@functools.cache
+def _subsets(m: int) -> np.ndarray:
+    """The nonempty subsets of m rows as boolean masks, by size (m ≤ :data:`_ENUMERATE`)."""
+    masks = [[bool(i >> j & 1) for j in range(m)] for i in range(1, 2**m)]
+    return np.array(sorted(masks, key=sum))
 
 
 def _take(qp: StackedQP, idx: np.ndarray) -> StackedQP:

@@ -2,10 +2,11 @@
 
 Part 1, agreement. The paper's closed form (eq. sf_term_exact with the M⁺ cap of eq. th_dyn)
 is the solution of the CBF-QP QP1–QP2 wherever ‖G_h‖² ≥ 1/M⁺. It is compared with the QP
-solved by every installed qpsolvers backend (``QPFilter(s, fast=False)``), the two in-loop fast
-paths (``QPFilter("osqp")``, ``QPFilter("daqp")``), cvxpy (``CvxpyFilter``, Clarabel), and
-QP1–QP2 verbatim without the cap (``QPFilter("daqp", m_plus_cap=False)``), on two sets of
-filter states (G_J, G_h, η_h):
+solved by the batched exact solver (``QPFilter()``, the default), one block-diagonal OSQP
+problem (``QPFilter("osqp-block")``), the per-episode fast paths (``QPFilter("osqp")``,
+``QPFilter("daqp")``), every installed qpsolvers backend (``QPFilter(s, fast=False)``),
+cvxpy (``CvxpyFilter``, Clarabel), and QP1–QP2 verbatim without the cap
+(``QPFilter("daqp", m_plus_cap=False)``), on two sets of filter states (G_J, G_h, η_h):
 
 * every state the filter saw in the ``prad-episodes`` Safe ES run (every step after warm-up of
   every episode; its record is reused from ``../prad-episodes`` when present, else the run is
@@ -13,9 +14,13 @@ filter states (G_J, G_h, η_h):
 * random states (:func:`cbf_tune.filters.random_states`: gradients over six decades, 15 % with
   ‖G_h‖² < 1/M⁺, about half needing a correction).
 
-The fast paths see every visited state; the slower backends see every state that needs no
-correction (no solver call: v = 0 is exact there) plus a seeded subsample of the states that
-do, so that the study stays under ~90 s. All backends see every random state.
+The in-loop paths (batched, osqp-block, the fast osqp/daqp) see every visited state; the
+slower backends see every state that needs no correction (no solver call: v = 0 is exact
+there) plus a seeded subsample of the states that do. All backends see every random state.
+A backend without warm starts solves the timed states (one call each, for the µs column)
+only once: those calls are its solutions there (the same as in a batch).
+
+Part 2 runs with QPFilter's default, the batched exact solver.
 
 Part 2, several constraints. (a) The ``two_constraints`` teaching plant (two linear walls whose
 corner (1, 1) is the constrained optimum) with Safe ES and a QP filter; the closed form cannot

@@ -85,6 +85,9 @@ class Backend:
     every_state: bool
     floor: float = 0.0
     capped: bool = True  #: with the M⁺ cap (expected to equal the closed form everywhere)
+    #: A solve does not depend on earlier ones (no warm start): the timed single calls
+    #: give the same v as the batched pass would, and are used for those states.
+    stateless: bool = True
 
 
 @dataclass
@@ -102,18 +105,29 @@ class BackendRow:
     relaxed_or_held: int
     fail_rhat_max: float  #: largest r̂ = r/‖G_h‖ among the relaxed or held states (0: none)
     median_us: float
-    pass_s: float  #: wall time of the batched pass over the seen states
+    pass_s: float  #: wall time of solving the seen states (batches and the timed calls)
     diff: np.ndarray = field(repr=False)  #: ‖v − v_cf‖∞ per seen state (NaN where not OK)
     idx: np.ndarray = field(repr=False)  #: indices of the seen states
 
 
 def backends() -> list[Backend]:
-    """Every filter compared: fast paths, each installed qpsolvers backend, cvxpy, no cap."""
-    out = []
+    """Every filter compared: the batched exact solver (QPFilter's default), block-diagonal
+    OSQP, the per-episode fast paths, each installed qpsolvers backend, cvxpy, no cap."""
+    out = [
+        Backend("qp:batched (default)", lambda: QPFilter(), True),
+        Backend("qp:osqp-block", lambda: QPFilter("osqp-block"), True, stateless=False),
+    ]
     solvers = available_solvers()
     for s in ("osqp", "daqp"):
         if s in solvers:
-            out.append(Backend(f"qp:{s} (fast)", lambda s=s: QPFilter(s, fast=True), True))
+            out.append(
+                Backend(
+                    f"qp:{s} (fast)",
+                    lambda s=s: QPFilter(s, fast=True),
+                    True,
+                    stateless=s != "osqp",  # persistent OSQP problems, warm-started
+                )
+            )
     for s in solvers:
         label = f"qp:{s} (qpsolvers)"
         out.append(
@@ -124,7 +138,13 @@ def backends() -> list[Backend]:
                 IPM_FLOOR if label in LOOSE else 0.0,
             )
         )
-    out.append(Backend("cvxpy:clarabel", lambda: CvxpyFilter("CLARABEL"), False, IPM_FLOOR))
+    # cvxpy keeps the solver between solves of its parametrized problem: its answer depends
+    # (at 1e-12) on what it solved before, so it is not treated as stateless
+    out.append(
+        Backend(
+            "cvxpy:clarabel", lambda: CvxpyFilter("CLARABEL"), False, IPM_FLOOR, stateless=False
+        )
+    )
     if "daqp" in solvers:
         out.append(
             Backend(
@@ -152,18 +172,49 @@ def solve_all(f: SafetyFilter, s: States, chunk: int) -> tuple[np.ndarray, np.nd
     return v, st, time.perf_counter() - t0
 
 
-def time_calls(f: SafetyFilter, s: States, idx: np.ndarray) -> float:
-    """Median time [µs] of one ``solve`` call on one state, over the states ``idx``."""
+def time_calls(
+    f: SafetyFilter, s: States, idx: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray, float]:
+    """One ``solve`` call per state ``idx``: the median time [µs], v, status, and the
+    total wall time [s]."""
     f.reset()
     ts = []
+    v = np.empty((idx.size, s.G_J.shape[1]))
+    st = np.empty(idx.size, dtype=np.int8)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for b in idx:
-            sl = slice(int(b), int(b) + 1)
+        for j, b in enumerate(idx.tolist()):
+            sl = slice(b, b + 1)
             t0 = time.perf_counter()
-            f.solve(s.G_J[sl], s.G_h[sl], s.eta_h[sl], C, m_plus=M_PLUS)
+            r = f.solve(s.G_J[sl], s.G_h[sl], s.eta_h[sl], C, m_plus=M_PLUS)
             ts.append(time.perf_counter() - t0)
-    return float(np.median(ts) * 1e6) if ts else float("nan")
+            v[j], st[j] = r.v[0], r.status[0]
+    med = float(np.median(ts) * 1e6) if ts else float("nan")
+    return med, v, st, float(np.sum(ts))
+
+
+def _solve_seen(
+    bk: Backend, s: States, idx: np.ndarray, t_idx: np.ndarray, chunk: int
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """v and status of the states ``idx`` (in batches of ``chunk``), the median time of a
+    single call on the states ``t_idx`` (a subset of ``idx``), and the time of it all.
+
+    A stateless backend's single calls are those states' solutions (the same v as in a
+    batch); a warm-started one solves every state in batches and the timed states once
+    more, one by one, from a fresh filter."""
+    if not bk.stateless:
+        v, st, elapsed = solve_all(bk.make(), s.take(idx), chunk)
+        return v, st, time_calls(bk.make(), s, t_idx)[0], elapsed
+    f = bk.make()
+    med, v_t, st_t, t_single = time_calls(f, s, t_idx)
+    timed = np.isin(idx, t_idx)
+    v_r, st_r, t_rest = solve_all(f, s.take(idx[~timed]), chunk)
+    v = np.empty((idx.size, s.G_J.shape[1]))
+    st = np.empty(idx.size, dtype=np.int8)
+    pos = np.searchsorted(t_idx, idx[timed])
+    v[timed], st[timed] = v_t[pos], st_t[pos]
+    v[~timed], st[~timed] = v_r, st_r
+    return v, st, med, t_single + t_rest
 
 
 def compare(
@@ -225,15 +276,13 @@ def compare(
         "tiny_eta_min": float(s.eta_h[~regular, 0].min(initial=np.inf)),
         "active_eta_max": float(s.eta_h[active, 0].max(initial=-np.inf)),
         "cf_batch_us": t_cf / max(s.N, 1) * 1e6,
-        "cf_call_us": time_calls(cf, s, t_idx),
+        "cf_call_us": time_calls(cf, s, t_idx)[0],
         "v_max": float(np.abs(ref.v).max(initial=0.0)),
     }
     rows = []
     for bk in bks:
         idx = np.arange(s.N) if bk.every_state else slow_idx
-        sub = s.take(idx)
-        f = bk.make()
-        v, st, elapsed = solve_all(f, sub, chunk)
+        v, st, med_us, elapsed = _solve_seen(bk, s, idx, t_idx, chunk)
         ok = st == FilterStatus.OK
         vr = ref.v[idx]
         d = np.max(np.abs(v - vr), axis=1)
@@ -253,7 +302,7 @@ def compare(
                 differ_tiny=int((ok & ~reg & (d > tol)).sum()),
                 relaxed_or_held=int((~ok).sum()),
                 fail_rhat_max=float(np.abs(rhat[idx][~ok]).max(initial=0.0)),
-                median_us=time_calls(bk.make(), s, t_idx),
+                median_us=med_us,
                 pass_s=elapsed,
                 diff=d_ok,
                 idx=idx,
@@ -275,7 +324,7 @@ def agreement_table(rows: list[BackendRow]) -> str:
             "tolerance",
             "relaxed or held (largest r̂ there)",
             "µs per call (median)",
-            "time of the batched pass [s]",
+            "time to solve the seen states [s]",
         ],
         [
             [

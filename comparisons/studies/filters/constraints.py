@@ -65,10 +65,10 @@ def two_constraints(steps: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     safe = tune(
         plant,
-        SafeES(params, plant.default, safety_filter=QPFilter("daqp"), n_constraints=2),
+        SafeES(params, plant.default, safety_filter=QPFilter(), n_constraints=2),
         steps,
         progress=False,
-        config={"plant": plant.name, "algo": "safe", "filter": "qp:daqp", "params": p},
+        config={"plant": plant.name, "algo": "safe", "filter": "qp:batched", "params": p},
     )
     t_safe = time.perf_counter() - t0
     classical = tune(
@@ -123,8 +123,7 @@ def prad_bounds(reduced: bool, seed: int, unconstrained: RunResult) -> dict[str,
     lower, upper = np.full(plant.n, WINDOW[0]), np.full(plant.n, WINDOW[1])
     cfg = replace(
         episode_config("safe", reduced=reduced, seed=seed),
-        filter="qp",
-        solver="daqp",
+        filter="qp",  # QPFilter's default solver: the batched exact one
         filter_options={
             "lower": lower.tolist(),
             "upper": upper.tolist(),

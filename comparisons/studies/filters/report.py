@@ -30,8 +30,10 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             f"({ctx.sources['safe.nc']}). Random states: `random_states(4, {size.random_states}, "
             f"rng={seed})`. Installed qpsolvers backends: {', '.join(solvers)}. A state "
             "'needs a correction' where r = G_JᵀG_h − c·η_h > 0 (the closed form's v ≠ 0); "
-            "elsewhere every filter returns v = 0 without a solver call (exact). The fast paths "
-            "and the uncapped QP see every visited state; each slower backend every state "
+            "elsewhere every filter returns v = 0 without a solver call (exact). The in-loop "
+            "paths (the batched exact solver, QPFilter's default; block-diagonal OSQP; the "
+            "fast osqp/daqp) and the uncapped QP see every visited state; each slower backend "
+            "every state "
             f"needing none plus a seeded subsample of {size.slow_active} of those needing one "
             "(tiny ‖G_h‖ first; there were none among the visited states needing a "
             "correction). Solves go in batches of "
@@ -118,7 +120,11 @@ def _two_text(two: dict[str, Any]) -> str:
         ],
         ["M⁺", f"{p.m_plus:g}", "the paper's"],
         ["warm-up", f"{two['warmup']} steps", "3 periods of the slowest dither (paper: 1–3)"],
-        ["filter", "QPFilter('daqp'), both rows", "the closed form takes one row only"],
+        [
+            "filter",
+            "QPFilter() (the batched exact solver), both rows",
+            "the closed form takes one row only",
+        ],
     ]
     hh, hm = two["h_hat_min"], two["h_meas_min"]
     bq = two["bind_quarters"]
@@ -189,7 +195,7 @@ def _bounds_text(pb: dict[str, Any], esz: Size) -> str:
         f"{RATE_T_PER_M * 1e3:g} mT/m per 12 ms step on each quad ({RATE_T_PER_M / 0.012:.3f} "
         f"T/m/s; max_step = {ms} in knob units). "
         f"Same {esz.episodes} starts and paper parameters as `prad-episodes`, "
-        f"`QPFilter('daqp', lower=, upper=, max_step=)`, {esz.steps} steps "
+        f"`QPFilter(lower=, upper=, max_step=)` (the batched exact solver), {esz.steps} steps "
         f"({pb['time_s']:.1f} s). Record: `prad_bounds_safe.nc`.\n\n"
         + markdown_table(["", "Safe ES (closed form)", "Safe ES + bounds + rate limit (QP)"], rows)
         + "\nWhere the CBF row asks for a faster recovery than the rate limit allows, the QP "
