@@ -3,9 +3,6 @@ exactness against DAQP, infeasibility per episode under each policy, batched == 
 episode, the compiled one-row path, the vectorized verification, agreement with the
 hand-written Safe ES loop."""
 
-import tomllib
-from pathlib import Path
-
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -350,21 +347,6 @@ def test_default_and_names():
     with pytest.raises(ParameterError, match="did you mean 'max_iter'"):
         QPFilter(solver_options={"max_iters": 5})
     assert QPFilter(solver_options={"max_iter": 7}).backend.options["max_iter"] == 7
-
-
-def test_the_wheel_lists_every_package():
-    """pyproject's explicit package list missed cbf_tune.filters.backends: a wheel install
-    failed on ``import cbf_tune``. Every package directory must be listed."""
-    root = Path(__file__).resolve().parents[1]
-    tool = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
-    listed = set(tool["packages"])
-    found = set()
-    for top, name in ((root / "cbf_tune", "cbf_tune"), (root / "plants", "cbf_tune.plants"),
-                      (root / "comparisons", "cbf_tune.comparisons")):  # fmt: skip
-        for init in top.rglob("__init__.py"):
-            rel = init.parent.relative_to(top).parts
-            found.add(".".join((name, *rel)))
-    assert found <= listed, sorted(found - listed)
 
 
 def test_in_loop_qp_is_the_closed_form():

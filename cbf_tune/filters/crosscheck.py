@@ -113,7 +113,7 @@ class CrossCheckReport:
 
 
 def _default_filters(raw_solver: str | None) -> list[SafetyFilter]:
-    filters: list[SafetyFilter] = []
+    filters: list[SafetyFilter] = [QPFilter(), QPFilter("osqp-block")]
     solvers = available_solvers()
     for s in ("osqp", "daqp"):
         if s in solvers:
@@ -129,7 +129,8 @@ def _default_filters(raw_solver: str | None) -> list[SafetyFilter]:
 
 def _label(f: SafetyFilter) -> str:
     if isinstance(f, QPFilter):
-        label = f"qp:{f.solver}" + (" (fast)" if f.fast else " (qpsolvers)")
+        own = f.solver in ("batched", "osqp-block")  # backends of their own: no route to name
+        label = f"qp:{f.solver}" + ("" if own else " (fast)" if f.fast else " (qpsolvers)")
         return label + ("" if f.m_plus_cap else " (no M⁺ cap)")
     return f.name
 
@@ -154,8 +155,9 @@ def cross_check(
     c, m_plus : float
         Filter constants.
     filters : list of SafetyFilter, optional
-        What to compare; default: the fast osqp/daqp paths, every installed
-        qpsolvers backend, cvxpy/Clarabel, and ``raw_solver`` without the M⁺ cap.
+        What to compare; default: the batched exact solver (QPFilter's default), the
+        block-diagonal OSQP problem, the fast osqp/daqp paths, every installed qpsolvers
+        backend, cvxpy/Clarabel, and ``raw_solver`` without the M⁺ cap.
     tol : float
         A state "differs" when ‖v_QP − v_closed‖∞ > tol.
     """
