@@ -261,8 +261,6 @@ def main() -> None:
     rb = r1[100]["QPFilter() batched"]
     ro = r1[100]["QPFilter('osqp-block')"]
     d1 = max(r1[B][nm + " diff"] for B in r1 for nm in FILTERS if nm.startswith("QPFilter"))
-    d2 = max(w2[nm] for nm in w2 if not nm.endswith("status"))
-    s2 = sum(w2[nm] for nm in w2 if nm.endswith("status"))
     print("targets (issue 15):")
     print(f"  batched / closed form at B = 100:         {rb:6.2f}  (<= 4)   "
           f"{'met' if rb <= 4 else 'NOT met'}")  # fmt: skip
@@ -270,10 +268,11 @@ def main() -> None:
           f"{'met' if ro <= 10 else 'NOT met'}")  # fmt: skip
     print(f"  agreement with the closed form (1 row):   {d1:8.1e} (<= 1e-9) "
           f"{'met' if d1 <= 1e-9 else 'NOT met'}")  # fmt: skip
-    print(
-        f"  agreement with DAQP (rows, bounds):       {d2:8.1e} (<= 1e-9) "
-        f"{'met' if d2 <= 1e-9 and s2 == 0 else 'NOT met'}; statuses differing: {s2}"
-    )
+    for nm in ("QPFilter() batched", "QPFilter('osqp-block')", "QPFilter('osqp')"):
+        d2, s2 = w2[nm], w2[nm + " status"]
+        ok = d2 <= 1e-9 and s2 == 0
+        print(f"  agreement with DAQP (rows, bounds), {nm + ':':24s} {d2:8.1e} (<= 1e-9), "
+              f"{s2} statuses differ  {'met' if ok else 'NOT met'}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -14,12 +14,18 @@ on θ̂ and the rate limits (:mod:`cbf_tune.filters.problem`).
 computed as ``max{l, 0}·a`` (then the closed form A·G_h of the paper's law to rounding,
 :mod:`cbf_tune.filters.problem`). A zero row with l > 0 (no M⁺ cap) is infeasible.
 
-**Everything else** (several rows, bounds, rate limits, the relaxed problem): the dual
-active-set method of Goldfarb and Idnani (Math. Programming 27, 1983; the method of
-quadprog, and of DAQP in another linear algebra), run on the k episodes in lockstep.
-With H = diag(2w) (scaled by 1/max w, which does not change the minimizer) and the
-constraints c_iᵀx ≥ d_i (the rows, x ≥ lo, −x ≥ −hi), it starts from the unconstrained
-minimizer x = 0 and, while some constraint p is violated, raises its multiplier u_p:
+**Several rows, no box**: every active set of the rows at once (2^m − 1 ≤ 15 of them),
+each solved exactly; the one that meets the KKT conditions (λ ≥ 0, every row) is the
+minimizer. Where none does (dependent rows, or infeasible ones), Goldfarb–Idnani decides.
+
+**Everything else** (several rows with bounds or rate limits, the relaxed problem of
+several rows): the dual active-set method of Goldfarb and Idnani (Math. Programming 27,
+1983; the method of quadprog, and of DAQP in another linear algebra), run on the k
+episodes in lockstep. With H = diag(2w) (scaled by 1/max w, which does not change the
+minimizer) and the constraints c_iᵀx ≥ d_i (the rows, x ≥ lo, −x ≥ −hi), it starts from
+the box's own minimizer x = clip(0, lo, hi) with the bounds it touches active (a dual
+feasible start: Hx is a nonnegative combination of their normals) and, while some
+constraint p is violated, raises its multiplier u_p:
 
 .. math::  z = H^{-1}(c_p - N r), \qquad N^\top z = 0
 
@@ -293,6 +299,15 @@ def _dual_active_set(qp: StackedQP, max_iter: int | None) -> QPSolution:
     x = np.zeros((k, nv))
     act = np.zeros((k, p), dtype=bool)  # the active set: rows, then x ≥ lo, then −x ≥ −hi
     u = np.zeros((k, p))  # their multipliers (≥ 0)
+    if box:  # start from the box's own minimizer clip(0, lo, hi) (dual feasible, below)
+        lo_, hi_ = d0[:, m : m + nv], -d0[:, m + nv :]
+        at_lo = present[:, m : m + nv] & (lo_ > 0)
+        at_hi = present[:, m + nv :] & (hi_ < 0) & ~at_lo
+        x = np.where(at_lo, lo_, np.where(at_hi, hi_, 0.0))
+        act[:, m : m + nv], act[:, m + nv :] = at_lo, at_hi
+        H = qp.hessian_diagonal()
+        u[:, m : m + nv] = np.where(at_lo, H * lo_, 0.0)  # Hx = α e_i at x_i = lo_i > 0
+        u[:, m + nv :] = np.where(at_hi, -H * hi_, 0.0)  # Hx = −β e_i at x_i = hi_i < 0
     cur = np.full(k, -1)  # the constraint being added (−1: pick the most violated)
     u_cur = np.zeros(k)  # its multiplier so far
     status = np.full(k, SolveStatus.FAILED, dtype=np.int8)
