@@ -8,8 +8,9 @@ machine inflates them less):
 * µs per ``ask`` + ``tell`` for one episode (n = 4 and 6), closed-form filter;
 * µs per episode-step for B = 100 episodes advanced together;
 * µs per filter solve on states where the filter is active: the closed form,
-  the in-loop QP fast paths (persistent OSQP, direct DAQP; one state per call, and 100
-  states in one call as for B = 100 episodes), and plain
+  the in-loop QP paths (the batched exact solver, persistent OSQP, direct DAQP; one state
+  per call, and 100 states in one call as for B = 100 episodes; the batched solver in
+  the loop: ``comparisons/bench_qp.py``), and plain
   ``qpsolvers.solve_qp`` for every installed backend, with the largest
   difference to the closed form on the same states.
 
@@ -99,27 +100,26 @@ def bench_filters(n: int, count: int, repeat: int) -> list[tuple[str, float, flo
             *per_state(lambda i: cf.correction(G_J[i], G_h[i], eta[i], 1.0)),
         )
     )
-    for name in ("osqp", "daqp"):
-        if name in available_solvers():
-            f = QPFilter(name, m_plus=1e4)
-            rows.append(
-                (
-                    f"QPFilter({name!r}).solve, in-loop fast path",
-                    *per_state(lambda i, f=f: f.solve(gj[i], gh[i], eh[i], 1.0, m_plus=1e4).v[0]),
-                )
+    in_loop = ["batched"] + [s for s in ("osqp", "daqp") if s in available_solvers()]
+    for name in in_loop:
+        f = QPFilter(name, m_plus=1e4)
+        rows.append(
+            (
+                f"QPFilter({name!r}).solve, in-loop path",
+                *per_state(lambda i, f=f: f.solve(gj[i], gh[i], eh[i], 1.0, m_plus=1e4).v[0]),
             )
+        )
     # B = 100 episodes in one call (as SafeES makes it with theta0 of shape (100, n))
     B = min(100, count)
     bj, bh, be = G_J[:B], G_h[:B, None, :], eta[:B, None]
-    for name in ("osqp", "daqp"):
-        if name in available_solvers():
-            f = QPFilter(name, m_plus=1e4)
-            us = best_of(lambda f=f: f.solve(bj, bh, be, 1.0, m_plus=1e4), 1, repeat) / B
-            v = f.solve(bj, bh, be, 1.0, m_plus=1e4).v
-            rows.append(
-                (f"QPFilter({name!r}).solve, B={B} in one call, per episode", us,
-                 float(np.abs(v - ref[:B]).max()))
-            )  # fmt: skip
+    for name in in_loop:
+        f = QPFilter(name, m_plus=1e4)
+        us = best_of(lambda f=f: f.solve(bj, bh, be, 1.0, m_plus=1e4), 1, repeat) / B
+        v = f.solve(bj, bh, be, 1.0, m_plus=1e4).v
+        rows.append(
+            (f"QPFilter({name!r}).solve, B={B} in one call, per episode", us,
+             float(np.abs(v - ref[:B]).max()))
+        )  # fmt: skip
     import qpsolvers
     import scipy.sparse as sp
 

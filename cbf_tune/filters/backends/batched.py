@@ -114,30 +114,26 @@ def solve_batch(qp: StackedQP, *, max_iter: int | None = None) -> QPSolution:
     if qp.m == 1:
         if qp.lo is None and not qp.relaxed:
             return _one_row(qp)
-        sol = _one_row_box(qp)
-        redo = sol.status == SolveStatus.FAILED  # a segment without slope (rounding): GI
-        if not redo.any():
-            return sol
-        i = np.flatnonzero(redo)
-        sub = _dual_active_set(_take(qp, i), max_iter)
-        sol.x[i], sol.status[i], sol.iterations[i] = sub.x, sub.status, sub.iterations
-        msgs = list(sol.messages)
-        for j, b in enumerate(i.tolist()):
-            msgs[b] = sub.messages[j]
-        return QPSolution(sol.x, sol.status, sol.iterations, tuple(msgs))
+        # a segment without slope (rounding) is FAILED there: Goldfarb–Idnani redoes it
+        return _redo(qp, _one_row_box(qp), redo_status=SolveStatus.FAILED, max_iter=max_iter)
     if qp.lo is None and not qp.relaxed and qp.m <= _ENUMERATE:
-        sol = _enumerate(qp)
-        redo = sol.status != SolveStatus.SOLVED  # no valid active set: GI decides
-        if redo.any():
-            i = np.flatnonzero(redo)
-            sub = _dual_active_set(_take(qp, i), max_iter)
-            sol.x[i], sol.status[i], sol.iterations[i] = sub.x, sub.status, sub.iterations
-            msgs = list(sol.messages)
-            for j, b in enumerate(i.tolist()):
-                msgs[b] = sub.messages[j]
-            sol = QPSolution(sol.x, sol.status, sol.iterations, tuple(msgs))
-        return sol
+        # no valid active set (dependent or infeasible rows): Goldfarb–Idnani decides
+        return _redo(qp, _enumerate(qp), redo_status=SolveStatus.FAILED, max_iter=max_iter)
     return _dual_active_set(qp, max_iter)
+
+
+def _redo(qp: StackedQP, sol: QPSolution, *, redo_status: int, max_iter: int | None) -> QPSolution:
+    """``sol`` with its episodes of status ``redo_status`` solved again by Goldfarb–Idnani."""
+    redo = sol.status == redo_status
+    if not redo.any():
+        return sol
+    i = np.flatnonzero(redo)
+    sub = _dual_active_set(_take(qp, i), max_iter)
+    sol.x[i], sol.status[i], sol.iterations[i] = sub.x, sub.status, sub.iterations
+    msgs = list(sol.messages)
+    for j, b in enumerate(i.tolist()):
+        msgs[b] = sub.messages[j]
+    return QPSolution(sol.x, sol.status, sol.iterations, tuple(msgs))
 
 
 def _enumerate(qp: StackedQP) -> QPSolution:
