@@ -18,8 +18,11 @@ again at the tight ones.
 If OSQP reports the stacked problem primal infeasible, its certificate δy is split by
 blocks: the blocks whose own part certifies infeasibility (Aᵦᵀδyᵦ ≈ 0,
 uᵦᵀδyᵦ⁺ + lᵦᵀδyᵦ⁻ < 0) are reported INFEASIBLE and the rest is solved again without them.
-If even the tight solve is not polished (hard relaxed problems of several rows and a box),
-each episode of that step is solved as its own OSQP problem (the per-episode backend). A
+If even the tight solve is not polished, each episode of that step is solved as its own
+OSQP problem (the per-episode backend). That is the usual case for the relaxed problem
+with a rate limit (P = diag(2/ρ, 2) spans six decades): on 300 seeded batches of 20
+rate-limited relaxed episodes with one to three rows, every stacked solve needed the tight
+re-solve and 3316 of the 5958 episodes the per-episode fallback (Ruiz scaling on or off). A
 stacked solve that stops for another reason returns its point with status FAILED: the
 filter verifies every block and uses those that pass.
 """
@@ -45,9 +48,10 @@ __all__ = ["DEFAULTS", "OsqpBlockBackend"]
 #: set (measured on the bench_qp states: polishing succeeded in every stacked solve at
 #: 1e-5, with half the iterations of 1e-9). Where polishing fails or finds no active set
 #: (multipliers below its threshold: the relaxed problem's are of order 1e-7), the stacked
-#: problem is solved again at the per-episode tolerances (:data:`TIGHT`). No Ruiz scaling: the rows
-#: are normalized and P is diagonal already (:mod:`cbf_tune.filters.problem`), and with
-#: scaling every matrix update cost ~85 µs of rescaling at B = 100 (7 µs without).
+#: problem is solved again at the per-episode tolerances (:data:`TIGHT`). No Ruiz
+#: scaling: the rows are normalized and P is diagonal already
+#: (:mod:`cbf_tune.filters.problem`), and with scaling every matrix update cost ~85 µs of
+#: rescaling at B = 100 (OSQP's update_time; 7 µs without).
 DEFAULTS: dict[str, Any] = {
     **EPISODE_DEFAULTS,
     "eps_abs": 1e-5,
@@ -55,10 +59,6 @@ DEFAULTS: dict[str, Any] = {
     "check_termination": 5,
     "scaling": 0,
 }
-#: Ruiz scaling iterations for the relaxed problem (OSQP's default): its P = diag(2/ρ, 2)
-#: spans six decades, and without scaling ADMM stopped at the tight tolerances with v off
-#: by up to 0.65 where polishing failed (seeded random states, three rows and a rate limit).
-RELAXED_SCALING = 10
 #: The settings of the second solve where polishing failed.
 TIGHT = {"eps_abs": EPISODE_DEFAULTS["eps_abs"], "eps_rel": EPISODE_DEFAULTS["eps_rel"]}
 _POLISHED = 1  # info.status_polish: 1 polished, −1 failed, 2 no active set detected
@@ -140,7 +140,6 @@ class OsqpBlockBackend(Backend):
 
     def __init__(self, solver: str = "osqp-block", options: dict[str, Any] | None = None) -> None:
         super().__init__("osqp-block", {**DEFAULTS, **(options or {})})
-        self._given = set(options or {})
         self._episode = OsqpBackend("osqp", {k: v for k, v in (options or {}).items()})
         self.episode_solves = 0  #: episodes solved one by one (stacked solve not polished)
         self._blocks: dict[tuple[Any, ...], _Block] = {}
@@ -149,10 +148,7 @@ class OsqpBlockBackend(Backend):
         key = (qp.m, qp.nv, qp.has_box, float(qp.weights[-1]))
         blk = self._blocks.get(key)
         if blk is None or need > blk.K:
-            opts = self.options
-            if qp.relaxed and "scaling" not in self._given:
-                opts = {**opts, "scaling": RELAXED_SCALING}
-            blk = self._blocks[key] = _Block(qp, need, opts)
+            blk = self._blocks[key] = _Block(qp, need, self.options)
         return blk
 
     def solve(self, qp: StackedQP, episodes: Sequence[int]) -> QPSolution:
