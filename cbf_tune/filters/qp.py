@@ -280,17 +280,21 @@ class _CBFQPFilter(SafetyFilter):
             iters = (path.code == compiled.OK).astype(np.int64)
         else:
             path.pose(G_J, G_h, eta_h, c, m_plus)
-            if np.any(path.pose_code == compiled.INFEASIBLE):
+            if path.pose_code.max() == compiled.INFEASIBLE:  # codes NONE < SOLVE < INFEASIBLE
                 return None
             need = np.flatnonzero(path.pose_code == compiled.SOLVE)
-            x = np.zeros((B, n))
-            iters = np.zeros(B, dtype=np.int64)
-            if need.size:
-                A = path.ghat[need][:, None, :]
-                qp = StackedQP(np.ones(n), A, path.rhat[need][:, None], None, None, n)
+            if need.size == B:  # the usual in-loop case: views, no copies
+                qp = StackedQP(np.ones(n), path.ghat[:, None, :], path.rhat[:, None], None, None, n)
                 sol = backend.solve(qp, need)
-                x[need] = sol.x
-                iters[need] = sol.iterations
+                x, iters = sol.x, sol.iterations
+            else:
+                x = np.zeros((B, n))
+                iters = np.zeros(B, dtype=np.int64)
+                if need.size:
+                    A, rhs = path.ghat[need][:, None, :], path.rhat[need][:, None]
+                    sol = backend.solve(StackedQP(np.ones(n), A, rhs, None, None, n), need)
+                    x[need] = sol.x
+                    iters[need] = sol.iterations
             path.check(x, ftol, otol)
         code = path.code
         if code.max(initial=0.0) > compiled.OK:

@@ -29,6 +29,7 @@ filter verifies every block and uses those that pass.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -41,7 +42,7 @@ from .base import INF, Backend, QPSolution, SolveStatus, quiet_stdout
 from .osqp import DEFAULTS as EPISODE_DEFAULTS
 from .osqp import OsqpBackend
 
-__all__ = ["DEFAULTS", "OsqpBlockBackend"]
+__all__ = ["DEFAULTS", "ROWS_ONLY", "OsqpBlockBackend"]
 
 #: The per-episode settings (:data:`.osqp.DEFAULTS`) with ADMM stopped early: polishing
 #: solves the KKT system of the active set ADMM detects, so ADMM only has to find that
@@ -59,9 +60,30 @@ DEFAULTS: dict[str, Any] = {
     "check_termination": 5,
     "scaling": 0,
 }
+#: Overrides of :data:`DEFAULTS` for the problems with rows only (no box, not relaxed: the
+#: in-loop case), each where the user did not set it: P = 2I against unit rows, ρ = 2
+#: instead of OSQP's 0.1, no over-relaxation (α = 1 instead of 1.6), ADMM to 1e-3, two
+#: refinement steps of the polished point instead of five. Measured on the bench_qp states
+#: at B = 100 (one row per episode, warm-started, 30 steps; OSQP's own run time, best
+#: step; ``python comparisons/bench_qp.py`` times the whole loop): 25 ADMM iterations and
+#: ~170 µs per stacked solve with :data:`DEFAULTS`, 10 and ~110 µs with ρ = 1 and eps
+#: 1e-3, 5 and ~92 µs with these (about 60 µs of it polishing), every solve polished and
+#: the solutions the same to 6e-16 (one refinement step: 2.5e-12). With a box or in the
+#: relaxed problem such settings polished less often (ρ = 1, eps 1e-3 on 300 seeded
+#: rate-limited batches of 20: 80 tight re-solves instead of 8, 15 episodes to the
+#: per-episode fallback instead of 0, and a relaxed episode OSQP did not solve), so those
+#: keep :data:`DEFAULTS`.
+ROWS_ONLY: dict[str, Any] = {
+    "rho": 2.0,
+    "alpha": 1.0,
+    "eps_abs": 1e-3,
+    "eps_rel": 1e-3,
+    "polish_refine_iter": 2,
+}
 #: The settings of the second solve where polishing failed.
 TIGHT = {"eps_abs": EPISODE_DEFAULTS["eps_abs"], "eps_rel": EPISODE_DEFAULTS["eps_rel"]}
 _POLISHED = 1  # info.status_polish: 1 polished, −1 failed, 2 no active set detected
+_SOLVED = osqp.SolverStatus.OSQP_SOLVED
 _INFEASIBLE = (
     osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
     osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
@@ -100,31 +122,57 @@ class _Block:
         ``(status_val, x (k, nv), iterations, prim_inf_cert (K, rows) or None)``."""
         K, m, nv, R = self.K, self.m, self.nv, self.rows
         lower = self.l.reshape(K, R)
-        lower[:] = -INF
-        lower[slots, :m] = np.clip(qp.rhs, -INF, INF)
-        if slots.size < K:
+        upper = self.u.reshape(K, R)
+        # every block, in order (the usual in-loop case): views, no fancy indexing
+        every = slots.size == K and bool(slots[-1] == K - 1)
+        if every:
+            np.clip(qp.rhs, -INF, INF, out=lower[:, :m])
+            self.data[:, :, :m] = qp.A.transpose(0, 2, 1)
+            if self.box:
+                np.clip(qp.lo, -INF, INF, out=lower[:, m:])
+                np.clip(qp.hi, -INF, INF, out=upper[:, m:])
+        else:
+            lower[:] = -INF
+            lower[slots, :m] = np.clip(qp.rhs, -INF, INF)
             self.data[:, :, :m] = 0.0
-        self.data[slots, :, :m] = qp.A.transpose(0, 2, 1)
-        if self.box:
-            upper = self.u.reshape(K, R)
-            upper[:] = INF
-            lower[slots, m:] = np.clip(qp.lo, -INF, INF)
-            upper[slots, m:] = np.clip(qp.hi, -INF, INF)
+            self.data[slots, :, :m] = qp.A.transpose(0, 2, 1)
+            if self.box:
+                upper[:] = INF
+                lower[slots, m:] = np.clip(qp.lo, -INF, INF)
+                upper[slots, m:] = np.clip(qp.hi, -INF, INF)
         s = self.prob._solver
         s.update_data_vec(q=None, l=self.l, u=self.u)
         s.update_data_mat(P_x=None, P_i=None, A_x=self.Ax, A_i=None)
         s.solve()
-        iters = int(s.info.iter)
-        solved = s.info.status_val == osqp.SolverStatus.OSQP_SOLVED
-        if solved and s.info.status_polish != _POLISHED and self.loose is not None:
+        info = s.info
+        iters = int(info.iter)
+        status, polish = info.status_val, info.status_polish
+        x = np.asarray(s.solution.x).reshape(K, nv)
+        if not every:
+            x = x[slots]
+        if (
+            self.loose is not None
+            and status == _SOLVED
+            and (
+                polish != _POLISHED
+                or info.prim_res > TIGHT["eps_abs"] * (1.0 + np.abs(x).max(initial=0.0))
+            )
+        ):
+            # not polished, or polished on a wrong active set: at the loose tolerances
+            # ADMM may stop inside a row's tolerance (e.g. 0ᵀx ≥ r̂ with r̂ < eps_abs), and
+            # the polished point then keeps that residual (OSQP's prim_res, ‖Ax − z‖∞;
+            # the rows are unit vectors, so |aᵀx| ≤ ‖x‖ sets its scale)
             self.tight_solves += 1
             self.prob.update_settings(**TIGHT)
             s.solve()  # warm-started from the loose solution
-            iters += int(s.info.iter)
+            info = s.info
+            iters += int(info.iter)
+            status, polish = info.status_val, info.status_polish
             self.prob.update_settings(**self.loose)
-        status = s.info.status_val
-        self.polished = s.info.status_polish == _POLISHED
-        x = np.asarray(s.solution.x).reshape(K, nv)[slots]
+            x = np.asarray(s.solution.x).reshape(K, nv)
+            if not every:
+                x = x[slots]
+        self.polished = polish == _POLISHED
         cert = None
         if status in _INFEASIBLE:
             cert = np.asarray(s.solution.prim_inf_cert).reshape(K, R)
@@ -140,6 +188,11 @@ class OsqpBlockBackend(Backend):
 
     def __init__(self, solver: str = "osqp-block", options: dict[str, Any] | None = None) -> None:
         super().__init__("osqp-block", {**DEFAULTS, **(options or {})})
+        given = set(options or {})
+        self._rows_options = {
+            **self.options,
+            **{k: v for k, v in ROWS_ONLY.items() if k not in given},
+        }
         self._episode = OsqpBackend("osqp", {k: v for k, v in (options or {}).items()})
         self.episode_solves = 0  #: episodes solved one by one (stacked solve not polished)
         self._blocks: dict[tuple[Any, ...], _Block] = {}
@@ -148,7 +201,9 @@ class OsqpBlockBackend(Backend):
         key = (qp.m, qp.nv, qp.has_box, float(qp.weights[-1]))
         blk = self._blocks.get(key)
         if blk is None or need > blk.K:
-            blk = self._blocks[key] = _Block(qp, need, self.options)
+            rows_only = not qp.has_box and not qp.relaxed
+            opts = self._rows_options if rows_only else self.options
+            blk = self._blocks[key] = _Block(qp, need, opts)
         return blk
 
     def solve(self, qp: StackedQP, episodes: Sequence[int]) -> QPSolution:
@@ -161,15 +216,21 @@ class OsqpBlockBackend(Backend):
     def _solve(self, qp: StackedQP, slots: np.ndarray) -> QPSolution:
         k = qp.k
         blk = self._block(qp, int(slots.max(initial=-1)) + 1)
+        first = blk.solve(qp, slots)
+        if first[0] == _SOLVED and blk.polished:  # the usual case: every block solved
+            solved = np.full(k, SolveStatus.SOLVED, dtype=np.int8)
+            return QPSolution(first[1], solved, np.full(k, first[2], dtype=np.int64), _blank(k))
         x = np.full((k, qp.nv), np.nan)
         status = np.full(k, SolveStatus.FAILED, dtype=np.int8)
         iters = np.zeros(k, dtype=np.int64)
         msgs = [""] * k
         St = osqp.SolverStatus
         left = np.arange(k)
+        pending: tuple[Any, ...] | None = first
         while left.size:
             sub = _rows(qp, left)
-            st, xs, it, cert = blk.solve(sub, slots[left])
+            st, xs, it, cert = pending if pending is not None else blk.solve(sub, slots[left])
+            pending = None
             iters[left] += it
             if st in _INFEASIBLE:
                 bad = _certified(sub, cert[slots[left]])
@@ -209,6 +270,12 @@ class OsqpBlockBackend(Backend):
     def reset(self) -> None:
         self._blocks.clear()
         self._episode.reset()
+
+
+@functools.lru_cache(maxsize=8)
+def _blank(k: int) -> tuple[str, ...]:
+    """k empty messages (shared: a tuple)."""
+    return ("",) * k
 
 
 def _rows(qp: StackedQP, idx: np.ndarray) -> StackedQP:
