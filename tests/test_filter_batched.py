@@ -100,6 +100,31 @@ def test_block_osqp_agrees_with_daqp(state):
     assert np.all(_agree(mine.x[good], ref.x[good])), np.abs(mine.x - ref.x)[good].max()
 
 
+def test_block_osqp_zero_row_with_small_rhs_is_infeasible():
+    """A zero row 0ᵀx ≥ r̂ with r̂ below the loose ADMM tolerance (1e-3, rows-only problems):
+    ADMM stops "solved" inside the tolerance and the polished point keeps the residual r̂;
+    the backend must solve again at the tight tolerance and report INFEASIBLE, as DAQP.
+    (The case hypothesis found for test_block_osqp_agrees_with_daqp.)"""
+    A = np.array(
+        [
+            [[-0.22740981, 0.77245146, 0.30658243, 0.50755368],
+             [-0.36050871, -0.0714665, 0.43226923, 0.82344965]],
+            [[-0.50166196, 0.60320766, 0.53625049, 0.31130565],
+             [0.10675237, -0.12672071, 0.58855684, 0.79129428]],
+            [[0.0, 0.0, 0.0, 0.0],
+             [-0.19857997, -0.53226506, 0.7914201, -0.22564158]],
+        ]
+    )  # fmt: skip
+    A /= np.maximum(np.linalg.norm(A, axis=2, keepdims=True), 1e-300)  # unit rows (or zero)
+    rhs = np.array([[-0.00102018, 0.00793897], [0.00103443, -0.00018971], [0.00016429, 0.00537281]])
+    qp = StackedQP(np.ones(N), A, rhs, None, None, N)
+    mine = make_backend("osqp-block").solve(qp, [1, 2, 4])
+    ref = make_backend("daqp").solve(qp, [1, 2, 4])
+    np.testing.assert_array_equal(ref.status, [0, 0, SolveStatus.INFEASIBLE])
+    np.testing.assert_array_equal(mine.status, ref.status)
+    assert np.all(_agree(mine.x[:2], ref.x[:2]))
+
+
 @pytest.mark.parametrize("solver", ["batched", "osqp-block"])
 def test_filters_agree_with_daqp_on_several_rows_and_boxes(solver):
     """Filter level, seeded batches: two and three rows, bounds and a rate limit, the
