@@ -101,10 +101,11 @@ def test_block_osqp_agrees_with_daqp(state):
 
 
 def test_block_osqp_zero_row_with_small_rhs_is_infeasible():
-    """A zero row 0ᵀx ≥ r̂ with r̂ below the loose ADMM tolerance (1e-3, rows-only problems):
-    ADMM stops "solved" inside the tolerance and the polished point keeps the residual r̂;
-    the backend must solve again at the tight tolerance and report INFEASIBLE, as DAQP.
-    (The case hypothesis found for test_block_osqp_agrees_with_daqp.)"""
+    """A zero row 0ᵀx ≥ r̂ with r̂ below a loose ADMM tolerance (here 1e-3, the one-row
+    setting, given explicitly on two rows): ADMM stops "solved" inside the tolerance and the
+    polished point keeps the residual r̂; the backend must solve again at the tight
+    tolerance and report INFEASIBLE, as DAQP. (The case hypothesis found for
+    test_block_osqp_agrees_with_daqp when two-row problems took the one-row settings.)"""
     A = np.array(
         [
             [[-0.22740981, 0.77245146, 0.30658243, 0.50755368],
@@ -118,7 +119,8 @@ def test_block_osqp_zero_row_with_small_rhs_is_infeasible():
     A /= np.maximum(np.linalg.norm(A, axis=2, keepdims=True), 1e-300)  # unit rows (or zero)
     rhs = np.array([[-0.00102018, 0.00793897], [0.00103443, -0.00018971], [0.00016429, 0.00537281]])
     qp = StackedQP(np.ones(N), A, rhs, None, None, N)
-    mine = make_backend("osqp-block").solve(qp, [1, 2, 4])
+    loose = make_backend("osqp-block", rho=2.0, alpha=1.0, eps_abs=1e-3, eps_rel=1e-3)
+    mine = loose.solve(qp, [1, 2, 4])
     ref = make_backend("daqp").solve(qp, [1, 2, 4])
     np.testing.assert_array_equal(ref.status, [0, 0, SolveStatus.INFEASIBLE])
     np.testing.assert_array_equal(mine.status, ref.status)

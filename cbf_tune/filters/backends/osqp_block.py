@@ -42,7 +42,7 @@ from .base import INF, Backend, QPSolution, SolveStatus, quiet_stdout
 from .osqp import DEFAULTS as EPISODE_DEFAULTS
 from .osqp import OsqpBackend
 
-__all__ = ["DEFAULTS", "ROWS_ONLY", "OsqpBlockBackend"]
+__all__ = ["DEFAULTS", "ONE_ROW", "OsqpBlockBackend"]
 
 #: The per-episode settings (:data:`.osqp.DEFAULTS`) with ADMM stopped early: polishing
 #: solves the KKT system of the active set ADMM detects, so ADMM only has to find that
@@ -60,20 +60,23 @@ DEFAULTS: dict[str, Any] = {
     "check_termination": 5,
     "scaling": 0,
 }
-#: Overrides of :data:`DEFAULTS` for the problems with rows only (no box, not relaxed: the
-#: in-loop case), each where the user did not set it: P = 2I against unit rows, ρ = 2
+#: Overrides of :data:`DEFAULTS` for the problems of one row per episode (no box, not
+#: relaxed: the in-loop case), each where the user did not set it: P = 2I against unit rows, ρ = 2
 #: instead of OSQP's 0.1, no over-relaxation (α = 1 instead of 1.6), ADMM to 1e-3, two
 #: refinement steps of the polished point instead of five. Measured on the bench_qp states
 #: at B = 100 (one row per episode, warm-started, 30 steps; OSQP's own run time, best
 #: step; ``python comparisons/bench_qp.py`` times the whole loop): 25 ADMM iterations and
 #: ~170 µs per stacked solve with :data:`DEFAULTS`, 10 and ~110 µs with ρ = 1 and eps
 #: 1e-3, 5 and ~92 µs with these (about 60 µs of it polishing), every solve polished and
-#: the solutions the same to 6e-16 (one refinement step: 2.5e-12). With a box or in the
-#: relaxed problem such settings polished less often (ρ = 1, eps 1e-3 on 300 seeded
-#: rate-limited batches of 20: 80 tight re-solves instead of 8, 15 episodes to the
-#: per-episode fallback instead of 0, and a relaxed episode OSQP did not solve), so those
-#: keep :data:`DEFAULTS`.
-ROWS_ONLY: dict[str, Any] = {
+#: the solutions the same to 6e-16 (one refinement step: 2.5e-12). With one row the
+#: only wrong active set polishing can pick is the empty one (r̂ > 0 wherever a solve is
+#: posed), and its residual r̂ sends the problem to the tight re-solve. Elsewhere these
+#: settings polished on wrong active sets or not at all: with several rows (bench_qp part
+#: 2, 3 rows: 2 of 1000 episodes not verified, hence relaxed) and with a box or in the
+#: relaxed problem (ρ = 1, eps 1e-3 on 300 seeded rate-limited batches of 20: 80 tight
+#: re-solves instead of 8, 15 episodes to the per-episode fallback instead of 0, and a
+#: relaxed episode OSQP did not solve), so those keep :data:`DEFAULTS`.
+ONE_ROW: dict[str, Any] = {
     "rho": 2.0,
     "alpha": 1.0,
     "eps_abs": 1e-3,
@@ -189,9 +192,9 @@ class OsqpBlockBackend(Backend):
     def __init__(self, solver: str = "osqp-block", options: dict[str, Any] | None = None) -> None:
         super().__init__("osqp-block", {**DEFAULTS, **(options or {})})
         given = set(options or {})
-        self._rows_options = {
+        self._one_row_options = {
             **self.options,
-            **{k: v for k, v in ROWS_ONLY.items() if k not in given},
+            **{k: v for k, v in ONE_ROW.items() if k not in given},
         }
         self._episode = OsqpBackend("osqp", {k: v for k, v in (options or {}).items()})
         self.episode_solves = 0  #: episodes solved one by one (stacked solve not polished)
@@ -201,8 +204,8 @@ class OsqpBlockBackend(Backend):
         key = (qp.m, qp.nv, qp.has_box, float(qp.weights[-1]))
         blk = self._blocks.get(key)
         if blk is None or need > blk.K:
-            rows_only = not qp.has_box and not qp.relaxed
-            opts = self._rows_options if rows_only else self.options
+            one_row = qp.m == 1 and not qp.has_box and not qp.relaxed
+            opts = self._one_row_options if one_row else self.options
             blk = self._blocks[key] = _Block(qp, need, opts)
         return blk
 
