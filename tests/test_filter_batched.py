@@ -127,6 +127,23 @@ def test_block_osqp_zero_row_with_small_rhs_is_infeasible():
     assert np.all(_agree(mine.x[:2], ref.x[:2]))
 
 
+def test_osqp_per_episode_solves_where_admm_stalls():
+    """bench_qp part 2's batch (2 rows, bounds, rate limit, seed 309) holds an episode (22)
+    where OSQP's ADMM hits max_iter at 1e-9 (two rows and three bounds active, no ρ
+    update): the backend's retry without scaling polishes it, so the filter reports the
+    same statuses as DAQP (before the retry that episode was relaxed) and the same v."""
+    rng = np.random.default_rng(309)  # comparisons/bench_qp.py random_multi(2, 100, 309)
+    G_J = rng.standard_normal((100, N))
+    G_h = rng.standard_normal((100, 2, N)) * 10 ** rng.uniform(-2, 1, (100, 2, 1))
+    eta, th = rng.standard_normal((100, 2)), rng.uniform(-1.0, 1.0, (100, N))
+    box = {"lower": np.full(N, -1.2), "upper": np.full(N, 1.2), "max_step": np.full(N, 0.05)}
+    args = (G_J, G_h, eta, 1.0)
+    r = QPFilter("osqp", **box).solve(*args, m_plus=M_PLUS, theta_hat=th, gain=0.1)
+    d = QPFilter("daqp", **box).solve(*args, m_plus=M_PLUS, theta_hat=th, gain=0.1)
+    np.testing.assert_array_equal(r.status, d.status)
+    assert np.all(_agree(r.v, d.v))
+
+
 @pytest.mark.parametrize("solver", ["batched", "osqp-block"])
 def test_filters_agree_with_daqp_on_several_rows_and_boxes(solver):
     """Filter level, seeded batches: two and three rows, bounds and a rate limit, the

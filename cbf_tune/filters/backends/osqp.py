@@ -6,6 +6,13 @@ osqp ≥ 1.0) and re-solves warm-started; polishing then solves the KKT system o
 detected active set, which makes the answer exact to rounding where it succeeds.
 OSQP 1.1 prints "Polishing not needed" from C whatever ``verbose`` says, so every call
 runs inside :func:`~cbf_tune.filters.backends.base.quiet_stdout`.
+
+Where ADMM does not reach the tight tolerances within ``max_iter`` (degenerate vertices,
+e.g. two rows and three bounds active: bench_qp part 2 had 2 of 1000 such episodes, which
+the filter then relaxed where DAQP solved them), the episode is solved once more as a
+new problem at :data:`LOOSE` tolerances, where polishing finds the active set; a polished
+point is returned (the filter verifies it like any other), anything else stays FAILED
+(settings: :data:`RETRY`).
 """
 
 from __future__ import annotations
@@ -19,7 +26,7 @@ import scipy.sparse as sp
 from ..problem import StackedQP
 from .base import INF, Backend, SolveStatus
 
-__all__ = ["DEFAULTS", "OsqpBackend"]
+__all__ = ["DEFAULTS", "LOOSE", "RETRY", "OsqpBackend"]
 
 #: In-loop OSQP settings: tight tolerances, polishing, warm starts.
 DEFAULTS: dict[str, Any] = {
@@ -31,6 +38,16 @@ DEFAULTS: dict[str, Any] = {
     "verbose": False,
     "warm_starting": True,
 }
+#: ADMM tolerances of the retry after ``max_iter`` (module docstring), and of the
+#: block-diagonal backend's first solve: polishing needs only the active set.
+LOOSE: dict[str, float] = {"eps_abs": 1e-5, "eps_rel": 1e-5}
+#: Settings of the retry: :data:`LOOSE`, and no Ruiz scaling (the rows are normalized, P
+#: is diagonal). On the bench_qp episode that hit max_iter (two rows, three bounds
+#: active), ADMM with scaling stalled (no ρ update: OSQP times its ρ updates by the setup
+#: time, tiny here) at 1e-9 and at 1e-5; without scaling it polished after 1275
+#: iterations.
+RETRY: dict[str, Any] = {**LOOSE, "scaling": 0}
+_POLISHED = 1  # info.status_polish: 1 polished, −1 failed, 2 no active set detected
 
 
 class OsqpBackend(Backend):
@@ -43,7 +60,7 @@ class OsqpBackend(Backend):
         super().__init__("osqp", {**DEFAULTS, **(options or {})})
         self._probs: dict[tuple[Any, ...], Any] = {}
 
-    def _setup(self, qp: StackedQP) -> Any:
+    def _setup(self, qp: StackedQP, override: dict[str, Any] | None = None) -> Any:
         m, nv = qp.m, qp.nv
         P = sp.diags(qp.hessian_diagonal(), format="csc")
         blocks = [np.ones((m, nv))]  # dense pattern: any row update keeps the structure
@@ -52,7 +69,8 @@ class OsqpBackend(Backend):
         A = sp.csc_matrix(np.vstack(blocks))
         prob = osqp.OSQP()
         rows = A.shape[0]
-        prob.setup(P, np.zeros(nv), A, np.full(rows, -INF), np.full(rows, INF), **self.options)
+        opts = {**self.options, **(override or {})}
+        prob.setup(P, np.zeros(nv), A, np.full(rows, -INF), np.full(rows, INF), **opts)
         return prob
 
     def solve_episode(
@@ -76,6 +94,9 @@ class OsqpBackend(Backend):
             s.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None)
             s.solve()
             status, iters, x = s.info.status_val, int(s.info.iter), np.array(s.solution.x)
+            if status == osqp.SolverStatus.OSQP_MAX_ITER_REACHED:
+                status, more, x = self._retry(qp, lv, uv, Ax)
+                iters += more
         else:  # public API
             prob.update(l=lv, u=uv, Ax=Ax)
             res = prob.solve(raise_error=False)
@@ -86,6 +107,21 @@ class OsqpBackend(Backend):
         if status != St.OSQP_SOLVED:
             return None, SolveStatus.FAILED, iters
         return x, SolveStatus.SOLVED, iters
+
+    def _retry(
+        self, qp: StackedQP, lv: np.ndarray, uv: np.ndarray, Ax: np.ndarray
+    ) -> tuple[int, int, np.ndarray]:
+        """Solve the episode once more as a new problem with :data:`RETRY` settings:
+        ``(status, iterations, x)``, status SOLVED only where polishing succeeded."""
+        prob = self._setup(qp, RETRY)
+        s = prob._solver
+        s.update_data_vec(q=None, l=lv, u=uv)
+        s.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None)
+        s.solve()
+        St = osqp.SolverStatus
+        ok = s.info.status_val == St.OSQP_SOLVED and s.info.status_polish == _POLISHED
+        status = St.OSQP_SOLVED if ok else St.OSQP_MAX_ITER_REACHED
+        return status, int(s.info.iter), np.array(s.solution.x)
 
     def reset(self) -> None:
         self._probs.clear()

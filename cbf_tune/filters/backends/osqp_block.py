@@ -40,7 +40,7 @@ import scipy.sparse as sp
 from ..problem import StackedQP
 from .base import INF, Backend, QPSolution, SolveStatus, quiet_stdout
 from .osqp import DEFAULTS as EPISODE_DEFAULTS
-from .osqp import OsqpBackend
+from .osqp import LOOSE, OsqpBackend
 
 __all__ = ["DEFAULTS", "ONE_ROW", "OsqpBlockBackend"]
 
@@ -55,8 +55,7 @@ __all__ = ["DEFAULTS", "ONE_ROW", "OsqpBlockBackend"]
 #: rescaling at B = 100 (OSQP's update_time; 7 µs without).
 DEFAULTS: dict[str, Any] = {
     **EPISODE_DEFAULTS,
-    "eps_abs": 1e-5,
-    "eps_rel": 1e-5,
+    **LOOSE,
     "check_termination": 5,
     "scaling": 0,
 }
