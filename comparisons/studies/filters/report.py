@@ -13,7 +13,19 @@ from cbf_tune.filters import available_solvers
 from .agreement import M_PLUS, C, agreement_table
 from .constraints import RATE_T_PER_M, WINDOW
 
-__all__ = ["sections"]
+__all__ = ["BEFORE_ISSUE_15", "sections"]
+
+#: This study before issue 15 (main at c2f89de: DAQP in part 2, no batched or block-OSQP
+#: rows, every backend's timed single calls solved again) against this code (with main
+#: merged in), both ``cbf-tune reproduce filters --out OUT`` started at the same time on
+#: this 2-core shared machine (2026-12-15 03:42 UTC, load average about 5, records of
+#: ``prad-episodes`` reused): wall clock and CPU time (user + sys) of the process [s].
+BEFORE_ISSUE_15 = {
+    "before: wall": 250.2,
+    "before: CPU": 69.5,
+    "after: wall": 226.5,
+    "after: CPU": 56.1,
+}
 
 
 def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
@@ -83,7 +95,23 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             "(b) pRad with magnet bounds and a rate limit",
             _bounds_text(pb, esz) + "\n\n![pRad bounds](filters_prad_bounds.png)",
         ),
+        ("Time against the study before issue 15", _before_text(ctx)),
     ]
+
+
+def _before_text(ctx: StudyContext) -> str:
+    b = BEFORE_ISSUE_15
+    return (
+        f"This run: {ctx.elapsed_s:.1f} s (wall clock, the Run time section). Measured side by "
+        "side at full size (both studies started at the same time on this shared 2-core "
+        "machine, `BEFORE_ISSUE_15` in `comparisons/studies/filters/report.py`): before "
+        f"issue 15 (DAQP in part 2, no batched or block-OSQP rows) {b['before: wall']:.1f} s "
+        f"wall, {b['before: CPU']:.1f} s CPU; with the batched solver and two more in-loop "
+        f"backends checked on every state {b['after: wall']:.1f} s wall, "
+        f"{b['after: CPU']:.1f} s CPU ({b['after: CPU'] / b['before: CPU'] - 1:+.0%} CPU). "
+        "Wall-clock times on this machine vary by a factor of three with the other jobs; "
+        "CPU time varies less."
+    )
 
 
 def _two_text(two: dict[str, Any]) -> str:
