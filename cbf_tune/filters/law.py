@@ -31,6 +31,7 @@ minimal correction of −d.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import operator
 from collections.abc import Callable
@@ -39,16 +40,26 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["NUMPY", "PYTHON", "ArrayOps", "casadi_ops", "coefficient", "correction"]
+__all__ = [
+    "NUMPY",
+    "NUMPY_SEQUENTIAL",
+    "PYTHON",
+    "ArrayOps",
+    "casadi_ops",
+    "coefficient",
+    "correction",
+]
 
 
 @dataclass(frozen=True)
 class ArrayOps:
-    """The operations the law and the QP's row need, for one array namespace.
+    """The operations the law, the QP's row and its check need, for one array namespace.
 
     ``dot(a, b)`` is the inner product over the last axis; ``where(cond, a, b)`` selects
     elementwise; ``maximum(a, b)`` is the elementwise maximum; ``scale(A, g)`` multiplies
-    each vector g by its coefficient A; ``sqrt`` the elementwise square root.
+    each vector g by its coefficient A; ``sqrt`` and ``abs`` are elementwise; ``sub(a, b)``
+    is a − b for vectors; ``absmax(a)`` is ‖a‖∞ over the last axis; ``both(p, q)`` is the
+    logical and of two conditions.
     """
 
     dot: Callable[[Any, Any], Any]
@@ -56,6 +67,10 @@ class ArrayOps:
     maximum: Callable[[Any, Any], Any]
     scale: Callable[[Any, Any], Any]
     sqrt: Callable[[Any], Any]
+    abs: Callable[[Any], Any]
+    sub: Callable[[Any, Any], Any]
+    absmax: Callable[[Any], Any]
+    both: Callable[[Any, Any], Any]
 
 
 def _np_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -67,9 +82,26 @@ NUMPY = ArrayOps(
     dot=_np_dot,
     where=np.where,
     maximum=np.maximum,
-    scale=lambda A, g: A[..., None] * g,
+    scale=lambda A, g: np.multiply(A, g) if np.ndim(A) == 0 else A[..., None] * g,
     sqrt=np.sqrt,
+    abs=np.abs,
+    sub=np.subtract,
+    absmax=lambda a: np.abs(a).max(axis=-1),
+    both=np.logical_and,
 )
+
+
+def _seq_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = a[..., 0] * b[..., 0]
+    for i in range(1, a.shape[-1]):
+        out = out + a[..., i] * b[..., i]
+    return out
+
+
+#: numpy arrays with the dot products summed left to right (one call per term): bit for
+#: bit the arithmetic of :data:`PYTHON` and of CasADi, batched. For the QP's rows, so that
+#: posing B episodes at once gives exactly the rows of posing them one by one in floats.
+NUMPY_SEQUENTIAL = dataclasses.replace(NUMPY, dot=_seq_dot)
 
 
 def _py_dot(a: list[float], b: list[float]) -> float:
@@ -85,6 +117,10 @@ PYTHON = ArrayOps(
     maximum=max,
     scale=lambda A, g: [A * x for x in g],
     sqrt=math.sqrt,
+    abs=abs,
+    sub=lambda a, b: list(map(operator.sub, a, b)),
+    absmax=lambda a: max(map(abs, a)),
+    both=lambda p, q: p and q,
 )
 
 
@@ -94,7 +130,15 @@ def casadi_ops() -> ArrayOps:
     import casadi as ca
 
     return ArrayOps(
-        dot=ca.dot, where=ca.if_else, maximum=ca.fmax, scale=lambda A, g: A * g, sqrt=ca.sqrt
+        dot=ca.dot,
+        where=ca.if_else,
+        maximum=ca.fmax,
+        scale=lambda A, g: A * g,
+        sqrt=ca.sqrt,
+        abs=ca.fabs,
+        sub=lambda a, b: a - b,
+        absmax=lambda a: ca.mmax(ca.fabs(a)),
+        both=ca.logic_and,
     )
 
 

@@ -49,7 +49,7 @@ import numpy as np
 from ..errors import ParameterError
 from . import law
 
-__all__ = ["QPBatch", "StackedQP", "build_qp_batch", "stack"]
+__all__ = ["QPBatch", "StackedQP", "build_qp_batch", "pose_rows", "pose_rows_batch", "stack"]
 
 _TINY = 1e-300  # ‖G_h,j‖² below this: a zero row
 ZERO_RHS = 1e-10  # r̂ at or below this: v = 0 (error at most this, see the module docstring)
@@ -90,7 +90,7 @@ def row_rhs(gg: Any, r: Any, m_plus: float | None, ops: law.ArrayOps) -> tuple[A
     zero = gg < _TINY
     norm = ops.sqrt(ops.where(zero, 1.0, gg))
     if m_plus is None:
-        return norm, ops.where(zero & (r <= 0), -np.inf, r / norm)
+        return norm, ops.where(ops.both(zero, r <= 0), -np.inf, r / norm)
     # where r > 0: r̂ = A·‖G_h‖ with A the law's coefficient; a zero row is dropped
     rhat = ops.where(r > 0, law.coefficient(gg, r, m_plus, ops) * norm, r / norm)
     return norm, ops.where(zero, -np.inf, rhat)
@@ -127,6 +127,28 @@ def pose_rows(
     A = np.array(ghat).reshape(len(solve), 1, n)
     qp = StackedQP(np.ones(n), A, np.array(rhat).reshape(-1, 1), None, None, n)
     return solve, qp, infeasible
+
+
+def pose_rows_batch(
+    G_J: np.ndarray, G_h: np.ndarray, eta_h: np.ndarray, c: float, *, m_plus: float | None
+) -> tuple[np.ndarray, StackedQP | None, np.ndarray]:
+    """:func:`pose_rows` vectorized with numpy, for more than a few episodes (one numpy
+    call per quantity beats a Python loop over them): the same definitions and, with the
+    dot products summed left to right (:data:`~.law.NUMPY_SEQUENTIAL`), the same rows bit
+    for bit; returned as index arrays."""
+    ops = law.NUMPY_SEQUENTIAL
+    g = G_h[:, 0]
+    gg = ops.dot(g, g)
+    norm, rh = row_rhs(gg, ops.dot(G_J, g) - c * eta_h[:, 0], m_plus, ops)
+    need = rh > ZERO_RHS
+    zero = gg < _TINY
+    infeasible = np.flatnonzero(need & zero)
+    solve = np.flatnonzero(need & ~zero) if infeasible.size else np.flatnonzero(need)
+    if not solve.size:
+        return solve, None, infeasible
+    n = G_J.shape[1]
+    A = (g[solve] / norm[solve, None])[:, None, :]
+    return solve, StackedQP(np.ones(n), A, rh[solve, None], None, None, n), infeasible
 
 
 def build_qp_batch(

@@ -38,15 +38,16 @@ relative accuracy of v the check accepts. Its default per backend, and why, is i
 from __future__ import annotations
 
 import math
-import operator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from . import law
+from .kkt import row_gram, solve_small
 from .problem import StackedQP
 
-__all__ = ["Verdict", "verify"]
+__all__ = ["FLOAT_EPISODES", "Verdict", "one_row_check", "verify"]
 
 
 @dataclass(frozen=True)
@@ -130,11 +131,55 @@ def _stationarity(x: np.ndarray, qp: StackedQP, tol: float) -> tuple[np.ndarray,
         comp[simple] = np.where(lam > 0, np.maximum(s_act, 0.0), 0.0)
     if simple.all():
         return dual, comp
+    rest = np.flatnonzero(~simple)
+    d_c, c_c = _certificate(x[rest], g[rest], qp, rest, act[rest], s_row[rest],
+                            at_lo[rest], at_hi[rest], s_lo[rest], s_hi[rest])  # fmt: skip
+    dual[rest], comp[rest] = d_c, c_c
+    hard = rest[d_c > tol]  # no certificate from the least-squares fit: NNLS decides
+    if hard.size:
+        _nnls(x, g, qp, hard, act, s_row, at_lo, at_hi, s_lo, s_hi, dual, comp)
+    return dual, comp
+
+
+def _certificate(x, g, qp, idx, act, s_row, at_lo, at_hi, s_lo, s_hi):
+    """Multipliers for the episodes ``idx`` in one vectorized pass: λ of the candidate rows
+    by least squares on the free variables (those at no candidate bound; in the W⁻¹
+    norm, :mod:`cbf_tune.filters.kkt`), clipped at 0; then each candidate bound takes the
+    residual of its variable that has its sign (α ≥ 0 at a lower bound, β ≥ 0 at an
+    upper one). What is left is the stationarity residual. These multipliers are a valid
+    certificate whenever that residual is within the tolerance; where it is not (for
+    instance a negative λ from a rank-deficient fit), NNLS is tried."""
+    w = qp.weights
+    A = qp.A[idx]
+    free = ~(at_lo | at_hi)
+    G, Ah = row_gram(A, free / w, act)
+    lam = np.where(act, solve_small(G, np.where(act, np.einsum("kmi,ki->km", Ah, g), 0.0)), 0.0)
+    lam = np.maximum(lam, 0.0)
+    rows = np.einsum("km,kmi->ki", lam, A)
+    rho = g - rows
+    alpha = np.where(at_lo, np.maximum(rho, 0.0), 0.0)
+    beta = np.where(at_hi, np.maximum(-rho, 0.0), 0.0)
+    fit = rows + alpha - beta
+    terms = np.einsum("km,kmi->ki", lam, np.abs(A)) + alpha + beta
+    dual = _residual_norm(g, fit, terms, qp.n)
+    slacks = np.concatenate(
+        [np.where(lam > 0, s_row, -np.inf), np.where(alpha > 0, s_lo, -np.inf),
+         np.where(beta > 0, s_hi, -np.inf)], axis=1,
+    )  # fmt: skip
+    comp = np.maximum(slacks.max(axis=1, initial=-np.inf), 0.0)
+    return dual, comp
+
+
+def _nnls(x, g, qp, idx, act, s_row, at_lo, at_hi, s_lo, s_hi, dual, comp) -> None:
+    """Nonnegative least squares of the stationarity equation on the candidate rows and
+    bounds, one episode at a time (scipy), for the episodes ``idx``; keeps the smaller
+    residual of this fit and the one already in ``dual``."""
     from scipy.optimize import nnls  # here: importing scipy.optimize takes a second
 
+    w = qp.weights
     eye = np.eye(qp.nv)
     isw = 1.0 / np.sqrt(w)  # fit in the W⁻¹ norm (the dual's natural scaling)
-    for j in np.flatnonzero(~simple):  # rows and bounds active: nonnegative least squares
+    for j in idx.tolist():  # rows and bounds active: nonnegative least squares
         M = np.hstack([qp.A[j, act[j]].T, eye[:, at_lo[j]], -eye[:, at_hi[j]]])
         Ms, gs = M * isw[:, None], g[j] * isw
         mu, _ = nnls(Ms, gs)
@@ -144,43 +189,63 @@ def _stationarity(x: np.ndarray, qp: StackedQP, tol: float) -> tuple[np.ndarray,
             if np.all(ref > 0):
                 mu[pos] = ref
         terms = np.abs(M) @ mu
-        dual[j] = _residual_norm(g[j][None], (M @ mu)[None], terms[None], qp.n)[0]
-        slacks = np.concatenate([s_row[j, act[j]], s_lo[j, at_lo[j]], s_hi[j, at_hi[j]]])
-        comp[j] = max(float(np.max(slacks[mu > 0], initial=0.0)), 0.0)
-    return dual, comp
+        dj = _residual_norm(g[j][None], (M @ mu)[None], terms[None], qp.n)[0]
+        if dj < dual[j]:
+            slacks = np.concatenate([s_row[j, act[j]], s_lo[j, at_lo[j]], s_hi[j, at_hi[j]]])
+            dual[j] = dj
+            comp[j] = max(float(np.max(slacks[mu > 0], initial=0.0)), 0.0)
+
+
+def one_row_check(x: Any, a: Any, rhs: Any, tol: Any, ops: law.ArrayOps) -> tuple[Any, Any, Any]:
+    """``(primal, dual, complementarity)`` of one-row, box-free QPs with unit weights:
+    :func:`_violation` and :func:`_stationarity` for that case, written once for every
+    namespace of :mod:`~cbf_tune.filters.law` (Python floats for a few episodes, numpy
+    for a batch, CasADi for the batched solver's compiled one-row path). x must be
+    finite; ``rhs = −∞`` is a dropped row (never violated, never a candidate)."""
+    ax = ops.dot(a, x)
+    kept = rhs > -np.inf
+    s = ops.where(kept, (ax - rhs) / (1.0 + ops.abs(rhs)), np.inf)
+    aa = ops.dot(a, a)
+    # the row is a candidate: λ = max(aᵀg / aᵀa, 0) with g = 2x; otherwise λ = 0
+    lam = ops.where(s <= tol, ops.maximum(2.0 * ax / ops.where(aa > 0, aa, 1.0), 0.0), 0.0)
+    g = ops.scale(2.0, x)
+    fit = ops.scale(lam, a)
+    err = ops.absmax(ops.sub(g, fit))
+    scale = ops.maximum(ops.absmax(g), ops.absmax(fit))
+    comp = ops.where(lam > 0, ops.maximum(s, 0.0), 0.0)
+    return ops.maximum(-s, 0.0), err / (1.0 + scale), comp
 
 
 def _one_row(x: list[float], a: list[float], rhs: float, tol: float) -> tuple[float, ...]:
-    """``(primal, dual, complementarity)`` of one episode with one row, no box and unit
-    weights: :func:`_violation` and :func:`_stationarity` for that case, term by term, in
-    Python floats (numpy's per-call overhead exceeds this arithmetic)."""
+    """:func:`one_row_check` for one episode in Python floats (numpy's per-call overhead
+    exceeds this arithmetic); inf for a non-finite x."""
     if not all(map(math.isfinite, x)):
         return math.inf, math.inf, math.inf
-    ax = law.PYTHON.dot(a, x)
-    s = (ax - rhs) / (1.0 + abs(rhs)) if rhs > -math.inf else math.inf  # −∞: row dropped
-    lam = 0.0
-    if s <= tol:  # the row is a candidate: λ = max(aᵀg / aᵀa, 0) with g = 2x
-        aa = law.PYTHON.dot(a, a)
-        lam = max(2.0 * ax / (aa if aa > 0 else 1.0), 0.0)
-    g = [2.0 * xi for xi in x]
-    fit = [lam * ai for ai in a]
-    err = max(map(abs, map(operator.sub, g, fit)))
-    scale = max(max(map(abs, g)), max(map(abs, fit)))
-    return max(-s, 0.0), err / (1.0 + scale), max(s, 0.0) if lam > 0 else 0.0
+    return one_row_check(x, a, rhs, tol, law.PYTHON)
 
 
 #: Up to this many episodes of one-row, box-free QPs are verified in Python floats.
-_FLOAT_EPISODES = 4
+FLOAT_EPISODES = 4
 
 
 def verify(
     qp: StackedQP, x: np.ndarray, *, feasibility_tol: float, optimality_tol: float
 ) -> Verdict:
     """Verify the solutions ``x (k, nv)`` of ``qp`` (module docstring); NaN rows fail."""
-    if qp.k <= _FLOAT_EPISODES and qp.m == 1 and qp.lo is None and not qp.relaxed:
-        xs, rows, rhs = x.tolist(), qp.A[:, 0].tolist(), qp.rhs[:, 0].tolist()
-        res = np.array([_one_row(xs[j], rows[j], rhs[j], optimality_tol) for j in range(qp.k)])
-        primal, dual, comp = res.T
+    if qp.m == 1 and qp.lo is None and not qp.relaxed:  # one row, no box: one_row_check
+        if qp.k <= FLOAT_EPISODES:
+            xs, rows, rhs = x.tolist(), qp.A[:, 0].tolist(), qp.rhs[:, 0].tolist()
+            res = [_one_row(xs[j], rows[j], rhs[j], optimality_tol) for j in range(qp.k)]
+            primal, dual, comp = np.array(res).T
+        else:
+            finite = np.isfinite(x).all(axis=1)
+            xf = np.where(finite[:, None], x, 0.0)
+            with np.errstate(invalid="ignore"):  # (ax − rhs)/(1 + |rhs|) of a dropped row
+                primal, dual, comp = one_row_check(
+                    xf, qp.A[:, 0], qp.rhs[:, 0], optimality_tol, law.NUMPY
+                )
+            if not finite.all():
+                primal, dual, comp = (np.where(finite, q, np.inf) for q in (primal, dual, comp))
         ok = (primal <= feasibility_tol) & (dual <= optimality_tol)  # inf where not finite
         return Verdict(ok=ok, primal=primal, dual=dual, complementarity=comp)
     finite = np.all(np.isfinite(x), axis=1)

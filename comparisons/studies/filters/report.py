@@ -13,7 +13,19 @@ from cbf_tune.filters import available_solvers
 from .agreement import M_PLUS, C, agreement_table
 from .constraints import RATE_T_PER_M, WINDOW
 
-__all__ = ["sections"]
+__all__ = ["BEFORE_ISSUE_15", "sections"]
+
+#: This study before issue 15 (main at c2f89de: DAQP in part 2, no batched or block-OSQP
+#: rows, every backend's timed single calls solved again) against this code (with main
+#: merged in), both ``cbf-tune reproduce filters --out OUT`` started at the same time on
+#: this 2-core shared machine (2026-12-15 03:42 UTC, load average about 5, records of
+#: ``prad-episodes`` reused): wall clock and CPU time (user + sys) of the process [s].
+BEFORE_ISSUE_15 = {
+    "before: wall": 250.2,
+    "before: CPU": 69.5,
+    "after: wall": 226.5,
+    "after: CPU": 56.1,
+}
 
 
 def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
@@ -30,8 +42,10 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             f"({ctx.sources['safe.nc']}). Random states: `random_states(4, {size.random_states}, "
             f"rng={seed})`. Installed qpsolvers backends: {', '.join(solvers)}. A state "
             "'needs a correction' where r = G_JᵀG_h − c·η_h > 0 (the closed form's v ≠ 0); "
-            "elsewhere every filter returns v = 0 without a solver call (exact). The fast paths "
-            "and the uncapped QP see every visited state; each slower backend every state "
+            "elsewhere every filter returns v = 0 without a solver call (exact). The in-loop "
+            "paths (the batched exact solver, QPFilter's default; block-diagonal OSQP; the "
+            "fast osqp/daqp) and the uncapped QP see every visited state; each slower backend "
+            "every state "
             f"needing none plus a seeded subsample of {size.slow_active} of those needing one "
             "(tiny ‖G_h‖ first; there were none among the visited states needing a "
             "correction). Solves go in batches of "
@@ -81,7 +95,23 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             "(b) pRad with magnet bounds and a rate limit",
             _bounds_text(pb, esz) + "\n\n![pRad bounds](filters_prad_bounds.png)",
         ),
+        ("Time against the study before issue 15", _before_text(ctx)),
     ]
+
+
+def _before_text(ctx: StudyContext) -> str:
+    b = BEFORE_ISSUE_15
+    return (
+        f"This run: {ctx.elapsed_s:.1f} s (wall clock, the Run time section). Measured side by "
+        "side at full size (both studies started at the same time on this shared 2-core "
+        "machine, `BEFORE_ISSUE_15` in `comparisons/studies/filters/report.py`): before "
+        f"issue 15 (DAQP in part 2, no batched or block-OSQP rows) {b['before: wall']:.1f} s "
+        f"wall, {b['before: CPU']:.1f} s CPU; with the batched solver and two more in-loop "
+        f"backends checked on every state {b['after: wall']:.1f} s wall, "
+        f"{b['after: CPU']:.1f} s CPU ({b['after: CPU'] / b['before: CPU'] - 1:+.0%} CPU). "
+        "Wall-clock times on this machine vary by a factor of three with the other jobs; "
+        "CPU time varies less."
+    )
 
 
 def _two_text(two: dict[str, Any]) -> str:
@@ -118,7 +148,11 @@ def _two_text(two: dict[str, Any]) -> str:
         ],
         ["M⁺", f"{p.m_plus:g}", "the paper's"],
         ["warm-up", f"{two['warmup']} steps", "3 periods of the slowest dither (paper: 1–3)"],
-        ["filter", "QPFilter('daqp'), both rows", "the closed form takes one row only"],
+        [
+            "filter",
+            "QPFilter() (the batched exact solver), both rows",
+            "the closed form takes one row only",
+        ],
     ]
     hh, hm = two["h_hat_min"], two["h_meas_min"]
     bq = two["bind_quarters"]
@@ -189,7 +223,7 @@ def _bounds_text(pb: dict[str, Any], esz: Size) -> str:
         f"{RATE_T_PER_M * 1e3:g} mT/m per 12 ms step on each quad ({RATE_T_PER_M / 0.012:.3f} "
         f"T/m/s; max_step = {ms} in knob units). "
         f"Same {esz.episodes} starts and paper parameters as `prad-episodes`, "
-        f"`QPFilter('daqp', lower=, upper=, max_step=)`, {esz.steps} steps "
+        f"`QPFilter(lower=, upper=, max_step=)` (the batched exact solver), {esz.steps} steps "
         f"({pb['time_s']:.1f} s). Record: `prad_bounds_safe.nc`.\n\n"
         + markdown_table(["", "Safe ES (closed form)", "Safe ES + bounds + rate limit (QP)"], rows)
         + "\nWhere the CBF row asks for a faster recovery than the rate limit allows, the QP "
