@@ -23,26 +23,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import time
 import warnings
 
 import numpy as np
+from cbf_tune.comparisons.timing import best_of
 
 from cbf_tune import ESParams, SafeES
 from cbf_tune.filters import ClosedFormFilter, QPFilter, available_solvers, random_states
 from cbf_tune.filters.backends import quiet_stdout
 from cbf_tune.filters.qp import HIGH_ACCURACY
-
-
-def best_of(fn, number: int, repeat: int) -> float:
-    """Best time per call [µs] over ``repeat`` rounds of ``number`` calls."""
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(number):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / number)
-    return best * 1e6
 
 
 def bench_controller(n: int, B: int, number: int, repeat: int) -> float:

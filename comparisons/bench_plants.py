@@ -24,21 +24,10 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 
-import numpy as np
+from cbf_tune.comparisons.timing import best_of
 
 TARGETS = {"prad": (40.0, 100.0), "lebt": (150.0, 500.0)}
-
-
-def best_of(fn, number: int, repeat: int) -> float:
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(number):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / number)
-    return best * 1e6
 
 
 def build_time(name: str, cache: str | None) -> float:
