@@ -173,13 +173,14 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
         a, b = _same_episodes(res[("xopt-safe", False)], res[("safe", False)])
         diff = float(np.abs(a - b).max())
         # the same algorithm with the exactly equivalent parameters on Xopt's [−3, 3]⁴ box
-        # (peers.gains): only the rounding of the unit change (×3, /9) separates them;
-        # 1e-9 leaves room for its growth over 2,500 steps
+        # (peers.gains): only the rounding of the unit change (×3, /9) separates them, and
+        # the loop carries it along. Measured: 2.2e-16 over 320 steps (reduced), 9.7e-10
+        # over 2,500 steps (20 episodes, full size); 1e-8 leaves ten times that.
         out.append(
             Check(
                 "SafeESGenerator through Xopt.step() ends where cbf_tune Safe ES ends "
                 "(noise off; the same algorithm)",
-                diff <= 1e-9,
+                diff <= 1e-8,
                 f"largest difference in θ̂ (any knob) over {a.shape[0]} episodes: {diff:.2e}",
             )
         )
