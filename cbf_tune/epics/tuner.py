@@ -342,23 +342,16 @@ class MachineTuner:
             self._wrote = True
             try:
                 w = self.machine.write(theta, previous=self._last_setpoint)
-            except ReadbackError as exc:
+            except EPICSError as exc:  # the journal says what failed, then the run stops
+                readback = isinstance(exc, ReadbackError)
+                extra = {"readback": self.machine.readbacks().tolist()} if readback else {}
                 self._event(
-                    "readback_failed",
+                    "readback_failed" if readback else "write_failed",
                     **base,
                     action="stopped",
                     reason=str(exc),
                     written=theta.tolist(),
-                    readback=self.machine.readbacks().tolist(),
-                )
-                raise
-            except EPICSError as exc:
-                self._event(
-                    "write_failed",
-                    **base,
-                    action="stopped",
-                    reason=str(exc),
-                    written=theta.tolist(),
+                    **extra,
                 )
                 raise
             self._last_setpoint = theta.copy()
