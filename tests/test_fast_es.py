@@ -61,6 +61,10 @@ def test_compensated_agrees_with_hand_written_loop():
     assert np.linalg.norm(traj[-1][1] - THETA0) > 0.1
 
 
+#: The paper's estimators with the Euclidean filter: the Newton step of phase A.
+DEMOD = dict(estimator="demod", filter_metric="euclidean", max_speed=np.inf)
+
+
 @pytest.mark.parametrize(
     "extra",
     [
@@ -69,18 +73,59 @@ def test_compensated_agrees_with_hand_written_loop():
         dict(omega_r=0.0, hessian0=[[2.0, 0.0, 0], [0.0, 1.5, 0], [0, 0, 1.0]]),  # fixed P
     ],
 )
-def test_newton_agrees_with_hand_written_loop(extra):
+def test_newton_demod_agrees_with_hand_written_loop(extra):
     steps, warm = 2000, 400
     ref = reference_fast(
         J_test, h_test, THETA0, warmup=warm, steps=steps, newton=True, floor=0.05, kappa=50.0,
         **{**KW, "k": 0.02}, **extra,
     )  # fmt: skip
     par = NewtonParams(**{**KW, "k": 0.02}, warmup_steps=warm, curvature_floor=0.05,
-                       max_condition=50.0, **{k: v for k, v in extra.items()})  # fmt: skip
+                       max_condition=50.0, **DEMOD, **extra)  # fmt: skip
     es = NewtonSafeES(par, THETA0)
     traj = _run(es, steps)
     _compare(traj, ref)
     assert np.linalg.norm(traj[-1][1] - THETA0) > 0.05
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        # least squares, Newton metric, the trust region binding early on
+        dict(omega_r=0.0, hessian0=[[2.0, 0.1, 0], [0.1, 1.5, 0], [0, 0, 1.0]], max_speed=0.5),
+        # least squares with the Hessian fitted too (quadratic model), Riccati on, no cap
+        dict(omega_h=0.5, omega_r=0.5, max_speed=np.inf),
+        # least squares, the Euclidean filter
+        dict(omega_r=0.0, hessian0=np.eye(3).tolist(), filter_metric="euclidean"),
+        # the paper's estimators in the Newton metric
+        dict(omega_r=0.0, hessian0=np.eye(3).tolist(), estimator="demod"),
+    ],
+)
+def test_newton_agrees_with_hand_written_loop(extra):
+    """The default Newton Safe ES (least squares, Newton metric, trust region) against the
+    reference, which solves the weighted normal equations afresh at every step."""
+    steps, warm = 700, 150
+    # k = 0.2, c = 0.1: fast enough that θ̂ reaches the region where the filter acts
+    # within 700 steps in every case (asserted below)
+    kw = {**KW, "k": 0.2, "c": 0.1}
+    opts = {"estimator": "rls", "filter_metric": "newton", "max_speed": 1.0, **extra}
+    rest = {k: v for k, v in extra.items() if k not in opts or k in ("hessian0", "omega_h",
+                                                                       "omega_r")}  # fmt: skip
+    ref = reference_fast(
+        J_test, h_test, THETA0, warmup=warm, steps=steps, newton=True, floor=0.05, kappa=50.0,
+        **kw, estimator=opts["estimator"], metric=opts["filter_metric"],
+        max_speed=opts["max_speed"], **rest,
+    )  # fmt: skip
+    par = NewtonParams(**kw, warmup_steps=warm, curvature_floor=0.05, max_condition=50.0, **opts)
+    es = NewtonSafeES(par, THETA0)
+    traj, active = [], []
+    for _ in range(steps):
+        th = es.ask()
+        st = es.get_state()
+        traj.append((th.copy(), st.theta_hat[0].copy(), st.G_J[0].copy()))
+        active.append(bool(es.tell(J_test(th), h_test(th)).safety_active))
+    _compare(traj, ref)
+    # the run moved θ̂ and the filter acted (the test exercises the whole law)
+    assert np.linalg.norm(traj[-1][1] - THETA0) > 0.05 and any(active)
 
 
 def test_batched_equals_single_and_state_roundtrip():
@@ -124,7 +169,8 @@ def test_demodulation_gains_match_frozen_estimates():
     """At k = 0 the estimators average to Γ⊙∇J and Γ_H⊙∇²J on a quadratic (exactly)."""
     g = np.array([0.3, -0.2, 0.5])
     H = np.array([[2.0, 0.4, -0.3], [0.4, 1.0, 0.2], [-0.3, 0.2, 3.0]])
-    par = NewtonParams(dt=0.01, a=0.02, k=0.0, omega_f=3.0, omegas=(8.0, 10.0, 14.0), omega_h=3.0)
+    par = NewtonParams(dt=0.01, a=0.02, k=0.0, omega_f=3.0, omegas=(8.0, 10.0, 14.0), omega_h=3.0,
+                       **DEMOD)  # fmt: skip
     es = NewtonSafeES(par, np.zeros(3))
     T0 = 2 * np.pi / 2.0  # the fundamental of (8, 10, 14): 2 rad/s
     n_tr, n_win = 2000, round(10 * T0 / 0.01)

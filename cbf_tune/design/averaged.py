@@ -13,8 +13,9 @@ over the dither — what the estimators converge to at a frozen θ̂
     \hat H \leftarrow \hat H + dt\,\omega_H(\Gamma_H\odot\nabla^2 J(\hat u) - \hat H),
 
 then the nominal direction d (``"safe"``: G_J, the paper's; ``"compensated"``:
-G_J ⊘ Γ; ``"newton"``: P·(G_J ⊘ Γ) with the same regularization and Riccati step as
-:class:`~cbf_tune.core.fast_es.NewtonSafeES`), the same safety filter, and
+G_J ⊘ Γ; ``"newton"``: P·(G_J ⊘ Γ) with the same regularization, Riccati step and
+trust-region cap as :class:`~cbf_tune.core.fast_es.NewtonSafeES`, whatever its estimator:
+both average to ∇J), the same safety filter (for Newton in its metric), and
 û ← û + dt·k·ω_f(−d + v). Warm-up (k = 0) as in the controllers. No dither ripple, no
 noise, no O(a²) bias: it predicts the mean motion, and the rules add margins for the rest.
 All episodes (B starts) advance together.
@@ -29,6 +30,7 @@ import numpy as np
 
 from ..core.demod import demod_gain, hessian_gain
 from ..core.fast_es import NewtonParams, regularize_curvature, riccati_step, spd_inverse
+from ..core.newton import metric_filter, trust_scale
 from ..core.params import ESParams
 from ..core.scaling import Scaling
 from ..errors import ParameterError
@@ -110,6 +112,7 @@ def averaged_run(
     B, n = u.shape
     p = params
     gam = demod_gain(p.frequencies(n), p.omega_f, p.dt)
+    a_n, w_min = p.amplitudes(n), float(p.frequencies(n).min())
     beta = p.dt * p.omega_f
     lo_b, hi_b = scaling.bounds_to_scaled(plant.lower, plant.upper)
 
@@ -166,10 +169,15 @@ def averaged_run(
                     Hs = Hh / gam_h if H0 is None else H0
                     P = np.broadcast_to(spd_inverse(_reg(Hs, p)[0]), (B, n, n)).copy()
                 d = np.einsum("bij,bj->bi", P, d)
+                cap = p.max_speed * w_min / max(p.k * p.omega_f, 1e-300)
+                d = d * trust_scale(d, a_n, cap)[:, None]
             g = p.dt * k * p.omega_f
             th_f = u if filt.uses_theta else None
-            res = filt.solve(d, ghc, eta, p.c, m_plus=filt.effective_m_plus(p.m_plus),
-                             theta_hat=th_f, gain=g)  # fmt: skip
+            m_plus = filt.effective_m_plus(p.m_plus)
+            if newton and p.filter_metric == "newton":  # the controller's Newton metric
+                res = metric_filter(filt, P, d, ghc, eta, p.c, m_plus=m_plus, gain=g)
+            else:
+                res = filt.solve(d, ghc, eta, p.c, m_plus=m_plus, theta_hat=th_f, gain=g)
             step = g * (res.v - d)
             a_i = res.active
             if newton and p.rate_r > 0:
