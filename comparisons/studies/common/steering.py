@@ -5,7 +5,9 @@ the plant's ``kick_per_unit`` option sets another one (same ±5 mrad range, boun
 unit of s mrad). A setting θ in a unit of s mrad is the data-sheet setting θ·s/5:
 :func:`to_units` converts, and :func:`steering_plant` builds the plant in that unit. With the
 paper's gains the surrogate is stable only in units below about 2.2 mrad (the ``steering``
-study), so :data:`SCALED_UNIT_MRAD` = 1 mrad is the unit the studies tune in.
+study), so :data:`SCALED_UNIT_MRAD` = 1 mrad is the unit the ``gradients`` study tunes in;
+the ``steering`` study tunes in 0.5 mrad (its ``cases.UNIT_MRAD``), where the paper's gains
+recover within 100 steps in every noise seed.
 
 Starts: :func:`manual_optimum` (u*, the minimum-norm setting of the constrained optimal
 centroid) and :func:`detuned_start` (u* with TBSM502P01 moved by ±0.5 mrad), both in

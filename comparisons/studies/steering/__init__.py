@@ -31,14 +31,16 @@ descent through the first-order estimator is stable only for Hessian eigenvalues
 computes both numbers and shows what the run does.
 
 (b) The same algorithm, same a, k, c, M⁺, dt, frequencies and warm-up, with a knob unit of
-1 mrad (the plant's ``kick_per_unit=1`` option): an eigenvalue scales with the square of the
-unit, so the stiff one becomes 480/25 ≈ 19 < 93, and the dither a = 0.1 is 0.1 mrad instead of
-0.5 mrad. In the data sheet's units this is exactly a/5, k/25, c·25, M⁺/25 (checked in the run
-to rounding); every rate in time (c·k·ω_f, ω_f, the dither) stays the paper's. A scan over the unit
+0.5 mrad (:data:`~.cases.UNIT_MRAD`, the plant's ``kick_per_unit=0.5`` option; the paper
+states no unit for its steerers, and the data sheet says the paper's gains recover in units
+of 0.75 mrad or less): an eigenvalue scales with the square of the unit, so the stiff one
+becomes 480/100 ≈ 4.8 < 93, and the dither a = 0.1 is 0.05 mrad instead of 0.5 mrad. In the
+data sheet's units this is exactly a/f, k/f², c·f², M⁺/f² with f = 10 (checked in the run to
+rounding); every rate in time (c·k·ω_f, ω_f, the dither) stays the paper's. A scan over the unit
 (0.5 to 5 mrad) shows where the recovery breaks down.
 
 A drift case follows: from u*, the orbit error y₀ drifts as a slow sine (0.3 mm, period 1000
-steps = 359 s) and Safe ES (1 mrad units) tracks the moving line of optima, against the
+steps = 359 s) and Safe ES (unit (b)) tracks the moving line of optima, against the
 setting frozen at u*.
 
 Numbers are the noise-free model at θ̂ (``record_exact``) unless called "measured" (the
@@ -58,7 +60,6 @@ from typing import Any
 import numpy as np
 from cbf_tune.comparisons.studies.common.steering import (
     DETUNE_MRAD,
-    SCALED_UNIT_MRAD,
     detuned_start,
     manual_optimum,
 )
@@ -81,6 +82,7 @@ from .cases import (
     I_B_OPT,
     I_B_RECOVERED,
     PAPER_STEPS,
+    UNIT_MRAD,
     UNIT_SCAN_MRAD,
     CaseStats,
     case_stats,
@@ -117,7 +119,7 @@ REDUCED = Size(episodes=4, steps=300, scan_steps=150, drift_steps=1035)
 
 
 def compute(ctx: StudyContext) -> dict[str, Any]:
-    """The stability numbers; recovery runs in 5 and 1 mrad units; the unit scan; the drift."""
+    """Stability numbers; recovery runs in 5 mrad and UNIT_MRAD units; unit scan; drift."""
     size, seed = ctx.size, ctx.seed
     B = size.episodes
     exact = SteeringPlant(noise=False)
@@ -130,7 +132,7 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     bound = 1.0 / (par.k * par.omega_f * par.dt)
     lam_star = np.linalg.eigvalsh(hessian(exact, u_star))
     lam_zero = np.linalg.eigvalsh(hessian(exact, np.zeros(3)))
-    f_scaled = KICK_PER_UNIT / SCALED_UNIT_MRAD
+    f_scaled = KICK_PER_UNIT / UNIT_MRAD
     # an eigenvalue in units of s mrad is λ·(s/5)²: the largest stable unit
     s_max = KICK_PER_UNIT * math.sqrt(bound / lam_star.max())
     # largest y' excursion of the dither per mrad of knob unit: Σ|A₂ⱼ|·a [mrad/mrad]
@@ -146,7 +148,7 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
         starts[kind] = {"Ib": float(s0["I_b"]), "Ic": float(s0["I_c"]), "h": float(h0[0])}
         runs[kind] = {}
         stats[kind] = {}
-        for case, unit in (("paper", KICK_PER_UNIT), ("scaled", SCALED_UNIT_MRAD)):
+        for case, unit in (("paper", KICK_PER_UNIT), ("scaled", UNIT_MRAD)):
             with ctx.timed(f"recovery runs, {unit:g} mrad/unit"):
                 plant, res = run_case(unit, u0, episodes=B, steps=size.steps, seed=seed)
             runs[kind][case] = (plant, res)
@@ -183,7 +185,7 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     drift = SineDrift([DRIFT_Y0_MM, 0.0], period_s)
     with ctx.timed("drift run"):
         _, res_d = run_case(
-            SCALED_UNIT_MRAD, u_star, episodes=B, steps=size.drift_steps, seed=seed, drift=drift
+            UNIT_MRAD, u_star, episodes=B, steps=size.drift_steps, seed=seed, drift=drift
         )
     frozen_plant = SteeringPlant(noise=False, drift=drift)
     Jf = np.array([float(frozen_plant.values(u_star, t=t)[0]) for t in res_d.t])
@@ -280,10 +282,10 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
     return [
         Check(
             "Eigenvalue bound: with the paper's gains in 5 mrad units the stiff Hessian "
-            "eigenvalue exceeds 1/(k·ω_f·dt), in 1 mrad units it does not",
+            f"eigenvalue exceeds 1/(k·ω_f·dt), in {UNIT_MRAD:g} mrad units it does not",
             bool(lam_star.max() > bound > lam_star.max() / f_scaled**2),
             f"λ_max(u*) = {lam_star.max():.0f} per unit² (5 mrad), "
-            f"{lam_star.max() / f_scaled**2:.1f} (1 mrad); bound {bound:.1f}",
+            f"{lam_star.max() / f_scaled**2:.1f} ({UNIT_MRAD:g} mrad); bound {bound:.1f}",
         ),
         Check(
             f"(a) Paper's parameters in 5 mrad units: I_b recovered (≤ −1.75 mA) at step "
@@ -294,15 +296,15 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
             f"{med_range(sa.clipped, '.0f')} (optimum −1.8 mA)",
         ),
         Check(
-            f"(b) 1 mrad units: I_b recovered (≤ −1.75 mA) at step {i100} (paper: within "
-            f"~100 steps)",
+            f"(b) {UNIT_MRAD:g} mrad units: I_b recovered (≤ −1.75 mA) at step {i100} "
+            f"(paper: within ~100 steps)",
             n_rec_b == B,
             f"{n_rec_b}/{B} seeds; I_b at step {i100} {med_range(sb.Ib_at[i100])} mA; stays "
             f"≤ −1.75 mA from step {step_range(sb.settled)}",
         ),
         Check(
-            f"(b) 1 mrad units: at step {size.steps} I_b ≤ −1.75 mA and I_c within 0.05 mA "
-            f"of −0.5 mA (paper: I_b −1.8 mA, I_c near −0.5 mA)",
+            f"(b) {UNIT_MRAD:g} mrad units: at step {size.steps} I_b ≤ −1.75 mA and I_c within "
+            f"0.05 mA of −0.5 mA (paper: I_b −1.8 mA, I_c near −0.5 mA)",
             bool(n_end_b == B and near_ic.all()),
             f"I_b {med_range(sb.Ib_end)} mA ({n_end_b}/{B} recovered), "
             f"I_c {med_range(sb.Ic_end)} mA "
@@ -326,7 +328,8 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
             f"steps with h(θ̂) < 0: {med_range(sb.unsafe_hat, '.0f')} of {size.steps}",
         ),
         Check(
-            "The 1 mrad run is the data-sheet-unit run with a/5, k/25, c·25, M⁺/25 (a change of "
+            f"The {UNIT_MRAD:g} mrad run is the data-sheet-unit run with a/{f_scaled:g}, "
+            f"k/{f_scaled**2:g}, c·{f_scaled**2:g}, M⁺/{f_scaled**2:g} (a change of "
             "knob unit, not of the algorithm): same θ̂ to rounding",
             eq_diff < 1e-9,
             f"largest difference in θ̂: {eq_diff:.2e} data-sheet units over {B} × {size.steps} "

@@ -27,6 +27,7 @@ __all__ = [
     "I_B_OPT",
     "I_B_RECOVERED",
     "PAPER_STEPS",
+    "UNIT_MRAD",
     "UNIT_SCAN_MRAD",
     "CaseStats",
     "case_stats",
@@ -53,8 +54,14 @@ UNIT_SCAN_MRAD = (0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
 #: Drift case: sine of the orbit error y₀ [mm] with this amplitude and period [steps].
 DRIFT_Y0_MM = 0.3
 DRIFT_PERIOD_STEPS = 1000
-#: The two knob units of the recovery runs: (a) the data sheet's, (b) 1 mrad.
-CASE_LABEL = {"paper": "(a) paper, 5 mrad/unit", "scaled": "(b) 1 mrad/unit"}
+#: The knob unit of the study's own runs (b), the drift included [mrad per unit]: the paper
+#: states no unit for its steerers; with the paper's gains the recovery holds in 10 of 10 seeds
+#: within 100 steps in units of 0.75 mrad or less (the data sheet; this study's unit scan:
+#: at 0.75 mrad one seed in ten is still above −1.75 mA at step 100, at 0.5 none is). The
+#: ``gradients`` study keeps ``common.steering.SCALED_UNIT_MRAD`` (1 mrad).
+UNIT_MRAD = 0.5
+#: The two knob units of the recovery runs: (a) the data sheet's, (b) UNIT_MRAD.
+CASE_LABEL = {"paper": "(a) paper, 5 mrad/unit", "scaled": f"(b) {UNIT_MRAD:g} mrad/unit"}
 CASE_COLOR = {"paper": "#d62728", "scaled": "#1f77b4"}
 
 

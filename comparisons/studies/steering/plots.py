@@ -19,6 +19,7 @@ from .cases import (
     I_B_OPT,
     I_B_RECOVERED,
     PAPER_STEPS,
+    UNIT_MRAD,
 )
 
 __all__ = ["drift_figure", "recovery_figure", "scan_figure"]
@@ -167,7 +168,7 @@ def drift_figure(
         a.grid(alpha=0.3)
     fig.suptitle(
         f"Drift: y₀ = 1.5 mm + {DRIFT_Y0_MM:g} mm·sin(2π t / {DRIFT_PERIOD_STEPS} steps), "
-        f"Safe ES in 1 mrad units from u*, {B} noise seeds",
+        f"Safe ES in {UNIT_MRAD:g} mrad units from u*, {B} noise seeds",
         fontsize=10,
     )
     fig.tight_layout()

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from cbf_tune.comparisons.studies.common.steering import DETUNE_MRAD, SCALED_UNIT_MRAD
+from cbf_tune.comparisons.studies.common.steering import DETUNE_MRAD
 from cbf_tune.comparisons.study import StudyContext, markdown_table
 from cbf_tune.plants.steering import KICK_PER_UNIT, N_AVERAGE, NOISE_IB, NOISE_IC
 
@@ -14,6 +14,7 @@ from .cases import (
     DRIFT_Y0_MM,
     I_B_RECOVERED,
     PAPER_STEPS,
+    UNIT_MRAD,
     UNIT_SCAN_MRAD,
     med_range,
     step_range,
@@ -51,7 +52,11 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
                 f"{par.omega_f:g} rad/s, ω = {', '.join(f'{x:g}' for x in par.omegas)} "
                 f"rad/s, c = {par.c:g}, M⁺ = {par.m_plus:g}, warm-up {w} steps",
             ],
-            ["knob units", "(a) 5 mrad/unit (data sheet); (b) 1 mrad/unit: a = 0.1 mrad"],
+            [
+                "knob units",
+                f"(a) 5 mrad/unit (data sheet); (b) {UNIT_MRAD:g} mrad/unit: a = "
+                f"{par.a * UNIT_MRAD:g} mrad",
+            ],
             [
                 "(b) in data-sheet units",
                 f"a = {eq_par.a:g}, k = {eq_par.k:g}, c = {eq_par.c:g}, M⁺ = {eq_par.m_plus:g}",
@@ -91,13 +96,13 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             ["bound 1/(k·ω_f·dt) [1/unit²]", f"{bound:.1f}"],
             ["largest eigenvalue / bound, 5 mrad/unit", f"{lam_star.max() / bound:.2f}"],
             [
-                "largest eigenvalue / bound, 1 mrad/unit",
+                f"largest eigenvalue / bound, {UNIT_MRAD:g} mrad/unit",
                 f"{lam_star.max() / f_scaled**2 / bound:.3f}",
             ],
             ["largest stable knob unit (λ_max(s) = λ_max·(s/5)² < bound)", f"{s_max:.2f} mrad"],
             [
-                "largest y' swing of the dither, 5 / 1 mrad/unit (a·Σⱼ abs A₂ⱼ)",
-                f"{yp_swing * KICK_PER_UNIT:.2f} / {yp_swing * SCALED_UNIT_MRAD:.2f} mrad "
+                f"largest y' swing of the dither, 5 / {UNIT_MRAD:g} mrad/unit (a·Σⱼ abs A₂ⱼ)",
+                f"{yp_swing * KICK_PER_UNIT:.2f} / {yp_swing * UNIT_MRAD:.2f} mrad "
                 f"(acceptance 1.5 mrad rms)",
             ],
         ],
@@ -219,7 +224,7 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
         ],
     ]
     drift_tab_md = markdown_table(
-        ["", "Safe ES (1 mrad/unit), model at θ̂", "frozen at u*"], drift_rows
+        ["", f"Safe ES ({UNIT_MRAD:g} mrad/unit), model at θ̂", "frozen at u*"], drift_rows
     )
 
     sa, sb = stats["unsafe"]["paper"], stats["unsafe"]["scaled"]
@@ -252,7 +257,7 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             f"Safe ES does not recover: I_b(θ̂) at step {i100} "
             f"{med_range(sa.Ib_at[i100])} mA, at step {size.steps} {med_range(sa.Ib_end)} mA "
             f"(median [min, max] over {B} noise seeds, unsafe detuned start).",
-            f"- (b) The same algorithm in a 1 mrad knob unit (eigenvalue "
+            f"- (b) The same algorithm in a {UNIT_MRAD:g} mrad knob unit (eigenvalue "
             f"{lam_star.max() / f_scaled**2 / bound:.2f}× the bound): from the unsafe start "
             f"(I_b = {starts['unsafe']['Ib']:.3f}, I_c = {starts['unsafe']['Ic']:.3f} mA) I_b is "
             f"{med_range(sb.Ib_at[i100])} mA at step {i100} and stays ≤ −1.75 mA from step "
@@ -285,10 +290,10 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             "below is computed here by central differences of the exact gradient.\n\n"
             + stab_tab
             + "\nA knob unit of s mrad multiplies every eigenvalue by (s/5)² and keeps every "
-            "rate in time: the paper's algorithm, unchanged, in 1 mrad units has its stiff "
-            "eigenvalue a factor "
+            f"rate in time: the paper's algorithm, unchanged, in {UNIT_MRAD:g} mrad units has "
+            "its stiff eigenvalue a factor "
             f"{bound / (lam_star.max() / f_scaled**2):.1f} below the bound, and the dither "
-            f"moves y' by {yp_swing * SCALED_UNIT_MRAD:.2f} mrad at most instead of "
+            f"moves y' by {yp_swing * UNIT_MRAD:.2f} mrad at most instead of "
             f"{yp_swing * KICK_PER_UNIT:.2f} mrad.",
         ),
         *result_secs,
