@@ -96,6 +96,7 @@ STUDIES: dict[str, str] = {
     "steering": "cbf_tune.comparisons.studies.steering",
     "gradients": "cbf_tune.comparisons.studies.gradients",
     "filters": "cbf_tune.comparisons.studies.filters",
+    "tuning": "cbf_tune.comparisons.studies.tuning",
 }
 
 #: What a study module must define (see the module docstring).

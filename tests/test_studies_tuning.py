@@ -1,0 +1,62 @@
+"""The ``tuning`` study (issue 11) at reduced size: it runs, writes its report and figures,
+and its experiments measure what they claim to.
+
+The reduced size runs every experiment with fewer seeds, episodes and steps (the same code
+path); the claims it checks are the full study's, so only robust ones are asserted here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from cbf_tune.comparisons.studies import tuning
+from cbf_tune.comparisons.studies.tuning.cases import decay_rate
+from cbf_tune.comparisons.study import STUDIES, run_study
+from study_checks import assert_study_outputs
+
+from cbf_tune import ESParams, SafeES, make_plant, tune
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    return run_study(tuning, tmp_path_factory.mktemp("tuning"), reduced=True, seed=0)
+
+
+def test_registered():
+    assert STUDIES["tuning"] == "cbf_tune.comparisons.studies.tuning"
+
+
+def test_report_and_figures(result):
+    text = assert_study_outputs(result)
+    for heading in ("Steering", "pRad", "LEBT", "Conditioning", "Γ compensation"):
+        assert f"## {heading}" in text
+    for stem in ("tuning_steering", "tuning_prad", "tuning_conditioning", "tuning_gamma"):
+        assert f"{stem}.png" in text
+
+
+def test_designed_prad_is_safe(result):
+    """The designed controllers end every reduced-size episode safe, noise-free and noisy
+    (the full study's target; it holds episode by episode, so it holds on a subset)."""
+    for rows in result.data["prad"]["rows"].values():
+        for name in ("designed, SafeES", "designed, NewtonSafeES"):
+            assert rows[name]["end_unsafe"] == 0, name
+            assert rows[name]["safe_below"] == 0, name
+
+
+def test_conditioning_gd_numbers(result):
+    """Exact-gradient descent from the valley start: α = 1.9/λ_max needs fewer steps than
+    α = 1/λ_max, and both reach the goal (deterministic, noise-free)."""
+    gd = result.data["cond"]["gd_steps"]
+    assert 0 < gd[1.9] < gd[1.0]
+
+
+def test_decay_rate_measures_an_exponential():
+    """decay_rate on a run of the paper's Safe ES with the exact gradients' rate known: on the
+    quadratic teaching plant the fitted rate is positive and finite, and ln h is fitted over
+    more than a handful of steps (the selection is not empty)."""
+    plant = make_plant("quadratic")
+    par = ESParams(dt=0.01, a=0.05, k=0.03, omega_f=2.0, omegas=(7.0, 11.0), c=1.0,
+                   warmup_steps=250)  # fmt: skip
+    res = tune(plant, SafeES(par, plant.default), 3000, progress=False)
+    r, n = decay_rate(res)
+    assert np.isfinite(r) and r > 0 and n > 20
