@@ -45,11 +45,14 @@ state of step i.
 -----------------------------------
 With uniform Γ the compensated law is the paper's law with k/Γ and c·Γ; with unequal Γ_i
 the paper's estimates tilt the barrier condition, and compensation removes the tilt. The
-premise that the paper's filter therefore lets h fall at (c/Γ)·k·ω_f did not hold when
-measured: the ripple of Ĝ_h, which the correction itself excites, sets the rate, so
-compensation alone does not bring the measured rate to c·k·ω_f (the ``tuning`` study,
-section "Γ compensation", measures both and the conditions under which Theorem 2's rate
-is met).
+premise that the paper's filter therefore lets h fall at (c/Γ)·k·ω_f, and that
+compensation restores Theorem 2's c·k·ω_f, was **not confirmed**. Measured by the
+``tuning`` study (section "Γ compensation", ``cbf-tune reproduce tuning``) on the teaching
+plant ``quadratic``, the decay rate of h while the filter is active, in units of c·k·ω_f,
+uncompensated / compensated: 0.63 / 0.56 with ω_f = ω₁ (Γ = 0.50, 0.72); 0.97 / 0.68 with
+Γ = 0.50, 1.00; 1.16 / 1.11 with the plant's defaults (Γ ≈ 0.93–0.98); 0.90 / 0.90 with
+designed gains (Γ ≈ 1.01–1.03). The uncompensated filter is not 1/Γ too fast, and
+compensation does not bring the rate within 25 % of c·k·ω_f where Γ is far from 1.
 
 Newton-based Safe ES
 --------------------
