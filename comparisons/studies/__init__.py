@@ -10,6 +10,7 @@ Each provides the four parts of :mod:`cbf_tune.comparisons.study` (``compute``, 
 * ``steering`` (package): the paper's in-hardware LEBT steering experiment, on the surrogate.
 * ``gradients`` (package): accuracy of the gradient estimate.
 * ``filters`` (package): the closed form against every QP backend; several constraints.
+* ``tuning`` (package): designed gains, Newton Safe ES, COBYLA and Γ compensation (issue 11).
 * ``common``: pieces several studies share (the pRad episode runs, the LEBT start and runs,
   the steering knob units); a study imports these, never another study.
 """

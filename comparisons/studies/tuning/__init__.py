@@ -72,13 +72,13 @@ FULL = Size(
 REDUCED = Size(
     steer_seeds=3,
     steer_steps=200,
-    prad_episodes=4,
-    prad_steps=600,
-    prad_design_starts=3,
+    prad_episodes=3,
+    prad_steps=400,
+    prad_design_starts=2,
     lebt_steps=300,
     cond_seeds=2,
     cond_steps=150,
-    gamma_steps=3000,
+    gamma_steps=2000,
 )
 #: The pRad target of issue 11: median final J [m²].
 J_TARGET = 1e-5
@@ -264,6 +264,25 @@ def _prad_table(rows: dict[str, Any]) -> str:
     )
 
 
+def _gamma_verdict(gm: dict[str, Any]) -> str:
+    """What the measured rates say about the premise (faster by 1/Γ; compensation fixes)."""
+    far = {k: r for k, r in gm.items() if min(r["gamma"]) < 0.8}
+    if not far:
+        return "No gain set here has a Γ far from 1."
+    faster = [k for k, r in far.items() if r["SafeES"]["ratio"] > 1 + RATE_TOL]
+    fixed = [k for k, r in far.items() if abs(r["CompensatedSafeES"]["ratio"] - 1) <= RATE_TOL]
+    return (
+        f"Of the {len(far)} gain sets with some Γ_i < 0.8, the uncompensated rate exceeds "
+        f"c·k·ω_f by more than 25 % in {len(faster)}, and compensation brings the rate within "
+        f"25 % of it in {len(fixed)} (table): "
+        + (
+            "the premise holds here."
+            if len(faster) == len(fixed) == len(far)
+            else "measured, the premise does not hold."
+        )
+    )
+
+
 def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
     """One section per experiment: what was run, the table, the figure."""
     s = ctx.size
@@ -340,11 +359,12 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             gam_rows,
         )
         + "\nThe issue's premise was that the paper's filter lets h fall at (c/Γ)·k·ω_f, so "
-        "that dividing by Γ restores c·k·ω_f. Measured, the uncompensated rate is not c/Γ "
-        "times too fast, and compensation does not bring it to c·k·ω_f where Γ is far from 1: "
-        "the ripple of the h-gradient estimate, which the correction itself excites, sets the "
-        "rate. Where Γ ≈ 1 (the designed gains, ω_f well below every ω_i) both meet "
-        "Theorem 2's rate; compensation is not what makes them meet it.\n\n"
+        "that dividing by Γ restores Theorem 2's c·k·ω_f. "
+        + _gamma_verdict(gm)
+        + " Where Γ ≈ 1 (ω_f well below every ω_i, as the designer chooses) both variants "
+        "are near c·k·ω_f, so compensation is not what makes them meet it. What slows the "
+        "decay where Γ is far from 1 was not isolated here (candidates: the ripple of the "
+        "estimates at ω_f ≈ ω_i, and the estimator's lag 1/ω_f against the barrier loop).\n\n"
         "![gamma](tuning_gamma.png)\n"
     )
     return [

@@ -47,7 +47,11 @@ def prad_figure(prad: dict[str, Any]):
         names = list(rows)
         data = [np.maximum(np.asarray(rows[n]["J_end"]), 1e-30) for n in names]
         ax.boxplot(data, showfliers=True)
-        ax.set_xticks(range(1, len(names) + 1), [n.replace(", ", "\n") for n in names], fontsize=7)
+        ax.set_xticks(
+            range(1, len(names) + 1),
+            [n.replace(", ", "\n").replace(" (", "\n(") for n in names],
+            fontsize=7,
+        )
         ax.axhline(1e-5, color="k", ls="--", lw=1)
         ax.set_yscale("log")
         ax.set_title(f"pRad, {prad['episodes']} episodes, {label}")
@@ -86,13 +90,9 @@ def gamma_figure(rows: dict[str, Any]):
         r = row["SafeES"]
         i0 = r["i_on"]
         t, h = np.asarray(r["t"])[i0:], np.asarray(r["h"])[i0:]
-        ax.semilogy(
-            t,
-            h[0] * np.exp(-row["theory"] * (t - t[0])),
-            "k:",
-            lw=1,
-            label="c·k·ω_f from the switch-on",
-        )
+        ref = h[0] * np.exp(-row["theory"] * (t - t[0]))
+        keep = ref >= 1e-6  # the panels' floor (h(θ̂) is drawn clipped at 1e-6)
+        ax.semilogy(t[keep], ref[keep], "k:", lw=1, label="c·k·ω_f from the switch-on")
         ax.set(title=label, xlabel="t [s]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
