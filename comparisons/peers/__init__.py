@@ -359,7 +359,7 @@ def figure(results: dict[tuple[str, bool], MethodResult], path: Path | None = No
         ax.legend(fontsize=7, loc="lower right")
         data = [results[(m, nz)] for m in methods if (m, nz) in results]
         vals = [r.h_meas_min[r.safe_start] for r in data]
-        bx.boxplot(vals, vert=False, tick_labels=[r.label for r in data])
+        bx.boxplot(vals, orientation="horizontal", tick_labels=[r.label for r in data])
         bx.axvline(PRACTICAL_H, color="r", lw=0.8, ls="--", label="h = −0.02")
         bx.axvline(0.0, color="k", lw=0.8)
         bx.set_xscale("symlog", linthresh=0.05)
