@@ -94,9 +94,9 @@ STUDIES: dict[str, str] = {
     "lebt-w": "cbf_tune.comparisons.studies.lebt_w",
     "lebt-envelope": "cbf_tune.comparisons.studies.lebt_envelope",
     "steering": "cbf_tune.comparisons.studies.steering",
+    "tuning": "cbf_tune.comparisons.studies.tuning",
     "gradients": "cbf_tune.comparisons.studies.gradients",
     "filters": "cbf_tune.comparisons.studies.filters",
-    "tuning": "cbf_tune.comparisons.studies.tuning",
 }
 
 #: What a study module must define (see the module docstring).

@@ -8,9 +8,9 @@ Each provides the four parts of :mod:`cbf_tune.comparisons.study` (``compute``, 
 * ``prad_episodes``, ``prad_trajectory``: the paper's simulated pRad tuning.
 * ``lebt_c``, ``lebt_w``, ``lebt_envelope``: the paper's HPSim LEBT figures, on the surrogate.
 * ``steering`` (package): the paper's in-hardware LEBT steering experiment, on the surrogate.
+* ``tuning`` (package): designed gains, Newton Safe ES, COBYLA and Γ compensation (issue 11).
 * ``gradients`` (package): accuracy of the gradient estimate.
 * ``filters`` (package): the closed form against every QP backend; several constraints.
-* ``tuning`` (package): designed gains, Newton Safe ES, COBYLA and Γ compensation (issue 11).
 * ``common``: pieces several studies share (the pRad episode runs, the LEBT start and runs,
   the steering knob units); a study imports these, never another study.
 """
