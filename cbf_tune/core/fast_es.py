@@ -442,13 +442,6 @@ class NewtonSafeES(_NumpyES):
             )
         self._demod = params.estimator == "demod"
         super().__init__(params, theta0, safety_filter=safety_filter, n_constraints=n_constraints)
-        if params.filter_metric == "newton" and self.safety_filter.uses_theta:
-            raise ParameterError(
-                f"{type(self.safety_filter).__name__} has bounds or a rate limit, which are not "
-                f"boxes in the Newton metric (filter_metric='newton'); use a filter without "
-                f"them, or filter_metric='euclidean' (its fixed point on an active constraint "
-                f"is P∇J ∥ ∇h, not the constrained optimum)"
-            )
         fc = self.frequency_check
         self._fixed = params.rate_r == 0.0
         if strict_frequencies and not fc.ok(hessian=not self._fixed):
@@ -456,6 +449,13 @@ class NewtonSafeES(_NumpyES):
                 "dither frequencies collide for the Hessian estimate: "
                 + "; ".join(fc.first_order + fc.second_order + fc.aliased)
                 + ". Choose ω_i = ω₀·r_i with r from cbf_tune.core.demod.non_resonant_ratios"
+            )
+        if params.filter_metric == "newton" and self.safety_filter.uses_theta:
+            raise ParameterError(
+                f"{type(self.safety_filter).__name__} has bounds or a rate limit, which are not "
+                f"boxes in the Newton metric (filter_metric='newton'); use a filter without "
+                f"them, or filter_metric='euclidean' (its fixed point on an active constraint "
+                f"is P∇J ∥ ∇h, not the constrained optimum)"
             )
         self.gamma_h = hessian_gain(self._w, params.omega_f, params.dt)
         if self._demod and not self._fixed and (self.gamma_h < MIN_GAIN).any():

@@ -41,9 +41,6 @@ __all__ = ["FULL", "NAME", "REDUCED", "TITLE", "checks", "compute", "figures", "
 
 NAME = "tuning"
 TITLE = "Gains that transfer: designed gains, Newton Safe ES, Γ compensation (issue 11)"
-#: ``reproduce all`` leaves it out (where the driver knows IN_ALL): about 17 min at full
-#: size on this machine (measured 1,025 s, 822 of them the pRad episodes and their designs).
-IN_ALL = False
 
 
 @dataclass(frozen=True)
