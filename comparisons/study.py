@@ -95,6 +95,7 @@ STUDIES: dict[str, str] = {
     "lebt-w": "cbf_tune.comparisons.studies.lebt_w",
     "lebt-envelope": "cbf_tune.comparisons.studies.lebt_envelope",
     "steering": "cbf_tune.comparisons.studies.steering",
+    "tuning": "cbf_tune.comparisons.studies.tuning",
     "gradients": "cbf_tune.comparisons.studies.gradients",
     "filters": "cbf_tune.comparisons.studies.filters",
     "peers": "cbf_tune.comparisons.studies.peers",

@@ -8,6 +8,7 @@ Each provides the four parts of :mod:`cbf_tune.comparisons.study` (``compute``, 
 * ``prad_episodes``, ``prad_trajectory``: the paper's simulated pRad tuning.
 * ``lebt_c``, ``lebt_w``, ``lebt_envelope``: the paper's HPSim LEBT figures, on the surrogate.
 * ``steering`` (package): the paper's in-hardware LEBT steering experiment, on the surrogate.
+* ``tuning`` (package): designed gains, Newton Safe ES, COBYLA and Γ compensation (issue 11).
 * ``gradients`` (package): accuracy of the gradient estimate.
 * ``filters`` (package): the closed form against every QP backend; several constraints.
 * ``peers``: Safe ES against cernml-ES, Xopt's ES, Nelder–Mead and COBYLA (not in ``all``).
