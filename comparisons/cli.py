@@ -22,8 +22,10 @@ studies: """
 each writes figures (PNG and PDF) and report.md into OUT/NAME/; a study that reuses another's
 records (prad-trajectory and filters: prad-episodes'; lebt-w and lebt-envelope: lebt-c's)
 looks for them in OUT/OTHER/ and runs them itself when they are not there.
-all runs every study but peers (it needs the extras [xopt,peers] and about half an hour:
-  cbf-tune reproduce peers --out studies/).
+all runs every study but the two long ones, which run by name: peers (needs the extras
+[xopt,peers]; about 40 min) and tuning (about 17 min):
+  cbf-tune reproduce peers --out studies/
+  cbf-tune reproduce tuning --out studies/
 to check that a change keeps every number of the reports:
   python -m cbf_tune.comparisons.diff_reports OLD_OUT NEW_OUT"""
 )

@@ -142,11 +142,12 @@ def test_load_or_run_refuses_a_record_of_another_plant_version(tmp_path, monkeyp
     assert src.startswith("run here"), src
 
 
-def test_reproduce_all_leaves_out_the_peers_study_only():
+def test_reproduce_all_leaves_out_the_long_studies_only():
+    """peers (extras, ~40 min) and tuning (~17 min) run by name; every other study in all."""
     from cbf_tune.comparisons.cli import study_names
 
-    assert study_names("all") == [n for n in STUDIES if n != "peers"]
-    assert study_names("peers") == ["peers"]
+    assert study_names("all") == [n for n in STUDIES if n not in ("peers", "tuning")]
+    assert study_names("peers") == ["peers"] and study_names("tuning") == ["tuning"]
 
 
 def test_reproduce_help_has_examples_and_unknown_names_fail_first(tmp_path):

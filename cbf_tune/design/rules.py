@@ -38,8 +38,8 @@ The other rules
   compensated controllers; the candidates ``ripple``·Δ₁·{1, ½, ¼} are tried and the one
   with the fewest predicted steps kept. The ripple also biases the barrier rate: the
   filter constrains Ĝ_h, whose ripple correlates with the correction, so while the filter
-  is active h falls at 0.55–0.63 × c·k·ω_f with ω_f = Δ₁/4·(7/4) … and within 11–16 % of it
-  with ω_f = Δ₁/2 (measured on the quadratic plant, ``comparisons/scratch_gains/gamma_rate.py``);
+  is active h does not fall at exactly c·k·ω_f (``cbf-tune reproduce tuning``, section on
+  Γ compensation, measures 0.56 to 1.16 × c·k·ω_f over its four cases);
   ``ripple`` = 0.25 is the choice when Theorem 2's rate matters.
 * **a** is the largest amplitude whose dither dip of h, a·Σ|∂ᵢh| + ½a²·max(0, −λ_min(∇²h)),
   stays within ``dip`` below max(h, 0) at every point of the paths from safe starts (a safe

@@ -15,8 +15,8 @@ table: "(N ep.)"). To run them on all 100 (about an hour and a half of CPU), run
 into the study's folder: the study then takes every episode its journals hold.
 
 Not part of ``cbf-tune reproduce all`` (:data:`IN_ALL`): it needs the extras ``[xopt]`` and
-``[peers]`` (methods whose package is missing are skipped and listed) and takes about half
-an hour on this machine at full size.
+``[peers]`` (methods whose package is missing are skipped and listed) and took 2,447 s on
+this machine at full size (at low priority beside other jobs).
 """
 
 from __future__ import annotations

@@ -37,10 +37,13 @@ from .cases import (
 )
 from .plots import conditioning_figure, gamma_figure, prad_figure, steering_figure
 
-__all__ = ["FULL", "NAME", "REDUCED", "TITLE", "checks", "compute", "figures", "sections"]
+__all__ = ["FULL", "IN_ALL", "NAME", "REDUCED", "TITLE", "checks", "compute", "figures", "sections"]
 
 NAME = "tuning"
 TITLE = "Gains that transfer: designed gains, Newton Safe ES, Γ compensation (issue 11)"
+#: ``reproduce all`` leaves it out: 1,025 s at full size on this machine (822 s of it the
+#: pRad comparison of 100 episodes × 6 methods × 2 noise settings); run it by name.
+IN_ALL = False
 
 
 @dataclass(frozen=True)
