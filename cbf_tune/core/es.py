@@ -100,6 +100,18 @@ class ESBase:
     _mode = "closed"
     holds_nonfinite: bool = True
 
+    @staticmethod
+    def _filter_or_default(safety_filter: Any) -> SafetyFilter:
+        """``safety_filter``, or the paper's closed form when None; a TypeError otherwise."""
+        if safety_filter is None:
+            return ClosedFormFilter()
+        if not isinstance(safety_filter, SafetyFilter):
+            raise TypeError(
+                f"safety_filter must be a cbf_tune.filters.SafetyFilter (ClosedFormFilter, "
+                f"QPFilter, CvxpyFilter), got {type(safety_filter).__name__}"
+            )
+        return safety_filter
+
     def __init__(
         self,
         params: ESParams,
@@ -492,13 +504,7 @@ class SafeES(ESBase):
         on_nonfinite: str = "hold",
     ) -> None:
         super().__init__(params, theta0, n_constraints=n_constraints, on_nonfinite=on_nonfinite)
-        if safety_filter is None:
-            safety_filter = ClosedFormFilter()
-        if not isinstance(safety_filter, SafetyFilter):
-            raise TypeError(
-                f"safety_filter must be a cbf_tune.filters.SafetyFilter (ClosedFormFilter, "
-                f"QPFilter, CvxpyFilter), got {type(safety_filter).__name__}"
-            )
+        safety_filter = self._filter_or_default(safety_filter)
         if self._m is not None and self._m > 1 and not safety_filter.supports_multiple_constraints:
             raise ParameterError(
                 f"{type(safety_filter).__name__} handles one safety constraint but "

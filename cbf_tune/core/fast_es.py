@@ -96,7 +96,6 @@ import numpy as np
 
 from ..errors import ParameterError, ShapeError
 from ..filters.base import FilterResult, FilterStatus, SafetyFilter
-from ..filters.closed_form import ClosedFormFilter
 from ..validation import finite_array
 from .demod import check_frequencies, demod_gain, hessian_gain, hessian_signal
 from .es import ESBase, ESState, StepInfo, n_rows
@@ -143,13 +142,7 @@ class _NumpyES(ESBase):
         n_constraints: int | None = None,
     ) -> None:
         super().__init__(params, theta0, n_constraints=n_constraints)
-        if safety_filter is None:
-            safety_filter = ClosedFormFilter()
-        if not isinstance(safety_filter, SafetyFilter):
-            raise TypeError(
-                f"safety_filter must be a cbf_tune.filters.SafetyFilter, got "
-                f"{type(safety_filter).__name__}"
-            )
+        safety_filter = self._filter_or_default(safety_filter)
         self.safety_filter = safety_filter
         self._m_plus = safety_filter.effective_m_plus(params.m_plus)
         safety_filter.reset()
