@@ -35,6 +35,10 @@ __all__ = ["Backend", "DaskBackend", "InProcess", "LocalPool", "PoolBroken", "ma
 log = logging.getLogger(__name__)
 
 
+#: Dask settings of the local clusters that ``--workers N`` starts (passed to the workers).
+LOCAL_CLUSTER_CONFIG = {"distributed.worker.profile.enabled": False}
+
+
 class PoolBroken(CBFTuneError, RuntimeError):
     """The worker processes died; the backend must be restarted (:meth:`Backend.restart`)."""
 
@@ -184,9 +188,14 @@ class DaskBackend(Backend):
                 ) from exc
         else:
             n = int(workers or os.cpu_count() or 1)
-            self._cluster = distributed.LocalCluster(
-                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None
-            )
+            import dask
+
+            # A cell keeps its worker's one thread busy: Dask's statistical profiler (a stack
+            # sample of that thread every 10 ms) only competes with it for the cores here
+            with dask.config.set(LOCAL_CLUSTER_CONFIG):
+                self._cluster = distributed.LocalCluster(
+                    n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None
+                )
             self.client = distributed.Client(self._cluster)
         info = self.client.scheduler_info()
         nthreads = sum(w.get("nthreads", 1) for w in info.get("workers", {}).values())
