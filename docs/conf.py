@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 import re
+import sys
 import tomllib
 from pathlib import Path
 
@@ -114,12 +115,20 @@ def public_modules() -> list[str]:
     The packages are the ones ``pyproject.toml`` installs (``[tool.setuptools] packages``:
     ``cbf_tune.plants`` and ``cbf_tune.comparisons`` live outside ``cbf_tune/`` in the
     repository); the modules are each package's own, without ``__main__`` and ``_private``.
+    A package that needs an extra not installed here (``cbf_tune.xopt`` without ``[xopt]``)
+    gets no pages, and the build says so; CI builds with every extra installed.
     """
     with open(Path(__file__).parents[1] / "pyproject.toml", "rb") as f:
         packages = tomllib.load(f)["tool"]["setuptools"]["packages"]
-    names = set(packages)
+    names = set()
     for package in packages:
-        for info in pkgutil.iter_modules(importlib.import_module(package).__path__):
+        try:
+            path = importlib.import_module(package).__path__
+        except ImportError as exc:  # a package of an extra not installed (cbf_tune.xopt)
+            print(f"docs: no pages for {package}: {exc}", file=sys.stderr)
+            continue
+        names.add(package)
+        for info in pkgutil.iter_modules(path):
             if not info.ispkg and not info.name.startswith("_"):
                 names.add(f"{package}.{info.name}")
     return sorted(names)
