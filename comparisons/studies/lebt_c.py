@@ -35,26 +35,8 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
-from cbf_tune.comparisons.studies.common.lebt import (
-    B_MIN,
-    B_WINDOW,
-    FULL,
-    N_DRAWS,
-    PLANT,
-    PLANT_OPTIONS,
-    REDUCED,
-    W_H,
-    Trajectory,
-    choose_start,
-    clip,
-    dither_reach,
-    loss_error_figure,
-    practically_safe,
-    record_name,
-    run_cfg,
-    safety_stats,
-    trajectory,
-)
+from cbf_tune.comparisons.studies.common import lebt
+from cbf_tune.comparisons.studies.common.lebt import FULL, REDUCED
 from cbf_tune.comparisons.studies.common.sweeps import PlannedRun, sweep_runs
 from cbf_tune.comparisons.study import Check, StudyContext, markdown_table, pyplot
 
@@ -97,13 +79,13 @@ COLORS = {0.1: "#9467bd", 0.5: "#2ca02c", 1.0: "#1f77b4", 2.0: "#ff7f0e"}
 
 
 # ------------------------------------------------------------------ analysis
-def first_below(tr: Trajectory, b: float) -> int | None:
+def first_below(tr: lebt.Trajectory, b: float) -> int | None:
     """First evaluated step with b at θ̂ below ``b`` (None: never)."""
     hit = np.flatnonzero(tr.b_hat < b)
     return int(tr.eval_steps[hit[0]]) if hit.size else None
 
 
-def approach_rate(tr: Trajectory, warmup: int, dt: float) -> dict[str, float]:
+def approach_rate(tr: lebt.Trajectory, warmup: int, dt: float) -> dict[str, float]:
     """Fitted decay rate of h(θ̂) after the warm-up (module docstring, "Measures").
 
     Returns
@@ -140,7 +122,7 @@ def estimate_quality(plant: Plant, rec: RunResult, c: float, warmup: int) -> dic
         with exact values); ``active``: fraction where it did act.
     """
     idx = np.arange(warmup, rec.theta_hat.shape[0], GRAD_EVERY)
-    ex = plant.exact(clip(plant, rec.theta_hat[idx, 0]))
+    ex = plant.exact(lebt.clip(plant, rec.theta_hat[idx, 0]))
     gJ, gh, h = np.asarray(ex.grad_J), np.asarray(ex.grad_h)[:, 0], np.asarray(ex.h)[:, 0]
     GJ, Gh = rec.G_J[idx, 0], rec.G_h[idx, 0, 0]
 
@@ -155,7 +137,7 @@ def estimate_quality(plant: Plant, rec: RunResult, c: float, warmup: int) -> dic
     }
 
 
-def bound_gap(tr: Trajectory, warmup: int, dt: float, rate: float) -> float:
+def bound_gap(tr: lebt.Trajectory, warmup: int, dt: float, rate: float) -> float:
     """min over t ≥ t₀ of h(θ̂(t)) − h(t₀)·exp(−rate·(t − t₀)): ≥ 0 where Theorem 2's bound
     holds without its O(δ) term."""
     sel = tr.eval_steps >= warmup
@@ -165,14 +147,18 @@ def bound_gap(tr: Trajectory, warmup: int, dt: float, rate: float) -> float:
 
 # -------------------------------------------------------------------- figures
 def _rate_figure(
-    trs: dict[float, Trajectory], classical: Trajectory, warmup: int, dt: float, kwf: float
+    trs: dict[float, lebt.Trajectory],
+    classical: lebt.Trajectory,
+    warmup: int,
+    dt: float,
+    kwf: float,
 ) -> Any:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(8.5, 4.8))
     floor = 0.03
     sel = classical.eval_steps >= warmup
     h_cl = classical.h_hat[sel]
-    cross = first_below(classical, B_MIN)
+    cross = first_below(classical, lebt.B_MIN)
     ax.plot(
         classical.eval_steps[sel],
         np.where(h_cl > floor, h_cl, np.nan),
@@ -222,8 +208,8 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     reuse).
     """
     size, seed = ctx.size, ctx.seed
-    plant = make_plant(PLANT, **PLANT_OPTIONS)
-    start = choose_start(plant, seed)
+    plant = make_plant(lebt.PLANT, **lebt.PLANT_OPTIONS)
+    start = lebt.choose_start(plant, seed)
     es = plant.es_defaults
     warmup, dt = int(es["warmup_steps"]), float(es["dt"])
     kwf = float(es["k"]) * float(es["omega_f"])
@@ -235,29 +221,29 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     # them (a record is about 7 MB at full size)
     runs = [
         PlannedRun(
-            run_cfg("safe", start.theta, size.steps, c=cv, seed=seed),
-            record_name("safe", c=cv),
+            lebt.run_cfg("safe", start.theta, size.steps, c=cv, seed=seed),
+            lebt.record_name("safe", c=cv),
             save_to=ctx.out if cv == 1.0 else None,
         )
         for cv in C_VALUES
     ]
     runs.append(
         PlannedRun(
-            run_cfg("classical", start.theta, size.steps, w=0.0, seed=seed),
-            record_name("classical", w=0.0),
+            lebt.run_cfg("classical", start.theta, size.steps, w=0.0, seed=seed),
+            lebt.record_name("classical", w=0.0),
             save_to=ctx.out,
         )
     )
     with ctx.timed(f"{len(runs)} runs of {size.steps} steps (one sweep)"):
         *recs, rec_cl = sweep_runs(ctx, runs)
-    trs: dict[float, Trajectory] = {}
+    trs: dict[float, lebt.Trajectory] = {}
     quality: dict[float, dict[str, float]] = {}
     for cv, rec in zip(C_VALUES, recs):
-        trs[cv] = trajectory(plant, rec)
+        trs[cv] = lebt.trajectory(plant, rec)
         quality[cv] = estimate_quality(plant, rec, cv, warmup)
-    classical = trajectory(plant, rec_cl)
+    classical = lebt.trajectory(plant, rec_cl)
 
-    stats = {cv: safety_stats(plant, tr, a) for cv, tr in trs.items()}
+    stats = {cv: lebt.safety_stats(plant, tr, a) for cv, tr in trs.items()}
     rates = {cv: approach_rate(tr, warmup, dt) for cv, tr in trs.items()}
     gaps = {cv: bound_gap(tr, warmup, dt, cv * kwf) for cv, tr in trs.items()}
     reach = {cv: first_below(tr, B_THRESHOLD) for cv, tr in trs.items()}
@@ -279,7 +265,7 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
         "trajectories": trs,
         "classical_trajectory": classical,
         # Theorem 2's O(δ), measured against the dither's first-order reach in h at the start
-        "delta_h": W_H * dither_reach(plant, start.theta, a),
+        "delta_h": lebt.W_H * lebt.dither_reach(plant, start.theta, a),
         "estimates": quality,
         "classical": {
             **rate_cl,
@@ -287,7 +273,7 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
             "min_b_hat": float(classical.b_hat.min()),
             "b_end": classical.b_end,
             "J_end": classical.J_end,
-            "safety": safety_stats(plant, classical, a),
+            "safety": lebt.safety_stats(plant, classical, a),
         },
         **{
             f"c={cv:g}": {
@@ -355,7 +341,7 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
         Check(
             "All c stay practically safe: b at θ̂ and the measured b fall below 0.8 by no more "
             "than the dither's first-order reach a‖∇h‖₁/w_h (the O(a) band)",
-            all(practically_safe(stats[cv]) for cv in cs),
+            all(lebt.practically_safe(stats[cv]) for cv in cs),
             "min b at θ̂ "
             + ", ".join(f"c={c:g}: {stats[c]['min_b_hat']:.4f}" for c in cs)
             + "; worst measured violation / reach "
@@ -367,7 +353,7 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
         Check(
             "Classical ES from the same start (no filter) does cross the barrier, so the start "
             "tests the filter",
-            classical.b_hat.min() < B_MIN,
+            classical.b_hat.min() < lebt.B_MIN,
             f"Classical ES: min b at θ̂ {classical.b_hat.min():.4f}, end {classical.b_end:.4f}",
         ),
     ]
@@ -427,7 +413,7 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
         rows_app,
     )
 
-    def safe_row(label: str, st: dict[str, float], tr: Trajectory) -> list[Any]:
+    def safe_row(label: str, st: dict[str, float], tr: lebt.Trajectory) -> list[Any]:
         return [
             label,
             f"{st['min_b']:.4f}",
@@ -499,9 +485,10 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             + markdown_table(["parameter", "used", "paper"], es_rows)
             + "\nStart (rule in `cbf_tune.comparisons.studies.common.lebt`; "
             f"seed {seed}): draw {start.index} of "
-            f"{N_DRAWS} ±10 % detuned settings ({start.unsafe} of them unsafe, "
-            f"{100 * start.unsafe / N_DRAWS:.0f} %), the one of {start.candidates} with "
-            f"{B_WINDOW[0]} ≤ b ≤ {B_WINDOW[1]} where ∇J·∇h is largest ({start.approach:.3f}): "
+            f"{lebt.N_DRAWS} ±10 % detuned settings ({start.unsafe} of them unsafe, "
+            f"{100 * start.unsafe / lebt.N_DRAWS:.0f} %), the one of {start.candidates} with "
+            f"{lebt.B_WINDOW[0]} ≤ b ≤ {lebt.B_WINDOW[1]} where ∇J·∇h is largest "
+            f"({start.approach:.3f}): "
             f"b = {start.b:.4f}, J = {start.J:.4f}, θ/θ₀ = "
             f"[{', '.join(f'{x:.3f}' for x in th0)}]. Why not the default: from there the ES "
             "does not reach the barrier within 100 000 steps (plant docstring).",
@@ -555,7 +542,7 @@ def figures(data: dict[str, Any], ctx: StudyContext) -> Iterator[tuple[str, Any]
     runs = [(f"Safe ES, c = {cv:g}", COLORS[cv], tr) for cv, tr in trs.items()]
     yield (
         "lebt_c_loss_error",
-        loss_error_figure(
+        lebt.loss_error_figure(
             runs,
             warmup,
             f"Safe ES with different c from one ±10 % detuned start (b₀ = {start.b:.3f}), "

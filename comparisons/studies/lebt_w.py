@@ -36,22 +36,6 @@ from typing import Any
 
 import numpy as np
 from cbf_tune.comparisons.studies.common import lebt
-from cbf_tune.comparisons.studies.common.lebt import (
-    B_MIN,
-    EVAL_EVERY,
-    PLANT,
-    PLANT_OPTIONS,
-    W_H,
-    Trajectory,
-    choose_start,
-    clip,
-    loss_error_figure,
-    practically_safe,
-    record_name,
-    run_cfg,
-    safety_stats,
-    trajectory,
-)
 from cbf_tune.comparisons.studies.common.sweeps import PlannedRun, sweep_runs
 from cbf_tune.comparisons.study import Check, StudyContext, markdown_table, pyplot
 
@@ -112,9 +96,9 @@ REDUCED = Size(steps=lebt.REDUCED.steps, sweep=REDUCED_SWEEP)
 
 def balance_weight(plant: Plant, theta: np.ndarray) -> float:
     """w* = w_h ∇J·∇h / ‖∇h‖² at θ: the weight of b that cancels ∇J's push into the barrier."""
-    ex = plant.exact(clip(plant, theta))
+    ex = plant.exact(lebt.clip(plant, theta))
     gJ, gh = np.asarray(ex.grad_J), np.asarray(ex.grad_h)[0]
-    return float(W_H * (gJ @ gh) / (gh @ gh))
+    return float(lebt.W_H * (gJ @ gh) / (gh @ gh))
 
 
 def _sweep_figure(table: list[dict[str, Any]], safe: dict[str, float]) -> Any:
@@ -125,7 +109,7 @@ def _sweep_figure(table: list[dict[str, Any]], safe: dict[str, float]) -> Any:
     labels = [f"{r['w']:g}" for r in table]
     loss = [100 * (1 - r["b_end"]) for r in table]
     colors = ["#2ca02c" if r["safe"] else "#d62728" for r in table]
-    ax1.axhline(100 * (1 - B_MIN), color="k", lw=1.0, ls="--", label="barrier (20 %)")
+    ax1.axhline(100 * (1 - lebt.B_MIN), color="k", lw=1.0, ls="--", label="barrier (20 %)")
     ax1.axhline(100 * (1 - safe["b_end"]), color=SAFE_COLOR, lw=1.5, label="Safe ES, c = 1")
     ax1.scatter(x, loss, c=colors, s=40, zorder=3)
     ax1.set_ylabel("beam loss at the end  [%]")
@@ -152,8 +136,8 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     """
     size, seed = ctx.size, ctx.seed
     ws = size.sweep
-    plant = make_plant(PLANT, **PLANT_OPTIONS)
-    start = choose_start(plant, seed)
+    plant = make_plant(lebt.PLANT, **lebt.PLANT_OPTIONS)
+    start = lebt.choose_start(plant, seed)
     es = plant.es_defaults
     warmup, a = int(es["warmup_steps"]), float(es["a"])
     search = [ctx.sibling("lebt-c")]
@@ -162,8 +146,8 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     # loaded from there and saved here, the others are not saved (about 7 MB each)
     runs = [
         PlannedRun(
-            run_cfg("safe", start.theta, size.steps, c=1.0, seed=seed),
-            record_name("safe", c=1.0),
+            lebt.run_cfg("safe", start.theta, size.steps, c=1.0, seed=seed),
+            lebt.record_name("safe", c=1.0),
             search,
             save_to=ctx.out,
         )
@@ -172,34 +156,34 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
         shared = w == 0.0
         runs.append(
             PlannedRun(
-                run_cfg("classical", start.theta, size.steps, w=w, seed=seed),
-                record_name("classical", w=w),
+                lebt.run_cfg("classical", start.theta, size.steps, w=w, seed=seed),
+                lebt.record_name("classical", w=w),
                 search if shared else (),
                 save_to=ctx.out if shared else None,
             )
         )
     with ctx.timed(f"{len(runs)} runs of {size.steps} steps (one sweep)"):
         rec_safe, *recs = sweep_runs(ctx, runs)
-    safe_tr = trajectory(plant, rec_safe)
-    trs: dict[float, Trajectory] = {}
+    safe_tr = lebt.trajectory(plant, rec_safe)
+    trs: dict[float, lebt.Trajectory] = {}
     for w, rec in zip(ws, recs):
-        trs[w] = trajectory(plant, rec)
+        trs[w] = lebt.trajectory(plant, rec)
         log.info("w = %g: b end %.4f, J end %.4f", w, trs[w].b_end, trs[w].J_end)
 
-    safe_st = safety_stats(plant, safe_tr, a)
+    safe_st = lebt.safety_stats(plant, safe_tr, a)
     safe = {"b_end": safe_tr.b_end, "J_end": safe_tr.J_end, "J_start": start.J, **safe_st}
     table: list[dict[str, Any]] = []
     for w, tr in trs.items():
-        st = safety_stats(plant, tr, a)
+        st = lebt.safety_stats(plant, tr, a)
         table.append(
             {
                 "w": w,
                 "b_end": tr.b_end,
                 "J_end": tr.J_end,
                 **st,
-                "hat_unsafe": int((tr.b_hat < B_MIN).sum()) * EVAL_EVERY,
+                "hat_unsafe": int((tr.b_hat < lebt.B_MIN).sum()) * lebt.EVAL_EVERY,
                 "clipped": tr.clipped,
-                "safe": practically_safe(st),
+                "safe": lebt.practically_safe(st),
                 "gain": (start.J - tr.J_end) / (start.J - safe_tr.J_end),
             }
         )
@@ -221,8 +205,8 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     lines.append(
         f"safe_c1,{safe_tr.b_end:.6f},{safe_tr.J_end:.6f},{safe_st['min_b']:.6f},"
         f"{safe_st['min_b_hat']:.6f},{safe_st['steps_unsafe']},"
-        f"{int((safe_tr.b_hat < B_MIN).sum()) * EVAL_EVERY},{safe_st['reach']:.6f},"
-        f"{safe_tr.clipped},{int(practically_safe(safe_st))}"
+        f"{int((safe_tr.b_hat < lebt.B_MIN).sum()) * lebt.EVAL_EVERY},{safe_st['reach']:.6f},"
+        f"{safe_tr.clipped},{int(lebt.practically_safe(safe_st))}"
     )
     (ctx.out / "sweep.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
 
@@ -232,7 +216,7 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
         "w_star_start": w_star_start,
         "safe": {
             **safe,
-            "hat_unsafe": int((safe_tr.b_hat < B_MIN).sum()) * EVAL_EVERY,
+            "hat_unsafe": int((safe_tr.b_hat < lebt.B_MIN).sum()) * lebt.EVAL_EVERY,
             "clipped": safe_tr.clipped,
         },
         "sweep": table,
@@ -291,7 +275,7 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
         ),
         Check(
             "Safe ES (c = 1) is practically safe and lowers J from the start",
-            practically_safe(safe_st) and safe_tr.J_end < start.J,
+            lebt.practically_safe(safe_st) and safe_tr.J_end < start.J,
             f"min b at θ̂ {safe_st['min_b_hat']:.4f}, measured {safe_st['min_b']:.4f} (dither "
             f"reach {100 * safe_st['reach']:.2f} %); J {start.J:.4f} → {safe_tr.J_end:.4f}",
         ),
@@ -324,7 +308,7 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
         ]
 
     rows = [row(f"Classical ES, w = {r['w']:g}", r, r["safe"], r["gain"]) for r in table]
-    rows.append(row("Safe ES, c = 1", safe_all, practically_safe(safe_all), 1.0))
+    rows.append(row("Safe ES, c = 1", safe_all, lebt.practically_safe(safe_all), 1.0))
     sweep_table = markdown_table(
         [
             "run",
@@ -383,7 +367,8 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             "the start: a weight of that size is what the penalty needs to stop the descent "
             "at the barrier, and finding it takes the model (or a sweep like this one). "
             f"IPOPT's constrained optimum from the start: J = {opt.J:.4f}, b = "
-            f"{float(opt.h[0]) / W_H + B_MIN:.4f} ({opt.status}, {ctx.timings['IPOPT']:.1f} s): "
+            f"{float(opt.h[0]) / lebt.W_H + lebt.B_MIN:.4f} ({opt.status}, "
+            f"{ctx.timings['IPOPT']:.1f} s): "
             "neither Safe ES nor the penalized runs get there in "
             f"{size.steps} steps.",
         ),
@@ -426,5 +411,5 @@ def figures(data: dict[str, Any], ctx: StudyContext) -> Iterator[tuple[str, Any]
     )
     # the paper's w is dashed: on this surrogate it nearly coincides with w = 0
     paper = [lab for lab, _, _ in runs if "(paper)" in lab]
-    yield "lebt_w_loss_error", loss_error_figure(runs, data["warmup"], title, dashed=paper)
+    yield "lebt_w_loss_error", lebt.loss_error_figure(runs, data["warmup"], title, dashed=paper)
     yield "lebt_w_sweep", _sweep_figure(table=data["sweep"], safe=data["safe"])

@@ -11,16 +11,7 @@ from cbf_tune.plants.steering import I_C_LIMIT, W_H, SteeringPlant
 
 from cbf_tune import RunResult
 
-from .cases import (
-    CASE_COLOR,
-    CASE_LABEL,
-    DRIFT_PERIOD_STEPS,
-    DRIFT_Y0_MM,
-    I_B_OPT,
-    I_B_RECOVERED,
-    PAPER_STEPS,
-    UNIT_MRAD,
-)
+from . import cases
 
 __all__ = ["drift_figure", "recovery_figure", "scan_figure"]
 
@@ -46,17 +37,17 @@ def recovery_figure(
     for col, (case, (plant, res)) in enumerate(runs.items()):
         N = res.n_steps
         x = np.arange(N)
-        c = CASE_COLOR[case]
+        c = cases.CASE_COLOR[case]
         Ib = res.J_exact
         Ic = res.h_exact[:, :, 0] / W_H - I_C_LIMIT
         ax = axes[0, col]
         _band(ax, x, Ib, c, "model at θ̂ (median; band: min–max)", measured=res.signals["I_b"])
         ax.plot([], [], color=c, lw=0.6, alpha=0.45, label="measured at θ̂ + S (median)")
-        ax.axhline(I_B_OPT, color="k", lw=1.0, ls="--", label="optimum −1.8 mA")
-        ax.axhline(I_B_RECOVERED, color="0.4", lw=0.8, ls=":", label="recovered: −1.75 mA")
+        ax.axhline(cases.I_B_OPT, color="k", lw=1.0, ls="--", label="optimum −1.8 mA")
+        ax.axhline(cases.I_B_RECOVERED, color="0.4", lw=0.8, ls=":", label="recovered: −1.75 mA")
         ax.set_ylabel("I_b [mA]")
         ax.set_ylim(min(-1.9, float(Ib.min()) - 0.05), max(-0.9, float(Ib.max()) + 0.05))
-        ax.set_title(f"{CASE_LABEL[case]}: beam current I_b")
+        ax.set_title(f"{cases.CASE_LABEL[case]}: beam current I_b")
         ax = axes[1, col]
         _band(ax, x, Ic, c, "model at θ̂ (median; band: min–max)", measured=res.signals["I_c"])
         ax.plot([], [], color=c, lw=0.6, alpha=0.45, label="measured at θ̂ + S (median)")
@@ -65,7 +56,7 @@ def recovery_figure(
         ax.axhspan(lo, -I_C_LIMIT, color="#d62728", alpha=0.08, lw=0, label="unsafe (h < 0)")
         ax.set_ylim(lo, max(-0.2, float(Ic.max()) + 0.05))
         ax.set_ylabel("I_c [mA]")
-        ax.set_title(f"{CASE_LABEL[case]}: collimator current I_c")
+        ax.set_title(f"{cases.CASE_LABEL[case]}: collimator current I_c")
         ax = axes[2, col]
         kick = res.theta_hat * plant.kick_per_unit  # [mrad]
         for j, k in enumerate(plant.knob_names):
@@ -75,11 +66,15 @@ def recovery_figure(
             ax.plot(x, np.median(kick[:, :, j], axis=1), color=f"C{j}", lw=1.4, label=k)
         ax.set_ylabel("setpoint θ̂ [mrad]")
         ax.set_xlabel("step (dt = 0.359 s)")
-        ax.set_title(f"{CASE_LABEL[case]}: steerer kicks (without the dither)")
+        ax.set_title(f"{cases.CASE_LABEL[case]}: steerer kicks (without the dither)")
         for a in axes[:, col]:
             a.axvline(warmup, color="0.5", lw=0.8, ls="-.", label=f"end of warm-up ({warmup})")
             a.axvline(
-                PAPER_STEPS, color="#9467bd", lw=0.9, ls=":", label=f"step {PAPER_STEPS} (paper)"
+                cases.PAPER_STEPS,
+                color="#9467bd",
+                lw=0.9,
+                ls=":",
+                label=f"step {cases.PAPER_STEPS} (paper)",
             )
             a.grid(alpha=0.3)
     for a in axes[:2, 1]:
@@ -101,7 +96,7 @@ def scan_figure(units: list[float], scan: dict[str, np.ndarray], s_max: float, s
     u = np.asarray(units)
     for ax, (q, what, title) in zip(axes, (("Ib", "I_b", "beam current"), ("h", "h", "safety"))):
         for key, lab, mk in (
-            (f"{q}100", f"step {PAPER_STEPS}", "o"),
+            (f"{q}100", f"step {cases.PAPER_STEPS}", "o"),
             (f"{q}_end", f"step {steps}", "s"),
         ):
             v = scan[key]
@@ -112,7 +107,7 @@ def scan_figure(units: list[float], scan: dict[str, np.ndarray], s_max: float, s
             )  # fmt: skip
         ax.set_title(f"{title} after the recovery")
     ax = axes[0]
-    ax.axhline(I_B_OPT, color="k", lw=1.0, ls="--", label="optimum −1.8 mA")
+    ax.axhline(cases.I_B_OPT, color="k", lw=1.0, ls="--", label="optimum −1.8 mA")
     ax.set_ylabel("I_b [mA] (median, bars: min–max)")
     ax = axes[1]
     ax.axhline(0.0, color="k", lw=1.0, label="h = 0 (I_c = −0.5 mA)")
@@ -143,11 +138,11 @@ def drift_figure(
     plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(10, 8.5), sharex=True)
     x = np.arange(res.n_steps)
-    c = CASE_COLOR["scaled"]
+    c = cases.CASE_COLOR["scaled"]
     ax = axes[0]
     _band(ax, x, res.J_exact, c, "Safe ES, model at θ̂ (median, min–max)")
     ax.plot(x, frozen["Ib"], color="0.3", lw=1.2, ls="--", label="setting frozen at u*")
-    ax.axhline(I_B_OPT, color="k", lw=0.8, ls=":", label="optimum −1.8 mA (any drift)")
+    ax.axhline(cases.I_B_OPT, color="k", lw=0.8, ls=":", label="optimum −1.8 mA (any drift)")
     ax.set_ylabel("I_b [mA]")
     ax.legend(loc="lower left", fontsize=7)
     ax = axes[1]
@@ -167,8 +162,9 @@ def drift_figure(
     for a in axes:
         a.grid(alpha=0.3)
     fig.suptitle(
-        f"Drift: y₀ = 1.5 mm + {DRIFT_Y0_MM:g} mm·sin(2π t / {DRIFT_PERIOD_STEPS} steps), "
-        f"Safe ES in {UNIT_MRAD:g} mrad units from u*, {B} noise seeds",
+        f"Drift: y₀ = 1.5 mm + {cases.DRIFT_Y0_MM:g} mm·sin(2π t / "
+        f"{cases.DRIFT_PERIOD_STEPS} steps), "
+        f"Safe ES in {cases.UNIT_MRAD:g} mrad units from u*, {B} noise seeds",
         fontsize=10,
     )
     fig.tight_layout()
