@@ -76,23 +76,8 @@ from cbf_tune.plants.steering import (
 
 from cbf_tune import RunResult, SineDrift, default_params
 
-from .cases import (
-    DRIFT_PERIOD_STEPS,
-    DRIFT_Y0_MM,
-    I_B_OPT,
-    I_B_RECOVERED,
-    PAPER_STEPS,
-    UNIT_MRAD,
-    UNIT_SCAN_MRAD,
-    CaseStats,
-    case_stats,
-    equivalent_params,
-    hessian,
-    med_range,
-    run_case,
-    settled_index,
-    step_range,
-)
+from . import cases
+from .cases import med_range
 from .plots import drift_figure, recovery_figure, scan_figure
 from .report import sections
 
@@ -130,9 +115,9 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
 
     # ---------------------------------------------------- stability numbers
     bound = 1.0 / (par.k * par.omega_f * par.dt)
-    lam_star = np.linalg.eigvalsh(hessian(exact, u_star))
-    lam_zero = np.linalg.eigvalsh(hessian(exact, np.zeros(3)))
-    f_scaled = KICK_PER_UNIT / UNIT_MRAD
+    lam_star = np.linalg.eigvalsh(cases.hessian(exact, u_star))
+    lam_zero = np.linalg.eigvalsh(cases.hessian(exact, np.zeros(3)))
+    f_scaled = KICK_PER_UNIT / cases.UNIT_MRAD
     # an eigenvalue in units of s mrad is λ·(s/5)²: the largest stable unit
     s_max = KICK_PER_UNIT * math.sqrt(bound / lam_star.max())
     # largest y' excursion of the dither per mrad of knob unit: Σ|A₂ⱼ|·a [mrad/mrad]
@@ -140,7 +125,7 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
 
     # ------------------------------------------------------- recovery runs
     runs: dict[str, dict[str, tuple[SteeringPlant, RunResult]]] = {}
-    stats: dict[str, dict[str, CaseStats]] = {}
+    stats: dict[str, dict[str, cases.CaseStats]] = {}
     starts: dict[str, dict[str, float]] = {}
     for kind in DETUNE_MRAD:
         u0 = detuned_start(kind)
@@ -148,16 +133,16 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
         starts[kind] = {"Ib": float(s0["I_b"]), "Ic": float(s0["I_c"]), "h": float(h0[0])}
         runs[kind] = {}
         stats[kind] = {}
-        for case, unit in (("paper", KICK_PER_UNIT), ("scaled", UNIT_MRAD)):
+        for case, unit in (("paper", KICK_PER_UNIT), ("scaled", cases.UNIT_MRAD)):
             with ctx.timed(f"recovery runs, {unit:g} mrad/unit"):
-                plant, res = run_case(unit, u0, episodes=B, steps=size.steps, seed=seed)
+                plant, res = cases.run_case(unit, u0, episodes=B, steps=size.steps, seed=seed)
             runs[kind][case] = (plant, res)
-            stats[kind][case] = case_stats(plant, res, par)
+            stats[kind][case] = cases.case_stats(plant, res, par)
 
     # the rescaled run equals the data-sheet-unit run with a/f, k/f², c·f², M⁺/f²
-    eq_par = equivalent_params(par, f_scaled)
+    eq_par = cases.equivalent_params(par, f_scaled)
     with ctx.timed("equivalent data-sheet-unit run"):
-        _, eq_res = run_case(
+        _, eq_res = cases.run_case(
             KICK_PER_UNIT, detuned_start("unsafe"), episodes=B, steps=size.steps, seed=seed,
             params=eq_par,
         )  # fmt: skip
@@ -167,25 +152,25 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     # ---------------------------------------------------------- unit scan
     scan: dict[str, list[np.ndarray]] = {k: [] for k in ("Ib100", "Ib_end", "h100", "h_end")}
     scan_first: list[np.ndarray] = []
-    for unit in UNIT_SCAN_MRAD:
+    for unit in cases.UNIT_SCAN_MRAD:
         with ctx.timed("knob-unit scan"):
-            _, res = run_case(
+            _, res = cases.run_case(
                 unit, detuned_start("unsafe"), episodes=B, steps=size.scan_steps, seed=seed
             )
-        i100 = min(PAPER_STEPS, res.n_steps) - 1
+        i100 = min(cases.PAPER_STEPS, res.n_steps) - 1
         scan["Ib100"].append(res.J_exact[i100])
         scan["Ib_end"].append(res.J_exact[-1])
         scan["h100"].append(res.h_exact[i100, :, 0])
         scan["h_end"].append(res.h_exact[-1, :, 0])
-        scan_first.append(settled_index(res.J_exact <= I_B_RECOVERED))
+        scan_first.append(cases.settled_index(res.J_exact <= cases.I_B_RECOVERED))
     scan_arr = {k: np.array(v) for k, v in scan.items()}
 
     # ------------------------------------------------------------- drift
-    period_s = DRIFT_PERIOD_STEPS * par.dt
-    drift = SineDrift([DRIFT_Y0_MM, 0.0], period_s)
+    period_s = cases.DRIFT_PERIOD_STEPS * par.dt
+    drift = SineDrift([cases.DRIFT_Y0_MM, 0.0], period_s)
     with ctx.timed("drift run"):
-        _, res_d = run_case(
-            UNIT_MRAD, u_star, episodes=B, steps=size.drift_steps, seed=seed, drift=drift
+        _, res_d = cases.run_case(
+            cases.UNIT_MRAD, u_star, episodes=B, steps=size.drift_steps, seed=seed, drift=drift
         )
     frozen_plant = SteeringPlant(noise=False, drift=drift)
     Jf = np.array([float(frozen_plant.values(u_star, t=t)[0]) for t in res_d.t])
@@ -204,10 +189,10 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
         "unsafe_es": (hd < 0).mean(axis=0),
     }
     frozen = {"Ib": Jf, "h": hf, "pred": pred}
-    drift_loss = float(Jf[w:].max() - I_B_OPT)
+    drift_loss = float(Jf[w:].max() - cases.I_B_OPT)
     drift_won = float((Jf[w:].max() - np.median(drift_tab["Ib_worst_es"])) / drift_loss)
 
-    i100 = min(PAPER_STEPS, size.steps)
+    i100 = min(cases.PAPER_STEPS, size.steps)
     data: dict[str, Any] = {
         "lambda_max_u_star": float(lam_star.max()),
         "stability_bound": bound,
@@ -273,19 +258,19 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
     drift_loss, drift_won, period_s = data["drift_loss"], data["drift_won"], data["period_s"]
     sa, sb = stats["unsafe"]["paper"], stats["unsafe"]["scaled"]
     ssb = stats["safe"]["scaled"]
-    n_rec_a = int((sa.Ib_at[i100] <= I_B_RECOVERED).sum())
-    n_rec_b = int((sb.Ib_at[i100] <= I_B_RECOVERED).sum())
-    n_end_b = int((sb.Ib_end <= I_B_RECOVERED).sum())
+    n_rec_a = int((sa.Ib_at[i100] <= cases.I_B_RECOVERED).sum())
+    n_rec_b = int((sb.Ib_at[i100] <= cases.I_B_RECOVERED).sum())
+    n_end_b = int((sb.Ib_end <= cases.I_B_RECOVERED).sum())
     # "I_c near −0.5 mA": within 0.05 mA, i.e. |h| ≤ 0.5 (h = 10·(0.5 + I_c))
     near_ic = np.abs(sb.Ic_end + I_C_LIMIT) <= 0.05
     sigma_h = W_H * NOISE_IC / math.sqrt(N_AVERAGE)
     return [
         Check(
             "Eigenvalue bound: with the paper's gains in 5 mrad units the stiff Hessian "
-            f"eigenvalue exceeds 1/(k·ω_f·dt), in {UNIT_MRAD:g} mrad units it does not",
+            f"eigenvalue exceeds 1/(k·ω_f·dt), in {cases.UNIT_MRAD:g} mrad units it does not",
             bool(lam_star.max() > bound > lam_star.max() / f_scaled**2),
             f"λ_max(u*) = {lam_star.max():.0f} per unit² (5 mrad), "
-            f"{lam_star.max() / f_scaled**2:.1f} ({UNIT_MRAD:g} mrad); bound {bound:.1f}",
+            f"{lam_star.max() / f_scaled**2:.1f} ({cases.UNIT_MRAD:g} mrad); bound {bound:.1f}",
         ),
         Check(
             f"(a) Paper's parameters in 5 mrad units: I_b recovered (≤ −1.75 mA) at step "
@@ -296,14 +281,15 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
             f"{med_range(sa.clipped, '.0f')} (optimum −1.8 mA)",
         ),
         Check(
-            f"(b) {UNIT_MRAD:g} mrad units: I_b recovered (≤ −1.75 mA) at step {i100} "
+            f"(b) {cases.UNIT_MRAD:g} mrad units: I_b recovered (≤ −1.75 mA) at step {i100} "
             f"(paper: within ~100 steps)",
             n_rec_b == B,
             f"{n_rec_b}/{B} seeds; I_b at step {i100} {med_range(sb.Ib_at[i100])} mA; stays "
-            f"≤ −1.75 mA from step {step_range(sb.settled)}",
+            f"≤ −1.75 mA from step {cases.step_range(sb.settled)}",
         ),
         Check(
-            f"(b) {UNIT_MRAD:g} mrad units: at step {size.steps} I_b ≤ −1.75 mA and I_c within "
+            f"(b) {cases.UNIT_MRAD:g} mrad units: at step {size.steps} I_b ≤ −1.75 mA and I_c "
+            "within "
             f"0.05 mA of −0.5 mA (paper: I_b −1.8 mA, I_c near −0.5 mA)",
             bool(n_end_b == B and near_ic.all()),
             f"I_b {med_range(sb.Ib_end)} mA ({n_end_b}/{B} recovered), "
@@ -324,11 +310,11 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
             f"(3 σ_h = {3 * sigma_h:.2f})",
             bool((sb.delta_thm2 <= 3 * sigma_h).all()),
             f"δ = {med_range(sb.delta_thm2)}; "
-            f"h(θ̂) ≥ −0.1 from step {step_range(sb.first_practical)}; "
+            f"h(θ̂) ≥ −0.1 from step {cases.step_range(sb.first_practical)}; "
             f"steps with h(θ̂) < 0: {med_range(sb.unsafe_hat, '.0f')} of {size.steps}",
         ),
         Check(
-            f"The {UNIT_MRAD:g} mrad run is the data-sheet-unit run with a/{f_scaled:g}, "
+            f"The {cases.UNIT_MRAD:g} mrad run is the data-sheet-unit run with a/{f_scaled:g}, "
             f"k/{f_scaled**2:g}, c·{f_scaled**2:g}, M⁺/{f_scaled**2:g} (a change of "
             "knob unit, not of the algorithm): same θ̂ to rounding",
             eq_diff < 1e-9,
@@ -372,6 +358,8 @@ def figures(data: dict[str, Any], ctx: StudyContext) -> Iterator[tuple[str, Any]
         yield f"recovery_{kind}_start", recovery_figure(data["runs"][kind], kind, w, B)
     yield (
         "knob_unit_scan",
-        scan_figure(list(UNIT_SCAN_MRAD), data["scan"], data["s_max_mrad"], ctx.size.scan_steps),
+        scan_figure(
+            list(cases.UNIT_SCAN_MRAD), data["scan"], data["s_max_mrad"], ctx.size.scan_steps
+        ),
     )
     yield "drift", drift_figure(data["drift_run"], data["frozen"], data["drift_y0"], B)
