@@ -388,6 +388,19 @@ def scales_from_estimates(G_J: Any, G_h: Any, gamma: Any) -> tuple[float, np.nda
     return Js, hs
 
 
+class _Inner:
+    """A read-only attribute of a wrapper's ``inner`` object, under the same name."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
+        return self if obj is None else getattr(obj.inner, self.name)
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        raise AttributeError(f"{self.name} is the inner controller's; set it there")
+
+
 class ScaledController:
     """Run a controller in scaled coordinates on a plant that speaks raw units.
 
@@ -414,30 +427,13 @@ class ScaledController:
         self.inner = inner
         self.scaling = scaling
 
-    # protocol attributes the runner reads
-    @property
-    def params(self) -> Any:
-        return self.inner.params
-
-    @property
-    def B(self) -> int:
-        return self.inner.B
-
-    @property
-    def n(self) -> int:
-        return self.inner.n
-
-    @property
-    def t(self) -> float:
-        return self.inner.t
-
-    @property
-    def step(self) -> int:
-        return self.inner.step
-
-    @property
-    def batched(self) -> bool:
-        return self.inner.batched
+    # protocol attributes the runner reads, the inner controller's own (scaled units)
+    params = _Inner()
+    B = _Inner()
+    n = _Inner()
+    t = _Inner()
+    step = _Inner()
+    batched = _Inner()
 
     @property
     def safety_filter(self) -> Any:
