@@ -226,6 +226,26 @@ def test_validation():
     assert es.step == 1
 
 
+@pytest.mark.parametrize("cls", [CompensatedSafeES, NewtonSafeES])
+def test_shared_constructor_options(cls):
+    """The options these controllers share with SafeES are checked by the one base
+    constructor: the policy name, the filter's type, a one-row filter with m > 1, and no
+    hold of a batch's NaN episode (it raises; the batch does not move)."""
+    par = NewtonParams(**KW, warmup_steps=5) if cls is NewtonSafeES else ESParams(**KW)
+    with pytest.raises(ParameterError, match="on_nonfinite"):
+        cls(par, THETA0, on_nonfinite="skip")
+    with pytest.raises(TypeError, match="SafetyFilter"):
+        cls(par, THETA0, safety_filter="closed-form")
+    with pytest.raises(ParameterError, match="one safety constraint"):
+        cls(par, THETA0, n_constraints=2)
+    es = cls(par, np.stack([THETA0, THETA0]), on_nonfinite="hold")
+    es.tell(np.ones(2), np.full(2, 0.5))
+    before = es.get_state()
+    with pytest.raises(NonFiniteError):
+        es.tell(np.array([1.0, np.nan]), np.full(2, 0.5))
+    np.testing.assert_array_equal(es.get_state().theta_hat, before.theta_hat)
+
+
 def test_newton_is_faster_than_gradient_on_an_ill_conditioned_quadratic():
     """With the true Hessian as P₀, the Newton step converges along the soft direction."""
     H = np.diag([50.0, 0.5])

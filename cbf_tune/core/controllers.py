@@ -147,18 +147,13 @@ def make_controller(
         if safety_filter is not None:
             raise ConfigError(f"algo {algo!r} has no safety filter")
         ctrl: Any = ClassicalES(params, u0, on_nonfinite=on_nonfinite)
-    elif algo == "safe":
-        ctrl = SafeES(
-            params, u0, safety_filter=safety_filter, n_constraints=n_constraints,
-            on_nonfinite=on_nonfinite,
-        )  # fmt: skip
-    elif algo == "compensated":
-        ctrl = CompensatedSafeES(
-            params, u0, safety_filter=safety_filter, n_constraints=n_constraints
-        )
     else:
-        ctrl = NewtonSafeES(
-            params, u0, safety_filter=safety_filter, n_constraints=n_constraints,
-            initial_hessian=initial_hessian,
-        )  # fmt: skip
+        opts: dict[str, Any] = dict(
+            safety_filter=safety_filter, n_constraints=n_constraints, on_nonfinite=on_nonfinite
+        )
+        if algo == "newton":
+            opts["initial_hessian"] = initial_hessian
+        ctrl = {"safe": SafeES, "compensated": CompensatedSafeES, "newton": NewtonSafeES}[algo](
+            params, u0, **opts
+        )
     return ctrl if scaling is None else ScaledController(ctrl, scaling)

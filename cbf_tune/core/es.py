@@ -95,28 +95,46 @@ class ESBase:
         sets it False; then a NaN/inf measurement raises
         :class:`~cbf_tune.errors.NonFiniteError` for a batch too (the "stop" policy), so
         a bad value never enters the state.
+    filtered : bool
+        Class attribute: the controller has a safety filter, the ``safety_filter``
+        argument (None: the paper's closed form); False for :class:`ClassicalES`. A
+        subclass sets its own state in the ``_setup`` hook, called last in ``__init__``.
     """
 
     _mode = "closed"
     holds_nonfinite: bool = True
+    filtered: bool = True
 
-    @staticmethod
-    def _filter_or_default(safety_filter: Any) -> SafetyFilter:
-        """``safety_filter``, or the paper's closed form when None; a TypeError otherwise."""
+    def _attach_filter(self, safety_filter: Any) -> None:
+        """Set :attr:`safety_filter` (None: the paper's closed form) and the M⁺ it applies,
+        and reset it; a TypeError for anything but a
+        :class:`~cbf_tune.filters.SafetyFilter`, a ParameterError for a one-row filter
+        with ``n_constraints`` > 1."""
         if safety_filter is None:
-            return ClosedFormFilter()
-        if not isinstance(safety_filter, SafetyFilter):
+            safety_filter = ClosedFormFilter()
+        elif not isinstance(safety_filter, SafetyFilter):
             raise TypeError(
                 f"safety_filter must be a cbf_tune.filters.SafetyFilter (ClosedFormFilter, "
                 f"QPFilter, CvxpyFilter), got {type(safety_filter).__name__}"
             )
-        return safety_filter
+        if self._m is not None and self._m > 1 and not safety_filter.supports_multiple_constraints:
+            raise ParameterError(
+                f"{type(safety_filter).__name__} handles one safety constraint but "
+                f"n_constraints = {self._m}; use QPFilter"
+            )
+        self.safety_filter = safety_filter
+        self._m_plus = safety_filter.effective_m_plus(self.params.m_plus)
+        safety_filter.reset()
+
+    def _setup(self) -> None:
+        """Hook: a subclass's own state, set at the end of ``__init__``."""
 
     def __init__(
         self,
         params: ESParams,
         theta0: Any,
         *,
+        safety_filter: SafetyFilter | None = None,
         n_constraints: int | None = None,
         on_nonfinite: str = "hold",
     ) -> None:
@@ -162,6 +180,11 @@ class ESBase:
         # hold bad episodes (batches only: one episode has nothing to go on without it)
         self._hold = self._batched and on_nonfinite == "hold" and self.holds_nonfinite
         self._pending: np.ndarray | None = None  # (B,) estimators not started yet
+        if self.filtered:
+            self._attach_filter(safety_filter)
+        elif safety_filter is not None:
+            raise ParameterError(f"{type(self).__name__} has no safety filter")
+        self._setup()
 
     # ------------------------------------------------------------- the kernel
     def _kernel_m(self, m: int) -> int:
@@ -494,30 +517,12 @@ class SafeES(ESBase):
     >>> info = es.tell(J=0.1, h=0.2)
     """
 
-    def __init__(
-        self,
-        params: ESParams,
-        theta0: Any,
-        *,
-        safety_filter: SafetyFilter | None = None,
-        n_constraints: int | None = None,
-        on_nonfinite: str = "hold",
-    ) -> None:
-        super().__init__(params, theta0, n_constraints=n_constraints, on_nonfinite=on_nonfinite)
-        safety_filter = self._filter_or_default(safety_filter)
-        if self._m is not None and self._m > 1 and not safety_filter.supports_multiple_constraints:
-            raise ParameterError(
-                f"{type(safety_filter).__name__} handles one safety constraint but "
-                f"n_constraints = {self._m}; use QPFilter"
-            )
-        self.safety_filter = safety_filter
-        self._m_plus = safety_filter.effective_m_plus(params.m_plus)
+    def _setup(self) -> None:
         # the filter declares whether its law runs inside the compiled step (capability,
         # not type: a ClosedFormFilter subclass that overrides solve() is called)
-        self._mode = "closed" if safety_filter.kernel_law == "closed-form" else "external"
+        self._mode = "closed" if self.safety_filter.kernel_law == "closed-form" else "external"
         self._ok_status = np.full(self.B, FilterStatus.OK, dtype=np.int8)
         self._ok_status.flags.writeable = False
-        safety_filter.reset()
 
     def _check_m(self, m: int) -> None:
         super()._check_m(m)
@@ -615,6 +620,7 @@ class ClassicalES(ESBase):
     """
 
     _mode = "classical"
+    filtered = False
 
     def __init__(self, params: ESParams, theta0: Any, *, on_nonfinite: str = "hold") -> None:
         super().__init__(params, theta0, on_nonfinite=on_nonfinite)

@@ -95,7 +95,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ParameterError, ShapeError
-from ..filters.base import FilterResult, FilterStatus, SafetyFilter
+from ..filters.base import FilterResult, FilterStatus
 from ..validation import finite_array
 from .demod import check_frequencies, demod_gain, hessian_gain, hessian_signal
 from .es import ESBase, ESState, StepInfo, n_rows
@@ -108,7 +108,6 @@ from .newton import (
     spd_inverse,
     trust_scale,
 )
-from .params import ESParams
 from .rls import LocalModelRLS
 
 __all__ = [
@@ -133,20 +132,8 @@ class _NumpyES(ESBase):
     #: The paper's estimators (False: least squares, set by NewtonSafeES).
     _demod = True
 
-    def __init__(
-        self,
-        params: ESParams,
-        theta0: Any,
-        *,
-        safety_filter: SafetyFilter | None = None,
-        n_constraints: int | None = None,
-    ) -> None:
-        super().__init__(params, theta0, n_constraints=n_constraints)
-        safety_filter = self._filter_or_default(safety_filter)
-        self.safety_filter = safety_filter
-        self._m_plus = safety_filter.effective_m_plus(params.m_plus)
-        safety_filter.reset()
-        p = params
+    def _setup(self) -> None:
+        p = self.params
         self.gamma = demod_gain(self._w, p.omega_f, p.dt)
         self.frequency_check = check_frequencies(self._w, p.dt)
         if self._demod and (self.gamma < MIN_GAIN).any():
@@ -384,6 +371,9 @@ class CompensatedSafeES(_NumpyES):
     safety_filter : SafetyFilter, optional
         Default :class:`~cbf_tune.filters.ClosedFormFilter`.
     n_constraints : int, optional
+    on_nonfinite : {"hold", "stop"}
+        Accepted as by SafeES, but this controller holds no episode: a NaN/inf J or h
+        raises (:attr:`~cbf_tune.core.es.ESBase.holds_nonfinite`).
 
     Raises
     ------
@@ -403,6 +393,8 @@ class NewtonSafeES(_NumpyES):
         Default :class:`~cbf_tune.filters.ClosedFormFilter`. With ``filter_metric="newton"``
         it must not have bounds or rate limits (they are not boxes in the Newton metric).
     n_constraints : int, optional
+    on_nonfinite : {"hold", "stop"}
+        As :class:`CompensatedSafeES` (no hold: a NaN/inf raises).
     strict_frequencies : bool
         Raise if the dither frequencies collide for the Hessian estimate (default True);
         False only records the collisions in :attr:`frequency_check`.
@@ -423,10 +415,9 @@ class NewtonSafeES(_NumpyES):
         params: NewtonParams,
         theta0: Any,
         *,
-        safety_filter: SafetyFilter | None = None,
-        n_constraints: int | None = None,
         strict_frequencies: bool = True,
         initial_hessian: Any = None,
+        **options: Any,
     ) -> None:
         if not isinstance(params, NewtonParams):
             raise TypeError(
@@ -434,7 +425,7 @@ class NewtonSafeES(_NumpyES):
                 f"curvature_floor, ...), got {type(params).__name__}"
             )
         self._demod = params.estimator == "demod"
-        super().__init__(params, theta0, safety_filter=safety_filter, n_constraints=n_constraints)
+        super().__init__(params, theta0, **options)  # safety_filter, n_constraints, on_nonfinite
         fc = self.frequency_check
         self._fixed = params.rate_r == 0.0
         if strict_frequencies and not fc.ok(hessian=not self._fixed):
