@@ -125,6 +125,26 @@ __all__ = [
 MIN_GAIN = 0.05
 
 
+class _Estimate:
+    """A read-only array of ``_NumpyES._estimator_state()`` under the attribute's name;
+    ``per_row``: one per safety metric (the h estimates)."""
+
+    def __init__(self, *, per_row: bool) -> None:
+        self.per_row = per_row
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
+        if obj is None:
+            return self
+        v = obj._estimator_state()[self.name]
+        return obj._out_h(v) if self.per_row else obj._out(v)
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        raise AttributeError(f"{self.name} is estimator state; use set_state()")
+
+
 class _NumpyES(ESBase):
     """Compensated Safe ES machinery in numpy (state arrays, filter, protocol)."""
 
@@ -193,21 +213,11 @@ class _NumpyES(ESBase):
         s = self._state
         return self._out(self._theta0 if s is None else s["theta_hat"])
 
-    @property
-    def G_J(self) -> np.ndarray:
-        return self._out(self._estimator_state()["G_J"])
-
-    @property
-    def eta_J(self) -> np.ndarray:
-        return self._out(self._estimator_state()["eta_J"])
-
-    @property
-    def G_h(self) -> np.ndarray:
-        return self._out_h(self._estimator_state()["G_h"])
-
-    @property
-    def eta_h(self) -> np.ndarray:
-        return self._out_h(self._estimator_state()["eta_h"])
+    # the raw estimator state, shaped as SafeES's (one episode: no batch axis)
+    G_J = _Estimate(per_row=False)
+    eta_J = _Estimate(per_row=False)
+    G_h = _Estimate(per_row=True)
+    eta_h = _Estimate(per_row=True)
 
     def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ĝ_J, ĝ_h, η̂_h), batched shapes (B, n), (B, m, n), (B, m) (module docstring)."""

@@ -466,41 +466,37 @@ class ScaledController:
             info.filter_result,
         )
 
+    def _converted(self, st: ESState, *, to_raw: bool) -> ESState:
+        """``st`` with every unit-carrying field converted to raw units or to scaled ones."""
+        sc = self.scaling
+        table = {  # field: (to raw, to scaled)
+            "theta_hat": (sc.to_raw, sc.to_scaled),
+            "G_J": (sc.grad_J_to_raw, sc.grad_J_to_scaled),
+            "eta_J": (sc.J_to_raw, sc.J_to_scaled),
+            "G_h": (sc.grad_h_to_raw, sc.grad_h_to_scaled),
+            "eta_h": (sc.h_to_raw, sc.h_to_scaled),
+            "H_hat": (sc.hessian_to_raw, sc.hessian_to_scaled),
+            # P ≈ H⁻¹ transforms inversely: P_θ = diag(s)·P_u·diag(s)/σ_J
+            "P": (
+                lambda P: sc.hessian_to_scaled(P, 1.0) / sc.J_scale,
+                lambda P: sc.hessian_to_raw(P, 1.0) * sc.J_scale,
+            ),
+        }
+        way = 0 if to_raw else 1
+        vals = {
+            f.name: table[f.name][way](v) if f.name in table else v
+            for f in fields(st)
+            for v in (getattr(st, f.name),)
+        }
+        return type(st)(**vals)
+
     def get_state(self) -> ESState:
         """The inner state in raw units (θ̂, ∂/∂θ gradients, J and h values; Newton: Ĥ, P)."""
         st = self.inner.get_state()
-        sc = self.scaling
-        if sc.is_identity:
-            return st
-        conv = {
-            "theta_hat": sc.to_raw(st.theta_hat),
-            "G_J": sc.grad_J_to_raw(st.G_J),
-            "eta_J": sc.J_to_raw(st.eta_J),
-            "G_h": sc.grad_h_to_raw(st.G_h),
-            "eta_h": sc.h_to_raw(st.eta_h),
-        }
-        if hasattr(st, "H_hat"):
-            conv["H_hat"] = sc.hessian_to_raw(st.H_hat)
-            # P ≈ H⁻¹ transforms inversely: P_θ = diag(s)·P_u·diag(s)/σ_J
-            conv["P"] = sc.hessian_to_scaled(st.P, 1.0) / sc.J_scale
-        vals = {f.name: conv.get(f.name, getattr(st, f.name)) for f in fields(st)}
-        return type(st)(**vals)
+        return st if self.scaling.is_identity else self._converted(st, to_raw=True)
 
     def set_state(self, state: ESState) -> None:
         """Restore a state given in raw units (inverse of :meth:`get_state`)."""
-        sc = self.scaling
-        if sc.is_identity:
-            self.inner.set_state(state)
-            return
-        conv = {
-            "theta_hat": sc.to_scaled(state.theta_hat),
-            "G_J": sc.grad_J_to_scaled(state.G_J),
-            "eta_J": sc.J_to_scaled(state.eta_J),
-            "G_h": sc.grad_h_to_scaled(state.G_h),
-            "eta_h": sc.h_to_scaled(state.eta_h),
-        }
-        if hasattr(state, "H_hat"):
-            conv["H_hat"] = sc.hessian_to_scaled(state.H_hat)
-            conv["P"] = sc.hessian_to_raw(state.P, 1.0) * sc.J_scale
-        vals = {f.name: conv.get(f.name, getattr(state, f.name)) for f in fields(state)}
-        self.inner.set_state(type(state)(**vals))
+        if not self.scaling.is_identity:
+            state = self._converted(state, to_raw=False)
+        self.inner.set_state(state)
