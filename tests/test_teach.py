@@ -65,7 +65,7 @@ def test_settings_defaults_and_validation():
     ],
 )
 def test_trace_is_the_runner_bit_for_bit(plant, algo, filt, solver):
-    """The page's lean loop (teach.trace) records exactly what cbf_tune.run records."""
+    """The page's trace (teach.trace) holds exactly what cbf_tune.run records, one episode."""
     cfg = RunConfig(plant=plant, algo=algo, filter=filt, solver=solver, steps=400,
                     params={"warmup_steps": 50}, record_exact=False)  # fmt: skip
     tr = trace(cfg)

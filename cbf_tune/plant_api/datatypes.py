@@ -115,8 +115,8 @@ class Exact:
 
     Attributes
     ----------
-    J : ndarray, shape () or (B,)
-    h : ndarray, shape (m,) or (B, m)
+    J, h : ndarray
+        Cost and safety metrics as in :class:`Measurement`, without noise.
     grad_J : ndarray, shape (n,) or (B, n)
         ∂J/∂θ in units of J per knob unit.
     grad_h : ndarray, shape (m, n) or (B, m, n)
