@@ -94,6 +94,7 @@ from typing import Any
 
 import numpy as np
 
+from .._descriptors import ReadOnly
 from ..errors import ParameterError, ShapeError
 from ..filters.base import FilterResult, FilterStatus
 from ..validation import finite_array
@@ -125,24 +126,14 @@ __all__ = [
 MIN_GAIN = 0.05
 
 
-class _Estimate:
-    """A read-only array of ``_NumpyES._estimator_state()`` under the attribute's name;
-    ``per_row``: one per safety metric (the h estimates)."""
+def _estimate(obj: Any, name: str) -> np.ndarray:
+    """The estimator array ``name``, shaped as SafeES's (one episode: no batch axis)."""
+    return obj._out(obj._estimator_state()[name])
 
-    def __init__(self, *, per_row: bool) -> None:
-        self.per_row = per_row
 
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-
-    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
-        if obj is None:
-            return self
-        v = obj._estimator_state()[self.name]
-        return obj._out_h(v) if self.per_row else obj._out(v)
-
-    def __set__(self, obj: Any, value: Any) -> None:
-        raise AttributeError(f"{self.name} is estimator state; use set_state()")
+def _estimate_rows(obj: Any, name: str) -> np.ndarray:
+    """The same for an array with one row per safety metric."""
+    return obj._out_h(obj._estimator_state()[name])
 
 
 class _NumpyES(ESBase):
@@ -214,10 +205,10 @@ class _NumpyES(ESBase):
         return self._out(self._theta0 if s is None else s["theta_hat"])
 
     # the raw estimator state, shaped as SafeES's (one episode: no batch axis)
-    G_J = _Estimate(per_row=False)
-    eta_J = _Estimate(per_row=False)
-    G_h = _Estimate(per_row=True)
-    eta_h = _Estimate(per_row=True)
+    G_J = ReadOnly(_estimate)
+    eta_J = ReadOnly(_estimate)
+    G_h = ReadOnly(_estimate_rows)
+    eta_h = ReadOnly(_estimate_rows)
 
     def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ĝ_J, ĝ_h, η̂_h), batched shapes (B, n), (B, m, n), (B, m) (module docstring)."""

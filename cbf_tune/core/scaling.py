@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from .._descriptors import ReadOnly
 from ..errors import ParameterError, ShapeError
 from ..validation import finite_array, reject_unknown
 from .es import ESState, StepInfo
@@ -388,17 +389,9 @@ def scales_from_estimates(G_J: Any, G_h: Any, gamma: Any) -> tuple[float, np.nda
     return Js, hs
 
 
-class _Inner:
-    """A read-only attribute of a wrapper's ``inner`` object, under the same name."""
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-
-    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
-        return self if obj is None else getattr(obj.inner, self.name)
-
-    def __set__(self, obj: Any, value: Any) -> None:
-        raise AttributeError(f"{self.name} is the inner controller's; set it there")
+def _of_inner(obj: Any, name: str) -> Any:
+    """The wrapped controller's attribute ``name``."""
+    return getattr(obj.inner, name)
 
 
 class ScaledController:
@@ -428,12 +421,12 @@ class ScaledController:
         self.scaling = scaling
 
     # protocol attributes the runner reads, the inner controller's own (scaled units)
-    params = _Inner()
-    B = _Inner()
-    n = _Inner()
-    t = _Inner()
-    step = _Inner()
-    batched = _Inner()
+    params = ReadOnly(_of_inner)
+    B = ReadOnly(_of_inner)
+    n = ReadOnly(_of_inner)
+    t = ReadOnly(_of_inner)
+    step = ReadOnly(_of_inner)
+    batched = ReadOnly(_of_inner)
 
     @property
     def safety_filter(self) -> Any:

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from .._descriptors import ReadOnly
 from ..core.params import ESParams
 from ..errors import CBFTuneError
 from ..runs.records import RunResult
@@ -27,14 +28,9 @@ from ..runs.runner import RunConfig, build, tune
 __all__ = ["Trace", "trace"]
 
 
-class _Episode:
-    """The run's array of its one episode: ``RunResult.<name>[:, 0]``."""
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-
-    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
-        return self if obj is None else getattr(obj.result, self.name)[:, 0]
+def _episode(obj: Any, name: str) -> np.ndarray:
+    """The run's array ``name`` of its one episode: ``RunResult.<name>[:, 0]``."""
+    return getattr(obj.result, name)[:, 0]
 
 
 @dataclass(frozen=True)
@@ -70,14 +66,14 @@ class Trace:
     params: ESParams
     result: RunResult
 
-    theta = _Episode()
-    theta_hat = _Episode()
-    J = _Episode()
-    h = _Episode()
-    G_J = _Episode()
-    G_h = _Episode()
-    eta_h = _Episode()
-    correction = _Episode()
+    theta = ReadOnly(_episode)
+    theta_hat = ReadOnly(_episode)
+    J = ReadOnly(_episode)
+    h = ReadOnly(_episode)
+    G_J = ReadOnly(_episode)
+    G_h = ReadOnly(_episode)
+    eta_h = ReadOnly(_episode)
+    correction = ReadOnly(_episode)
 
     @property
     def t(self) -> np.ndarray:
