@@ -94,7 +94,6 @@ from typing import Any
 
 import numpy as np
 
-from .._descriptors import ReadOnly
 from ..errors import ParameterError, ShapeError
 from ..filters.base import FilterResult, FilterStatus
 from ..validation import finite_array
@@ -124,6 +123,22 @@ __all__ = [
 #: Smallest demodulation gain accepted for compensation: dividing by less would multiply
 #: the ripple and noise of that estimate by more than 20.
 MIN_GAIN = 0.05
+
+
+class _ReadOnly:
+    """``obj.<name>`` is ``get(obj, name)`` for the attribute's own name; read-only."""
+
+    def __init__(self, get: Any) -> None:
+        self._get = get
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
+        return self if obj is None else self._get(obj, self.name)
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        raise AttributeError(f"{self.name!r} is estimator state; use set_state()")
 
 
 def _estimate(obj: Any, name: str) -> np.ndarray:
@@ -205,10 +220,10 @@ class _NumpyES(ESBase):
         return self._out(self._theta0 if s is None else s["theta_hat"])
 
     # the raw estimator state, shaped as SafeES's (one episode: no batch axis)
-    G_J = ReadOnly(_estimate)
-    eta_J = ReadOnly(_estimate)
-    G_h = ReadOnly(_estimate_rows)
-    eta_h = ReadOnly(_estimate_rows)
+    G_J = _ReadOnly(_estimate)
+    eta_J = _ReadOnly(_estimate)
+    G_h = _ReadOnly(_estimate_rows)
+    eta_h = _ReadOnly(_estimate_rows)
 
     def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ĝ_J, ĝ_h, η̂_h), batched shapes (B, n), (B, m, n), (B, m) (module docstring)."""

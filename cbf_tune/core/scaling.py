@@ -47,7 +47,6 @@ from typing import Any
 
 import numpy as np
 
-from .._descriptors import ReadOnly
 from ..errors import ParameterError, ShapeError
 from ..validation import finite_array, reject_unknown
 from .es import ESState, StepInfo
@@ -389,11 +388,6 @@ def scales_from_estimates(G_J: Any, G_h: Any, gamma: Any) -> tuple[float, np.nda
     return Js, hs
 
 
-def _of_inner(obj: Any, name: str) -> Any:
-    """The wrapped controller's attribute ``name``."""
-    return getattr(obj.inner, name)
-
-
 class ScaledController:
     """Run a controller in scaled coordinates on a plant that speaks raw units.
 
@@ -420,13 +414,13 @@ class ScaledController:
         self.inner = inner
         self.scaling = scaling
 
-    # protocol attributes the runner reads, the inner controller's own (scaled units)
-    params = ReadOnly(_of_inner)
-    B = ReadOnly(_of_inner)
-    n = ReadOnly(_of_inner)
-    t = ReadOnly(_of_inner)
-    step = ReadOnly(_of_inner)
-    batched = ReadOnly(_of_inner)
+    #: The protocol attributes the runner reads that are the inner controller's own.
+    FROM_INNER = frozenset({"params", "B", "n", "t", "step", "batched"})
+
+    def __getattr__(self, name: str) -> Any:  # only called for names not found otherwise
+        if name in ScaledController.FROM_INNER:
+            return getattr(self.inner, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
     def safety_filter(self) -> Any:

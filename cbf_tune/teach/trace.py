@@ -19,18 +19,12 @@ from typing import Any
 
 import numpy as np
 
-from .._descriptors import ReadOnly
 from ..core.params import ESParams
 from ..errors import CBFTuneError
 from ..runs.records import RunResult
 from ..runs.runner import RunConfig, build, tune
 
 __all__ = ["Trace", "trace"]
-
-
-def _episode(obj: Any, name: str) -> np.ndarray:
-    """The run's array ``name`` of its one episode: ``RunResult.<name>[:, 0]``."""
-    return getattr(obj.result, name)[:, 0]
 
 
 @dataclass(frozen=True)
@@ -66,14 +60,15 @@ class Trace:
     params: ESParams
     result: RunResult
 
-    theta = ReadOnly(_episode)
-    theta_hat = ReadOnly(_episode)
-    J = ReadOnly(_episode)
-    h = ReadOnly(_episode)
-    G_J = ReadOnly(_episode)
-    G_h = ReadOnly(_episode)
-    eta_h = ReadOnly(_episode)
-    correction = ReadOnly(_episode)
+    #: The run's arrays read as its one episode's, ``result.<name>[:, 0]``.
+    EPISODE_ARRAYS = frozenset(
+        {"theta", "theta_hat", "J", "h", "G_J", "G_h", "eta_h", "correction"}
+    )
+
+    def __getattr__(self, name: str) -> Any:  # only called for names not found otherwise
+        if name in Trace.EPISODE_ARRAYS:
+            return getattr(self.result, name)[:, 0]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
     def t(self) -> np.ndarray:
