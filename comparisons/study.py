@@ -20,6 +20,7 @@ registered in :data:`STUDIES`, that provides four parts::
 
     TIME_BUDGET_S = 60.0                   # optional: checked at full size
     IN_ALL = False                         # optional: reproduce all leaves it out
+    REUSES = ("other-study",)              # optional: studies whose records it reads
 
 :func:`run_study` does everything else, the same way for every study: it makes the folder,
 calls the parts in the order compute, figures (saved as ``STEM.png`` and ``STEM.pdf``, then
@@ -36,6 +37,9 @@ What the parts may rely on
 * ``compute`` may write data files (records, CSV) into ``ctx.out``. Records another study
   made are reused through ``ctx.load_or_run(cfg, filename, search=[ctx.sibling("other")])``,
   which runs the config when no folder holds a record of the same config and plant version.
+  ``ctx.sibling("other")`` needs ``"other"`` in the study's ``REUSES``: ``cbf-tune
+  reproduce`` runs a study after those it reuses and the rest side by side
+  (:func:`cbf_tune.comparisons.cli.chains`).
 * ``checks`` and ``sections`` read ``ctx.elapsed_s``, the time of compute and figures.
 * The parts are plain functions of (data, ctx): a later tool (a sweep over a study's grid,
   a comparison with other methods) can call ``compute`` alone and read its data.
@@ -65,7 +69,7 @@ from types import ModuleType
 from typing import Any
 
 from cbf_tune import RunConfig, RunResult, run
-from cbf_tune.errors import RecordError, UnknownNameError
+from cbf_tune.errors import ConfigError, RecordError, UnknownNameError
 from cbf_tune.sweep import plant_version as sweep_plant_version
 
 log = logging.getLogger(__name__)
@@ -136,6 +140,8 @@ class StudyContext:
         Record file → where it came from (``"loaded <path>"`` or ``"run here (<s> s)"``).
     elapsed_s : float
         Seconds of compute and figures; set by the driver before checks and sections.
+    reuses : tuple of str
+        The study's ``REUSES``: the studies :meth:`sibling` may name.
     """
 
     name: str
@@ -146,6 +152,7 @@ class StudyContext:
     timings: dict[str, float] = field(default_factory=dict)
     sources: dict[str, str] = field(default_factory=dict)
     elapsed_s: float = math.nan
+    reuses: tuple[str, ...] = ()
 
     @property
     def command(self) -> str:
@@ -153,7 +160,15 @@ class StudyContext:
         return reproduce_command(self.name, reduced=self.reduced, seed=self.seed)
 
     def sibling(self, name: str) -> Path:
-        """The folder of study ``name`` next to this one (as ``reproduce all`` lays them out)."""
+        """The folder of study ``name`` next to this one (as ``reproduce all`` lays them out).
+
+        Raises ConfigError unless ``name`` is in the study's ``REUSES`` (else ``reproduce``
+        could run the two side by side, and this one would not find the other's records)."""
+        if name not in self.reuses:
+            raise ConfigError(
+                f"study {self.name!r} reads the records of {name!r}: add {name!r} to its "
+                f"REUSES (now {self.reuses}) so that reproduce runs it after {name!r}"
+            )
         return self.out.parent / name
 
     @contextmanager
@@ -251,7 +266,10 @@ def run_study(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     size = getattr(mod, "REDUCED" if reduced else "FULL", None)
-    ctx = StudyContext(name=mod.NAME, out=out, reduced=reduced, seed=seed, size=size)
+    ctx = StudyContext(
+        name=mod.NAME, out=out, reduced=reduced, seed=seed, size=size,
+        reuses=tuple(getattr(mod, "REUSES", ())),
+    )  # fmt: skip
     t0 = time.perf_counter()
     data = mod.compute(ctx)
     paths: list[Path] = []

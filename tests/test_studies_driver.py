@@ -28,7 +28,7 @@ from cbf_tune.comparisons.study import (
 from study_checks import assert_study_outputs
 
 from cbf_tune import RunConfig, RunResult
-from cbf_tune.errors import UnknownNameError
+from cbf_tune.errors import ConfigError, UnknownNameError
 from cbf_tune.plant_api import get_plant_class
 
 
@@ -220,3 +220,105 @@ def test_diff_reports_compares_records_bit_for_bit(tmp_path):
     rec.save(tmp_path / "b" / "q.nc")
     diffs = diff_reports.compare_records(tmp_path / "a" / "q.nc", tmp_path / "b" / "q.nc")
     assert diffs == ["q.nc: array theta_hat differs"]
+
+
+# ------------------------------------------------------------------ chains of studies
+def test_reproduce_all_runs_in_chains_of_reused_records():
+    """A study runs after the studies whose records it reuses; the rest are independent."""
+    from cbf_tune.comparisons.cli import chains, study_names
+
+    assert chains(study_names("all")) == [
+        ["prad-episodes", "prad-trajectory", "filters"],
+        ["lebt-c", "lebt-w", "lebt-envelope"],
+        ["steering"],
+        ["gradients"],
+    ]
+    # named in any order, a study comes after those it reuses
+    assert study_names(["filters", "steering", "prad-episodes"]) == [
+        "prad-episodes", "steering", "filters",
+    ]  # fmt: skip
+    assert chains(["lebt-w", "steering"]) == [["lebt-w"], ["steering"]]  # lebt-c not asked
+
+
+def test_a_study_reads_only_the_records_it_declares(tmp_path):
+    ctx = StudyContext(name="b", out=tmp_path / "b", reuses=("a",))
+    assert ctx.sibling("a") == tmp_path / "a"
+    with pytest.raises(ConfigError, match=r"add 'c' to its REUSES"):
+        ctx.sibling("c")
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "cbf_tune.cli", "reproduce", *args]
+
+
+def test_reproduce_runs_independent_chains_side_by_side(tmp_path):
+    """--jobs 2: two worker processes; the chain's second study loads the first's records."""
+    res = subprocess.run(
+        _cli("prad-episodes", "prad-trajectory", "steering", "--reduced", "--jobs", "2",
+             "--out", str(tmp_path)),
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    out = res.stdout
+    assert out.startswith("2 chains on 2 processes: prad-episodes → prad-trajectory; steering")
+    for name in ("prad-episodes", "prad-trajectory", "steering"):
+        assert (tmp_path / name / "report.md").is_file()
+        assert sum(line.startswith(name + " ") for line in out.splitlines()) == 1, out
+    assert out.splitlines()[-1].startswith("total")
+    traj = (tmp_path / "prad-trajectory" / "report.md").read_text(encoding="utf-8")
+    assert f"loaded {tmp_path / 'prad-episodes' / 'safe.nc'}" in traj
+    # without --strict the failed claims of the reduced size do not fail the command; with
+    # it the workers' status says so
+    strict = subprocess.run(
+        _cli("prad-trajectory", "steering", "--reduced", "--jobs", "2", "--strict",
+             "--out", str(tmp_path)),
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert strict.returncode == 1 and "--strict: claims not reproduced" in strict.stdout
+
+
+def test_sigterm_ends_the_workers(tmp_path):
+    """SIGTERM to `reproduce` ends its worker processes and exits with 128 + 15."""
+    import contextlib
+    import os
+    import signal
+    import time
+
+    proc = subprocess.Popen(
+        _cli("gradients", "lebt-c", "--jobs", "2", "--out", str(tmp_path)),
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        first = proc.stdout.readline()
+        assert first.startswith("2 chains on 2 processes"), first
+        deadline = time.monotonic() + 120
+        while len(_group_pids(proc.pid)) < 3:  # the command and its two workers
+            assert time.monotonic() < deadline, "the workers did not start"
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=120)
+        assert proc.returncode == 128 + signal.SIGTERM
+        assert "interrupted (SIGTERM): the workers were ended" in rest
+        deadline = time.monotonic() + 30
+        while _group_pids(proc.pid):
+            assert time.monotonic() < deadline, "a worker outlived the command"
+            time.sleep(0.1)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+
+
+def _group_pids(pgid: int) -> list[int]:
+    """Live (not zombie) processes of process group ``pgid`` (Linux /proc)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(stat[2]) == pgid and stat[0] != "Z":
+            pids.append(int(d.name))
+    return pids

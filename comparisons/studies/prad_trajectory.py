@@ -43,6 +43,8 @@ __all__ = ["NAME", "TITLE", "checks", "choose_episode", "compute", "figures", "s
 log = logging.getLogger(__name__)
 
 NAME = "prad-trajectory"
+#: The studies whose records this one reuses (run before it by ``reproduce``).
+REUSES = (ep.EPISODES_STUDY,)
 TITLE = "pRad Line C: one episode, Safe ES vs Classical ES (paper: b, J and magnet trajectories)"
 
 TIERS = (
