@@ -63,12 +63,12 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 NAME = "lebt-envelope"
-#: The studies whose records this one reuses (run before it by ``reproduce``).
-REUSES = ("lebt-c", "lebt-w")
 TITLE = (
     "LEBT, 6 quads (surrogate of HPSim): beam envelope after Classical ES (w = 0) and Safe ES "
     "(c = 1) (paper, Fig. hpsim_envelope)"
 )
+#: The studies whose records this one reuses (run before it by ``reproduce``).
+REUSES = ("lebt-c", "lebt-w")
 
 #: The paper's final loss of Classical ES with w = 0, "about 30 %", read as 30 ± 5 % (one
 #: significant figure).

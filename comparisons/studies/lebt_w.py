@@ -61,12 +61,12 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 NAME = "lebt-w"
-#: The studies whose records this one reuses (run before it by ``reproduce``).
-REUSES = ("lebt-c",)
 TITLE = (
     "LEBT, 6 quads (surrogate of HPSim): Classical ES on J − w·b vs Safe ES "
     "(paper, Fig. hpsim_varying_w)"
 )
+#: The studies whose records this one reuses (run before it by ``reproduce``).
+REUSES = ("lebt-c",)
 
 #: The paper's weight for HPSim.
 W_PAPER = 0.07

@@ -43,9 +43,9 @@ __all__ = ["NAME", "TITLE", "checks", "choose_episode", "compute", "figures", "s
 log = logging.getLogger(__name__)
 
 NAME = "prad-trajectory"
+TITLE = "pRad Line C: one episode, Safe ES vs Classical ES (paper: b, J and magnet trajectories)"
 #: The studies whose records this one reuses (run before it by ``reproduce``).
 REUSES = (ep.EPISODES_STUDY,)
-TITLE = "pRad Line C: one episode, Safe ES vs Classical ES (paper: b, J and magnet trajectories)"
 
 TIERS = (
     "start safe; Classical ES ends unsafe; Safe ES practically safe at every step, ends safe",

@@ -85,9 +85,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 NAME = "filters"
+TITLE = "Safety filter: the paper's closed form against every QP backend, and several constraints"
 #: The studies whose records this one reuses (run before it by ``reproduce``).
 REUSES = (EPISODES_STUDY,)
-TITLE = "Safety filter: the paper's closed form against every QP backend, and several constraints"
 
 
 @dataclass(frozen=True)
