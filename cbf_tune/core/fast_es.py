@@ -443,13 +443,6 @@ class NewtonSafeES(_NumpyES):
                 + "; ".join(fc.first_order + fc.second_order + fc.aliased)
                 + ". Choose ω_i = ω₀·r_i with r from cbf_tune.core.demod.non_resonant_ratios"
             )
-        if params.filter_metric == "newton" and self.safety_filter.uses_theta:
-            raise ParameterError(
-                f"{type(self.safety_filter).__name__} has bounds or a rate limit, which are not "
-                f"boxes in the Newton metric (filter_metric='newton'); use a filter without "
-                f"them, or filter_metric='euclidean' (its fixed point on an active constraint "
-                f"is P∇J ∥ ∇h, not the constrained optimum)"
-            )
         self.gamma_h = hessian_gain(self._w, params.omega_f, params.dt)
         if self._demod and not self._fixed and (self.gamma_h < MIN_GAIN).any():
             raise ParameterError(
@@ -522,9 +515,10 @@ class NewtonSafeES(_NumpyES):
     def _filter(self, d, gh, eta, gain) -> FilterResult:
         if self.params.filter_metric == "euclidean":
             return super()._filter(d, gh, eta, gain)
+        th = self._state["theta_hat"] if self.safety_filter.uses_theta else None
         return metric_filter(
             self.safety_filter, self._P, d, gh, eta, self.params.c, m_plus=self._m_plus,
-            gain=gain,
+            gain=gain, theta_hat=th,
         )  # fmt: skip
 
     def _advance_extra(self, dev_J: np.ndarray | None, S: np.ndarray, J: np.ndarray) -> None:

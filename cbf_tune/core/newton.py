@@ -10,7 +10,7 @@ Every formula is the one stated in :mod:`cbf_tune.core.fast_es`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -225,17 +225,16 @@ def metric_filter(
     *,
     m_plus: float,
     gain: float,
+    theta_hat: np.ndarray | None = None,
 ) -> FilterResult:
-    """The safety filter in the metric of P⁻¹: min vᵀP⁻¹v s.t. c·η_h + G_hᵀ(−d + v) ≥ 0.
+    """The safety filter in the metric of P⁻¹: min vᵀP⁻¹v s.t. c·η_h + G_hᵀ(−d + v) ≥ 0,
+    and the filter's bounds and rate limits (a box on v), exactly.
 
-    With P = LLᵀ (Cholesky) and θ = Lz the problem is the filter's own in z:
-    d_z = L⁻¹d, G_h,z = G_h·L (rows Lᵀ∇h), v = L·v_z. Any
-    :class:`~cbf_tune.filters.SafetyFilter` without bounds or rate limits solves it (its
-    M⁺ then caps (G_hᵀPG_h)⁻¹). The result's ``v`` is mapped back to θ (``slack`` stays
-    the z problem's). Shapes: P (B, n, n), d (B, n), G_h (B, m, n), eta_h (B, m).
+    ``safety_filter.solve(..., metric=P)`` (:meth:`~cbf_tune.filters.SafetyFilter.solve`):
+    with P = LLᵀ (Cholesky) and v = L·z the problem is the filter's own in z,
+    d_z = L⁻¹d, G_h,z = G_h·L (rows Lᵀ∇h; M⁺ then caps (G_hᵀPG_h)⁻¹), and a box
+    ℓ ≤ v ≤ u is the hard rows ℓ ≤ L·z ≤ u of a QP filter. ``theta_hat`` (B, n) is needed
+    with bounds or rate limits. Shapes: P (B, n, n), d (B, n), G_h (B, m, n), eta_h (B, m).
     """
-    L = np.linalg.cholesky(0.5 * (P + np.swapaxes(P, 1, 2)))
-    dz = np.linalg.solve(L, d[:, :, None])[:, :, 0]
-    ghz = G_h @ L
-    res = safety_filter.solve(dz, ghz, eta_h, c, m_plus=m_plus, theta_hat=None, gain=gain)
-    return replace(res, v=np.einsum("bij,bj->bi", L, res.v))
+    th = theta_hat if safety_filter.uses_theta else None
+    return safety_filter.solve(d, G_h, eta_h, c, m_plus=m_plus, theta_hat=th, gain=gain, metric=P)

@@ -24,16 +24,16 @@ d in its place and gets the minimal correction of −d (rows, bounds and rate li
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import IntEnum
 from typing import Any
 
 import numpy as np
 
-from ..errors import ShapeError
+from ..errors import ParameterError, ShapeError
 from ..validation import finite_array, positive
 
-__all__ = ["FilterResult", "FilterStatus", "SafetyFilter", "as_filter_inputs"]
+__all__ = ["FilterResult", "FilterStatus", "SafetyFilter", "as_filter_inputs", "metric_cholesky"]
 
 
 class FilterStatus(IntEnum):
@@ -118,6 +118,39 @@ def as_filter_inputs(
     )
 
 
+def metric_cholesky(
+    metric: np.ndarray | None, factor: np.ndarray | None, shape: tuple[int, ...]
+) -> np.ndarray:
+    """The lower Cholesky factor L (B, n, n) of the metric P = LLᵀ of a batch of ``shape``
+    (B, n): ``factor`` as given, or ``cholesky(½(P + Pᵀ))``.
+
+    Raises
+    ------
+    ParameterError
+        Both given, or P not positive definite.
+    ShapeError
+        Not (B, n, n).
+    """
+    if metric is not None and factor is not None:
+        raise ParameterError("give the metric P or its Cholesky factor L (metric_factor), not both")
+    M = metric if factor is None else factor
+    B, n = shape
+    if np.shape(M) != (B, n, n):
+        raise ShapeError(
+            f"the filter's metric has shape {np.shape(M)}, expected ({B}, {n}, {n}) (one "
+            f"n × n matrix per episode)"
+        )
+    if factor is not None:
+        return factor
+    try:
+        return np.linalg.cholesky(0.5 * (metric + np.swapaxes(metric, 1, 2)))
+    except np.linalg.LinAlgError as exc:
+        raise ParameterError(
+            f"the filter's metric P is not positive definite ({exc}); pass a symmetric "
+            f"positive definite P (B, n, n)"
+        ) from exc
+
+
 class SafetyFilter(ABC):
     """Base of the safety filters.
 
@@ -149,7 +182,6 @@ class SafetyFilter(ABC):
         (the default): :meth:`solve` is called every adapting step."""
         return None
 
-    @abstractmethod
     def solve(
         self,
         G_J: np.ndarray,
@@ -160,8 +192,72 @@ class SafetyFilter(ABC):
         m_plus: float,
         theta_hat: np.ndarray | None = None,
         gain: float | None = None,
+        metric: np.ndarray | None = None,
+        metric_factor: np.ndarray | None = None,
     ) -> FilterResult:
-        """Filter a batch (shapes in the module docstring); ``gain`` = dt·k·ω_f."""
+        r"""Filter a batch (batched shapes, module docstring).
+
+        The correction v is the smallest in ‖v‖₂, or with ``metric`` P the smallest in
+        vᵀP⁻¹v, subject to the CBF rows c·η_h,j + G_h,jᵀ(−G_J + v) ≥ 0 and this filter's
+        bounds and rate limits (a box on v, :mod:`cbf_tune.filters.problem`).
+
+        Parameters
+        ----------
+        G_J, G_h, eta_h, c
+            Nominal direction (B, n) (the step is −G_J + v), CBF gradients (B, m, n) and
+            values (B, m), CBF rate c > 0.
+        m_plus : float
+            M⁺, the cap on ‖G_h,j‖⁻² (in the metric: on (G_h,jᵀPG_h,j)⁻¹).
+        theta_hat : ndarray (B, n), optional
+            θ̂, needed by a filter with bounds or rate limits (:attr:`uses_theta`).
+        gain : float, optional
+            dt·k·ω_f (Δθ̂ = gain·(−G_J + v)), needed with bounds or rate limits.
+        metric : ndarray (B, n, n), optional
+            P, symmetric positive definite (its symmetric part is used).
+        metric_factor : ndarray (B, n, n), optional
+            Its lower Cholesky factor L (P = LLᵀ) instead of P.
+
+        Notes
+        -----
+        The metric is a change of variables v = L·z (vᵀP⁻¹v = ‖z‖²): the rows become
+        (G_h,j·L)ᵀz ≥ G_h,jᵀG_J − c·η_h,j, so a filter without bounds or rate limits solves
+        its own problem for L⁻¹G_J and G_h·L, and v = L·z (``slack`` stays that problem's).
+        The box on v is the general linear rows ℓ ≤ L·z ≤ u in z, hard rows the QP filters
+        carry (:meth:`_solve_metric`). An episode HELD gets v = G_J exactly (θ̂ stays).
+        """
+        if self.uses_theta and (theta_hat is None or gain is None or not gain > 0):
+            raise ParameterError(
+                f"{self.name or type(self).__name__} has bounds or a rate limit: solve() needs "
+                f"theta_hat (B, n) and gain = dt·k·ω_f > 0, got theta_hat="
+                f"{None if theta_hat is None else np.shape(theta_hat)}, gain={gain!r}"
+            )
+        if metric is None and metric_factor is None:
+            return self._solve(G_J, G_h, eta_h, c, m_plus, theta_hat, gain)
+        L = metric_cholesky(metric, metric_factor, G_J.shape)
+        if self.uses_theta:
+            res = self._solve_metric(G_J, G_h, eta_h, c, m_plus, theta_hat, gain, L)
+        else:
+            dz = np.linalg.solve(L, G_J[:, :, None])[:, :, 0]
+            res = self._solve(dz, G_h @ L, eta_h, c, m_plus, None, gain)
+        v = np.einsum("bij,bj->bi", L, res.v)
+        held = res.status == FilterStatus.HELD
+        if held.any():
+            v[held] = G_J[held]  # L·(L⁻¹G_J) to rounding: exactly G_J, so θ̂ stays
+        return replace(res, v=v)
+
+    @abstractmethod
+    def _solve(self, G_J, G_h, eta_h, c, m_plus, theta_hat, gain) -> FilterResult:
+        """The filter's own problem in ‖v‖₂ (the arguments of :meth:`solve`, checked)."""
+
+    def _solve_metric(self, G_J, G_h, eta_h, c, m_plus, theta_hat, gain, L) -> FilterResult:
+        """:meth:`solve` in the metric P = LLᵀ for a filter with bounds or rate limits: the
+        result in z (v = L·z is formed by :meth:`solve`). Filters that cannot carry a box
+        in a metric keep this refusal."""
+        raise ParameterError(
+            f"{type(self).__name__} has bounds or a rate limit and cannot solve its problem "
+            f"in a metric (min vᵀP⁻¹v); use QPFilter or CvxpyFilter, whose box becomes hard "
+            f"rows ℓ ≤ L·z ≤ u, or a filter without bounds"
+        )
 
     def correction(
         self,
@@ -172,6 +268,7 @@ class SafetyFilter(ABC):
         *,
         theta_hat: Any = None,
         gain: float | None = None,
+        metric: Any = None,
     ) -> np.ndarray:
         """The correction v for one episode or a batch, in the shape of ``G_J``.
 
@@ -189,12 +286,21 @@ class SafetyFilter(ABC):
             Current θ̂, needed by filters with bounds or rate limits.
         gain : float, optional
             dt·k·ω_f (Δθ̂ = gain·(−G_J + v)), needed with bounds or rate limits.
+        metric : array_like, shape (n, n) or (B, n, n), optional
+            P: the correction is then the smallest in vᵀP⁻¹v (:meth:`solve`).
         """
         gj, gh, eh, c, (batched, _) = as_filter_inputs(G_J, G_h, eta_h, c)
         th = None
         if theta_hat is not None:
             th = finite_array("theta_hat", theta_hat).reshape(gj.shape)
-        res = self.solve(gj, gh, eh, c, m_plus=self.effective_m_plus(), theta_hat=th, gain=gain)
+        P = None
+        if metric is not None:
+            P = finite_array("metric", metric)
+            if P.ndim == 2:
+                P = np.broadcast_to(P, (gj.shape[0], *P.shape))
+        res = self.solve(
+            gj, gh, eh, c, m_plus=self.effective_m_plus(), theta_hat=th, gain=gain, metric=P
+        )
         return res.v if batched else res.v[0]
 
     def reset(self) -> None:  # noqa: B027 - optional hook, nothing to forget by default

@@ -53,17 +53,7 @@ class ClosedFormFilter(SafetyFilter):
             ok.flags.writeable = False
         return ok
 
-    def solve(
-        self,
-        G_J: np.ndarray,
-        G_h: np.ndarray,
-        eta_h: np.ndarray,
-        c: float,
-        *,
-        m_plus: float,
-        theta_hat: np.ndarray | None = None,
-        gain: float | None = None,
-    ) -> FilterResult:
+    def _solve(self, G_J, G_h, eta_h, c, m_plus, theta_hat, gain) -> FilterResult:
         if G_h.shape[1] != 1:
             raise ParameterError(
                 f"ClosedFormFilter handles one safety constraint, got m = {G_h.shape[1]}; "
@@ -78,7 +68,9 @@ class ClosedFormFilter(SafetyFilter):
     def kernel_law(self) -> str | None:
         """``"closed-form"``: the controller evaluates this law inside its compiled step.
 
-        Only for this class's own :meth:`solve`: a subclass that overrides ``solve`` (or
+        Only for this class's own law: a subclass that overrides ``solve`` or ``_solve`` (or
         ``kernel_law``) is called through ``solve`` like any other filter.
         """
-        return "closed-form" if type(self).solve is ClosedFormFilter.solve else None
+        cls = type(self)
+        own = cls.solve is SafetyFilter.solve and cls._solve is ClosedFormFilter._solve
+        return "closed-form" if own else None

@@ -9,10 +9,11 @@ it exists to check them through a different modelling layer and solver interface
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
-from .backends import make_backend
-from .qp import _CBFQPFilter, _solver_options
+from ..errors import ParameterError
+from .backends import Backend, make_backend
+from .qp import _CBFQPFilter, solver_default
 
 __all__ = ["CvxpyFilter"]
 
@@ -31,40 +32,23 @@ class CvxpyFilter(_CBFQPFilter):
         Acceptance tolerances of the returned v (as for QPFilter).
     solver_options : dict, optional
         Passed to ``Problem.solve``; checked once by a trial solve.
+    fast : bool
+        Only True: cvxpy is this filter's one route.
     """
 
-    def __init__(
-        self,
-        solver: str = "CLARABEL",
-        *,
-        m_plus: float | None = None,
-        m_plus_cap: bool = True,
-        lower: Any = None,
-        upper: Any = None,
-        max_step: Any = None,
-        on_infeasible: Literal["slack", "hold", "raise"] = "slack",
-        slack_weight: float = 1e6,
-        feasibility_tol: float = 1e-9,
-        optimality_tol: float | None = None,
-        solver_options: dict[str, Any] | None = None,
-    ) -> None:
-        super().__init__(m_plus=m_plus)
-        opts = _solver_options(solver_options)
+    @solver_default("CLARABEL")
+    def __init__(self, solver: str = "CLARABEL", **options: Any) -> None:
+        super().__init__(solver, **options)
+
+    def _make_backend(self, solver: Any, fast: bool, opts: dict[str, Any]) -> Backend:
+        if not fast:
+            raise ParameterError(
+                "CvxpyFilter has one route (cvxpy); fast=False applies to QPFilter only"
+            )
         backend = make_backend("cvxpy", solver, **opts)
         self.solver = backend.solver
         self.name = backend.name
-        self._setup(
-            backend,
-            m_plus_cap=m_plus_cap,
-            lower=lower,
-            upper=upper,
-            max_step=max_step,
-            on_infeasible=on_infeasible,
-            slack_weight=slack_weight,
-            feasibility_tol=feasibility_tol,
-            optimality_tol=optimality_tol,
-            check_options=bool(opts),
-        )
+        return backend
 
     @property
     def solver_options(self) -> dict[str, Any]:

@@ -71,6 +71,9 @@ class QPBatch:
         v = 0 satisfies every row (then v = 0 is the solution).
     box_empty : ndarray of bool (B,)
         lb > ub somewhere: even the hard rows cannot hold.
+    hard, hard_rhs : ndarray (B, p, n), (B, p) or None
+        Hard general rows ``hard·x ≥ hard_rhs`` (−∞: absent): the box on v = L·z of the
+        problem in a metric (module docstring), never relaxed, normalized or capped.
     """
 
     rows: np.ndarray
@@ -79,6 +82,8 @@ class QPBatch:
     ub: np.ndarray | None
     zero_ok: np.ndarray
     box_empty: np.ndarray
+    hard: np.ndarray | None = None
+    hard_rhs: np.ndarray | None = None
 
 
 def row_rhs(gg: Any, r: Any, m_plus: float | None, ops: law.ArrayOps) -> tuple[Any, Any]:
@@ -163,8 +168,14 @@ def build_qp_batch(
     lower: np.ndarray | None = None,
     upper: np.ndarray | None = None,
     max_step: np.ndarray | None = None,
+    metric_factor: np.ndarray | None = None,
+    nominal: np.ndarray | None = None,
 ) -> QPBatch:
-    """Pose the CBF-QP of every episode (``m_plus=None``: no M⁺ cap)."""
+    """Pose the CBF-QP of every episode (``m_plus=None``: no M⁺ cap).
+
+    With ``metric_factor`` L (B, n, n) the QP is the one in z of min vᵀP⁻¹v, P = LLᵀ,
+    v = L·z (module docstring): G_J, G_h are then L⁻¹d and G_h·L, ``nominal`` is d (the
+    box on v is formed from it) and the box becomes the hard rows ±L·z ≥ (ℓ, −u)."""
     gg = law.NUMPY.dot(G_h, G_h)
     r = law.NUMPY.dot(G_h, G_J[:, None, :]) - c * eta_h
     norm, rhs = row_rhs(gg, r, m_plus, law.NUMPY)
@@ -175,22 +186,37 @@ def build_qp_batch(
             raise ParameterError(
                 "a QP filter with bounds or a rate limit needs theta_hat and gain = dt·k·ω_f > 0"
             )
-        B, n = G_J.shape
+        d = G_J if metric_factor is None else nominal
+        if d is None:
+            raise ParameterError("build_qp_batch with metric_factor needs nominal (d in θ)")
+        B, n = d.shape
         lb = np.full((B, n), -np.inf)
         ub = np.full((B, n), np.inf)
         if lower is not None:
-            lb = np.maximum(lb, (lower - theta_hat) / gain + G_J)
+            lb = np.maximum(lb, (lower - theta_hat) / gain + d)
         if upper is not None:
-            ub = np.minimum(ub, (upper - theta_hat) / gain + G_J)
+            ub = np.minimum(ub, (upper - theta_hat) / gain + d)
         if max_step is not None:
-            lb = np.maximum(lb, G_J - max_step / gain)
-            ub = np.minimum(ub, G_J + max_step / gain)
+            lb = np.maximum(lb, d - max_step / gain)
+            ub = np.minimum(ub, d + max_step / gain)
     zero_ok = np.all(rhs <= ZERO_RHS, axis=1)
     box_empty = np.zeros(G_J.shape[0], dtype=bool)
     if lb is not None:
-        zero_ok &= np.all((lb <= 0) & (ub >= 0), axis=1)
+        zero_ok &= np.all((lb <= 0) & (ub >= 0), axis=1)  # v = 0 ⇔ z = 0
         box_empty = np.any(lb > ub, axis=1)
-    return QPBatch(rows=rows, rhs=rhs, lb=lb, ub=ub, zero_ok=zero_ok, box_empty=box_empty)
+    if metric_factor is None or lb is None:
+        return QPBatch(rows=rows, rhs=rhs, lb=lb, ub=ub, zero_ok=zero_ok, box_empty=box_empty)
+    L = metric_factor
+    return QPBatch(
+        rows=rows,
+        rhs=rhs,
+        lb=None,
+        ub=None,
+        zero_ok=zero_ok,
+        box_empty=box_empty,
+        hard=np.concatenate([L, -L], axis=1),  # L·z ≥ ℓ, −L·z ≥ −u
+        hard_rhs=np.concatenate([lb, -ub], axis=1),
+    )
 
 
 @dataclass(frozen=True)
@@ -274,19 +300,30 @@ class StackedQP:
 
 def stack(q: QPBatch, idx: np.ndarray, *, slack_weight: float | None = None) -> StackedQP:
     """The episodes ``idx`` of ``q`` as a :class:`StackedQP`: the hard problem, or with
-    ``slack_weight = ρ`` the relaxed one (variables (v, s), box still hard)."""
+    ``slack_weight = ρ`` the relaxed one (variables (v, s), a slack on each CBF row only;
+    the box and the hard rows stay hard). The CBF rows come first in ``A``, then the hard
+    rows."""
     rows, rhs = q.rows[idx], q.rhs[idx]
     k, m, n = rows.shape
     box = q.lb is not None and q.ub is not None
     lo = q.lb[idx] if box else None
     hi = q.ub[idx] if box else None
+    hard = q.hard is not None and q.hard_rhs is not None
     if slack_weight is None:
+        if hard:
+            rows = np.concatenate([rows, q.hard[idx]], axis=1)
+            rhs = np.concatenate([rhs, q.hard_rhs[idx]], axis=1)
         return StackedQP(np.ones(n), rows, rhs, lo, hi, n)
     eye = np.broadcast_to(np.eye(m), (k, m, m))
     weights = np.concatenate([np.ones(n), np.full(m, float(slack_weight))])
+    A = np.concatenate([rows, eye], axis=2)
+    if hard:
+        Hr = q.hard[idx]
+        A = np.concatenate([A, np.concatenate([Hr, np.zeros((k, Hr.shape[1], m))], 2)], axis=1)
+        rhs = np.concatenate([rhs, q.hard_rhs[idx]], axis=1)
     return StackedQP(
         weights,
-        np.concatenate([rows, eye], axis=2),
+        A,
         rhs,
         np.concatenate([lo if box else np.full((k, n), -np.inf), np.zeros((k, m))], axis=1),
         np.concatenate([hi if box else np.full((k, n), np.inf), np.full((k, m), np.inf)], axis=1),

@@ -35,8 +35,9 @@ qpsolvers name (or ``fast=False``) through ``qpsolvers.solve_problem``;
 
 from __future__ import annotations
 
+import inspect
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -90,26 +91,48 @@ def _solver_options(options: Any) -> dict[str, Any]:
     return dict(options)
 
 
+def solver_default(default: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    """Give a QP filter's ``__init__(self, solver=default, **options)`` the signature of
+    :meth:`_CBFQPFilter.__init__` with that default: the keyword options are written once
+    (there) and still show in ``help()``, the API reference and ``inspect.signature``
+    (which the run config and the Xopt generator read to know a filter's options)."""
+
+    def mark(init: Callable[..., None]) -> Callable[..., None]:
+        sig = inspect.signature(_CBFQPFilter.__init__)
+        pars = [
+            p.replace(default=default) if p.name == "solver" else p for p in sig.parameters.values()
+        ]
+        init.__signature__ = sig.replace(parameters=pars)  # type: ignore[attr-defined]
+        return init
+
+    return mark
+
+
 class _CBFQPFilter(SafetyFilter):
     """What :class:`QPFilter` and :class:`~cbf_tune.filters.CvxpyFilter` share: options,
     posing, verification and the infeasibility policy (module docstring)."""
 
     supports_multiple_constraints = True
 
-    def _setup(
+    def __init__(
         self,
-        backend: Backend,
+        solver: Any,
         *,
-        m_plus_cap: bool,
-        lower: Any,
-        upper: Any,
-        max_step: Any,
-        on_infeasible: str,
-        slack_weight: float,
-        feasibility_tol: float,
-        optimality_tol: float | None,
-        check_options: bool,
+        m_plus: float | None = None,
+        m_plus_cap: bool = True,
+        lower: Any = None,
+        upper: Any = None,
+        max_step: Any = None,
+        on_infeasible: Literal["slack", "hold", "raise"] = "slack",
+        slack_weight: float = 1e6,
+        fast: bool = True,
+        feasibility_tol: float = 1e-9,
+        optimality_tol: float | None = None,
+        solver_options: dict[str, Any] | None = None,
     ) -> None:
+        super().__init__(m_plus=m_plus)
+        opts = _solver_options(solver_options)
+        backend = self._make_backend(solver, fast, opts)
         if on_infeasible not in _POLICIES:
             raise ParameterError(
                 f"on_infeasible must be 'slack', 'hold' or 'raise', got {on_infeasible!r}"
@@ -140,8 +163,12 @@ class _CBFQPFilter(SafetyFilter):
             "optimality_tol", backend.accuracy if optimality_tol is None else optimality_tol
         )
         self._backend = backend
-        if check_options:
+        if opts:
             backend.check_options()
+
+    def _make_backend(self, solver: Any, fast: bool, opts: dict[str, Any]) -> Backend:
+        """The backend for ``solver`` (sets ``solver`` and ``name``)."""
+        raise NotImplementedError
 
     @property
     def uses_theta(self) -> bool:
@@ -188,51 +215,61 @@ class _CBFQPFilter(SafetyFilter):
         )
         return sol, ver
 
-    def _pose(self, G_J, G_h, eta_h, c, m_plus, theta_hat, gain) -> QPBatch:
+    def _pose(self, G_J, G_h, eta_h, c, m_plus, theta_hat, gain, L=None, d=None) -> QPBatch:
         return build_qp_batch(
             G_J, G_h, eta_h, c,
             m_plus=m_plus if self.m_plus_cap else None,
             theta_hat=theta_hat, gain=gain,
             lower=self.lower, upper=self.upper, max_step=self.max_step,
+            metric_factor=L, nominal=d,
         )  # fmt: skip
 
-    def solve(
-        self,
-        G_J: np.ndarray,
-        G_h: np.ndarray,
-        eta_h: np.ndarray,
-        c: float,
-        *,
-        m_plus: float,
-        theta_hat: np.ndarray | None = None,
-        gain: float | None = None,
-    ) -> FilterResult:
-        B, m, n = G_h.shape
+    def _solve(self, G_J, G_h, eta_h, c, m_plus, theta_hat, gain) -> FilterResult:
+        B, m, _ = G_h.shape
         backend = self._backend
         if m == 1 and not self.uses_theta and backend.batched:
             res = self._one_row(backend, G_J, G_h, eta_h, c, m_plus)
             if res is not None:
                 return res
-        why: dict[int, str] = {}
-        q: QPBatch | None = None
         if m == 1 and not self.uses_theta:  # the in-loop case: one row, no box
+            why: dict[int, str] = {}
             cap = m_plus if self.m_plus_cap else None
             # Python floats for a few episodes, numpy otherwise (the same rows bit for bit)
             pose = pose_rows_batch if B > _FLOAT_EPISODES else pose_rows
             need, qp, infeasible = pose(G_J, G_h, eta_h, c, m_plus=cap)
             for b in np.asarray(infeasible).tolist():
                 why[b] = "infeasible: G_h = 0 and r > 0 without the M⁺ cap"
-        else:
-            for nm, arr in (("lower", self.lower), ("upper", self.upper)):
-                if arr is not None and arr.shape != (n,):
-                    raise ShapeError(
-                        f"{self.name} {nm} has shape {arr.shape}, the parameters are ({n},)"
-                    )
-            q = self._pose(G_J, G_h, eta_h, c, m_plus, theta_hat, gain)
-            for b in np.flatnonzero(q.box_empty & ~q.zero_ok).tolist():
-                why[b] = "the bounds/rate limit leave no admissible step"
-            need = np.flatnonzero(~(q.zero_ok | q.box_empty))
-            qp = stack(q, need) if need.size else None
+            return self._finish(None, qp, need, why, (G_J, G_h, eta_h, c, m_plus, theta_hat, gain))
+        return self._general((G_J, G_h, eta_h, c, m_plus, theta_hat, gain))
+
+    def _solve_metric(self, G_J, G_h, eta_h, c, m_plus, theta_hat, gain, L) -> FilterResult:
+        """The QP in z = L⁻¹v (:meth:`SafetyFilter.solve`): CBF rows G_h·L for L⁻¹G_J, and
+        the box on v as the hard rows ±L·z (:func:`~cbf_tune.filters.problem.build_qp_batch`).
+        """
+        dz = np.linalg.solve(L, G_J[:, :, None])[:, :, 0]
+        return self._general((dz, G_h @ L, eta_h, c, m_plus, theta_hat, gain), L=L, d=G_J)
+
+    def _general(self, args, L=None, d=None) -> FilterResult:
+        """Every episode posed with numpy (:func:`build_qp_batch`): several rows, a box, or
+        the hard rows of a metric."""
+        n = args[1].shape[2]
+        for nm, arr in (("lower", self.lower), ("upper", self.upper)):
+            if arr is not None and arr.shape != (n,):
+                raise ShapeError(
+                    f"{self.name} {nm} has shape {arr.shape}, the parameters are ({n},)"
+                )
+        q = self._pose(*args, L=L, d=d)
+        why: dict[int, str] = {}
+        for b in np.flatnonzero(q.box_empty & ~q.zero_ok).tolist():
+            why[b] = "the bounds/rate limit leave no admissible step"
+        need = np.flatnonzero(~(q.zero_ok | q.box_empty))
+        qp = stack(q, need) if need.size else None
+        return self._finish(q, qp, need, why, args, L=L, d=d)
+
+    def _finish(self, q, qp, need, why, args, L=None, d=None) -> FilterResult:
+        """Solve and verify ``qp`` (episodes ``need``); the policy where ``why`` says."""
+        G_J, G_h = args[0], args[1]
+        B, m, n = G_h.shape
         v = np.zeros((B, n))
         iters = np.zeros(B, dtype=np.int64)
         if qp is not None:
@@ -240,9 +277,9 @@ class _CBFQPFilter(SafetyFilter):
             idx = np.asarray(need, dtype=np.intp)
             iters[idx] = sol.iterations
             if ver.ok.all():
-                v[idx] = sol.x
+                v[idx] = sol.x[:, :n]
             else:
-                v[idx[ver.ok]] = sol.x[ver.ok]
+                v[idx[ver.ok]] = sol.x[ver.ok, :n]
                 for j in np.flatnonzero(~ver.ok).tolist():
                     why[int(idx[j])] = _failure(sol, ver, j)
         if not why:
@@ -251,7 +288,7 @@ class _CBFQPFilter(SafetyFilter):
                 v=v, active=active, status=self._ok_status(B), iterations=iters, solver=self.name
             )
         if q is None:  # the policy needs the whole batch posed (rows, bounds)
-            q = self._pose(G_J, G_h, eta_h, c, m_plus, theta_hat, gain)
+            q = self._pose(*args, L=L, d=d)
         status = np.zeros(B, dtype=np.int8)
         slack = np.zeros((B, m))
         self._apply_policy(q, G_J, why, v, status, slack, iters)
@@ -313,10 +350,11 @@ class _CBFQPFilter(SafetyFilter):
             b = min(why)
             lb = None if q.lb is None else q.lb[b].tolist()
             ub = None if q.ub is None else q.ub[b].tolist()
+            hard = "" if q.hard_rhs is None else f", hard rows (metric) ≥ {q.hard_rhs[b].tolist()}"
             raise InfeasibleError(
                 f"safety QP of episode {b} at this step: {why[b]} ({self.name}); "
-                f"rows ĝ={q.rows[b].tolist()}, r̂={q.rhs[b].tolist()}, box lb={lb}, ub={ub}. "
-                f"Use on_infeasible='slack' or 'hold' to continue instead"
+                f"rows ĝ={q.rows[b].tolist()}, r̂={q.rhs[b].tolist()}, box lb={lb}, ub={ub}"
+                f"{hard}. Use on_infeasible='slack' or 'hold' to continue instead"
             )
         held = sorted(why)
         if self.on_infeasible == "slack":
@@ -405,29 +443,16 @@ class QPFilter(_CBFQPFilter):
         solve, a bad name or value raises :class:`~cbf_tune.errors.ParameterError`.
     """
 
-    def __init__(
-        self,
-        solver: str = "batched",
-        *,
-        m_plus: float | None = None,
-        m_plus_cap: bool = True,
-        lower: Any = None,
-        upper: Any = None,
-        max_step: Any = None,
-        on_infeasible: Literal["slack", "hold", "raise"] = "slack",
-        slack_weight: float = 1e6,
-        fast: bool = True,
-        feasibility_tol: float = 1e-9,
-        optimality_tol: float | None = None,
-        solver_options: dict[str, Any] | None = None,
-    ) -> None:
-        super().__init__(m_plus=m_plus)
+    @solver_default("batched")
+    def __init__(self, solver: str = "batched", **options: Any) -> None:
+        super().__init__(solver, **options)
+
+    def _make_backend(self, solver: Any, fast: bool, opts: dict[str, Any]) -> Backend:
         if not isinstance(solver, str):
             raise ParameterError(
                 f"solver must be a qpsolvers name such as 'osqp' or 'daqp', got {solver!r}; "
                 f"installed: {', '.join(available_solvers())}"
             )
-        opts = _solver_options(solver_options)
         if solver in _OWN_BACKENDS and not fast:
             raise ParameterError(
                 f"QPFilter({solver!r}) has no qpsolvers route (fast=False); use fast=True, "
@@ -441,18 +466,7 @@ class QPFilter(_CBFQPFilter):
             backend = make_backend(solver if self.fast else "qpsolvers", solver, **opts)
         self.solver = solver
         self.name = f"qp:{solver}"
-        self._setup(
-            backend,
-            m_plus_cap=m_plus_cap,
-            lower=lower,
-            upper=upper,
-            max_step=max_step,
-            on_infeasible=on_infeasible,
-            slack_weight=slack_weight,
-            feasibility_tol=feasibility_tol,
-            optimality_tol=optimality_tol,
-            check_options=bool(opts),
-        )
+        return backend
 
     def describe(self) -> dict[str, Any]:
         d = super().describe()
