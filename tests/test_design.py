@@ -168,3 +168,25 @@ def test_design_from_a_simulated_probe():
                           J_goal=-1.75)  # fmt: skip
     assert d.source == "probe" and d.ok, d.table()
     assert d.params.warmup_steps < 150
+
+
+def test_newton_with_a_fixed_p_marks_the_hessian_collision_row_not_applicable():
+    """ω = (10, 30) rad/s pass the first-order conditions but collide for the Hessian
+    (2ω₁ = |ω₁ − ω₂|). With a start Hessian from the model the designer keeps P fixed
+    (ω_r = 0), where no Hessian is estimated and NewtonSafeES checks only first-order
+    collisions (fc.ok(hessian=False)): the row is shown "n/a" and does not fail the design.
+    Before issue 11's fix it read FAIL and the design was not ok."""
+    from cbf_tune.core.fast_es import NewtonSafeES
+
+    plant = make_plant("quadratic")
+    d = design_from_model(plant, plant.default, algo="newton", omegas=(10.0, 30.0),
+                          search_frequencies=False, verify=False, horizon=600)  # fmt: skip
+    assert d.params.rate_r == 0.0  # P fixed at the designed start
+    row = next(m for m in d.margins if m.name == "frequency collisions (Hessian)")
+    line = next(ln for ln in d.table().splitlines() if ln.startswith(row.name))
+    assert "n/a (P fixed" in line and "FAIL" not in line, line
+    assert d.ok, d.table()
+    assert row.value > 0 and not row.applies and row.ok
+    # the controller agrees: these gains construct (strict frequency check, first order)
+    u0 = d.scaling.to_scaled(plant.default)
+    NewtonSafeES(d.params, u0, initial_hessian=d.initial_hessian)

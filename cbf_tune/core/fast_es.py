@@ -35,9 +35,21 @@ state of step i.
   c·η̂_h + ĝ_hᵀ(−d + v) ≥ 0 (closed form or QP: any
   :class:`~cbf_tune.filters.SafetyFilter`), the smallest in ‖·‖₂; Newton with
   ``filter_metric="newton"`` (the default): the smallest in vᵀP⁻¹v
-  (:func:`~cbf_tune.core.newton.metric_filter`: with P = LLᵀ, v = L·filter.solve(L⁻¹d,
-  ĝ_h·L, η̂_h, c)), so on an active constraint the step is −g·P(ĝ_J − λĝ_h), whose fixed
-  point is the constrained optimum ∇J = λ∇h (with ‖·‖₂ it would be P∇J = λ∇h).
+  (``filter.solve(..., metric=P)``, :func:`~cbf_tune.core.newton.metric_filter`), so on
+  an active constraint the step is −g·P(ĝ_J − λĝ_h), whose fixed point is the
+  constrained optimum ∇J = λ∇h (with ‖·‖₂ it would be P∇J = λ∇h). With P = LLᵀ
+  (Cholesky) and v = L·z the problem is, exactly,
+
+  .. math::  \min_z \|z\|^2 \ \text{s.t.}\ (L^\top\hat g_{h,j})^\top z \ge
+             \hat g_{h,j}^\top d - c\,\hat\eta_{h,j}, \qquad \ell \le L z \le u,
+
+  the CBF rows normalized and M⁺-capped in z like the filter's own (M⁺ caps
+  (ĝ_hᵀPĝ_h)⁻¹), and the box of the filter's bounds and rate limit on v,
+  ℓ = max((lower − θ̂)/g + d, d − max_step/g), u = min((upper − θ̂)/g + d,
+  d + max_step/g) (so lower ≤ θ̂ + g(−d + v) ≤ upper and |g(−d + v)| ≤ max_step), as
+  hard general rows ±L·z (never relaxed: the "slack" policy slackens only the CBF rows;
+  :mod:`cbf_tune.filters.problem`). Without bounds it is the filter's own problem for
+  L⁻¹d and ĝ_h·L, and v = L·z.
 * θ̂ ← θ̂ + g·(−d + v); then the estimators take J_i, h_i (and the least-squares models
   move their reference by the same step).
 
@@ -393,15 +405,27 @@ class CompensatedSafeES(_NumpyES):
 
 
 class NewtonSafeES(_NumpyES):
-    """Newton-based Safe ES: d = σ·P·ĝ_J, P ≈ H⁻¹ by a Riccati filter (module docstring).
+    r"""Newton-based Safe ES: d = σ·P·ĝ_J, P ≈ H⁻¹ by a Riccati filter (module docstring).
+
+    The filter (``filter_metric="newton"``), with g = dt·k·ω_f and the safety filter's
+    bounds and rate limit (if any):
+
+    .. math::  v = \arg\min_v v^\top P^{-1} v \ \text{s.t.}\
+               c\,\hat\eta_{h,j} + \hat g_{h,j}^\top(-d + v) \ge 0\ (j = 1..m),\quad
+               \text{lower} \le \hat\theta + g(-d + v) \le \text{upper},\quad
+               |g(-d + v)_i| \le \text{max\_step}_i,
+
+    solved exactly in z = L⁻¹v (P = LLᵀ), where the box on v is the hard rows
+    ℓ ≤ L·z ≤ u (module docstring, "Filter"); θ̂ ← θ̂ + g(−d + v).
 
     Parameters
     ----------
     params : NewtonParams
     theta0 : array_like, shape (n,) or (B, n)
     safety_filter : SafetyFilter, optional
-        Default :class:`~cbf_tune.filters.ClosedFormFilter`. With ``filter_metric="newton"``
-        it must not have bounds or rate limits (they are not boxes in the Newton metric).
+        Default :class:`~cbf_tune.filters.ClosedFormFilter`. A QP filter's bounds and rate
+        limit hold in either metric: with ``filter_metric="newton"`` they are the hard rows
+        ℓ ≤ L·z ≤ u of the problem in z (module docstring, "Filter").
     n_constraints : int, optional
     strict_frequencies : bool
         Raise if the dither frequencies collide for the Hessian estimate (default True);
@@ -414,8 +438,7 @@ class NewtonSafeES(_NumpyES):
     ------
     ParameterError
         Colliding frequencies, a Γ below :data:`MIN_GAIN` (``estimator="demod"``), neither
-        ``hessian0`` nor a warm-up, a ``hessian0`` of the wrong size, or a filter with
-        bounds in the Newton metric.
+        ``hessian0`` nor a warm-up, or a ``hessian0`` of the wrong size.
     """
 
     def __init__(

@@ -175,7 +175,9 @@ def averaged_run(
             th_f = u if filt.uses_theta else None
             m_plus = filt.effective_m_plus(p.m_plus)
             if newton and p.filter_metric == "newton":  # the controller's Newton metric
-                res = metric_filter(filt, P, d, ghc, eta, p.c, m_plus=m_plus, gain=g)
+                res = metric_filter(
+                    filt, P, d, ghc, eta, p.c, m_plus=m_plus, gain=g, theta_hat=th_f
+                )
             else:
                 res = filt.solve(d, ghc, eta, p.c, m_plus=m_plus, theta_hat=th_f, gain=g)
             step = g * (res.v - d)

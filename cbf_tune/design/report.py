@@ -102,6 +102,8 @@ class GainDesign:
         rows = [("margin", "value", "limit", "pass/fail")]
         for m in self.margins:
             tag = "pass" if m.ok else "FAIL"
+            if not m.applies:
+                tag = f"n/a ({m.note})" if m.note else "n/a"
             if m.binding:
                 tag += " (binds)"
             rows.append((m.name, _fmt(m.value), f"{m.kind} {_fmt(m.limit)}", tag))

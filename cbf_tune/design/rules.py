@@ -172,7 +172,10 @@ class DesignLimits:
 
 @dataclass(frozen=True)
 class Margin:
-    """One row of the design table: a margin, its value, its limit and whether it holds."""
+    """One row of the design table: a margin, its value, its limit and whether it holds.
+
+    ``applies=False``: the margin does not apply to this design (``note`` says why); the
+    table shows it as "n/a", and it never fails (``ok`` is True)."""
 
     name: str
     value: float
@@ -181,6 +184,7 @@ class Margin:
     kind: str = "≤"
     note: str = ""
     binding: bool = field(default=False, compare=False)
+    applies: bool = True
 
     @classmethod
     def at_most(cls, name: str, value: float, limit: float, *, rel: float = 0.0, **kw) -> Margin:
@@ -438,8 +442,18 @@ def margins_table(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) 
         ),
     ]
     if algo == "newton":
+        # a fixed P (ω_r = 0) estimates no Hessian: NewtonSafeES then checks the first-order
+        # conditions only (fc.ok(hessian=False)), and so does this table
+        fixed = p.rate_r == 0.0
         out.append(
-            Margin("frequency collisions (Hessian)", len(fc.second_order), 0, not fc.second_order)
+            Margin(
+                "frequency collisions (Hessian)",
+                len(fc.second_order),
+                0,
+                fixed or not fc.second_order,
+                applies=not fixed,
+                note="P fixed (ω_r = 0): no Hessian is estimated" if fixed else "",
+            )
         )
     out.append(Margin("ω_max·dt", float(w.max() * dt), limits.omega_dt * (1 + 1e-12), True))
     out.append(
