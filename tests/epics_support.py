@@ -68,6 +68,8 @@ MAX_STEP = 0.01
 #: scheduling delay seen beside CPU burners, short enough that a hang fails the test.
 WAIT = 60.0
 EXAMPLE = Path(__file__).parents[1] / "cbf_tune" / "epics" / "examples" / "steering.toml"
+#: The example's Newton Safe ES gains (``--config EXAMPLE --config EXAMPLE_NEWTON``).
+EXAMPLE_NEWTON = EXAMPLE.with_name("steering-newton.toml")
 
 
 def wait_until(cond: Callable[[], Any], what: str, *, timeout: float = WAIT) -> Any:

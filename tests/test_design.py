@@ -184,7 +184,7 @@ def test_newton_with_a_fixed_p_marks_the_hessian_collision_row_not_applicable():
     assert d.params.rate_r == 0.0  # P fixed at the designed start
     row = next(m for m in d.margins if m.name == "frequency collisions (Hessian)")
     line = next(ln for ln in d.table().splitlines() if ln.startswith(row.name))
-    assert "n/a (P fixed" in line and "FAIL" not in line, line
+    assert "n/a (P fixed, ω_r = 0" in line and "FAIL" not in line, line
     assert d.ok, d.table()
     assert row.value > 0 and not row.applies and row.ok
     # the controller agrees: these gains construct (strict frequency check, first order)

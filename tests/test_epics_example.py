@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from epics_support import EXAMPLE, KNOBS, UNSAFE, TestIOC, epics
+from epics_support import EXAMPLE, EXAMPLE_NEWTON, KNOBS, UNSAFE, TestIOC, epics
 
 from cbf_tune.epics import MachineTuner, load_config
 
@@ -46,6 +46,51 @@ def test_the_example_config_recovers_the_unsafe_start_within_150_steps(tmp_path,
             # −1.69 leaves 0.03 mA (8.5 σ of that mean's noise, 0.0035 mA)
             assert Ib[-20:].mean() < -1.69, Ib[-20:]
             assert Ic[-20:].mean() > -0.55, Ic[-20:]  # simulations: ≥ −0.513 mA
+            assert res.h.min() > cfg.h_floor
+            assert res.meta["rollback"] == "ok"
+            np.testing.assert_array_equal([server.get(k) for k in KNOBS], server.start)
+    finally:
+        server.stop()
+
+
+@epics
+def test_newton_safe_es_through_the_tuner_with_the_example_config(tmp_path, seed):
+    """Newton Safe ES on the machine path (issue 11): the shipped example config with the
+    shipped Newton gains (``examples/steering-newton.toml``, designed by ``cbf-tune design
+    steering --algo newton`` from the same start and limits: P fixed at the model's Hessian,
+    ω_r = 0, because the example's frequencies collide for a Hessian estimate), the
+    default ``filter_metric = "newton"`` with the config's bounds and step limits.
+
+    Before issue 11 the tuner refused this filter ("not boxes in the Newton metric"). The
+    IOC's write log shows every setpoint inside the bounds and within max_step of the
+    previous one (exact: the IOC receives the double the checker approved). Measured
+    in-process (the tuner's controller on the plant with the 10-sample average, 10 noise
+    seeds): the 10-step mean of I_b first reached −1.75 mA at step 37 in every seed; the
+    mean of the last 20 of 150 steps was at worst −1.766 mA; the lowest h −1.652."""
+    server = TestIOC(tmp_path, seed=seed, start=UNSAFE, n_average=1)
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            for k, v in server.env().items():
+                mp.setenv(k, v)
+            cfg = load_config([EXAMPLE, EXAMPLE_NEWTON])  # as shipped
+            assert cfg.algo == "newton" and cfg.es.filter_metric == "newton"
+            with MachineTuner(cfg, tmp_path / "newton.jsonl") as tuner:
+                res = tuner.run(steps=150)
+            assert res.stop_reason == "steps", res.meta.get("error")
+            assert res.meta["controller"] == "NewtonSafeES"
+            writes = [w for w in server.log_lines() if "pv" in w]
+            last = dict(zip(KNOBS, UNSAFE))
+            for w in writes:
+                assert w["accepted"], w
+                assert -1.0 <= w["value"] <= 1.0, w
+                assert abs(w["value"] - last[w["pv"]]) <= 0.1, (w, last[w["pv"]])
+                last[w["pv"]] = w["value"]
+            Ib = res.signals["I_b"][:, 0]
+            run_mean = np.convolve(Ib, np.ones(10) / 10, "valid")
+            hit = np.flatnonzero(run_mean <= -1.75)
+            assert hit.size and hit[0] + 9 < 150, run_mean.min()  # in-process: step 37
+            # in-process the worst last-20 mean was −1.766 mA; −1.69 as for the example above
+            assert Ib[-20:].mean() < -1.69, Ib[-20:]
             assert res.h.min() > cfg.h_floor
             assert res.meta["rollback"] == "ok"
             np.testing.assert_array_equal([server.get(k) for k in KNOBS], server.start)

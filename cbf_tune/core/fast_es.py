@@ -464,7 +464,9 @@ class NewtonSafeES(_NumpyES):
             raise ParameterError(
                 "dither frequencies collide for the Hessian estimate: "
                 + "; ".join(fc.first_order + fc.second_order + fc.aliased)
-                + ". Choose ω_i = ω₀·r_i with r from cbf_tune.core.demod.non_resonant_ratios"
+                + ". Choose ω_i = ω₀·r_i with r from cbf_tune.core.demod.non_resonant_ratios, "
+                "or keep P fixed at a designed start (omega_r = 0 with hessian0: only the "
+                "first-order conditions apply; `cbf-tune design --algo newton` designs both)"
             )
         self.gamma_h = hessian_gain(self._w, params.omega_f, params.dt)
         if self._demod and not self._fixed and (self.gamma_h < MIN_GAIN).any():

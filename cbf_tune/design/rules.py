@@ -452,7 +452,7 @@ def margins_table(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) 
                 0,
                 fixed or not fc.second_order,
                 applies=not fixed,
-                note="P fixed (ω_r = 0): no Hessian is estimated" if fixed else "",
+                note="P fixed, ω_r = 0: no Hessian is estimated" if fixed else "",
             )
         )
     out.append(Margin("ω_max·dt", float(w.max() * dt), limits.omega_dt * (1 + 1e-12), True))

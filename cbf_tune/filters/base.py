@@ -19,6 +19,12 @@ Shapes inside a filter (always batched): ``G_J (B, n)``, ``G_h (B, m, n)``,
 The filters only use ``G_J`` as "the nominal direction is −G_J": a controller with
 another nominal direction d (e.g. a Newton-type ES passing a preconditioned Γ̂·G_J) passes
 d in its place and gets the minimal correction of −d (rows, bounds and rate limits alike).
+With ``metric`` P (:meth:`SafetyFilter.solve`) the correction is the smallest in vᵀP⁻¹v
+instead (Newton Safe ES's filter, whose fixed point on an active constraint is ∇J ∥ ∇h).
+
+:meth:`SafetyFilter.solve` is the one public entry (checks, the metric); each filter
+implements the hook ``_solve`` (its problem in ‖·‖₂) and, if it has bounds or rate limits,
+``_solve_metric`` (the QP filters: hard rows in z).
 """
 
 from __future__ import annotations

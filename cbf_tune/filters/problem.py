@@ -23,12 +23,23 @@ For each episode, in the correction v ∈ Rⁿ (Δθ̂ = κ(−G_J + v), step ga
   ``lower ≤ θ̂ + Δθ̂ ≤ upper`` ⇔ ``(lower − θ̂)/κ + G_J ≤ v ≤ (upper − θ̂)/κ + G_J``,
   and a rate limit ``|Δθ̂_i| ≤ max_step_i`` ⇔ ``G_J − max_step/κ ≤ v ≤ G_J + max_step/κ``.
 
+**In a metric** (:meth:`cbf_tune.filters.SafetyFilter.solve` with ``metric`` P = LLᵀ:
+min vᵀP⁻¹v, e.g. Newton Safe ES's filter) the QP is posed in z = L⁻¹v, where the objective
+is ‖z‖²: the CBF rows are those above for G_h,j·L and L⁻¹G_J (normalized and M⁺-capped in
+z: M⁺ caps (G_h,jᵀPG_h,j)⁻¹; r_j is unchanged, G_h,jᵀL·L⁻¹G_J = G_h,jᵀG_J), and the box
+ℓ ≤ v ≤ u (formed from the nominal direction in θ as above) becomes the **hard rows**
+``L z ≥ ℓ`` and ``−L z ≥ −u`` (``QPBatch.hard``; −∞ where a side is open). They are
+general linear rows, not variable bounds: stacked after the CBF rows in
+:class:`StackedQP`'s ``A``, never normalized or capped, never given a slack. v = 0 ⇔ z = 0,
+so the "v = 0" test and the empty-box test below are those of the box on v.
+
 If v = 0 satisfies every row it is the unique minimizer and no solver is called. Rows
 with 0 < r̂_j ≤ 1e-10 (units of G_J) count as satisfied by v = 0: the exact solution there
 has ‖v‖ ≤ 1e-10, and interior-point backends lose accuracy on such degenerate rows.
 
 The **relaxed problem** of the "slack" policy,
-``min ‖v‖² + ρ‖s‖²`` s.t. ``ĝ_jᵀv + s_j ≥ r̂_j``, ``s ≥ 0``, the box hard, is handed to
+``min ‖v‖² + ρ‖s‖²`` s.t. ``ĝ_jᵀv + s_j ≥ r̂_j``, ``s ≥ 0``, the box (and any hard rows)
+hard, a slack on each CBF row only, is handed to
 most solvers divided by ρ (``‖v‖²/ρ + ‖s‖²``): the same minimizer, but multipliers of
 order ‖s‖ instead of ρ‖s‖. With ρ = 1e6 the unscaled form made OSQP stop at its
 iteration limit (issue 10, item 5) where the scaled one converges and polishes in a few

@@ -25,9 +25,14 @@ solver fails, or its x fails verification (never replaced by the nominal step):
     raise :class:`~cbf_tune.errors.InfeasibleError`.
 
 If v = 0 satisfies every row it is returned without a solver call (it is the unique
-minimizer). Backends: ``QPFilter()`` = ``QPFilter("batched")`` (the exact batched solver,
-every episode in one vectorized call; the default), ``QPFilter("osqp-block")`` (one
-block-diagonal OSQP problem for all episodes), ``QPFilter("osqp")`` (persistent OSQP
+minimizer). **In a metric** (``solve(..., metric=P)``: min vᵀP⁻¹v) the QP is solved in
+z = L⁻¹v, the bounds and rate limits as hard rows ±L·z (:mod:`cbf_tune.filters.problem`),
+with the same verification and policies (the "slack" policy relaxes the CBF rows only;
+HELD is v = G_J exactly).
+
+Backends: ``QPFilter()`` = ``QPFilter("batched")`` (the exact batched solver, every episode
+in one vectorized call; the default), ``QPFilter("osqp-block")`` (one block-diagonal OSQP
+problem for all episodes), ``QPFilter("osqp")`` (persistent OSQP
 problems per episode, warm-started), ``QPFilter("daqp")`` (DAQP called directly), any other
 qpsolvers name (or ``fast=False``) through ``qpsolvers.solve_problem``;
 :class:`~cbf_tune.filters.CvxpyFilter` through cvxpy.
