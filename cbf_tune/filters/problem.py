@@ -217,17 +217,9 @@ def build_qp_batch(
         box_empty = np.any(lb > ub, axis=1)
     if metric_factor is None or lb is None:
         return QPBatch(rows=rows, rhs=rhs, lb=lb, ub=ub, zero_ok=zero_ok, box_empty=box_empty)
-    L = metric_factor
-    return QPBatch(
-        rows=rows,
-        rhs=rhs,
-        lb=None,
-        ub=None,
-        zero_ok=zero_ok,
-        box_empty=box_empty,
-        hard=np.concatenate([L, -L], axis=1),  # L·z ≥ ℓ, −L·z ≥ −u
-        hard_rhs=np.concatenate([lb, -ub], axis=1),
-    )
+    L = metric_factor  # the box on v = L·z: L·z ≥ ℓ, −L·z ≥ −u (no box on z)
+    hard, hard_rhs = np.concatenate([L, -L], axis=1), np.concatenate([lb, -ub], axis=1)
+    return QPBatch(rows, rhs, None, None, zero_ok, box_empty, hard=hard, hard_rhs=hard_rhs)
 
 
 @dataclass(frozen=True)
