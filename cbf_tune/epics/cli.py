@@ -28,6 +28,8 @@ TUNE_EPILOG = """examples:
                                                         gains from a probe
   cbf-tune tune --config run.toml --config gains.toml --steps 150   tune with those gains
   cbf-tune tune --config run.toml --algo newton --steps 150   another controller, same [es]
+  cbf-tune tune --config steering.toml --config steering-newton.toml
+                                   Newton Safe ES with its designed [es] (examples/)
   cbf-tune tune --config run.toml --no-rollback         keep the tuned values at the end
   cbf-tune plot runs/lebt.jsonl                         figure of the run record
   cbf-tune restore --journal runs/lebt.jsonl            after a kill -9: back to the start
@@ -37,7 +39,10 @@ max_step, tolerance), [[measurement]] (name, pv), [objective] (J, h, h_floor), [
 [filter]; start from a copy of cbf_tune/epics/examples/steering.toml (the paper's LEBT
 steerers, with gains designed by cbf-tune design). [es] algo picks "safe" (the paper's),
 "compensated" or "newton"; with [scaling] (or a scale per parameter) the gains are in
-scaled units θ = ref + scale·u, everything else in the PVs' units.
+scaled units θ = ref + scale·u, everything else in the PVs' units. Newton Safe ES filters
+its step in its own metric with the bounds and step limits held exactly; it needs
+frequencies free of Hessian collisions, or P fixed (omega_r = 0 with hessian0, as
+cbf-tune design --algo newton writes for steering-newton.toml).
 
 each step: the proposal is checked (finite, inside the bounds, change <= max_step) before
 any write; puts wait for completion and the readbacks are verified; readings that are NaN,
