@@ -227,3 +227,28 @@ def test_newton_safe_es_runs_with_bounds_and_a_rate_limit_in_the_newton_metric()
     # without the box θ₁ passes 0.3 on its way to θ* = (1.727, −0.727): the bound binds
     free = _newton_run(QPFilter())[-1]
     assert free[0] > 1.0
+
+
+def test_correction_takes_a_metric_for_one_episode():
+    P, d, G_h, eta, th = _batch(2, 1, 1)
+    f = QPFilter(**BOX)
+    v = f.correction(d[0], G_h[0, 0], eta[0, 0], 1.0, theta_hat=th[0], gain=GAIN, metric=P[0])
+    ref = f.solve(d, G_h, eta, 1.0, m_plus=f.effective_m_plus(), theta_hat=th, gain=GAIN,
+                  metric=P)  # fmt: skip
+    np.testing.assert_array_equal(v, ref.v[0])
+
+
+def test_the_shared_qp_options_keep_each_filters_own_default_and_checks():
+    """QPFilter and CvxpyFilter share one keyword list (_CBFQPFilter.__init__), shown in
+    their signatures (the run config reads them); each keeps its default solver."""
+    import inspect
+
+    from cbf_tune.filters import CvxpyFilter
+
+    for cls, default in ((QPFilter, "batched"), (CvxpyFilter, "CLARABEL")):
+        pars = inspect.signature(cls.__init__).parameters
+        assert pars["solver"].default == default
+        assert {"lower", "upper", "max_step", "on_infeasible", "solver_options"} <= set(pars)
+    assert CvxpyFilter().solver == "CLARABEL" and QPFilter().solver == "batched"
+    with pytest.raises(ParameterError, match="fast=False applies to QPFilter only"):
+        CvxpyFilter(fast=False)
