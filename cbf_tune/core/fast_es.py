@@ -46,10 +46,10 @@ state of step i.
   the CBF rows normalized and M⁺-capped in z like the filter's own (M⁺ caps
   (ĝ_hᵀPĝ_h)⁻¹), and the box of the filter's bounds and rate limit on v,
   ℓ = max((lower − θ̂)/g + d, d − max_step/g), u = min((upper − θ̂)/g + d,
-  d + max_step/g) (so lower ≤ θ̂ + g(−d + v) ≤ upper and |g(−d + v)| ≤ max_step), as
-  hard general rows ±L·z (never relaxed: the "slack" policy slackens only the CBF rows;
-  :mod:`cbf_tune.filters.problem`). Without bounds it is the filter's own problem for
-  L⁻¹d and ĝ_h·L, and v = L·z.
+  d + max_step/g) (so lower ≤ θ̂ + g(−d + v) ≤ upper and −max_step ≤ g(−d + v) ≤
+  max_step), as hard general rows ±L·z (never relaxed: the "slack" policy slackens only
+  the CBF rows; :mod:`cbf_tune.filters.problem`). Without bounds it is the filter's own
+  problem for L⁻¹d and ĝ_h·L, and v = L·z.
 * θ̂ ← θ̂ + g·(−d + v); then the estimators take J_i, h_i (and the least-squares models
   move their reference by the same step).
 
