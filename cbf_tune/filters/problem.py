@@ -23,12 +23,23 @@ For each episode, in the correction v ∈ Rⁿ (Δθ̂ = κ(−G_J + v), step ga
   ``lower ≤ θ̂ + Δθ̂ ≤ upper`` ⇔ ``(lower − θ̂)/κ + G_J ≤ v ≤ (upper − θ̂)/κ + G_J``,
   and a rate limit ``|Δθ̂_i| ≤ max_step_i`` ⇔ ``G_J − max_step/κ ≤ v ≤ G_J + max_step/κ``.
 
+**In a metric** (:meth:`cbf_tune.filters.SafetyFilter.solve` with ``metric`` P = LLᵀ:
+min vᵀP⁻¹v, e.g. Newton Safe ES's filter) the QP is posed in z = L⁻¹v, where the objective
+is ‖z‖²: the CBF rows are those above for G_h,j·L and L⁻¹G_J (normalized and M⁺-capped in
+z: M⁺ caps (G_h,jᵀPG_h,j)⁻¹; r_j is unchanged, G_h,jᵀL·L⁻¹G_J = G_h,jᵀG_J), and the box
+ℓ ≤ v ≤ u (formed from the nominal direction in θ as above) becomes the **hard rows**
+``L z ≥ ℓ`` and ``−L z ≥ −u`` (``QPBatch.hard``; −∞ where a side is open). They are
+general linear rows, not variable bounds: stacked after the CBF rows in
+:class:`StackedQP`'s ``A``, never normalized or capped, never given a slack. v = 0 ⇔ z = 0,
+so the "v = 0" test and the empty-box test below are those of the box on v.
+
 If v = 0 satisfies every row it is the unique minimizer and no solver is called. Rows
 with 0 < r̂_j ≤ 1e-10 (units of G_J) count as satisfied by v = 0: the exact solution there
 has ‖v‖ ≤ 1e-10, and interior-point backends lose accuracy on such degenerate rows.
 
 The **relaxed problem** of the "slack" policy,
-``min ‖v‖² + ρ‖s‖²`` s.t. ``ĝ_jᵀv + s_j ≥ r̂_j``, ``s ≥ 0``, the box hard, is handed to
+``min ‖v‖² + ρ‖s‖²`` s.t. ``ĝ_jᵀv + s_j ≥ r̂_j``, ``s ≥ 0``, the box (and any hard rows)
+hard, a slack on each CBF row only, is handed to
 most solvers divided by ρ (``‖v‖²/ρ + ‖s‖²``): the same minimizer, but multipliers of
 order ‖s‖ instead of ρ‖s‖. With ρ = 1e6 the unscaled form made OSQP stop at its
 iteration limit (issue 10, item 5) where the scaled one converges and polishes in a few
@@ -71,6 +82,9 @@ class QPBatch:
         v = 0 satisfies every row (then v = 0 is the solution).
     box_empty : ndarray of bool (B,)
         lb > ub somewhere: even the hard rows cannot hold.
+    hard, hard_rhs : ndarray (B, p, n), (B, p) or None
+        Hard general rows ``hard·x ≥ hard_rhs`` (−∞: absent): the box on v = L·z of the
+        problem in a metric (module docstring), never relaxed, normalized or capped.
     """
 
     rows: np.ndarray
@@ -79,6 +93,8 @@ class QPBatch:
     ub: np.ndarray | None
     zero_ok: np.ndarray
     box_empty: np.ndarray
+    hard: np.ndarray | None = None
+    hard_rhs: np.ndarray | None = None
 
 
 def row_rhs(gg: Any, r: Any, m_plus: float | None, ops: law.ArrayOps) -> tuple[Any, Any]:
@@ -163,8 +179,14 @@ def build_qp_batch(
     lower: np.ndarray | None = None,
     upper: np.ndarray | None = None,
     max_step: np.ndarray | None = None,
+    metric_factor: np.ndarray | None = None,
+    nominal: np.ndarray | None = None,
 ) -> QPBatch:
-    """Pose the CBF-QP of every episode (``m_plus=None``: no M⁺ cap)."""
+    """Pose the CBF-QP of every episode (``m_plus=None``: no M⁺ cap).
+
+    With ``metric_factor`` L (B, n, n) the QP is the one in z of min vᵀP⁻¹v, P = LLᵀ,
+    v = L·z (module docstring): G_J, G_h are then L⁻¹d and G_h·L, ``nominal`` is d (the
+    box on v is formed from it) and the box becomes the hard rows ±L·z ≥ (ℓ, −u)."""
     gg = law.NUMPY.dot(G_h, G_h)
     r = law.NUMPY.dot(G_h, G_J[:, None, :]) - c * eta_h
     norm, rhs = row_rhs(gg, r, m_plus, law.NUMPY)
@@ -175,22 +197,29 @@ def build_qp_batch(
             raise ParameterError(
                 "a QP filter with bounds or a rate limit needs theta_hat and gain = dt·k·ω_f > 0"
             )
-        B, n = G_J.shape
+        d = G_J if metric_factor is None else nominal
+        if d is None:
+            raise ParameterError("build_qp_batch with metric_factor needs nominal (d in θ)")
+        B, n = d.shape
         lb = np.full((B, n), -np.inf)
         ub = np.full((B, n), np.inf)
         if lower is not None:
-            lb = np.maximum(lb, (lower - theta_hat) / gain + G_J)
+            lb = np.maximum(lb, (lower - theta_hat) / gain + d)
         if upper is not None:
-            ub = np.minimum(ub, (upper - theta_hat) / gain + G_J)
+            ub = np.minimum(ub, (upper - theta_hat) / gain + d)
         if max_step is not None:
-            lb = np.maximum(lb, G_J - max_step / gain)
-            ub = np.minimum(ub, G_J + max_step / gain)
+            lb = np.maximum(lb, d - max_step / gain)
+            ub = np.minimum(ub, d + max_step / gain)
     zero_ok = np.all(rhs <= ZERO_RHS, axis=1)
     box_empty = np.zeros(G_J.shape[0], dtype=bool)
     if lb is not None:
-        zero_ok &= np.all((lb <= 0) & (ub >= 0), axis=1)
+        zero_ok &= np.all((lb <= 0) & (ub >= 0), axis=1)  # v = 0 ⇔ z = 0
         box_empty = np.any(lb > ub, axis=1)
-    return QPBatch(rows=rows, rhs=rhs, lb=lb, ub=ub, zero_ok=zero_ok, box_empty=box_empty)
+    if metric_factor is None or lb is None:
+        return QPBatch(rows=rows, rhs=rhs, lb=lb, ub=ub, zero_ok=zero_ok, box_empty=box_empty)
+    L = metric_factor  # the box on v = L·z: L·z ≥ ℓ, −L·z ≥ −u (no box on z)
+    hard, hard_rhs = np.concatenate([L, -L], axis=1), np.concatenate([lb, -ub], axis=1)
+    return QPBatch(rows, rhs, None, None, zero_ok, box_empty, hard=hard, hard_rhs=hard_rhs)
 
 
 @dataclass(frozen=True)
@@ -274,19 +303,30 @@ class StackedQP:
 
 def stack(q: QPBatch, idx: np.ndarray, *, slack_weight: float | None = None) -> StackedQP:
     """The episodes ``idx`` of ``q`` as a :class:`StackedQP`: the hard problem, or with
-    ``slack_weight = ρ`` the relaxed one (variables (v, s), box still hard)."""
+    ``slack_weight = ρ`` the relaxed one (variables (v, s), a slack on each CBF row only;
+    the box and the hard rows stay hard). The CBF rows come first in ``A``, then the hard
+    rows."""
     rows, rhs = q.rows[idx], q.rhs[idx]
     k, m, n = rows.shape
     box = q.lb is not None and q.ub is not None
     lo = q.lb[idx] if box else None
     hi = q.ub[idx] if box else None
+    hard = q.hard is not None and q.hard_rhs is not None
     if slack_weight is None:
+        if hard:
+            rows = np.concatenate([rows, q.hard[idx]], axis=1)
+            rhs = np.concatenate([rhs, q.hard_rhs[idx]], axis=1)
         return StackedQP(np.ones(n), rows, rhs, lo, hi, n)
     eye = np.broadcast_to(np.eye(m), (k, m, m))
     weights = np.concatenate([np.ones(n), np.full(m, float(slack_weight))])
+    A = np.concatenate([rows, eye], axis=2)
+    if hard:
+        Hr = q.hard[idx]
+        A = np.concatenate([A, np.concatenate([Hr, np.zeros((k, Hr.shape[1], m))], 2)], axis=1)
+        rhs = np.concatenate([rhs, q.hard_rhs[idx]], axis=1)
     return StackedQP(
         weights,
-        np.concatenate([rows, eye], axis=2),
+        A,
         rhs,
         np.concatenate([lo if box else np.full((k, n), -np.inf), np.zeros((k, m))], axis=1),
         np.concatenate([hi if box else np.full((k, n), np.inf), np.full((k, m), np.inf)], axis=1),
