@@ -83,6 +83,9 @@ class Machine:
         self._rb_mon: list[_Monitor] = []
         self._meas_mon: list[_Monitor] = []
         self._subs: list[Any] = []
+        #: IOC timestamp of the readback update that confirmed the last write: readings
+        #: must be newer (``[machine] after_readback``).
+        self._not_before = -math.inf
         self.initial: np.ndarray | None = None
         self.last_written: np.ndarray | None = None
         self.writes = 0
@@ -397,6 +400,10 @@ class Machine:
                 [math.nan if m.latest is None else m.latest.value for m in self._rb_mon]
             )
             conn = [m.connected for m in self._rb_mon]
+            if ok and cfg.machine.after_readback:  # readings must be newer (MachineSettings)
+                self._not_before = max(
+                    [self._not_before, *(m.latest.timestamp for m in self._rb_mon if m.latest)]
+                )
         if not ok:
             bad = ", ".join(
                 f"{m.pv} = {v:.6g} (wrote {t:.6g}, tolerance {e:g}"
@@ -415,9 +422,11 @@ class Machine:
         """Collect ``n`` (default ``n_average``) new readings of every measurement.
 
         Only monitor updates received after this call, each with a timestamp later than
-        the previous reading used, count. Returns early on a bad reading or a violation;
-        a PV without a new timestamp for ``max_age`` seconds is stale (or disconnected,
-        if its channel is down: a reconnection within ``max_age`` is waited for).
+        the previous reading used (and, with ``[machine] after_readback``, than the
+        readback update that confirmed the last write), count. Returns early on a bad
+        reading or a violation; a PV without a new timestamp for ``max_age`` seconds is
+        stale (or disconnected, if its channel is down: a reconnection within ``max_age``
+        is waited for).
         """
         self._require()
         cfg = self.config
@@ -430,6 +439,8 @@ class Machine:
         with self._cond:
             for mon in mons:
                 mon.collect, mon.collect_after, mon.want = [], t0, want
+                # a reading taken before the readback confirmed the last write is not used
+                mon.used_ts = max(mon.used_ts, self._not_before)
             try:
                 while True:
                     problem, violation = self._inspect(mons, safety)

@@ -20,6 +20,9 @@ File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented examp
     write_timeout = 2.0       # s for put completion
     readback_timeout = 2.0    # s for the readback to agree with the setpoint
     rollback = true           # on stop, put the parameters back to their start values
+    after_readback = true     # a reading counts only if the IOC took it after the readback
+                              # confirmed the write (IOC timestamps; false where the
+                              # measurement and readback IOCs' clocks disagree)
 
     [[parameter]]             # one table per tuned parameter, in the order of θ
     name = "TBSM402P01"       # label in the record (default: the setpoint PV)
@@ -148,7 +151,12 @@ class MachineSettings:
     readings; then the run stops);
     ``write_timeout = readback_timeout = 2`` (the usual Channel Access timeout, caproto's
     default); ``connect_timeout = 5`` (searches on a busy control network); ``rollback =
-    true``.
+    true``; ``after_readback = true``: a reading counts only if its IOC timestamp is later
+    than the timestamp of the readback update that confirmed the step's write, so a sample
+    the IOC took at the old setting (but delivered after the readback) is never
+    attributed to the new one. It compares the timestamps of two PVs, so the IOCs' clocks
+    must agree to better than a scan period (EPICS time synchronization); set it false
+    where they do not, and cover the latency with ``settle``.
     """
 
     settle: float
@@ -160,6 +168,7 @@ class MachineSettings:
     write_timeout: float = 2.0
     readback_timeout: float = 2.0
     rollback: bool = True
+    after_readback: bool = True
 
 
 @dataclass(frozen=True)
@@ -295,6 +304,7 @@ _MACHINE_KEYS = tuple(
             "write_timeout",
             "readback_timeout",
             "rollback",
+            "after_readback",
         }
     )
 )
@@ -409,9 +419,11 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
             error=ConfigError,
         ),
         rollback=m.get("rollback", True),
+        after_readback=m.get("after_readback", True),
     )
-    if not isinstance(settings.rollback, bool):
-        raise ConfigError(f"[machine] rollback must be true or false, got {m['rollback']!r}")
+    for key in ("rollback", "after_readback"):
+        if not isinstance(getattr(settings, key), bool):
+            raise ConfigError(f"[machine] {key} must be true or false, got {m[key]!r}")
 
     params = []
     for i, t in enumerate(_array_of_tables(raw, "parameter")):
