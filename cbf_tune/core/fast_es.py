@@ -119,6 +119,8 @@ __all__ = [
     "regularize_curvature",
     "riccati_step",
     "spd_inverse",
+    "min_response",
+    "unit_response",
 ]
 
 #: Smallest demodulation gain accepted for compensation: dividing by less would multiply
@@ -375,7 +377,9 @@ class CompensatedSafeES(_NumpyES):
 
     The paper's estimators, dither, warm-up and filter; only the estimates are divided by
     the exact demodulation gains (module docstring). Same constructor and protocol as
-    :class:`~cbf_tune.core.es.SafeES`.
+    :class:`~cbf_tune.core.es.SafeES`. Two opt-in corrections (module docstring, "Γ
+    compensation and Theorem 2's rate") remove the two biases the paper's estimates carry
+    into the filter; both default off, which is the plain Γ compensation.
 
     Parameters
     ----------
@@ -384,12 +388,129 @@ class CompensatedSafeES(_NumpyES):
     safety_filter : SafetyFilter, optional
         Default :class:`~cbf_tune.filters.ClosedFormFilter`.
     n_constraints : int, optional
+    decoding : {"mean", "instantaneous"}
+        ``"mean"``: divide by Γ (the mean gain). ``"instantaneous"``: solve R_i·ĝ = G with
+        R_i the estimator's exact response at step i to unit gradients (:func:`unit_response`),
+        which removes the demodulation ripple (at 2ω_i, ω_i ± ω_j) of a linear signal.
+    track_reference : bool
+        After each step Δθ̂, move η_J and η_h by ĝ_Jᵀ·Δθ̂ and ĝ_h·Δθ̂, so that η follows
+        h(θ̂) and J(θ̂) without the lag 1/ω_f whose product with M is a ripple of O(k/a).
+        Applies to the demodulated estimates only.
 
     Raises
     ------
     ParameterError
-        If a demodulation gain Γ_i is below :data:`MIN_GAIN`.
+        If a demodulation gain Γ_i is below :data:`MIN_GAIN`, an unknown ``decoding``, or
+        (``"instantaneous"`` or ``track_reference``) a smallest singular value of R_i after
+        the warm-up below :data:`MIN_GAIN` (:func:`min_response`): the estimates then carry
+        a ripple that decoding amplifies and that the moving reference feeds back (measured
+        on ``quadratic`` with ω = 7, 11, ω_f = 7: σ_min = 0.014, and the run with the moving
+        reference alone diverged).
     """
+
+    def __init__(
+        self,
+        params: ESParams,
+        theta0: Any,
+        *,
+        safety_filter: SafetyFilter | None = None,
+        n_constraints: int | None = None,
+        decoding: str = "mean",
+        track_reference: bool = False,
+    ) -> None:
+        super().__init__(params, theta0, safety_filter=safety_filter, n_constraints=n_constraints)
+        if decoding not in ("mean", "instantaneous"):
+            raise ParameterError(
+                f"decoding must be 'mean' (divide by Γ) or 'instantaneous' (by the estimator's "
+                f"response R_i), got {decoding!r}"
+            )
+        self.decoding = decoding
+        self.track_reference = bool(track_reference)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._R = np.zeros((self.n, self.n))
+        self._eta_R = np.zeros(self.n)
+        if decoding == "instantaneous" or self.track_reference:
+            s_min = min_response(params, self.n)
+            if s_min < MIN_GAIN:
+                raise ParameterError(
+                    f"the estimator's response R_i to unit gradients has a singular value down to "
+                    f"{s_min:.3g} < {MIN_GAIN} after the warm-up (ω = "
+                    f"{', '.join(f'{x:g}' for x in self._w)}, ω_f = {params.omega_f:g}): "
+                    f"decoding would amplify ripple and noise {1 / max(s_min, 1e-300):.0f}-fold; "
+                    f"lower ω_f below the gaps |ω_i − ω_j|, 2ω_i, or use decoding='mean'"
+                )
+
+    def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ĝ_J, ĝ_h, η̂_h), batched shapes (B, n), (B, m, n), (B, m) (module docstring)."""
+        if self.decoding == "mean" or self._i < max(self.params.warmup_steps, 1):
+            return super().estimates()
+        e = self._estimator_state()
+        Rinv = np.linalg.inv(self._R)
+        return e["G_J"] @ Rinv.T, e["G_h"] @ Rinv.T, e["eta_h"]
+
+    def _filter(self, d, gh, eta, gain) -> FilterResult:
+        self._last = (d, gh)
+        return super()._filter(d, gh, eta, gain)
+
+    def _advance_extra(self, dev_J, S, J) -> None:
+        if self.decoding == "instantaneous":
+            self._R, self._eta_R = _response_step(self._R, self._eta_R, self.params, self._a,
+                                                  self._w, self._i)  # fmt: skip
+
+    def _moved(self, step: np.ndarray) -> None:
+        super()._moved(step)
+        if self.track_reference and self._last is not None:
+            d, gh = self._last
+            s = self._state
+            s["eta_J"] = s["eta_J"] + np.einsum("bi,bi->b", d, step)
+            s["eta_h"] = s["eta_h"] + np.einsum("bji,bi->bj", gh, step)
+
+    def set_state(self, state: ESState) -> None:
+        super().set_state(state)
+        self._R, self._eta_R = unit_response(self.params, self.n, self._i)[-1]
+
+
+def _response_step(R, eta, params, a, w, i):
+    """One step of the paper's estimator fed y_j = S_j (unit gradient along knob j)."""
+    t = i * params.dt
+    S = a * np.sin(w * t)
+    M = (2.0 / a) * np.sin(w * t)
+    beta = params.dt * params.omega_f
+    dev = S - eta
+    return R + beta * (M[:, None] * dev[None, :] - R), eta + beta * dev
+
+
+def unit_response(params: ESParams, n: int, steps: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    r"""The estimator's exact response R_i (n, n) at steps 0…``steps`` to unit gradients.
+
+    Column j of R_i is G_i of the paper's discrete estimator (G ← G + β((y − η)M − G),
+    η ← η + β(y − η), from G = 0, η = y_0) fed y = S_j = a_j sin(ω_j t): by linearity a
+    signal y = y₀ + gᵀS at a frozen θ̂ gives G_i = R_i·g exactly. Its mean over the dither
+    is diag(Γ) (:func:`~cbf_tune.core.demod.demod_gain`); R_i − diag(Γ) is the ripple.
+    Returns (R_i, η_i) for i = 0…steps (η the state of the η filter of each column).
+    """
+    a = np.broadcast_to(np.asarray(params.a, dtype=float), (n,))
+    w = params.frequencies(n)
+    R, eta = np.zeros((n, n)), np.zeros(n)
+    out = [(R, eta)]
+    for i in range(steps):
+        R, eta = _response_step(R, eta, params, a, w, i)
+        out.append((R, eta))
+    return out
+
+
+def min_response(params: ESParams, n: int, *, periods: float = 3.0) -> float:
+    """Smallest singular value of R_i (:func:`unit_response`) over the steps that decode:
+    from the end of the warm-up (step ≥ 1) over ``periods`` periods of the slowest beat of
+    the dither (2π over the smallest gap of :func:`~cbf_tune.core.demod.check_frequencies`)
+    and at least 5/ω_f (R_i is quasi-periodic once its start-up transient has decayed)."""
+    w = params.frequencies(n)
+    gap = check_frequencies(w, params.dt).min_gap_first
+    span = periods * 2 * np.pi / gap if np.isfinite(gap) else 0.0
+    start = max(params.warmup_steps, 1)
+    span = max(span, 5.0 / params.omega_f) + max(0.0, 5.0 / params.omega_f - start * params.dt)
+    resp = unit_response(params, n, start + int(np.ceil(span / params.dt)))[start:]
+    return float(min(np.linalg.svd(R, compute_uv=False).min() for R, _ in resp))
 
 
 class NewtonSafeES(_NumpyES):
