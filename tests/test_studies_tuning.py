@@ -66,3 +66,20 @@ def test_decay_rate_measures_an_exponential():
     res = tune(plant, SafeES(par, plant.default), 3000, progress=False)
     r, n = decay_rate(res)
     assert np.isfinite(r) and r > 0 and n > 20
+
+
+def test_gamma_section_at_reduced_size(result):
+    """The Γ section's rows (2,000 steps): the averaged compensated loop decays at Euler's
+    exact −ln(1 − c·g)/(c·g) (to 1e-6: only the least-squares fit's rounding), compensated
+    Safe ES with both corrections is within 25 % of c·k·ω_f (measured 1.000–1.010) wherever
+    it is accepted, and it is refused only for ω = 7, 11 with ω_f = 7 (σ_min(R_i) 0.014)."""
+    refused = []
+    for label, row in result.data["gamma"].items():
+        assert row["averaged"]["compensated"] == pytest.approx(row["euler"], rel=1e-6)
+        fixed = row["runs"]["+ both"]
+        if "refused" in fixed:
+            refused.append(label)
+            assert row["sigma_min"] < 0.05
+        else:
+            assert abs(fixed["ratio"] - 1) <= 0.25
+    assert refused == ["ω_f = ω₁ = 7, ω = 7, 11"]

@@ -21,7 +21,11 @@ state of step i.
     gj_dyn–etah_dyn: first tell η_J ← J_0, η_h ← h_0, G_J = G_h = 0; then
     G_J ← G_J + β((J_i − η_J)M_i − G_J), η_J ← η_J + β(J_i − η_J), the same for G_h, η_h.
     Compensated: ĝ_J = G_J ⊘ Γ, ĝ_h = G_h ⊘ Γ (each row), η̂_h = η_h; these average to
-    ∇J and ∇h instead of Γ⊙∇J, Γ⊙∇h (:func:`~cbf_tune.core.demod.demod_gain`).
+    ∇J and ∇h instead of Γ⊙∇J, Γ⊙∇h (:func:`~cbf_tune.core.demod.demod_gain`). With
+    ``decoding="instantaneous"`` (after the warm-up): ĝ_J = R_i⁻¹G_J, ĝ_h = R_i⁻¹G_h
+    (each row), R_i of :func:`~.decoding.unit_response` at the same step; with
+    ``track_reference=True`` the η update gains + ĝ_Jᵀ·Δθ̂_i, + ĝ_h·Δθ̂_i (section "Γ
+    compensation and Theorem 2's rate").
   - least squares (Newton with ``estimator="rls"``, the default): the local linear model
     q ≈ c_q + g_qᵀS of J and of each h_j, fitted by recursive least squares with
     forgetting 1 − β, its reference moved with θ̂ (:mod:`cbf_tune.core.rls`, exact
@@ -43,16 +47,35 @@ state of step i.
 
 Γ compensation and Theorem 2's rate
 -----------------------------------
-With uniform Γ the compensated law is the paper's law with k/Γ and c·Γ; with unequal Γ_i
-the paper's estimates tilt the barrier condition, and compensation removes the tilt. The
-premise that the paper's filter therefore lets h fall at (c/Γ)·k·ω_f, and that
-compensation restores Theorem 2's c·k·ω_f, was **not confirmed**. Measured by the
-``tuning`` study (section "Γ compensation", ``cbf-tune reproduce tuning``) on the teaching
-plant ``quadratic``, the decay rate of h while the filter is active, in units of c·k·ω_f,
-uncompensated / compensated: 0.63 / 0.56 with ω_f = ω₁ (Γ = 0.50, 0.72); 0.97 / 0.68 with
-Γ = 0.50, 1.00; 1.16 / 1.11 with the plant's defaults (Γ ≈ 0.93–0.98); 0.90 / 0.90 with
-designed gains (Γ ≈ 1.01–1.03). The uncompensated filter is not 1/Γ too fast, and
-compensation does not bring the rate within 25 % of c·k·ω_f where Γ is far from 1.
+With uniform Γ the compensated law is the paper's law with k/Γ and c·Γ²; with unequal Γ_i
+the paper's averaged estimates tilt the barrier condition, and compensation removes the
+tilt. In the **averaged** loop (estimates replaced by Γ⊙∇J(θ̂), Γ⊙∇h(θ̂), h(θ̂)) the
+issue's premise holds: uncompensated, h falls faster than c·k·ω_f; compensated, exactly
+at c·k·ω_f (Euler: h_{i+1} = (1 − c·g)·h_i on a linear barrier). With the paper's
+estimators two biases the averaged loop does not have set the rate instead (the ``tuning``
+study, section "Γ compensation", and :mod:`cbf_tune.comparisons.studies.tuning.gamma`):
+
+* **demodulation ripple**: at a frozen θ̂ the estimates of a linear signal are exactly
+  G_i = R_i·∇J and R_i·∇h with one matrix R_i (:func:`~.decoding.unit_response`, mean diag Γ), so
+  their ripples at 2ω_i, ω_i ± ω_j are coherent, and the law's ratios turn them into a rate
+  factor ⟨uᵀP_iu/‖P_iu‖²⟩ (P_i = R_i ⊘ Γ, u = ∇h/‖∇h‖) that does not shrink with k;
+* **motion ripple**: η lags J(θ̂), h(θ̂) by about their rate of change over ω_f, and that
+  lag times M is a ripple at ω_i common to both estimates, O(k/a) relative to ∇h.
+
+Two opt-in options of :class:`CompensatedSafeES` remove them: ``decoding="instantaneous"``
+takes ĝ = R_i⁻¹·G (the exact decoding of a linear signal at a frozen θ̂) in place of G ⊘ Γ,
+and ``track_reference=True`` moves the reference after each step,
+η_J ← η_J + ĝ_Jᵀ·Δθ̂, η_h ← η_h + ĝ_h·Δθ̂ (after the estimators' own update, with the
+estimates the step used). Both are refused when R_i comes within :data:`MIN_GAIN` of
+singular after the warm-up (:func:`~.decoding.min_response`). Measured
+(``cbf-tune reproduce tuning``, teaching plant ``quadratic``, 8,000 steps, noise-free),
+the decay rate of h while the
+filter is active in units of c·k·ω_f, paper's Safe ES / compensated / compensated with both
+options: 0.97 / 0.68 / 1.00 with ω_f = ω₁ = 7, ω₂ = 40 (Γ = 0.50, 1.00); 1.16 / 1.11 /
+1.00 with the plant's defaults (Γ = 0.93, 0.98); 0.90 / 0.90 / 1.01 with designed gains
+(Γ = 1.01, 1.03). With ω₂ = 11 (Γ = 0.50, 0.72): 0.63 / 0.56 / refused, since ω_f = 7 lies
+above |ω₁ − ω₂| = 4 and σ_min(R_i) = 0.014; no decoding of those estimates meets
+c·k·ω_f there. The options are off by default: plain Γ compensation is unchanged.
 
 Newton-based Safe ES
 --------------------
@@ -97,6 +120,7 @@ import numpy as np
 from ..errors import ParameterError, ShapeError
 from ..filters.base import FilterResult, FilterStatus, SafetyFilter
 from ..validation import finite_array
+from .decoding import min_response, response_step, unit_response
 from .demod import check_frequencies, demod_gain, hessian_gain, hessian_signal
 from .es import ESBase, ESState, StepInfo, n_rows
 from .newton import (
@@ -119,8 +143,6 @@ __all__ = [
     "regularize_curvature",
     "riccati_step",
     "spd_inverse",
-    "min_response",
-    "unit_response",
 ]
 
 #: Smallest demodulation gain accepted for compensation: dividing by less would multiply
@@ -390,8 +412,9 @@ class CompensatedSafeES(_NumpyES):
     n_constraints : int, optional
     decoding : {"mean", "instantaneous"}
         ``"mean"``: divide by Γ (the mean gain). ``"instantaneous"``: solve R_i·ĝ = G with
-        R_i the estimator's exact response at step i to unit gradients (:func:`unit_response`),
-        which removes the demodulation ripple (at 2ω_i, ω_i ± ω_j) of a linear signal.
+        R_i the estimator's exact response at step i to unit gradients
+        (:func:`~.decoding.unit_response`), which removes the demodulation ripple (at 2ω_i,
+        ω_i ± ω_j) of a linear signal.
     track_reference : bool
         After each step Δθ̂, move η_J and η_h by ĝ_Jᵀ·Δθ̂ and ĝ_h·Δθ̂, so that η follows
         h(θ̂) and J(θ̂) without the lag 1/ω_f whose product with M is a ripple of O(k/a).
@@ -402,10 +425,10 @@ class CompensatedSafeES(_NumpyES):
     ParameterError
         If a demodulation gain Γ_i is below :data:`MIN_GAIN`, an unknown ``decoding``, or
         (``"instantaneous"`` or ``track_reference``) a smallest singular value of R_i after
-        the warm-up below :data:`MIN_GAIN` (:func:`min_response`): the estimates then carry
-        a ripple that decoding amplifies and that the moving reference feeds back (measured
-        on ``quadratic`` with ω = 7, 11, ω_f = 7: σ_min = 0.014, and the run with the moving
-        reference alone diverged).
+        the warm-up below :data:`MIN_GAIN` (:func:`~.decoding.min_response`): the estimates
+        then carry a ripple that decoding amplifies and that the moving reference feeds
+        back (measured on ``quadratic`` with ω = 7, 11, ω_f = 7: σ_min = 0.014, and the run
+        with the moving reference alone diverged at step 1,037).
     """
 
     def __init__(
@@ -432,12 +455,14 @@ class CompensatedSafeES(_NumpyES):
         if decoding == "instantaneous" or self.track_reference:
             s_min = min_response(params, self.n)
             if s_min < MIN_GAIN:
+                amp = f"{1 / s_min:.0f}-fold" if s_min > 0 else "without bound (R_i singular)"
                 raise ParameterError(
                     f"the estimator's response R_i to unit gradients has a singular value down to "
                     f"{s_min:.3g} < {MIN_GAIN} after the warm-up (ω = "
                     f"{', '.join(f'{x:g}' for x in self._w)}, ω_f = {params.omega_f:g}): "
-                    f"decoding would amplify ripple and noise {1 / max(s_min, 1e-300):.0f}-fold; "
-                    f"lower ω_f below the gaps |ω_i − ω_j|, 2ω_i, or use decoding='mean'"
+                    f"decoding would amplify ripple and noise {amp}; lower ω_f below the gaps "
+                    f"|ω_i − ω_j| and 2ω_i, lengthen the warm-up (R_i settles in about 5/ω_f), "
+                    f"or use decoding='mean' without track_reference"
                 )
 
     def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -454,7 +479,7 @@ class CompensatedSafeES(_NumpyES):
 
     def _advance_extra(self, dev_J, S, J) -> None:
         if self.decoding == "instantaneous":
-            self._R, self._eta_R = _response_step(self._R, self._eta_R, self.params, self._a,
+            self._R, self._eta_R = response_step(self._R, self._eta_R, self.params, self._a,
                                                   self._w, self._i)  # fmt: skip
 
     def _moved(self, step: np.ndarray) -> None:
@@ -468,49 +493,6 @@ class CompensatedSafeES(_NumpyES):
     def set_state(self, state: ESState) -> None:
         super().set_state(state)
         self._R, self._eta_R = unit_response(self.params, self.n, self._i)[-1]
-
-
-def _response_step(R, eta, params, a, w, i):
-    """One step of the paper's estimator fed y_j = S_j (unit gradient along knob j)."""
-    t = i * params.dt
-    S = a * np.sin(w * t)
-    M = (2.0 / a) * np.sin(w * t)
-    beta = params.dt * params.omega_f
-    dev = S - eta
-    return R + beta * (M[:, None] * dev[None, :] - R), eta + beta * dev
-
-
-def unit_response(params: ESParams, n: int, steps: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    r"""The estimator's exact response R_i (n, n) at steps 0…``steps`` to unit gradients.
-
-    Column j of R_i is G_i of the paper's discrete estimator (G ← G + β((y − η)M − G),
-    η ← η + β(y − η), from G = 0, η = y_0) fed y = S_j = a_j sin(ω_j t): by linearity a
-    signal y = y₀ + gᵀS at a frozen θ̂ gives G_i = R_i·g exactly. Its mean over the dither
-    is diag(Γ) (:func:`~cbf_tune.core.demod.demod_gain`); R_i − diag(Γ) is the ripple.
-    Returns (R_i, η_i) for i = 0…steps (η the state of the η filter of each column).
-    """
-    a = np.broadcast_to(np.asarray(params.a, dtype=float), (n,))
-    w = params.frequencies(n)
-    R, eta = np.zeros((n, n)), np.zeros(n)
-    out = [(R, eta)]
-    for i in range(steps):
-        R, eta = _response_step(R, eta, params, a, w, i)
-        out.append((R, eta))
-    return out
-
-
-def min_response(params: ESParams, n: int, *, periods: float = 3.0) -> float:
-    """Smallest singular value of R_i (:func:`unit_response`) over the steps that decode:
-    from the end of the warm-up (step ≥ 1) over ``periods`` periods of the slowest beat of
-    the dither (2π over the smallest gap of :func:`~cbf_tune.core.demod.check_frequencies`)
-    and at least 5/ω_f (R_i is quasi-periodic once its start-up transient has decayed)."""
-    w = params.frequencies(n)
-    gap = check_frequencies(w, params.dt).min_gap_first
-    span = periods * 2 * np.pi / gap if np.isfinite(gap) else 0.0
-    start = max(params.warmup_steps, 1)
-    span = max(span, 5.0 / params.omega_f) + max(0.0, 5.0 / params.omega_f - start * params.dt)
-    resp = unit_response(params, n, start + int(np.ceil(span / params.dt)))[start:]
-    return float(min(np.linalg.svd(R, compute_uv=False).min() for R, _ in resp))
 
 
 class NewtonSafeES(_NumpyES):

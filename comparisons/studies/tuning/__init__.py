@@ -13,9 +13,11 @@ paper's gains:
 * **Conditioning**: steering from a setting suboptimal only along the flat valley: Newton
   Safe ES against exact-gradient descent at the Euler limit.
 * **Γ compensation**: the decay rate of h while the filter is active against Theorem 2's
-  c·k·ω_f, with and without compensation.
+  c·k·ω_f: the averaged loop, the paper's and the compensated Safe ES, and compensated Safe
+  ES with the corrections of the two biases the experiments isolate (:mod:`.gamma`).
 
-The experiments are :mod:`.cases`; the figures :mod:`.plots`.
+The experiments are :mod:`.cases` and :mod:`.gamma`; the Γ section's text
+:mod:`.gamma_report`; the figures :mod:`.plots`.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from .cases import (
     prad_compare,
     steering_recovery,
 )
+from .gamma_report import gamma_checks, gamma_section
 from .plots import conditioning_figure, gamma_figure, prad_figure, steering_figure
 
 __all__ = ["FULL", "IN_ALL", "NAME", "REDUCED", "TITLE", "checks", "compute", "figures", "sections"]
@@ -85,8 +88,6 @@ REDUCED = Size(
 )
 #: The pRad target of issue 11: median final J [m²].
 J_TARGET = 1e-5
-#: Theorem 2's rate is met when the measured rate is within this fraction of c·k·ω_f.
-RATE_TOL = 0.25
 
 
 def compute(ctx: StudyContext) -> dict[str, Any]:
@@ -189,18 +190,7 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
             f"descent {gd1} steps at α = 1/λ_max, {cd['gd_steps'][1.9]} at α = 1.9/λ_max",
         )
     )
-    for label, row in data["gamma"].items():
-        sa, co = row["SafeES"], row["CompensatedSafeES"]
-        out.append(
-            Check(
-                f"Γ compensation, {label} (Γ = {', '.join(f'{g:.2f}' for g in row['gamma'])}): "
-                f"while the filter is active, compensated Safe ES's h decays within 25 %"
-                " of c·k·ω_f",
-                bool(abs(co["ratio"] - 1) <= RATE_TOL),
-                f"compensated {co['ratio']:.3f}×, uncompensated {sa['ratio']:.3f}× c·k·ω_f "
-                f"({row['theory']:.4f} /s)",
-            )
-        )
+    out.extend(gamma_checks(data["gamma"]))
     return out
 
 
@@ -267,25 +257,6 @@ def _prad_table(rows: dict[str, Any]) -> str:
     )
 
 
-def _gamma_verdict(gm: dict[str, Any]) -> str:
-    """What the measured rates say about the premise (faster by 1/Γ; compensation fixes)."""
-    far = {k: r for k, r in gm.items() if min(r["gamma"]) < 0.8}
-    if not far:
-        return "No gain set here has a Γ far from 1."
-    faster = [k for k, r in far.items() if r["SafeES"]["ratio"] > 1 + RATE_TOL]
-    fixed = [k for k, r in far.items() if abs(r["CompensatedSafeES"]["ratio"] - 1) <= RATE_TOL]
-    return (
-        f"Of the {len(far)} gain sets with some Γ_i < 0.8, the uncompensated rate exceeds "
-        f"c·k·ω_f by more than 25 % in {len(faster)}, and compensation brings the rate within "
-        f"25 % of it in {len(fixed)} (table): "
-        + (
-            "the premise holds here."
-            if len(faster) == len(fixed) == len(far)
-            else "measured, the premise does not hold."
-        )
-    )
-
-
 def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
     """One section per experiment: what was run, the table, the figure."""
     s = ctx.size
@@ -341,35 +312,7 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
         f"compensated Safe ES: steps {int(cp['first'].min())}–{int(cp['first'].max())} (−1: "
         f"not within {s.cond_steps}).\n\n![conditioning](tuning_conditioning.png)\n"
     )
-    gam_rows = [
-        [
-            label,
-            ", ".join(f"{g:.2f}" for g in row["gamma"]),
-            f"{row['theory']:.4f}",
-            f"{row['SafeES']['ratio']:.3f}",
-            f"{row['CompensatedSafeES']['ratio']:.3f}",
-            f"{row['SafeES']['fitted']}/{row['CompensatedSafeES']['fitted']}",
-        ]
-        for label, row in gm.items()
-    ]
-    gam_text = (
-        "Teaching plant `quadratic` (J = ‖θ − (2, 2)‖², linear barrier), its default start, "
-        f"noise-free, {s.gamma_steps} steps. Rate: the least-squares slope of −ln h(θ̂) over "
-        "the steps where the filter is active and h(θ̂) is between 5 % and 80 % of its value "
-        "at the switch-on; in units of c·k·ω_f.\n\n"
-        + markdown_table(
-            ["gains", "Γ", "c·k·ω_f [1/s]", "Safe ES (paper)", "compensated", "steps fitted"],
-            gam_rows,
-        )
-        + "\nThe issue's premise was that the paper's filter lets h fall at (c/Γ)·k·ω_f, so "
-        "that dividing by Γ restores Theorem 2's c·k·ω_f. "
-        + _gamma_verdict(gm)
-        + " Where Γ ≈ 1 (ω_f well below every ω_i, as the designer chooses) both variants "
-        "are near c·k·ω_f, so compensation is not what makes them meet it. What slows the "
-        "decay where Γ is far from 1 was not isolated here (candidates: the ripple of the "
-        "estimates at ω_f ≈ ω_i, and the estimator's lag 1/ω_f against the barrier loop).\n\n"
-        "![gamma](tuning_gamma.png)\n"
-    )
+    gam_text = gamma_section(gm, s.gamma_steps)
     return [
         ("Steering: designed gains in the data sheet's unit", steer),
         ("pRad: designed gains, Newton Safe ES and COBYLA", prad_text),

@@ -18,8 +18,7 @@ from cbf_tune.plants.steering import I_C_LIMIT, SteeringPlant
 from cbf_tune.plants.steering import W_H as W_H_STEER
 from scipy.optimize import minimize
 
-from cbf_tune import ESParams, SafeES, default_params, make_plant, tune
-from cbf_tune.core.demod import demod_gain
+from cbf_tune import SafeES, default_params, make_plant, tune
 from cbf_tune.core.fast_es import CompensatedSafeES, NewtonSafeES
 from cbf_tune.core.scaling import ScaledController, Scaling
 from cbf_tune.design import DesignLimits, design_from_model, evaluate, hessians
@@ -30,11 +29,14 @@ from cbf_tune.design.probe import (
     simulate_probe,
 )
 
+from .gamma import decay_rate, gamma_rates
+
 __all__ = [
     "I_B_RECOVERED",
     "I_C_TARGET",
     "NOISE",
     "conditioning",
+    "decay_rate",
     "gamma_rates",
     "lebt_compare",
     "prad_compare",
@@ -395,61 +397,3 @@ def conditioning(*, episodes: int, steps: int, seed: int) -> dict[str, Any]:
         "gd_path": {fac: p for fac, (_, p) in gd.items()},
         "runs": runs,
     }
-
-
-# -------------------------------------------------------------- Γ compensation
-def decay_rate(res) -> tuple[float, int]:
-    """Slope of −ln h(θ̂) against t (least squares) over the steps where the filter is
-    active and h(θ̂) lies between 5 % and 80 % of its value when the filter first switched
-    on (the switch's transient and the O(a²) floor at the barrier left out); and the count
-    of steps fitted."""
-    h = res.h_exact[:, 0, 0]
-    act = res.safety_active[:, 0]
-    i0 = int(np.argmax(act))
-    sel = act & (h > 0.05 * h[i0]) & (h < 0.8 * h[i0])
-    sel[:i0] = False
-    if sel.sum() < 2:
-        return float("nan"), int(sel.sum())
-    return -float(np.polyfit(res.t[sel], np.log(h[sel]), 1)[0]), int(sel.sum())
-
-
-def gamma_rates(*, steps: int) -> dict[str, Any]:
-    """Teaching plant ``quadratic`` (J = ‖θ − (2, 2)‖², linear barrier), default start,
-    noise-free: the decay rate of h while the filter is active, paper's Safe ES and the
-    Γ-compensated one, in units of c·k·ω_f (Theorem 2's rate), for four gain sets."""
-    plant = make_plant("quadratic")
-    th0 = plant.default
-    common = dict(dt=0.01, a=0.05, k=0.03, omega_f=7.0, c=1.0, warmup_steps=250)
-    cases: dict[str, tuple[ESParams, Scaling | None]] = {
-        "ω_f = ω₁ = 7, ω = 7, 11": (ESParams(**common, omegas=(7.0, 11.0)), None),
-        "ω_f = 7, ω = 7, 40": (ESParams(**common, omegas=(7.0, 40.0)), None),
-        "plant defaults (ω_f = 2)": (
-            ESParams.from_mapping({k: v for k, v in plant.es_defaults.items() if k != "steps"}),
-            None,
-        ),
-    }
-    d = design_from_model(
-        plant, th0, algo="compensated", limits=DesignLimits(dip=0.1, ripple=0.25), horizon=steps
-    )
-    cases["designed"] = (d.params, d.scaling)
-    rows = {}
-    for label, (par, sc) in cases.items():
-        gam = demod_gain(par.frequencies(plant.n), par.omega_f, par.dt)
-        theory = par.c * par.k * par.omega_f
-        row: dict[str, Any] = {"gamma": gam, "theory": theory}
-        for cls in (SafeES, CompensatedSafeES):
-            if sc is None:
-                res = tune(plant, cls(par, th0), steps, progress=False, record_exact=True)
-            else:
-                res = _run_scaled(plant, cls, par, th0, steps, sc)
-            r, n = decay_rate(res)
-            row[cls.__name__] = {
-                "rate": r,
-                "ratio": r / theory,
-                "fitted": n,
-                "h": res.h_exact[:, 0, 0],
-                "t": res.t,
-                "i_on": int(np.argmax(res.safety_active[:, 0])),
-            }
-        rows[label] = row
-    return rows

@@ -79,15 +79,20 @@ def conditioning_figure(cond: dict[str, Any]):
 
 
 def gamma_figure(rows: dict[str, Any]):
-    """ln h(θ̂) against t per gain set, with Theorem 2's slope from the filter's switch-on."""
+    """h(θ̂) against t per gain set (log scale): uncompensated, plain compensated and
+    compensated with both fixes, with Theorem 2's slope c·k·ω_f from the filter's switch-on."""
     plt = pyplot()
     fig, axes = plt.subplots(1, len(rows), figsize=(4 * len(rows), 3.8))
     for ax, (label, row) in zip(np.atleast_1d(axes), rows.items()):
-        for name in ("SafeES", "CompensatedSafeES"):
-            r = row[name]
+        for name in ("Safe ES (paper)", "compensated", "+ both"):
+            r = row["runs"][name]
+            if "refused" in r:
+                ax.plot([], [], label=f"compensated {name}: refused (σ_min(R) too small)")
+                continue
             h = np.asarray(r["h"])
-            ax.semilogy(r["t"], np.maximum(h, 1e-6), label=f"{name} ({r['ratio']:.2f}×)")
-        r = row["SafeES"]
+            tag = f"compensated {name}" if name.startswith("+") else name
+            ax.semilogy(r["t"], np.maximum(h, 1e-6), label=f"{tag} ({r['ratio']:.2f}×)")
+        r = row["runs"]["Safe ES (paper)"]
         i0 = r["i_on"]
         t, h = np.asarray(r["t"])[i0:], np.asarray(r["h"])[i0:]
         ref = h[0] * np.exp(-row["theory"] * (t - t[0]))
