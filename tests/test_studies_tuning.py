@@ -83,3 +83,9 @@ def test_gamma_section_at_reduced_size(result):
         else:
             assert abs(fixed["ratio"] - 1) <= 0.25
     assert refused == ["ω_f = ω₁ = 7, ω = 7, 11"]
+    # with noise (σ = 3e-3) the corrected controller completes with the plant's defaults and
+    # the designed gains (where ω_f is well below the ω_i); with ω_f = ω₁ it may diverge
+    # (measured: at step 408), which the report states
+    for label in ("plant defaults (ω_f = 2)", "designed"):
+        noisy = result.data["gamma"][label]["noisy"]["+ both"]
+        assert noisy["completed"] == noisy["steps"]

@@ -75,7 +75,12 @@ options: 0.97 / 0.68 / 1.00 with ω_f = ω₁ = 7, ω₂ = 40 (Γ = 0.50, 1.00);
 1.00 with the plant's defaults (Γ = 0.93, 0.98); 0.90 / 0.90 / 1.01 with designed gains
 (Γ = 1.01, 1.03). With ω₂ = 11 (Γ = 0.50, 0.72): 0.63 / 0.56 / refused, since ω_f = 7 lies
 above |ω₁ − ω₂| = 4 and σ_min(R_i) = 0.014; no decoding of those estimates meets
-c·k·ω_f there. The options are off by default: plain Γ compensation is unchanged.
+c·k·ω_f there. The moving reference closes a loop through the estimates (with the filter
+inactive, η_J's error e = J(θ̂) − η_J obeys e ← (1 − β)e + g·ĝ_Jᵀ(ĝ_J − ∇J), and ĝ_J − ∇J
+carries e·M): with noise σ = 3e-3 on J and h (10 episodes, the same study) both options
+together diverged with ω_f = ω₁ = 7, ω₂ = 40 (at step 408 of 2,000), and completed with the
+plant's defaults and the designed gains. So the options are off by default, and plain Γ
+compensation is unchanged.
 
 Newton-based Safe ES
 --------------------

@@ -108,7 +108,7 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     with ctx.timed("conditioning"):
         data["cond"] = conditioning(episodes=s.cond_seeds, steps=s.cond_steps, seed=seed)
     with ctx.timed("Γ compensation"):
-        data["gamma"] = gamma_rates(steps=s.gamma_steps)
+        data["gamma"] = gamma_rates(steps=s.gamma_steps, seed=seed)
     return data
 
 

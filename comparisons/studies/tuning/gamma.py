@@ -65,6 +65,12 @@ VARIANTS: dict[str, tuple[type, dict[str, Any]]] = {
 }
 #: k of the small-gain runs, as fractions of the case's k (the motion ripple is O(k)).
 K_FRACTIONS = (1 / 3, 1 / 10)
+#: Noise of the robustness runs (σ_J = σ_h, per measurement): a twelfth of the dither's
+#: signal in h (a·|∂_i h| = 0.035 per knob at a = 0.05), so the estimates stay usable.
+NOISE_SIGMA = 3e-3
+#: Episodes (noise seeds) of the robustness runs, and the variants run with noise.
+NOISE_EPISODES = 10
+NOISY_VARIANTS = ("compensated", "+ moving reference", "+ both")
 
 
 @dataclass(frozen=True)
@@ -276,12 +282,35 @@ def gamma_cases(plant, steps: int) -> dict[str, tuple[ESParams, Scaling | None]]
     return cases
 
 
-def gamma_rates(*, steps: int) -> dict[str, Any]:
+def _noisy(plant, cls, par, th0, steps, sc, kw) -> dict[str, Any]:
+    """A batch of noisy episodes: steps completed (the run stops at a non-finite θ̂), the
+    lowest h(θ̂) after the warm-up and the median final h(θ̂)."""
+    starts = np.repeat(np.asarray(th0, dtype=float)[None], NOISE_EPISODES, axis=0)
+    try:
+        inner = cls(par, starts if sc is None else sc.to_scaled(starts), **kw)
+    except ParameterError as e:
+        return {"refused": str(e)}
+    ctrl = inner if sc is None else ScaledController(inner, sc)
+    with np.errstate(invalid="ignore", over="ignore"):  # a diverging run is the measurement
+        res = tune(plant, ctrl, steps, progress=False, record_exact=True)
+    he = res.h_exact[:, :, 0]
+    after = he[min(par.warmup_steps, he.shape[0] - 1) :]
+    return {
+        "completed": int(res.t.size),
+        "steps": int(steps),
+        "min_h": float(np.nanmin(after)),
+        "end_h": float(np.median(he[-1])),
+    }
+
+
+def gamma_rates(*, steps: int, seed: int = 0) -> dict[str, Any]:
     """Teaching plant ``quadratic`` (J = ‖θ − (2, 2)‖², linear barrier), default start,
     noise-free: the decay rate of h while the filter is active, in units of c·k·ω_f, for
     four gain sets: the averaged loop, the paper's and the compensated Safe ES with and
     without the fixes (:data:`VARIANTS`), compensated Safe ES at smaller k, and the
-    predictions ⟨ρ⟩ (:func:`ripple_rate`) and the motion ripple (:func:`motion_ripple`)."""
+    predictions ⟨ρ⟩ (:func:`ripple_rate`) and the motion ripple (:func:`motion_ripple`); and
+    :data:`NOISY_VARIANTS` with noise σ = :data:`NOISE_SIGMA` on J and h
+    (:data:`NOISE_EPISODES` episodes, noise seed ``seed``)."""
     plant = make_plant("quadratic")
     th0 = plant.default
     rows: dict[str, Any] = {}
@@ -306,6 +335,7 @@ def gamma_rates(*, steps: int) -> dict[str, Any]:
             },
             "runs": {},
             "small_k": {},
+            "noisy": {},
         }
         for name, (cls, kw) in VARIANTS.items():
             row["runs"][name] = _run(plant, cls, par, th0, steps, sc, kw)
@@ -313,5 +343,10 @@ def gamma_rates(*, steps: int) -> dict[str, Any]:
             pk = replace(par, k=par.k * f)
             n_k = par.warmup_steps + int(np.ceil((steps - par.warmup_steps) / f))
             row["small_k"][f] = _run(plant, CompensatedSafeES, pk, th0, n_k, sc, {})["ratio"]
+        for name in NOISY_VARIANTS:
+            noisy = make_plant("quadratic", noise_J=NOISE_SIGMA, noise_h=NOISE_SIGMA, seed=seed,
+                               out_of_bounds="clip")  # fmt: skip
+            cls, kw = VARIANTS[name]
+            row["noisy"][name] = _noisy(noisy, cls, par, th0, steps, sc, kw)
         rows[label] = row
     return rows

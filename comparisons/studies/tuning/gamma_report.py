@@ -9,7 +9,7 @@ from cbf_tune.comparisons.study import Check, markdown_table
 
 from cbf_tune.core.fast_es import MIN_GAIN
 
-from .gamma import K_FRACTIONS, VARIANTS
+from .gamma import K_FRACTIONS, NOISE_EPISODES, NOISE_SIGMA, NOISY_VARIANTS, VARIANTS
 
 __all__ = ["FIXED", "RATE_TOL", "gamma_checks", "gamma_section"]
 
@@ -34,6 +34,14 @@ def _gammas(row: dict[str, Any]) -> str:
     return ", ".join(f"{g:.2f}" for g in row["gamma"])
 
 
+def _noisy(r: dict[str, Any]) -> str:
+    if "refused" in r:
+        return "refused"
+    if r["completed"] < r["steps"]:
+        return f"diverged at step {r['completed']}"
+    return f"min {r['min_h']:+.4f}, end {r['end_h']:+.4f}"
+
+
 def gamma_checks(gm: dict[str, Any]) -> list[Check]:
     """One check per gain set: compensated Safe ES with both fixes within 25 % of c·k·ω_f."""
     out = []
@@ -52,7 +60,8 @@ def gamma_checks(gm: dict[str, Any]) -> list[Check]:
                 "25 % of c·k·ω_f",
                 _within(fx["ratio"]),
                 f"{why}; plain compensated {runs['compensated']['ratio']:.3f}×, uncompensated "
-                f"{runs['Safe ES (paper)']['ratio']:.3f}× c·k·ω_f ({row['theory']:.4f} /s)",
+                f"{runs['Safe ES (paper)']['ratio']:.3f}× c·k·ω_f ({row['theory']:.4f} /s); "
+                f"noise-free. With noise σ = {NOISE_SIGMA:g}: {_noisy(row['noisy'][FIXED])}",
             )
         )
     return out
@@ -65,6 +74,8 @@ def _verdict(gm: dict[str, Any]) -> str:
     plain = [k for k, r in far.items() if _within(r["runs"]["compensated"]["ratio"])]
     fixed = [k for k, r in gm.items() if _within(r["runs"][FIXED]["ratio"])]
     refused = [k for k, r in gm.items() if "refused" in r["runs"][FIXED]]
+    noisy = {k: r["noisy"][FIXED] for k, r in gm.items() if "refused" not in r["noisy"][FIXED]}
+    broke = [k for k, r in noisy.items() if r["completed"] < r["steps"]]
     return (
         f"**Averaged loop** (estimates replaced by Γ⊙∇J(θ̂), Γ⊙∇h(θ̂), h(θ̂)): of the {len(far)} "
         f"gain sets with some Γ_i < 0.8 the uncompensated rate exceeds c·k·ω_f by more than "
@@ -78,6 +89,16 @@ def _verdict(gm: dict[str, Any]) -> str:
             f"gradients comes within σ_min < {MIN_GAIN} of singular"
             if refused
             else ""
+        )
+        + f". With noise (σ = {NOISE_SIGMA:g} on J and h, {NOISE_EPISODES} episodes) it "
+        + (
+            f"diverged in {len(broke)} of {len(noisy)} ({', '.join(broke)}): the moving "
+            "reference closes a loop through the estimates (with the filter inactive, η_J's "
+            "error e = J(θ̂) − η_J obeys e ← (1 − β)e + g·ĝ_Jᵀ(ĝ_J − ∇J), and ĝ_J − ∇J carries "
+            "e·M), which noise and the ripple of ω_f near ω_i set off; so it is opt-in, not a "
+            "default"
+            if broke
+            else f"completed every run ({len(noisy)})"
         )
         + "."
     )
@@ -165,5 +186,15 @@ def gamma_section(gm: dict[str, Any], steps: int) -> str:
         "ripple**: η lags y(θ̂) by about ẏ/ω_f and (y(θ̂) − η)·M is a ripple at ω_i common to "
         "both estimates, of relative size 2ck(h/a_i)·ω_f√(ω_i² + ω_f²)/ω_i²/‖∇h‖ (last "
         "column, at the start's h; O(k/a), so it fades at smaller k), which the moving "
-        "reference removes. " + _single_fixes(gm) + "\n\n" + mech + "\n![gamma](tuning_gamma.png)\n"
+        "reference removes. "
+        + _single_fixes(gm)
+        + "\n\n"
+        + mech
+        + f"\nWith noise (σ = {NOISE_SIGMA:g} on J and on h, {NOISE_EPISODES} episodes; min and "
+        "median final h(θ̂) after the warm-up):\n\n"
+        + markdown_table(
+            ["gains", *NOISY_VARIANTS],
+            [[lb] + [_noisy(r["noisy"][n]) for n in NOISY_VARIANTS] for lb, r in gm.items()],
+        )
+        + "\n![gamma](tuning_gamma.png)\n"
     )

@@ -98,6 +98,9 @@ def gamma_figure(rows: dict[str, Any]):
         ref = h[0] * np.exp(-row["theory"] * (t - t[0]))
         keep = ref >= 1e-6  # the panels' floor (h(θ̂) is drawn clipped at 1e-6)
         ax.semilogy(t[keep], ref[keep], "k:", lw=1, label="c·k·ω_f from the switch-on")
+        # three decades below the switch-on: the fitted range (down to 5 %) with room, not
+        # the O(a²) chatter at the barrier
+        ax.set_ylim(bottom=max(1e-6, 1e-3 * h[0]))
         ax.set(title=label, xlabel="t [s]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
