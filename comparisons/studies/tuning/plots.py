@@ -101,6 +101,8 @@ def gamma_figure(rows: dict[str, Any]):
         # three decades below the switch-on: the fitted range (down to 5 %) with room, not
         # the O(a²) chatter at the barrier
         ax.set_ylim(bottom=max(1e-6, 1e-3 * h[0]))
+        # and in time: until Theorem 2's exponential is 1.5 times past those three decades
+        ax.set_xlim(0, min(float(r["t"][-1]), t[0] + 1.5 * np.log(1e3) / row["theory"]))
         ax.set(title=label, xlabel="t [s]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
