@@ -21,7 +21,11 @@ state of step i.
     gj_dyn–etah_dyn: first tell η_J ← J_0, η_h ← h_0, G_J = G_h = 0; then
     G_J ← G_J + β((J_i − η_J)M_i − G_J), η_J ← η_J + β(J_i − η_J), the same for G_h, η_h.
     Compensated: ĝ_J = G_J ⊘ Γ, ĝ_h = G_h ⊘ Γ (each row), η̂_h = η_h; these average to
-    ∇J and ∇h instead of Γ⊙∇J, Γ⊙∇h (:func:`~cbf_tune.core.demod.demod_gain`).
+    ∇J and ∇h instead of Γ⊙∇J, Γ⊙∇h (:func:`~cbf_tune.core.demod.demod_gain`). With
+    ``decoding="instantaneous"`` (after the warm-up): ĝ_J = R_i⁻¹G_J, ĝ_h = R_i⁻¹G_h
+    (each row), R_i of :func:`~.decoding.unit_response` at the same step; with
+    ``track_reference=True`` the η update gains + ĝ_Jᵀ·Δθ̂_i, + ĝ_h·Δθ̂_i (section "Γ
+    compensation and Theorem 2's rate").
   - least squares (Newton with ``estimator="rls"``, the default): the local linear model
     q ≈ c_q + g_qᵀS of J and of each h_j, fitted by recursive least squares with
     forgetting 1 − β, its reference moved with θ̂ (:mod:`cbf_tune.core.rls`, exact
@@ -55,16 +59,40 @@ state of step i.
 
 Γ compensation and Theorem 2's rate
 -----------------------------------
-With uniform Γ the compensated law is the paper's law with k/Γ and c·Γ; with unequal Γ_i
-the paper's estimates tilt the barrier condition, and compensation removes the tilt. The
-premise that the paper's filter therefore lets h fall at (c/Γ)·k·ω_f, and that
-compensation restores Theorem 2's c·k·ω_f, was **not confirmed**. Measured by the
-``tuning`` study (section "Γ compensation", ``cbf-tune reproduce tuning``) on the teaching
-plant ``quadratic``, the decay rate of h while the filter is active, in units of c·k·ω_f,
-uncompensated / compensated: 0.63 / 0.56 with ω_f = ω₁ (Γ = 0.50, 0.72); 0.97 / 0.68 with
-Γ = 0.50, 1.00; 1.16 / 1.11 with the plant's defaults (Γ ≈ 0.93–0.98); 0.90 / 0.90 with
-designed gains (Γ ≈ 1.01–1.03). The uncompensated filter is not 1/Γ too fast, and
-compensation does not bring the rate within 25 % of c·k·ω_f where Γ is far from 1.
+With uniform Γ the compensated law is the paper's law with k/Γ and c·Γ²; with unequal Γ_i
+the paper's averaged estimates tilt the barrier condition, and compensation removes the
+tilt. In the **averaged** loop (estimates replaced by Γ⊙∇J(θ̂), Γ⊙∇h(θ̂), h(θ̂)) the
+issue's premise holds: uncompensated, h falls faster than c·k·ω_f where Γ is far from 1;
+compensated, exactly at c·k·ω_f (Euler: h_{i+1} = (1 − c·g)·h_i on a linear barrier). With
+the paper's estimators two biases the averaged loop does not have set the rate instead
+(the ``tuning`` study, section "Γ compensation", and
+:mod:`cbf_tune.comparisons.studies.tuning.gamma`):
+
+* **demodulation ripple**: at a frozen θ̂ the estimates of a linear signal are exactly
+  G_i = R_i·∇J and R_i·∇h with one matrix R_i (:func:`~.decoding.unit_response`, mean diag Γ),
+  so their ripples at 2ω_i, ω_i ± ω_j are coherent, and the law's ratios turn them into a
+  rate factor ⟨uᵀP_iu/‖P_iu‖²⟩ (P_i = R_i ⊘ Γ, u = ∇h/‖∇h‖) that does not shrink with k;
+* **motion ripple**: η lags J(θ̂), h(θ̂) by about their rate of change over ω_f, and that
+  lag times M is a ripple at ω_i common to both estimates, O(k/a) relative to ∇h.
+
+Two opt-in options of :class:`CompensatedSafeES` remove them: ``decoding="instantaneous"``
+takes ĝ = R_i⁻¹·G (the exact decoding of a linear signal at a frozen θ̂) in place of G ⊘
+Γ, and ``track_reference=True`` moves the reference after each step, η_J ← η_J + ĝ_Jᵀ·Δθ̂,
+η_h ← η_h + ĝ_h·Δθ̂ (after the estimators' own update, with the estimates the step used).
+Both are refused when R_i comes within :data:`MIN_GAIN` of singular after the warm-up
+(:func:`~.decoding.min_response`). Measured (``cbf-tune reproduce tuning``, teaching plant
+``quadratic``, 8,000 steps, noise-free), the decay rate of h while the filter is active in
+units of c·k·ω_f, paper's Safe ES / compensated / compensated with both options: 0.97 /
+0.68 / 1.00 with ω_f = ω₁ = 7, ω₂ = 40 (Γ = 0.50, 1.00); 1.16 / 1.11 / 1.00 with the
+plant's defaults (Γ = 0.93, 0.98); 0.90 / 0.90 / 1.01 with designed gains (Γ = 1.01,
+1.03). With ω₂ = 11 (Γ = 0.50, 0.72): 0.63 / 0.56 / refused, since ω_f = 7 lies above
+|ω₁ − ω₂| = 4 and σ_min(R_i) = 0.014 (decoding would amplify the ripple and noise 70-fold), so
+nothing here meets c·k·ω_f with those gains. The moving reference closes a loop through
+the estimates (with the filter inactive, η_J's error e = J(θ̂) − η_J obeys e ← (1 − β)e +
+g·ĝ_Jᵀ(ĝ_J − ∇J), and ĝ_J − ∇J carries e·M): with noise σ = 3e-3 on J and h (10 episodes,
+the same study) both options together diverged with ω_f = ω₁ = 7, ω₂ = 40 (at step 408 of
+8,000), and completed with the plant's defaults and the designed gains. So the options are
+off by default, and plain Γ compensation is unchanged.
 
 Newton-based Safe ES
 --------------------
@@ -107,10 +135,11 @@ from typing import Any
 import numpy as np
 
 from ..errors import ParameterError, ShapeError
-from ..filters.base import FilterResult, FilterStatus
+from ..filters.base import FilterResult
 from ..validation import finite_array
-from .demod import check_frequencies, demod_gain, hessian_gain, hessian_signal
-from .es import ESBase, ESState, StepInfo, n_rows
+from .decoding import min_response, response_step, unit_response
+from .demod import hessian_gain, hessian_signal
+from .es import ESState
 from .newton import (
     NewtonParams,
     NewtonState,
@@ -120,9 +149,12 @@ from .newton import (
     spd_inverse,
     trust_scale,
 )
+from .numpy_es import MIN_GAIN, _NumpyES
+from .params import ESParams
 from .rls import LocalModelRLS
 
 __all__ = [
+    "MIN_GAIN",
     "CompensatedSafeES",
     "NewtonParams",
     "NewtonSafeES",
@@ -132,265 +164,15 @@ __all__ = [
     "spd_inverse",
 ]
 
-#: Smallest demodulation gain accepted for compensation: dividing by less would multiply
-#: the ripple and noise of that estimate by more than 20.
-MIN_GAIN = 0.05
-
-
-class _ReadOnly:
-    """``obj.<name>`` is ``get(obj, name)`` for the attribute's own name; read-only."""
-
-    def __init__(self, get: Any) -> None:
-        self._get = get
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-
-    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
-        return self if obj is None else self._get(obj, self.name)
-
-    def __set__(self, obj: Any, value: Any) -> None:
-        raise AttributeError(f"{self.name!r} is estimator state; use set_state()")
-
-
-def _estimate(obj: Any, name: str) -> np.ndarray:
-    """The estimator array ``name``, shaped as SafeES's (one episode: no batch axis)."""
-    return obj._out(obj._estimator_state()[name])
-
-
-def _estimate_rows(obj: Any, name: str) -> np.ndarray:
-    """The same for an array with one row per safety metric."""
-    return obj._out_h(obj._estimator_state()[name])
-
-
-class _NumpyES(ESBase):
-    """Compensated Safe ES machinery in numpy (state arrays, filter, protocol)."""
-
-    holds_nonfinite = False  # tell() has no hold: a NaN/inf raises (ESBase)
-    #: The paper's estimators (False: least squares, set by NewtonSafeES).
-    _demod = True
-
-    def _setup(self) -> None:
-        p = self.params
-        self.gamma = demod_gain(self._w, p.omega_f, p.dt)
-        self.frequency_check = check_frequencies(self._w, p.dt)
-        if self._demod and (self.gamma < MIN_GAIN).any():
-            i = int(np.argmin(self.gamma))
-            raise ParameterError(
-                f"demodulation gain Γ_{i + 1} = {self.gamma[i]:.3g} < {MIN_GAIN} for ω = "
-                f"{self._w[i]:g} rad/s with ω_f = {p.omega_f:g}: compensation would amplify its "
-                f"ripple and noise {1 / self.gamma[i]:.0f}-fold; raise ω_{i + 1} or lower ω_f"
-            )
-        self._state: dict[str, np.ndarray] | None = None
-        self._rls: LocalModelRLS | None = None
-
-    # ------------------------------------------------------------- state
-    def _new_state(self, J: Any, h: Any) -> dict[str, np.ndarray]:
-        B, n = self.B, self.n
-        m = n_rows(h)
-        if self._m is None:
-            self._m = m
-        if m > 1 and not self.safety_filter.supports_multiple_constraints:
-            raise ParameterError(
-                f"h has {m} safety metrics but {type(self.safety_filter).__name__} handles one; "
-                f"use QPFilter"
-            )
-        Jb = np.broadcast_to(np.asarray(J, dtype=float), (B,)).copy()
-        hb = np.broadcast_to(np.asarray(h, dtype=float).reshape(-1, m), (B, m)).copy()
-        if not self._demod:
-            p = self.params
-            y0 = np.concatenate([Jb[:, None], hb], axis=1)
-            self._rls = LocalModelRLS(B, n, self._a, p.dt * p.omega_f, quadratic=False, y0=y0)
-            return {"theta_hat": self._theta0.copy()}
-        return {
-            "theta_hat": self._theta0.copy(),
-            "G_J": np.zeros((B, n)),
-            "eta_J": Jb,
-            "G_h": np.zeros((B, m, n)),
-            "eta_h": hb,
-        }
-
-    def _estimator_state(self) -> dict[str, np.ndarray]:
-        """G_J, eta_J, G_h, eta_h of the state (least squares: g_J, c_J, g_h, c_h)."""
-        s = self._state
-        if s is None:
-            B, n, m = self.B, self.n, self._m or 1
-            return {
-                "G_J": np.zeros((B, n)),
-                "eta_J": np.zeros(B),
-                "G_h": np.zeros((B, m, n)),
-                "eta_h": np.zeros((B, m)),
-            }
-        if self._rls is None:
-            return {k: s[k] for k in ("G_J", "eta_J", "G_h", "eta_h")}
-        c, g = self._rls.c, self._rls.g
-        return {"G_J": g[:, 0], "eta_J": c[:, 0], "G_h": g[:, 1:], "eta_h": c[:, 1:]}
-
-    @property
-    def theta_hat(self) -> np.ndarray:
-        s = self._state
-        return self._out(self._theta0 if s is None else s["theta_hat"])
-
-    # the raw estimator state, shaped as SafeES's (one episode: no batch axis)
-    G_J = _ReadOnly(_estimate)
-    eta_J = _ReadOnly(_estimate)
-    G_h = _ReadOnly(_estimate_rows)
-    eta_h = _ReadOnly(_estimate_rows)
-
-    def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(ĝ_J, ĝ_h, η̂_h), batched shapes (B, n), (B, m, n), (B, m) (module docstring)."""
-        e = self._estimator_state()
-        if self._rls is not None:
-            return e["G_J"], e["G_h"], e["eta_h"]
-        return e["G_J"] / self.gamma, e["G_h"] / self.gamma, e["eta_h"]
-
-    def compensated(self) -> tuple[np.ndarray, np.ndarray]:
-        """(Ĝ_J, Ĝ_h): the estimates of ∇J and ∇h, batched shapes (B, n), (B, m, n)."""
-        gJ, gh, _ = self.estimates()
-        return gJ, gh
-
-    def ask(self) -> np.ndarray:
-        s = self._state
-        th = self._theta0 if s is None else s["theta_hat"]
-        theta = th + self._a * np.sin(self._w * self.t)
-        return theta if self._batched else theta[0].copy()
-
-    # ------------------------------------------------------------- step
-    def _direction(self, gJ: np.ndarray) -> np.ndarray:
-        """Nominal direction d (descent is −d)."""
-        return gJ
-
-    def _filter(self, d, gh, eta, gain) -> FilterResult:
-        s = self._state
-        th = s["theta_hat"] if self.safety_filter.uses_theta else None
-        return self.safety_filter.solve(
-            d, gh, eta, self.params.c, m_plus=self._m_plus, theta_hat=th, gain=gain
-        )
-
-    def _advance_extra(self, dev_J: np.ndarray, S: np.ndarray, J: np.ndarray) -> None:
-        """Update the extra estimators (Newton); called before the paper's estimators move."""
-
-    def tell(self, J: Any, h: Any) -> StepInfo:
-        """One Euler step with J, h measured at θ_i = :meth:`ask` (module docstring).
-
-        Raises
-        ------
-        ShapeError, NonFiniteError
-            Wrong shape or NaN/inf; the state is left untouched.
-        """
-        Jv = self._check_J(J)
-        hv = self._check_h(h)
-        if self._state is None:
-            self._state = self._new_state(Jv, hv)
-        s = self._state
-        p = self.params
-        i = self._i
-        t = i * p.dt
-        k = self._k_now()
-        Jb = np.broadcast_to(np.asarray(Jv, dtype=float), (self.B,))
-        hb = np.asarray(hv, dtype=float).reshape(self.B, -1)
-        S = np.broadcast_to(self._a * np.sin(self._w * t), (self.B, self.n))
-        res = None
-        step = None
-        if k > 0.0:
-            gJ, gh, eta = self.estimates()
-            d = self._direction(gJ)
-            gain = p.dt * k * p.omega_f
-            res = self._filter(d, gh, eta, gain)
-            step = gain * (res.v - d)
-        dev_J = Jb - s["eta_J"] if self._rls is None else None
-        self._advance_extra(dev_J, S, Jb)
-        if self._rls is None:
-            beta = p.dt * p.omega_f
-            M = (2.0 / self._a) * np.sin(self._w * t)
-            dev_h = hb - s["eta_h"]
-            s["G_J"] = s["G_J"] + beta * (dev_J[:, None] * M - s["G_J"])
-            s["eta_J"] = s["eta_J"] + beta * dev_J
-            s["G_h"] = s["G_h"] + beta * (dev_h[:, :, None] * M - s["G_h"])
-            s["eta_h"] = s["eta_h"] + beta * dev_h
-        else:
-            self._rls.update(S, np.concatenate([Jb[:, None], hb], axis=1))
-        if step is not None:
-            s["theta_hat"] = s["theta_hat"] + step
-            self._moved(step)
-        self._i = i + 1
-        if res is None:
-            v = np.zeros((self.B, self.n))
-            active = np.zeros(self.B, dtype=bool)
-            status = np.full(self.B, FilterStatus.WARMUP, dtype=np.int8)
-            return self._info(i, t, False, v, active, status, None)
-        return self._info(i, t, True, res.v, res.active, res.status, res)
-
-    def _moved(self, step: np.ndarray) -> None:
-        """θ̂ moved by ``step``: the least-squares models follow it."""
-        if self._rls is not None:
-            self._rls.shift(step)
-
-    def _info(self, i, t, adapting, v, active, status, res) -> StepInfo:
-        if self._batched:
-            return StepInfo(i, t, adapting, v, active, status, res)
-        return StepInfo(i, t, adapting, v[0], active[0], status[0], res)
-
-    # ------------------------------------------------------------- save/load
-    def get_state(self) -> ESState:
-        """A copy of the state (batched shapes); G_J, G_h are the estimator states (the
-        paper's raw G, or the least-squares gradients)."""
-        s = self._state
-        if s is None:  # before the first tell: the base's zero state (no kernel exists here)
-            return super().get_state()
-        e = self._estimator_state()
-        return ESState(
-            step=self._i,
-            initialized=True,
-            theta_hat=s["theta_hat"].copy(),
-            **{k: v.copy() for k, v in e.items()},
-        )
-
-    def set_state(self, state: ESState) -> None:
-        """Restore a state from :meth:`get_state` (shapes must match)."""
-        if state.theta_hat.shape != (self.B, self.n):
-            raise ShapeError(
-                f"state has theta_hat {state.theta_hat.shape}, controller ({self.B}, {self.n})"
-            )
-        self._i = int(state.step)
-        if not state.initialized:
-            self._state = None
-            self._rls = None
-            self._theta0 = state.theta_hat.copy()
-            return
-        if self._m is None:
-            self._m = state.G_h.shape[1]
-        if self._demod:
-            self._state = {
-                "theta_hat": state.theta_hat.copy(),
-                "G_J": state.G_J.copy(),
-                "eta_J": state.eta_J.copy(),
-                "G_h": state.G_h.copy(),
-                "eta_h": state.eta_h.copy(),
-            }
-            return
-        cov = getattr(state, "cov", None)
-        if cov is None:
-            raise ParameterError(
-                "this controller estimates by least squares: restore a state taken from its "
-                "own get_state() (a NewtonState with cov)"
-            )
-        p = self.params
-        y0 = np.concatenate([state.eta_J[:, None], state.eta_h], axis=1)
-        rls = LocalModelRLS(self.B, self.n, self._a, p.dt * p.omega_f, quadratic=False, y0=y0)
-        rls.X[:, 1:, 0] = state.G_J
-        rls.X[:, 1:, 1:] = np.swapaxes(state.G_h, 1, 2)
-        rls.R = np.array(cov, dtype=float, copy=True)
-        self._rls = rls
-        self._state = {"theta_hat": state.theta_hat.copy()}
-
 
 class CompensatedSafeES(_NumpyES):
     """Safe ES with Γ-compensated estimates: d = G_J ⊘ Γ, filter on G_h ⊘ Γ.
 
     The paper's estimators, dither, warm-up and filter; only the estimates are divided by
     the exact demodulation gains (module docstring). Same constructor and protocol as
-    :class:`~cbf_tune.core.es.SafeES`.
+    :class:`~cbf_tune.core.es.SafeES`. Two opt-in corrections (module docstring, "Γ
+    compensation and Theorem 2's rate") remove the two biases the paper's estimates carry
+    into the filter; both default off, which is the plain Γ compensation.
 
     Parameters
     ----------
@@ -402,12 +184,88 @@ class CompensatedSafeES(_NumpyES):
     on_nonfinite : {"hold", "stop"}
         Accepted as by SafeES, but this controller holds no episode: a NaN/inf J or h
         raises (:attr:`~cbf_tune.core.es.ESBase.holds_nonfinite`).
+    decoding : {"mean", "instantaneous"}
+        ``"mean"``: divide by Γ (the mean gain). ``"instantaneous"``: solve R_i·ĝ = G with
+        R_i the estimator's exact response at step i to unit gradients
+        (:func:`~.decoding.unit_response`), which removes the demodulation ripple (at 2ω_i,
+        ω_i ± ω_j) of a linear signal.
+    track_reference : bool
+        After each step Δθ̂, move η_J and η_h by ĝ_Jᵀ·Δθ̂ and ĝ_h·Δθ̂, so that η follows
+        h(θ̂) and J(θ̂) without the lag 1/ω_f whose product with M is a ripple of O(k/a).
+        Applies to the demodulated estimates only.
 
     Raises
     ------
     ParameterError
-        If a demodulation gain Γ_i is below :data:`MIN_GAIN`.
+        If a demodulation gain Γ_i is below :data:`MIN_GAIN`, an unknown ``decoding``, or
+        (``"instantaneous"`` or ``track_reference``) a smallest singular value of R_i after
+        the warm-up below :data:`MIN_GAIN` (:func:`~.decoding.min_response`): the estimates
+        then carry a ripple that decoding amplifies and that the moving reference feeds
+        back (on ``quadratic`` with ω = 7, 11, ω_f = 7, σ_min = 0.014, and a noise-free run
+        with the moving reference alone diverged before this check existed).
     """
+
+    def __init__(
+        self,
+        params: ESParams,
+        theta0: Any,
+        *,
+        decoding: str = "mean",
+        track_reference: bool = False,
+        **options: Any,
+    ) -> None:
+        super().__init__(params, theta0, **options)  # safety_filter, n_constraints, on_nonfinite
+        if decoding not in ("mean", "instantaneous"):
+            raise ParameterError(
+                f"decoding must be 'mean' (divide by Γ) or 'instantaneous' (by the estimator's "
+                f"response R_i), got {decoding!r}"
+            )
+        self.decoding = decoding
+        self.track_reference = bool(track_reference)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._R = np.zeros((self.n, self.n))
+        self._eta_R = np.zeros(self.n)
+        if decoding == "instantaneous" or self.track_reference:
+            s_min = min_response(params, self.n)
+            if s_min < MIN_GAIN:
+                amp = f"{1 / s_min:.0f}-fold" if s_min > 0 else "without bound (R_i singular)"
+                raise ParameterError(
+                    f"the estimator's response R_i to unit gradients has a singular value down to "
+                    f"{s_min:.3g} < {MIN_GAIN} after the warm-up (ω = "
+                    f"{', '.join(f'{x:g}' for x in self._w)}, ω_f = {params.omega_f:g}): "
+                    f"decoding would amplify ripple and noise {amp}; lower ω_f below the gaps "
+                    f"|ω_i − ω_j| and 2ω_i, lengthen the warm-up (R_i settles in about 5/ω_f), "
+                    f"or use decoding='mean' without track_reference"
+                )
+
+    def estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ĝ_J, ĝ_h, η̂_h), batched shapes (B, n), (B, m, n), (B, m) (module docstring)."""
+        if self.decoding == "mean" or self._i < max(self.params.warmup_steps, 1):
+            return super().estimates()
+        e = self._estimator_state()
+        Rinv = np.linalg.inv(self._R)
+        return e["G_J"] @ Rinv.T, e["G_h"] @ Rinv.T, e["eta_h"]
+
+    def _filter(self, d, gh, eta, gain) -> FilterResult:
+        self._last = (d, gh)
+        return super()._filter(d, gh, eta, gain)
+
+    def _advance_extra(self, dev_J, S, J) -> None:
+        if self.decoding == "instantaneous":
+            self._R, self._eta_R = response_step(self._R, self._eta_R, self.params, self._a,
+                                                  self._w, self._i)  # fmt: skip
+
+    def _moved(self, step: np.ndarray) -> None:
+        super()._moved(step)
+        if self.track_reference and self._last is not None:
+            d, gh = self._last
+            s = self._state
+            s["eta_J"] = s["eta_J"] + np.einsum("bi,bi->b", d, step)
+            s["eta_h"] = s["eta_h"] + np.einsum("bji,bi->bj", gh, step)
+
+    def set_state(self, state: ESState) -> None:
+        super().set_state(state)
+        self._R, self._eta_R = unit_response(self.params, self.n, self._i)[-1]
 
 
 class NewtonSafeES(_NumpyES):
