@@ -44,7 +44,7 @@ records (prad-trajectory and filters: prad-episodes'; lebt-w and lebt-envelope: 
 looks for them in OUT/OTHER/ and runs them itself when they are not there. Run together,
 a study runs after those it reuses; independent chains run side by side (--jobs).
 all runs every study but the two long ones, which run by name: peers (needs the extras
-[xopt,peers]; about 40 min) and tuning (about 17 min):
+[xopt,peers]; about 40 min) and tuning (about 10 min):
   cbf-tune reproduce peers --out studies/
   cbf-tune reproduce tuning --out studies/
 to check that a change keeps every number of the reports:

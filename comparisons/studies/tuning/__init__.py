@@ -44,8 +44,9 @@ __all__ = ["FULL", "IN_ALL", "NAME", "REDUCED", "TITLE", "checks", "compute", "f
 
 NAME = "tuning"
 TITLE = "Gains that transfer: designed gains, Newton Safe ES, Γ compensation (issue 11)"
-#: ``reproduce all`` leaves it out: 1,025 s at full size on this machine (822 s of it the
-#: pRad comparison of 100 episodes × 6 methods × 2 noise settings); run it by name.
+#: ``reproduce all`` leaves it out: 585 s at full size on this machine (345 s of it the
+#: pRad comparison of 100 episodes × 6 methods × 2 noise settings, 146 s the Γ
+#: experiments); run it by name.
 IN_ALL = False
 
 

@@ -43,25 +43,39 @@ def _noisy(r: dict[str, Any]) -> str:
 
 
 def gamma_checks(gm: dict[str, Any]) -> list[Check]:
-    """One check per gain set: compensated Safe ES with both fixes within 25 % of c·k·ω_f."""
+    """One check per gain set: compensated Safe ES with both fixes within 25 % of c·k·ω_f;
+    where the estimator's response R_i comes within MIN_GAIN of singular (ω_f above a gap
+    |ω_i − ω_j|), that the fixes are refused there instead (they would amplify ripple and
+    noise by 1/σ_min)."""
     out = []
     for label, row in gm.items():
         runs = row["runs"]
         fx = runs[FIXED]
-        why = (
-            f"refused: σ_min(R_i) = {row['sigma_min']:.3g} < {MIN_GAIN}"
-            if "refused" in fx
-            else f"{fx['ratio']:.3f}×"
+        beside = (
+            f"plain compensated {runs['compensated']['ratio']:.3f}×, uncompensated "
+            f"{runs['Safe ES (paper)']['ratio']:.3f}× c·k·ω_f ({row['theory']:.4f} /s); "
+            f"noise-free. With noise σ = {NOISE_SIGMA:g}: {_noisy(row['noisy'][FIXED])}"
         )
+        if row["sigma_min"] < MIN_GAIN:
+            out.append(
+                Check(
+                    f"Γ compensation, {label} (Γ = {_gammas(row)}): the estimator's response "
+                    f"R_i is near-singular (σ_min < {MIN_GAIN}), so the corrections are refused "
+                    "(no rate is claimed for this set)",
+                    "refused" in fx,
+                    f"σ_min(R_i) = {row['sigma_min']:.3g}; "
+                    + ("refused" if "refused" in fx else f"not refused: {fx['ratio']:.3f}×")
+                    + f"; {beside}",
+                )
+            )
+            continue
         out.append(
             Check(
                 f"Γ compensation, {label} (Γ = {_gammas(row)}): while the filter is active, "
                 "compensated Safe ES (instantaneous decoding, moving reference) decays within "
                 "25 % of c·k·ω_f",
-                _within(fx["ratio"]),
-                f"{why}; plain compensated {runs['compensated']['ratio']:.3f}×, uncompensated "
-                f"{runs['Safe ES (paper)']['ratio']:.3f}× c·k·ω_f ({row['theory']:.4f} /s); "
-                f"noise-free. With noise σ = {NOISE_SIGMA:g}: {_noisy(row['noisy'][FIXED])}",
+                "refused" not in fx and _within(fx["ratio"]),
+                f"{_ratio(fx)}{'' if 'refused' in fx else '×'}; {beside}",
             )
         )
     return out
