@@ -8,6 +8,7 @@ registered in :data:`STUDIES`, that provides four parts::
     NAME = "my-study"                      # the name on the command line
     TITLE = "What it shows (paper, Fig. x)"  # the report's title
     FULL, REDUCED = Size(...), Size(...)   # optional: ctx.size is one of them
+    FULL, REDUCED = sizes(Size, {"steps": (2500, 400), ...})   # the same, side by side
 
     def compute(ctx: StudyContext) -> dict[str, Any]:
         '''Run and measure. Returns the study's data by name: numbers, arrays, records.'''
@@ -61,12 +62,12 @@ import json
 import logging
 import math
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import Any, TypeVar
 
 from cbf_tune import RunConfig, RunResult, run
 from cbf_tune.errors import ConfigError, RecordError, UnknownNameError
@@ -88,7 +89,10 @@ __all__ = [
     "pyplot",
     "reproduce_command",
     "run_study",
+    "sizes",
 ]
+
+S = TypeVar("S")
 
 #: Study name → module (imported on demand), in the order ``reproduce all`` runs them (a
 #: study that reuses another's records comes after it).
@@ -231,6 +235,14 @@ def _as_study(study: str | ModuleType) -> ModuleType:
             f"defines {', '.join(PARTS)} (see cbf_tune.comparisons.study)"
         )
     return mod
+
+
+def sizes(cls: Callable[..., S], table: Mapping[str, tuple[Any, Any]]) -> tuple[S, S]:
+    """A study's ``(FULL, REDUCED)`` from one table, field → (full size, reduced size)."""
+    return (
+        cls(**{k: full for k, (full, _) in table.items()}),
+        cls(**{k: red for k, (_, red) in table.items()}),
+    )
 
 
 def pyplot() -> Any:

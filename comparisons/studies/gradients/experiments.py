@@ -27,6 +27,7 @@ from cbf_tune.comparisons.studies.common.steering import (
     to_units,
 )
 from cbf_tune.comparisons.studies.common.sweeps import Deferred
+from cbf_tune.comparisons.study import sizes
 from cbf_tune.plants.steering import COLL_OFFSET, SteeringPlant
 
 from cbf_tune import (
@@ -97,39 +98,28 @@ class Size:
     warmup_periods: tuple[float, ...]
 
 
-FULL = Size(
-    prad_episodes=10,
-    prad_steps=2500,
-    steering_episodes=10,
-    steering_steps=600,
-    quadratic_steps=8000,
-    lebt_episodes=4,
-    lebt_steps=2000,
-    a_factors=(0.125, 0.25, 0.5, 1.0, 2.0, 4.0),
-    prad_points=6,
-    window_periods=10,
-    prad_sets=("paper", "double", "resonant"),
-    omega_f_factors=(0.1, 0.25, 0.5, 1.0, 2.0, 4.0),
-    omega_f_adapt_steps={"prad": 2500, "quadratic": 3000},
-    ramp_factors=(0.125, 0.25, 0.5, 1.0, 2.0, 4.0),
-    warmup_periods=(0.0, 0.25, 0.5, 1.0, 2.0, 3.0),
-)
-REDUCED = Size(
-    prad_episodes=4,
-    prad_steps=800,
-    steering_episodes=4,
-    steering_steps=300,
-    quadratic_steps=3000,
-    lebt_episodes=1,
-    lebt_steps=800,
-    a_factors=(0.125, 0.25, 0.5, 1.0, 2.0),
-    prad_points=4,
-    window_periods=5,
-    prad_sets=("paper", "resonant"),
-    omega_f_factors=(0.25, 1.0, 4.0),
-    omega_f_adapt_steps={"prad": 500, "quadratic": 1000},
-    ramp_factors=(0.25, 1.0, 4.0),
-    warmup_periods=(0.0, 1.0, 3.0),
+FULL, REDUCED = sizes(
+    Size,
+    {  # field: (full, reduced)
+        "prad_episodes": (10, 4),
+        "prad_steps": (2500, 800),
+        "steering_episodes": (10, 4),
+        "steering_steps": (600, 300),
+        "quadratic_steps": (8000, 3000),
+        "lebt_episodes": (4, 1),
+        "lebt_steps": (2000, 800),
+        "a_factors": ((0.125, 0.25, 0.5, 1.0, 2.0, 4.0), (0.125, 0.25, 0.5, 1.0, 2.0)),
+        "prad_points": (6, 4),
+        "window_periods": (10, 5),
+        "prad_sets": (("paper", "double", "resonant"), ("paper", "resonant")),
+        "omega_f_factors": ((0.1, 0.25, 0.5, 1.0, 2.0, 4.0), (0.25, 1.0, 4.0)),
+        "omega_f_adapt_steps": (
+            {"prad": 2500, "quadratic": 3000},
+            {"prad": 500, "quadratic": 1000},
+        ),
+        "ramp_factors": ((0.125, 0.25, 0.5, 1.0, 2.0, 4.0), (0.25, 1.0, 4.0)),
+        "warmup_periods": ((0.0, 0.25, 0.5, 1.0, 2.0, 3.0), (0.0, 1.0, 3.0)),
+    },
 )
 
 

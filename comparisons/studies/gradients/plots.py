@@ -153,32 +153,14 @@ def _fig_omega_f(wf: dict[str, dict[str, np.ndarray]], paper_wf: dict[str, float
     names = {"prad": "pRad", "quadratic": "quadratic"}
     for i, (key, d) in enumerate(wf.items()):
         c = f"C{i}"
-        ax.plot(d["omega_f"], d["rel"], "o-", color=c, ms=4, label=f"{names[key]}: ‖G_J − ∇J‖/‖∇J‖")
-        ax.plot(
-            d["omega_f"],
-            d["rel_c"],
-            "s--",
-            color=c,
-            ms=4,
-            label=f"{names[key]}: ‖G_J − Γ⊙∇J‖/‖Γ⊙∇J‖",
+        curves = (  # (y, style, extra keywords, what it is)
+            (d["rel"], "o-", {"ms": 4}, "‖G_J − ∇J‖/‖∇J‖"),
+            (d["rel_c"], "s--", {"ms": 4}, "‖G_J − Γ⊙∇J‖/‖Γ⊙∇J‖"),
+            (1 - d["gain_min"], ":", {"lw": 1.2}, "1 − min Γ (gain error)"),
+            (d["lag_pred"], "^-.", {"ms": 4, "lw": 0.9}, "(1/ω_f)·‖d∇J/dt‖/‖∇J‖ (lag)"),
         )
-        ax.plot(
-            d["omega_f"],
-            1 - d["gain_min"],
-            ":",
-            color=c,
-            lw=1.2,
-            label=f"{names[key]}: 1 − min Γ (gain error)",
-        )
-        ax.plot(
-            d["omega_f"],
-            d["lag_pred"],
-            "^-.",
-            color=c,
-            ms=4,
-            lw=0.9,
-            label=f"{names[key]}: (1/ω_f)·‖d∇J/dt‖/‖∇J‖ (lag)",
-        )
+        for y, style, kw, what in curves:
+            ax.plot(d["omega_f"], y, style, color=c, label=f"{names[key]}: {what}", **kw)
         ax.axvline(paper_wf[key], color=c, lw=0.8, ls="-.", alpha=0.6)
     ax.set_xscale("log")
     ax.set_yscale("log")

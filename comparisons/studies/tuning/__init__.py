@@ -27,16 +27,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from cbf_tune.comparisons.study import Check, StudyContext, markdown_table
+from cbf_tune.comparisons.study import Check, StudyContext, markdown_table, sizes
 
-from .cases import (
-    I_C_TARGET,
-    conditioning,
-    gamma_rates,
-    lebt_compare,
-    prad_compare,
-    steering_recovery,
-)
+from . import cases
 from .gamma_report import gamma_checks, gamma_section
 from .plots import conditioning_figure, gamma_figure, prad_figure, steering_figure
 
@@ -65,27 +58,19 @@ class Size:
     gamma_steps: int
 
 
-FULL = Size(
-    steer_seeds=10,
-    steer_steps=300,
-    prad_episodes=100,
-    prad_steps=2500,
-    prad_design_starts=10,
-    lebt_steps=20_000,
-    cond_seeds=10,
-    cond_steps=400,
-    gamma_steps=8000,
-)
-REDUCED = Size(
-    steer_seeds=3,
-    steer_steps=200,
-    prad_episodes=3,
-    prad_steps=400,
-    prad_design_starts=2,
-    lebt_steps=300,
-    cond_seeds=2,
-    cond_steps=150,
-    gamma_steps=2000,
+FULL, REDUCED = sizes(
+    Size,
+    {  # field: (full, reduced)
+        "steer_seeds": (10, 3),
+        "steer_steps": (300, 200),
+        "prad_episodes": (100, 3),
+        "prad_steps": (2500, 400),
+        "prad_design_starts": (10, 2),
+        "lebt_steps": (20_000, 300),
+        "cond_seeds": (10, 2),
+        "cond_steps": (400, 150),
+        "gamma_steps": (8000, 2000),
+    },
 )
 #: The pRad target of issue 11: median final J [m²].
 J_TARGET = 1e-5
@@ -96,20 +81,22 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     s, seed = ctx.size, ctx.seed
     data: dict[str, Any] = {}
     with ctx.timed("steering recovery"):
-        data["steering"] = steering_recovery(episodes=s.steer_seeds, steps=s.steer_steps, seed=seed)
+        data["steering"] = cases.steering_recovery(
+            episodes=s.steer_seeds, steps=s.steer_steps, seed=seed
+        )
     with ctx.timed("pRad episodes"):
-        data["prad"] = prad_compare(
+        data["prad"] = cases.prad_compare(
             episodes=s.prad_episodes,
             steps=s.prad_steps,
             seed=seed,
             design_starts=s.prad_design_starts,
         )
     with ctx.timed("LEBT"):
-        data["lebt"] = lebt_compare(steps=s.lebt_steps, seed=seed)
+        data["lebt"] = cases.lebt_compare(steps=s.lebt_steps, seed=seed)
     with ctx.timed("conditioning"):
-        data["cond"] = conditioning(episodes=s.cond_seeds, steps=s.cond_steps, seed=seed)
+        data["cond"] = cases.conditioning(episodes=s.cond_seeds, steps=s.cond_steps, seed=seed)
     with ctx.timed("Γ compensation"):
-        data["gamma"] = gamma_rates(steps=s.gamma_steps, seed=seed)
+        data["gamma"] = cases.gamma_rates(steps=s.gamma_steps, seed=seed)
     return data
 
 
@@ -151,7 +138,7 @@ def checks(data: dict[str, Any], ctx: StudyContext) -> list[Check]:
                 f"Steering, {c.label}: I_c(θ̂) never below −0.55 mA after warm-up (the start has "
                 f"I_c = {st['Ic_start']:.3f} mA: read as never below its start value, and never "
                 f"below −0.55 once it has climbed back there)",
-                bool((c.below_start == 0).all() and worst >= I_C_TARGET - 1e-3),
+                bool((c.below_start == 0).all() and worst >= cases.I_C_TARGET - 1e-3),
                 f"steps below the start value: {int(c.below_start.sum())}; min after reaching "
                 f"−0.55: {worst:.3f} mA; min after warm-up {c.Ic_min_after_warmup.min():.3f} mA",
             )
