@@ -25,6 +25,12 @@ def figures(data: dict[str, Any], ctx: StudyContext) -> Iterator[tuple[str, Any]
     yield "filters_prad_bounds", _fig_bounds(data["bounds"])
 
 
+def _legend_and_grid(ax: Any, loc: str, fontsize: int = 7, **grid: Any) -> None:
+    """The legend at ``loc`` and the light grid every panel here has."""
+    ax.legend(loc=loc, fontsize=fontsize)
+    ax.grid(alpha=0.3, **grid)
+
+
 def _fig_agreement(rows_v: list[BackendRow], rows_r: list[BackendRow]) -> Any:
     plt = pyplot()
     floor = 1e-18  # exact zeros drawn here (log axis)
@@ -44,13 +50,11 @@ def _fig_agreement(rows_v: list[BackendRow], rows_r: list[BackendRow]) -> Any:
     ax1.set_xlabel("largest ‖v_QP − v_closed‖∞ where ‖G_h‖² ≥ 1/M⁺  (0 drawn at 1e-18)")
     ax1.set_yticks(y, labels, fontsize=8)
     ax1.invert_yaxis()
-    ax1.legend(loc="lower right", fontsize=7)
-    ax1.grid(alpha=0.3, axis="x")
+    _legend_and_grid(ax1, "lower right", axis="x")
     ax1.set_title("agreement with the closed form", fontsize=10)
     ax2.set_xscale("log")
     ax2.set_xlabel("time per filter call on one state [µs] (median)")
-    ax2.legend(loc="lower right", fontsize=7)
-    ax2.grid(alpha=0.3, axis="x", which="both")
+    _legend_and_grid(ax2, "lower right", axis="x", which="both")
     ax2.set_title("cost per solve", fontsize=10)
     fig.tight_layout()
     return fig
@@ -73,26 +77,19 @@ def _fig_mplus(sv: States, sr: States, rows_r: list[BackendRow]) -> Any:
                     alpha=0.6, label=lab, lw=0.8)  # fmt: skip
     ax1.axvline(1.0 / M_PLUS, color="k", ls="--", lw=1.0)
     ax1.text(1.0 / M_PLUS, 1e-9, " ‖G_h‖² = 1/M⁺", fontsize=8, va="center")
-    ax1.set_xscale("log")
-    ax1.set_yscale("log")
-    ax1.set_xlabel("‖G_h‖²")
-    ax1.set_ylabel("‖v − v_closed‖∞  (0 drawn at 1e-18)")
+    ax1.set(xscale="log", yscale="log", xlabel="‖G_h‖²",
+            ylabel="‖v − v_closed‖∞  (0 drawn at 1e-18)")  # fmt: skip
     ax1.set_title(f"random states ({sr.N}): where the uncapped QP departs", fontsize=10)
-    ax1.legend(loc="upper right", fontsize=8)
-    ax1.grid(alpha=0.3)
+    _legend_and_grid(ax1, "upper right", fontsize=8)
     gg_v = np.einsum("bi,bi->b", sv.G_h[:, 0], sv.G_h[:, 0])
     act = ClosedFormFilter(m_plus=M_PLUS).solve(sv.G_J, sv.G_h, sv.eta_h, C, m_plus=M_PLUS).active
     bins = np.logspace(np.log10(max(gg_v.min(), 1e-12)), np.log10(gg_v.max()), 60)
     ax2.hist(gg_v, bins=bins, color="0.6", label="all visited states")
     ax2.hist(gg_v[act], bins=bins, color="#1f77b4", label="needing a correction (r > 0)")
     ax2.axvline(1.0 / M_PLUS, color="k", ls="--", lw=1.0)
-    ax2.set_xscale("log")
-    ax2.set_yscale("log")
-    ax2.set_xlabel("‖G_h‖²")
-    ax2.set_ylabel("states")
+    ax2.set(xscale="log", yscale="log", xlabel="‖G_h‖²", ylabel="states")
     ax2.set_title(f"visited pRad states ({sv.N})", fontsize=10)
-    ax2.legend(loc="upper left", fontsize=8)
-    ax2.grid(alpha=0.3)
+    _legend_and_grid(ax2, "upper left", fontsize=8)
     fig.tight_layout()
     return fig
 
@@ -141,15 +138,13 @@ def _fig_two(two: dict[str, Any]) -> Any:
     ax.set_xlabel("step (dt = 10 ms)")
     ax.set_ylabel("h  [1]  (symlog, linear within ±0.1)")
     ax.set_title("Safe ES: both constraints", fontsize=10)
-    ax.legend(loc="upper right", fontsize=7)
-    ax.grid(alpha=0.3)
+    _legend_and_grid(ax, "upper right")
     ax = fig.add_subplot(2, 2, 3)
     ax.semilogy(steps, two["dist"], color="#1f77b4", lw=1.4, label="‖θ̂ − (1, 1)‖")
     ax.set_xlabel("step")
     ax.set_ylabel("distance to the corner  [1]")
     ax.set_title("Safe ES reaches the corner optimum", fontsize=10)
-    ax.legend(loc="lower left", fontsize=7)
-    ax.grid(alpha=0.3, which="both")
+    _legend_and_grid(ax, "lower left", which="both")
     ax = fig.add_subplot(2, 2, 4)
     win = 100
     kern = np.ones(win) / win
@@ -163,8 +158,7 @@ def _fig_two(two: dict[str, Any]) -> Any:
     ax.set_xlabel("step")
     ax.set_ylabel(f"fraction of steps binding ({win}-step window)")
     ax.set_title("which QP rows hold with equality", fontsize=10)
-    ax.legend(loc="center right", fontsize=7)
-    ax.grid(alpha=0.3)
+    _legend_and_grid(ax, "center right")
     fig.tight_layout()
     return fig
 
@@ -187,8 +181,7 @@ def _fig_bounds(pb: dict[str, Any]) -> Any:
     ax.set_xlabel("step")
     ax.set_ylabel("θ̂ = G/G₀  [1]  (max and min over episodes)")
     ax.set_title("bounds 0.8 ≤ θ̂ ≤ 1.2 (dashed)", fontsize=10)
-    ax.legend(loc="center right", fontsize=7)
-    ax.grid(alpha=0.3)
+    _legend_and_grid(ax, "center right")
     ax = axes[1]
     scale = np.abs([k.scale for k in plant.knobs])
     for j, knob in enumerate(plant.knobs):
@@ -199,8 +192,7 @@ def _fig_bounds(pb: dict[str, Any]) -> Any:
     ax.set_xlabel("step")
     ax.set_ylabel("largest |ΔG| per step over episodes  [mT/m]")
     ax.set_title(f"rate limit {RATE_T_PER_M * 1e3:g} mT/m per step (dashed)", fontsize=10)
-    ax.legend(loc="lower right", fontsize=7)
-    ax.grid(alpha=0.3, which="both")
+    _legend_and_grid(ax, "lower right", which="both")
     ax = axes[2]
     hb = rec.h[:, :, 0] + 0.8
     ax.fill_between(steps, hb.min(axis=1), hb.max(axis=1), color="#1f77b4", alpha=0.25,
@@ -210,7 +202,6 @@ def _fig_bounds(pb: dict[str, Any]) -> Any:
     ax.set_xlabel("step")
     ax.set_ylabel("measured beam remaining b  [1]")
     ax.set_title("Safe ES with bounds + rate limit (QP)", fontsize=10)
-    ax.legend(loc="lower right", fontsize=7)
-    ax.grid(alpha=0.3)
+    _legend_and_grid(ax, "lower right")
     fig.tight_layout()
     return fig
