@@ -39,6 +39,11 @@ __all__ = [
     "steering_config",
 ]
 
+#: Timeout [s] of the harness's own reads and writes (a search and a get or put): an upper
+#: bound only, so generous; 2 s timed out once on a loopback search with two test suites
+#: and a CPU burner sharing two cores.
+SYNC_TIMEOUT = 15.0
+
 #: The steering IOC's setpoint PVs (``cbf-tune ioc steering``), in the order of θ.
 STEERING_KNOBS = ("TBSM402P01", "TBSM502P01", "TBSM602P01")
 
@@ -158,7 +163,7 @@ class SoftIOC:
                 else:
                     os.environ[k] = v
 
-    def get(self, name: str, *, timeout: float = 2.0, full: bool = False) -> Any:
+    def get(self, name: str, *, timeout: float = SYNC_TIMEOUT, full: bool = False) -> Any:
         """Read ``prefix + name`` (with its timestamp and severity if ``full``)."""
         from caproto.sync.client import read
 
@@ -166,7 +171,7 @@ class SoftIOC:
             r = read(self.prefix + name, data_type="time", timeout=timeout, repeater=False)
         return r if full else r.data[0]
 
-    def put(self, name: str, value: Any, *, timeout: float = 2.0) -> None:
+    def put(self, name: str, value: Any, *, timeout: float = SYNC_TIMEOUT) -> None:
         """Write ``prefix + name`` and wait for the put completion."""
         from caproto.sync.client import write
 
@@ -221,8 +226,9 @@ def steering_config(prefix: str = "", *, max_step: float = 0.01, **machine: Any)
     steering soft IOC, as the tests and ``comparisons/bench_epics.py`` run it.
 
     ``[machine]``: settle 0, n_average 2, max_age 0.5 s (50 periods of a 10 ms scan: never
-    reached by the live IOC, short enough for a stale test), max_retries 3, the default
-    2 s write and readback timeouts (a put answers in ms; 2 s covers a loaded host);
+    reached by the live IOC, short enough for a stale test), max_retries 3, connect_timeout
+    :data:`SYNC_TIMEOUT` (PV searches on a loaded host), the default 2 s write and readback
+    timeouts (a put answers in ms; 2 s covers a loaded host);
     ``machine`` overrides any of them. Parameters: the three steerers in [-1, 1], readback
     tolerance 1e-9 (a double PV reads back the double written; 1e-9 absorbs a float32
     one). J = I_b, h = 10 (0.5 + I_c) [mA], h_floor -3. ES: the example config's designed
@@ -235,7 +241,7 @@ def steering_config(prefix: str = "", *, max_step: float = 0.01, **machine: Any)
         "n_average": 2,
         "max_age": 0.5,
         "max_retries": 3,
-        "connect_timeout": 5.0,
+        "connect_timeout": SYNC_TIMEOUT,
         "write_timeout": 2.0,
         "readback_timeout": 2.0,
         **machine,
