@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from epics_support import EXAMPLE, EXAMPLE_NEWTON, KNOBS, UNSAFE, TestIOC, epics
 
-from cbf_tune.epics import MachineTuner, load_config
+from cbf_tune.epics import MachineTuner, load_config, parse_config
+from cbf_tune.epics.testing import example_gains, steering_config
 
 pytest.importorskip("caproto")
 
@@ -55,11 +56,14 @@ def test_the_example_config_recovers_the_unsafe_start_within_150_steps(tmp_path,
 
 @epics
 def test_newton_safe_es_through_the_tuner_with_the_example_config(tmp_path, seed):
-    """Newton Safe ES on the machine path (issue 11): the shipped example config with the
-    shipped Newton gains (``examples/steering-newton.toml``, designed by ``cbf-tune design
-    steering --algo newton`` from the same start and limits: P fixed at the model's Hessian,
-    ω_r = 0, because the example's frequencies collide for a Hessian estimate), the
-    default ``filter_metric = "newton"`` with the config's bounds and step limits.
+    """Newton Safe ES on the machine path (issue 11): the shipped Newton gains
+    (``examples/steering-newton.toml``, designed by ``cbf-tune design steering --algo
+    newton`` from the same start and limits: P fixed at the model's Hessian, ω_r = 0,
+    because the example's frequencies collide for a Hessian estimate), the default
+    ``filter_metric = "newton"`` with the example's bounds and step limit (0.1). It runs
+    the same discrete loop ten times faster than shipped (``example_gains``: dt/10, every
+    rate × 10; the test above runs the shipped config in real time), on the tests'
+    machine settings.
 
     Before issue 11 the tuner refused this filter ("not boxes in the Newton metric"). The
     IOC's write log shows every setpoint inside the bounds and within max_step of the
@@ -72,7 +76,8 @@ def test_newton_safe_es_through_the_tuner_with_the_example_config(tmp_path, seed
         with pytest.MonkeyPatch.context() as mp:
             for k, v in server.env().items():
                 mp.setenv(k, v)
-            cfg = load_config([EXAMPLE, EXAMPLE_NEWTON])  # as shipped
+            es, scaling = example_gains(path=EXAMPLE_NEWTON)
+            cfg = parse_config({**steering_config(max_step=0.1), "es": es, "scaling": scaling})
             assert cfg.algo == "newton" and cfg.es.filter_metric == "newton"
             with MachineTuner(cfg, tmp_path / "newton.jsonl") as tuner:
                 res = tuner.run(steps=150)

@@ -203,20 +203,30 @@ EXAMPLE_CONFIG = Path(__file__).parent / "examples" / "steering.toml"
 TIME_FACTOR = 10.0
 
 
-def example_gains(time_factor: float = TIME_FACTOR) -> tuple[dict, dict]:
-    """The ``[es]`` and ``[scaling]`` tables of the example config, ``time_factor`` × faster.
+#: The rates [1/s] of an ``[es]`` table that a time factor multiplies (NewtonParams' too).
+_RATES = ("omega_f", "omega_h", "omega_r")
 
-    dt → dt/f, ω_f → f·ω_f, ω → f·ω; a, k, c, M⁺ and the warm-up unchanged. The explicit
-    Euler loop depends on dt only through ω·dt, ω_f·dt and k·ω_f·dt (and the filter's
-    c·k·ω_f·dt), so this is exactly the example's discrete loop, f times faster.
+
+def example_gains(
+    time_factor: float = TIME_FACTOR, path: str | Path = EXAMPLE_CONFIG
+) -> tuple[dict, dict]:
+    """The ``[es]`` and ``[scaling]`` tables of an example config (default the shipped
+    one; e.g. also ``steering-newton.toml``), ``time_factor`` × faster.
+
+    dt → dt/f, every rate (ω_f, ω, and Newton's ω_H, ω_r) → f·rate; a, k, c, M⁺, the
+    warm-up and a designed Hessian unchanged. The explicit Euler loop depends on dt only
+    through rate·dt and k·ω_f·dt (and the filter's c·k·ω_f·dt), so this is exactly the
+    example's discrete loop, f times faster.
     """
     import tomllib
 
-    with open(EXAMPLE_CONFIG, "rb") as f:
+    with open(path, "rb") as f:
         raw = tomllib.load(f)
     es = dict(raw["es"])
     es["dt"] = es["dt"] / time_factor
-    es["omega_f"] = es["omega_f"] * time_factor
+    for key in _RATES:
+        if key in es:
+            es[key] = es[key] * time_factor
     es["omegas"] = [w * time_factor for w in es["omegas"]]
     return es, dict(raw["scaling"])
 

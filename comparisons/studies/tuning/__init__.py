@@ -56,6 +56,8 @@ class Size:
     cond_seeds: int
     cond_steps: int
     gamma_steps: int
+    gamma_k_fractions: tuple[float, ...]
+    gamma_noise_episodes: int
 
 
 FULL, REDUCED = sizes(
@@ -70,6 +72,8 @@ FULL, REDUCED = sizes(
         "cond_seeds": (10, 2),
         "cond_steps": (400, 150),
         "gamma_steps": (8000, 2000),
+        "gamma_k_fractions": ((1 / 3, 1 / 10), ()),
+        "gamma_noise_episodes": (10, 3),
     },
 )
 #: The pRad target of issue 11: median final J [m²].
@@ -96,7 +100,12 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     with ctx.timed("conditioning"):
         data["cond"] = cases.conditioning(episodes=s.cond_seeds, steps=s.cond_steps, seed=seed)
     with ctx.timed("Γ compensation"):
-        data["gamma"] = cases.gamma_rates(steps=s.gamma_steps, seed=seed)
+        data["gamma"] = cases.gamma_rates(
+            steps=s.gamma_steps,
+            seed=seed,
+            k_fractions=s.gamma_k_fractions,
+            noise_episodes=s.gamma_noise_episodes,
+        )
     return data
 
 

@@ -282,10 +282,10 @@ def gamma_cases(plant, steps: int) -> dict[str, tuple[ESParams, Scaling | None]]
     return cases
 
 
-def _noisy(plant, cls, par, th0, steps, sc, kw) -> dict[str, Any]:
+def _noisy(plant, cls, par, th0, steps, sc, kw, episodes: int) -> dict[str, Any]:
     """A batch of noisy episodes: steps completed (the run stops at a non-finite θ̂), the
     lowest h(θ̂) after the warm-up and the median final h(θ̂)."""
-    starts = np.repeat(np.asarray(th0, dtype=float)[None], NOISE_EPISODES, axis=0)
+    starts = np.repeat(np.asarray(th0, dtype=float)[None], episodes, axis=0)
     try:
         inner = cls(par, starts if sc is None else sc.to_scaled(starts), **kw)
     except ParameterError as e:
@@ -296,6 +296,7 @@ def _noisy(plant, cls, par, th0, steps, sc, kw) -> dict[str, Any]:
     he = res.h_exact[:, :, 0]
     after = he[min(par.warmup_steps, he.shape[0] - 1) :]
     return {
+        "episodes": int(episodes),
         "completed": int(res.t.size),
         "steps": int(steps),
         "min_h": float(np.nanmin(after)),
@@ -303,14 +304,21 @@ def _noisy(plant, cls, par, th0, steps, sc, kw) -> dict[str, Any]:
     }
 
 
-def gamma_rates(*, steps: int, seed: int = 0) -> dict[str, Any]:
+def gamma_rates(
+    *,
+    steps: int,
+    seed: int = 0,
+    k_fractions: Sequence[float] = K_FRACTIONS,
+    noise_episodes: int = NOISE_EPISODES,
+) -> dict[str, Any]:
     """Teaching plant ``quadratic`` (J = ‖θ − (2, 2)‖², linear barrier), default start,
     noise-free: the decay rate of h while the filter is active, in units of c·k·ω_f, for
     four gain sets: the averaged loop, the paper's and the compensated Safe ES with and
     without the fixes (:data:`VARIANTS`), compensated Safe ES at smaller k, and the
     predictions ⟨ρ⟩ (:func:`ripple_rate`) and the motion ripple (:func:`motion_ripple`); and
     :data:`NOISY_VARIANTS` with noise σ = :data:`NOISE_SIGMA` on J and h
-    (:data:`NOISE_EPISODES` episodes, noise seed ``seed``)."""
+    (``noise_episodes`` episodes, noise seed ``seed``); the smaller k are ``k_fractions``
+    of it (each run ``1/f`` times longer after the warm-up)."""
     plant = make_plant("quadratic")
     th0 = plant.default
     rows: dict[str, Any] = {}
@@ -339,7 +347,7 @@ def gamma_rates(*, steps: int, seed: int = 0) -> dict[str, Any]:
         }
         for name, (cls, kw) in VARIANTS.items():
             row["runs"][name] = _run(plant, cls, par, th0, steps, sc, kw)
-        for f in K_FRACTIONS:
+        for f in k_fractions:
             pk = replace(par, k=par.k * f)
             n_k = par.warmup_steps + int(np.ceil((steps - par.warmup_steps) / f))
             row["small_k"][f] = _run(plant, CompensatedSafeES, pk, th0, n_k, sc, {})["ratio"]
@@ -347,6 +355,6 @@ def gamma_rates(*, steps: int, seed: int = 0) -> dict[str, Any]:
             noisy = make_plant("quadratic", noise_J=NOISE_SIGMA, noise_h=NOISE_SIGMA, seed=seed,
                                out_of_bounds="clip")  # fmt: skip
             cls, kw = VARIANTS[name]
-            row["noisy"][name] = _noisy(noisy, cls, par, th0, steps, sc, kw)
+            row["noisy"][name] = _noisy(noisy, cls, par, th0, steps, sc, kw, noise_episodes)
         rows[label] = row
     return rows

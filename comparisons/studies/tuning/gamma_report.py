@@ -9,7 +9,7 @@ from cbf_tune.comparisons.study import Check, markdown_table
 
 from cbf_tune.core.fast_es import MIN_GAIN
 
-from .gamma import K_FRACTIONS, NOISE_EPISODES, NOISE_SIGMA, NOISY_VARIANTS, VARIANTS
+from .gamma import NOISE_SIGMA, NOISY_VARIANTS, VARIANTS
 
 __all__ = ["FIXED", "RATE_TOL", "gamma_checks", "gamma_section"]
 
@@ -17,6 +17,14 @@ __all__ = ["FIXED", "RATE_TOL", "gamma_checks", "gamma_section"]
 RATE_TOL = 0.25
 #: The variant the Must-show is checked on: compensated, both fixes.
 FIXED = "+ both"
+
+
+def _episodes(gm: dict[str, Any]) -> int:
+    """How many noisy episodes the rows ran (each non-refused noisy run says)."""
+    return next(
+        (r["episodes"] for row in gm.values() for r in row["noisy"].values() if "episodes" in r),
+        0,
+    )
 
 
 def _within(x: float) -> bool:
@@ -104,7 +112,7 @@ def _verdict(gm: dict[str, Any]) -> str:
             if refused
             else ""
         )
-        + f". With noise (σ = {NOISE_SIGMA:g} on J and h, {NOISE_EPISODES} episodes) it "
+        + f". With noise (σ = {NOISE_SIGMA:g} on J and h, {_episodes(gm)} episodes) it "
         + (
             f"diverged in {len(broke)} of {len(noisy)} ({', '.join(broke)}): the moving "
             "reference closes a loop through the estimates (with the filter inactive, η_J's "
@@ -159,7 +167,8 @@ def gamma_section(gm: dict[str, Any], steps: int) -> str:
             for label, row in gm.items()
         ],
     )
-    fr = [f"k/{1 / f:.0f}" for f in K_FRACTIONS]
+    fracs = list(next(iter(gm.values()))["small_k"]) if gm else []
+    fr = [f"k/{1 / f:.0f}" for f in fracs]
     mech = markdown_table(
         ["gains", "⟨ρ⟩ predicted", "measured: + moving reference"]
         + [f"compensated at {x}" for x in fr]
@@ -170,7 +179,7 @@ def gamma_section(gm: dict[str, Any], steps: int) -> str:
                 f"{row['rho']:.3f}",
                 _ratio(row["runs"]["+ moving reference"]),
             ]
-            + [f"{row['small_k'][f]:.3f}" for f in K_FRACTIONS]
+            + [f"{row['small_k'][f]:.3f}" for f in fracs]
             + [", ".join(f"{x:.2f}" for x in row["motion"])]
             for label, row in gm.items()
         ],
@@ -204,7 +213,7 @@ def gamma_section(gm: dict[str, Any], steps: int) -> str:
         + _single_fixes(gm)
         + "\n\n"
         + mech
-        + f"\nWith noise (σ = {NOISE_SIGMA:g} on J and on h, {NOISE_EPISODES} episodes; min and "
+        + f"\nWith noise (σ = {NOISE_SIGMA:g} on J and on h, {_episodes(gm)} episodes; min and "
         "median final h(θ̂) after the warm-up):\n\n"
         + markdown_table(
             ["gains", *NOISY_VARIANTS],
