@@ -414,13 +414,22 @@ class ScaledController:
         self.inner = inner
         self.scaling = scaling
 
-    #: The protocol attributes the runner reads that are the inner controller's own.
-    FROM_INNER = frozenset({"params", "B", "n", "t", "step", "batched"})
+    #: The protocol attributes the runner reads once that are the inner controller's own
+    #: (``t`` and ``batched``, read every step, are properties: a ``__getattr__`` costs ~1 µs).
+    FROM_INNER = frozenset({"params", "B", "n", "step"})
 
     def __getattr__(self, name: str) -> Any:  # only called for names not found otherwise
         if name in ScaledController.FROM_INNER:
             return getattr(self.inner, name)
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    @property
+    def t(self) -> float:
+        return self.inner.t
+
+    @property
+    def batched(self) -> bool:
+        return self.inner.batched
 
     @property
     def safety_filter(self) -> Any:
