@@ -63,7 +63,7 @@ def test_sigkill_leaves_a_record_readable_up_to_the_last_completed_step(fresh, t
     complete = journal_lines(journal)
     res = load_record(journal)
     assert res.n_steps == complete >= 8
-    assert "no footer" in res.stop_reason
+    assert res.stop_reason == "unfinished" and "no footer" in res.stop_detail
     # every completed step is whole: consecutive, finite, with its readings
     np.testing.assert_allclose(res.t, np.arange(complete) * 0.0359, rtol=1e-12)
     assert np.isfinite(res.theta).all() and np.isfinite(res.J).all()
@@ -215,7 +215,7 @@ def test_after_kill_9_restore_ramps_back_to_the_start_from_the_journal(fresh, tm
         len([e for e in events(journal, "intent") if e["purpose"] == "restore"]) == ev["increments"]
     )
     res = load_record(journal)  # still a readable record, with the restore in its events
-    assert res.n_steps >= 30 and "no footer" in res.stop_reason
+    assert res.n_steps >= 30 and res.stop_reason == "unfinished" and "no footer" in res.stop_detail
     # done: a second restore has nothing to do
     again = restore_from_journal(journal)
     assert again.ok and again.increments == [] and "nothing to do" in again.message

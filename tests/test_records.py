@@ -238,4 +238,9 @@ def test_good_journal_and_torn_tail_still_load(tmp_path):
     cut = text[: text.rindex(b'{"kind":"footer"')] + b'{"kind":"step","t":0.3,"the'
     path.write_bytes(cut)
     res = load_record(path)
-    assert res.n_steps == 3 and res.meta["torn_tail"] and "did not finish" in res.stop_reason
+    assert (
+        res.n_steps == 3
+        and res.meta["torn_tail"]
+        and res.stop_reason == "unfinished"
+        and "did not finish" in res.stop_detail
+    )

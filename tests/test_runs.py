@@ -17,7 +17,9 @@ import cbf_tune
 from cbf_tune import ESParams, RunConfig, SafeES, load_record, replay, run, tune
 from cbf_tune.cli.main import main
 from cbf_tune.errors import ConfigError, RecordError, UnknownNameError, UnknownOptionError
+from cbf_tune.filters import FilterStatus
 from cbf_tune.runs.journal import JournalWriter, read_journal
+from cbf_tune.runs.stop import StopReason
 
 QUICK = dict(steps=400)
 
@@ -115,11 +117,18 @@ def test_run_stops_on_error_with_partial_record():
 
 def test_early_stop_goal_and_floor():
     r = run(RunConfig(plant="quadratic", steps=3000, goal=10.0), progress=False)
-    assert r.stop_reason.startswith("goal") and r.J[-1, 0] <= 10.0 and r.n_steps < 3000
+    assert r.stop_reason == StopReason.GOAL and r.J[-1, 0] <= 10.0 and r.n_steps < 3000
+    assert r.stop_detail == f"J <= 10 reached at step {r.n_steps - 1}"
     r = run(
         RunConfig(plant="quadratic", algo="classical", steps=8000, h_floor=-0.5), progress=False
     )
-    assert r.stop_reason.startswith("h below floor") and r.h[-1].min() < -0.5
+    assert r.stop_reason == StopReason.H_FLOOR and r.h[-1].min() < -0.5
+    assert r.stop_detail.startswith(f"step {r.n_steps - 1}: h = ")
+    # the loop's one hard-floor policy: the step below the floor is recorded, the
+    # controller is not told it, so θ̂ ends where that step measured (exact equality:
+    # nothing was computed after the copy)
+    assert np.array_equal(r.theta_hat_final[0], r.theta_hat[-1, 0])
+    assert r.filter_status[-1, 0] == FilterStatus.WARMUP  # recorded as not told
 
 
 def test_penalty_algorithm_is_classical_with_weight():
@@ -177,7 +186,9 @@ def test_journal_is_crash_safe(tmp_path):
     j = read_journal(path)
     assert len(j.steps) == 5 and j.torn_tail and j.footer is None
     res = load_record(path)
-    assert res.n_steps == 5 and "did not finish" in res.stop_reason
+    assert (
+        res.n_steps == 5 and res.stop_reason == "unfinished" and "did not finish" in res.stop_detail
+    )
     np.testing.assert_array_equal(res.J[:, 0], np.arange(5.0))
     with pytest.raises(RecordError, match="exists"):
         JournalWriter(path, {})

@@ -64,7 +64,8 @@ def test_a_swallowed_signal_stops_the_run_at_that_step():
     res = tune(cbf_tune.make_plant("quadratic"), SafeES(p, np.array([1.0, 0.5])), 300,
                progress=False, callback=callback)  # fmt: skip
     # before the fix the run went on to step 300 and said "after the last step"
-    assert res.n_steps == 41 and res.stop_reason == "interrupted (SIGINT)"
+    assert res.n_steps == 41 and res.stop_reason == "interrupted"
+    assert res.meta["signal"] == "SIGINT" and res.stop_detail == "SIGINT at step 41"
 
 
 def test_a_check_that_raises_ends_the_sweep_keeping_finished_cells(tmp_path):

@@ -36,6 +36,7 @@ from ..filters.base import FilterStatus
 from .integrity import CHECKSUM_ATTR, check_dataset, content_digest
 from .journal import Journal, journal_arrays, read_journal
 from .schema import FORMAT_VERSION, SCHEMA, SIGNAL_PREFIX, STEP_ARRAYS, _unjson, dumps
+from .stop import StopReason
 from .summary import EpisodeSummary, RunSummary
 
 if TYPE_CHECKING:
@@ -97,8 +98,19 @@ class RunResult:
         return int(self.theta_hat_final.shape[0])
 
     @property
-    def stop_reason(self) -> str:
-        return str(self.meta.get("stop_reason", ""))
+    def stop_reason(self) -> StopReason:
+        """Why the run ended (:class:`~cbf_tune.runs.stop.StopReason`; older records'
+        free-text reasons are mapped)."""
+        return StopReason.parse(self.meta.get("stop_reason", ""))
+
+    @property
+    def stop_detail(self) -> str:
+        """Where and why it ended (``meta["stop_detail"]``; an older record's free text)."""
+        detail = self.meta.get("stop_detail")
+        if detail is not None:
+            return str(detail)
+        raw = str(self.meta.get("stop_reason", ""))
+        return "" if raw in StopReason._value2member_map_ else raw
 
     @property
     def error(self) -> str | None:
@@ -146,6 +158,7 @@ class RunResult:
             algo=str(self.config.get("algo", "")),
             steps=N,
             stop_reason=self.stop_reason,
+            stop_detail=self.stop_detail,
             episodes=eps,
             wall_time_s=float(self.meta.get("wall_time_s", 0.0)),
             error=self.error,
@@ -284,7 +297,8 @@ class RunResult:
         if journal.footer:
             meta.update(journal.footer)
         else:
-            meta.setdefault("stop_reason", "interrupted (no footer: the run did not finish)")
+            meta.setdefault("stop_reason", str(StopReason.UNFINISHED))
+            meta.setdefault("stop_detail", "no footer: the run did not finish")
         # θ̂ after the last step is in the footer; a journal cut short (no footer) ends
         # at the θ̂ of its last completed step, or at the start if it has none
         if journal.footer and journal.footer.get("theta_hat_final") is not None:

@@ -17,7 +17,8 @@ record made by :func:`run` can be replayed exactly (:func:`replay`).
 A run never loses its completed steps: whatever stops it — a cbf_tune error, any
 exception from the plant or the callback, a measurement of the wrong shape, SIGINT or
 SIGTERM (:mod:`cbf_tune.signals`) — :func:`tune` returns the steps done so far with
-``stop_reason`` ``"error"`` or ``"interrupted (SIGTERM)"`` and the cause in
+``stop_reason`` :class:`~cbf_tune.runs.stop.StopReason` ``"error"`` or
+``"interrupted"`` (``meta["stop_detail"]``: the signal and the step) and the cause in
 ``meta["error"]``. The config stored in such a record has ``steps`` = the completed
 steps (``meta["steps_requested"]`` keeps what was asked), so it replays exactly.
 """
@@ -28,9 +29,7 @@ import logging
 import math
 import os
 import sys
-import time
-import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from datetime import UTC, datetime
 from typing import Any, Literal
 
@@ -38,15 +37,19 @@ import numpy as np
 
 from .._version import __version__
 from ..core.controllers import ALGORITHMS
-from ..errors import CBFTuneError, NonFiniteError, ParameterError, PlantError, RecordError
+from ..errors import CBFTuneError, ParameterError, RecordError
 from ..plant_api.base import Plant
 from ..plant_api.registry import get_plant_class
-from ..signals import RunInterrupted, SignalGuard, signal_name
-from ..validation import integer, number
-from .build import _measured_array, build, starts
+from ..signals import signal_name
+from ..validation import integer
+from .build import build, starts
 from .config import RunConfig, default_params
+from .hooks import Callback, Progress
+from .loop import Hook, Loop, Outcome, StopRules
 from .records import RunResult
-from .schema import SIGNAL_PREFIX, allocate, step_row, versions
+from .schema import SIGNAL_PREFIX, versions
+from .sinks import ArraySink
+from .sources import PlantSource
 
 __all__ = [
     "ALGORITHMS",
@@ -63,50 +66,6 @@ log = logging.getLogger(__name__)
 
 
 # --------------------------------------------------------------------- running
-def _progress(total: int, enabled: bool):
-    if not enabled:
-        return None
-    try:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-    except ImportError:  # pragma: no cover - rich is a dependency
-        return None
-    prog = Progress(
-        TextColumn("[bold]tuning"),
-        BarColumn(),
-        TextColumn("step {task.completed}/{task.total}"),
-        TextColumn("J {task.fields[J]}"),
-        TextColumn("min h {task.fields[hmin]}"),
-        TimeRemainingColumn(),
-        transient=True,
-    )
-    prog.start()
-    task = prog.add_task("run", total=total, J="-", hmin="-")
-    return prog, task
-
-
-def _measurement(plant: Plant, meas: Any, B: int, m: int) -> tuple[np.ndarray, np.ndarray]:
-    """J (B,) and h (B, m) of a plant's measurement, or a PlantError naming what is wrong."""
-    where = f"plant {plant.name!r}: measure()"
-    if not (hasattr(meas, "J") and hasattr(meas, "h") and hasattr(meas, "signals")):
-        raise PlantError(
-            f"{where} returned {meas!r:.80}, not a Measurement (with J, h and signals)"
-        )
-    J = _measured_array(f"{where}.J", meas.J)
-    h = _measured_array(f"{where}.h", meas.h)
-    if J.size != B or h.size != B * m:
-        raise PlantError(
-            f"{where} returned J of shape {J.shape} and h of shape {h.shape}; expected "
-            f"{B} value(s) of J and {B}×{m} of h for {B} episode(s) and {m} safety metric(s)"
-        )
-    return J.reshape(B), h.reshape(B, m)
-
-
-def _finite_min(x: np.ndarray) -> float:
-    """The smallest finite value of ``x`` (inf if none: held episodes measure NaN)."""
-    low = float(x.min())
-    return low if math.isfinite(low) else float(np.min(x, initial=np.inf, where=np.isfinite(x)))
-
-
 def tune(
     plant: Plant,
     controller: Any,
@@ -118,9 +77,15 @@ def tune(
     progress: bool | None = None,
     on_error: Literal["stop", "raise"] = "stop",
     callback: Callable[[int, Any, Any], None] | None = None,
+    hooks: Iterable[Hook] = (),
     config: Mapping[str, Any] | None = None,
 ) -> RunResult:
     """Run ``controller`` on ``plant`` for ``steps`` steps and record everything.
+
+    The run is :class:`~cbf_tune.runs.loop.Loop` with a
+    :class:`~cbf_tune.runs.sources.PlantSource` and an
+    :class:`~cbf_tune.runs.sinks.ArraySink` (the loop's step, hard floor, signals and
+    errors are stated there).
 
     Parameters
     ----------
@@ -132,9 +97,10 @@ def tune(
     record_exact : bool
         Also record the model's exact J, h, ∇J, ∇h at θ̂ each step (model plants).
     goal : float, optional
-        Stop when every episode's measured J ≤ goal.
+        Stop when every episode's measured J ≤ goal (``stop_reason`` ``"goal"``).
     h_floor : float, optional
-        Stop when any measured h < h_floor (the higher-level shutdown of the paper).
+        Stop when any measured h < h_floor (the higher-level shutdown of the paper;
+        ``"h_floor"``); that step is recorded and the controller is not told it.
     progress : bool, optional
         Show a progress bar (default: only when stderr is a terminal).
     on_error : {"stop", "raise"}
@@ -143,16 +109,17 @@ def tune(
         of the wrong shape: return the steps completed so far with
         ``stop_reason = "error"`` and the cause in ``meta["error"]`` (default), or raise.
         SIGINT/SIGTERM always return the completed steps (``stop_reason =
-        "interrupted (SIGTERM)"``, ``meta["signal"]``).
+        "interrupted"``, ``meta["signal"]``).
     callback : callable(step, measurement, info), optional
         Called after every step.
+    hooks : iterable of :class:`~cbf_tune.runs.loop.Hook`
+        More per-step hooks (after the callback).
     config : mapping, optional
         Stored in the result (a :class:`RunConfig`'s dict makes it replayable). If the
         run stops on an error or a signal, its ``steps`` is set to the completed steps.
     """
     steps = integer("steps", steps, minimum=1)
-    goal = None if goal is None else number("goal", goal)
-    h_floor = None if h_floor is None else number("h_floor", h_floor)
+    rules = StopRules(h_floor=h_floor, goal=goal)
     if not isinstance(record_exact, bool):
         raise ParameterError(f"record_exact must be True or False, got {record_exact!r}")
     if on_error not in ("stop", "raise"):
@@ -162,89 +129,17 @@ def tune(
     B, n, m = controller.B, controller.n, plant.m
     if n != plant.n:
         raise ParameterError(f"controller has {n} parameters, plant {plant.name!r} has {plant.n}")
-    exact = record_exact and plant.has_exact
-    nan = np.nan
-    arr = allocate(steps, B, n, m, exact=exact)
-    t = np.full(steps, nan)
-    signals: dict[str, np.ndarray] = {}
+    exact = plant if record_exact and plant.has_exact else None
+    sink = ArraySink(steps, B, n, m, exact=exact)
     show = progress if progress is not None else sys.stderr.isatty()
-    bar = _progress(steps, bool(show))
-    t0 = time.perf_counter()
-    stop_reason, error, trace, signum = "steps", None, None, None
-    done, st, st_step = 0, None, -1
-    guard = SignalGuard(armed=False)
-    try:
-        with guard:
-            guard.armed = True
-            for i in range(steps):
-                ti = controller.t
-                theta = np.asarray(controller.ask()).reshape(B, n)
-                st = controller.get_state()
-                st_step = i
-                meas = plant.measure(theta, t=ti)
-                J, h = _measurement(plant, meas, B, m)
-                if exact:
-                    ex = plant.exact(st.theta_hat, t=ti)
-                info = controller.tell(
-                    J if controller.batched else float(J[0]), h if controller.batched else h[0]
-                )
-                t[i] = ti
-                for name, val in step_row(theta, J, h, st, info).items():
-                    arr[name][i] = val
-                if exact:
-                    arr["J_exact"][i] = ex.J
-                    arr["h_exact"][i] = ex.h
-                    arr["grad_J"][i] = ex.grad_J
-                    arr["grad_h"][i] = ex.grad_h
-                for k, v in meas.signals.items():
-                    if k not in signals:
-                        signals[k] = np.full((steps, B), nan)
-                    signals[k][i] = np.asarray(v, dtype=float).reshape(B)
-                done = i + 1
-                if callback is not None:
-                    callback(i, meas, info)
-                if bar is not None and (i % 25 == 0 or i == steps - 1):
-                    bar[0].update(
-                        bar[1],
-                        completed=done,
-                        J=f"{np.nanmedian(J):.4g}" if np.isfinite(J).any() else "nan",
-                        hmin=f"{np.nanmin(arr['h'][:done]):.4g}",
-                    )
-                if arr["nonfinite"][i].all():
-                    raise NonFiniteError(
-                        f"step {i}: the J or h of every episode was NaN/inf (all {B} held); "
-                        f"the plant gives no usable measurement"
-                    )
-                if h_floor is not None and _finite_min(h) < h_floor:
-                    stop_reason = f"h below floor {h_floor:g} at step {i}"
-                    break
-                if goal is not None and float(J.max()) <= goal:
-                    stop_reason = f"goal J <= {goal:g} reached at step {i}"
-                    break
-                guard.check()  # a signal whose raise was swallowed (signals module)
-            guard.armed = False
-    except KeyboardInterrupt as exc:  # SIGINT/SIGTERM (RunInterrupted), or Ctrl-C elsewhere
-        signum = exc.signum if isinstance(exc, RunInterrupted) else 2
-        stop_reason = f"interrupted ({signal_name(signum)})"
-        error = f"interrupted by {signal_name(signum)} at step {done}"
-        log.warning("run %s after %d completed step(s)", stop_reason, done)
-    except Exception as exc:
-        guard.armed = False
-        if on_error == "raise":
-            raise
-        stop_reason, error = "error", f"{type(exc).__name__}: {exc}"
-        if not isinstance(exc, CBFTuneError):  # a bug in a plant or callback: keep where
-            trace = traceback.format_exc()
-            log.debug("run stopped after %d completed step(s):\n%s", done, trace)
-        log.error("run stopped after %d completed step(s): %s", done, error)
-    finally:
-        if bar is not None:
-            bar[0].stop()
-    if signum is None and guard.received is not None:  # a signal after the last step
-        signum = guard.received
-        stop_reason = f"interrupted ({signal_name(signum)})"
-        error = f"interrupted by {signal_name(signum)} after the last step"
-    wall = time.perf_counter() - t0
+    every = [Progress()] if show else []
+    every += [Callback(callback)] if callback is not None else []
+    loop = Loop(controller, PlantSource(plant, B), sink, rules=rules, hooks=[*every, *hooks])
+    out = loop.run(steps, on_error=on_error)
+    return _result(plant, controller, sink, out, steps, config)
+
+
+def _units(plant: Plant) -> dict[str, str]:
     units = {
         "theta": plant.knobs[0].unit
         if len({k.unit for k in plant.knobs}) == 1
@@ -256,15 +151,28 @@ def tune(
     units["knob_units"] = ",".join(k.unit for k in plant.knobs)
     for s in plant.signal_info:
         units[SIGNAL_PREFIX + s.name] = s.unit
+    return units
+
+
+def _result(
+    plant: Plant,
+    controller: Any,
+    sink: ArraySink,
+    out: Outcome,
+    steps: int,
+    config: Mapping[str, Any] | None,
+) -> RunResult:
+    """The record of a finished :class:`~cbf_tune.runs.loop.Loop` run on a plant."""
     filt = getattr(controller, "safety_filter", None)
     scaling = getattr(controller, "scaling", None)
+    done, stop = out.done, out.stop
     meta = {
         "cbf_tune_version": __version__,
         "versions": versions(),
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "wall_time_s": wall,
-        "stop_reason": stop_reason,
-        "error": error,
+        "wall_time_s": out.wall_s,
+        "stop_reason": str(stop.reason),
+        "error": out.error,
         "plant_description": plant.describe(),
         "plant_version": type(plant).version,
         "es_params": controller.params.to_dict(),
@@ -273,31 +181,27 @@ def tune(
         "filter": None if filt is None else filt.describe(),
         "steps_completed": done,
     }
-    if trace is not None:
-        meta["traceback"] = trace
-    if signum is not None:
-        meta["signal"] = signal_name(signum)
+    if stop.detail:
+        meta["stop_detail"] = stop.detail
+    if out.traceback is not None:
+        meta["traceback"] = out.traceback
+    if stop.signum is not None:
+        meta["signal"] = signal_name(stop.signum)
     cfg = {"plant": plant.name, "algo": meta["controller"]}
     if config is not None:
         cfg = dict(config)
-    if error is not None and done >= 1 and config is not None:
+    if out.error is not None and done >= 1 and config is not None:
         meta["steps_requested"] = steps
         cfg["steps"] = done  # the record replays exactly what was done
-    # θ̂ after the last completed step: a step cut short (a signal inside tell) may have
-    # moved the controller, so take the state saved before that step
-    final = st.theta_hat if st is not None and st_step == done else controller.theta_hat
-    final = np.asarray(final).reshape(B, n).copy()
-    cut = slice(0, done)
+    arrays = sink.arrays()
     return RunResult(
         config=cfg,
         knob_names=plant.knob_names,
         constraint_names=[s.name for s in plant.safety],
-        t=t[cut],
-        theta_hat_final=final,
-        signals={k: v[cut] for k, v in signals.items()},
+        theta_hat_final=out.theta_hat.reshape(controller.B, controller.n),
         meta=meta,
-        units=units,
-        **{k: v[cut] for k, v in arr.items()},
+        units=_units(plant),
+        **arrays,
     )
 
 

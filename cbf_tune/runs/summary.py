@@ -41,6 +41,7 @@ class RunSummary:
     episodes: list[EpisodeSummary]
     wall_time_s: float
     error: str | None = None
+    stop_detail: str = ""
 
     def to_pandas(self):
         import pandas as pd
@@ -65,7 +66,8 @@ class RunSummary:
     def __str__(self) -> str:
         lines = [
             f"{self.plant} · {self.algo} · {self.steps} steps · stop: {self.stop_reason}"
-            f" · {self.wall_time_s:.2f} s"
+            + (f" ({self.stop_detail})" if self.stop_detail and not self.error else "")
+            + f" · {self.wall_time_s:.2f} s"
         ]
         if self.error:
             lines.append(f"error: {self.error}")
