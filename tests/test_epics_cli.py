@@ -88,7 +88,7 @@ def test_a_signal_stops_the_cli_and_rolls_back(fresh, tmp_path, spawn, signum, s
                  fresh.port, log, sigint_ignored=sigint_ignored)  # fmt: skip
     _running(proc, journal, log, 20)
     proc.send_signal(signum)
-    assert proc.wait(timeout=60) == 130, log.read_text()
+    assert proc.wait(timeout=60) == 128 + signum, log.read_text()
     res = load_record(journal)
     assert res.stop_reason == "interrupted" and res.meta["rollback"] == "ok"
     assert signal.Signals(signum).name in res.meta["error"]
@@ -257,7 +257,7 @@ def test_restore_refuses_while_the_run_is_still_going(fresh, tmp_path, spawn):
         restore_from_journal(journal)
     assert proc.poll() is None
     proc.terminate()
-    assert proc.wait(timeout=WAIT) == 130
+    assert proc.wait(timeout=WAIT) == 128 + signal.SIGTERM
     assert load_record(journal).meta["rollback"] == "ok"
 
 

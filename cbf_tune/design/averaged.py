@@ -33,10 +33,11 @@ from ..core.fast_es import NewtonParams, regularize_curvature, riccati_step, spd
 from ..core.newton import metric_filter, trust_scale
 from ..core.params import ESParams
 from ..core.scaling import Scaling
-from ..errors import ParameterError
+from ..errors import NonFiniteError, ParameterError
 from ..filters.base import SafetyFilter
 from ..filters.closed_form import ClosedFormFilter
 from ..plant_api.base import Plant
+from ..runs.loop import Hook, Step
 from .quantities import hessians
 
 __all__ = ["ALGOS", "AveragedRun", "averaged_run", "es_run"]
@@ -240,6 +241,9 @@ def es_run(
     """
     from ..core.es import SafeES
     from ..core.fast_es import CompensatedSafeES, NewtonSafeES
+    from ..runs.loop import Loop
+    from ..runs.sources import ModelSource
+    from ..runs.stop import StopReason
 
     B = u0.shape[0]
     if algo == "safe":
@@ -248,23 +252,32 @@ def es_run(
         ctrl = CompensatedSafeES(params, u0)
     else:
         ctrl = NewtonSafeES(params, u0, initial_hessian=initial_hessian)
-    lo, hi = plant.lower, plant.upper
-    hmin = np.broadcast_to(np.asarray(h_min, dtype=float), (B,))
-    reached = np.full(B, -1)
-    ok = np.ones(B, dtype=bool)
-    Jh = np.full(B, np.inf)
-    with np.errstate(all="ignore"):
-        for i in range(steps):
-            th = np.clip(scaling.to_raw(ctrl.ask()), lo, hi)
-            J, h, _ = plant.values(th)
-            Jv = np.asarray(J, dtype=float).reshape(B)
-            hv = np.asarray(h, dtype=float).reshape(B, -1)
-            if not (np.isfinite(Jv).all() and np.isfinite(hv).all()):
-                return np.full(B, -1)
-            ok &= hv.min(axis=1) >= hmin
-            ctrl.tell(scaling.J_to_scaled(Jv), scaling.h_to_scaled(hv))
-            Jh = np.asarray(plant.values(np.clip(scaling.to_raw(ctrl.theta_hat), lo, hi))[0])
-            Jh = Jh.reshape(B)
-            new = (reached < 0) & np.less_equal(Jh, goal)
-            reached[new] = i + 1
-    return np.where(ok & np.less_equal(Jh, goal), reached, -1)
+    source = ModelSource(plant, scaling)
+    track = _Reach(source, ctrl, goal, h_min, B)
+    try:
+        with np.errstate(all="ignore"):
+            out = Loop(ctrl, source, hooks=[track]).run(steps, on_error="raise")
+    except NonFiniteError:  # a NaN/inf value of the model: the simulation failed
+        return np.full(B, -1)
+    if out.stop.reason is StopReason.INTERRUPTED:  # the designer's Ctrl-C is the user's
+        raise out.exception or KeyboardInterrupt
+    return np.where(track.ok & np.less_equal(track.Jh, goal), track.reached, -1)
+
+
+class _Reach(Hook):
+    """es_run's bookkeeping: the first step with J(θ̂) ≤ goal, and whether h stayed ≥ h_min."""
+
+    def __init__(self, source: Any, ctrl: Any, goal: np.ndarray, h_min: Any, B: int) -> None:
+        self.source, self.ctrl, self.goal, self.B = source, ctrl, goal, B
+        self.hmin = np.broadcast_to(np.asarray(h_min, dtype=float), (B,))
+        self.reached = np.full(B, -1)
+        self.ok = np.ones(B, dtype=bool)
+        self.Jh = np.full(B, np.inf)
+
+    def on_step(self, step: Step) -> None:
+        _, hv = step.sample.extra  # raw units
+        self.ok &= hv.min(axis=1) >= self.hmin
+        Jh = self.source.plant.values(self.source.raw(self.ctrl.theta_hat))[0]
+        self.Jh = np.asarray(Jh).reshape(self.B)
+        new = (self.reached < 0) & np.less_equal(self.Jh, self.goal)
+        self.reached[new] = step.index + 1

@@ -14,6 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from ..core.controllers import SAFE_ALGORITHMS
+from ..runs.loop import Hook, Step
+from ..runs.stop import EXIT_ERROR
 from ..signals import SignalGuard
 from .ioc import IOC_EPILOG, add_ioc_arguments, cmd_ioc
 
@@ -58,7 +60,7 @@ for any CA client; against the soft IOC (cbf-tune ioc steering --port 5070):
   export EPICS_CA_ADDR_LIST=127.0.0.1 EPICS_CA_AUTO_ADDR_LIST=NO EPICS_CA_SERVER_PORT=5070
 
 exit status: 0 all steps done, 1 the run stopped early (safety, readings, CA), 2 bad config,
-130 interrupted."""
+130 / 143 interrupted by SIGINT / SIGTERM (128 + the signal, as cbf-tune run)."""
 
 
 RESTORE_EPILOG = """examples:
@@ -133,10 +135,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
         dry_run=args.dry_run,
         rollback=False if args.no_rollback else None,
         overwrite=args.overwrite,
+        hooks=[] if args.quiet else [PrintSteps()],
     )
 
     # a signal at any point (also between start and run) closes the tuner: rollback
-    with SignalGuard(once=False) as guard, tuner:
+    with SignalGuard(once=False), tuner:
         names = cfg.knob_names
         start = tuner.machine.initial
         mode = "DRY RUN (nothing is written)" if args.dry_run else "tuning"
@@ -145,9 +148,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
             f"{steps} steps of {cfg.es.dt:g} s; journal {journal}\n{tuner.rollback_note()}",
             flush=True,
         )
-        if not args.quiet:
-            _print_steps(tuner)
-        _check_after_steps(tuner, guard)  # outermost: the step's line is printed first
         result = tuner.run(steps)
     print(summarize(result, journal=journal), flush=True)
     rep = tuner.rollback_report
@@ -159,40 +159,19 @@ def cmd_tune(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     print(f"journal: {journal}")
-    if tuner.stop_reason == "steps":
-        return 0
-    if tuner.stop_reason == "interrupted":
-        return 130
-    return 1
+    return tuner.stop.exit_code if tuner.stop is not None else EXIT_ERROR
 
 
-def _check_after_steps(tuner: Any, guard: SignalGuard) -> None:
-    """After each completed step, raise a signal whose own raise Python dropped (it landed
-    in a weakref callback or a ``__del__``; :meth:`SignalGuard.check`): the run stops and
-    rolls back as on any signal (wraps ``tuner.step``)."""
-    step = tuner.step
+class PrintSteps(Hook):
+    """Print one line per completed machine step (a hook of the run loop)."""
 
-    def checked_step() -> Any:
-        out = step()
-        guard.check()
-        return out
-
-    tuner.step = checked_step
-
-
-def _print_steps(tuner: Any) -> None:
-    """Print one line per completed step (wraps ``tuner.step``)."""
-    step = tuner.step
-
-    def printing_step() -> Any:
-        out = step()
-        th = " ".join(f"{v:+.5f}" for v in out.theta)
-        hs = " ".join(f"{v:+.4f}" for v in out.h)
-        held = f"  (after {out.holds} held attempt(s))" if out.holds else ""
-        print(f"step {out.index:5d}  J {out.J:+.5g}  h {hs}  θ {th}{held}", flush=True)
-        return out
-
-    tuner.step = printing_step
+    def on_step(self, step: Step) -> None:
+        x = step.sample.extra
+        th = " ".join(f"{v:+.5f}" for v in x.theta)
+        hs = " ".join(f"{v:+.4f}" for v in step.sample.h[0])
+        held = f"  (after {x.holds} held attempt(s))" if x.holds else ""
+        J = float(step.sample.J[0])
+        print(f"step {step.index:5d}  J {J:+.5g}  h {hs}  θ {th}{held}", flush=True)
 
 
 def add_epics_commands(sub: Any, formatter_class: type[argparse.HelpFormatter]) -> None:

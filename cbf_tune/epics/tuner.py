@@ -58,29 +58,23 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..errors import (
-    BadReadingError,
-    CBFTuneError,
-    ConfigError,
-    EPICSError,
-    HardFloorError,
-    MachineSafetyError,
-    ReadbackError,
-    SafetyViolationError,
-)
-from ..runs.schema import step_row
+from ..errors import CBFTuneError, ConfigError, EPICSError, HardFloorError
+from ..runs.loop import Hook, Loop, Step, StopRules
+from ..runs.stop import Stop, StopReason
 from ..validation import integer
 from .client import Machine
 from .config import MachineConfig
-from .readings import Measured, Reading, RollbackReport
+from .readings import Reading, RollbackReport
 from .report import stats
 from .setup import build_controller, journal_header, now_iso
+from .source import JournalSink, MachineSource
 
 __all__ = ["MachineTuner", "StepOutcome"]
 
@@ -103,21 +97,13 @@ class StepOutcome:
     timing: dict[str, float] = field(default_factory=dict)
 
 
-#: The record's stop reason for each error that stops a run (the first that matches).
-_STOP_REASONS: tuple[tuple[type[CBFTuneError], str], ...] = (
-    (HardFloorError, "h_floor"),
-    (SafetyViolationError, "safety_violation"),
-    (BadReadingError, "bad_readings"),
-    (ReadbackError, "readback"),
-    (MachineSafetyError, "refused"),
-    (EPICSError, "epics_error"),
-    (CBFTuneError, "error"),
-)
-
-
-def _interrupted(exc: KeyboardInterrupt) -> str:
-    """``interrupted (SIGTERM)``: the signal named by :class:`~cbf_tune.signals.SignalGuard`."""
-    return f"interrupted ({str(exc) or 'Ctrl-C'})"
+def _outcome(st: Step) -> StepOutcome:
+    x = st.sample.extra
+    meas = x.measured
+    return StepOutcome(
+        st.index, st.t, x.action, x.theta, float(st.sample.J[0]), st.sample.h[0].copy(),
+        dict(meas.values), list(meas.readings), x.holds, x.timing,
+    )  # fmt: skip
 
 
 class MachineTuner:
@@ -146,6 +132,8 @@ class MachineTuner:
     purpose : {"tune", "probe"}
         Recorded in the journal (``meta["purpose"]``): a probe (``cbf-tune design
         --probe``, k = 0) is journaled, checked and rolled back exactly like a tuning run.
+    hooks : iterable of :class:`~cbf_tune.runs.loop.Hook`
+        See every completed step (e.g. ``cbf-tune tune``'s line per step).
 
     Examples
     --------
@@ -175,6 +163,7 @@ class MachineTuner:
         controller: Any = None,
         overwrite: bool = False,
         purpose: str = "tune",
+        hooks: Iterable[Hook] = (),
     ) -> None:
         if purpose not in ("tune", "probe"):
             raise ConfigError(f"purpose must be 'tune' or 'probe', got {purpose!r}")
@@ -195,21 +184,34 @@ class MachineTuner:
         self._custom_controller = controller is not None
         self._overwrite = overwrite
         self._journal: Any = None
-        self._i = 0
+        self.hooks = list(hooks)
+        self._loop: Loop | None = None
+        self._source: MachineSource | None = None
+        self._sink: JournalSink | None = None
         self._started = False
         self._closed = False
-        self._next_start = 0.0
         self._t_start = 0.0
-        self._last_setpoint: np.ndarray | None = None
-        self._wrote = False
-        self.holds = 0
+        self._last_setpoint: np.ndarray | None = None  # after a rollback
         self.stop_step: int | None = None
         self._requested: int | None = None
-        self._work: list[float] = []  # seconds of work of each recorded step
-        self.overruns = 0
         self.rollback_report: RollbackReport | None = None
-        self.stop_reason: str | None = None
+        self.stop_reason: StopReason | None = None
+        self.stop: Stop | None = None  # how run() ended (with the signal, for exit codes)
         self.error: str | None = None
+
+    @property
+    def holds(self) -> int:
+        """Held attempts so far (bad readings retried)."""
+        return 0 if self._source is None else self._source.holds
+
+    @property
+    def overruns(self) -> int:
+        """Steps that started late (the step before took longer than dt)."""
+        return 0 if self._source is None else self._source.overruns
+
+    @property
+    def _wrote(self) -> bool:
+        return self._source is not None and self._source.wrote
 
     # ---------------------------------------------------------------- start
     def start(self) -> None:
@@ -236,9 +238,9 @@ class MachineTuner:
         except BaseException:
             self.machine.close()
             raise
-        self._last_setpoint = theta0.copy()
+        self._loop = self._make_loop()
         self._started = True
-        self._t_start = self._next_start = time.monotonic()
+        self._t_start = time.monotonic()
         self._event("start", theta0=theta0.tolist(), dry_run=self.dry_run)
         log.info(
             "started%s: %s at %s; %s",
@@ -270,7 +272,7 @@ class MachineTuner:
         rollback's write is sent anyway (logged): it goes back to the known start.
         """
         t0 = time.perf_counter()
-        step = self._i if self._purpose == "step" else None
+        step = self.steps_done if self._purpose == "step" else None
         prev = None if previous is None else previous.tolist()
         try:
             self._event(
@@ -287,6 +289,22 @@ class MachineTuner:
             self._journal.event(what, time=now_iso(), **fields)
 
     # ----------------------------------------------------------------- step
+    def _make_loop(self) -> Loop:
+        """The run loop: this machine's source, the journal as sink, the hard floor."""
+        self._source = MachineSource(
+            self.machine,
+            self.config,
+            dry_run=self.dry_run,
+            event=self._event,
+            intent_seconds=lambda: self._intent_s,
+        )
+        self._sink = JournalSink(self._journal, self.config.h_floor)
+        rules = StopRules(h_floor=self.config.h_floor)
+        return Loop(
+            self.controller, self._source, self._sink, rules=rules, hooks=self.hooks,
+            dt=self.config.es.dt,
+        )  # fmt: skip
+
     def step(self) -> StepOutcome:
         """One Safe ES step on the machine (module docstring); paced at ``dt``.
 
@@ -303,166 +321,19 @@ class MachineTuner:
             self.start()
         if self._closed:
             raise EPICSError(f"this run has stopped ({self.stop_reason}); start a new tuner")
-        cfg = self.config
-        ms = cfg.machine
-        dt = cfg.es.dt
-        # steps on a fixed grid of period dt; a step that starts late (the previous one
-        # took longer than dt, e.g. held) is an overrun and restarts the grid
-        now = time.monotonic()
-        if now <= self._next_start:
-            time.sleep(self._next_start - now)
-            t_begin = self._next_start
-        else:
-            if self._i > 0:
-                self.overruns += 1
-            t_begin = now
-        self._next_start = t_begin + dt
-        i = self._i
-        self.stop_step = i  # the step in flight, if it does not complete
-        ctrl = self.controller
-        t_i = float(getattr(ctrl, "t", i * dt))
-        theta = np.array(ctrl.ask(), dtype=float).reshape(-1)
-        state = ctrl.get_state() if hasattr(ctrl, "get_state") else None
-        base = {"step": i, "t": t_i, "proposal": theta.tolist()}
-        try:
-            theta = self.machine.check(theta, previous=self._last_setpoint)
-        except MachineSafetyError as exc:
-            self._event("refused", **base, action="refused", reason=str(exc), written=None)
-            raise
-        timing: dict[str, float] = {}
-        if self.dry_run:
-            written = None
-            readback = self.machine.readbacks().tolist()
-            action = "dry_run"
-            # the next step's limit is checked against what this one would have written
-            # (the proposals of a real run), not against the unchanged machine
-            self._last_setpoint = theta.copy()
-        else:
-            # set first: an interrupt during the puts must still lead to the rollback
-            self._wrote = True
-            try:
-                w = self.machine.write(theta, previous=self._last_setpoint)
-            except EPICSError as exc:  # the journal says what failed, then the run stops
-                readback = isinstance(exc, ReadbackError)
-                extra = {"readback": self.machine.readbacks().tolist()} if readback else {}
-                self._event(
-                    "readback_failed" if readback else "write_failed",
-                    **base,
-                    action="stopped",
-                    reason=str(exc),
-                    written=theta.tolist(),
-                    **extra,
-                )
-                raise
-            self._last_setpoint = theta.copy()
-            written = theta.tolist()
-            readback = w["readback"]
-            timing.update(intent=self._intent_s, write=w["write_s"], readback=w["readback_s"])
-            action = "applied"
-        if ms.settle > 0:
-            time.sleep(ms.settle)
-        timing["settle"] = ms.settle
-        holds = 0
-
-        def on_hold(attempt: int, bad: Measured) -> None:
-            nonlocal holds
-            holds = attempt
-            self.holds += 1
-            self._event(
-                "hold",
-                **base,
-                attempt=attempt,
-                action="held",
-                reason=bad.problem,
-                written=written,
-                readback=readback,
-                readings=[r.to_dict() for r in bad.readings],
-            )
-            last = attempt > ms.max_retries
-            log.warning(
-                "step %d: bad reading, attempt %d of %d (%s); %s",
-                i,
-                attempt,
-                ms.max_retries + 1,
-                bad.problem,
-                "the run stops" if last else "retrying after a fresh update (or max_age)",
-            )
-
-        try:
-            meas = self.machine.acquire(on_hold=on_hold)
-        except SafetyViolationError as exc:
-            bad = exc.measured
-            self._event(
-                "violation",
-                **base,
-                action="stopped",
-                reason=bad.violation,
-                written=written,
-                readback=readback,
-                readings=[r.to_dict() for r in bad.readings],
-            )
-            raise SafetyViolationError(f"safety violation at step {i}: {bad.violation}") from exc
-        except BadReadingError as exc:
-            raise BadReadingError(f"step {i}: {exc}") from exc
-        read_s = meas.wait_s
-        timing["read"] = read_s
-        J, h = meas.J, meas.h
-        floor_hit = bool(np.min(h) < cfg.h_floor)
-        info = None
-        if not floor_hit:
-            m = len(cfg.h)
-            info = ctrl.tell(J, h if m > 1 else float(h[0]))
-        timing["total"] = time.monotonic() - t_begin
-        line = self._step_line(i, t_i, theta, state, info, J, h, meas, written, readback)
-        reason = ""
-        if floor_hit:
-            reason = f"h = {h.tolist()} below the hard floor h_floor = {cfg.h_floor:g}"
-        elif holds:
-            reason = f"applied after {holds} held attempt(s)"
-        line.update(action=action, reason=reason, holds=holds, timing=timing)
-        self._journal.append(line)
-        self._i += 1
-        self._work.append(timing["total"])
-        if not floor_hit:
-            self.stop_step = None
-        if floor_hit:
-            raise HardFloorError(f"step {i}: {reason}")
-        return StepOutcome(
-            i, t_i, action, theta, J, h, dict(meas.values), list(meas.readings), holds, timing
-        )
-
-    def _step_line(
-        self,
-        i: int,
-        t_i: float,
-        theta: np.ndarray,
-        state: Any,
-        info: Any,
-        J: float,
-        h: np.ndarray,
-        meas: Measured,
-        written: list[float] | None,
-        readback: list[float],
-    ) -> dict[str, Any]:
-        if not hasattr(info, "status"):  # a custom controller's tell returned no StepInfo
-            info = None
-        row = step_row(
-            theta[None, :], np.array([J]), np.asarray(h, dtype=float)[None, :], state, info
-        )
-        line: dict[str, Any] = {"step": i, "t": t_i, "time": now_iso()}
-        line.update({name: val[0].tolist() for name, val in row.items()})
-        line.update(
-            signals=dict(meas.values),
-            proposal=theta.tolist(),
-            written=written,
-            readback=readback,
-            readings=[r.to_dict() for r in meas.readings],
-        )
-        return line
+        self.stop_step = self._loop.index  # the step in flight, if it does not complete
+        st = self._loop.step()
+        if st.stop is not None and st.stop.reason is StopReason.H_FLOOR:
+            raise HardFloorError(st.stop.detail)
+        self.stop_step = None
+        return _outcome(st)
 
     # ------------------------------------------------------------ run, stop
     def run(self, steps: int | None = None, *, on_error: str = "stop") -> Any:
         """Run ``steps`` steps (default the config's ``[run] steps``), stop, roll back.
+
+        The steps are the run loop's (:class:`~cbf_tune.runs.loop.Loop`: its signal and
+        hard-floor policies); the tuner adds the connection, the journal and the rollback.
 
         Parameters
         ----------
@@ -488,24 +359,22 @@ class MachineTuner:
             raise ConfigError(f"on_error must be 'stop' or 'raise', got {on_error!r}")
         self._requested = n_steps
         self.start()
-        reason, err, pending = "steps", None, None
-        try:
-            for _ in range(int(n_steps)):
-                self.step()
-        except CBFTuneError as exc:
-            reason = next(r for kind, r in _STOP_REASONS if isinstance(exc, kind))
-            err = f"{type(exc).__name__}: {exc}" if reason == "error" else str(exc)
-            pending = exc
-        except KeyboardInterrupt as exc:
-            reason, err, pending = "interrupted", _interrupted(exc), exc
-        except Exception as exc:  # a bug or an unexpected library error: stop safely, re-raise
-            self.close(stop_reason="exception", error=f"{type(exc).__name__}: {exc}")
-            raise
-        if err:
-            log.error("run stopped: %s (%d step(s) recorded)", err, self._i)
-        self.close(stop_reason=reason, error=err)
-        if pending is not None and on_error == "raise":
-            raise pending
+        out = self._loop.run(n_steps, on_error="stop")
+        stop, exc = out.stop, out.exception
+        self.stop, self.stop_step = stop, stop.step
+        error = out.error or (None if stop.reason.finished else stop.detail)
+        if exc is not None and not isinstance(exc, CBFTuneError | KeyboardInterrupt):
+            # a bug or an unexpected library error: stop safely, re-raise
+            self.close(stop_reason=StopReason.EXCEPTION, error=error, detail=stop.detail)
+            raise exc
+        if error:
+            log.error("run stopped: %s (%d step(s) recorded)", error, self.steps_done)
+        self.close(stop_reason=stop.reason, error=error, detail=stop.detail)
+        if on_error == "raise":
+            if exc is not None:
+                raise exc
+            if stop.reason is StopReason.H_FLOOR:
+                raise HardFloorError(stop.detail)
         return self.result()
 
     def rollback(self) -> RollbackReport:
@@ -518,6 +387,8 @@ class MachineTuner:
             self._purpose = "rollback"
             rep = self.machine.restore(pause=self.config.es.dt)
             self._last_setpoint = None if rep.final is None else np.array(rep.final)
+            if self._source is not None:
+                self._source.last_setpoint = self._last_setpoint
         self.rollback_report = rep
         self._event("rollback", **asdict(rep))
         if rep.note:
@@ -542,11 +413,21 @@ class MachineTuner:
             return "(unknown)"
         return ", ".join(f"{p.setpoint} = {v:.6g}" for p, v in zip(self.config.parameters, init))
 
-    def close(self, stop_reason: str = "closed", error: str | None = None) -> None:
-        """Stop: roll back (unless disabled), write the footer, disconnect. Idempotent."""
+    def close(
+        self,
+        stop_reason: StopReason | str = StopReason.CLOSED,
+        error: str | None = None,
+        detail: str = "",
+    ) -> None:
+        """Stop: roll back (unless disabled), write the footer, disconnect. Idempotent.
+
+        ``stop_reason``: a :class:`~cbf_tune.runs.stop.StopReason` (or its value);
+        ``detail``: where and why (the footer's ``stop_detail``).
+        """
         if self._closed:
             return
         self._closed = True
+        stop_reason = StopReason.parse(stop_reason)
         self.stop_reason, self.error = stop_reason, error
         try:
             if self._started:
@@ -554,9 +435,10 @@ class MachineTuner:
                     self.rollback()
                 elif self._wrote:
                     self._event("no_rollback", reason="rollback disabled")
+                    left = None if self._source is None else self._source.last_setpoint
                     log.warning(
                         "not rolled back (rollback disabled): parameters left at %s",
-                        None if self._last_setpoint is None else self._last_setpoint.tolist(),
+                        None if left is None else left.tolist(),
                     )
                 rep = self.rollback_report
                 if rep is None:
@@ -566,15 +448,17 @@ class MachineTuner:
                 else:
                     rb = "ok" if rep.ok else f"FAILED: {rep.error}"
                 if self._journal is not None:
+                    footer = {"stop_detail": detail} if detail else {}
                     self._journal.close(
-                        stop_reason=stop_reason,
+                        stop_reason=str(stop_reason),
+                        **footer,
                         error=error,
-                        steps=self._i,
+                        steps=self.steps_done,
                         holds=self.holds,
                         overruns=self.overruns,
                         steps_requested=self._requested,
                         stop_step=self.stop_step,
-                        step_work_s=stats(self._work),
+                        step_work_s=stats([] if self._sink is None else self._sink.work),
                         rollback=rb,
                         rollback_report=None if rep is None else rep.__dict__,
                         set_by_hand=None if rep is None or rep.ok else self._by_hand(),
@@ -597,7 +481,8 @@ class MachineTuner:
 
     @property
     def steps_done(self) -> int:
-        return self._i
+        """Completed (recorded) steps."""
+        return 0 if self._loop is None else self._loop.index
 
     def __enter__(self) -> MachineTuner:
         self.start()
@@ -605,8 +490,9 @@ class MachineTuner:
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
         if exc is None:
-            self.close(stop_reason=self.stop_reason or "closed")
+            self.close(stop_reason=self.stop_reason or StopReason.CLOSED)
         elif isinstance(exc, KeyboardInterrupt):
-            self.close(stop_reason="interrupted", error=_interrupted(exc))
+            name = str(exc) or "Ctrl-C"
+            self.close(StopReason.INTERRUPTED, f"interrupted ({name})", detail=name)
         else:
-            self.close(stop_reason="exception", error=f"{exc_type.__name__}: {exc}")
+            self.close(stop_reason=StopReason.EXCEPTION, error=f"{exc_type.__name__}: {exc}")
