@@ -243,7 +243,6 @@ def es_run(
     from ..core.fast_es import CompensatedSafeES, NewtonSafeES
     from ..runs.loop import Loop
     from ..runs.sources import ModelSource
-    from ..runs.stop import StopReason
 
     B = u0.shape[0]
     if algo == "safe":
@@ -256,11 +255,9 @@ def es_run(
     track = _Reach(source, ctrl, goal, h_min, B)
     try:
         with np.errstate(all="ignore"):
-            out = Loop(ctrl, source, hooks=[track]).run(steps, on_error="raise")
+            Loop(ctrl, source, hooks=[track]).run(steps, on_error="raise", signals=False)
     except NonFiniteError:  # a NaN/inf value of the model: the simulation failed
         return np.full(B, -1)
-    if out.stop.reason is StopReason.INTERRUPTED:  # the designer's Ctrl-C is the user's
-        raise out.exception or KeyboardInterrupt
     return np.where(track.ok & np.less_equal(track.Jh, goal), track.reached, -1)
 
 

@@ -324,12 +324,18 @@ class Loop:
         *,
         on_error: Literal["stop", "raise"] = "stop",
         once: bool = True,
+        signals: bool = True,
     ) -> Outcome:
         """Run up to ``steps`` steps and stop (module docstring, "Stopping").
 
         ``once``: the :class:`~cbf_tune.signals.SignalGuard` policy (True: a second
-        signal while the run stops is only remembered).
+        signal while the run stops is only remembered). ``signals = False``: a
+        computation inside a larger one (the designer's simulations, a study's
+        estimator), not a run with a record: no guard, and ``KeyboardInterrupt``
+        propagates to the caller.
         """
+        if not signals:
+            return self._compute(steps, on_error)
         steps = integer("steps", steps, minimum=1)
         if on_error not in ("stop", "raise"):
             raise ParameterError(f"on_error must be 'stop' or 'raise', got {on_error!r}")
@@ -363,6 +369,26 @@ class Loop:
             out.error = f"interrupted by {signal_name(signum)} after the last step"
         out.stop, out.done = stop, self.index
         out.theta_hat = self.theta_hat_now()
+        out.wall_s = time.perf_counter() - t0
+        self._stopped(stop)
+        return out
+
+    def _compute(self, steps: int, on_error: str) -> Outcome:
+        """:meth:`run` without the signal guard (``signals = False``)."""
+        t0 = time.perf_counter()
+        stop, out = Stop(StopReason.STEPS), Outcome(Stop(StopReason.STEPS))
+        try:
+            for _ in range(integer("steps", steps, minimum=1)):
+                st = self.step()
+                if st.stop is not None:
+                    stop = st.stop
+                    break
+        except Exception as exc:
+            if on_error == "raise":
+                self._stopped(Stop(reason_for(exc), str(exc), step=self.index))
+                raise
+            stop, out = self._failed(exc)
+        out.stop, out.done, out.theta_hat = stop, self.index, self.theta_hat_now()
         out.wall_s = time.perf_counter() - t0
         self._stopped(stop)
         return out

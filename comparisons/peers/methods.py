@@ -17,6 +17,7 @@ import numpy as np
 
 from cbf_tune import ClassicalES, ESParams, SafeES
 from cbf_tune.plant_api import Plant
+from cbf_tune.runs.loop import Loop, Sample
 
 from .gains import BOX_HALF, PeerGains
 
@@ -83,10 +84,19 @@ class Episode:
     t_plant: float
 
 
+class _MeterSource:
+    """The run loop's source: one metered evaluation per step."""
+
+    def __init__(self, meter: Meter) -> None:
+        self.meter = meter
+
+    def measure(self, theta: np.ndarray, t: float, index: int) -> Sample:
+        J, h = self.meter(theta[0])
+        return Sample(np.array([J]), np.array([[h]]))
+
+
 def _es_loop(ctrl: SafeES | ClassicalES, meter: Meter) -> np.ndarray:
-    for _ in range(meter.budget):
-        J, h = meter(ctrl.ask())
-        ctrl.tell(J, h)
+    Loop(ctrl, _MeterSource(meter)).run(meter.budget, on_error="raise", signals=False)
     return np.asarray(ctrl.theta_hat)
 
 

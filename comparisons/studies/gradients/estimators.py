@@ -23,6 +23,9 @@ import numpy as np
 from cbf_tune import ESParams, SafeES
 from cbf_tune.core.demod import demod_gain
 from cbf_tune.plant_api import Plant
+from cbf_tune.runs.loop import Loop
+from cbf_tune.runs.sinks import ArraySink
+from cbf_tune.runs.sources import PlantSource
 
 __all__ = [
     "Frozen",
@@ -121,16 +124,10 @@ def frozen_estimate(plant: Plant, theta: np.ndarray, params: ESParams, n_periods
     w = np.hanning(n_win)
     w /= w.sum()
     N = n_tr + n_win
-    GJ = np.zeros((N, B, n))
-    Gh = np.zeros((N, B, n))
-    eJ = np.zeros((N, B))
-    eh = np.zeros((N, B))
-    for i in range(N):
-        th = es.ask()
-        st = es.get_state()
-        GJ[i], Gh[i], eJ[i], eh[i] = st.G_J, st.G_h[:, 0, :], st.eta_J, st.eta_h[:, 0]
-        m = plant.measure(th, t=es.t)
-        es.tell(m.J, m.h)
+    sink = ArraySink(N, B, n, plant.m)  # the state before each step's tell
+    Loop(es, PlantSource(plant, B), sink).run(N, on_error="raise", signals=False)
+    GJ, Gh = sink.arr["G_J"], sink.arr["G_h"][:, :, 0, :]
+    eJ, eh = sink.arr["eta_J"], sink.arr["eta_h"][:, :, 0]
     sl = slice(n_tr, N)
     tw = np.arange(n_tr, N) * par.dt
     S = np.sin(np.outer(tw, par.frequencies(n)))
