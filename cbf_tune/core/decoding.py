@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .demod import check_frequencies
+from .demod import check_frequencies, estimator_step
 from .params import ESParams
 
 __all__ = ["min_response", "response_step", "unit_response"]
@@ -27,9 +27,8 @@ def response_step(R, eta, params, a, w, i):
     t = i * params.dt
     S = a * np.sin(w * t)
     M = (2.0 / a) * np.sin(w * t)
-    beta = params.dt * params.omega_f
-    dev = S - eta
-    return R + beta * (M[:, None] * dev[None, :] - R), eta + beta * dev
+    Rt, eta = estimator_step(R.T, eta, S, M, params.dt, params.omega_f)  # row j: signal S_j
+    return Rt.T, eta
 
 
 def unit_response(params: ESParams, n: int, steps: int) -> list[tuple[np.ndarray, np.ndarray]]:

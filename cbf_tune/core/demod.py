@@ -53,11 +53,46 @@ __all__ = [
     "FrequencyCheck",
     "check_frequencies",
     "demod_gain",
+    "estimator_step",
     "hessian_gain",
     "hessian_signal",
     "hp_gain",
+    "lowpass",
     "non_resonant_ratios",
 ]
+
+
+def lowpass(x: Any, target: Any, dt: Any, rate: Any) -> Any:
+    r"""One explicit-Euler step of :math:`\dot x = -r\,(x - \text{target})`:
+    ``x + dt·(−rate·(x − target))`` (numpy arrays or CasADi SX, the same expression)."""
+    return x + dt * (-rate * (x - target))
+
+
+def estimator_step(G: Any, eta: Any, y: Any, M: Any, dt: Any, omega_f: Any) -> tuple[Any, Any]:
+    r"""The paper's estimator (eqs. gj_dyn–etah_dyn), one explicit-Euler step.
+
+    .. math::
+
+        G \leftarrow G + dt\,(-\omega_f\,(G - (y - \eta)\,M)), \qquad
+        \eta \leftarrow \eta + dt\,(-\omega_f\,(\eta - y)),
+
+    i.e. G ← G + β((y − η)M − G), η ← η + β(y − η) with β = dt·ω_f, every right-hand side
+    at the old state. The one place this update is written: the compiled step
+    (:mod:`cbf_tune.core.kernel`, CasADi SX, scalar y and η per row), the numpy
+    controllers (:mod:`cbf_tune.core.numpy_es`), Γ's exact response
+    (:mod:`cbf_tune.core.decoding`) and the studies call it.
+
+    Parameters
+    ----------
+    G : (..., n)
+    eta, y : (...)
+        The estimate of y and the measurement (one per row of G).
+    M : (n,)
+        The demodulation signal M(t_i) = (2/a)⊙sin(ω t_i).
+    """
+    dev = y - eta
+    prod = dev[..., None] * M if isinstance(dev, np.ndarray) else dev * M
+    return lowpass(G, prod, dt, omega_f), lowpass(eta, y, dt, omega_f)
 
 
 def hp_gain(nu: Any, omega_f: float, dt: float) -> np.ndarray:

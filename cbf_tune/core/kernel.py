@@ -72,6 +72,7 @@ import numpy as np
 
 from ..filters import law
 from .codegen import compile_function, jit_enabled
+from .demod import estimator_step
 
 log = logging.getLogger(__name__)
 
@@ -121,14 +122,9 @@ def _step_function(n: int, m: int, mode: str) -> Any:
         raise ValueError(mode)
     # explicit Euler, all right-hand sides at step i
     th_n = th + dt * (k * omega_f * (-GJ + v))
-    GJ_n = GJ + dt * (-omega_f * (GJ - (J - eJ) * M))
-    eJ_n = eJ + dt * (-omega_f * (eJ - J))
-    parts = [th_n, GJ_n, eJ_n]
-    for j in range(m):
-        parts.append(Gh[j] + dt * (-omega_f * (Gh[j] - (h[j] - eh[j]) * M)))
-    for j in range(m):
-        parts.append(eh[j] + dt * (-omega_f * (eh[j] - h[j])))
-    x_n = ca.vertcat(*parts)
+    GJ_n, eJ_n = estimator_step(GJ, eJ, J, M, dt, omega_f)
+    rows = [estimator_step(Gh[j], eh[j], h[j], M, dt, omega_f) for j in range(m)]
+    x_n = ca.vertcat(th_n, GJ_n, eJ_n, *(g for g, _ in rows), *(e for _, e in rows))
     theta_next = th_n + S_next
     return ca.Function(
         f"es_step_{mode}_{n}_{m}",

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import ParameterError, ShapeError
 from ..filters.base import FilterResult, FilterStatus
-from .demod import check_frequencies, demod_gain
+from .demod import check_frequencies, demod_gain, estimator_step
 from .es import ESBase, ESState, StepInfo, n_rows
 from .rls import LocalModelRLS
 
@@ -187,13 +187,9 @@ class _NumpyES(ESBase):
         dev_J = Jb - s["eta_J"] if self._rls is None else None
         self._advance_extra(dev_J, S, Jb)
         if self._rls is None:
-            beta = p.dt * p.omega_f
             M = (2.0 / self._a) * np.sin(self._w * t)
-            dev_h = hb - s["eta_h"]
-            s["G_J"] = s["G_J"] + beta * (dev_J[:, None] * M - s["G_J"])
-            s["eta_J"] = s["eta_J"] + beta * dev_J
-            s["G_h"] = s["G_h"] + beta * (dev_h[:, :, None] * M - s["G_h"])
-            s["eta_h"] = s["eta_h"] + beta * dev_h
+            s["G_J"], s["eta_J"] = estimator_step(s["G_J"], s["eta_J"], Jb, M, p.dt, p.omega_f)
+            s["G_h"], s["eta_h"] = estimator_step(s["G_h"], s["eta_h"], hb, M, p.dt, p.omega_f)
         else:
             self._rls.update(S, np.concatenate([Jb[:, None], hb], axis=1))
         if step is not None:

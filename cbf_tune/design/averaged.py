@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ..core.demod import demod_gain, hessian_gain
+from ..core.demod import demod_gain, hessian_gain, lowpass
 from ..core.fast_es import NewtonParams, regularize_curvature, riccati_step, spd_inverse
 from ..core.newton import metric_filter, trust_scale
 from ..core.params import ESParams
@@ -114,7 +114,6 @@ def averaged_run(
     p = params
     gam = demod_gain(p.frequencies(n), p.omega_f, p.dt)
     a_n, w_min = p.amplitudes(n), float(p.frequencies(n).min())
-    beta = p.dt * p.omega_f
     lo_b, hi_b = scaling.bounds_to_scaled(plant.lower, plant.upper)
 
     def model(uu: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -190,10 +189,11 @@ def averaged_run(
             HJ, _ = hessians(plant, th)
             Hu = scaling.hessian_to_scaled(HJ)
         if newton and track:
-            Hh = Hh + p.dt * p.rate_h * (gam_h * Hu - Hh)
-        GJ = GJ + beta * (gam * gJ - GJ)
-        Gh = Gh + beta * (gam * gh - Gh)
-        eta = eta + beta * (hu - eta)
+            Hh = lowpass(Hh, gam_h * Hu, p.dt, p.rate_h)
+        # the estimators with every demodulated product replaced by its average
+        GJ = lowpass(GJ, gam * gJ, p.dt, p.omega_f)
+        Gh = lowpass(Gh, gam * gh, p.dt, p.omega_f)
+        eta = lowpass(eta, hu, p.dt, p.omega_f)
         u = np.clip(u + step, lo_b, hi_b)
         th, J, h, gJ, gh = model(u)
         hu = scaling.h_to_scaled(h)

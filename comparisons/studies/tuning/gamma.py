@@ -36,7 +36,7 @@ import numpy as np
 
 from cbf_tune import ESParams, SafeES, default_params, make_plant, tune
 from cbf_tune.core.decoding import min_response, unit_response
-from cbf_tune.core.demod import demod_gain
+from cbf_tune.core.demod import demod_gain, estimator_step, lowpass
 from cbf_tune.core.fast_es import CompensatedSafeES
 from cbf_tune.core.scaling import ScaledController, Scaling
 from cbf_tune.design import DesignLimits, design_from_model
@@ -139,7 +139,6 @@ def controlled_loop(
     w = p.frequencies(n)
     a = np.broadcast_to(np.asarray(p.a, dtype=float), (n,))
     gam = demod_gain(w, p.omega_f, p.dt)
-    beta = p.dt * p.omega_f
     div = np.where(np.asarray(compensate, dtype=bool)[:, None], gam, 1.0)
     on = {
         k: np.array([getattr(e, k) for e in effects], dtype=bool)
@@ -178,13 +177,10 @@ def controlled_loop(
             acts[i] = A > 0
             step = p.dt * p.k * p.omega_f * (v - gJ)
         M = (2.0 / a) * np.sin(w * t)
-        dJ, dh = Jm - st["eJ"], hm - st["e"]
-        st["J"] = st["J"] + beta * (dJ[:, None] * M - st["J"])
-        st["eJ"] = st["eJ"] + beta * dJ
-        st["h"] = st["h"] + beta * (dh[:, None] * M - st["h"])
-        st["e"] = st["e"] + beta * dh
+        st["J"], st["eJ"] = estimator_step(st["J"], st["eJ"], Jm, M, p.dt, p.omega_f)
+        st["h"], st["e"] = estimator_step(st["h"], st["e"], hm, M, p.dt, p.omega_f)
         for q in ("J", "h", "e"):
-            st["m" + q] = st["m" + q] + beta * (mean[q] - st["m" + q])
+            st["m" + q] = lowpass(st["m" + q], mean[q], p.dt, p.omega_f)
         if step is not None:
             u = u + step
     return LoopRun(t=np.arange(steps) * p.dt, h=hs, active=acts, theta_hat=ths)
