@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -69,6 +70,22 @@ log = logging.getLogger(__name__)
 
 
 _ON_NONFINITE = ("hold", "stop")
+
+
+@dataclass(frozen=True, slots=True)
+class _Undo:
+    """What :meth:`ESBase._begin` changed, to put back if the step is rejected.
+
+    ``new_kernel``: the kernel was built by this tell (undo: drop it, restore ``m``);
+    otherwise the estimators of the episodes ``rows`` were started (undo: their old
+    η_J and η_h).
+    """
+
+    new_kernel: bool
+    m: int | None = None
+    rows: np.ndarray | None = None
+    eta_J: np.ndarray | None = None
+    eta_h: np.ndarray | None = None
 
 
 def n_rows(h: np.ndarray | float) -> int:
@@ -353,7 +370,7 @@ class ESBase:
 
     def _begin(
         self, J: np.ndarray | float, h: np.ndarray | float | None, bad: np.ndarray | None
-    ) -> tuple[StepKernel, Any]:
+    ) -> tuple[StepKernel, _Undo | None]:
         """The kernel ready for this step, and how to undo that if the step is rejected.
 
         Starts the kernel on the first tell; starts the estimators of pending episodes
@@ -361,7 +378,7 @@ class ESBase:
         """
         kern = self._kernel
         if kern is None:
-            undo = ("new", self._m)
+            undo = _Undo(new_kernel=True, m=self._m)
             kern = self._start(J, h)
             if bad is not None:
                 self._pending = bad.copy()
@@ -370,25 +387,29 @@ class ESBase:
         if pend is None:
             return kern, None
         start = pend if bad is None else pend & ~bad
-        undo = ("rows", start, kern.eta_J[start].copy(), None)
+        has_h = h is not None and kern.m > 0
+        undo = _Undo(
+            new_kernel=False,
+            rows=start,
+            eta_J=kern.eta_J[start].copy(),
+            eta_h=kern.eta_h[start].copy() if has_h else None,
+        )
         kern.eta_J[start] = J[start]
-        if h is not None and kern.m:
-            undo = ("rows", start, undo[2], kern.eta_h[start].copy())
+        if has_h:
             kern.eta_h[start] = h[start]
         return kern, undo
 
-    def _undo(self, undo: Any) -> None:
+    def _undo(self, undo: _Undo | None) -> None:
         """Put back what :meth:`_begin` changed (a rejected tell leaves no trace)."""
         if undo is None:
             return
-        if undo[0] == "new":
-            self._kernel, self._m, self._pending = None, undo[1], None
+        if undo.new_kernel:
+            self._kernel, self._m, self._pending = None, undo.m, None
             return
-        _, start, eta_J, eta_h = undo
         kern = self._kernel
-        kern.eta_J[start] = eta_J
-        if eta_h is not None:
-            kern.eta_h[start] = eta_h
+        kern.eta_J[undo.rows] = undo.eta_J
+        if undo.eta_h is not None:
+            kern.eta_h[undo.rows] = undo.eta_h
 
     def _advance(self, kern: StepKernel, t: float, k: float, bad: np.ndarray | None) -> None:
         """The Euler step; held episodes (``bad``) keep their state."""
@@ -426,6 +447,29 @@ class ESBase:
 
     def _k_now(self) -> float:
         return 0.0 if self._i < self.params.warmup_steps else self.params.k
+
+    def _report(
+        self,
+        i: int,
+        t: float,
+        adapting: bool,
+        v: np.ndarray,
+        active: np.ndarray,
+        status: np.ndarray,
+        res: Any = None,
+        held: Any = False,
+    ) -> StepInfo:
+        """The :class:`StepInfo` of step i from batched arrays (one episode: its row, and
+        ``nonfinite`` False since a NaN raises)."""
+        if self._batched:
+            return StepInfo(
+                step=i, t=t, adapting=adapting, correction=v, safety_active=active,
+                status=status, filter_result=res, nonfinite=held,
+            )  # fmt: skip
+        return StepInfo(
+            step=i, t=t, adapting=adapting, correction=v[0], safety_active=active[0],
+            status=status[0], filter_result=res,
+        )  # fmt: skip
 
     # ------------------------------------------------------------ save/load
     def get_state(self) -> ESState:
@@ -588,25 +632,15 @@ class SafeES(ESBase):
             self._advance(kern, t, k, bad)
         held = self._off if bad is None else bad
         if k == 0.0:
-            return self._info(i, t, False, self._zeros_v, self._off, self._no_status, None, held)
+            return self._report(i, t, False, self._zeros_v, self._off, self._no_status, None, held)
         if res is None:  # closed form inside the kernel
-            status = self._ok_status
-            if not self._batched:
-                return StepInfo(
-                    i, t, True, kern.v_used[0].copy(), bool(kern.active[0] > 0), status[0], None,
-                    False,
-                )  # fmt: skip
-            return StepInfo(i, t, True, kern.v_used.copy(), kern.active > 0, status, None, held)
+            v_used, active = kern.v_used.copy(), kern.active > 0
+            return self._report(i, t, True, v_used, active, self._ok_status, None, held)
         v, active = res.v, res.active
         if bad is not None:  # a held episode's correction was not applied
             v, active = v.copy(), active.copy()
             v[bad], active[bad] = 0.0, False
-        return self._info(i, t, True, v, active, res.status, res, held)
-
-    def _info(self, i, t, adapting, v, active, status, res, held) -> StepInfo:
-        if self._batched:
-            return StepInfo(i, t, adapting, v, active, status, res, held)
-        return StepInfo(i, t, adapting, v[0], active[0], status[0], res, False)
+        return self._report(i, t, True, v, active, res.status, res, held)
 
 
 class ClassicalES(ESBase):
@@ -657,10 +691,8 @@ class ClassicalES(ESBase):
             kern, _ = self._begin(Jv, None, bad)
         kern.set_measurement(Jv, None)
         self._advance(kern, t, k, bad)
-        if self._batched:
-            held = self._off if bad is None else bad
-            return StepInfo(i, t, k > 0.0, self._zeros_v, self._off, self._no_status, None, held)
-        return StepInfo(i, t, k > 0.0, self._zeros_v[0], self._off[0], self._no_status[0], None)
+        held = self._off if bad is None else bad
+        return self._report(i, t, k > 0.0, self._zeros_v, self._off, self._no_status, None, held)
 
 
 #: The names phase A's :mod:`cbf_tune.core.fast_es` imported (kept for code written against them).

@@ -200,18 +200,13 @@ class _NumpyES(ESBase):
             v = np.zeros((self.B, self.n))
             active = np.zeros(self.B, dtype=bool)
             status = np.full(self.B, FilterStatus.WARMUP, dtype=np.int8)
-            return self._info(i, t, False, v, active, status, None)
-        return self._info(i, t, True, res.v, res.active, res.status, res)
+            return self._report(i, t, False, v, active, status)
+        return self._report(i, t, True, res.v, res.active, res.status, res)
 
     def _moved(self, step: np.ndarray) -> None:
         """θ̂ moved by ``step``: the least-squares models follow it."""
         if self._rls is not None:
             self._rls.shift(step)
-
-    def _info(self, i, t, adapting, v, active, status, res) -> StepInfo:
-        if self._batched:
-            return StepInfo(i, t, adapting, v, active, status, res)
-        return StepInfo(i, t, adapting, v[0], active[0], status[0], res)
 
     # ------------------------------------------------------------- save/load
     def get_state(self) -> ESState:

@@ -41,6 +41,7 @@ the paper exactly).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -452,15 +453,7 @@ class ScaledController:
         if sc.is_identity:
             return info
         # v is a gradient-like quantity (θ̂' = kω_f(−G + v)): report it in ∂J/∂θ units
-        return StepInfo(
-            info.step,
-            info.t,
-            info.adapting,
-            sc.grad_J_to_raw(info.correction),
-            info.safety_active,
-            info.status,
-            info.filter_result,
-        )
+        return dataclasses.replace(info, correction=sc.grad_J_to_raw(info.correction))
 
     def _converted(self, st: ESState, *, to_raw: bool) -> ESState:
         """``st`` with every unit-carrying field converted to raw units or to scaled ones."""

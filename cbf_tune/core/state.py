@@ -22,7 +22,7 @@ __all__ = ["KEEP", "ESState", "StepInfo", "check_state", "measurement"]
 KEEP = "The state is unchanged; skip or repeat this measurement."
 
 
-@dataclass(slots=True)
+@dataclass(slots=True, kw_only=True)
 class StepInfo:
     """What :meth:`SafeES.tell` did at one step.
 
