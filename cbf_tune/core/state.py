@@ -7,7 +7,7 @@ turns a measured J or h into a float array, refusing what is not a number.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -16,7 +16,15 @@ from ..errors import ParameterError, ShapeError
 from ..filters.base import FilterResult
 from ..validation import finite_array, integer
 
-__all__ = ["KEEP", "ESState", "StepInfo", "check_state", "measurement"]
+__all__ = [
+    "KEEP",
+    "STATE_FIELDS",
+    "ESState",
+    "StateField",
+    "StepInfo",
+    "check_state",
+    "measurement",
+]
 
 #: The end of every message about a refused measurement.
 KEEP = "The state is unchanged; skip or repeat this measurement."
@@ -55,6 +63,48 @@ class StepInfo:
     status: np.ndarray
     filter_result: FilterResult | None = None
     nonfinite: np.ndarray | bool = False
+
+
+@dataclass(frozen=True)
+class StateField:
+    """One array of the paper's controller state, declared once.
+
+    The declaration generates the arrays :func:`check_state` checks, the record
+    variables (:data:`cbf_tune.runs.schema.SCHEMA`), :func:`~cbf_tune.runs.schema.step_row`
+    and the Xopt generator's state model (:class:`cbf_tune.xopt.generator.ESStateModel`);
+    :class:`ESState` has exactly these fields (checked at import).
+
+    Attributes
+    ----------
+    name : str
+    dims : tuple of str
+        After the episode axis: ``"knob"`` (n) and ``"constraint"`` (m).
+    units : str
+        ``knob``, ``J``, ``h`` or a ratio of them (record units).
+    description : str
+    starts_at : str or None
+        The measurement (``"J"`` or ``"h"``) an estimate starts at on its first tell.
+    """
+
+    name: str
+    dims: tuple[str, ...]
+    units: str
+    description: str
+    starts_at: str | None = None
+
+    def shape(self, B: int, n: int, m: int) -> tuple[int, ...]:
+        sizes = {"knob": n, "constraint": m}
+        return (B, *(sizes[d] for d in self.dims))
+
+
+#: θ̂ and the estimators of the paper's Safe ES (eqs. th_dyn–etah_dyn), in this order.
+STATE_FIELDS: tuple[StateField, ...] = (
+    StateField("theta_hat", ("knob",), "knob", "parameter estimate θ̂_i at step i"),
+    StateField("G_J", ("knob",), "J/knob", "estimate G_J of ∇J at step i"),
+    StateField("eta_J", (), "J", "estimate η_J of J at step i", starts_at="J"),
+    StateField("G_h", ("constraint", "knob"), "h/knob", "estimate G_h of ∇h at step i"),
+    StateField("eta_h", ("constraint",), "h", "estimate η_h of h at step i", starts_at="h"),
+)
 
 
 @dataclass(frozen=True)
@@ -111,23 +161,17 @@ def check_state(state: ESState, B: int, n: int) -> int:
         raise ParameterError(f"state.initialized must be a bool, got {state.initialized!r}")
     fix = "restore a state taken from get_state() of a controller of the same shape"
     arrays = {}
-    for name in ("theta_hat", "G_J", "eta_J", "G_h", "eta_h"):
-        arrays[name] = finite_array(f"state.{name}", getattr(state, name), hint=fix)
+    for f in STATE_FIELDS:
+        arrays[f.name] = finite_array(f"state.{f.name}", getattr(state, f.name), hint=fix)
     gh = arrays["G_h"]
     if gh.ndim != 3 or gh.shape[1] < 1:
         raise ShapeError(f"state.G_h must have shape (B, m, n) with m >= 1, got {gh.shape}; {fix}")
     m = gh.shape[1]
-    want = {
-        "theta_hat": (B, n),
-        "G_J": (B, n),
-        "eta_J": (B,),
-        "G_h": (B, m, n),
-        "eta_h": (B, m),
-    }
-    for name, shape in want.items():
-        if arrays[name].shape != shape:
+    for f in STATE_FIELDS:
+        shape = f.shape(B, n, m)
+        if arrays[f.name].shape != shape:
             raise ShapeError(
-                f"state.{name} has shape {arrays[name].shape}, this controller needs "
+                f"state.{f.name} has shape {arrays[f.name].shape}, this controller needs "
                 f"{shape} (B = {B} episodes, n = {n} parameters, m = {m} constraints); {fix}"
             )
     if state.pending is not None:
@@ -138,3 +182,7 @@ def check_state(state: ESState, B: int, n: int) -> int:
                 f"{state.pending!r:.80}"
             )
     return m
+
+
+if tuple(f.name for f in fields(ESState))[1:6] != tuple(f.name for f in STATE_FIELDS):
+    raise ImportError("ESState's arrays must be STATE_FIELDS, in order")  # pragma: no cover

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ..core.state import STATE_FIELDS, StateField
 from ..filters.base import FilterStatus
 
 __all__ = [
@@ -58,19 +59,21 @@ class VarSpec:
     fill: float = math.nan  # value of a step not (yet) recorded
 
 
+def _state_vars(decl: tuple[StateField, ...]) -> dict[str, VarSpec]:
+    """The record variables of the controller state (:data:`~cbf_tune.core.state.STATE_FIELDS`)."""
+    return {f.name: VarSpec(("episode", *f.dims), f.units, f.description) for f in decl}
+
+
 #: Every variable of a run record. Per-step variables have a leading ``step`` axis before
 #: ``dims``; ``theta_hat_final`` is the one per-run variable. Units: ``knob`` = the plant's
 #: knob units, ``J``/``h`` = those of the cost and safety.
 SCHEMA: dict[str, VarSpec] = {
     "t": VarSpec((), "s", "time t_i = i·dt"),
     "theta": VarSpec(("episode", "knob"), "knob", "measured setting θ_i = θ̂_i + S(t_i)"),
-    "theta_hat": VarSpec(("episode", "knob"), "knob", "parameter estimate θ̂_i at step i"),
+    **_state_vars(STATE_FIELDS[:1]),
     "J": VarSpec(("episode",), "J", "measured cost J(θ_i)"),
     "h": VarSpec(("episode", "constraint"), "h", "measured safety metric(s) h(θ_i)"),
-    "G_J": VarSpec(("episode", "knob"), "J/knob", "estimate G_J of ∇J at step i"),
-    "eta_J": VarSpec(("episode",), "J", "estimate η_J of J at step i"),
-    "G_h": VarSpec(("episode", "constraint", "knob"), "h/knob", "estimate G_h of ∇h at step i"),
-    "eta_h": VarSpec(("episode", "constraint"), "h", "estimate η_h of h at step i"),
+    **_state_vars(STATE_FIELDS[1:]),
     "correction": VarSpec(
         ("episode", "knob"), "J/knob", "safety correction v added to −G_J", fill=0.0
     ),
@@ -208,37 +211,23 @@ def step_row(
     """
     B, n = theta.shape
     m = h.shape[1]
-    nan = np.nan
     row: dict[str, np.ndarray] = {"theta": theta, "J": J, "h": h}
-    if state is None:
-        row.update(
-            theta_hat=np.full((B, n), nan),
-            G_J=np.full((B, n), nan),
-            eta_J=np.full(B, nan),
-            G_h=np.full((B, m, n), nan),
-            eta_h=np.full((B, m), nan),
-        )
-    else:
-        row["theta_hat"] = state.theta_hat
-        row["G_J"] = state.G_J
-        pending = getattr(state, "pending", None)
-        if not state.initialized:
-            row["eta_J"] = J
+    measured = {"J": J, "h": h}
+    pending = None if state is None else getattr(state, "pending", None)
+    for f in STATE_FIELDS:
+        shape = f.shape(B, n, m)
+        val = None if state is None else getattr(state, f.name)
+        if val is None or val.shape[1:] != shape[1:]:  # Classical ES keeps no h estimators
+            row[f.name] = np.full(shape, np.nan)
+        elif f.starts_at is None:
+            row[f.name] = val
+        elif not state.initialized:
+            row[f.name] = measured[f.starts_at]
         elif pending is None:
-            row["eta_J"] = state.eta_J
+            row[f.name] = val
         else:  # episodes whose estimators start at this measurement
-            row["eta_J"] = np.where(pending, J, state.eta_J)
-        if state.G_h.shape[1] == m:  # Classical ES keeps no (or other) h estimators
-            row["G_h"] = state.G_h
-            if not state.initialized:
-                row["eta_h"] = h
-            elif pending is None:
-                row["eta_h"] = state.eta_h
-            else:
-                row["eta_h"] = np.where(pending[:, None], h, state.eta_h)
-        else:
-            row["G_h"] = np.full((B, m, n), nan)
-            row["eta_h"] = np.full((B, m), nan)
+            start = pending.reshape((B,) + (1,) * (len(shape) - 1))
+            row[f.name] = np.where(start, measured[f.starts_at], val)
     if info is None:
         row["correction"] = np.zeros((B, n))
         row["safety_active"] = np.zeros(B, dtype=bool)

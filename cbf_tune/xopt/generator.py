@@ -33,7 +33,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from gest_api.vocs import VOCS
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, create_model, model_validator
 from xopt.errors import SeqGeneratorError
 from xopt.generators.sequential.sequential_generator import SequentialGenerator
 
@@ -41,6 +41,7 @@ from ..core.controllers import make_controller
 from ..core.es import ClassicalES, ESState, SafeES, StepInfo
 from ..core.fast_es import CompensatedSafeES
 from ..core.params import ESParams
+from ..core.state import STATE_FIELDS
 from ..errors import BoundsError, CBFTuneError, ConfigError
 from ..filters import ClosedFormFilter, CvxpyFilter, QPFilter, make_filter
 from ..validation import reject_unknown
@@ -101,41 +102,49 @@ class SafeESParams(BaseModel):
         return ESParams.from_mapping(d)
 
 
-class ESStateModel(BaseModel):
-    """The controller's state in normalized coordinates (:class:`~cbf_tune.ESState`, B = 1)."""
+class _StateModel(BaseModel):
+    """The controller's state in normalized coordinates (:class:`~cbf_tune.ESState`, B = 1);
+    its array fields are generated from :data:`~cbf_tune.core.state.STATE_FIELDS`."""
 
     model_config = ConfigDict(extra="forbid")
 
     step: int = Field(ge=0, description="index i of the next step")
-    theta_hat: list[_Finite] = Field(description="θ̂ [normalized]")
-    G_J: list[_Finite] = Field(description="estimate of ∇J [J per normalized unit]")
-    eta_J: _Finite = Field(description="estimate of J")
-    G_h: list[list[_Finite]] = Field(description="estimate of ∇h, one row per safety row")
-    eta_h: list[_Finite] = Field(description="estimate of h, one per safety row")
     initialized: bool = Field(description="a measurement has been told (η set from it)")
 
     @classmethod
     def of(cls, st: ESState) -> ESStateModel:
+        arrays = {f.name: getattr(st, f.name)[0].tolist() for f in STATE_FIELDS}
         return cls.model_construct(
-            step=int(st.step),
-            theta_hat=st.theta_hat[0].tolist(),
-            G_J=st.G_J[0].tolist(),
-            eta_J=float(st.eta_J[0]),
-            G_h=st.G_h[0].tolist(),
-            eta_h=st.eta_h[0].tolist(),
-            initialized=bool(st.initialized),
-        )
+            step=int(st.step), initialized=bool(st.initialized), **arrays
+        )  # fmt: skip
 
     def es_state(self) -> ESState:
-        return ESState(
-            step=self.step,
-            theta_hat=np.array([self.theta_hat], dtype=float),
-            G_J=np.array([self.G_J], dtype=float),
-            eta_J=np.array([self.eta_J], dtype=float),
-            G_h=np.array([self.G_h], dtype=float),
-            eta_h=np.array([self.eta_h], dtype=float),
-            initialized=self.initialized,
+        arrays = {f.name: np.array([getattr(self, f.name)], dtype=float) for f in STATE_FIELDS}
+        return ESState(step=self.step, initialized=self.initialized, **arrays)
+
+
+#: A state field's JSON type by its number of dimensions after the episode axis.
+_FIELD_TYPES: dict[int, Any] = {0: _Finite, 1: list[_Finite], 2: list[list[_Finite]]}
+_UNITS = {
+    "knob": "normalized",
+    "J/knob": "J per normalized unit",
+    "h/knob": "h per normalized unit",
+}
+
+ESStateModel = create_model(
+    "ESStateModel",
+    __base__=_StateModel,
+    **{
+        f.name: (
+            _FIELD_TYPES[len(f.dims)],
+            Field(
+                description=f"{f.description}"
+                + (f" [{_UNITS[f.units]}]" if f.units in _UNITS else "")
+            ),
         )
+        for f in STATE_FIELDS
+    },
+)
 
 
 #: Fields whose change rebuilds the controller (its state is kept).
