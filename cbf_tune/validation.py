@@ -26,6 +26,7 @@ from .errors import (
 __all__ = [
     "as_float_array",
     "finite_array",
+    "float_list",
     "integer",
     "number",
     "parse_pairs",
@@ -214,3 +215,15 @@ def rng_from_seed(name: str, seed: Any) -> np.random.Generator:
     return np.random.default_rng(
         integer(name, seed, minimum=0, fix="give an integer >= 0, a numpy Generator or None")
     )
+
+
+def float_list(text: str) -> list[float]:
+    """``X,Y,...`` → floats (an argparse type: a bad value is a usage error, exit 2)."""
+    import argparse
+
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a comma-separated list of numbers (e.g. -0.11,0.5,0.21)"
+        ) from None

@@ -198,7 +198,7 @@ Checks (``tests/test_plant_lebt.py``; story numbers by ``optimum`` and batched `
 Performance
 -----------
 The graph is CasADi MX: the step is an SX function ``mapaccum``-ed over the 706 steps. The base
-class compiles J, h and the envelope to C once into a disk cache (:mod:`cbf_tune.core.codegen`:
+class compiles J, h and the envelope to C once into a disk cache (:mod:`cbf_tune.codegen`:
 ``CBF_TUNE_CACHE``, ``CBF_TUNE_JIT=0`` for the virtual machine); the exact Jacobian here is a
 forward-sensitivity pass (S = ∂x/∂θ carried with the exact step Jacobian), compiled the same
 way at -O2, instead of the base class's one reverse sweep per output. :meth:`LEBTPlant._graphs`
@@ -225,7 +225,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from cbf_tune.core.codegen import jit_enabled
+from cbf_tune.codegen import jit_enabled
 from cbf_tune.errors import ParameterError, UnknownNameError
 from cbf_tune.plant_api import CasadiPlant, Knob, SignalInfo
 
@@ -401,7 +401,7 @@ class LEBTPlant(CasadiPlant):
         self.step = float(step)
         self.station_spacing = None if station_spacing is None else float(station_spacing)
         self.fixed_gradients = fixed
-        # compiled (cbf_tune.core.codegen, CBF_TUNE_JIT) or virtual-machine graphs: keyed apart
+        # compiled (cbf_tune.codegen, CBF_TUNE_JIT) or virtual-machine graphs: keyed apart
         self._key = (
             type(self).__qualname__,
             self.current,

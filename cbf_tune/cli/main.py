@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import signal
 import sys
 import tempfile
@@ -19,13 +18,13 @@ from pathlib import Path
 from typing import Any
 
 from .._version import __version__
-from ..comparisons.cli import add_reproduce_command
 from ..core.controllers import ALGORITHMS
-from ..design.cli import add_design_command
 from ..epics.cli import add_epics_commands
 from ..errors import CBFTuneError, ConfigError, RecordError
+from ..files import write_text_atomic
 from ..sweep.cli import add_plot_sweep_options, add_sweep_command
-from ..validation import integer, number, parse_pairs
+from ..validation import float_list, integer, number, parse_pairs
+from .design import add_design_command
 
 log = logging.getLogger("cbf_tune.cli")
 
@@ -158,17 +157,6 @@ def prepare_out(out: Path, *, overwrite: bool) -> None:
     _writable_dir(out, "--out")
     for f in RUN_FILES:
         (out / (f + ".part")).unlink(missing_ok=True)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write a text file atomically (``NAME.part``, then renamed)."""
-    tmp = path.with_name(path.name + ".part")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise RecordError(f"cannot write {path}: {exc}") from exc
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -329,14 +317,32 @@ def cmd_check_plant(args: argparse.Namespace) -> int:
     return EXIT_OK if rep.ok else EXIT_RUN_ERROR
 
 
-def float_list(text: str) -> list[float]:
-    """``X,Y,...`` → floats (an argparse type: a bad value is a usage error, exit 2)."""
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not a comma-separated list of numbers (e.g. -0.11,0.5,0.21)"
-        ) from None
+# ------------------------------------------------------- registered commands
+#: Entry-point group of further ``cbf-tune`` subcommands: ``name = "module:add"``, with
+#: ``add(subparsers, formatter_class)``. The studies' ``reproduce`` registers this way (as
+#: plants do in ``cbf_tune.plants``), so the library and its CLI import without the studies.
+COMMANDS_GROUP = "cbf_tune.commands"
+#: The repository's own entries, used when the installed metadata predates the group.
+_BUILTIN_COMMANDS = {"reproduce": "cbf_tune.comparisons.cli:add_reproduce_command"}
+
+
+def add_registered_commands(sub: Any, formatter_class: type[argparse.HelpFormatter]) -> None:
+    """Add the subcommands registered under :data:`COMMANDS_GROUP` (skipping any whose
+    package is not installed)."""
+    from importlib import metadata, util
+
+    found = {ep.name: ep for ep in metadata.entry_points(group=COMMANDS_GROUP)}
+    for name, spec in _BUILTIN_COMMANDS.items():
+        module = spec.split(":")[0]
+        if name not in found and util.find_spec(module.rsplit(".", 1)[0]) is not None:
+            found[name] = metadata.EntryPoint(name, spec, COMMANDS_GROUP)
+    for name in sorted(found):
+        try:
+            add = found[name].load()
+        except ImportError as exc:  # its package is not installed: no such command
+            log.debug("cbf-tune %s is not available: %s", name, exc)
+            continue
+        add(sub, formatter_class)
 
 
 # ------------------------------------------------------------------ parser
@@ -548,7 +554,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_check_plant)
 
     add_design_command(sub, _Formatter)
-    add_reproduce_command(sub, _Formatter)
+    add_registered_commands(sub, _Formatter)
     add_epics_commands(sub, _Formatter)
     add_sweep_command(sub, _Formatter)
     return p

@@ -3,8 +3,9 @@
 * :mod:`cbf_tune.core.params` — :class:`ESParams`, validated design constants;
 * :mod:`cbf_tune.core.es` — :class:`SafeES`, :class:`ClassicalES` (``ask``/``tell``), with the
   paper's update equations and their exact discretization;
-* :mod:`cbf_tune.core.kernel` — the Euler step as one CasADi function over B episodes;
-* :mod:`cbf_tune.core.codegen` — compile CasADi functions to C once, into a disk cache.
+* :mod:`cbf_tune.core.kernel` — the Euler step as one CasADi function over B episodes,
+  compiled to C once by :mod:`cbf_tune.codegen` (a bottom-layer utility);
+* :mod:`cbf_tune.core.state` — the step report and the state, declared once.
 
 The core imports no plant, run, CLI or EPICS module.
 """

@@ -42,7 +42,7 @@ start; Classical ES with a penalty w feeds J − w·Σⱼhⱼ in place of J.
 operations; as numpy calls each costs about a microsecond of Python overhead, far more
 than the arithmetic. Here the whole step (estimators, the closed-form filter, θ̂ and the
 next dithered θ) is one CasADi SX function, mapped over B episodes, compiled to C once
-(:mod:`cbf_tune.core.codegen`, cached on disk) and evaluated through zero-copy buffers
+(:mod:`cbf_tune.codegen`, cached on disk) and evaluated through zero-copy buffers
 (``Function.buffer()``), so a step costs one call. If no C compiler works (or
 ``CBF_TUNE_JIT=0``), the same function runs in CasADi's SX virtual machine (slower,
 identical results up to rounding). Tests compare both paths with a hand-written numpy
@@ -70,8 +70,8 @@ from typing import Any
 
 import numpy as np
 
+from ..codegen import compile_function, jit_enabled
 from ..filters import law
-from .codegen import compile_function, jit_enabled
 from .demod import estimator_step
 
 log = logging.getLogger(__name__)

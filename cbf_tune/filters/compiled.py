@@ -20,7 +20,7 @@ CasADi SX:
     pose, the batched solver's one-row solution x = r̂·ĝ
     (:mod:`cbf_tune.filters.backends.batched`), and check, in one call.
 
-Each is compiled to C once per (n, B, cap) and cached on disk (:mod:`cbf_tune.core.codegen`;
+Each is compiled to C once per (n, B, cap) and cached on disk (:mod:`cbf_tune.codegen`;
 without a compiler it runs in CasADi's virtual machine, same formulas) and evaluated through
 zero-copy buffers. The sums in the dot products run left to right, as in the Python-float
 path; numpy's ``einsum`` may pair them, so the paths agree to a few units in the last place.
@@ -74,7 +74,7 @@ def _function(stage: str, n: int, capped: bool, B: int) -> tuple[Any, bool]:
     ``(function, compiled)``. Inputs: the per-episode arrays, then the shared scalars."""
     import casadi as ca
 
-    from ..core.codegen import compile_function
+    from ..codegen import compile_function
 
     sym = ca.SX.sym
     if stage == "pose":

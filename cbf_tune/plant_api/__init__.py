@@ -15,7 +15,7 @@ A plant of your own imports only from here (and :mod:`cbf_tune.validation`,
 :mod:`cbf_tune.errors`), as the built-in plants in :mod:`cbf_tune.plants` do.
 """
 
-from ..core.codegen import compile_function, jit_enabled
+from ..codegen import compile_function, jit_enabled
 from .base import CasadiPlant, Plant
 from .conformance import (
     CHECKS,

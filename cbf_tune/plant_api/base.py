@@ -33,7 +33,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from ..core.codegen import compile_function
+from ..codegen import compile_function
 from ..errors import BoundsError, ParameterError, PlantError, ShapeError
 from ..validation import finite_array, integer, positive, rng_from_seed, theta_batch
 from .datatypes import DriftFn, Envelope, Exact, Knob, Measurement, Optimum, SignalInfo
@@ -313,7 +313,7 @@ class CasadiPlant(Plant):
     where ``p`` are the drift parameters (nominal values :attr:`drift_nominal`)
     and the signals are the diagnostics named by :attr:`signal_info`. The base
     class derives the exact Jacobian by CasADi's algorithmic differentiation,
-    compiles both to C once (disk-cached, :mod:`cbf_tune.core.codegen`; the virtual
+    compiles both to C once (disk-cached, :mod:`cbf_tune.codegen`; the virtual
     machine if no compiler), batches evaluations, adds measurement noise, and
     finds optima with IPOPT (on the symbolic graph).
 
@@ -489,7 +489,7 @@ class CasadiPlant(Plant):
 
         Second derivatives of the plant's own symbolic graph (forward-over-reverse
         algorithmic differentiation, ``casadi.hessian``), built once per model, compiled
-        to C like the Jacobian (:mod:`cbf_tune.core.codegen`, disk-cached) and batched.
+        to C like the Jacobian (:mod:`cbf_tune.codegen`, disk-cached) and batched.
 
         Parameters
         ----------

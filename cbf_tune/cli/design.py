@@ -72,7 +72,7 @@ written)."""
 
 def limits_from(pairs: list[str] | None, **defaults: Any) -> Any:
     """:class:`~cbf_tune.design.rules.DesignLimits` from ``--limit KEY=VALUE`` over ``defaults``."""
-    from .rules import DesignLimits
+    from ..design.rules import DesignLimits
 
     given = parse_pairs(pairs, "--limit")
     names = [f.name for f in dataclasses.fields(DesignLimits)]
@@ -154,10 +154,10 @@ def _command(args: argparse.Namespace) -> str:
 
 def _model_design(args: argparse.Namespace) -> Any:
     from ..core.scaling import Scaling
+    from ..design.designer import design_from_model
     from ..plant_api.registry import make_plant
     from ..runs.build import starts
     from ..runs.config import RunConfig
-    from .designer import design_from_model
 
     if args.journal or args.probe_amplitude is not None:
         raise ConfigError("--journal and --probe-amplitude are for a probe (--config --probe N)")
@@ -188,10 +188,10 @@ def _model_design(args: argparse.Namespace) -> Any:
 
 
 def _probe_design(args: argparse.Namespace) -> Any:
+    from ..design.probe import design_from_probe
     from ..epics.config import load_config
     from ..epics.probe import probe_machine
     from ..signals import SignalGuard
-    from .probe import design_from_probe
 
     if args.plant:
         raise ConfigError("give either PLANT (a model) or --config with --probe (a machine)")
@@ -251,7 +251,7 @@ def _probe_design(args: argparse.Namespace) -> Any:
 
 def cmd_design(args: argparse.Namespace) -> int:
     """``cbf-tune design``: print the margin table, write the gain file (module docstring)."""
-    from ..cli.main import write_text_atomic
+    from ..files import write_text_atomic
 
     out = _check_out(args.out, args.overwrite)
     if args.probe is not None:
@@ -279,7 +279,7 @@ def cmd_design(args: argparse.Namespace) -> int:
 
 def add_design_command(sub: Any, formatter_class: type[argparse.HelpFormatter]) -> None:
     """Add ``cbf-tune design`` to the ``cbf-tune`` subcommands."""
-    from ..cli.main import float_list as floats
+    from ..validation import float_list as floats
 
     sp = sub.add_parser(
         "design",
