@@ -38,22 +38,10 @@ state of step i.
 * Filter: v = filter.solve(d, ĝ_h, η̂_h, c, gain = g), the correction of the CBF condition
   c·η̂_h + ĝ_hᵀ(−d + v) ≥ 0 (closed form or QP: any
   :class:`~cbf_tune.filters.SafetyFilter`), the smallest in ‖·‖₂; Newton with
-  ``filter_metric="newton"`` (the default): the smallest in vᵀP⁻¹v
-  (``filter.solve(..., metric=P)``, :func:`~cbf_tune.core.newton.metric_filter`), so on
-  an active constraint the step is −g·P(ĝ_J − λĝ_h), whose fixed point is the
-  constrained optimum ∇J = λ∇h (with ‖·‖₂ it would be P∇J = λ∇h). With P = LLᵀ
-  (Cholesky) and v = L·z the problem is, exactly,
-
-  .. math::  \min_z \|z\|^2 \ \text{s.t.}\ (L^\top\hat g_{h,j})^\top z \ge
-             \hat g_{h,j}^\top d - c\,\hat\eta_{h,j}, \qquad \ell \le L z \le u,
-
-  the CBF rows normalized and M⁺-capped in z like the filter's own (M⁺ caps
-  (ĝ_hᵀPĝ_h)⁻¹), and the box of the filter's bounds and rate limit on v,
-  ℓ = max((lower − θ̂)/g + d, d − max_step/g), u = min((upper − θ̂)/g + d,
-  d + max_step/g) (so lower ≤ θ̂ + g(−d + v) ≤ upper and −max_step ≤ g(−d + v) ≤
-  max_step), as hard general rows ±L·z (never relaxed: the "slack" policy slackens only
-  the CBF rows; :mod:`cbf_tune.filters.problem`). Without bounds it is the filter's own
-  problem for L⁻¹d and ĝ_h·L, and v = L·z.
+  ``filter_metric="newton"`` (the default): the smallest in vᵀP⁻¹v with the filter's
+  bounds and rate limit held exactly (:func:`~cbf_tune.core.newton.metric_filter`, where
+  the transformed problem is stated), so on an active constraint the step is
+  −g·P(ĝ_J − λĝ_h), whose fixed point is the constrained optimum ∇J = λ∇h.
 * θ̂ ← θ̂ + g·(−d + v); then the estimators take J_i, h_i (and the least-squares models
   move their reference by the same step).
 
@@ -61,38 +49,24 @@ state of step i.
 -----------------------------------
 With uniform Γ the compensated law is the paper's law with k/Γ and c·Γ²; with unequal Γ_i
 the paper's averaged estimates tilt the barrier condition, and compensation removes the
-tilt. In the **averaged** loop (estimates replaced by Γ⊙∇J(θ̂), Γ⊙∇h(θ̂), h(θ̂)) the
-issue's premise holds: uncompensated, h falls faster than c·k·ω_f where Γ is far from 1;
-compensated, exactly at c·k·ω_f (Euler: h_{i+1} = (1 − c·g)·h_i on a linear barrier). With
-the paper's estimators two biases the averaged loop does not have set the rate instead
-(the ``tuning`` study, section "Γ compensation", and
-:mod:`cbf_tune.comparisons.studies.tuning.gamma`):
-
-* **demodulation ripple**: at a frozen θ̂ the estimates of a linear signal are exactly
-  G_i = R_i·∇J and R_i·∇h with one matrix R_i (:func:`~.decoding.unit_response`, mean diag Γ),
-  so their ripples at 2ω_i, ω_i ± ω_j are coherent, and the law's ratios turn them into a
-  rate factor ⟨uᵀP_iu/‖P_iu‖²⟩ (P_i = R_i ⊘ Γ, u = ∇h/‖∇h‖) that does not shrink with k;
-* **motion ripple**: η lags J(θ̂), h(θ̂) by about their rate of change over ω_f, and that
-  lag times M is a ripple at ω_i common to both estimates, O(k/a) relative to ∇h.
+tilt: in the averaged loop (estimates replaced by Γ⊙∇J(θ̂), Γ⊙∇h(θ̂), h(θ̂)) an active
+linear barrier decays as h_{i+1} = (1 − c·g)·h_i. With the paper's estimators two
+biases the averaged loop does not have remain: the **demodulation ripple** (at a frozen θ̂
+the estimates of a linear signal are exactly G_i = R_i·∇J and R_i·∇h with one matrix R_i,
+:func:`~.decoding.unit_response`, mean diag Γ) and the **motion ripple** (η lags J(θ̂),
+h(θ̂) by about their rate of change over ω_f, a ripple at ω_i common to both estimates).
 
 Two opt-in options of :class:`CompensatedSafeES` remove them: ``decoding="instantaneous"``
 takes ĝ = R_i⁻¹·G (the exact decoding of a linear signal at a frozen θ̂) in place of G ⊘
 Γ, and ``track_reference=True`` moves the reference after each step, η_J ← η_J + ĝ_Jᵀ·Δθ̂,
 η_h ← η_h + ĝ_h·Δθ̂ (after the estimators' own update, with the estimates the step used).
 Both are refused when R_i comes within :data:`MIN_GAIN` of singular after the warm-up
-(:func:`~.decoding.min_response`). Measured (``cbf-tune reproduce tuning``, teaching plant
-``quadratic``, 8,000 steps, noise-free), the decay rate of h while the filter is active in
-units of c·k·ω_f, paper's Safe ES / compensated / compensated with both options: 0.97 /
-0.68 / 1.00 with ω_f = ω₁ = 7, ω₂ = 40 (Γ = 0.50, 1.00); 1.16 / 1.11 / 1.00 with the
-plant's defaults (Γ = 0.93, 0.98); 0.90 / 0.90 / 1.01 with designed gains (Γ = 1.01,
-1.03). With ω₂ = 11 (Γ = 0.50, 0.72): 0.63 / 0.56 / refused, since ω_f = 7 lies above
-|ω₁ − ω₂| = 4 and σ_min(R_i) = 0.014 (decoding would amplify the ripple and noise 70-fold), so
-nothing here meets c·k·ω_f with those gains. The moving reference closes a loop through
-the estimates (with the filter inactive, η_J's error e = J(θ̂) − η_J obeys e ← (1 − β)e +
-g·ĝ_Jᵀ(ĝ_J − ∇J), and ĝ_J − ∇J carries e·M): with noise σ = 3e-3 on J and h (10 episodes,
-the same study) both options together diverged with ω_f = ω₁ = 7, ω₂ = 40 (at step 408 of
-8,000), and completed with the plant's defaults and the designed gains. So the options are
-off by default, and plain Γ compensation is unchanged.
+(:func:`~.decoding.min_response`). The moving reference closes a loop through the
+estimates (with the filter inactive, η_J's error e = J(θ̂) − η_J obeys
+e ← (1 − β)e + g·ĝ_Jᵀ(ĝ_J − ∇J), and ĝ_J − ∇J carries e·M), so with noise it can
+diverge: the options are off by default. The rates each variant reaches, and where the
+options diverge, are measured by the tuning study (``cbf-tune reproduce tuning``,
+section "Γ compensation"; :mod:`cbf_tune.comparisons.studies.tuning.gamma`).
 
 Newton-based Safe ES
 --------------------

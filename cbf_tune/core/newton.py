@@ -227,13 +227,22 @@ def metric_filter(
     gain: float,
     theta_hat: np.ndarray | None = None,
 ) -> FilterResult:
-    """The safety filter in the metric of P⁻¹: min vᵀP⁻¹v s.t. c·η_h + G_hᵀ(−d + v) ≥ 0,
+    r"""The safety filter in the metric of P⁻¹: min vᵀP⁻¹v s.t. c·η_h + G_hᵀ(−d + v) ≥ 0,
     and the filter's bounds and rate limits (a box on v), exactly.
 
     ``safety_filter.solve(..., metric=P)`` (:meth:`~cbf_tune.filters.SafetyFilter.solve`):
-    with P = LLᵀ (Cholesky) and v = L·z the problem is the filter's own in z,
-    d_z = L⁻¹d, G_h,z = G_h·L (rows Lᵀ∇h; M⁺ then caps (G_hᵀPG_h)⁻¹), and a box
-    ℓ ≤ v ≤ u is the hard rows ℓ ≤ L·z ≤ u of a QP filter. ``theta_hat`` (B, n) is needed
+    with P = LLᵀ (Cholesky) and v = L·z the problem is, exactly,
+
+    .. math::  \min_z \|z\|^2 \ \text{s.t.}\ (L^\top g_{h,j})^\top z \ge
+               g_{h,j}^\top d - c\,\eta_{h,j}, \qquad \ell \le L z \le u,
+
+    the filter's own in z (d_z = L⁻¹d, G_h,z = G_h·L; the CBF rows normalized and
+    M⁺-capped in z, so M⁺ caps (G_hᵀPG_h)⁻¹), with the box of the filter's bounds and rate
+    limit on v, ℓ = max((lower − θ̂)/g + d, d − max_step/g), u = min((upper − θ̂)/g + d,
+    d + max_step/g) (so lower ≤ θ̂ + g(−d + v) ≤ upper and |g(−d + v)| ≤ max_step), as hard
+    rows ±L·z of a QP filter (never relaxed: the "slack" policy slackens only the CBF
+    rows; :mod:`cbf_tune.filters.problem`). Without bounds it is the filter's own problem
+    for L⁻¹d and G_h·L, and v = L·z. ``theta_hat`` (B, n) is needed
     with bounds or rate limits. Shapes: P (B, n, n), d (B, n), G_h (B, m, n), eta_h (B, m).
     """
     th = theta_hat if safety_filter.uses_theta else None
