@@ -366,116 +366,133 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
     if not isinstance(raw, Mapping):
         raise ConfigError(f"a machine config must be a mapping, got {type(raw).__name__}")
     reject_unknown("key in the config file (top level)", raw, _SECTIONS, error=ConfigError)
+    settings = _parse_machine(_table(raw, "machine", required=True))
+    params = [
+        _parse_parameter(f"[[parameter]] #{i + 1}", t, settings.prefix)
+        for i, t in enumerate(_array_of_tables(raw, "parameter"))
+    ]
+    _no_duplicates("[[parameter]] name", [p.name for p in params])
+    _no_duplicates("[[parameter]] setpoint", [p.setpoint for p in params])
+    meas_tables = _array_of_tables(raw, "measurement")
+    names = _measurement_names(meas_tables)
+    obj = _parse_objective(_table(raw, "objective", required=True), names)
+    safety_used = {nm for e in obj["h"] for nm in e.names}
+    measurements = [
+        _parse_measurement(f"[[measurement]] #{i + 1} ({t['name']})", t, settings, safety_used)
+        for i, t in enumerate(meas_tables)
+    ]
+    algo, es, scaling = _parse_es(raw, params, len(obj["h"]))
+    run = _table(raw, "run", required=False)
+    reject_unknown("key in [run]", run, _RUN_KEYS, error=ConfigError)
+    steps = (
+        integer("[run] steps", run["steps"], minimum=1, error=ConfigError)
+        if "steps" in run
+        else None
+    )
+    cfg = MachineConfig(
+        machine=settings,
+        parameters=tuple(params),
+        measurements=tuple(measurements),
+        es=es,
+        filter=_parse_filter(raw),
+        steps=steps,
+        source=source,
+        raw=dict(raw),
+        algo=algo,
+        scaling=scaling,
+        **obj,
+    )
+    check_dither(cfg)
+    return cfg
 
-    m = _table(raw, "machine", required=True)
+
+def _required_number(label: str, where: str, table: Mapping[str, Any], key: str, fix: str,
+                     **options: Any) -> float:  # fmt: skip
+    """``table[key]`` as a number (``number(label, ...)``), or a ConfigError saying to add it."""
+    return number(label, _require(where, table, key, fix), error=ConfigError, **options)
+
+
+def _parse_machine(m: dict[str, Any]) -> MachineSettings:
+    """The [machine] table."""
     reject_unknown("key in [machine]", m, _MACHINE_KEYS, error=ConfigError)
     prefix = m.get("prefix", "")
     if not isinstance(prefix, str) or any(c.isspace() for c in prefix):
         raise ConfigError(f"[machine] prefix must be a string without spaces, got {prefix!r}")
-    settle = number(
-        "[machine] settle",
-        _require("[machine]", m, "settle", "add settle = <seconds to wait after a write>"),
-        nonneg=True,
-        error=ConfigError,
-    )
-    n_avg = integer(
-        "[machine] n_average",
-        _require("[machine]", m, "n_average", "add n_average = <readings averaged per step>"),
-        minimum=1,
-        error=ConfigError,
-    )
-    max_age = number(
-        "[machine] max_age",
-        _require(
-            "[machine]",
-            m,
-            "max_age",
-            "add max_age = <seconds without a new timestamp after which a reading is stale>",
-        ),
-        positive=True,
-        error=ConfigError,
-    )
+    fix = {
+        "settle": "add settle = <seconds to wait after a write>",
+        "max_age": "add max_age = <seconds without a new timestamp after which a reading is stale>",
+    }
     settings = MachineSettings(
-        settle=settle,
-        n_average=n_avg,
-        max_age=max_age,
+        settle=_required_number("[machine] settle", "[machine]", m, "settle", fix["settle"],
+                                nonneg=True),
+        n_average=integer(
+            "[machine] n_average",
+            _require("[machine]", m, "n_average", "add n_average = <readings averaged per step>"),
+            minimum=1,
+            error=ConfigError,
+        ),
+        max_age=_required_number("[machine] max_age", "[machine]", m, "max_age", fix["max_age"],
+                                 positive=True),
         prefix=prefix,
         max_retries=integer(
             "[machine] max_retries", m.get("max_retries", 3), minimum=0, error=ConfigError
         ),
-        connect_timeout=number(
-            "[machine] connect_timeout",
-            m.get("connect_timeout", 5.0),
-            positive=True,
-            error=ConfigError,
-        ),
-        write_timeout=number(
-            "[machine] write_timeout", m.get("write_timeout", 2.0), positive=True, error=ConfigError
-        ),
-        readback_timeout=number(
-            "[machine] readback_timeout",
-            m.get("readback_timeout", 2.0),
-            positive=True,
-            error=ConfigError,
-        ),
+        **{
+            key: number(f"[machine] {key}", m.get(key, default), positive=True, error=ConfigError)
+            for key, default in (
+                ("connect_timeout", 5.0), ("write_timeout", 2.0), ("readback_timeout", 2.0)
+            )
+        },
         rollback=m.get("rollback", True),
         after_readback=m.get("after_readback", True),
-    )
+    )  # fmt: skip
     for key in ("rollback", "after_readback"):
         if not isinstance(getattr(settings, key), bool):
             raise ConfigError(f"[machine] {key} must be true or false, got {m[key]!r}")
+    return settings
 
-    params = []
-    for i, t in enumerate(_array_of_tables(raw, "parameter")):
-        where = f"[[parameter]] #{i + 1}"
-        reject_unknown(f"key in {where}", t, _PARAM_KEYS, error=ConfigError)
-        sp_raw = _require(where, t, "setpoint", 'add setpoint = "<PV name>"')
-        sp = _pv_name(f"{where} setpoint", sp_raw, prefix)
-        name = t.get("name", sp_raw)
-        if not isinstance(name, str) or not name:
-            raise ConfigError(f"{where} name must be a non-empty string, got {name!r}")
-        where = f"{where} ({name})"
-        rb = _pv_name(f"{where} readback", t["readback"], prefix) if "readback" in t else sp
-        lo = number(
-            f"{where} lower",
-            _require(where, t, "lower", "add lower = <lowest allowed setpoint, PV units>"),
-            error=ConfigError,
-        )
-        hi = number(
-            f"{where} upper",
-            _require(where, t, "upper", "add upper = <highest allowed setpoint, PV units>"),
-            error=ConfigError,
-        )
-        if not lo < hi:
-            raise ConfigError(f"{where}: lower = {lo:g} must be below upper = {hi:g}")
-        ms = number(
-            f"{where} max_step",
-            _require(where, t, "max_step", "add max_step = <largest change per step, PV units>"),
-            positive=True,
-            error=ConfigError,
-        )
-        tol = number(
-            f"{where} tolerance",
-            _require(
-                where,
-                t,
-                "tolerance",
-                "add tolerance = <largest accepted |readback - setpoint|, PV units>",
-            ),
-            nonneg=True,
-            error=ConfigError,
-        )
-        unit = t.get("unit", "")
-        if not isinstance(unit, str):
-            raise ConfigError(f"{where} unit must be a string, got {unit!r}")
-        scale = None
-        if "scale" in t:
-            scale = number(f"{where} scale", t["scale"], positive=True, error=ConfigError)
-        params.append(ParameterSpec(name, sp, rb, lo, hi, ms, tol, unit, scale))
-    _no_duplicates("[[parameter]] name", [p.name for p in params])
-    _no_duplicates("[[parameter]] setpoint", [p.setpoint for p in params])
 
-    meas_tables = _array_of_tables(raw, "measurement")
+#: The required numbers of a [[parameter]]: key, what to add, and the check.
+_PARAMETER_NUMBERS: tuple[tuple[str, str, dict[str, bool]], ...] = (
+    ("lower", "add lower = <lowest allowed setpoint, PV units>", {}),
+    ("upper", "add upper = <highest allowed setpoint, PV units>", {}),
+    ("max_step", "add max_step = <largest change per step, PV units>", {"positive": True}),
+    (
+        "tolerance",
+        "add tolerance = <largest accepted |readback - setpoint|, PV units>",
+        {"nonneg": True},
+    ),
+)
+
+
+def _parse_parameter(where: str, t: dict[str, Any], prefix: str) -> ParameterSpec:
+    """One [[parameter]] table (``where``: "[[parameter]] #i")."""
+    reject_unknown(f"key in {where}", t, _PARAM_KEYS, error=ConfigError)
+    sp_raw = _require(where, t, "setpoint", 'add setpoint = "<PV name>"')
+    sp = _pv_name(f"{where} setpoint", sp_raw, prefix)
+    name = t.get("name", sp_raw)
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{where} name must be a non-empty string, got {name!r}")
+    where = f"{where} ({name})"
+    rb = _pv_name(f"{where} readback", t["readback"], prefix) if "readback" in t else sp
+    val = {}
+    for key, fix, checks in _PARAMETER_NUMBERS:
+        val[key] = _required_number(f"{where} {key}", where, t, key, fix, **checks)
+        if key == "upper" and not val["lower"] < val["upper"]:
+            raise ConfigError(
+                f"{where}: lower = {val['lower']:g} must be below upper = {val['upper']:g}"
+            )
+    unit = t.get("unit", "")
+    if not isinstance(unit, str):
+        raise ConfigError(f"{where} unit must be a string, got {unit!r}")
+    scale = None
+    if "scale" in t:
+        scale = number(f"{where} scale", t["scale"], positive=True, error=ConfigError)
+    return ParameterSpec(name, sp, rb, *val.values(), unit, scale)
+
+
+def _measurement_names(meas_tables: list[dict[str, Any]]) -> list[str]:
+    """The names of the [[measurement]] tables (identifiers used in J and h)."""
     names = []
     for i, t in enumerate(meas_tables):
         where = f"[[measurement]] #{i + 1}"
@@ -488,8 +505,22 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
             )
         names.append(nm)
     _no_duplicates("[[measurement]] name", names)
+    return names
 
-    obj = _table(raw, "objective", required=True)
+
+def _parse_measurement(
+    where: str, t: dict[str, Any], settings: MachineSettings, safety_used: set[str]
+) -> MeasurementSpec:
+    pv = _require(where, t, "pv", 'add pv = "<PV name>"')
+    pv = _pv_name(f"{where} pv", pv, settings.prefix)
+    safety = t.get("safety", t["name"] in safety_used)
+    if not isinstance(safety, bool):
+        raise ConfigError(f"{where} safety must be true or false, got {safety!r}")
+    return MeasurementSpec(t["name"], pv, str(t.get("unit", "")), safety)
+
+
+def _parse_objective(obj: dict[str, Any], names: list[str]) -> dict[str, Any]:
+    """The [objective] table: J, h, h_names, h_floor, J_unit, h_unit (MachineConfig fields)."""
     reject_unknown("key in [objective]", obj, _OBJ_KEYS, error=ConfigError)
     J = Expression.compile(
         _require("[objective]", obj, "J", 'add J = "<expression of the measurements>"'),
@@ -513,46 +544,40 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
     ):
         raise ConfigError(f"objective.h_names must be a list of {len(h)} names, got {h_names!r}")
     _no_duplicates("objective.h_names", h_names)
-    h_floor = number(
-        "objective.h_floor",
-        _require(
-            "[objective]",
-            obj,
-            "h_floor",
-            "add h_floor = <hard floor on h: the run stops below it> (-inf to disable)",
-        ),
-        allow_inf=True,
-        error=ConfigError,
-    )
+    fix = "add h_floor = <hard floor on h: the run stops below it> (-inf to disable)"
+    h_floor = _required_number("objective.h_floor", "[objective]", obj, "h_floor", fix,
+                               allow_inf=True)  # fmt: skip
     if h_floor > 0:
         raise ConfigError(f"objective.h_floor = {h_floor:g} must be <= 0 (h >= 0 is safe)")
-    J_unit, h_unit = obj.get("J_unit", ""), obj.get("h_unit", "")
+    return {
+        "J": J,
+        "h": h,
+        "h_names": tuple(h_names),
+        "h_floor": h_floor,
+        "J_unit": str(obj.get("J_unit", "")),
+        "h_unit": str(obj.get("h_unit", "")),
+    }
 
-    safety_used = {nm for e in h for nm in e.names}
-    measurements = []
-    for i, t in enumerate(meas_tables):
-        where = f"[[measurement]] #{i + 1} ({t['name']})"
-        pv = _pv_name(f"{where} pv", _require(where, t, "pv", 'add pv = "<PV name>"'), prefix)
-        unit = t.get("unit", "")
-        safety = t.get("safety", t["name"] in safety_used)
-        if not isinstance(safety, bool):
-            raise ConfigError(f"{where} safety must be true or false, got {safety!r}")
-        measurements.append(MeasurementSpec(t["name"], pv, str(unit), safety))
 
+def _parse_es(raw: Mapping[str, Any], params: list[ParameterSpec], m: int) -> tuple[Any, ...]:
+    """(algo, ESParams, Scaling or None) of the [es] and [scaling] tables."""
     es_raw = _table(raw, "es", required=True)
-    sc_raw = raw.get("scaling")
-    lows = [p.lower for p in params]
-    highs = [p.upper for p in params]
-    algo, es, scaling = parse_gains(es_raw, sc_raw, [p.scale for p in params], lows, highs)
+    lows, highs = [p.lower for p in params], [p.upper for p in params]
+    algo, es, scaling = parse_gains(
+        es_raw, raw.get("scaling"), [p.scale for p in params], lows, highs
+    )
     n = len(params)
     try:
         es.amplitudes(n)
         es.frequencies(n)
         if scaling is not None:
-            scaling.h_to_scaled(np.zeros(len(h)))
+            scaling.h_to_scaled(np.zeros(m))
     except CBFTuneError as exc:
         raise ConfigError(f"[es]/[scaling]: {exc}") from exc
+    return algo, es, scaling
 
+
+def _parse_filter(raw: Mapping[str, Any]) -> dict[str, Any]:
     filt = _table(raw, "filter", required=False)
     reject_unknown("key in [filter]", filt, _FILTER_KEYS, error=ConfigError)
     filt.setdefault("solver", "osqp")
@@ -562,35 +587,7 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
             f"[filter] on_infeasible must be 'slack' or 'hold' on a machine, got "
             f"{filt['on_infeasible']!r}"
         )
-
-    run = _table(raw, "run", required=False)
-    reject_unknown("key in [run]", run, _RUN_KEYS, error=ConfigError)
-    steps = (
-        integer("[run] steps", run["steps"], minimum=1, error=ConfigError)
-        if "steps" in run
-        else None
-    )
-
-    cfg = MachineConfig(
-        machine=settings,
-        parameters=tuple(params),
-        measurements=tuple(measurements),
-        J=J,
-        h=h,
-        h_names=tuple(h_names),
-        h_floor=h_floor,
-        es=es,
-        filter=filt,
-        steps=steps,
-        J_unit=str(J_unit),
-        h_unit=str(h_unit),
-        source=source,
-        raw=dict(raw),
-        algo=algo,
-        scaling=scaling,
-    )
-    check_dither(cfg)
-    return cfg
+    return filt
 
 
 def _no_duplicates(what: str, values: Sequence[str]) -> None:
