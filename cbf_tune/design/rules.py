@@ -428,11 +428,33 @@ def signal_to_noise(w, wf, dt, a, start: LocalData, noise_J, noise_h) -> tuple[f
 
 
 def margins_table(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) -> list[Margin]:
+    """Every margin of a candidate: the frequencies, the loop on the path, the dither's dip,
+    the noise and the warm-up."""
     p = cand["params"]
-    wf, k, c = p.omega_f, p.k, p.c
+    out = _frequency_margins(algo, dt, w, p, limits, fc)
+    out += _loop_margins(dt, w, cand, a, limits)
+    dip = dither_dip(a, path.grad_h, path.H_h)
+    room = dip_room(path.h, limits, safe_origin)
+    worst = float((dip - room).max())
+    out.append(
+        Margin(
+            "dither dip − room (path, h units)",
+            worst,
+            0.0,
+            worst <= 1e-12,
+            note=f"dip limit {limits.dip:g}",
+        )
+    )
+    out += _noise_margins(algo, dt, w, cand, a, limits, noise_J)
+    settle = (1 - dt * p.omega_f) ** p.warmup_steps
+    out.append(Margin.at_most("warm-up settle (1−β)^W", settle, limits.settle))
+    return out
+
+
+def _frequency_margins(algo, dt, w, p, limits, fc) -> list[Margin]:
+    """Collisions, ω_max·dt, Γ_min and the ripple ω_f/Δ₁."""
+    wf = p.omega_f
     gam = demod_gain(w, wf, dt)
-    mu, rho = cand["mu_max"], cand["rho_max"]
-    beta = dt * wf
     out = [
         Margin(
             "frequency collisions (first order)",
@@ -466,73 +488,62 @@ def margins_table(algo, dt, w, cand, a, path, limits, noise_J, fc, safe_origin) 
         )
     )
     d1 = min_beat(w)
-    out.append(
-        Margin(
-            "ripple ω_f/Δ₁",
-            wf / d1 if math.isfinite(d1) else 0.0,
-            limits.ripple,
-            wf <= limits.ripple * d1 * (1 + 1e-12),
-        )
-    )
-    eul = dt * k * wf * mu
-    wn = wf * math.sqrt(k * mu)
-    sp = k * wf * cand["d_max"] / (a * float(w.min()))
-    kce = k * c * rho
-    out += [
-        Margin.at_most(
-            "Euler k·ω_f·dt·μ_max (path)",
-            eul,
-            limits.euler,
-            rel=1e-9,
-            binding=cand["bind"].startswith("Euler"),
-        ),
-        Margin.at_least(
+    ripple = wf / d1 if math.isfinite(d1) else 0.0
+    ok = wf <= limits.ripple * d1 * (1 + 1e-12)
+    out.append(Margin("ripple ω_f/Δ₁", ripple, limits.ripple, ok))
+    return out
+
+
+def _loop_margins(dt, w, cand, a, limits) -> list[Margin]:
+    """The loop on the path (Euler, separation, speed: the candidate's binding ones) and the
+    barrier loop."""
+    p = cand["params"]
+    wf, k = p.omega_f, p.k
+    mu = cand["mu_max"]
+    kce = k * p.c * cand["rho_max"]
+    on_path = (  # name, value, limit, kind, binding when the candidate's bind starts with
+        ("Euler k·ω_f·dt·μ_max (path)", dt * k * wf * mu, limits.euler, Margin.at_most, "Euler"),
+        (
             "separation ω_min/ω_n (path)",
-            float(w.min()) / wn,
+            float(w.min()) / (wf * math.sqrt(k * mu)),
             limits.separation,
-            rel=1e-9,
-            binding=cand["bind"].startswith("separation"),
+            Margin.at_least,
+            "separation",
         ),
-        Margin.at_most(
+        (
             "speed k·ω_f·∇Jᵀd/(‖∇J‖·a·ω_min) (path)",
-            sp,
+            k * wf * cand["d_max"] / (a * float(w.min())),
             limits.speed,
-            rel=1e-9,
-            binding=cand["bind"].startswith("speed"),
+            Margin.at_most,
+            "speed",
         ),
-        Margin.at_most("barrier loop k·c_eff", kce, limits.barrier_damping, rel=1e-9),
-        Margin.at_most("barrier loop Euler k·ω_f·dt·c_eff", beta * kce, limits.euler),
-    ]
-    dip = dither_dip(a, path.grad_h, path.H_h)
-    room = dip_room(path.h, limits, safe_origin)
-    worst = float((dip - room).max())
-    out.append(
-        Margin(
-            "dither dip − room (path, h units)",
-            worst,
-            0.0,
-            worst <= 1e-12,
-            note=f"dip limit {limits.dip:g}",
-        )
     )
+    out = [
+        kind(name, value, limit, rel=1e-9, binding=cand["bind"].startswith(bind))
+        for name, value, limit, kind, bind in on_path
+    ]
+    out.append(Margin.at_most("barrier loop k·c_eff", kce, limits.barrier_damping, rel=1e-9))
+    out.append(Margin.at_most("barrier loop Euler k·ω_f·dt·c_eff", dt * wf * kce, limits.euler))
+    return out
+
+
+def _noise_margins(algo, dt, w, cand, a, limits, noise_J) -> list[Margin]:
+    """The SNR of the estimates at the start and the noise excess of J."""
+    p = cand["params"]
+    out = []
     snr_J, snr_h = cand["snr"]
     if math.isfinite(snr_J):
         out.append(Margin.at_least("SNR of G_J at the start", snr_J, 1.0))
     if math.isfinite(snr_h):
         out.append(Margin.at_least("SNR of G_h at the start", snr_h, limits.snr_h))
-    if noise_J > 0:
-        if limits.J_noise is not None:
-            gp = dt * k * wf * (1.0 if algo != "newton" else 1.0 / max(p.curvature_floor, 1e-300))
-            exc = w.size * gp * noise_J**2 / (2 * a * a)
-            out.append(
-                Margin.at_most(
-                    "noise excess of J (scaled)",
-                    exc,
-                    limits.J_noise,
-                    rel=1e-9,
-                    binding=cand["bind"].startswith("noise"),
-                )
+    if noise_J > 0 and limits.J_noise is not None:
+        curv = 1.0 if algo != "newton" else 1.0 / max(p.curvature_floor, 1e-300)
+        gp = dt * p.k * p.omega_f * curv
+        exc = w.size * gp * noise_J**2 / (2 * a * a)
+        binding = cand["bind"].startswith("noise")
+        out.append(
+            Margin.at_most(
+                "noise excess of J (scaled)", exc, limits.J_noise, rel=1e-9, binding=binding
             )
-    settle = (1 - beta) ** p.warmup_steps
-    out.append(Margin.at_most("warm-up settle (1−β)^W", settle, limits.settle))
+        )
     return out
