@@ -104,10 +104,7 @@ def averaged_run(
     initial_hessian : (n, n) or (B, n, n), optional
         Newton: start Hessian(s) in place of ``params.hessian0``.
     """
-    if algo not in ALGOS:
-        raise ParameterError(f"algo must be one of {ALGOS}, got {algo!r}")
-    if algo == "newton" and not isinstance(params, NewtonParams):
-        raise ParameterError("algo 'newton' needs NewtonParams")
+    _check_algo(algo, params)
     filt = safety_filter or ClosedFormFilter()
     u = np.atleast_2d(np.asarray(u0, dtype=float)).copy()
     B, n = u.shape
@@ -116,103 +113,141 @@ def averaged_run(
     a_n, w_min = p.amplitudes(n), float(p.frequencies(n).min())
     lo_b, hi_b = scaling.bounds_to_scaled(plant.lower, plant.upper)
 
-    def model(uu: np.ndarray) -> tuple[np.ndarray, ...]:
-        th = np.clip(scaling.to_raw(uu), plant.lower, plant.upper)
-        ex = plant.exact(th)
-        J = np.asarray(ex.J, dtype=float).reshape(B)
-        h = np.asarray(ex.h, dtype=float).reshape(B, -1)
-        gJ = scaling.grad_J_to_scaled(np.asarray(ex.grad_J).reshape(B, n))
-        gh = scaling.grad_h_to_scaled(np.asarray(ex.grad_h).reshape(B, h.shape[1], n))
-        return th, J, h, gJ, gh
-
-    th, J, h, gJ, gh = model(u)
-    m = h.shape[1]
+    th, J, h, gJ, gh = _exact_model(plant, scaling, u)
     hu = scaling.h_to_scaled(h)
-    GJ = np.zeros((B, n))
-    Gh = np.zeros((B, m, n))
-    eta = hu.copy()
-    newton = algo == "newton"
-    if newton:
-        gam_h = hessian_gain(p.frequencies(n), p.omega_f, p.dt)
-        H0 = p.hessian0 if initial_hessian is None else initial_hessian
-        if H0 is not None:
-            H0 = np.broadcast_to(np.asarray(H0, dtype=float), (B, n, n))
-            Hh = gam_h * H0
-        else:
-            Hh = np.zeros((B, n, n))
-        P = None
-        # Ĥ is a slow filter: the exact Hessian is refreshed every `every` steps (≤ 10 % of
-        # its time constant), and not at all when P is frozen (the Riccati filter moves P
-        # less than 5 % over the horizon, so Ĥ cannot matter)
-        every = max(1, int(0.1 / (p.dt * p.rate_h)))
-        track = p.dt * p.rate_r * steps > 0.05 or H0 is None
-    goal = None if J_goal is None else np.broadcast_to(np.asarray(J_goal, float), (B,))
-    us = [u.copy()]
-    Js = [J.copy()]
-    hs = [h.copy()]
-    act = []
-    reached = np.full(B, -1)
-    if goal is not None:
-        reached[np.less_equal(J, goal)] = 0
+    GJ, Gh, eta = np.zeros((B, n)), np.zeros((B, h.shape[1], n)), hu.copy()
+    newton = _NewtonPart(p, B, n, steps, initial_hessian) if algo == "newton" else None
+    goal = _Goal(J_goal, J)
+    trace, act = [(u.copy(), J.copy(), h.copy())], []
     filt.reset()
     for i in range(steps):
         k = 0.0 if i < p.warmup_steps else p.k
-        step = np.zeros((B, n))
-        a_i = np.zeros(B, dtype=bool)
+        step, a_i = np.zeros((B, n)), np.zeros(B, dtype=bool)
         if k > 0.0:
-            if algo == "safe":
-                d, ghc = GJ, Gh
-            else:
-                d, ghc = GJ / gam, Gh / gam
-            if newton:
-                if P is None:  # first adapting step: designed P₀ or the warm-up's estimate
-                    Hs = Hh / gam_h if H0 is None else H0
-                    P = np.broadcast_to(spd_inverse(_reg(Hs, p)[0]), (B, n, n)).copy()
-                d = np.einsum("bij,bj->bi", P, d)
-                cap = p.max_speed * w_min / max(p.k * p.omega_f, 1e-300)
-                d = d * trust_scale(d, a_n, cap)[:, None]
-            g = p.dt * k * p.omega_f
-            th_f = u if filt.uses_theta else None
-            m_plus = filt.effective_m_plus(p.m_plus)
-            if newton and p.filter_metric == "newton":  # the controller's Newton metric
-                res = metric_filter(
-                    filt, P, d, ghc, eta, p.c, m_plus=m_plus, gain=g, theta_hat=th_f
-                )
-            else:
-                res = filt.solve(d, ghc, eta, p.c, m_plus=m_plus, theta_hat=th_f, gain=g)
-            step = g * (res.v - d)
-            a_i = res.active
-            if newton and p.rate_r > 0:
-                Hr, lo = _reg(Hh / gam_h, p)
-                P = riccati_step(P, Hr, lo, p.dt * p.rate_r, p.curvature_cap)
-        if newton and track and i % every == 0:  # exact Hessian held for `every` steps
-            HJ, _ = hessians(plant, th)
-            Hu = scaling.hessian_to_scaled(HJ)
-        if newton and track:
-            Hh = lowpass(Hh, gam_h * Hu, p.dt, p.rate_h)
+            d, ghc = (GJ, Gh) if algo == "safe" else (GJ / gam, Gh / gam)
+            if newton is not None:
+                d = newton.direction(d, a_n, w_min)
+            step, a_i = _filtered_step(filt, p, newton, d, ghc, eta, u, k)
+        if newton is not None:
+            newton.track(i, plant, scaling, th)
         # the estimators with every demodulated product replaced by its average
         GJ = lowpass(GJ, gam * gJ, p.dt, p.omega_f)
         Gh = lowpass(Gh, gam * gh, p.dt, p.omega_f)
         eta = lowpass(eta, hu, p.dt, p.omega_f)
         u = np.clip(u + step, lo_b, hi_b)
-        th, J, h, gJ, gh = model(u)
+        th, J, h, gJ, gh = _exact_model(plant, scaling, u)
         hu = scaling.h_to_scaled(h)
-        us.append(u.copy())
-        Js.append(J.copy())
-        hs.append(h.copy())
+        trace.append((u.copy(), J.copy(), h.copy()))
         act.append(a_i)
-        if goal is not None:
-            new = (reached < 0) & np.less_equal(J, goal)
-            reached[new] = i + 1
-            if stop_when_reached and (reached >= 0).all():
-                break
+        if goal.update(J, i + 1) and stop_when_reached:
+            break
+    us, Js, hs = (np.array(x) for x in zip(*trace))
     return AveragedRun(
-        u=np.array(us),
-        J=np.array(Js),
-        h=np.array(hs),
+        u=us,
+        J=Js,
+        h=hs,
         active=np.array(act) if act else np.zeros((0, B), dtype=bool),
-        steps_to_target=reached,
+        steps_to_target=goal.reached,
     )
+
+
+def _check_algo(algo: str, params: ESParams) -> None:
+    if algo not in ALGOS:
+        raise ParameterError(f"algo must be one of {ALGOS}, got {algo!r}")
+    if algo == "newton" and not isinstance(params, NewtonParams):
+        raise ParameterError("algo 'newton' needs NewtonParams")
+
+
+class _Goal:
+    """The first step at which each episode's J(θ̂) ≤ goal (−1: not yet; no goal: never)."""
+
+    def __init__(self, J_goal: Any, J0: np.ndarray) -> None:
+        B = J0.shape[0]
+        self.goal = None if J_goal is None else np.broadcast_to(np.asarray(J_goal, float), (B,))
+        self.reached = np.full(B, -1)
+        if self.goal is not None:
+            self.reached[np.less_equal(J0, self.goal)] = 0
+
+    def update(self, J: np.ndarray, step: int) -> bool:
+        """Mark the episodes reaching the goal at ``step``; True once every one has."""
+        if self.goal is None:
+            return False
+        self.reached[(self.reached < 0) & np.less_equal(J, self.goal)] = step
+        return bool((self.reached >= 0).all())
+
+
+def _exact_model(plant: Plant, scaling: Scaling, u: np.ndarray) -> tuple[np.ndarray, ...]:
+    """θ (raw, clipped), J (B,), h (B, m), ∇J (B, n), ∇h (B, m, n) (gradients scaled) at u."""
+    B, n = u.shape
+    th = np.clip(scaling.to_raw(u), plant.lower, plant.upper)
+    ex = plant.exact(th)
+    J = np.asarray(ex.J, dtype=float).reshape(B)
+    h = np.asarray(ex.h, dtype=float).reshape(B, -1)
+    gJ = scaling.grad_J_to_scaled(np.asarray(ex.grad_J).reshape(B, n))
+    gh = scaling.grad_h_to_scaled(np.asarray(ex.grad_h).reshape(B, h.shape[1], n))
+    return th, J, h, gJ, gh
+
+
+def _filtered_step(filt, p, newton, d, ghc, eta, u, k) -> tuple[np.ndarray, np.ndarray]:
+    """The step g·(v − d) of direction ``d`` through the filter (Newton: in its metric, then
+    the Riccati update of P), and which episodes the filter changed."""
+    g = p.dt * k * p.omega_f
+    th_f = u if filt.uses_theta else None
+    m_plus = filt.effective_m_plus(p.m_plus)
+    if newton is not None and p.filter_metric == "newton":  # the controller's metric
+        res = metric_filter(filt, newton.P, d, ghc, eta, p.c, m_plus=m_plus, gain=g, theta_hat=th_f)
+    else:
+        res = filt.solve(d, ghc, eta, p.c, m_plus=m_plus, theta_hat=th_f, gain=g)
+    if newton is not None:
+        newton.riccati()
+    return g * (res.v - d), res.active
+
+
+class _NewtonPart:
+    """The averaged loop's Newton state: Ĥ (averaged), P (Riccati) and the trust cap."""
+
+    def __init__(self, p: NewtonParams, B: int, n: int, steps: int, initial_hessian: Any) -> None:
+        self.p, self.B, self.n = p, B, n
+        self.gam_h = hessian_gain(p.frequencies(n), p.omega_f, p.dt)
+        H0 = p.hessian0 if initial_hessian is None else initial_hessian
+        if H0 is not None:
+            H0 = np.broadcast_to(np.asarray(H0, dtype=float), (B, n, n))
+            self.Hh = self.gam_h * H0
+        else:
+            self.Hh = np.zeros((B, n, n))
+        self.H0 = H0
+        self.P: np.ndarray | None = None
+        self.Hu: np.ndarray | None = None
+        # Ĥ is a slow filter: the exact Hessian is refreshed every `every` steps (≤ 10 % of
+        # its time constant), and not at all when P is frozen (the Riccati filter moves P
+        # less than 5 % over the horizon, so Ĥ cannot matter)
+        self.every = max(1, int(0.1 / (p.dt * p.rate_h)))
+        self.tracking = p.dt * p.rate_r * steps > 0.05 or H0 is None
+
+    def direction(self, d: np.ndarray, a_n: np.ndarray, w_min: float) -> np.ndarray:
+        """σ·P·d, P started at the first adapting step (designed P₀ or the warm-up's)."""
+        p = self.p
+        if self.P is None:
+            Hs = self.Hh / self.gam_h if self.H0 is None else self.H0
+            self.P = np.broadcast_to(spd_inverse(_reg(Hs, p)[0]), (self.B, self.n, self.n)).copy()
+        d = np.einsum("bij,bj->bi", self.P, d)
+        cap = p.max_speed * w_min / max(p.k * p.omega_f, 1e-300)
+        return d * trust_scale(d, a_n, cap)[:, None]
+
+    def riccati(self) -> None:
+        p = self.p
+        if p.rate_r > 0:
+            Hr, lo = _reg(self.Hh / self.gam_h, p)
+            self.P = riccati_step(self.P, Hr, lo, p.dt * p.rate_r, p.curvature_cap)
+
+    def track(self, i: int, plant: Plant, scaling: Scaling, th: np.ndarray) -> None:
+        """Ĥ ← its averaged update, the exact Hessian held for ``every`` steps."""
+        if not self.tracking:
+            return
+        if i % self.every == 0:
+            HJ, _ = hessians(plant, th)
+            self.Hu = scaling.hessian_to_scaled(HJ)
+        self.Hh = lowpass(self.Hh, self.gam_h * self.Hu, self.p.dt, self.p.rate_h)
 
 
 def _reg(Hc: np.ndarray, p: NewtonParams) -> tuple[np.ndarray, np.ndarray]:
