@@ -85,24 +85,29 @@ def test_a_check_that_raises_ends_the_sweep_keeping_finished_cells(tmp_path):
     assert run_sweep(sweep, tmp_path / "s", processes=1).ran == 2  # the rest, on a rerun
 
 
-def test_the_machine_tuner_step_raises_a_swallowed_signal_after_the_step():
-    """``cbf-tune tune`` wraps the tuner's step: the step completes (and is journaled), then
-    the signal stops the run, which rolls back as on any signal."""
-    from cbf_tune.epics.cli import _check_after_steps
+def test_the_loop_takes_a_swallowed_signal_after_the_step_of_any_source():
+    """The machine tuner's steps are the loop's (no wrapper around ``tuner.step``): a
+    signal swallowed during step 2 ends the run after that step is recorded."""
+    from cbf_tune.runs.loop import Loop, Sample
 
-    class Tuner:
-        steps = 0
-
-        def step(self):
-            self.steps += 1
-            if self.steps == 3:
+    class Source:
+        def measure(self, theta, t, index):
+            if index == 2:
                 _swallowed_sigint()
-            return self.steps
+            return Sample(np.array([float(theta[0] @ theta[0])]), np.array([[1.0]]))
 
-    tuner = Tuner()
-    with SignalGuard(once=False) as guard:
-        _check_after_steps(tuner, guard)
-        assert [tuner.step(), tuner.step()] == [1, 2]
-        with pytest.raises(RunInterrupted):
-            tuner.step()
-    assert tuner.steps == 3
+    class Sink:
+        wants_state = True
+
+        def __init__(self):
+            self.steps = []
+
+        def record(self, step):
+            self.steps.append(step.index)
+
+    p = ESParams(dt=0.01, a=0.05, k=1.0, omega_f=4.0, omegas=[7.0, 11.0])
+    sink = Sink()
+    with SignalGuard(once=False):  # the CLI's own guard around the run, as cbf-tune tune
+        out = Loop(SafeES(p, np.array([1.0, 0.5])), Source(), sink).run(10)
+    assert out.stop.reason == "interrupted" and out.stop.signum == signal.SIGINT
+    assert out.done == 3 and sink.steps == [0, 1, 2]

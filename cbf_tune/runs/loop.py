@@ -334,74 +334,60 @@ class Loop:
         estimator), not a run with a record: no guard, and ``KeyboardInterrupt``
         propagates to the caller.
         """
-        if not signals:
-            return self._compute(steps, on_error)
         steps = integer("steps", steps, minimum=1)
         if on_error not in ("stop", "raise"):
             raise ParameterError(f"on_error must be 'stop' or 'raise', got {on_error!r}")
         for hook in self.hooks:
             hook.on_start(steps)
         t0 = time.perf_counter()
-        stop, out = Stop(StopReason.STEPS), Outcome(Stop(StopReason.STEPS))
-        guard = self.guard = SignalGuard(armed=False, once=once)
-        try:
-            with guard:
-                guard.armed = True
-                for _ in range(steps):
-                    st = self.step()
-                    if st.stop is not None:
-                        stop = st.stop
-                        break
-                    guard.check()  # a signal whose raise was swallowed (signals module)
-                guard.armed = False
-        except KeyboardInterrupt as exc:  # SIGINT/SIGTERM (RunInterrupted), or Ctrl-C elsewhere
-            stop, out = self._interrupted(exc)
-        except Exception as exc:
-            guard.armed = False
-            if on_error == "raise":
-                self._stopped(Stop(reason_for(exc), str(exc), step=self.index))
-                raise
-            stop, out = self._failed(exc)
-        if stop.signum is None and guard.received is not None:  # after the last step
-            signum = guard.received
-            detail = f"{signal_name(signum)} after the last step"
-            stop = Stop(StopReason.INTERRUPTED, detail, signum=signum)
-            out.error = f"interrupted by {signal_name(signum)} after the last step"
-        out.stop, out.done = stop, self.index
-        out.theta_hat = self.theta_hat_now()
+        if not signals:
+            out = self._steps(steps, on_error, None)
+        else:
+            guard = self.guard = SignalGuard(armed=False, once=once)
+            try:
+                with guard:
+                    guard.armed = True
+                    out = self._steps(steps, on_error, guard)
+                    guard.armed = False
+            except KeyboardInterrupt as exc:  # SIGINT/SIGTERM (RunInterrupted), or Ctrl-C
+                out = self._interrupted(exc)
+            if out.stop.signum is None and guard.received is not None:  # after the last step
+                name = signal_name(guard.received)
+                out.stop = Stop(StopReason.INTERRUPTED, f"{name} after the last step",
+                                signum=guard.received)  # fmt: skip
+                out.error = f"interrupted by {name} after the last step"
+        out.done, out.theta_hat = self.index, self.theta_hat_now()
         out.wall_s = time.perf_counter() - t0
-        self._stopped(stop)
+        self._stopped(out.stop)
         return out
 
-    def _compute(self, steps: int, on_error: str) -> Outcome:
-        """:meth:`run` without the signal guard (``signals = False``)."""
-        t0 = time.perf_counter()
-        stop, out = Stop(StopReason.STEPS), Outcome(Stop(StopReason.STEPS))
+    def _steps(self, steps: int, on_error: str, guard: SignalGuard | None) -> Outcome:
+        """The steps of :meth:`run`: stop at a rule's stop, or on an error (``on_error``)."""
         try:
-            for _ in range(integer("steps", steps, minimum=1)):
+            for _ in range(steps):
                 st = self.step()
                 if st.stop is not None:
-                    stop = st.stop
-                    break
+                    return Outcome(st.stop)
+                if guard is not None:
+                    guard.check()  # a signal whose raise was swallowed (signals module)
         except Exception as exc:
+            if guard is not None:
+                guard.armed = False
             if on_error == "raise":
                 self._stopped(Stop(reason_for(exc), str(exc), step=self.index))
                 raise
-            stop, out = self._failed(exc)
-        out.stop, out.done, out.theta_hat = stop, self.index, self.theta_hat_now()
-        out.wall_s = time.perf_counter() - t0
-        self._stopped(stop)
-        return out
+            return self._failed(exc)
+        return Outcome(Stop(StopReason.STEPS))
 
-    def _interrupted(self, exc: KeyboardInterrupt) -> tuple[Stop, Outcome]:
+    def _interrupted(self, exc: KeyboardInterrupt) -> Outcome:
         signum = exc.signum if isinstance(exc, RunInterrupted) else 2
         name = signal_name(signum)
         done = self.index
         stop = Stop(StopReason.INTERRUPTED, f"{name} at step {done}", signum=signum, step=done)
         log.warning("run interrupted (%s) after %d completed step(s)", name, done)
-        return stop, Outcome(stop, error=f"interrupted by {name} at step {done}", exception=exc)
+        return Outcome(stop, error=f"interrupted by {name} at step {done}", exception=exc)
 
-    def _failed(self, exc: Exception) -> tuple[Stop, Outcome]:
+    def _failed(self, exc: Exception) -> Outcome:
         reason = reason_for(exc)
         msg = f"{type(exc).__name__}: {exc}" if reason is StopReason.ERROR else str(exc)
         trace = None
@@ -410,7 +396,7 @@ class Loop:
             log.debug("run stopped after %d completed step(s):\n%s", self.index, trace)
         log.error("run stopped after %d completed step(s): %s", self.index, msg)
         stop = Stop(reason, msg, step=self.index)
-        return stop, Outcome(stop, error=msg, exception=exc, traceback=trace)
+        return Outcome(stop, error=msg, exception=exc, traceback=trace)
 
     def _stopped(self, stop: Stop) -> None:
         for hook in self.hooks:
