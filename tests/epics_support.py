@@ -52,8 +52,13 @@ from cbf_tune.plants.steering import SteeringPlant
 from cbf_tune.epics.testing import STEERING_KNOBS, SoftIOC, ca_env, steering_config
 from cbf_tune.runs.journal import read_journal
 
-#: Tests that talk Channel Access to a soft IOC.
-epics = pytest.mark.epics
+
+def epics(test: Callable[..., Any]) -> Callable[..., Any]:
+    """Mark a test that talks Channel Access to a soft IOC: ``epics``, and ``integration``
+    (the slow tier: the IOC runs in real time)."""
+    return pytest.mark.integration(pytest.mark.epics(test))
+
+
 
 KNOBS = STEERING_KNOBS
 I_B, I_C = "TDCM001102", "TDBA001101"

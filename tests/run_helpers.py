@@ -4,8 +4,10 @@ and the running of ``cbf-tune`` in a child process that is always killed at the 
 ``python tests/run_helpers.py ARGS...`` runs ``cbf-tune ARGS`` with the ``marked`` plant
 registered. Environment:
 
-* ``CBF_TUNE_TEST_MARKER``: the ``marked`` plant writes this file at its 50th
-  measurement (the test waits for it, then signals the run);
+* ``CBF_TUNE_TEST_MARKER``: the ``marked`` plant writes this file at its measurement
+  ``MARKER_AT + 1``, i.e. once the run has completed ``MARKER_AT`` steps (the runner
+  measures once per step, at the step's start); the test waits for it, then signals the
+  run, so how many steps the record keeps never depends on how fast the machine is;
 * ``CBF_TUNE_TEST_KILL_ON_SAVE``: the process SIGKILLs itself while it saves the record
   (after ``record.nc.part`` is written, before it is renamed), as a power cut would.
 """
@@ -22,11 +24,13 @@ from pathlib import Path
 
 from cbf_tune.plants.quadratic import QuadraticPlant
 
+#: Completed steps when the marker appears.
 MARKER_AT = 50
 
 
 class MarkedQuadratic(QuadraticPlant):
-    """The quadratic teaching plant, writing ``$CBF_TUNE_TEST_MARKER`` at measurement 50."""
+    """The quadratic teaching plant, writing ``$CBF_TUNE_TEST_MARKER`` after ``MARKER_AT``
+    completed steps (at measurement ``MARKER_AT + 1``)."""
 
     name = "marked"
 
@@ -37,7 +41,7 @@ class MarkedQuadratic(QuadraticPlant):
     def measure(self, theta, *, t=0.0):
         self.calls += 1
         marker = os.environ.get("CBF_TUNE_TEST_MARKER")
-        if marker and self.calls == MARKER_AT:
+        if marker and self.calls == MARKER_AT + 1:
             Path(marker).write_text("running\n", encoding="utf-8")
         return super().measure(theta, t=t)
 

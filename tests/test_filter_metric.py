@@ -59,6 +59,20 @@ def _expected(P, d, G_h, eta, th, policy):
 
 
 CASES = [(1, 1), (2, 2), (3, 2)]  # (seed, m)
+
+#: Backends whose accuracy floor on these relaxed (slack) problems lies above what the
+#: verification accepts, so it rejects their relaxed solution and the policy holds θ̂
+#: (status HELD where the reference says RELAXED): the only status they may differ in,
+#: and only in the episodes listed (seed, episode), with the residual measured there
+#: (run this test's cases with the backend; tests/filter_floors.py measures the floors).
+#: Clarabel: stationarity residual 5.3e-6 and 1.3e-6 against optimality_tol 1e-6;
+#: SCS: a hard-row violation 1.2e-9 against feasibility_tol 1e-9 (its stationarity,
+#: 7e-11, is well inside). Every other backend must give the reference's status.
+RELAXED_MAY_HOLD = {
+    "clarabel-qpsolvers": {(2, 9), (2, 16)},
+    "cvxpy-clarabel": {(2, 16)},
+    "scs-qpsolvers": {(2, 17)},
+}
 _REF: dict = {}
 
 
@@ -80,7 +94,8 @@ def test_every_backend_solves_the_metric_problem_with_a_box(backend, policy, cap
     first-order solvers their accepted accuracy (``optimality_tol``, the relative KKT
     residual the verification allows: v is accurate to about that). Clarabel reaches a
     stationarity residual of only ~1e-5 on 1 or 2 relaxed episodes per case, which the
-    verification rejects (its tolerance is 1e-6): those are HELD, the policy's fallback."""
+    verification rejects (its tolerance is 1e-6), SCS a hard-row violation just above
+    feasibility_tol on one: those are HELD, the policy's fallback (RELAXED_MAY_HOLD)."""
     caplog.set_level(logging.ERROR)
     make = dict(BACKENDS)[backend]
     f = make(**BOX, on_infeasible=policy)
@@ -92,7 +107,8 @@ def test_every_backend_solves_the_metric_problem_with_a_box(backend, policy, cap
         for b, (v, st) in enumerate(_reference(seed, m, policy)):
             seen.add(int(st))
             got = int(res.status[b])
-            if got == FilterStatus.HELD and st == FilterStatus.RELAXED and "clarabel" in backend:
+            may_hold = (seed, b) in RELAXED_MAY_HOLD.get(backend, set())
+            if got == FilterStatus.HELD and st == FilterStatus.RELAXED and may_hold:
                 v = d[b]  # rejected by the verification: held
             else:
                 assert got == st, (seed, b)

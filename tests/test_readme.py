@@ -12,6 +12,9 @@ import pytest
 from cbf_tune import load_record
 from cbf_tune.cli.main import main
 
+#: Slow tier (pytest -m integration, after the fast tier in .ci/run): the README examples.
+pytestmark = pytest.mark.integration
+
 README = Path(__file__).resolve().parent.parent / "README.md"
 TEXT = README.read_text(encoding="utf-8")
 BLOCKS = re.findall(r"```python\n(.*?)```", TEXT, flags=re.S)

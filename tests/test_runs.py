@@ -455,7 +455,9 @@ def test_signal_stops_the_run_and_keeps_the_record(tmp_path, sig, sigint_ignored
     assert proc.returncode == code, err
     assert "interrupted" in err and "Traceback" not in err
     rec = load_record(out / "record.nc")
-    assert 50 <= rec.n_steps < 200000 and rec.stop_reason.startswith("interrupted")
+    # The marker appears once MARKER_AT steps are complete, whatever the machine's speed.
+    assert run_helpers.MARKER_AT <= rec.n_steps < 200000
+    assert rec.stop_reason.startswith("interrupted")
     assert rec.meta["signal"] == signal.Signals(sig).name
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["steps"] == rec.n_steps and rec.meta["steps_requested"] == 200000

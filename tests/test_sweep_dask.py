@@ -22,6 +22,9 @@ import xarray as xr
 
 from cbf_tune.sweep import Sweep, SweepStore, run_sweep
 
+#: Slow tier (pytest -m integration, after the fast tier in .ci/run): Dask clusters.
+pytestmark = pytest.mark.integration
+
 distributed = pytest.importorskip("distributed")
 
 #: Bound on any wait for a sweep's progress [s]: far above the few seconds it takes, so that

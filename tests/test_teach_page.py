@@ -40,6 +40,9 @@ from playwright import sync_api
 from cbf_tune.cli.main import main
 from cbf_tune.runs.records import load_record
 
+#: Slow tier (pytest -m integration, after the fast tier in .ci/run): a browser and a server.
+pytestmark = pytest.mark.integration
+
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 #: Generous wait for a shared 2-core machine (a re-run of 2,000 steps takes well under 1 s).
 WAIT_MS = 60_000

@@ -15,6 +15,9 @@ from pathlib import Path
 
 import pytest
 
+#: Slow tier (pytest -m integration, after the fast tier in .ci/run): the executed tutorials.
+pytestmark = pytest.mark.integration
+
 TUTORIALS = sorted((Path(__file__).resolve().parents[1] / "tutorials").glob("*.ipynb"))
 #: Per cell, on a busy 2-core machine: the longest cell runs a few 12,000-step Safe ES runs
 #: with the two-row QP (about 10 s when the machine is quiet).

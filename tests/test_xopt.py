@@ -36,6 +36,9 @@ from cbf_tune.xopt import (
     SafeESGenerator,
 )
 
+#: Slow tier (pytest -m integration, after the fast tier in .ci/run): needs the xopt extra (torch).
+pytestmark = pytest.mark.integration
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 NAMES = [k.name for k in SteeringPlant.knobs]
 #: The steering study's 1-mrad-unit gains written in the data sheet's 5 mrad unit (a/5, k/25,

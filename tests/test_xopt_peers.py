@@ -33,6 +33,9 @@ from cbf_tune.comparisons.peers.gains import (
 from cbf_tune import default_params, make_plant
 from cbf_tune.runs.runner import starts
 
+#: Slow tier (pytest -m integration, after the fast tier in .ci/run): needs the peers extra.
+pytestmark = pytest.mark.integration
+
 #: A linear cost C = gᵀθ with pRad-sized gradients [m² per knob unit].
 GRAD = np.array([3e-3, -5e-3, 1e-2, 2e-3])
 #: Steps of the drift measurement, and the common period of the dithers in steps
