@@ -59,7 +59,6 @@ def epics(test: Callable[..., Any]) -> Callable[..., Any]:
     return pytest.mark.integration(pytest.mark.epics(test))
 
 
-
 KNOBS = STEERING_KNOBS
 I_B, I_C = "TDCM001102", "TDBA001101"
 #: The detuned start: the beam at y = 0.8 mm, y' = −1.5 mrad (module docstring).
