@@ -278,6 +278,7 @@ def test_exact_gradients_match_central_differences(plant: PRadPlant) -> None:
     assert worst <= 1e-6
 
 
+@pytest.mark.integration  # the model at 4 slice lengths (30 s)
 def test_slice_refinement(plant: PRadPlant, fine: PRadPlant, starts: np.ndarray) -> None:
     half = PRadPlant(slice_length=0.05)
     named = np.vstack([plant.default, G_UNSAFE / G0A, G_SAFE / G0A])

@@ -241,6 +241,7 @@ def test_cli_config_file(tmp_path):
     assert main(["run", "--config", str(bad), "--out", str(tmp_path / "b")]) == 2
 
 
+@pytest.mark.integration  # several CLI runs (about 2 s)
 def test_cli_plants_teach_crosscheck(tmp_path, capsys):
     assert main(["plants"]) == 0
     text = capsys.readouterr().out
@@ -433,6 +434,7 @@ def test_run_config_on_nonfinite_reaches_the_controller():
     assert ctrl.on_nonfinite == "stop"
 
 
+@pytest.mark.integration  # a CLI subprocess
 @pytest.mark.parametrize(
     "sig, sigint_ignored, code",
     [
@@ -466,6 +468,7 @@ def test_signal_stops_the_run_and_keeps_the_record(tmp_path, sig, sigint_ignored
     assert diff == 0.0 and new.n_steps == rec.n_steps
 
 
+@pytest.mark.integration  # a CLI subprocess
 def test_sigkill_while_saving_leaves_no_hidden_folder(tmp_path):
     """Issue 10, item 8: a SIGKILL while the record is saved leaves no hidden temporary
     folder; what it leaves (record.nc.part, visible) the next run into --out removes."""

@@ -150,6 +150,7 @@ def test_reproduce_all_leaves_out_the_long_studies_only():
     assert study_names("peers") == ["peers"] and study_names("tuning") == ["tuning"]
 
 
+@pytest.mark.integration  # CLI subprocesses
 def test_reproduce_help_has_examples_and_unknown_names_fail_first(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "cbf_tune.cli", "reproduce", "--help"],
@@ -251,6 +252,7 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "cbf_tune.cli", "reproduce", *args]
 
 
+@pytest.mark.integration  # CLI subprocesses
 def test_reproduce_runs_independent_chains_side_by_side(tmp_path):
     """--jobs 2: two worker processes; the chain's second study loads the first's records."""
     res = subprocess.run(
@@ -277,6 +279,7 @@ def test_reproduce_runs_independent_chains_side_by_side(tmp_path):
     assert strict.returncode == 1 and "--strict: claims not reproduced" in strict.stdout
 
 
+@pytest.mark.integration  # CLI subprocesses
 def test_sigterm_ends_the_workers(tmp_path):
     """SIGTERM to `reproduce` ends its worker processes and exits with 128 + 15."""
     import contextlib

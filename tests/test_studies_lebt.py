@@ -40,6 +40,7 @@ def plant():
     return make_plant(lebt.PLANT, **lebt.PLANT_OPTIONS)
 
 
+@pytest.mark.integration  # the studies at reduced size
 @pytest.mark.parametrize("name", [m.NAME for m in MODULES])
 def test_study_writes_report_and_figures(studies, name):
     text = assert_study_outputs(studies[name])
@@ -59,6 +60,7 @@ def test_start_rule_is_deterministic_and_near_the_barrier(plant):
     assert np.all((a.theta >= plant.lower) & (a.theta <= plant.upper))
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_c_sweep_all_practically_safe_and_smaller_c_slower(studies):
     m = studies[lebt_c.NAME].data
     cs = lebt_c.C_VALUES
@@ -79,6 +81,7 @@ def test_c_sweep_all_practically_safe_and_smaller_c_slower(studies):
     assert m["classical"]["min_b_hat"] < lebt.B_MIN
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_c_records_saved_and_replay_exactly(studies):
     out = studies[lebt_c.NAME].out
     for name in ("safe_c1.nc", "classical_w0.nc"):
@@ -88,6 +91,7 @@ def test_c_records_saved_and_replay_exactly(studies):
     assert diff == 0.0
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_w_sweep_reuses_records_and_contrasts_with_safe_es(studies):
     m = studies[lebt_w.NAME].data
     sources = studies[lebt_w.NAME].sources
@@ -135,6 +139,7 @@ def test_load_or_run_does_not_reuse_another_config(tmp_path, plant):
     assert src.startswith("run here")
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_envelope_safe_es_smaller_along_the_pipe(studies):
     m = studies[lebt_envelope.NAME].data
     sources = studies[lebt_envelope.NAME].sources
@@ -150,6 +155,7 @@ def test_envelope_safe_es_smaller_along_the_pipe(studies):
     assert 1 - m["safe_loss"] == pytest.approx(m["b_end_safe"], abs=1e-9)
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_envelope_works_on_its_own(studies, tmp_path):
     alone = run_study(lebt_envelope, Path(tmp_path) / lebt_envelope.NAME, reduced=True, seed=0)
     assert all(s.startswith("run here") for s in alone.sources.values())

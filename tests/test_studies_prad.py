@@ -34,11 +34,13 @@ def studies(tmp_path_factory):
     return {m.NAME: run_study(m, root / m.NAME, reduced=True, seed=0) for m in MODULES}
 
 
+@pytest.mark.integration  # the studies at reduced size
 @pytest.mark.parametrize("name", [m.NAME for m in MODULES])
 def test_study_writes_report_and_figures(studies, name):
     assert_study_outputs(studies[name])
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_episodes_records_are_saved_and_replay(studies):
     res = studies[prad_episodes.NAME]
     size = REDUCED
@@ -52,6 +54,7 @@ def test_episodes_records_are_saved_and_replay(studies):
     assert diff == 0.0
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_episodes_safe_es_is_practically_safe(studies):
     m = studies[prad_episodes.NAME].data
     n = m["episodes"]
@@ -65,6 +68,7 @@ def test_episodes_safe_es_is_practically_safe(studies):
     assert m["safe"]["worst_h_end"] >= PRACTICAL_H
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_trajectory_reuses_records_and_batching_is_exact(studies):
     res = studies[prad_trajectory.NAME]
     m = res.data
@@ -111,12 +115,14 @@ def test_choose_episode_rule():
     assert prad_trajectory.choose_episode(safe, cl3) == (3, 3, [0, 0, 1, 4])
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_episode_records_run_when_config_differs(studies):
     out = studies[prad_episodes.NAME].out
     _, src = episode_records(out, reduced=True, seed=1, algos=("classical",))
     assert src["classical.nc"].startswith("run here")  # seed 1 is not the saved seed-0 record
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_filters_every_backend_agrees_with_closed_form(studies):
     m = studies[filters.NAME].data
     assert studies[filters.NAME].sources["safe.nc"].startswith("loaded")
@@ -139,6 +145,7 @@ def test_filters_every_backend_agrees_with_closed_form(studies):
     assert m["random"]["tiny_active"] > 0
 
 
+@pytest.mark.integration  # the studies at reduced size
 def test_filters_multi_constraint_cases_hold(studies):
     m = studies[filters.NAME].data
     # two walls: h at θ̂ above −a tenth of the dither's reach (0.15, 0.25), corner reached

@@ -108,6 +108,7 @@ def test_demod_gain_continuous_limit_and_fundamental():
 
 
 # ----------------------------------------------------------------- steering
+@pytest.mark.integration  # a study at reduced size
 def test_steering_writes_report_and_figures(steering_result):
     _files_ok(
         steering_result,
@@ -115,6 +116,7 @@ def test_steering_writes_report_and_figures(steering_result):
     )
 
 
+@pytest.mark.integration  # a study at reduced size
 def test_steering_stability_bound(steering_result):
     m = steering_result.data
     # the data sheet's unit is unstable by the Euler bound, 1 mrad is not (factor ≈ 5 either way)
@@ -122,6 +124,7 @@ def test_steering_stability_bound(steering_result):
     assert m["lambda_max_u_star"] / KICK_PER_UNIT**2 < m["stability_bound"]
 
 
+@pytest.mark.integration  # a study at reduced size
 def test_steering_paper_units_do_not_recover(steering_result):
     m = steering_result.data["unsafe_paper"]
     # 5 mrad units: the loop oscillates (eigenvalue 5× over the bound): at step 100 no seed is
@@ -129,6 +132,7 @@ def test_steering_paper_units_do_not_recover(steering_result):
     assert max(m["Ib_100"]) > -1.55
 
 
+@pytest.mark.integration  # a study at reduced size
 def test_steering_scaled_recovers_and_stays_practically_safe(steering_result):
     m = steering_result.data
     u = m["unsafe_scaled"]
@@ -146,10 +150,12 @@ def test_steering_scaled_recovers_and_stays_practically_safe(steering_result):
 
 
 # ---------------------------------------------------------------- gradients
+@pytest.mark.integration  # a study at reduced size
 def test_gradients_writes_report_and_figures(gradients_result):
     _files_ok(gradients_result, ["along_runs", "bias_vs_a", "omega_f", "warmup"])
 
 
+@pytest.mark.integration  # a study at reduced size
 def test_gradient_bias_is_second_order_in_a(gradients_result):
     ex = gradients_result.data["exponents"]
     # the fit uses a ≤ a_paper, where the a² term dominates the next one by > 10× (see
@@ -160,12 +166,14 @@ def test_gradient_bias_is_second_order_in_a(gradients_result):
     assert abs(ex["prad_resonant"]["J"] - 1.0) <= 0.5
 
 
+@pytest.mark.integration  # a study at reduced size
 def test_demodulation_gain_is_exact_on_the_quadratic(gradients_result):
     # no third derivatives: the averaged estimate is Γ⊙∇J up to the Hann-window floor
     # (measured 1.4e-7 with 5 periods)
     assert gradients_result.data["quadratic_gain_error"] < 1e-6
 
 
+@pytest.mark.integration  # a study at reduced size
 def test_estimate_lags_by_one_over_omega_f(gradients_result):
     m = gradients_result.data
     ratio = np.asarray(m["lag_ratio"])
@@ -175,6 +183,7 @@ def test_estimate_lags_by_one_over_omega_f(gradients_result):
     assert len(ratio) >= 2 and all(math.isfinite(r) for r in ratio)
 
 
+@pytest.mark.integration  # a study at reduced size
 def test_estimate_is_a_descent_direction_along_the_runs(gradients_result):
     frac = gradients_result.data["descent_fraction"]
     # measured 94 % to 100 % of adapting steps with cos(G_J, ∇J) > 0

@@ -26,6 +26,7 @@ def test_registered():
     assert STUDIES["tuning"] == "cbf_tune.comparisons.studies.tuning"
 
 
+@pytest.mark.integration  # the tuning study at reduced size
 def test_report_and_figures(result):
     text = assert_study_outputs(result)
     for heading in ("Steering", "pRad", "LEBT", "Conditioning", "Γ compensation"):
@@ -34,6 +35,7 @@ def test_report_and_figures(result):
         assert f"{stem}.png" in text
 
 
+@pytest.mark.integration  # the tuning study at reduced size
 def test_prad_rows_and_newton_beats_paper_gains(result):
     """Every method has a row, noise-free and noisy, and designed Newton Safe ES ends far
     below the paper's gains' median J (measured with 4 episodes of 600 steps: 2.5e-6 /
@@ -49,6 +51,7 @@ def test_prad_rows_and_newton_beats_paper_gains(result):
         assert rows["designed, NewtonSafeES"]["median_J"] < paper / 10
 
 
+@pytest.mark.integration  # the tuning study at reduced size
 def test_conditioning_gd_numbers(result):
     """Exact-gradient descent from the valley start: α = 1.9/λ_max needs fewer steps than
     α = 1/λ_max, and both reach the goal (deterministic, noise-free)."""
@@ -68,6 +71,7 @@ def test_decay_rate_measures_an_exponential():
     assert np.isfinite(r) and r > 0 and n > 20
 
 
+@pytest.mark.integration  # the tuning study at reduced size
 def test_gamma_section_at_reduced_size(result):
     """The Γ section's rows (2,000 steps): the averaged compensated loop decays at Euler's
     exact −ln(1 − c·g)/(c·g) (to 1e-6: only the least-squares fit's rounding), compensated

@@ -278,6 +278,7 @@ def test_cli_bad_sweep_file_exits_2_with_a_message(tmp_path, capsys, text, words
     assert words in err and "Traceback" not in err
 
 
+@pytest.mark.integration  # CLI runs and figures (about 2.7 s)
 def test_plot_record_still_works_and_rejects_sweep_options(tmp_path, capsys):
     assert main(["run", "quadratic", "--steps", "50", "--out", str(tmp_path / "r"), "--quiet"]) == 0
     rec = tmp_path / "r" / "record.nc"
