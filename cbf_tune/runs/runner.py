@@ -45,6 +45,7 @@ from ..signals import RunInterrupted, SignalGuard, signal_name
 from ..validation import integer, number
 from .build import _measured_array, build, starts
 from .config import RunConfig, default_params
+from .exact import fill_exact
 from .records import RunResult
 from .schema import SIGNAL_PREFIX, allocate, step_row, versions
 
@@ -130,7 +131,8 @@ def tune(
     steps : int
         Number of ask/measure/tell steps (warm-up included).
     record_exact : bool
-        Also record the model's exact J, h, ∇J, ∇h at θ̂ each step (model plants).
+        Also record the model's exact J, h, ∇J, ∇h at θ̂ each step (model plants;
+        evaluated after the loop in batched calls: :mod:`cbf_tune.runs.exact`).
     goal : float, optional
         Stop when every episode's measured J ≤ goal.
     h_floor : float, optional
@@ -183,19 +185,12 @@ def tune(
                 st_step = i
                 meas = plant.measure(theta, t=ti)
                 J, h = _measurement(plant, meas, B, m)
-                if exact:
-                    ex = plant.exact(st.theta_hat, t=ti)
                 info = controller.tell(
                     J if controller.batched else float(J[0]), h if controller.batched else h[0]
                 )
                 t[i] = ti
                 for name, val in step_row(theta, J, h, st, info).items():
                     arr[name][i] = val
-                if exact:
-                    arr["J_exact"][i] = ex.J
-                    arr["h_exact"][i] = ex.h
-                    arr["grad_J"][i] = ex.grad_J
-                    arr["grad_h"][i] = ex.grad_h
                 for k, v in meas.signals.items():
                     if k not in signals:
                         signals[k] = np.full((steps, B), nan)
@@ -240,6 +235,9 @@ def tune(
     finally:
         if bar is not None:
             bar[0].stop()
+    if exact:  # the model at every recorded θ̂_i, in batched calls after the loop
+        late = fill_exact(plant, arr, t, done)
+        guard.received = guard.received if guard.received is not None else late
     if signum is None and guard.received is not None:  # a signal after the last step
         signum = guard.received
         stop_reason = f"interrupted ({signal_name(signum)})"
