@@ -216,6 +216,7 @@ def test_cli_teach_errors(capsys):
 
 
 # ------------------------------------------------------- the page, without a browser
+@pytest.mark.integration  # needs the teach extra (Panel), installed for the slow tier
 def test_page_callbacks():
     pytest.importorskip("panel", reason="the teach extra (Panel) is not installed")
     from cbf_tune.teach.page import TeachPage
@@ -238,6 +239,7 @@ def test_page_callbacks():
     assert page._toml().read().startswith("# Safe ES run exported")
 
 
+@pytest.mark.integration  # needs the teach extra (Panel), installed for the slow tier
 def test_a_run_that_leaves_the_bounds_is_drawn_up_to_there(quad):
     """With k = 0.04 Classical ES wanders out of the knob bounds [−5, 5] (its estimate's
     ripple, see the G plots); the lesson keeps it up to the step it stopped at and says so."""
@@ -256,6 +258,7 @@ def test_a_run_that_leaves_the_bounds_is_drawn_up_to_there(quad):
     assert fig.src["classical_now"].data["x"] == [lesson.classical.theta_hat[-1, 0]]
 
 
+@pytest.mark.integration  # needs the teach extra (Panel), installed for the slow tier
 def test_serve_reports_a_port_in_use(capsys):
     pytest.importorskip("panel", reason="the teach extra (Panel) is not installed")
     import socket
