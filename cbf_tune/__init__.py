@@ -12,29 +12,75 @@ h(θ) practically non-negative (Williams, Scheinker, Huang, Taylor, Krstic,
 >>> info = es.tell(0.1, 0.2)
 """
 
+from typing import TYPE_CHECKING
+
+from ._lazy import attach
 from ._version import __version__
-from .core.es import ClassicalES, ESState, SafeES, StepInfo
-from .core.params import ESParams
 from .errors import CBFTuneError, CBFTuneWarning
-from .plant_api import (
-    CasadiPlant,
-    Envelope,
-    Exact,
-    Knob,
-    LinearDrift,
-    Measurement,
-    Optimum,
-    Plant,
-    SignalInfo,
-    SineDrift,
-    check_plant,
-    make_plant,
-    plant_names,
-    register_plant,
+
+if TYPE_CHECKING:  # the names, for type checkers and linters; imported lazily below
+    from .core.es import ClassicalES, ESState, SafeES, StepInfo
+    from .core.params import ESParams
+    from .plant_api import (
+        CasadiPlant,
+        Envelope,
+        Exact,
+        Knob,
+        LinearDrift,
+        Measurement,
+        Optimum,
+        Plant,
+        SignalInfo,
+        SineDrift,
+        check_plant,
+        make_plant,
+        plant_names,
+        register_plant,
+    )
+    from .runs.records import RunResult, load_record
+    from .runs.runner import RunConfig, default_params, replay, run, tune
+    from .runs.summary import RunSummary
+
+__getattr__, __dir__ = attach(
+    __name__,
+    {
+        ".core.es": (
+            "ClassicalES",
+            "ESState",
+            "SafeES",
+            "StepInfo",
+        ),
+        ".core.params": ("ESParams",),
+        ".plant_api": (
+            "CasadiPlant",
+            "Envelope",
+            "Exact",
+            "Knob",
+            "LinearDrift",
+            "Measurement",
+            "Optimum",
+            "Plant",
+            "SignalInfo",
+            "SineDrift",
+            "check_plant",
+            "make_plant",
+            "plant_names",
+            "register_plant",
+        ),
+        ".runs.records": (
+            "RunResult",
+            "load_record",
+        ),
+        ".runs.runner": (
+            "RunConfig",
+            "default_params",
+            "replay",
+            "run",
+            "tune",
+        ),
+        ".runs.summary": ("RunSummary",),
+    },
 )
-from .runs.records import RunResult, load_record
-from .runs.runner import RunConfig, default_params, replay, run, tune
-from .runs.summary import RunSummary
 
 __all__ = [
     "CBFTuneError",

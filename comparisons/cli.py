@@ -25,7 +25,7 @@ from typing import IO
 
 from cbf_tune.signals import SignalGuard, signal_name, terminate
 
-from .study import STUDIES, load_study, run_study
+from .registry import STUDIES
 
 EXAMPLES = (
     """examples:
@@ -59,6 +59,8 @@ def study_names(name: str | Sequence[str]) -> list[str]:
     """The studies ``cbf-tune reproduce NAME...`` runs, in :data:`STUDIES` order (a study
     after those it reuses): ``all`` is every study but those that set ``IN_ALL = False``
     (they run only by name)."""
+    from .study import load_study
+
     names = [name] if isinstance(name, str) else list(name)
     if "all" in names:
         names = [n for n in STUDIES if getattr(load_study(n), "IN_ALL", True)] + names
@@ -70,6 +72,8 @@ def chains(names: Sequence[str]) -> list[list[str]]:
     """``names`` grouped so that a study and those it reuses (``REUSES``, as far as they
     are among ``names``) share a chain, each chain in the order of ``names``; the longest
     chains first (ties: in the order of ``names``)."""
+    from .study import load_study
+
     group = {n: {n} for n in names}
     for n in names:
         for other in getattr(load_study(n), "REUSES", ()):
@@ -86,6 +90,8 @@ def chains(names: Sequence[str]) -> list[list[str]]:
 
 def _run_here(names: Sequence[str], args: argparse.Namespace) -> list[str]:
     """Run ``names`` one after the other in this process; the studies whose claims failed."""
+    from .study import load_study, run_study
+
     out = Path(args.out)
     failed = []
     for name in names:
@@ -180,6 +186,8 @@ def _run_chains(groups: list[list[str]], jobs: int, args: argparse.Namespace) ->
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    from .study import load_study
+
     names = study_names(args.name)
     for n in names:  # unknown or broken study modules fail before any work
         load_study(n)

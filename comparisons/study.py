@@ -73,6 +73,8 @@ from cbf_tune import RunConfig, RunResult, run
 from cbf_tune.errors import ConfigError, RecordError, UnknownNameError
 from cbf_tune.sweep import plant_version as sweep_plant_version
 
+from .registry import STUDIES  # re-exported (cbf_tune.comparisons.study.STUDIES)
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -93,21 +95,6 @@ __all__ = [
 ]
 
 S = TypeVar("S")
-
-#: Study name → module (imported on demand), in the order ``reproduce all`` runs them (a
-#: study that reuses another's records comes after it).
-STUDIES: dict[str, str] = {
-    "prad-episodes": "cbf_tune.comparisons.studies.prad_episodes",
-    "prad-trajectory": "cbf_tune.comparisons.studies.prad_trajectory",
-    "lebt-c": "cbf_tune.comparisons.studies.lebt_c",
-    "lebt-w": "cbf_tune.comparisons.studies.lebt_w",
-    "lebt-envelope": "cbf_tune.comparisons.studies.lebt_envelope",
-    "steering": "cbf_tune.comparisons.studies.steering",
-    "tuning": "cbf_tune.comparisons.studies.tuning",
-    "gradients": "cbf_tune.comparisons.studies.gradients",
-    "filters": "cbf_tune.comparisons.studies.filters",
-    "peers": "cbf_tune.comparisons.studies.peers",
-}
 
 #: What a study module must define (see the module docstring).
 PARTS = ("NAME", "TITLE", "compute", "checks", "sections", "figures")

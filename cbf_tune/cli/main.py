@@ -20,7 +20,7 @@ from typing import Any
 
 from .._version import __version__
 from ..comparisons.cli import add_reproduce_command
-from ..core.controllers import ALGORITHMS
+from ..core.algorithms import ALGORITHMS
 from ..design.cli import add_design_command
 from ..epics.cli import add_epics_commands
 from ..errors import CBFTuneError, ConfigError, RecordError
@@ -210,8 +210,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from ..runs import figures
     from ..runs.records import load_record
     from ..sweep import cli as sweep_cli
+    from ..sweep.store import is_sweep
 
-    if sweep_cli.is_sweep(args.record):
+    if is_sweep(args.record):
         return sweep_cli.cmd_plot_sweep(args)
     sweep_cli.check_options(args)
     out = Path(args.out) if args.out else Path(args.record).with_suffix("")

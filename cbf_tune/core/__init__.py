@@ -9,7 +9,16 @@
 The core imports no plant, run, CLI or EPICS module.
 """
 
-from .es import ClassicalES, ESState, SafeES, StepInfo
-from .params import ESParams
+from typing import TYPE_CHECKING
+
+from .._lazy import attach
+
+if TYPE_CHECKING:  # the names, for type checkers and linters; imported lazily below
+    from .es import ClassicalES, ESState, SafeES, StepInfo
+    from .params import ESParams
+
+__getattr__, __dir__ = attach(
+    __name__, {".es": ("ClassicalES", "ESState", "SafeES", "StepInfo"), ".params": ("ESParams",)}
+)
 
 __all__ = ["ClassicalES", "ESParams", "ESState", "SafeES", "StepInfo"]

@@ -25,6 +25,7 @@ from typing import Any
 
 from ..errors import ConfigError, UnknownNameError
 from ..filters.base import SafetyFilter
+from .algorithms import ALGORITHMS, SAFE_ALGORITHMS
 from .es import ClassicalES, ESBase, SafeES
 from .fast_es import CompensatedSafeES, NewtonParams, NewtonSafeES
 from .params import ESParams
@@ -40,10 +41,6 @@ __all__ = [
     "params_from_mapping",
 ]
 
-#: Every algorithm name (``--algo``, ``RunConfig.algo``, ``[es] algo``).
-ALGORITHMS = ("safe", "classical", "penalty", "compensated", "newton")
-#: The algorithms with a CBF safety filter.
-SAFE_ALGORITHMS = ("safe", "compensated", "newton")
 
 _CLASSES: dict[str, type[ESBase]] = {
     "safe": SafeES,

@@ -10,11 +10,44 @@
 * :func:`averaged_run` — the averaged ES loop on a model (what predictions come from).
 """
 
-from .averaged import ALGOS, AveragedRun, averaged_run, es_run
-from .designer import design_from_model, design_gains
-from .quantities import LocalData, casadi_hessians, evaluate, fd_hessians, hessians
-from .report import GainDesign
-from .rules import DesignLimits, Margin
+from typing import TYPE_CHECKING
+
+from .._lazy import attach
+
+if TYPE_CHECKING:  # the names, for type checkers and linters; imported lazily below
+    from .averaged import ALGOS, AveragedRun, averaged_run, es_run
+    from .designer import design_from_model, design_gains
+    from .quantities import LocalData, casadi_hessians, evaluate, fd_hessians, hessians
+    from .report import GainDesign
+    from .rules import DesignLimits, Margin
+
+__getattr__, __dir__ = attach(
+    __name__,
+    {
+        ".averaged": (
+            "ALGOS",
+            "AveragedRun",
+            "averaged_run",
+            "es_run",
+        ),
+        ".designer": (
+            "design_from_model",
+            "design_gains",
+        ),
+        ".quantities": (
+            "LocalData",
+            "casadi_hessians",
+            "evaluate",
+            "fd_hessians",
+            "hessians",
+        ),
+        ".report": ("GainDesign",),
+        ".rules": (
+            "DesignLimits",
+            "Margin",
+        ),
+    },
+)
 
 __all__ = [
     "ALGOS",

@@ -16,12 +16,13 @@ import shlex
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from ..errors import ConfigError
 from ..validation import parse_pairs, reject_unknown
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "DESIGN_EPILOG",
@@ -94,6 +95,8 @@ def machine_a_max(cfg: Any, theta0: np.ndarray, scaling: Any, limits: Any) -> fl
     from θ₀ to the nearer bound. Without this cap, ``cbf-tune tune`` would refuse the file
     (the dither alone would leave θ̂ no step to move).
     """
+    import numpy as np
+
     dt = float(cfg.es.dt)
     w_top = limits.omega_dt / dt
     if limits.omega_max is not None:
@@ -153,6 +156,8 @@ def _command(args: argparse.Namespace) -> str:
 
 
 def _model_design(args: argparse.Namespace) -> Any:
+    import numpy as np
+
     from ..core.scaling import Scaling
     from ..plant_api.registry import make_plant
     from ..runs.build import starts
@@ -188,6 +193,8 @@ def _model_design(args: argparse.Namespace) -> Any:
 
 
 def _probe_design(args: argparse.Namespace) -> Any:
+    import numpy as np
+
     from ..epics.config import load_config
     from ..epics.probe import probe_machine
     from ..signals import SignalGuard

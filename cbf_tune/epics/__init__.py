@@ -25,21 +25,56 @@
 * :mod:`cbf_tune.epics.cli` — the ``ioc``, ``tune`` and ``restore`` commands.
 """
 
+from typing import TYPE_CHECKING
+
+from .._lazy import attach
 from ..errors import HardFloorError, SafetyViolationError, UnknownPVError
-from .client import Machine
-from .config import (
-    MachineConfig,
-    MachineSettings,
-    MeasurementSpec,
-    ParameterSpec,
-    load_config,
-    parse_config,
+
+if TYPE_CHECKING:  # the names, for type checkers and linters; imported lazily below
+    from .client import Machine
+    from .config import (
+        MachineConfig,
+        MachineSettings,
+        MeasurementSpec,
+        ParameterSpec,
+        load_config,
+        parse_config,
+    )
+    from .expression import Expression
+    from .readings import Measured, Reading, RollbackReport
+    from .report import summarize
+    from .restore import RestoreResult, restore_from_journal
+    from .tuner import MachineTuner, StepOutcome
+
+__getattr__, __dir__ = attach(
+    __name__,
+    {
+        ".client": ("Machine",),
+        ".config": (
+            "MachineConfig",
+            "MachineSettings",
+            "MeasurementSpec",
+            "ParameterSpec",
+            "load_config",
+            "parse_config",
+        ),
+        ".expression": ("Expression",),
+        ".readings": (
+            "Measured",
+            "Reading",
+            "RollbackReport",
+        ),
+        ".report": ("summarize",),
+        ".restore": (
+            "RestoreResult",
+            "restore_from_journal",
+        ),
+        ".tuner": (
+            "MachineTuner",
+            "StepOutcome",
+        ),
+    },
 )
-from .expression import Expression
-from .readings import Measured, Reading, RollbackReport
-from .report import summarize
-from .restore import RestoreResult, restore_from_journal
-from .tuner import MachineTuner, StepOutcome
 
 __all__ = [
     "Expression",

@@ -13,7 +13,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ..core.controllers import SAFE_ALGORITHMS
+from ..core.algorithms import SAFE_ALGORITHMS
 from ..signals import SignalGuard
 from .ioc import IOC_EPILOG, add_ioc_arguments, cmd_ioc
 

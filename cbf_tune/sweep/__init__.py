@@ -15,9 +15,37 @@ process pool or a Dask cluster, into one xarray Dataset.
 * :mod:`.cli` — ``cbf-tune sweep``.
 """
 
-from .engine import SweepResult, run_cell, run_sweep
-from .spec import Cell, Sweep, cell_key, plant_version
-from .store import SUMMARY, SweepStore, is_sweep, open_sweep
+from typing import TYPE_CHECKING
+
+from .._lazy import attach
+
+if TYPE_CHECKING:  # the names, for type checkers and linters; imported lazily below
+    from .engine import SweepResult, run_cell, run_sweep
+    from .spec import Cell, Sweep, cell_key, plant_version
+    from .store import SUMMARY, SweepStore, is_sweep, open_sweep
+
+__getattr__, __dir__ = attach(
+    __name__,
+    {
+        ".engine": (
+            "SweepResult",
+            "run_cell",
+            "run_sweep",
+        ),
+        ".spec": (
+            "Cell",
+            "Sweep",
+            "cell_key",
+            "plant_version",
+        ),
+        ".store": (
+            "SUMMARY",
+            "SweepStore",
+            "is_sweep",
+            "open_sweep",
+        ),
+    },
+)
 
 __all__ = [
     "SUMMARY",

@@ -9,12 +9,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ..errors import ConfigError
-from .store import is_sweep
 
-__all__ = ["add_plot_sweep_options", "add_sweep_command", "cmd_plot_sweep", "cmd_sweep", "is_sweep"]
+__all__ = ["add_plot_sweep_options", "add_sweep_command", "cmd_plot_sweep", "cmd_sweep"]
 
 EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
 
@@ -59,6 +56,8 @@ exit status: 0 every cell finished, 1 some cells failed (run again to retry them
 
 
 def _table(res: Any) -> str:
+    import numpy as np
+
     ds = res.dataset
     axes = list(res.sweep.axes)
     head = [*axes, "status", "J end (median)", "min h", "unsafe steps"]
