@@ -282,3 +282,50 @@ def _take_one(qp, j):
     from cbf_tune.filters.problem import StackedQP
 
     return StackedQP(qp.weights, qp.A[j : j + 1], qp.rhs[j : j + 1], None, None, qp.n)
+
+
+def test_lean_one_row_verdict_is_verifys():
+    """The in-loop path's own check (qp._verified_row, a few episodes in floats) gives
+    verify()'s verdict on every point: the optimum and perturbations straddling both
+    tolerances (the same points as the float/vectorized test above)."""
+    from cbf_tune.filters.qp import _verified_row
+
+    rng = np.random.default_rng(6)
+    k = 400
+    G_h = rng.standard_normal((k, 1, 3)) * 10 ** rng.uniform(-3, 1, (k, 1, 1))
+    q = build_qp_batch(
+        rng.standard_normal((k, 3)), G_h, rng.standard_normal((k, 1)), 1.0, m_plus=M_PLUS
+    )
+    qp = stack(q, np.arange(k))
+    x = np.maximum(qp.rhs[:, 0], 0.0)[:, None] * qp.A[:, 0]
+    x = x + rng.standard_normal((k, 3)) * 10 ** rng.uniform(-12, -7, (k, 1))
+    x[::50] = np.nan
+    ok = verify(qp, x, feasibility_tol=1e-9, optimality_tol=1e-9).ok
+    assert 50 < ok.sum() < 350  # both verdicts occur
+    for j in range(k):
+        a, rhs = qp.A[j, 0].tolist(), float(qp.rhs[j, 0])
+        assert _verified_row(x[j].tolist(), a, rhs, 1e-9, 1e-9) == ok[j], j
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_in_loop_path_gives_the_general_paths_solution(solver):
+    """One episode per call (the lean one-row path) and eight in one call (the general
+    path: posed and verified with numpy) give the same corrections: bit for bit with DAQP
+    (the same call on the same data); OSQP's persistent problems are warm-started from
+    different histories, so to its polished accuracy (1e-9 relative, its optimality_tol)."""
+    rng = np.random.default_rng(3)
+    B, n = 8, 4
+    G_J = rng.standard_normal((B, n))
+    G_h = rng.standard_normal((B, 1, n))
+    eta = rng.standard_normal((B, 1)) - 1.0  # mostly active rows
+    batch = QPFilter(solver).solve(G_J, G_h, eta, 1.0, m_plus=M_PLUS)
+    one = QPFilter(solver)
+    each = np.vstack(
+        [one.solve(G_J[b : b + 1], G_h[b : b + 1], eta[b : b + 1], 1.0, m_plus=M_PLUS).v
+         for b in range(B)]
+    )  # fmt: skip
+    assert (batch.status == FilterStatus.OK).all() and batch.active.sum() >= 4
+    if solver == "daqp":
+        np.testing.assert_array_equal(each, batch.v)
+    else:
+        np.testing.assert_allclose(each, batch.v, rtol=1e-9, atol=1e-9)

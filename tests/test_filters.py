@@ -265,12 +265,14 @@ def test_solver_garbage_is_rejected(monkeypatch):
         monkeypatch.setattr(
             f.backend, "solve_episode", lambda *a, x=x: (np.array(x), SolveStatus.SOLVED, 1)
         )
+        monkeypatch.setattr(f.backend, "one_row", lambda *a, x=x: (list(x), 1))  # in-loop path
         res = f.solve(*args, m_plus=M_PLUS)
         assert res.status[0] == FilterStatus.HELD, x
         np.testing.assert_array_equal(res.v[0], [1.0, 0.0])  # v = G_J: θ̂ held
     monkeypatch.setattr(
         f.backend, "solve_episode", lambda *a: (np.array([1.0, 0.0]), SolveStatus.SOLVED, 1)
     )
+    monkeypatch.setattr(f.backend, "one_row", lambda *a: ([1.0, 0.0], 1))
     assert f.solve(*args, m_plus=M_PLUS).status[0] == FilterStatus.OK  # the optimum passes
 
 

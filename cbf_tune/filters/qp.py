@@ -42,6 +42,8 @@ from __future__ import annotations
 
 import inspect
 import logging
+import math
+import operator
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
@@ -49,13 +51,26 @@ import numpy as np
 
 from ..errors import InfeasibleError, ParameterError, ShapeError
 from ..validation import finite_array, positive
-from . import compiled
+from . import compiled, law
 from .backends import make_backend
 from .backends.base import Backend, QPSolution, SolveStatus
 from .base import FilterResult, FilterStatus, SafetyFilter
-from .problem import QPBatch, StackedQP, build_qp_batch, pose_rows, pose_rows_batch, stack
+from .problem import _TINY as TINY
+from .problem import (
+    ZERO_RHS,
+    QPBatch,
+    StackedQP,
+    build_qp_batch,
+    pose_rows,
+    pose_rows_batch,
+    row_rhs,
+    stack,
+)
 from .verify import FLOAT_EPISODES as _FLOAT_EPISODES
 from .verify import Verdict, verify
+
+_PY = law.PYTHON
+_dot = law.PYTHON.dot
 
 __all__ = ["QPBatch", "QPFilter", "available_solvers", "build_qp_batch"]  # and HIGH_ACCURACY
 
@@ -236,6 +251,12 @@ class _CBFQPFilter(SafetyFilter):
             res = self._one_row(backend, G_J, G_h, eta_h, c, m_plus)
             if res is not None:
                 return res
+        if m == 1 and not self.uses_theta and B <= _FLOAT_EPISODES:
+            one_row = getattr(backend, "one_row", None)
+            if one_row is not None:
+                res = self._lean(one_row, G_J, G_h, eta_h, c, m_plus)
+                if res is not None:
+                    return res
         if m == 1 and not self.uses_theta:  # the in-loop case: one row, no box
             why: dict[int, str] = {}
             cap = m_plus if self.m_plus_cap else None
@@ -253,6 +274,38 @@ class _CBFQPFilter(SafetyFilter):
         """
         dz = np.linalg.solve(L, G_J[:, :, None])[:, :, 0]
         return self._general((dz, G_h @ L, eta_h, c, m_plus, theta_hat, gain), L=L, d=G_J)
+
+    def _lean(self, one_row, G_J, G_h, eta_h, c, m_plus) -> FilterResult | None:
+        """A few episodes of the in-loop case (one row, no box) on a backend with a
+        one-row solve (DAQP, OSQP): posed as :func:`~.problem.pose_rows` poses them, solved,
+        and every solution verified as :func:`~.verify.verify` does (:func:`_verified_row`),
+        all in Python floats. None where an episode is infeasible, unsolved or not
+        verified: :meth:`_solve` then takes the general path, which solves it again,
+        reports it and applies the policy."""
+        B, _, n = G_h.shape
+        cap = m_plus if self.m_plus_cap else None
+        ftol, otol = self.feasibility_tol, self.optimality_tol
+        v = np.zeros((B, n))
+        iters = np.zeros(B, dtype=np.int64)
+        active = np.zeros(B, dtype=bool)
+        for b in range(B):
+            g = G_h[b, 0].tolist()
+            gg = _dot(g, g)
+            norm, rh = row_rhs(gg, _dot(G_J[b].tolist(), g) - c * float(eta_h[b, 0]), cap, _PY)
+            if rh <= ZERO_RHS:
+                continue
+            if gg < TINY:
+                return None  # 0ᵀv ≥ r̂ > 0: infeasible
+            a = [x / norm for x in g]
+            x, it = one_row(a, rh, b)
+            if x is None or not _verified_row(x, a, rh, ftol, otol):
+                return None
+            v[b] = x
+            iters[b] = it
+            active[b] = any(x)
+        return FilterResult(
+            v=v, active=active, status=self._ok_status(B), iterations=iters, solver=self.name
+        )
 
     def _general(self, args, L=None, d=None) -> FilterResult:
         """Every episode posed with numpy (:func:`build_qp_batch`): several rows, a box, or
@@ -383,6 +436,27 @@ class _CBFQPFilter(SafetyFilter):
             v[b] = G_J[b]  # Δθ̂ = κ(−G_J + v) = 0: hold θ̂
             status[b] = FilterStatus.HELD
             log.warning("QP episode %d: %s (%s); holding θ̂ this step", b, why[b], self.name)
+
+
+def _verified_row(x: list[float], a: list[float], rhs: float, ftol: float, otol: float) -> bool:
+    """:func:`~.verify.verify` of one one-row, box-free episode (unit weights) in Python
+    floats: the same arithmetic as :func:`~.verify.one_row_check` with
+    :data:`~.law.PYTHON`, inlined (about 1 µs for n = 4 instead of 8: no per-operation
+    calls), so the same verdict bit for bit. Feasibility within ``ftol``·(1 + |r̂|),
+    stationarity 2x = λa with λ ≥ 0 within ``otol``·(1 + scale)."""
+    if not all(map(math.isfinite, x)):
+        return False
+    ax = _dot(a, x)
+    s = (ax - rhs) / (1.0 + abs(rhs)) if rhs > -math.inf else math.inf
+    if max(-s, 0.0) > ftol:
+        return False
+    aa = _dot(a, a)
+    lam = max(2.0 * ax / (aa if aa > 0 else 1.0), 0.0) if s <= otol else 0.0
+    g = [2.0 * y for y in x]
+    fit = [lam * y for y in a]
+    err = max(map(abs, map(operator.sub, g, fit)))
+    scale = max(max(map(abs, g)), max(map(abs, fit)))
+    return err / (1.0 + scale) <= otol
 
 
 def _failure(sol: QPSolution, ver: Verdict, j: int) -> str:

@@ -31,6 +31,7 @@ class DaqpBackend(Backend):
         super().__init__("daqp", {**DEFAULTS, **(options or {})})
         self._bufs: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
         self._last: tuple[Any, tuple[np.ndarray, ...]] = (None, ())
+        self._one: dict[int, tuple[np.ndarray, ...]] = {}
 
     def _buffers(self, qp: StackedQP) -> tuple[np.ndarray, ...]:
         key = (qp.m, qp.nv, qp.lo is not None, float(qp.weights[-1]))  # weights: 1 or (1, ρ)
@@ -69,3 +70,26 @@ class DaqpBackend(Backend):
         if exitflag < 1:
             return None, SolveStatus.FAILED, iters
         return np.asarray(x, dtype=float), SolveStatus.SOLVED, iters
+
+    def one_row(self, a: list[float], rhat: float, key: int) -> tuple[list[float] | None, int]:
+        """The in-loop case, one row aᵀx ≥ r̂ and no box (unit weights), on preallocated
+        arrays: ``(x, iterations)``, x None where DAQP reports no solution. The same call
+        as :meth:`solve_episode` on that problem."""
+        n = len(a)
+        bufs = self._one.get(n)
+        if bufs is None:
+            bufs = self._one[n] = (
+                2.0 * np.eye(n),  # diag(P) = 2·weights/max(weights), weights 1
+                np.zeros(n),
+                np.zeros((1, n)),
+                np.full(n + 1, INF),
+                np.full(n + 1, -INF),
+                np.zeros(n + 1, dtype=np.int32),
+            )
+        H, f, A, bu, bl, sense = bufs
+        A[0] = a
+        bl[n] = rhat
+        sense[:] = 0
+        x, _fval, exitflag, info = daqp.solve(H, f, A, bu, bl, sense, **self.options)
+        iters = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+        return (x.tolist() if exitflag >= 1 else None), iters

@@ -17,6 +17,7 @@ point is returned (the filter verifies it like any other), anything else stays F
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 import numpy as np
@@ -24,7 +25,7 @@ import osqp
 import scipy.sparse as sp
 
 from ..problem import StackedQP
-from .base import INF, Backend, SolveStatus
+from .base import INF, Backend, SolveStatus, _Discard
 
 __all__ = ["DEFAULTS", "LOOSE", "RETRY", "OsqpBackend"]
 
@@ -48,6 +49,8 @@ LOOSE: dict[str, float] = {"eps_abs": 1e-5, "eps_rel": 1e-5}
 #: iterations.
 RETRY: dict[str, Any] = {**LOOSE, "scaling": 0}
 _POLISHED = 1  # info.status_polish: 1 polished, −1 failed, 2 no active set detected
+_UPPER_ONE = np.array([INF])  # the one row's upper bound (read by OSQP, never written)
+_DISCARD = _Discard()
 
 
 class OsqpBackend(Backend):
@@ -107,6 +110,35 @@ class OsqpBackend(Backend):
         if status != St.OSQP_SOLVED:
             return None, SolveStatus.FAILED, iters
         return x, SolveStatus.SOLVED, iters
+
+    def one_row(self, a: list[float], rhat: float, key: int) -> tuple[list[float] | None, int]:
+        """The in-loop case, one row aᵀx ≥ r̂ and no box (unit weights): the persistent
+        problem of :meth:`solve_episode` for that shape, updated and re-solved warm-started.
+        ``(x, iterations)``, x None unless OSQP reports it solved (the filter's general
+        path then solves the episode again, with the retry, and applies the policy).
+        OSQP's "Polishing not needed" goes through Python's ``sys.stdout``, which is
+        swapped for the call (no file-descriptor redirection: a few µs saved per solve)."""
+        n = len(a)
+        pkey = (key, 1, n, False, 1.0)
+        prob = self._probs.get(pkey)
+        if prob is None:
+            template = StackedQP(np.ones(n), np.zeros((1, 1, n)), np.zeros((1, 1)), None, None, n)
+            prob = self._probs[pkey] = self._setup(template)
+        s = getattr(prob, "_solver", None)
+        if s is None or not hasattr(s, "update_data_vec"):
+            return None, 0  # osqp < 1.0: the general path's public API
+        s.update_data_vec(q=None, l=np.array([min(max(rhat, -INF), INF)]), u=_UPPER_ONE)
+        s.update_data_mat(P_x=None, P_i=None, A_x=np.array(a), A_i=None)
+        out = sys.stdout
+        sys.stdout = _DISCARD
+        try:
+            s.solve()
+        finally:
+            sys.stdout = out
+        iters = int(s.info.iter)
+        if s.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+            return None, iters
+        return s.solution.x.tolist(), iters
 
     def _retry(
         self, qp: StackedQP, lv: np.ndarray, uv: np.ndarray, Ax: np.ndarray
