@@ -4,6 +4,9 @@ Run: ``python comparisons/bench_plants.py [--quick] [--plants prad lebt steering
 
 For each plant, measured side by side in one run (best of several rounds):
 
+* µs per ``measure`` (what the run loop calls: J, h and the signals, validated, as a
+  :class:`~cbf_tune.plant_api.datatypes.Measurement`), noise-free and with the plant's
+  noise, one setting and per point of a batch of B = 100;
 * µs per ``values`` (J, h) and per ``exact`` (J, h and the exact Jacobian), one
   setting and per point of a batch of B = 100;
 * the numpy/scipy baseline of :mod:`cbf_tune.comparisons.baselines` (``values``, and
@@ -11,9 +14,9 @@ For each plant, measured side by side in one run (best of several rounds):
 * graph build time in a fresh process, with an empty compile cache (build +
   C compilation) and with the cache filled (what every later process pays).
 
-Targets (issue #3): pRad ≤ 40 µs for J, h and ≤ 100 µs with the Jacobian; LEBT
-≤ 150 µs and ≤ 500 µs; batched per-point cost at B = 100 at most half the
-single-call cost; build ≤ 5 s.
+Targets (issue #3): pRad ≤ 40 µs for a measurement (J, h: ``measure``, noise-free) and
+≤ 100 µs with the Jacobian; LEBT ≤ 150 µs and ≤ 500 µs; batched per-point cost at B = 100
+at most half the single-call cost; build ≤ 5 s.
 """
 
 from __future__ import annotations
@@ -25,9 +28,11 @@ import subprocess
 import sys
 import tempfile
 
-from cbf_tune.comparisons.timing import best_of
+from cbf_tune.comparisons.timing import Figure, best_of, load
 
 TARGETS = {"prad": (40.0, 100.0), "lebt": (150.0, 500.0)}
+#: The noise of the "noisy" measure timings (plant options), as the studies run them.
+NOISE = {"prad": {"noise_J": 1e-6, "noise_h": 1e-3}, "lebt": {"noise_J": 1e-3}}
 
 
 def build_time(name: str, cache: str | None) -> float:
@@ -47,56 +52,85 @@ def build_time(name: str, cache: str | None) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def bench_plant(name: str, number: int, repeat: int) -> None:
+def timings(name: str, number: int, repeat: int) -> dict[str, float]:
+    """µs per call of measure (noise-free, noisy), values and exact, one setting and per
+    point at B = 100."""
     import cbf_tune
 
     plant = cbf_tune.make_plant(name)
+    noisy = cbf_tune.make_plant(name, **NOISE.get(name, {}), seed=0)
     x = plant.default
     X = plant.random_starts(100, rng=0, spread=0.1)
-    plant.values(x)
+    for p in (plant, noisy):
+        p.measure(x)
+        p.measure(X)
     plant.exact(X)
-    rows = [
-        ("values, one setting", best_of(lambda: plant.values(x), number, repeat)),
-        ("exact (with Jacobian), one setting", best_of(lambda: plant.exact(x), number, repeat)),
-        (
-            "values, per point at B=100",
-            best_of(lambda: plant.values(X), max(number // 50, 5), repeat) / 100,
-        ),
-        (
-            "exact, per point at B=100",
-            best_of(lambda: plant.exact(X), max(number // 50, 5), repeat) / 100,
-        ),
-    ]
+    nb = max(number // 50, 5)
+    out = {
+        "measure": best_of(lambda: plant.measure(x), number, repeat),
+        "measure, noisy": best_of(lambda: noisy.measure(x), number, repeat),
+        "values": best_of(lambda: plant.values(x), number, repeat),
+        "exact": best_of(lambda: plant.exact(x), number, repeat),
+        "measure B=100": best_of(lambda: plant.measure(X), nb, repeat) / 100,
+        "measure, noisy B=100": best_of(lambda: noisy.measure(X), nb, repeat) / 100,
+        "values B=100": best_of(lambda: plant.values(X), nb, repeat) / 100,
+        "exact B=100": best_of(lambda: plant.exact(X), nb, repeat) / 100,
+    }
     try:
         base = importlib.import_module(f"cbf_tune.comparisons.baselines.numpy_{name}")
     except ModuleNotFoundError:
         base = None
     if base is not None:
         nb = max(number // 50, 3)
-        rows.append(("numpy/scipy baseline: values", best_of(lambda: base.values(x), nb, repeat)))
-        rows.append(
-            (
-                "numpy/scipy baseline: values + Jacobian (FD)",
-                best_of(lambda: base.values_and_jacobian(x), max(nb // 5, 2), repeat),
-            )
+        out["numpy/scipy baseline: values"] = best_of(lambda: base.values(x), nb, repeat)
+        out["numpy/scipy baseline: values + Jacobian (FD)"] = best_of(
+            lambda: base.values_and_jacobian(x), max(nb // 5, 2), repeat
         )
+    return out
+
+
+def figures(quick: bool = True) -> list[Figure]:
+    """The figures with targets (for ``python -m cbf_tune.comparisons.bench``)."""
+    number, repeat = (300, 3) if quick else (2000, 5)
+    cmd = "python -m cbf_tune.comparisons.bench_plants"
+    out = []
+    for name, (tv, tj) in TARGETS.items():
+        t = timings(name, number, repeat)
+        title = {"prad": "pRad", "lebt": "LEBT"}[name]
+        out += [
+            Figure(f"{title} `measure`, one setting (noise-free)", t["measure"], "µs", tv, cmd),
+            Figure(f"{title} `measure` with the plant's noise", t["measure, noisy"], "µs", None,
+                   cmd),
+            Figure(f"{title} `exact` (with Jacobian), one setting", t["exact"], "µs", tj, cmd),
+            Figure(f"{title} `measure` per point at B = 100 / one setting",
+                   t["measure B=100"] / t["measure"], "×", 0.5, cmd),
+        ]  # fmt: skip
+    return out
+
+
+def bench_plant(name: str, number: int, repeat: int) -> None:
+    import cbf_tune
+
+    plant = cbf_tune.make_plant(name)
+    t = timings(name, number, repeat)
     print(f"\n{name}: n = {plant.n}, compiled = {plant._graphs().get('compiled', False)}")
-    for label, us in rows:
+    for label, us in t.items():
         print(f"  {label:48s} {us:10.1f} µs")
-    single_v, single_j, batch_v, batch_j = (r[1] for r in rows[:4])
     print(
-        f"  batched/single: values {batch_v / single_v:.2f}, exact {batch_j / single_j:.2f}"
+        f"  batched/single: measure {t['measure B=100'] / t['measure']:.2f}, values "
+        f"{t['values B=100'] / t['values']:.2f}, exact {t['exact B=100'] / t['exact']:.2f}"
         "   (target <= 0.5)"
     )
-    if base is not None:
+    if "numpy/scipy baseline: values" in t:
         print(
-            f"  numpy/CasADi: values {rows[4][1] / single_v:.1f}x, "
-            f"with Jacobian {rows[5][1] / single_j:.1f}x"
+            f"  numpy/CasADi: values {t['numpy/scipy baseline: values'] / t['values']:.1f}x, "
+            f"with Jacobian {t['numpy/scipy baseline: values + Jacobian (FD)'] / t['exact']:.1f}x"
         )
     if name in TARGETS:
         tv, tj = TARGETS[name]
+        single_v, single_j = t["measure"], t["exact"]
         print(
-            f"  targets: values <= {tv:g} µs ({'met' if single_v <= tv else 'NOT met'}), "
+            f"  targets: measure <= {tv:g} µs ({'met' if single_v <= tv else 'NOT met'}), "
             f"exact <= {tj:g} µs ({'met' if single_j <= tj else 'NOT met'})"
         )
     with tempfile.TemporaryDirectory() as cold:
@@ -117,6 +151,8 @@ def main() -> None:
     args = ap.parse_args()
     number, repeat = (300, 3) if args.quick else (2000, 5)
     import cbf_tune
+
+    print(f"bench_plants: {load()}")
 
     for name in args.plants:
         if name not in cbf_tune.plant_names():

@@ -4,8 +4,9 @@ Run: ``python comparisons/bench_qp.py`` (``--quick``: fewer steps and rounds).
 
 Part 1, Safe ES with the filter active (n = 4, one safety metric, B episodes advanced
 together; ``ask`` + ``tell`` with a cheap objective, J = ‖θ − g‖², h = b − pᵀθ, a goal g
-beyond the barrier, so the filter acts in almost every step). For B = 1, 100 and 1000 it
-prints µs per episode-step of
+beyond the barrier, so the filter acts in almost every step; only ``ask`` and ``tell`` are
+timed, the objective is evaluated between them, outside the timed part). For B = 1, 100
+and 1000 it prints µs per episode-step of
 
 * the closed form, evaluated inside the compiled step (``SafeES`` default),
 * ``QPFilter()``: the batched exact solver (the default QP filter),
@@ -22,21 +23,23 @@ filter inputs of the closed-form run): the largest ‖v − v_closed‖∞/(1 + 
 Part 2, what the closed form cannot do: two and three CBF rows with bounds on θ̂ and a rate
 limit (random states, B = 100), and the relaxed (slack) problem of the rate-limited steps;
 each backend against DAQP (largest relative difference, statuses), and µs per episode of a
-filter solve (no controller).
+filter solve (no controller; the persistent problems are set up on other states before
+each timed round, as a loop sets them up once).
 
-Targets (issue 15), as ratios of the same run: batched ≤ 4× the closed form at B = 100;
-block-diagonal OSQP ≤ 10× the closed form at B = 100; agreement to 1e-9 with the closed form
-(one row, no box: the QP *is* the closed form) and with DAQP (several rows, bounds).
+Targets (issues 15, 21), as ratios of the same run: the default ``QPFilter()`` (batched)
+≤ 3× the closed form at B = 100; block-diagonal OSQP ≤ 10× the closed form at B = 100;
+agreement to 1e-9 with the closed form (one row, no box: the QP *is* the closed form) and
+with DAQP (several rows, bounds).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from collections.abc import Callable
 
 import numpy as np
+from cbf_tune.comparisons.timing import Figure, load
 
 from cbf_tune import ESParams, SafeES
 from cbf_tune.filters import ClosedFormFilter, FilterStatus, QPFilter, SafetyFilter
@@ -92,9 +95,12 @@ class Loop:
         out = []
         for _ in range(steps):
             t0 = clock()
-            J, h = objective(es.ask())
+            theta = es.ask()
+            t1 = clock()
+            J, h = objective(theta)  # the plant's part: not timed
+            t2 = clock()
             info = es.tell(J, h)
-            out.append(clock() - t0)
+            out.append(t1 - t0 + clock() - t2)
             self.active += int(np.count_nonzero(info.safety_active))
             self.status_bad += int(np.count_nonzero(info.status != FilterStatus.OK))
             self.steps += np.size(info.safety_active)
@@ -219,9 +225,14 @@ def part2(args: argparse.Namespace) -> dict[str, float]:
         filt["daqp"] = QPFilter("daqp", **kw)
         out: dict[str, list] = {nm: [] for nm in filt}
         t: dict[str, float] = dict.fromkeys(filt, np.inf)
+        warm = [random_multi(m, B, args.seed + 100 * ci + 50 + j) for j in range(2)]
         for _ in range(args.rounds):
             for nm, f in filt.items():
+                # fresh persistent problems, set up on other states outside the timed part
+                # (a loop sets them up once; each round then solves new states warm-started)
                 f.reset()
+                for G_J, G_h, e, th in warm:
+                    f.solve(G_J, G_h, e, C, m_plus=M_PLUS, theta_hat=th, gain=0.1)
                 t0 = time.perf_counter()
                 res = [f.solve(G_J, G_h, e, C, m_plus=M_PLUS, theta_hat=th, gain=0.1)
                        for G_J, G_h, e, th in data]  # fmt: skip
@@ -242,6 +253,28 @@ def part2(args: argparse.Namespace) -> dict[str, float]:
     return worst
 
 
+def figures(quick: bool = True) -> list[Figure]:
+    """The B = 100 ratios with targets (for ``python -m cbf_tune.comparisons.bench``)."""
+    B = 100
+    times, _ = bench_loop(B, 10 if quick else 40, 3 if quick else 7, 0)
+    ref = times["closed form (compiled step)"]
+    cmd = "python -m cbf_tune.comparisons.bench_qp"
+
+    def r(nm):
+        return float(np.median(np.median(times[nm], axis=1) / np.median(ref, axis=1)))
+
+    return [
+        Figure("Safe ES + closed form, B = 100, per episode-step", float(np.median(ref)), "µs",
+               None, cmd),
+        Figure("Safe ES + `QPFilter()` / closed form, B = 100", r("QPFilter() batched"), "×",
+               3.0, cmd),
+        Figure("Safe ES + `QPFilter(\"osqp-block\")` / closed form, B = 100",
+               r("QPFilter('osqp-block')"), "×", 10.0, cmd),
+        Figure("Safe ES + `QPFilter(\"daqp\")` / closed form, B = 100", r("QPFilter('daqp')"),
+               "×", None, cmd),
+    ]  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -251,19 +284,16 @@ def main() -> None:
     args = ap.parse_args()
     args.rounds = 3 if args.quick else 7
     args.calls = 3 if args.quick else 10
-    load0 = os.getloadavg()
-    print(f"bench_qp: n = {N}, {os.cpu_count()} CPUs, load average {load0[0]:.1f} "
-          f"(1 min) at the start")  # fmt: skip
+    print(f"bench_qp: n = {N}, {load()} at the start")
     r1 = part1(args)
     w2 = part2(args)
-    load1 = os.getloadavg()
-    print(f"\nload average {load1[0]:.1f} (1 min) at the end")
+    print(f"\n{load()} at the end")
     rb = r1[100]["QPFilter() batched"]
     ro = r1[100]["QPFilter('osqp-block')"]
     d1 = max(r1[B][nm + " diff"] for B in r1 for nm in FILTERS if nm.startswith("QPFilter"))
     print("targets (issue 15):")
-    print(f"  batched / closed form at B = 100:         {rb:6.2f}  (<= 4)   "
-          f"{'met' if rb <= 4 else 'NOT met'}")  # fmt: skip
+    print(f"  batched / closed form at B = 100:         {rb:6.2f}  (<= 3)   "
+          f"{'met' if rb <= 3 else 'NOT met'}")  # fmt: skip
     print(f"  osqp-block / closed form at B = 100:      {ro:6.2f}  (<= 10)  "
           f"{'met' if ro <= 10 else 'NOT met'}")  # fmt: skip
     print(f"  agreement with the closed form (1 row):   {d1:8.1e} (<= 1e-9) "

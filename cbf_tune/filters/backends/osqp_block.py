@@ -30,6 +30,7 @@ filter verifies every block and uses those that pass.
 from __future__ import annotations
 
 import functools
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -38,7 +39,7 @@ import osqp
 import scipy.sparse as sp
 
 from ..problem import StackedQP
-from .base import INF, Backend, QPSolution, SolveStatus, quiet_stdout
+from .base import INF, Backend, QPSolution, SolveStatus, _Discard
 from .osqp import DEFAULTS as EPISODE_DEFAULTS
 from .osqp import LOOSE, OsqpBackend
 
@@ -84,6 +85,7 @@ ONE_ROW: dict[str, Any] = {
 }
 #: The settings of the second solve where polishing failed.
 TIGHT = {"eps_abs": EPISODE_DEFAULTS["eps_abs"], "eps_rel": EPISODE_DEFAULTS["eps_rel"]}
+_DISCARD = _Discard()
 _POLISHED = 1  # info.status_polish: 1 polished, −1 failed, 2 no active set detected
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
 _INFEASIBLE = (
@@ -185,7 +187,7 @@ class OsqpBlockBackend(Backend):
     """One block-diagonal OSQP problem for the whole batch (module docstring)."""
 
     name = "osqp-block"
-    prints = True  # OSQP 1.1 prints "Polishing not needed" from C
+    prints = True  # OSQP 1.1 prints "Polishing not needed" (through Python's sys.stdout)
     batched = True
 
     def __init__(self, solver: str = "osqp-block", options: dict[str, Any] | None = None) -> None:
@@ -212,8 +214,14 @@ class OsqpBlockBackend(Backend):
         slots = np.asarray(episodes, dtype=np.intp)
         if slots.size != qp.k or (slots.size and slots.min() < 0):
             slots = np.arange(qp.k)  # no batch positions given: block j is episode j
-        with quiet_stdout():
+        # OSQP 1.1's "Polishing not needed" goes through Python's sys.stdout: swapping it
+        # is enough (no file-descriptor redirection, a few µs per step saved)
+        out = sys.stdout
+        sys.stdout = _DISCARD
+        try:
             return self._solve(qp, slots)
+        finally:
+            sys.stdout = out
 
     def _solve(self, qp: StackedQP, slots: np.ndarray) -> QPSolution:
         k = qp.k
