@@ -75,7 +75,11 @@ def exact_recording(rounds: int) -> tuple[list[Figure], bool]:
 
 
 def start_up(rounds: int) -> list[Figure]:
-    """Best wall time of a fresh ``python -c "import cbf_tune"`` and ``cbf-tune --help``."""
+    """Best wall time of a fresh ``python -c "import cbf_tune"`` and ``cbf-tune --help``,
+    and the CPU time (user + system) of that process: on a busy machine the wall time
+    waits for a core, the CPU time is what it costs."""
+    import resource
+
     exe = shutil.which("cbf-tune", path=os.path.dirname(sys.executable)) or "cbf-tune"
     cmds = {
         "`import cbf_tune` (fresh process)": [sys.executable, "-c", "import cbf_tune"],
@@ -83,15 +87,20 @@ def start_up(rounds: int) -> list[Figure]:
         "bare `python -c pass`, for reference": [sys.executable, "-c", "pass"],
     }
     best = dict.fromkeys(cmds, np.inf)
+    cpu = dict.fromkeys(cmds, np.inf)
     for _ in range(rounds):
         for k, cmd in cmds.items():
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
             subprocess.run(cmd, check=True, capture_output=True)
             best[k] = min(best[k], time.perf_counter() - t0)
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu[k] = min(cpu[k], r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
     return [
-        Figure(k, v, "s", None if k.startswith("bare") else 0.25, EXACT_CMD)
+        Figure(k, v, "s", None if k.startswith("bare") else 0.25, EXACT_CMD,
+               f"CPU {cpu[k]:.2f} s")
         for k, v in best.items()
-    ]
+    ]  # fmt: skip
 
 
 def epics_output() -> str:
