@@ -21,6 +21,11 @@ feasibility still checked) and the script prints
 * ``multi kkt``: the same on two- and three-row states with bounds and a rate limit,
   ``vs daqp`` the largest relative difference to DAQP there and ``differ`` how many
   statuses differ from DAQP's.
+
+``--metric`` prints instead, for every backend of the filter tests (default tolerances),
+the episodes of ``tests/test_filter_metric.py``'s metric-and-box cases (slack policy) whose
+status differs from the dense reference's, with the verification's residuals: the
+expectations of ``RELAXED_MAY_HOLD`` there.
 """
 
 from __future__ import annotations
@@ -163,11 +168,49 @@ def measure_multi(make, rng: np.random.Generator, count: int) -> tuple[float, fl
     return need, diff, differ
 
 
+def metric_box_statuses() -> None:
+    """The metric-and-box cases of test_filter_metric (slack policy): per backend, the
+    episodes whose status differs from the reference's, and why (the policy's log)."""
+    import logging
+
+    import test_filter_metric as t
+
+    class Grab(logging.Handler):
+        def __init__(self):
+            super().__init__(logging.WARNING)
+            self.lines: list[str] = []
+
+        def emit(self, record):
+            self.lines.append(record.getMessage())
+
+    grab = Grab()
+    logging.getLogger("cbf_tune.filters").addHandler(grab)
+    for name, make in t.BACKENDS:
+        f = make(**t.BOX, on_infeasible="slack")
+        differ = []
+        for seed, m in t.CASES:
+            P, d, G_h, eta, th = t._batch(seed, 30, m)
+            grab.lines.clear()
+            res = f.solve(d, G_h, eta, 1.0, m_plus=t.M_PLUS, theta_hat=th, gain=t.GAIN, metric=P)
+            for b, (_, st) in enumerate(t._reference(seed, m, "slack")):
+                st = FilterStatus(st)
+                if int(res.status[b]) != st:
+                    why = [ln for ln in grab.lines if f"episode {b}:" in ln]
+                    got = FilterStatus(int(res.status[b])).name
+                    text = "; ".join(why)[-160:]
+                    differ.append(f"seed {seed} episode {b}: {got} for {st.name} ({text})")
+        print(f"{name:24s} {len(differ)} differ" + "".join(f"\n    {x}" for x in differ))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--states", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--metric", action="store_true", help="the metric-and-box statuses only")
     args = ap.parse_args()
+    if args.metric:
+        metric_box_statuses()
+        return
     rng = np.random.default_rng(args.seed)
     G_J, G_h, eta, c = stress_states(args.states, rng)
     rj, rh, re = random_states(4, args.states, rng=args.seed + 1)

@@ -64,7 +64,7 @@ CASES = [(1, 1), (2, 2), (3, 2)]  # (seed, m)
 #: verification accepts, so it rejects their relaxed solution and the policy holds θ̂
 #: (status HELD where the reference says RELAXED): the only status they may differ in,
 #: and only in the episodes listed (seed, episode), with the residual measured there
-#: (run this test's cases with the backend; tests/filter_floors.py measures the floors).
+#: (``python tests/filter_floors.py --metric`` prints them for every backend).
 #: Clarabel: stationarity residual 5.3e-6 and 1.3e-6 against optimality_tol 1e-6;
 #: SCS: a hard-row violation 1.2e-9 against feasibility_tol 1e-9 (its stationarity,
 #: 7e-11, is well inside). Every other backend must give the reference's status.
