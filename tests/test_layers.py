@@ -12,7 +12,7 @@ import cbf_tune
 
 #: Bottom to top; a module may import its own layer and those below it (lazily too).
 LAYERS = (
-    {"errors", "_version", "validation", "signals", "files", "codegen"},
+    {"errors", "_version", "_lazy", "validation", "signals", "files", "codegen"},
     {"filters"},
     {"core"},
     {"plant_api"},

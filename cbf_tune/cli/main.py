@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from .._version import __version__
-from ..core.controllers import ALGORITHMS
+from ..core.algorithms import ALGORITHMS
 from ..epics.cli import add_epics_commands
 from ..errors import CBFTuneError, ConfigError, RecordError
 from ..files import write_text_atomic
@@ -198,8 +198,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from ..runs import figures
     from ..runs.records import load_record
     from ..sweep import cli as sweep_cli
+    from ..sweep.store import is_sweep
 
-    if sweep_cli.is_sweep(args.record):
+    if is_sweep(args.record):
         return sweep_cli.cmd_plot_sweep(args)
     sweep_cli.check_options(args)
     out = Path(args.out) if args.out else Path(args.record).with_suffix("")

@@ -13,9 +13,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ..core.controllers import SAFE_ALGORITHMS
-from ..runs.loop import Hook, Step
-from ..runs.stop import EXIT_ERROR
+from ..core.algorithms import SAFE_ALGORITHMS
 from ..signals import SignalGuard
 from .ioc import IOC_EPILOG, add_ioc_arguments, cmd_ioc
 
@@ -112,8 +110,10 @@ def _default_journal() -> Path:
 
 def cmd_tune(args: argparse.Namespace) -> int:
     """``cbf-tune tune``: Safe ES on the machine described by ``--config`` (merged files)."""
+    from ..runs.stop import EXIT_ERROR
     from .config import load_config, parse_config
     from .report import summarize
+    from .source import PrintSteps
     from .tuner import MachineTuner
 
     cfg = load_config(args.config)
@@ -160,18 +160,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
         )
     print(f"journal: {journal}")
     return tuner.stop.exit_code if tuner.stop is not None else EXIT_ERROR
-
-
-class PrintSteps(Hook):
-    """Print one line per completed machine step (a hook of the run loop)."""
-
-    def on_step(self, step: Step) -> None:
-        x = step.sample.extra
-        th = " ".join(f"{v:+.5f}" for v in x.theta)
-        hs = " ".join(f"{v:+.4f}" for v in step.sample.h[0])
-        held = f"  (after {x.holds} held attempt(s))" if x.holds else ""
-        J = float(step.sample.J[0])
-        print(f"step {step.index:5d}  J {J:+.5g}  h {hs}  θ {th}{held}", flush=True)
 
 
 def add_epics_commands(sub: Any, formatter_class: type[argparse.HelpFormatter]) -> None:

@@ -28,12 +28,12 @@ from ..errors import (
     ReadbackError,
     SafetyViolationError,
 )
-from ..runs.loop import Sample, Step
+from ..runs.loop import Hook, Sample, Step
 from ..runs.schema import step_row
 from .readings import Measured
 from .setup import now_iso
 
-__all__ = ["JournalSink", "MachineSample", "MachineSource"]
+__all__ = ["JournalSink", "MachineSample", "MachineSource", "PrintSteps"]
 
 log = logging.getLogger(__name__)
 
@@ -232,3 +232,15 @@ class JournalSink:
         line.update(action=x.action, reason=reason, holds=x.holds, timing=x.timing)
         self.journal.append(line)
         self.work.append(x.timing["total"])
+
+
+class PrintSteps(Hook):
+    """Print one line per completed machine step (a hook of the run loop)."""
+
+    def on_step(self, step: Step) -> None:
+        x = step.sample.extra
+        th = " ".join(f"{v:+.5f}" for v in x.theta)
+        hs = " ".join(f"{v:+.4f}" for v in step.sample.h[0])
+        held = f"  (after {x.holds} held attempt(s))" if x.holds else ""
+        J = float(step.sample.J[0])
+        print(f"step {step.index:5d}  J {J:+.5g}  h {hs}  θ {th}{held}", flush=True)

@@ -44,12 +44,14 @@ from ..signals import signal_name
 from ..validation import integer
 from .build import build, starts
 from .config import RunConfig, default_params
+from .exact import fill_exact
 from .hooks import Callback, Progress
 from .loop import Hook, Loop, Outcome, StopRules
 from .records import RunResult
 from .schema import SIGNAL_PREFIX, versions
 from .sinks import ArraySink
 from .sources import PlantSource
+from .stop import Stop, StopReason
 
 __all__ = [
     "ALGORITHMS",
@@ -95,7 +97,8 @@ def tune(
     steps : int
         Number of ask/measure/tell steps (warm-up included).
     record_exact : bool
-        Also record the model's exact J, h, ∇J, ∇h at θ̂ each step (model plants).
+        Also record the model's exact J, h, ∇J, ∇h at θ̂ each step (model plants;
+        evaluated after the loop in batched calls: :mod:`cbf_tune.runs.exact`).
     goal : float, optional
         Stop when every episode's measured J ≤ goal (``stop_reason`` ``"goal"``).
     h_floor : float, optional
@@ -130,12 +133,18 @@ def tune(
     if n != plant.n:
         raise ParameterError(f"controller has {n} parameters, plant {plant.name!r} has {plant.n}")
     exact = plant if record_exact and plant.has_exact else None
-    sink = ArraySink(steps, B, n, m, exact=exact)
+    sink = ArraySink(steps, B, n, m, exact=exact is not None)
     show = progress if progress is not None else sys.stderr.isatty()
     every = [Progress()] if show else []
     every += [Callback(callback)] if callback is not None else []
     loop = Loop(controller, PlantSource(plant, B), sink, rules=rules, hooks=[*every, *hooks])
     out = loop.run(steps, on_error=on_error)
+    if exact is not None:  # the model at every recorded θ̂_i, in batched calls after the loop
+        late = fill_exact(plant, sink.arr, sink.t, out.done)
+        if late is not None and out.stop.signum is None:  # a signal while it was evaluated
+            name = signal_name(late)
+            out.stop = Stop(StopReason.INTERRUPTED, f"{name} after the last step", signum=late)
+            out.error = f"interrupted by {name} after the last step"
     return _result(plant, controller, sink, out, steps, config)
 
 

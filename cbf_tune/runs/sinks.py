@@ -1,8 +1,9 @@
 """Sinks of the run loop (:mod:`cbf_tune.runs.loop`): the in-memory arrays of a record.
 
 :class:`ArraySink` keeps every completed step in the :data:`~cbf_tune.runs.schema.SCHEMA`
-arrays (:func:`~cbf_tune.runs.schema.step_row`), the plant's other signals and, for a
-model plant, its exact J, h, ∇J, ∇h at θ̂; :meth:`ArraySink.arrays` cuts them to the
+arrays (:func:`~cbf_tune.runs.schema.step_row`) and the plant's other signals, with room
+for a model plant's exact J, h, ∇J, ∇h at θ̂ (filled after the loop, in batched calls:
+:func:`cbf_tune.runs.exact.fill_exact`); :meth:`ArraySink.arrays` cuts them to the
 completed steps for a :class:`~cbf_tune.RunResult`. The machine tuner's sink is its
 crash-safe journal (:class:`cbf_tune.epics.tuner.JournalSink`).
 """
@@ -13,7 +14,6 @@ from typing import Any
 
 import numpy as np
 
-from ..plant_api.base import Plant
 from .loop import Step
 from .schema import allocate, step_row
 
@@ -26,16 +26,15 @@ class ArraySink:
     Parameters
     ----------
     steps, B, n, m : int
-    exact : Plant, optional
-        A model plant whose exact values at θ̂ are recorded every step.
+    exact : bool
+        Allocate the model's exact arrays (``J_exact``, ``h_exact``, ``grad_J``, ``grad_h``).
     """
 
     wants_state = True
 
-    def __init__(self, steps: int, B: int, n: int, m: int, *, exact: Plant | None = None) -> None:
+    def __init__(self, steps: int, B: int, n: int, m: int, *, exact: bool = False) -> None:
         self.steps, self.B = steps, B
-        self.exact = exact
-        self.arr = allocate(steps, B, n, m, exact=exact is not None)
+        self.arr = allocate(steps, B, n, m, exact=exact)
         self.t = np.full(steps, np.nan)
         self.signals: dict[str, np.ndarray] = {}
         self.done = 0
@@ -46,12 +45,6 @@ class ArraySink:
         self.t[i] = step.t
         for name, val in step_row(step.theta, s.J, s.h, step.state, step.info).items():
             arr[name][i] = val
-        if self.exact is not None and step.state is not None:
-            ex = self.exact.exact(step.state.theta_hat, t=step.t)
-            arr["J_exact"][i] = ex.J
-            arr["h_exact"][i] = ex.h
-            arr["grad_J"][i] = ex.grad_J
-            arr["grad_h"][i] = ex.grad_h
         for k, v in s.signals.items():
             if k not in self.signals:
                 self.signals[k] = np.full((self.steps, self.B), np.nan)
