@@ -17,6 +17,7 @@ import itertools
 import logging
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -117,106 +118,151 @@ def design_gains(
         Try other frequency ratios besides the given ones (False: the given ratios only,
         when collision-free; cheaper for slow models).
     """
-    if algo not in ALGOS:
-        raise ParameterError(f"algo must be one of {ALGOS}, got {algo!r}")
-    n = path.u.shape[1]
-    newton = algo == "newton"
-    a = max_amplitude(path.h, path.grad_h, path.H_h, limits, safe_origin)
-    if not a > 0:
-        raise ParameterError(
-            "no dither amplitude meets the dip limit on this path (some point has h below the "
-            "floor or at the barrier with dip = 0); raise DesignLimits.dip or start safer"
-        )
-    cands = []
-    families = [
-        (w, nt, newton)
-        for w, nt in choose_frequencies(
-            n, dt, limits, omegas=omegas, hessian=newton, search=search_frequencies
-        )
-    ]
-    if newton and hessian0 is not None:  # fixed P₀ (ω_r = 0) needs only first-order sets
-        families += [
-            (w, nt + ", P fixed", False)
-            for w, nt in choose_frequencies(n, dt, limits, omegas=omegas, search=search_frequencies)
+    return _Design(**locals()).run()  # the parameters, as given
+
+
+@dataclass
+class _Design:
+    """One :func:`design_gains` call: its inputs, the candidates and the winner."""
+
+    algo: str
+    dt: float
+    path: LocalData
+    scaling: Scaling
+    limits: DesignLimits
+    noise_J: float
+    simulate: Simulator | None
+    horizon: int
+    omegas: Any
+    hessian0: np.ndarray | None
+    source: str
+    goal: np.ndarray | None
+    start: LocalData | None
+    noise_h: Any
+    safe_origin: np.ndarray | None
+    origin: np.ndarray | None
+    mu_floor: float
+    verify: Simulator | None
+    search_frequencies: bool
+
+    def run(self) -> GainDesign:
+        if self.algo not in ALGOS:
+            raise ParameterError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        lim, path = self.limits, self.path
+        a = max_amplitude(path.h, path.grad_h, path.H_h, lim, self.safe_origin)
+        if not a > 0:
+            raise ParameterError(
+                "no dither amplitude meets the dip limit on this path (some point has h below "
+                "the floor or at the barrier with dip = 0); raise DesignLimits.dip or start "
+                "safer"
+            )
+        cands = [c for fam in self._families() for c in self._candidates(*fam, a)]
+        if not cands:
+            raise ParameterError(
+                f"no candidate passes: Γ < {lim.min_gamma} for every ω_f (use algo 'safe' or "
+                f"lower DesignLimits.min_gamma), or (Newton) the Hessian cannot be tracked and "
+                f"no start Hessian was given"
+            )
+        # fewest steps; ties (e.g. no candidate verified) go to the gentlest gain k·ω_f
+        best = min(cands, key=lambda c: (not c["snr_ok"], c["score"], c["k"] * c["omega_f"]))
+        return self._result(best, cands, a)
+
+    def _families(self) -> list[tuple[np.ndarray, str, bool]]:
+        """(ω, note, track the Hessian) of every frequency set to try."""
+        n, newton = self.path.u.shape[1], self.algo == "newton"
+        opts = {"omegas": self.omegas, "search": self.search_frequencies}
+        families = [
+            (w, nt, newton)
+            for w, nt in choose_frequencies(n, self.dt, self.limits, hessian=newton, **opts)
         ]
-    for w, w_note, track in families:
+        if newton and self.hessian0 is not None:  # fixed P₀ (ω_r = 0) needs only first order
+            families += [
+                (w, nt + ", P fixed", False)
+                for w, nt in choose_frequencies(n, self.dt, self.limits, **opts)
+            ]
+        return families
+
+    def _candidates(self, w: np.ndarray, w_note: str, track: bool, a: float) -> list[dict]:
+        """The candidates of one frequency set (ω_f fractions × Newton's condition caps)."""
+        dt, lim, path, algo = self.dt, self.limits, self.path, self.algo
         fc = check_frequencies(w, dt)
-        d1 = min_beat(w)
-        w_min = float(w.min())
-        kappas = (10.0, 100.0) if newton else (None,)
+        d1, w_min = min_beat(w), float(w.min())
+        kappas = (10.0, 100.0) if algo == "newton" else (None,)
+        out = []
         for frac, kappa in itertools.product((1.0, 0.5, 0.25), kappas):
-            wf = min(d1 * limits.ripple, w_min) * frac
-            gam = demod_gain(w, wf, dt)
-            if algo != "safe" and gam.min() < limits.min_gamma:
+            wf = min(d1 * lim.ripple, w_min) * frac
+            if algo != "safe" and demod_gain(w, wf, dt).min() < lim.min_gamma:
                 continue
-            P0 = start_inverse(hessian0, kappa, origin, path.size)
+            P0 = start_inverse(self.hessian0, kappa, self.origin, path.size)
             try:
                 cand = _candidate(
-                    algo, dt, w, wf, a, path, limits, noise_J, P0, hessian0, fc,
-                    kappa=kappa, horizon=horizon, mu_floor=mu_floor, track=track,
+                    algo, dt, w, wf, a, path, lim, self.noise_J, P0, self.hessian0, fc,
+                    kappa=kappa, horizon=self.horizon, mu_floor=self.mu_floor, track=track,
                 )  # fmt: skip
             except ParameterError as exc:  # e.g. a Hessian the Riccati filter cannot follow
                 log.info("candidate ω_f = %.4g skipped: %s", wf, exc)
                 continue
             cand.update(w=w, w_note=w_note, fc=fc)
-            st_d = path.take([0]) if start is None else start
-            cand["snr"] = signal_to_noise(w, wf, dt, a, st_d, noise_J, noise_h)
-            cand["snr_ok"] = cand["snr"][1] >= limits.snr_h
-            if simulate is not None:
-                run = simulate(cand["params"], cand["initial_hessian"])
-                st = run.steps_to_target
-                cand["run"] = run
-                cand["score"] = float(np.median(np.where(st >= 0, st, horizon + 1)))
-            if verify is not None:
-                vs = verify(cand["params"], cand["initial_hessian"])
-                cand["verified"] = vs
-                cand["score"] = float(np.median(np.where(vs >= 0, vs, horizon + 1)))
-            else:
-                cand["score"] = cand["params"].warmup_steps + 1.0 / (dt * cand["k"] * wf)
-            cands.append(cand)
-    if not cands:
-        raise ParameterError(
-            f"no candidate passes: Γ < {limits.min_gamma} for every ω_f (use algo 'safe' or lower "
-            f"DesignLimits.min_gamma), or (Newton) the Hessian cannot be tracked and no start "
-            f"Hessian was given"
+            st_d = path.take([0]) if self.start is None else self.start
+            cand["snr"] = signal_to_noise(w, wf, dt, a, st_d, self.noise_J, self.noise_h)
+            cand["snr_ok"] = cand["snr"][1] >= lim.snr_h
+            self._score(cand, wf)
+            out.append(cand)
+        return out
+
+    def _score(self, cand: dict, wf: float) -> None:
+        """Steps to the goal: verified on the model, else predicted, else the Euler gain."""
+        h = self.horizon
+        if self.simulate is not None:
+            run = self.simulate(cand["params"], cand["initial_hessian"])
+            st = run.steps_to_target
+            cand["run"] = run
+            cand["score"] = float(np.median(np.where(st >= 0, st, h + 1)))
+        if self.verify is not None:
+            vs = self.verify(cand["params"], cand["initial_hessian"])
+            cand["verified"] = vs
+            cand["score"] = float(np.median(np.where(vs >= 0, vs, h + 1)))
+        else:
+            cand["score"] = cand["params"].warmup_steps + 1.0 / (self.dt * cand["k"] * wf)
+
+    def _result(self, best: dict, cands: list[dict], a: float) -> GainDesign:
+        algo, w, fc = self.algo, best["w"], best["fc"]
+        margins = margins_table(
+            algo, self.dt, w, best, a, self.path, self.limits, self.noise_J, fc, self.safe_origin
         )
-    # fewest steps; ties (e.g. no candidate verified) go to the gentlest gain k·ω_f
-    best = min(cands, key=lambda c: (not c["snr_ok"], c["score"], c["k"] * c["omega_f"]))
-    w, fc = best["w"], best["fc"]
-    margins = margins_table(algo, dt, w, best, a, path, limits, noise_J, fc, safe_origin)
-    vs = best.get("verified")
-    if vs is not None:
-        hit = int((vs >= 0).sum())
-        margins.append(
-            Margin("verified: starts at the goal", hit, vs.size, hit == vs.size, kind="≥")
+        vs = best.get("verified")
+        if vs is not None:
+            hit = int((vs >= 0).sum())
+            margins.append(
+                Margin("verified: starts at the goal", hit, vs.size, hit == vs.size, kind="≥")
+            )
+        run = best.get("run")
+        notes = [f"frequencies: {best['w_note']}", *best.get("notes", [])]
+        if algo == "safe":
+            notes.append("the paper's SafeES: estimates not compensated (Γ enters μ and c_eff)")
+        return GainDesign(
+            algo=algo,
+            params=best["params"],
+            scaling=self.scaling,
+            margins=tuple(margins),
+            predicted_steps=None if run is None else run.steps_to_target,
+            initial_hessian=best["initial_hessian"],
+            verified_steps=best.get("verified"),
+            speed_factor=best["d_max"] if algo == "newton" else None,
+            goal=self.goal,
+            source=self.source,
+            notes=tuple(notes),
+            candidates=tuple(
+                {
+                    "omegas": c["w"].round(4).tolist(),
+                    "omega_f": c["omega_f"],
+                    "k": c["k"],
+                    "max_condition": c["kappa"],
+                    "score": c["score"],
+                }
+                for c in cands
+            ),
         )
-    run = best.get("run")
-    notes = [f"frequencies: {best['w_note']}", *best.get("notes", [])]
-    if algo == "safe":
-        notes.append("the paper's SafeES: estimates not compensated (Γ enters μ and c_eff)")
-    return GainDesign(
-        algo=algo,
-        params=best["params"],
-        scaling=scaling,
-        margins=tuple(margins),
-        predicted_steps=None if run is None else run.steps_to_target,
-        initial_hessian=best["initial_hessian"],
-        verified_steps=best.get("verified"),
-        speed_factor=best["d_max"] if algo == "newton" else None,
-        goal=goal,
-        source=source,
-        notes=tuple(notes),
-        candidates=tuple(
-            {
-                "omegas": c["w"].round(4).tolist(),
-                "omega_f": c["omega_f"],
-                "k": c["k"],
-                "max_condition": c["kappa"],
-                "score": c["score"],
-            }
-            for c in cands
-        ),
-    )
 
 
 def _candidate(
