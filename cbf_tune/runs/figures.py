@@ -74,8 +74,21 @@ def plot_run(result, *, title: str | None = None, max_episodes: int = 20):
     color = _COLORS.get(algo, "#1f77b4")
     show = min(B, max_episodes)
     alpha = 0.9 if show == 1 else 0.35
+    _cost_panel(axes[0, 0], result, steps, show, color, alpha)
+    _safety_panel(axes[0, 1], result, steps, show, alpha)
+    _theta_panel(axes[1, 0], result, steps)
+    _filter_panel(axes[1, 1], result, steps)
+    if exact:
+        _estimate_panels(axes[2], result, steps)
 
-    ax = axes[0, 0]
+    plant = result.config.get("plant", "")
+    fig.suptitle(title or f"{plant}: {algo} ES, {N} steps, {B} episode{'s' if B > 1 else ''}")
+    fig.tight_layout()
+    return fig
+
+
+def _cost_panel(ax, result, steps, show, color, alpha) -> None:
+    B = result.J.shape[1]
     for b in range(show):
         ax.plot(steps, result.J[:, b], color=color, lw=1.0, alpha=alpha)
     if B > 1:
@@ -86,7 +99,9 @@ def plot_run(result, *, title: str | None = None, max_episodes: int = 20):
     ax.set_title("cost")
     ax.grid(alpha=0.3)
 
-    ax = axes[0, 1]
+
+def _safety_panel(ax, result, steps, show, alpha) -> None:
+    N = steps.size
     hmin = result.h.min(axis=2)
     for j, cname in enumerate(result.constraint_names):
         for b in range(show):
@@ -106,7 +121,9 @@ def plot_run(result, *, title: str | None = None, max_episodes: int = 20):
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
 
-    ax = axes[1, 0]
+
+def _theta_panel(ax, result, steps) -> None:
+    N, B = result.J.shape
     d = (
         result.theta_hat[:, 0, :] - result.theta_hat[0, 0, :]
         if N
@@ -120,7 +137,9 @@ def plot_run(result, *, title: str | None = None, max_episodes: int = 20):
     ax.legend(loc="best", fontsize=8, ncol=2)
     ax.grid(alpha=0.3)
 
-    ax = axes[1, 1]
+
+def _filter_panel(ax, result, steps) -> None:
+    N, B = result.J.shape
     act = result.safety_active.mean(axis=1) if N else np.zeros(0)
     status = result.filter_status
     ax.plot(
@@ -145,38 +164,36 @@ def plot_run(result, *, title: str | None = None, max_episodes: int = 20):
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
 
-    if exact:
-        es = result.meta.get("es_params", {})
-        try:  # a running mean over the slowest dither period shows the estimate under the ripple
-            window = round(2 * np.pi / min(es["omegas"]) / es["dt"])
-        except (KeyError, TypeError, ValueError, ZeroDivisionError):
-            window = 1
-        for ax, est, true, name in (
-            (axes[2, 0], result.G_J[:, 0, :], result.grad_J[:, 0, :], "J"),
-            (axes[2, 1], result.G_h[:, 0, 0, :], result.grad_h[:, 0, 0, :], "h"),
-        ):
-            for j, k in enumerate(result.knob_names):
-                ax.plot(steps, est[:, j], color=f"C{j}", lw=0.6, alpha=0.25)
-                if 1 < window < N:
-                    kern = np.ones(window) / window
-                    mean = np.convolve(est[:, j], kern, mode="valid")
-                    ax.plot(steps[window - 1 :], mean, color=f"C{j}", lw=1.4, label=f"{k}")
-                else:
-                    ax.plot(steps, est[:, j], color=f"C{j}", lw=1.0, label=f"{k}")
-                ax.plot(steps, true[:, j], color=f"C{j}", lw=1.2, ls="--")
-            ax.set_xlabel("step")
-            ax.set_ylabel(f"∂{name}/∂θ")
-            smooth = f", mean over {window} steps" if window > 1 else ""
-            ax.set_title(
-                f"G_{name} (solid{smooth}; raw faint) vs exact ∇{name}(θ̂) (dashed)", fontsize=10
-            )
-            ax.legend(loc="best", fontsize=7, ncol=2)
-            ax.grid(alpha=0.3)
 
-    plant = result.config.get("plant", "")
-    fig.suptitle(title or f"{plant}: {algo} ES, {N} steps, {B} episode{'s' if B > 1 else ''}")
-    fig.tight_layout()
-    return fig
+def _estimate_panels(axes, result, steps) -> None:
+    """G_J, G_h (episode 0, a running mean over the slowest dither period) vs ∇J, ∇h."""
+    N = steps.size
+    es = result.meta.get("es_params", {})
+    try:  # a running mean over the slowest dither period shows the estimate under the ripple
+        window = round(2 * np.pi / min(es["omegas"]) / es["dt"])
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        window = 1
+    for ax, est, true, name in (
+        (axes[0], result.G_J[:, 0, :], result.grad_J[:, 0, :], "J"),
+        (axes[1], result.G_h[:, 0, 0, :], result.grad_h[:, 0, 0, :], "h"),
+    ):
+        for j, k in enumerate(result.knob_names):
+            ax.plot(steps, est[:, j], color=f"C{j}", lw=0.6, alpha=0.25)
+            if 1 < window < N:
+                kern = np.ones(window) / window
+                mean = np.convolve(est[:, j], kern, mode="valid")
+                ax.plot(steps[window - 1 :], mean, color=f"C{j}", lw=1.4, label=f"{k}")
+            else:
+                ax.plot(steps, est[:, j], color=f"C{j}", lw=1.0, label=f"{k}")
+            ax.plot(steps, true[:, j], color=f"C{j}", lw=1.2, ls="--")
+        ax.set_xlabel("step")
+        ax.set_ylabel(f"∂{name}/∂θ")
+        smooth = f", mean over {window} steps" if window > 1 else ""
+        ax.set_title(
+            f"G_{name} (solid{smooth}; raw faint) vs exact ∇{name}(θ̂) (dashed)", fontsize=10
+        )
+        ax.legend(loc="best", fontsize=7, ncol=2)
+        ax.grid(alpha=0.3)
 
 
 def is_machine_run(result) -> bool:
@@ -279,21 +296,7 @@ def plot_teaching(
     if plant.n != 2:
         raise ParameterError(f"teaching pictures need a 2-knob plant, {plant.name!r} has {plant.n}")
     if lim is None:
-        d = plant.default
-        pts = [d]
-        for r in (results or {}).values():
-            pts.append(r.theta_hat[:, 0, :])
-        try:
-            pts.append(plant.optimum(d, constrained=True).theta[None])
-            pts.append(plant.optimum(d, constrained=False).theta[None])
-        except Exception:
-            pass
-        P = np.vstack([np.atleast_2d(p) for p in pts])
-        span = np.ptp(P, axis=0).max() + 1.0
-        mid = 0.5 * (P.min(axis=0) + P.max(axis=0))
-        lo = np.maximum(mid - 0.6 * span, plant.lower)
-        hi = np.minimum(mid + 0.6 * span, plant.upper)
-        lim = ((lo[0], hi[0]), (lo[1], hi[1]))
+        lim = _teaching_limits(plant, results)
     x = np.linspace(*lim[0], grid)
     y = np.linspace(*lim[1], grid)
     X, Y = np.meshgrid(x, y)
@@ -307,36 +310,10 @@ def plot_teaching(
     axes = axes[0]
 
     def background(ax):
-        levels = np.quantile(J, np.linspace(0.02, 0.98, 14))
-        cs = ax.contour(X, Y, J, levels=np.unique(levels), colors="0.55", linewidths=0.7)
-        ax.clabel(cs, fontsize=6, fmt="%.2g")
-        ax.contourf(X, Y, Hmin, levels=[Hmin.min() - 1, 0.0], colors=["#d62728"], alpha=0.15)
-        for j in range(plant.m):
-            ax.contour(
-                X, Y, H[:, j].reshape(X.shape), levels=[0.0], colors="#d62728", linewidths=1.6
-            )
-        ax.set_xlabel(f"{plant.knobs[0].name} [{plant.knobs[0].unit}]")
-        ax.set_ylabel(f"{plant.knobs[1].name} [{plant.knobs[1].unit}]")
-        ax.set_xlim(*lim[0])
-        ax.set_ylim(*lim[1])
-        ax.set_aspect("equal", adjustable="box")
+        _teaching_background(ax, plant, X, Y, J, H, Hmin, lim)
 
-    ax = axes[0]
-    background(ax)
-    for idx, (name, r) in enumerate((results or {}).items()):
-        th = r.theta_hat[:, 0, :]
-        col = _COLORS.get(str(r.config.get("algo", "")), f"C{idx}")
-        ax.plot(th[:, 0], th[:, 1], color=col, lw=1.8, label=name)
-        ax.plot(th[0, 0], th[0, 1], "o", color=col, ms=5)
-        ax.plot(r.theta_hat_final[0, 0], r.theta_hat_final[0, 1], "*", color=col, ms=11)
-    try:
-        opt = plant.optimum(plant.default, constrained=True)
-        ax.plot(*opt.theta, "kx", ms=9, mew=2, label="constrained optimum (IPOPT)")
-    except Exception:
-        pass
-    ax.plot([], [], color="#d62728", lw=1.6, label="h = 0 (unsafe side shaded)")
-    ax.legend(loc="best", fontsize=7)
-    ax.set_title("J contours, barrier, trajectories θ̂")
+    background(axes[0])
+    _trajectories(axes[0], plant, results)
 
     xa = np.linspace(*lim[0], arrows)
     ya = np.linspace(*lim[1], arrows)
@@ -374,3 +351,55 @@ def plot_teaching(
     fig.suptitle(f"{plant.name}: {plant.title}", fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def _teaching_limits(plant, results) -> tuple[tuple[float, float], tuple[float, float]]:
+    """A square view around the start, the trajectories and both optima, inside the bounds."""
+    d = plant.default
+    pts = [d]
+    for r in (results or {}).values():
+        pts.append(r.theta_hat[:, 0, :])
+    try:
+        pts.append(plant.optimum(d, constrained=True).theta[None])
+        pts.append(plant.optimum(d, constrained=False).theta[None])
+    except Exception:
+        pass
+    P = np.vstack([np.atleast_2d(p) for p in pts])
+    span = np.ptp(P, axis=0).max() + 1.0
+    mid = 0.5 * (P.min(axis=0) + P.max(axis=0))
+    lo = np.maximum(mid - 0.6 * span, plant.lower)
+    hi = np.minimum(mid + 0.6 * span, plant.upper)
+    return ((lo[0], hi[0]), (lo[1], hi[1]))
+
+
+def _teaching_background(ax, plant, X, Y, J, H, Hmin, lim) -> None:
+    """J contours and each h = 0, the unsafe side shaded."""
+    levels = np.quantile(J, np.linspace(0.02, 0.98, 14))
+    cs = ax.contour(X, Y, J, levels=np.unique(levels), colors="0.55", linewidths=0.7)
+    ax.clabel(cs, fontsize=6, fmt="%.2g")
+    ax.contourf(X, Y, Hmin, levels=[Hmin.min() - 1, 0.0], colors=["#d62728"], alpha=0.15)
+    for j in range(plant.m):
+        ax.contour(X, Y, H[:, j].reshape(X.shape), levels=[0.0], colors="#d62728", linewidths=1.6)
+    ax.set_xlabel(f"{plant.knobs[0].name} [{plant.knobs[0].unit}]")
+    ax.set_ylabel(f"{plant.knobs[1].name} [{plant.knobs[1].unit}]")
+    ax.set_xlim(*lim[0])
+    ax.set_ylim(*lim[1])
+    ax.set_aspect("equal", adjustable="box")
+
+
+def _trajectories(ax, plant, results) -> None:
+    """Each result's θ̂ (start dot, end star) and IPOPT's constrained optimum."""
+    for idx, (name, r) in enumerate((results or {}).items()):
+        th = r.theta_hat[:, 0, :]
+        col = _COLORS.get(str(r.config.get("algo", "")), f"C{idx}")
+        ax.plot(th[:, 0], th[:, 1], color=col, lw=1.8, label=name)
+        ax.plot(th[0, 0], th[0, 1], "o", color=col, ms=5)
+        ax.plot(r.theta_hat_final[0, 0], r.theta_hat_final[0, 1], "*", color=col, ms=11)
+    try:
+        opt = plant.optimum(plant.default, constrained=True)
+        ax.plot(*opt.theta, "kx", ms=9, mew=2, label="constrained optimum (IPOPT)")
+    except Exception:
+        pass
+    ax.plot([], [], color="#d62728", lw=1.6, label="h = 0 (unsafe side shaded)")
+    ax.legend(loc="best", fontsize=7)
+    ax.set_title("J contours, barrier, trajectories θ̂")
