@@ -235,14 +235,26 @@ def problem_from_vocs(vocs: Any, constraint_scales: Mapping[str, Any] | None = N
     VOCSConfigError
         See the module docstring.
     """
-    from gest_api.vocs import (
-        BoundsConstraint,
-        ContinuousVariable,
-        GreaterThanConstraint,
-        LessThanConstraint,
-        MaximizeObjective,
-        MinimizeObjective,
+    lo, hi = _bounds(vocs)
+    obj_name, sense = _objective(vocs)
+    rows = _safety_rows(vocs, constraint_scales)
+    names = list(vocs.variables)
+    lower, upper = np.array(lo), np.array(hi)
+    return Problem(
+        variables=tuple(names),
+        lower=lower,
+        upper=upper,
+        mid=(upper + lower) / 2,
+        span=upper - lower,
+        objective=obj_name,
+        sense=sense,
+        rows=tuple(rows),
     )
+
+
+def _bounds(vocs: Any) -> tuple[list[float], list[float]]:
+    """Every variable's finite domain [lower, upper]."""
+    from gest_api.vocs import ContinuousVariable
 
     names = list(vocs.variables)
     if not names:
@@ -258,6 +270,13 @@ def problem_from_vocs(vocs: Any, constraint_scales: Mapping[str, Any] | None = N
             raise VOCSConfigError(_no_bounds(name, f"its domain is [{a}, {b}]"))
         lo.append(a)
         hi.append(b)
+    return lo, hi
+
+
+def _objective(vocs: Any) -> tuple[str, float]:
+    """The one objective's name and sense (+1 minimize, −1 maximize)."""
+    from gest_api.vocs import MaximizeObjective, MinimizeObjective
+
     objectives = dict(vocs.objectives)
     if len(objectives) != 1:
         what = "no objective" if not objectives else f"{len(objectives)} objectives"
@@ -269,13 +288,18 @@ def problem_from_vocs(vocs: Any, constraint_scales: Mapping[str, Any] | None = N
         )
     ((obj_name, obj),) = objectives.items()
     if isinstance(obj, MinimizeObjective):
-        sense = 1.0
-    elif isinstance(obj, MaximizeObjective):
-        sense = -1.0
-    else:
-        raise VOCSConfigError(
-            f"objective {obj_name!r} is {type(obj).__name__}; Safe ES needs MINIMIZE or MAXIMIZE"
-        )
+        return obj_name, 1.0
+    if isinstance(obj, MaximizeObjective):
+        return obj_name, -1.0
+    raise VOCSConfigError(
+        f"objective {obj_name!r} is {type(obj).__name__}; Safe ES needs MINIMIZE or MAXIMIZE"
+    )
+
+
+def _safety_rows(vocs: Any, constraint_scales: Mapping[str, Any] | None) -> list[SafetyRow]:
+    """One row of h per GREATER_THAN/LESS_THAN constraint, two per BOUNDS."""
+    from gest_api.vocs import BoundsConstraint, GreaterThanConstraint, LessThanConstraint
+
     constraints = dict(vocs.constraints)
     both = sorted(set(constraints) & set(vocs.observables))
     if both:
@@ -309,14 +333,4 @@ def problem_from_vocs(vocs: Any, constraint_scales: Mapping[str, Any] | None = N
     for r in rows:
         if not math.isfinite(r.bound):
             raise VOCSConfigError(f"constraint {r.name!r} has a non-finite bound {r.bound}")
-    lower, upper = np.array(lo), np.array(hi)
-    return Problem(
-        variables=tuple(names),
-        lower=lower,
-        upper=upper,
-        mid=(upper + lower) / 2,
-        span=upper - lower,
-        objective=obj_name,
-        sense=sense,
-        rows=tuple(rows),
-    )
+    return rows
