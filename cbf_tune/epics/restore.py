@@ -178,6 +178,14 @@ class _Appender:
         self._f.close()
 
 
+def _dry_run_message(cfg: MachineConfig, current: Any, theta0: Any, n: int, wait: float) -> str:
+    return (
+        f"dry run: would ramp {cfg.knob_names} from {np.round(current, 6).tolist()} to "
+        f"{np.round(theta0, 6).tolist()} in {n} increment(s) within max_step, "
+        f"{wait:g} s apart (~{wait * (n - 1):.3g} s); nothing was written"
+    )
+
+
 def restore_from_journal(
     journal: str | os.PathLike,
     *,
@@ -241,11 +249,7 @@ def restore_from_journal(
             msg = "the setpoints are at the run's start values already: nothing to do"
             return RestoreResult(True, increments=[], report=None, message=msg, **base)
         if dry_run:
-            msg = (
-                f"dry run: would ramp {cfg.knob_names} from {np.round(current, 6).tolist()} to "
-                f"{np.round(theta0, 6).tolist()} in {len(plan)} increment(s) within max_step, "
-                f"{wait:g} s apart (~{wait * (len(plan) - 1):.3g} s); nothing was written"
-            )
+            msg = _dry_run_message(cfg, current, theta0, len(plan), wait)
             return RestoreResult(False, increments=steps, report=None, message=msg, **base)
         appender = _Appender(path)
         rep = machine.restore(theta0, pause=wait)
