@@ -427,80 +427,116 @@ def design_from_model(
     search_frequencies : bool
         See :func:`design_gains`.
     """
-    lim = limits or DesignLimits()
-    sc = scaling or Scaling.for_plant(plant)
-    th0 = np.atleast_2d(np.asarray(starts, dtype=float))
-    defaults = dict(plant.es_defaults)
-    dt = float(dt if dt is not None else defaults["dt"])
-    om = omegas if omegas is not None else defaults.get("omegas")
-    horizon = int(horizon if horizon is not None else defaults.get("steps", 1000))
-    if noise_J is None:
-        nJ = float(getattr(plant, "noise_J", 0.0)) / math.sqrt(getattr(plant, "n_average", 1))
-    else:
-        nJ = float(noise_J)
-    nJ_u = nJ / sc.J_scale
-    if noise_h is None:
-        nh = np.asarray(getattr(plant, "noise_h", 0.0), dtype=float) / math.sqrt(
-            getattr(plant, "n_average", 1)
-        )
-    else:
-        nh = np.asarray(noise_h, dtype=float)
-    nh_u = np.asarray(sc.h_to_scaled(np.atleast_1d(nh)))
-    u0 = sc.to_scaled(th0)
-    opts = [plant.optimum(t) for t in th0]
-    u_opt = sc.to_scaled(np.array([o.theta for o in opts]))
-    J0 = np.asarray(plant.exact(th0).J, dtype=float).reshape(-1)
-    Jstar = np.array([o.J for o in opts])
-    goal = (
-        Jstar + goal_fraction * (J0 - Jstar)
-        if J_goal is None
-        else np.broadcast_to(np.asarray(J_goal, float), J0.shape)
-    )
-    start_data = evaluate(plant, sc, u0, method=hessian_method)
-    H0 = None
-    if algo == "newton" and newton_hessian0 is not None:
-        if newton_hessian0 not in ("per-start", "mean"):
-            raise ParameterError(
-                f"newton_hessian0 must be 'per-start', 'mean' or None, got {newton_hessian0!r}"
-            )
-        H0 = start_data.H_J.mean(axis=0) if newton_hessian0 == "mean" else start_data.H_J
-        if H0.ndim == 3 and H0.shape[0] == 1:
-            H0 = H0[0]
+    return _ModelDesign(**locals()).run()  # the parameters, as given
 
-    def simulate(par: ESParams, init_h: Any = None) -> AveragedRun:
-        return averaged_run(
-            plant, sc, algo, par, u0, horizon, J_goal=goal, stop_when_reached=True,
-            initial_hessian=init_h,
+
+@dataclass
+class _ModelDesign:
+    """One :func:`design_from_model` call: the model's starts, path, noise and goal."""
+
+    plant: Plant
+    starts: Any
+    algo: str
+    dt: float | None
+    scaling: Scaling | None
+    limits: DesignLimits | None
+    omegas: Any
+    horizon: int | None
+    J_goal: Any
+    goal_fraction: float
+    noise_J: float | None
+    noise_h: Any
+    newton_hessian0: str | None
+    path_points: int
+    mu_floor: float
+    hessian_method: str
+    verify: bool
+    search_frequencies: bool
+
+    def run(self) -> GainDesign:
+        plant, algo = self.plant, self.algo
+        lim = self.limits or DesignLimits()
+        sc = self.sc = self.scaling or Scaling.for_plant(plant)
+        th0 = np.atleast_2d(np.asarray(self.starts, dtype=float))
+        defaults = dict(plant.es_defaults)
+        dt = float(self.dt if self.dt is not None else defaults["dt"])
+        om = self.omegas if self.omegas is not None else defaults.get("omegas")
+        horizon = int(self.horizon if self.horizon is not None else defaults.get("steps", 1000))
+        nJ_u, nh_u = self._noise()
+        u0, u_opt, goal = self._goal(th0)
+        start_data = evaluate(plant, sc, u0, method=self.hessian_method)
+        H0 = self._start_hessian(start_data)
+
+        def simulate(par: ESParams, init_h: Any = None) -> AveragedRun:
+            return averaged_run(
+                plant, sc, algo, par, u0, horizon, J_goal=goal, stop_when_reached=True,
+                initial_hessian=init_h,
+            )  # fmt: skip
+
+        safe0 = (np.asarray(plant.exact(th0).h).reshape(len(th0), -1) >= 0).all(axis=1)
+        common = dict(
+            algo=algo, dt=dt, scaling=sc, limits=lim, noise_J=nJ_u, simulate=simulate,
+            horizon=horizon, omegas=om, hessian0=H0, goal=goal, start=start_data, noise_h=nh_u,
+            mu_floor=self.mu_floor, search_frequencies=self.search_frequencies,
+        )  # fmt: skip
+        pts = self.path_points
+        path = evaluate(plant, sc, _line_path(u0, u_opt, pts), method=self.hessian_method)
+        origin = np.repeat(np.arange(len(th0)), pts)
+        design = design_gains(path=path, safe_origin=safe0[origin], origin=origin, **common)
+        # again on the path the first design predicts, each start's optimum included
+        run = simulate(design.params, design.initial_hessian)
+        idx = np.unique(np.linspace(0, run.u.shape[0] - 1, pts * 4).astype(int))
+        at = np.concatenate([run.u[idx].reshape(-1, u0.shape[1]), u_opt])
+        path2 = evaluate(plant, sc, at, method=self.hessian_method)
+        ids = np.arange(len(th0))
+        origin2 = np.concatenate([np.tile(ids, idx.size), ids])
+        h_min = np.where(safe0, -lim.dip, -np.inf)  # a safe start must not measure h < −dip
+
+        def check(par: ESParams, init_h: Any = None) -> np.ndarray:
+            return es_run(plant, sc, algo, par, u0, horizon, goal, init_h, h_min=h_min)
+
+        return design_gains(
+            path=path2, safe_origin=safe0[origin2], origin=origin2,
+            verify=check if self.verify else None, **common,
         )  # fmt: skip
 
-    safe0 = (np.asarray(plant.exact(th0).h).reshape(len(th0), -1) >= 0).all(axis=1)
-    path = evaluate(plant, sc, _line_path(u0, u_opt, path_points), method=hessian_method)
-    origin = np.repeat(np.arange(len(th0)), path_points)
-    design = design_gains(
-        algo=algo, dt=dt, path=path, scaling=sc, limits=lim, noise_J=nJ_u, simulate=simulate,
-        horizon=horizon, omegas=om, hessian0=H0, goal=goal, start=start_data, noise_h=nh_u,
-        safe_origin=safe0[origin], origin=origin, mu_floor=mu_floor,
-        search_frequencies=search_frequencies,
-    )  # fmt: skip
-    run = simulate(design.params, design.initial_hessian)
-    idx = np.unique(np.linspace(0, run.u.shape[0] - 1, path_points * 4).astype(int))
-    path2 = evaluate(
-        plant,
-        sc,
-        np.concatenate([run.u[idx].reshape(-1, u0.shape[1]), u_opt]),
-        method=hessian_method,
-    )
-    ids = np.arange(len(th0))
-    origin2 = np.concatenate([np.tile(ids, idx.size), ids])
+    def _noise(self) -> tuple[float, np.ndarray]:
+        """σ of one measurement of J and of each h, scaled (default: the plant's, averaged)."""
+        plant, sc = self.plant, self.sc
+        avg = math.sqrt(getattr(plant, "n_average", 1))
+        if self.noise_J is None:
+            nJ = float(getattr(plant, "noise_J", 0.0)) / avg
+        else:
+            nJ = float(self.noise_J)
+        if self.noise_h is None:
+            nh = np.asarray(getattr(plant, "noise_h", 0.0), dtype=float) / avg
+        else:
+            nh = np.asarray(self.noise_h, dtype=float)
+        return nJ / sc.J_scale, np.asarray(sc.h_to_scaled(np.atleast_1d(nh)))
 
-    h_min = np.where(safe0, -lim.dip, -np.inf)  # a safe start must not measure h < −dip
+    def _goal(self, th0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Scaled starts, scaled constrained optima, and the raw J goal of each start."""
+        plant, sc = self.plant, self.sc
+        u0 = sc.to_scaled(th0)
+        opts = [plant.optimum(t) for t in th0]
+        u_opt = sc.to_scaled(np.array([o.theta for o in opts]))
+        J0 = np.asarray(plant.exact(th0).J, dtype=float).reshape(-1)
+        Jstar = np.array([o.J for o in opts])
+        goal = (
+            Jstar + self.goal_fraction * (J0 - Jstar)
+            if self.J_goal is None
+            else np.broadcast_to(np.asarray(self.J_goal, float), J0.shape)
+        )
+        return u0, u_opt, goal
 
-    def check(par: ESParams, init_h: Any = None) -> np.ndarray:
-        return es_run(plant, sc, algo, par, u0, horizon, goal, init_h, h_min=h_min)
-
-    return design_gains(
-        algo=algo, dt=dt, path=path2, scaling=sc, limits=lim, noise_J=nJ_u, simulate=simulate,
-        horizon=horizon, omegas=om, hessian0=H0, goal=goal, start=start_data, noise_h=nh_u,
-        safe_origin=safe0[origin2], origin=origin2, mu_floor=mu_floor,
-        verify=check if verify else None, search_frequencies=search_frequencies,
-    )  # fmt: skip
+    def _start_hessian(self, start_data: LocalData) -> np.ndarray | None:
+        """Newton's designed start Hessian(s): per start, their mean, or none."""
+        how = self.newton_hessian0
+        if self.algo != "newton" or how is None:
+            return None
+        if how not in ("per-start", "mean"):
+            raise ParameterError(
+                f"newton_hessian0 must be 'per-start', 'mean' or None, got {how!r}"
+            )
+        H0 = start_data.H_J.mean(axis=0) if how == "mean" else start_data.H_J
+        return H0[0] if H0.ndim == 3 and H0.shape[0] == 1 else H0
