@@ -311,36 +311,8 @@ def _candidate(
     notes: list[str] = []
     init_h = None
     if algo == "newton":
-        # ω_H matters only while P tracks the estimate (a fixed P₀ needs no Hessian filter)
-        wh = min(wf, fc.min_gap / 2) if track else wf
-        wr = wh
-        floor = 0.0
-        if noise_J > 0 and limits.J_noise is not None:
-            floor = dt * k * wf * n * noise_J**2 / (2 * a * a * limits.J_noise)
-        if not track:  # a fixed designed P₀: no Hessian estimate to follow
-            wr = 0.0
-            notes.append("P fixed at the designed start (ω_r = 0): first-order frequencies")
-        else:
-            ripple = hessian_ripple(path, a, w, wh, fc)
-            if ripple > limits.hessian_ripple:
-                raise ParameterError(
-                    f"the Hessian is not resolvable by demodulation on this path (ripple/signal "
-                    f"{ripple:.3g} > {limits.hessian_ripple}); give a start Hessian (a model or a "
-                    f"probe) to keep P fixed, or use algo 'compensated'"
-                )
-        if hessian0 is None:
-            W = max(W, math.ceil(math.log(1.0 / limits.settle) / (dt * wh)))
-        H0 = None if hessian0 is None else np.asarray(hessian0, dtype=float)
-        single = H0 is not None and H0.ndim == 2
-        init_h = None if H0 is None or single else H0
-        params: ESParams = NewtonParams(
-            **base,
-            warmup_steps=W,
-            omega_h=wh,
-            omega_r=wr,
-            curvature_floor=floor,
-            max_condition=kappa,
-            hessian0=tuple(map(tuple, H0)) if single else None,
+        params, init_h = _newton_params(
+            base, W, dt, w, wf, a, k, path, limits, noise_J, hessian0, fc, kappa, track, notes
         )
     else:
         params = ESParams(**base, warmup_steps=W)
@@ -358,6 +330,43 @@ def _candidate(
         "notes": notes,
         "initial_hessian": init_h,
     }
+
+
+def _newton_params(base, W, dt, w, wf, a, k, path, limits, noise_J, hessian0, fc, kappa, track,
+                   notes) -> tuple[ESParams, Any]:  # fmt: skip
+    """Newton's parameters of a candidate (ω_H, ω_r, the curvature floor, P's start) and the
+    per-start initial Hessians, if any; appends to ``notes``."""
+    # ω_H matters only while P tracks the estimate (a fixed P₀ needs no Hessian filter)
+    wh = min(wf, fc.min_gap / 2) if track else wf
+    wr = wh
+    floor = 0.0
+    if noise_J > 0 and limits.J_noise is not None:
+        floor = dt * k * wf * w.size * noise_J**2 / (2 * a * a * limits.J_noise)
+    if not track:  # a fixed designed P₀: no Hessian estimate to follow
+        wr = 0.0
+        notes.append("P fixed at the designed start (ω_r = 0): first-order frequencies")
+    else:
+        ripple = hessian_ripple(path, a, w, wh, fc)
+        if ripple > limits.hessian_ripple:
+            raise ParameterError(
+                f"the Hessian is not resolvable by demodulation on this path (ripple/signal "
+                f"{ripple:.3g} > {limits.hessian_ripple}); give a start Hessian (a model or a "
+                f"probe) to keep P fixed, or use algo 'compensated'"
+            )
+    if hessian0 is None:
+        W = max(W, math.ceil(math.log(1.0 / limits.settle) / (dt * wh)))
+    H0 = None if hessian0 is None else np.asarray(hessian0, dtype=float)
+    single = H0 is not None and H0.ndim == 2
+    params = NewtonParams(
+        **base,
+        warmup_steps=W,
+        omega_h=wh,
+        omega_r=wr,
+        curvature_floor=floor,
+        max_condition=kappa,
+        hessian0=tuple(map(tuple, H0)) if single else None,
+    )
+    return params, None if H0 is None or single else H0
 
 
 def _line_path(u0: np.ndarray, u_opt: np.ndarray, points: int) -> np.ndarray:
