@@ -24,7 +24,11 @@ def reference_run(
     steps=100,
     safe=True,
     penalty=0.0,
+    trust_radius=np.inf,
+    dither_margin=0.0,
 ):
+    """``trust_radius`` ρ: the step θ̂_{i+1} − θ̂_i is shortened to length ρ when longer;
+    ``dither_margin`` κ: the law sees η_h − κ·Σ a|G_h| (both off by default: the paper)."""
     theta_hat = np.array(theta0, dtype=float)
     n = theta_hat.size
     a = np.broadcast_to(np.asarray(a, dtype=float), (n,))
@@ -45,7 +49,8 @@ def reference_run(
         if safe:
             gg = G_h @ G_h
             inv = m_plus if gg * m_plus <= 1.0 else 1.0 / gg
-            A = inv * max(G_J @ G_h - c * eta_h, 0.0)
+            barrier = eta_h - dither_margin * float(np.sum(a * np.abs(G_h)))
+            A = inv * max(G_J @ G_h - c * barrier, 0.0)
             dtheta = kk * omega_f * (-G_J + A * G_h)
         else:
             dtheta = -kk * omega_f * G_J
@@ -54,7 +59,11 @@ def reference_run(
         dG_h = -omega_f * (G_h - (hi - eta_h) * M)
         deta_h = -omega_f * (eta_h - hi)
         out.append((theta.copy(), theta_hat.copy(), G_J.copy(), eta_J, G_h.copy(), eta_h, Ji, hi))
-        theta_hat = theta_hat + dt * dtheta
+        step = dt * dtheta
+        length = float(np.sqrt(step @ step))
+        if length > trust_radius:
+            step = step * (trust_radius / length)
+        theta_hat = theta_hat + step
         G_J, eta_J = G_J + dt * dG_J, eta_J + dt * deta_J
         G_h, eta_h = G_h + dt * dG_h, eta_h + dt * deta_h
     return out, (theta_hat, G_J, eta_J, G_h, eta_h)

@@ -62,6 +62,7 @@ from .params import ESParams
 from .state import KEEP as _KEEP
 from .state import ESState, StepInfo, check_state
 from .state import measurement as _measurement
+from .trust import dither_margin
 
 __all__ = ["ClassicalES", "ESBase", "ESState", "SafeES", "StepInfo", "n_rows"]
 
@@ -69,6 +70,14 @@ log = logging.getLogger(__name__)
 
 
 _ON_NONFINITE = ("hold", "stop")
+
+
+def _capped(kern: StepKernel, bad: np.ndarray | None) -> np.ndarray:
+    """(B,) the episodes whose step hit the trust radius (a held episode did not step)."""
+    capped = kern.capped > 0
+    if bad is not None:
+        capped &= ~bad
+    return capped
 
 
 def n_rows(h: np.ndarray | float) -> int:
@@ -195,7 +204,8 @@ class ESBase:
         k = StepKernel(
             self.B, self.n, self._kernel_m(m),
             a=self._a, w=self._w, omega_f=p.omega_f, dt=p.dt, c=p.c,
-            m_plus=self._m_plus, mode=self._mode,
+            m_plus=self._m_plus, mode=self._mode, radius=p.trust_radius,
+            kappa=p.dither_margin,
         )  # fmt: skip
         k.theta_hat[:] = self._theta0
         k.theta[:] = self._theta0 + self._a * np.sin(self._w * 0.0)
@@ -570,9 +580,10 @@ class SafeES(ESBase):
         if k > 0.0 and self._mode == "external":
             gain = p.dt * k * p.omega_f
             th = kern.theta_hat if self.safety_filter.uses_theta else None
+            eta = kern.eta_h - dither_margin(kern.G_h, self._a, p.dither_margin)
             try:
                 res = self.safety_filter.solve(
-                    kern.G_J, kern.G_h, kern.eta_h, p.c, m_plus=self._m_plus, theta_hat=th,
+                    kern.G_J, kern.G_h, eta, p.c, m_plus=self._m_plus, theta_hat=th,
                     gain=gain,
                 )  # fmt: skip
                 kern.v[:] = res.v
@@ -589,24 +600,40 @@ class SafeES(ESBase):
         held = self._off if bad is None else bad
         if k == 0.0:
             return self._info(i, t, False, self._zeros_v, self._off, self._no_status, None, held)
+        capped = _capped(kern, bad)
         if res is None:  # closed form inside the kernel
             status = self._ok_status
             if not self._batched:
                 return StepInfo(
                     i, t, True, kern.v_used[0].copy(), bool(kern.active[0] > 0), status[0], None,
-                    False,
+                    False, bool(capped[0]),
                 )  # fmt: skip
-            return StepInfo(i, t, True, kern.v_used.copy(), kern.active > 0, status, None, held)
+            return StepInfo(
+                i, t, True, kern.v_used.copy(), kern.active > 0, status, None, held, capped
+            )
         v, active = res.v, res.active
         if bad is not None:  # a held episode's correction was not applied
             v, active = v.copy(), active.copy()
             v[bad], active[bad] = 0.0, False
-        return self._info(i, t, True, v, active, res.status, res, held)
+        return self._info(i, t, True, v, active, res.status, res, held, capped)
 
-    def _info(self, i, t, adapting, v, active, status, res, held) -> StepInfo:
+    def _info(self, i, t, adapting, v, active, status, res, held, capped=None) -> StepInfo:
         if self._batched:
-            return StepInfo(i, t, adapting, v, active, status, res, held)
-        return StepInfo(i, t, adapting, v[0], active[0], status[0], res, False)
+            return StepInfo(
+                i,
+                t,
+                adapting,
+                v,
+                active,
+                status,
+                res,
+                held,
+                self._off if capped is None else capped,
+            )
+        return StepInfo(
+            i, t, adapting, v[0], active[0], status[0], res, False,
+            False if capped is None else bool(capped[0]),
+        )  # fmt: skip
 
 
 class ClassicalES(ESBase):
@@ -657,10 +684,16 @@ class ClassicalES(ESBase):
             kern, _ = self._begin(Jv, None, bad)
         kern.set_measurement(Jv, None)
         self._advance(kern, t, k, bad)
+        capped = _capped(kern, bad) if k > 0.0 else self._off
         if self._batched:
             held = self._off if bad is None else bad
-            return StepInfo(i, t, k > 0.0, self._zeros_v, self._off, self._no_status, None, held)
-        return StepInfo(i, t, k > 0.0, self._zeros_v[0], self._off[0], self._no_status[0], None)
+            return StepInfo(
+                i, t, k > 0.0, self._zeros_v, self._off, self._no_status, None, held, capped
+            )
+        return StepInfo(
+            i, t, k > 0.0, self._zeros_v[0], self._off[0], self._no_status[0], None, False,
+            bool(capped[0]),
+        )  # fmt: skip
 
 
 #: The names phase A's :mod:`cbf_tune.core.fast_es` imported (kept for code written against them).

@@ -72,6 +72,7 @@ import numpy as np
 
 from ..filters import law
 from .codegen import compile_function, jit_enabled
+from .trust import cap_step_casadi, dither_margin_casadi
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +101,9 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     dt = ca.SX.sym("dt")
     c = ca.SX.sym("c")
     m_plus = ca.SX.sym("m_plus")
+    a = ca.SX.sym("a", n)
+    radius = ca.SX.sym("radius")
+    kappa = ca.SX.sym("kappa")
     th = x[0:n]
     GJ = x[n : 2 * n]
     eJ = x[2 * n]
@@ -109,7 +113,8 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     if mode == "closed":
         if m != 1:
             raise ValueError("the closed-form step handles one constraint")
-        v, Acoef = law.correction(GJ, Gh[0], eh[0], c, m_plus, law.casadi_ops())
+        eta = eh[0] - dither_margin_casadi(Gh[0], a, kappa)  # κ = 0: η_h exactly
+        v, Acoef = law.correction(GJ, Gh[0], eta, c, m_plus, law.casadi_ops())
         active = Acoef > 0
     elif mode == "external":
         v = v_in
@@ -119,8 +124,9 @@ def _step_function(n: int, m: int, mode: str) -> Any:
         active = ca.SX(0)
     else:
         raise ValueError(mode)
-    # explicit Euler, all right-hand sides at step i
-    th_n = th + dt * (k * omega_f * (-GJ + v))
+    # explicit Euler, all right-hand sides at step i; the step capped (ρ = inf: σ = 1)
+    step, capped = cap_step_casadi(dt * (k * omega_f * (-GJ + v)), radius)
+    th_n = th + step
     GJ_n = GJ + dt * (-omega_f * (GJ - (J - eJ) * M))
     eJ_n = eJ + dt * (-omega_f * (eJ - J))
     parts = [th_n, GJ_n, eJ_n]
@@ -132,10 +138,25 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     theta_next = th_n + S_next
     return ca.Function(
         f"es_step_{mode}_{n}_{m}",
-        [x, J, h, v_in, M, S_next, k, omega_f, dt, c, m_plus],
-        [x_n, theta_next, v, active],
-        ["x", "J", "h", "v", "M", "S_next", "k", "omega_f", "dt", "c", "m_plus"],
-        ["x_next", "theta_next", "v_used", "active"],
+        [x, J, h, v_in, M, S_next, k, omega_f, dt, c, m_plus, a, radius, kappa],
+        [x_n, theta_next, v, active, capped],
+        [
+            "x",
+            "J",
+            "h",
+            "v",
+            "M",
+            "S_next",
+            "k",
+            "omega_f",
+            "dt",
+            "c",
+            "m_plus",
+            "a",
+            "radius",
+            "kappa",
+        ],
+        ["x_next", "theta_next", "v_used", "active", "capped"],
     )
 
 
@@ -150,7 +171,7 @@ def _batched_function(n: int, m: int, mode: str, B: int, jit: bool) -> tuple[Any
     inner = _step_function(n, m, mode)
     if B > 1:
         inner = inner.map(
-            B, [False] * _N_MAPPED + [True] * (inner.n_in() - _N_MAPPED), [False] * 4, {}
+            B, [False] * _N_MAPPED + [True] * (inner.n_in() - _N_MAPPED), [False] * 5, {}
         )
     # the dither is shared by all episodes: S, M computed once per step, outside the map
     x = ca.MX.sym("x", inner.size_in(0))
@@ -159,16 +180,32 @@ def _batched_function(n: int, m: int, mode: str, B: int, jit: bool) -> tuple[Any
     v = ca.MX.sym("v", inner.size_in(3))
     t, t_next, k = ca.MX.sym("t"), ca.MX.sym("t_next"), ca.MX.sym("k")
     a, w = ca.MX.sym("a", n), ca.MX.sym("w", n)
-    consts = [ca.MX.sym(nm) for nm in ("omega_f", "dt", "c", "m_plus")]
+    consts = [ca.MX.sym(nm) for nm in ("omega_f", "dt", "c", "m_plus", "radius", "kappa")]
     M = (2.0 / a) * ca.sin(w * t)
     S_next = a * ca.sin(w * t_next)
-    outs = inner(x, J, h, v, M, S_next, k, *consts)
+    outs = inner(x, J, h, v, M, S_next, k, *consts[:4], a, *consts[4:])
     f = ca.Function(
         f"es_step_{mode}_{n}_{m}_B{B}",
         [x, J, h, v, t, t_next, k, a, w, *consts],
         outs,
-        ["x", "J", "h", "v", "t", "t_next", "k", "a", "w", "omega_f", "dt", "c", "m_plus"],
-        ["x_next", "theta_next", "v_used", "active"],
+        [
+            "x",
+            "J",
+            "h",
+            "v",
+            "t",
+            "t_next",
+            "k",
+            "a",
+            "w",
+            "omega_f",
+            "dt",
+            "c",
+            "m_plus",
+            "radius",
+            "kappa",
+        ],
+        ["x_next", "theta_next", "v_used", "active", "capped"],
     )
     if not jit:
         return f, False
@@ -181,7 +218,8 @@ class StepKernel:
 
     Attributes (numpy views into the buffers the function reads and writes):
     ``x (B, nx)``, ``J (B,)``, ``h (B, m)``, ``v (B, n)``, ``theta (B, n)``
-    (θ to measure next), ``v_used (B, n)``, ``active (B,)``.
+    (θ to measure next), ``v_used (B, n)``, ``active (B,)``, ``capped (B,)`` (1.0 where
+    the step hit the trust radius, :mod:`cbf_tune.core.trust`).
     """
 
     def __init__(
@@ -197,6 +235,8 @@ class StepKernel:
         c: float,
         m_plus: float,
         mode: str,
+        radius: float = float("inf"),
+        kappa: float = 0.0,
         jit: bool | None = None,
     ) -> None:
         f, self.compiled = _batched_function(n, m, mode, B, jit_enabled() if jit is None else jit)
@@ -211,16 +251,18 @@ class StepKernel:
         self._t_next = np.zeros(1)
         self._k = np.zeros(1)
         consts = [np.array(a, dtype=float), np.array(w, dtype=float)]
-        consts += [np.array([float(v)]) for v in (omega_f, dt, c, m_plus)]
+        consts += [np.array([float(v)]) for v in (omega_f, dt, c, m_plus, radius, kappa)]
         self._consts = consts
         self._theta = np.zeros(B * n)
         self._v_used = np.zeros(B * n)
         self._active = np.zeros(B)
+        self._capped = np.zeros(B)
         buf, self._ev = f.buffer()
         ins = (self._x, self._J, self._h, self._v, self._t, self._t_next, self._k, *consts)
         for i, arr in enumerate(ins):
             buf.set_arg(i, memoryview(arr))
-        for i, arr in enumerate((self._x_out, self._theta, self._v_used, self._active)):
+        outs = (self._x_out, self._theta, self._v_used, self._active, self._capped)
+        for i, arr in enumerate(outs):
             buf.set_res(i, memoryview(arr))
         self._buf = buf  # keep alive with the arrays it points to
         self.x = self._x.reshape(B, self.nx)
@@ -230,6 +272,7 @@ class StepKernel:
         self.theta = self._theta.reshape(B, n)
         self.v_used = self._v_used.reshape(B, n)
         self.active = self._active
+        self.capped = self._capped
 
     # state views
     @property

@@ -15,6 +15,7 @@ from ..filters.base import FilterResult, FilterStatus
 from .demod import check_frequencies, demod_gain
 from .es import ESBase, ESState, StepInfo, n_rows
 from .rls import LocalModelRLS
+from .trust import cap_step, dither_margin
 
 __all__ = ["MIN_GAIN"]
 
@@ -178,12 +179,14 @@ class _NumpyES(ESBase):
         S = np.broadcast_to(self._a * np.sin(self._w * t), (self.B, self.n))
         res = None
         step = None
+        capped = np.zeros(self.B, dtype=bool)
         if k > 0.0:
             gJ, gh, eta = self.estimates()
             d = self._direction(gJ)
             gain = p.dt * k * p.omega_f
+            eta = eta - dither_margin(gh, self._a, p.dither_margin)
             res = self._filter(d, gh, eta, gain)
-            step = gain * (res.v - d)
+            step, capped = cap_step(gain * (res.v - d), p.trust_radius)
         dev_J = Jb - s["eta_J"] if self._rls is None else None
         self._advance_extra(dev_J, S, Jb)
         if self._rls is None:
@@ -204,18 +207,18 @@ class _NumpyES(ESBase):
             v = np.zeros((self.B, self.n))
             active = np.zeros(self.B, dtype=bool)
             status = np.full(self.B, FilterStatus.WARMUP, dtype=np.int8)
-            return self._info(i, t, False, v, active, status, None)
-        return self._info(i, t, True, res.v, res.active, res.status, res)
+            return self._info(i, t, False, v, active, status, None, capped)
+        return self._info(i, t, True, res.v, res.active, res.status, res, capped)
 
     def _moved(self, step: np.ndarray) -> None:
         """θ̂ moved by ``step``: the least-squares models follow it."""
         if self._rls is not None:
             self._rls.shift(step)
 
-    def _info(self, i, t, adapting, v, active, status, res) -> StepInfo:
+    def _info(self, i, t, adapting, v, active, status, res, capped) -> StepInfo:
         if self._batched:
-            return StepInfo(i, t, adapting, v, active, status, res)
-        return StepInfo(i, t, adapting, v[0], active[0], status[0], res)
+            return StepInfo(i, t, adapting, v, active, status, res, False, capped)
+        return StepInfo(i, t, adapting, v[0], active[0], status[0], res, False, bool(capped[0]))
 
     # ------------------------------------------------------------- save/load
     def get_state(self) -> ESState:

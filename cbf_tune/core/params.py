@@ -40,6 +40,16 @@ def _float_or_tuple(name: str, value: Any) -> float | tuple[float, ...]:
     return tuple(_real(f"{name}[{i}]", v) for i, v in enumerate(vals))
 
 
+def _radius(value: Any) -> float:
+    """The trust radius: a real number > 0, or inf (no cap)."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    return number(
+        "trust_radius", value, positive=True, allow_inf=True,
+        fix="it caps ‖Δθ̂‖ per step in scaled units; use inf for no cap (the paper's law)",
+    )  # fmt: skip
+
+
 #: Two dither frequencies closer than this fraction of the larger one are refused.
 MIN_FREQUENCY_SEPARATION = 0.01
 
@@ -96,6 +106,16 @@ class ESParams:
         (ignored by Safe ES). For the paper's modified cost J − w·b with
         h = w_h·(b − b₀), use ``penalty = w / w_h``: the two costs differ by a
         constant, which ES cannot see.
+    trust_radius : float
+        ρ > 0, the trust region: a cap on ‖Δθ̂‖₂ per step, in the controller's units
+        (scaled units under a scaling). Default inf: no cap, the paper's law exactly.
+        Applies to every algorithm (:mod:`cbf_tune.core.trust`); steps that hit it are
+        counted (``StepInfo.capped``, the run's record and summary).
+    dither_margin : float
+        κ ≥ 0: the law sees the barrier η_h − κ·Σᵢ aᵢ|G_h,ᵢ| instead of η_h, so the
+        applied setting θ̂ + a⊙sin(ωt), not only θ̂, is kept safe to first order
+        (:mod:`cbf_tune.core.trust`). Default 0: the paper's law; designed gains, the
+        machine tuner and the Xopt generator use 1.
 
     Notes
     -----
@@ -121,6 +141,8 @@ class ESParams:
     m_plus: float = 1e4
     warmup_steps: int = 0
     penalty: float = 0.0
+    trust_radius: float = math.inf
+    dither_margin: float = 0.0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -136,6 +158,15 @@ class ESParams:
         set_(self, "m_plus", _real("m_plus", self.m_plus))
         set_(self, "warmup_steps", integer("warmup_steps", self.warmup_steps, minimum=0))
         set_(self, "penalty", _real("penalty", self.penalty, nonneg=True))
+        set_(self, "trust_radius", _radius(self.trust_radius))
+        set_(
+            self,
+            "dither_margin",
+            _real(
+                "dither_margin", self.dither_margin, nonneg=True,
+                fix="0 is the paper's law, 1 keeps the dithered setting safe to first order",
+            ),
+        )  # fmt: skip
         wdt = max(om) * self.dt
         if wdt >= math.pi:
             raise ParameterError(

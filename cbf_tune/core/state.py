@@ -45,6 +45,9 @@ class StepInfo:
     nonfinite : bool or ndarray of bool, shape (B,)
         The episode's J or h was NaN/inf, so it was held (:mod:`cbf_tune.core.es`,
         "Bad measurements"); always False for one episode (a NaN raises).
+    capped : bool or ndarray of bool, shape (B,)
+        The step hit the trust radius ``ESParams.trust_radius`` and was shortened
+        (:mod:`cbf_tune.core.trust`).
     """
 
     step: int
@@ -55,6 +58,7 @@ class StepInfo:
     status: np.ndarray
     filter_result: FilterResult | None = None
     nonfinite: np.ndarray | bool = False
+    capped: np.ndarray | bool = False
 
 
 @dataclass(frozen=True)
