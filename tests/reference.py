@@ -26,9 +26,11 @@ def reference_run(
     penalty=0.0,
     trust_radius=np.inf,
     dither_margin=0.0,
+    dip_allowance=0.0,
 ):
     """``trust_radius`` ρ: the step θ̂_{i+1} − θ̂_i is shortened to length ρ when longer;
-    ``dither_margin`` κ: the law sees η_h − κ·Σ a|G_h| (both off by default: the paper)."""
+    ``dither_margin`` κ, ``dip_allowance`` δ: the law sees η_h − max(κ·Σ a|G_h| − δ, 0)
+    (both off by default: the paper)."""
     theta_hat = np.array(theta0, dtype=float)
     n = theta_hat.size
     a = np.broadcast_to(np.asarray(a, dtype=float), (n,))
@@ -49,7 +51,8 @@ def reference_run(
         if safe:
             gg = G_h @ G_h
             inv = m_plus if gg * m_plus <= 1.0 else 1.0 / gg
-            barrier = eta_h - dither_margin * float(np.sum(a * np.abs(G_h)))
+            margin = dither_margin * float(np.sum(a * np.abs(G_h))) - dip_allowance
+            barrier = eta_h - (margin if dither_margin and margin > 0 else 0.0)
             A = inv * max(G_J @ G_h - c * barrier, 0.0)
             dtheta = kk * omega_f * (-G_J + A * G_h)
         else:

@@ -89,6 +89,16 @@ def test_dither_margin_matches_reference_and_keeps_the_measured_h_up():
     paper = SafeES(ESParams(**KW, warmup_steps=WARMUP), THETA0)
     _, _, hs0 = _run(paper)
     assert hs0.min() < -0.01
+    # an allowance δ: the barrier is loosened by δ (never beyond the paper's) and the
+    # library still agrees with the reference loop
+    _, final = reference_run(
+        J_test, h_test, THETA0, warmup=WARMUP, steps=STEPS, dither_margin=1.0,
+        dip_allowance=0.01, **KW,
+    )  # fmt: skip
+    es = SafeES(ESParams(**KW, warmup_steps=WARMUP, dither_margin=1.0, dip_allowance=0.01), THETA0)
+    _, _, hs1 = _run(es)
+    np.testing.assert_allclose(es.theta_hat, final[0], rtol=0, atol=1e-12)
+    assert hs0.min() < hs1.min() < hs.min()
 
 
 def test_qp_filter_gets_the_tightened_barrier_and_the_cap():
@@ -145,6 +155,8 @@ def test_helpers():
     assert same is step and not hit.any()
     Gh = np.array([[[1.0, -2.0]]])
     np.testing.assert_allclose(dither_margin(Gh, np.array([0.1, 0.2]), 2.0), [[1.0]])
+    np.testing.assert_allclose(dither_margin(Gh, np.array([0.1, 0.2]), 2.0, 0.25), [[0.75]])
+    np.testing.assert_allclose(dither_margin(Gh, np.array([0.1, 0.2]), 2.0, 5.0), [[0.0]])
     assert dither_margin(Gh, np.array([0.1, 0.2]), 0.0) == 0.0
 
 
@@ -158,6 +170,7 @@ def test_helpers():
         {"trust_radius": "1"},
         {"dither_margin": -0.1},
         {"dither_margin": math.inf},
+        {"dip_allowance": -1.0},
     ],
 )
 def test_params_validate_cap_and_margin(change):
@@ -166,6 +179,6 @@ def test_params_validate_cap_and_margin(change):
 
 
 def test_params_round_trip():
-    p = ESParams(**KW, trust_radius=0.01, dither_margin=1.0)
+    p = ESParams(**KW, trust_radius=0.01, dither_margin=1.0, dip_allowance=0.01)
     assert ESParams.from_mapping(p.to_dict()) == p
     assert ESParams(**KW).trust_radius == math.inf

@@ -205,7 +205,7 @@ class ESBase:
             self.B, self.n, self._kernel_m(m),
             a=self._a, w=self._w, omega_f=p.omega_f, dt=p.dt, c=p.c,
             m_plus=self._m_plus, mode=self._mode, radius=p.trust_radius,
-            kappa=p.dither_margin,
+            kappa=p.dither_margin, allowance=p.dip_allowance,
         )  # fmt: skip
         k.theta_hat[:] = self._theta0
         k.theta[:] = self._theta0 + self._a * np.sin(self._w * 0.0)
@@ -580,7 +580,7 @@ class SafeES(ESBase):
         if k > 0.0 and self._mode == "external":
             gain = p.dt * k * p.omega_f
             th = kern.theta_hat if self.safety_filter.uses_theta else None
-            eta = kern.eta_h - dither_margin(kern.G_h, self._a, p.dither_margin)
+            eta = kern.eta_h - dither_margin(kern.G_h, self._a, p.dither_margin, p.dip_allowance)
             try:
                 res = self.safety_filter.solve(
                     kern.G_J, kern.G_h, eta, p.c, m_plus=self._m_plus, theta_hat=th,

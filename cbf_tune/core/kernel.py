@@ -104,6 +104,7 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     a = ca.SX.sym("a", n)
     radius = ca.SX.sym("radius")
     kappa = ca.SX.sym("kappa")
+    allowance = ca.SX.sym("allowance")
     th = x[0:n]
     GJ = x[n : 2 * n]
     eJ = x[2 * n]
@@ -113,7 +114,7 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     if mode == "closed":
         if m != 1:
             raise ValueError("the closed-form step handles one constraint")
-        eta = eh[0] - dither_margin_casadi(Gh[0], a, kappa)  # κ = 0: η_h exactly
+        eta = eh[0] - dither_margin_casadi(Gh[0], a, kappa, allowance)  # κ = 0: η_h exactly
         v, Acoef = law.correction(GJ, Gh[0], eta, c, m_plus, law.casadi_ops())
         active = Acoef > 0
     elif mode == "external":
@@ -138,7 +139,7 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     theta_next = th_n + S_next
     return ca.Function(
         f"es_step_{mode}_{n}_{m}",
-        [x, J, h, v_in, M, S_next, k, omega_f, dt, c, m_plus, a, radius, kappa],
+        [x, J, h, v_in, M, S_next, k, omega_f, dt, c, m_plus, a, radius, kappa, allowance],
         [x_n, theta_next, v, active, capped],
         [
             "x",
@@ -155,6 +156,7 @@ def _step_function(n: int, m: int, mode: str) -> Any:
             "a",
             "radius",
             "kappa",
+            "allowance",
         ],
         ["x_next", "theta_next", "v_used", "active", "capped"],
     )
@@ -180,7 +182,9 @@ def _batched_function(n: int, m: int, mode: str, B: int, jit: bool) -> tuple[Any
     v = ca.MX.sym("v", inner.size_in(3))
     t, t_next, k = ca.MX.sym("t"), ca.MX.sym("t_next"), ca.MX.sym("k")
     a, w = ca.MX.sym("a", n), ca.MX.sym("w", n)
-    consts = [ca.MX.sym(nm) for nm in ("omega_f", "dt", "c", "m_plus", "radius", "kappa")]
+    consts = [
+        ca.MX.sym(nm) for nm in ("omega_f", "dt", "c", "m_plus", "radius", "kappa", "allowance")
+    ]
     M = (2.0 / a) * ca.sin(w * t)
     S_next = a * ca.sin(w * t_next)
     outs = inner(x, J, h, v, M, S_next, k, *consts[:4], a, *consts[4:])
@@ -204,6 +208,7 @@ def _batched_function(n: int, m: int, mode: str, B: int, jit: bool) -> tuple[Any
             "m_plus",
             "radius",
             "kappa",
+            "allowance",
         ],
         ["x_next", "theta_next", "v_used", "active", "capped"],
     )
@@ -237,6 +242,7 @@ class StepKernel:
         mode: str,
         radius: float = float("inf"),
         kappa: float = 0.0,
+        allowance: float = 0.0,
         jit: bool | None = None,
     ) -> None:
         f, self.compiled = _batched_function(n, m, mode, B, jit_enabled() if jit is None else jit)
@@ -251,7 +257,7 @@ class StepKernel:
         self._t_next = np.zeros(1)
         self._k = np.zeros(1)
         consts = [np.array(a, dtype=float), np.array(w, dtype=float)]
-        consts += [np.array([float(v)]) for v in (omega_f, dt, c, m_plus, radius, kappa)]
+        consts += [np.array([float(v)]) for v in (omega_f, dt, c, m_plus, radius, kappa, allowance)]
         self._consts = consts
         self._theta = np.zeros(B * n)
         self._v_used = np.zeros(B * n)

@@ -116,6 +116,9 @@ class ESParams:
         applied setting θ̂ + a⊙sin(ωt), not only θ̂, is kept safe to first order
         (:mod:`cbf_tune.core.trust`). Default 0: the paper's law; designed gains, the
         machine tuner and the Xopt generator use 1.
+    dip_allowance : float
+        δ ≥ 0 [h units]: the dip of the applied h below 0 the machine accepts; the margin
+        is max{κ·Σᵢ aᵢ|G_h,ᵢ| − δ, 0} (default 0; ignored with κ = 0).
 
     Notes
     -----
@@ -143,6 +146,7 @@ class ESParams:
     penalty: float = 0.0
     trust_radius: float = math.inf
     dither_margin: float = 0.0
+    dip_allowance: float = 0.0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -167,6 +171,7 @@ class ESParams:
                 fix="0 is the paper's law, 1 keeps the dithered setting safe to first order",
             ),
         )  # fmt: skip
+        set_(self, "dip_allowance", _real("dip_allowance", self.dip_allowance, nonneg=True))
         wdt = max(om) * self.dt
         if wdt >= math.pi:
             raise ParameterError(

@@ -37,7 +37,10 @@ tightened barrier
 
 in place of η_h (each row of G_h for several metrics): with κ = 1 the CBF condition
 keeps h(θ̂) ≥ Σᵢ aᵢ|∂ᵢh| practically, i.e. the *applied* setting θ̂ + S(t) safe to first
-order. κ = 0 is the paper's law (bit for bit). The second-order term ½·Σᵢⱼ aᵢaⱼ|∂ᵢⱼh| is
+order. κ = 0 is the paper's law (bit for bit). A machine that accepts a dither dip of δ
+below the barrier (``ESParams.dip_allowance`` = δ ≥ 0, h units; the designer's ``dip``)
+gets the margin max{κ·Σᵢ aᵢ|G_h,ᵢ| − δ, 0} instead: h(θ̂ + S) ≥ −δ to first order, and
+never a looser barrier than the paper's. The second-order term ½·Σᵢⱼ aᵢaⱼ|∂ᵢⱼh| is
 not estimated by the controllers; a design that knows the curvature of h (the designer,
 :mod:`cbf_tune.design.rules`) puts it into κ > 1. G_h is the paper's estimate
 (≈ Γ⊙∇h, Γ ≤ 1, for SafeES; Γ-compensated for the faster controllers).
@@ -69,11 +72,14 @@ def cap_step(step: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     return step * scale[:, None], hit
 
 
-def dither_margin(G_h: np.ndarray, a: np.ndarray, kappa: float) -> np.ndarray | float:
-    """κ·Σᵢ aᵢ|G_h,ᵢ| per episode and metric: G_h (B, m, n) → (B, m); κ = 0 → 0.0."""
+def dither_margin(
+    G_h: np.ndarray, a: np.ndarray, kappa: float, allowance: float = 0.0
+) -> np.ndarray | float:
+    """max{κ·Σᵢ aᵢ|G_h,ᵢ| − δ, 0} per episode and metric: G_h (B, m, n) → (B, m);
+    κ = 0 → 0.0."""
     if kappa == 0.0:
         return 0.0
-    return kappa * np.einsum("bmi,i->bm", np.abs(G_h), a)
+    return np.maximum(kappa * np.einsum("bmi,i->bm", np.abs(G_h), a) - allowance, 0.0)
 
 
 def cap_step_casadi(step: Any, radius: Any) -> tuple[Any, Any]:
@@ -87,8 +93,9 @@ def cap_step_casadi(step: Any, radius: Any) -> tuple[Any, Any]:
     return ca.fmin(1.0, radius / norm) * step, norm > radius
 
 
-def dither_margin_casadi(G_h: Any, a: Any, kappa: Any) -> Any:
-    """:func:`dither_margin` for one episode and one row as CasADi SX (a sequential sum)."""
+def dither_margin_casadi(G_h: Any, a: Any, kappa: Any, allowance: Any) -> Any:
+    """:func:`dither_margin` for one episode and one row as CasADi SX (a sequential sum);
+    κ = δ = 0 gives exactly 0."""
     import casadi as ca
 
-    return kappa * ca.dot(ca.fabs(G_h), a)
+    return ca.fmax(kappa * ca.dot(ca.fabs(G_h), a) - allowance, 0.0)

@@ -33,6 +33,7 @@ from ..core.fast_es import NewtonParams, regularize_curvature, riccati_step, spd
 from ..core.newton import metric_filter, trust_scale
 from ..core.params import ESParams
 from ..core.scaling import Scaling
+from ..core.trust import cap_step, dither_margin
 from ..errors import ParameterError
 from ..filters.base import SafetyFilter
 from ..filters.closed_form import ClosedFormFilter
@@ -174,13 +175,16 @@ def averaged_run(
             g = p.dt * k * p.omega_f
             th_f = u if filt.uses_theta else None
             m_plus = filt.effective_m_plus(p.m_plus)
+            eta_t = eta - dither_margin(
+                ghc, a_n, p.dither_margin, p.dip_allowance
+            )  # as the controllers
             if newton and p.filter_metric == "newton":  # the controller's Newton metric
                 res = metric_filter(
-                    filt, P, d, ghc, eta, p.c, m_plus=m_plus, gain=g, theta_hat=th_f
+                    filt, P, d, ghc, eta_t, p.c, m_plus=m_plus, gain=g, theta_hat=th_f
                 )
             else:
-                res = filt.solve(d, ghc, eta, p.c, m_plus=m_plus, theta_hat=th_f, gain=g)
-            step = g * (res.v - d)
+                res = filt.solve(d, ghc, eta_t, p.c, m_plus=m_plus, theta_hat=th_f, gain=g)
+            step = cap_step(g * (res.v - d), p.trust_radius)[0]
             a_i = res.active
             if newton and p.rate_r > 0:
                 Hr, lo = _reg(Hh / gam_h, p)

@@ -35,6 +35,7 @@ from .rules import (
     Margin,
     choose_frequencies,
     direction_norm,
+    dither_margin_weight,
     hessian_ripple,
     local_rates,
     margins_table,
@@ -42,6 +43,7 @@ from .rules import (
     min_beat,
     signal_to_noise,
     start_inverse,
+    trust_region,
     warmup_steps,
 )
 
@@ -261,8 +263,17 @@ def _candidate(
         float(ghn[ghn > 0].min()) if (ghn > 0).any() else 1.0, 1e-300
     )
     W = warmup_steps(wf, dt, w, limits.settle)
-    base = dict(dt=dt, a=a, k=k, omega_f=wf, omegas=tuple(float(x) for x in w), c=c, m_plus=m_plus)
     notes: list[str] = []
+    margin_k = dither_margin_weight(algo, path, gam, a, limits)
+    rho, m_plus, note = trust_region(
+        algo, dt, k, wf, c, a, w, path, gam, P0, m_plus, kappa, limits, margin_k
+    )
+    if note:
+        notes.append(note)
+    base = dict(
+        dt=dt, a=a, k=k, omega_f=wf, omegas=tuple(float(x) for x in w), c=c, m_plus=m_plus,
+        trust_radius=rho, dither_margin=margin_k, dip_allowance=limits.dip if margin_k else 0.0,
+    )  # fmt: skip
     init_h = None
     if algo == "newton":
         # ω_H matters only while P tracks the estimate (a fixed P₀ needs no Hessian filter)

@@ -114,7 +114,8 @@ class GainDesign:
         head = [
             f"design ({self.source}, {self.algo}): a = {_fmt(p.a)}, k = {_fmt(p.k)}, "
             f"ω = {[round(w, 4) for w in p.omegas]} rad/s, ω_f = {_fmt(p.omega_f)} rad/s, "
-            f"c = {_fmt(p.c)}, M⁺ = {_fmt(p.m_plus)}, warm-up {p.warmup_steps} steps",
+            f"c = {_fmt(p.c)}, M⁺ = {_fmt(p.m_plus)}, warm-up {p.warmup_steps} steps, "
+            f"trust radius ρ = {_fmt(p.trust_radius)}, dither margin κ = {_fmt(p.dither_margin)}",
         ]
         for label, steps in (
             ("predicted (averaged loop)", self.predicted_steps),

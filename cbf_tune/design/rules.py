@@ -55,7 +55,25 @@ The other rules
   steering: a design with SNR_h ≈ 3 let I_c fall below its start value while η_h < 0,
   because Ĝ_h pointed the wrong way).
 * **M⁺** = ``m_plus_factor``/min‖Γ⊙∇h‖² over the path: the cap binds only where G_h is
-  ten times smaller than anywhere the loop goes.
+  ten times smaller than anywhere the loop goes; then lowered with the trust radius
+  (next item), never below 1/min‖Γ⊙∇h‖² (so the law stays the exact CBF-QP on the path).
+* **Trust radius and M⁺ together** (:func:`trust_region`; the paper has neither, its
+  θ̂ moves at any speed). ρ = ``trust``·max(max_path g‖−d + v‖, g_speed), with g = dt·k·ω_f,
+  d the nominal direction and v the law (with the dither margin) evaluated on the exact
+  path quantities, g_speed = ``speed``·a·ω_min·dt the speed rule's step: the cap never
+  binds on the designed path (the prediction is unchanged) and bounds every step off it.
+  The safety term obeys, for any G_h, ‖v‖ = min{‖G_h‖⁻¹, M⁺‖G_h‖}·max{G_JᵀG_h − c·η̃_h, 0}
+  ≤ ‖G_J‖ + c·|η̃_h|·√M⁺ (the min is largest, √M⁺, at ‖G_h‖ = M⁺^(−½)), so with
+  M⁺ ≤ (ρ/(g·c·h_s))², h_s = max(``dip``, largest |h| at an unsafe path point), the
+  barrier's part of a step is within the cap's worth of motion wherever |η̃_h| ≤ h_s,
+  however flat the estimate of ∇h (the runaway of an unsafe start with a vanishing G_h).
+* **Dither margin** κ (``ESParams.dither_margin``, :mod:`cbf_tune.core.trust`): the law
+  is given η_h − max{κ·Σᵢaᵢ|G_h,ᵢ| − ``dip``, 0} (``ESParams.dip_allowance`` = ``dip``),
+  so the dithered setting, not only θ̂, stays above −``dip``.
+  κ = ``dither``·(1 + max_path ½·a·n·max(0, −λ_min(∇²h))/Σᵢ|∂ᵢh|)/Γ_min for the paper's
+  estimates (G_h ≈ Γ⊙∇h), without /Γ_min for the compensated ones: the first-order dip
+  a·Σ|∂h| plus the curvature part of the amplitude rule's dip, both in units of the
+  first-order term, capped at 3. ``dither`` = 0 gives the paper's untightened law.
 * **Warm-up** W = max(⌈ln(1/settle)/β⌉, one period of the slowest dither) (Newton without
   a designed Hessian: also ⌈ln(1/settle)/(dt·ω_H)⌉).
 * **Newton**: ω_H = min(ω_f, Δ/2) with Δ the smallest gap of {ω_i} ∪ {2ω_i, ω_i ± ω_j};
@@ -85,11 +103,13 @@ __all__ = [
     "Margin",
     "choose_frequencies",
     "direction_norm",
+    "dither_margin_weight",
     "hessian_ripple",
     "local_rates",
     "margins_table",
     "signal_to_noise",
     "start_inverse",
+    "trust_region",
 ]
 
 
@@ -133,6 +153,12 @@ class DesignLimits:
     hessian_ripple : float
         Newton: largest ripple-to-signal of the demodulated Hessian for the Riccati filter to
         follow it; above, P stays near its designed start.
+    trust : float
+        Trust radius over the largest step of the designed path (> 1; inf: no cap, the
+        paper's unbounded step).
+    dither : float
+        Weight of the dither margin (1: the applied setting kept safe to first order and
+        the design's curvature; 0: the paper's untightened barrier).
     """
 
     euler: float = 0.5
@@ -151,6 +177,8 @@ class DesignLimits:
     m_plus_factor: float = 100.0
     hessian_ripple: float = 0.3
     snr_h: float = 5.0
+    trust: float = 2.0
+    dither: float = 1.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -168,6 +196,16 @@ class DesignLimits:
             )
         if not 0 < self.settle < 1:
             raise ParameterError(f"settle must be in (0, 1), got {self.settle}")
+        if not (isinstance(self.trust, int | float) and self.trust > 1):
+            raise ParameterError(
+                f"design limit trust must be > 1 (the cap over the path's largest step; inf: "
+                f"no cap), got {self.trust!r}"
+            )
+        if not (isinstance(self.dither, int | float) and 0 <= self.dither < math.inf):
+            raise ParameterError(
+                f"design limit dither must be >= 0 (1: tightened by the dither; 0: the "
+                f"paper's barrier), got {self.dither!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -382,6 +420,66 @@ def hessian_ripple(path, a, w, wh, fc) -> float:
     return float(np.max(8 * gn / (a * np.maximum(hn, 1e-300))) * att)
 
 
+def nominal_direction(algo, path, gam, P0, kappa=None) -> np.ndarray:
+    """d at each path point (P, n): Γ⊙∇J (safe), ∇J (compensated), P∇J (Newton)."""
+    g = path.grad_J
+    if algo == "safe":
+        return g * gam
+    if algo == "newton":
+        if P0 is None:
+            Hr, _ = regularize_curvature(path.H_J, 0.0, kappa or 1e3, math.inf)
+            P0 = spd_inverse(Hr)
+        return np.einsum("pij,pj->pi", P0, g)
+    return g
+
+
+def dither_margin_weight(algo, path, gam, a, limits) -> float:
+    """κ of the module docstring ("Dither margin"): 0 when ``limits.dither`` is 0."""
+    if limits.dither == 0:
+        return 0.0
+    n = path.grad_h.shape[-1]
+    s1 = np.abs(path.grad_h).sum(axis=-1)
+    lam_min = np.linalg.eigvalsh(0.5 * (path.H_h + np.swapaxes(path.H_h, -1, -2)))[..., 0]
+    curv = 0.5 * a * n * np.maximum(0.0, -lam_min)
+    ratio = float(np.max(curv / s1, initial=0.0, where=s1 > 0))
+    kappa = limits.dither * (1.0 + ratio) / (float(gam.min()) if algo == "safe" else 1.0)
+    return float(min(kappa, 3.0 * limits.dither))
+
+
+def trust_region(algo, dt, k, wf, c, a, w, path, gam, P0, m_plus, kappa, limits, margin_k):
+    """(ρ, M⁺, note) of the module docstring ("Trust radius and M⁺ together").
+
+    ``m_plus``: the M⁺ of the ∇h rule; ``margin_k``: the dither margin weight κ; ``kappa``
+    Newton's condition limit. Returns ρ = inf and M⁺ unchanged when ``limits.trust`` is inf.
+    """
+    from ..filters import law
+
+    if not math.isfinite(limits.trust):
+        return math.inf, m_plus, None
+    g = dt * k * wf
+    d = nominal_direction(algo, path, gam, P0, kappa)
+    gh = path.grad_h[:, 0, :] * (gam if algo == "safe" else 1.0)
+    dip = margin_k * (np.abs(gh) @ np.broadcast_to(a, (gh.shape[1],))) - limits.dip
+    eta = path.h[:, 0] - np.maximum(dip, 0.0)
+    v, _ = law.correction(d, gh, eta, c, m_plus, law.NUMPY)
+    path_step = float(np.max(np.linalg.norm(g * (v - d), axis=1), initial=0.0))
+    speed_step = limits.speed * a * float(w.min()) * dt
+    rho = limits.trust * max(path_step, speed_step)
+    h_s = max(limits.dip, float(np.max(-path.h, initial=0.0)))
+    cap = (rho / (g * max(c, 1e-300) * h_s)) ** 2
+    ghn = np.einsum("pi,pi->p", gh, gh)
+    exact = 1.0 / max(float(ghn[ghn > 0].min()) if (ghn > 0).any() else 1.0, 1e-300)
+    note = None
+    if cap < m_plus:
+        m_new = max(cap, exact)
+        note = (
+            f"M⁺ lowered from {m_plus:.3g} to {m_new:.3g} with the trust radius ρ = {rho:.3g}"
+            + ("" if cap >= exact else " (held at 1/min‖Γ∇h‖² so the law is exact on the path)")
+        )
+        m_plus = m_new
+    return rho, m_plus, note
+
+
 def direction_norm(algo, path, gam, P0, kappa=None) -> float:
     """max over the path of ∇Jᵀd/‖∇J‖: the speed of θ̂ along the gradient per unit k·ω_f.
 
@@ -391,15 +489,7 @@ def direction_norm(algo, path, gam, P0, kappa=None) -> float:
     not change (the null directions of P's large eigenvalues) does not count.
     """
     g = path.grad_J
-    if algo == "safe":
-        d = g * gam
-    elif algo == "newton":
-        if P0 is None:
-            Hr, _ = regularize_curvature(path.H_J, 0.0, kappa or 1e3, math.inf)
-            P0 = spd_inverse(Hr)
-        d = np.einsum("pij,pj->pi", P0, g)
-    else:
-        d = g
+    d = nominal_direction(algo, path, gam, P0, kappa)
     gn = np.linalg.norm(g, axis=1)
     proj = np.einsum("pi,pi->p", g, d) / np.where(gn > 0, gn, 1.0)
     return float(np.max(np.abs(proj)))

@@ -129,7 +129,8 @@ def check_dataset(ds: Any, path: str | os.PathLike) -> int:
     version = _version(ds, path)
     missing = []
     for name, spec in SCHEMA.items():
-        if spec.optional or (name == "nonfinite" and version < 2):
+        # capped came later within version 2: a record without it has all False
+        if spec.optional or (name == "nonfinite" and version < 2) or name == "capped":
             if name not in ds.variables:
                 continue
         elif name not in ds.variables:

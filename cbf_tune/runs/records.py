@@ -56,7 +56,8 @@ class RunResult:
     for every variable and its units. ``theta_hat_final (B, n)`` is θ̂ after the
     last step. Exact-model arrays are None when not recorded. ``nonfinite (N, B)``
     marks the steps at which an episode was held for a NaN/inf measurement (all False
-    when read from a version-1 record, which did not have it).
+    when read from a version-1 record, which did not have it); ``capped (N, B)`` the steps
+    shortened by the trust radius (all False in a record without it).
     """
 
     config: dict[str, Any]
@@ -80,6 +81,7 @@ class RunResult:
     grad_J: np.ndarray | None = None
     grad_h: np.ndarray | None = None
     nonfinite: np.ndarray | None = None
+    capped: np.ndarray | None = None
     signals: dict[str, np.ndarray] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
     units: dict[str, str] = field(default_factory=dict)
@@ -87,6 +89,8 @@ class RunResult:
     def __post_init__(self) -> None:
         if self.nonfinite is None:
             self.nonfinite = np.zeros(np.shape(self.J), dtype=bool)
+        if self.capped is None:
+            self.capped = np.zeros(np.shape(self.J), dtype=bool)
 
     @property
     def n_steps(self) -> int:
@@ -112,6 +116,7 @@ class RunResult:
         N, B = self.J.shape
         hmin_step = self.h.min(axis=2) if self.h.size else np.zeros((N, B))
         held = np.asarray(self.nonfinite, dtype=bool)
+        capped = np.asarray(self.capped, dtype=bool)
         eps = []
         for b in range(B):
             # an episode held for a NaN/inf: its start, end and minimum are those of its
@@ -139,6 +144,7 @@ class RunResult:
                     steps_relaxed=int((self.filter_status[:, b] == FilterStatus.RELAXED).sum()),
                     steps_held=int((self.filter_status[:, b] == FilterStatus.HELD).sum()),
                     steps_nonfinite=int(held[:, b].sum()) if held.size else 0,
+                    steps_capped=int(capped[:, b].sum()) if capped.size else 0,
                 )
             )
         return RunSummary(

@@ -107,6 +107,20 @@ def _finite_min(x: np.ndarray) -> float:
     return low if math.isfinite(low) else float(np.min(x, initial=np.inf, where=np.isfinite(x)))
 
 
+def _left_bounds(plant: Plant, theta_hat: np.ndarray, i: int) -> str | None:
+    """The stop reason if some episode's θ̂ is outside the knob bounds (or not finite)."""
+    th = np.asarray(theta_hat)
+    lo, hi = plant.lower, plant.upper
+    out = ~((th >= lo) & (th <= hi))  # NaN counts as outside
+    if not out.any():
+        return None
+    b, j = (int(x[0]) for x in np.nonzero(out))
+    return (
+        f"theta_hat left the knob bounds at step {i}: episode {b}, "
+        f"{plant.knob_names[j]} = {th[b, j]:.6g} outside [{lo[j]:g}, {hi[j]:g}]"
+    )
+
+
 def tune(
     plant: Plant,
     controller: Any,
@@ -115,6 +129,7 @@ def tune(
     record_exact: bool = True,
     goal: float | None = None,
     h_floor: float | None = None,
+    stop_outside: bool = True,
     progress: bool | None = None,
     on_error: Literal["stop", "raise"] = "stop",
     callback: Callable[[int, Any, Any], None] | None = None,
@@ -134,7 +149,11 @@ def tune(
     goal : float, optional
         Stop when every episode's measured J ≤ goal.
     h_floor : float, optional
-        Stop when any measured h < h_floor (the higher-level shutdown of the paper).
+        Stop when any measured h < h_floor (the higher-level shutdown of the paper);
+        ``stop_reason`` "h below floor ...".
+    stop_outside : bool
+        Stop, before measuring, when some episode's θ̂ has left the knob bounds (default
+        True; ``stop_reason`` "theta_hat left the knob bounds ...", the record kept).
     progress : bool, optional
         Show a progress bar (default: only when stderr is a terminal).
     on_error : {"stop", "raise"}
@@ -181,6 +200,9 @@ def tune(
                 theta = np.asarray(controller.ask()).reshape(B, n)
                 st = controller.get_state()
                 st_step = i
+                if stop_outside and (why := _left_bounds(plant, st.theta_hat, i)) is not None:
+                    stop_reason = why
+                    break
                 meas = plant.measure(theta, t=ti)
                 J, h = _measurement(plant, meas, B, m)
                 if exact:

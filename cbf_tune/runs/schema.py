@@ -87,6 +87,13 @@ SCHEMA: dict[str, VarSpec] = {
         "bool",
         fill=0,
     ),
+    "capped": VarSpec(
+        ("episode",),
+        "1",
+        "the step hit the trust radius (ESParams.trust_radius) and was shortened",
+        "bool",
+        fill=0,
+    ),
     "J_exact": VarSpec(("episode",), "J", "exact J(θ̂_i) from the model", optional=True),
     "h_exact": VarSpec(("episode", "constraint"), "h", "exact h(θ̂_i)", optional=True),
     "grad_J": VarSpec(("episode", "knob"), "J/knob", "exact ∇J(θ̂_i)", optional=True),
@@ -204,7 +211,7 @@ def step_row(
     -------
     dict
         ``theta, theta_hat, J, h, G_J, eta_J, G_h, eta_h, correction, safety_active,
-        filter_status, nonfinite``, each with a leading episode axis.
+        filter_status, nonfinite, capped``, each with a leading episode axis.
     """
     B, n = theta.shape
     m = h.shape[1]
@@ -244,10 +251,13 @@ def step_row(
         row["safety_active"] = np.zeros(B, dtype=bool)
         row["filter_status"] = np.full(B, FilterStatus.WARMUP, dtype=np.int8)
         row["nonfinite"] = np.zeros(B, dtype=bool)
+        row["capped"] = np.zeros(B, dtype=bool)
     else:
         row["correction"] = np.asarray(info.correction, dtype=float).reshape(B, n)
         row["safety_active"] = np.asarray(info.safety_active, dtype=bool).reshape(B)
         row["filter_status"] = np.asarray(info.status, dtype=np.int8).reshape(B)
         held = getattr(info, "nonfinite", False)
         row["nonfinite"] = np.broadcast_to(np.asarray(held, dtype=bool), (B,))
+        capped = getattr(info, "capped", False)
+        row["capped"] = np.broadcast_to(np.asarray(capped, dtype=bool), (B,))
     return row

@@ -1,5 +1,6 @@
 """Summaries of a run: per-episode start and end values, the minimum h, QP steps relaxed or
-held, and steps held for a NaN/inf measurement (over the finite measurements).
+held, steps capped by the trust radius, and steps held for a NaN/inf measurement (over the
+finite measurements).
 
 :meth:`cbf_tune.runs.records.RunResult.summary` builds a :class:`RunSummary`; ``str()`` of it
 is the table ``cbf-tune run`` prints, :meth:`RunSummary.to_pandas` a DataFrame.
@@ -28,6 +29,7 @@ class EpisodeSummary:
     steps_relaxed: int = 0
     steps_held: int = 0
     steps_nonfinite: int = 0
+    steps_capped: int = 0
 
 
 @dataclass
@@ -60,6 +62,7 @@ class RunSummary:
             "ending_safe": int((hend >= 0).sum()),
             "ending_safe_2pct": int((hend >= -0.02).sum()),
             "episodes": len(self.episodes),
+            "steps_capped": int(sum(e.steps_capped for e in self.episodes)),
         }
 
     def __str__(self) -> str:
@@ -88,6 +91,13 @@ class RunSummary:
             lines.append(
                 f"safety QP: {relaxed} step(s) relaxed (infeasible: slack used), {held} held "
                 f"(no admissible step: θ̂ kept); see filter_status in the record"
+            )
+        capped = [e for e in self.episodes if e.steps_capped]
+        if capped:
+            lines.append(
+                f"trust region: {sum(e.steps_capped for e in capped)} step(s) capped at "
+                f"trust_radius in {len(capped)} of {len(self.episodes)} episode(s) (capped in "
+                f"the record)"
             )
         bad = [e for e in self.episodes if e.steps_nonfinite]
         if bad:

@@ -1,0 +1,184 @@
+"""Applied-setting safety of designed gains off the design's own ground (issue "Safe in what
+is applied"): the CLI path a new user takes, measured.
+
+For each plant and design seed S::
+
+    cbf-tune design PLANT --start random --episodes 10 --seed S --out g.toml
+    cbf-tune run PLANT --config g.toml --episodes 100 --start random --seed T
+
+(and the design at the plant's default start, ``cbf-tune design PLANT``), then, over the
+100 test episodes of each design:
+
+* **runaway**: an episode whose θ̂ reaches a knob bound (within 1e-6 of the range) or leaves
+  the bounds, whose J or h is not finite, or whose measured h falls below
+  ``h_start − RUNAWAY_H`` (``RUNAWAY_H`` = 1.0 in the plant's h units: pRad's h is O(0.2),
+  the runaways this check was made for reached −4e5);
+* **ending unsafe**: h(θ̂) < 0 at the end (the model's exact h at θ̂);
+* **safe dips**: the episodes that start safe (exact h(θ̂₀) ≥ 0) and measure an applied
+  (dithered) h < −0.02 at some step;
+* **median J(θ̂)** at the end (exact).
+
+Run: ``python -m cbf_tune.comparisons.safety_check [--plants prad lebt steering]
+[--seeds 0 1 2 3 4] [--test-seed 1000] [--out DIR]``. It prints one row per design and
+checks them against the goals of :data:`GOALS`; exit status 1 if one fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import logging
+import math
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cbf_tune.cli.main import main as cli
+from cbf_tune.runs.records import load_record
+
+log = logging.getLogger(__name__)
+
+#: A fall of the measured h below its start by more than this (plant h units) is a runaway.
+RUNAWAY_H = 1.0
+#: Applied h below this from a safe start is a "dip".
+DIP = -0.02
+
+
+@dataclass(frozen=True)
+class Goal:
+    """The must-show per design: no runaway, ≤ unsafe_end, ≤ safe_dips, median J ≤ J_median."""
+
+    unsafe_end: int = 1
+    safe_dips: int = 3
+    J_median: float = 1e-6
+
+
+#: Goals per plant (pRad's from the issue; LEBT, steering stated here: their J scales).
+GOALS = {"prad": Goal(J_median=1e-6), "lebt": Goal(J_median=1e-6), "steering": Goal(J_median=1e-3)}
+
+
+@dataclass
+class Row:
+    plant: str
+    design: str
+    episodes: int
+    runaway: int
+    unsafe_end: int
+    safe_starts: int
+    safe_dips: int
+    worst_safe_h: float
+    median_J: float
+    capped_steps: int
+    stop: str
+
+    def ok(self, goal: Goal) -> bool:
+        return (
+            self.runaway == 0
+            and self.unsafe_end <= goal.unsafe_end
+            and self.safe_dips <= goal.safe_dips
+            and self.median_J <= goal.J_median
+        )
+
+
+def _cli(argv: list[str]) -> None:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = cli(argv)
+    if code != 0:
+        raise RuntimeError(f"cbf-tune {' '.join(argv)} exited {code}:\n{out.getvalue()[-2000:]}")
+
+
+def measure(rec_path: Path, plant: str, design: str) -> Row:
+    """The row of one test run's record (module docstring for the definitions)."""
+    r = load_record(rec_path)
+    from cbf_tune.plant_api.registry import get_plant_class
+
+    p = get_plant_class(plant)()
+    lo, hi = p.lower, p.upper
+    tol = 1e-6 * (hi - lo)
+    th = r.theta_hat  # (N, B, n)
+    at_bound = ((th <= lo + tol) | (th >= hi - tol) | ~np.isfinite(th)).any(axis=(0, 2))
+    h = r.h.min(axis=2)  # (N, B)
+    nonfinite = ~np.isfinite(h).all(axis=0) | ~np.isfinite(r.J).all(axis=0)
+    fell = (np.nanmin(h, axis=0) < h[0] - RUNAWAY_H) if h.size else np.zeros(th.shape[1], bool)
+    runaway = at_bound | nonfinite | fell
+    h_ex = r.h_exact.min(axis=2)
+    safe0 = h_ex[0] >= 0
+    dips = safe0 & (np.nanmin(h, axis=0) < DIP)
+    worst = float(np.nanmin(h[:, safe0])) if safe0.any() else math.nan
+    return Row(
+        plant=plant,
+        design=design,
+        episodes=int(th.shape[1]),
+        runaway=int(runaway.sum()),
+        unsafe_end=int((h_ex[-1] < 0).sum()),
+        safe_starts=int(safe0.sum()),
+        safe_dips=int(dips.sum()),
+        worst_safe_h=worst,
+        median_J=float(np.median(r.J_exact[-1])),
+        capped_steps=int(np.asarray(r.capped).sum()),
+        stop=r.stop_reason,
+    )
+
+
+def check(plant: str, design_args: list[str], label: str, test_seed: int, work: Path) -> Row:
+    """Design with ``design_args``, run 100 random starts of ``test_seed``, measure."""
+    gains = work / f"{plant}-{label}.toml"
+    _cli(["design", plant, *design_args, "--out", str(gains)])
+    out = work / f"{plant}-{label}-run"
+    _cli([
+        "run", plant, "--config", str(gains), "--episodes", "100", "--start", "random",
+        "--seed", str(test_seed), "--out", str(out), "--quiet", "--overwrite",
+    ])  # fmt: skip
+    return measure(out / "record.nc", plant, label)
+
+
+def table(rows: Sequence[Row]) -> str:
+    head = (
+        f"{'plant':9} {'design':12} {'runaway':>7} {'end h<0':>7} {'safe':>5} {'dips':>5} "
+        f"{'worst safe h':>12} {'median J':>10} {'capped':>7}  ok"
+    )
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        goal = GOALS.get(r.plant, Goal())
+        lines.append(
+            f"{r.plant:9} {r.design:12} {r.runaway:7d} {r.unsafe_end:7d} {r.safe_starts:5d} "
+            f"{r.safe_dips:5d} {r.worst_safe_h:12.4f} {r.median_J:10.3g} {r.capped_steps:7d}  "
+            f"{'yes' if r.ok(goal) else 'NO'}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m cbf_tune.comparisons.safety_check")
+    ap.add_argument("--plants", nargs="+", default=["prad", "lebt", "steering"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    ap.add_argument("--test-seed", type=int, default=1000)
+    ap.add_argument("--no-default", action="store_true", help="skip the default-start design")
+    ap.add_argument("--out", type=Path, help="keep gain files and records here")
+    args = ap.parse_args(argv)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.out or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        for plant in args.plants:
+            if not args.no_default:
+                rows.append(check(plant, [], "default", args.test_seed, work))
+                print(table(rows[-1:]).splitlines()[-1], flush=True)
+            for s in args.seeds:
+                d = ["--start", "random", "--episodes", "10", "--seed", str(s)]
+                rows.append(check(plant, d, f"random s={s}", args.test_seed, work))
+                print(table(rows[-1:]).splitlines()[-1], flush=True)
+    print()
+    print(table(rows))
+    bad = [r for r in rows if r.design != "default" and not r.ok(GOALS.get(r.plant, Goal()))]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
