@@ -27,10 +27,11 @@ def reference_run(
     trust_radius=np.inf,
     dither_margin=0.0,
     dip_allowance=0.0,
+    margin_weights=None,
 ):
     """``trust_radius`` ρ: the step θ̂_{i+1} − θ̂_i is shortened to length ρ when longer;
     ``dither_margin`` κ, ``dip_allowance`` δ: the law sees η_h − max(κ·Σ a|G_h| − δ, 0)
-    (both off by default: the paper)."""
+    (both off by default: the paper); ``margin_weights`` replaces a in that sum."""
     theta_hat = np.array(theta0, dtype=float)
     n = theta_hat.size
     a = np.broadcast_to(np.asarray(a, dtype=float), (n,))
@@ -51,7 +52,8 @@ def reference_run(
         if safe:
             gg = G_h @ G_h
             inv = m_plus if gg * m_plus <= 1.0 else 1.0 / gg
-            margin = dither_margin * float(np.sum(a * np.abs(G_h))) - dip_allowance
+            mw = a if margin_weights is None else np.asarray(margin_weights, dtype=float)
+            margin = dither_margin * float(np.sum(mw * np.abs(G_h))) - dip_allowance
             barrier = eta_h - (margin if dither_margin and margin > 0 else 0.0)
             A = inv * max(G_J @ G_h - c * barrier, 0.0)
             dtheta = kk * omega_f * (-G_J + A * G_h)

@@ -13,6 +13,7 @@ from reference import reference_run
 from test_es import KW, STEPS, THETA0, WARMUP, J_test, h_test
 
 from cbf_tune import ClassicalES, ESParams, SafeES
+from cbf_tune.core.demod import demod_gain
 from cbf_tune.core.fast_es import CompensatedSafeES, NewtonSafeES
 from cbf_tune.core.newton import NewtonParams
 from cbf_tune.core.trust import cap_step, dither_margin
@@ -22,6 +23,8 @@ from cbf_tune.filters import QPFilter
 # the reference problem's steps are 0.4e-3 (median) to 1.4e-3 (largest) long after the
 # warm-up (measured with tests/reference.py), so this radius is hit often
 RHO = 3e-4
+#: SafeES weighs the paper's G_h (≈ Γ⊙∇h) by a ⊘ Γ in the dither margin
+MW = KW["a"] / demod_gain(np.array(KW["omegas"]), KW["omega_f"], KW["dt"])
 
 
 def _run(es, steps=STEPS):
@@ -80,7 +83,14 @@ def test_dither_margin_matches_reference_and_keeps_the_measured_h_up():
     """κ = 1: the measured h (at θ̂ + dither) stays ≥ 0 on the reference problem, where the
     paper's law measures h down to −0.025 (measured: −0.0248 vs +0.0275)."""
     _, final = reference_run(
-        J_test, h_test, THETA0, warmup=WARMUP, steps=STEPS, dither_margin=1.0, **KW
+        J_test,
+        h_test,
+        THETA0,
+        warmup=WARMUP,
+        steps=STEPS,
+        dither_margin=1.0,
+        margin_weights=MW,
+        **KW,
     )
     es = SafeES(ESParams(**KW, warmup_steps=WARMUP, dither_margin=1.0), THETA0)
     _, _, hs = _run(es)
@@ -93,7 +103,7 @@ def test_dither_margin_matches_reference_and_keeps_the_measured_h_up():
     # library still agrees with the reference loop
     _, final = reference_run(
         J_test, h_test, THETA0, warmup=WARMUP, steps=STEPS, dither_margin=1.0,
-        dip_allowance=0.01, **KW,
+        dip_allowance=0.01, margin_weights=MW, **KW,
     )  # fmt: skip
     es = SafeES(ESParams(**KW, warmup_steps=WARMUP, dither_margin=1.0, dip_allowance=0.01), THETA0)
     _, _, hs1 = _run(es)

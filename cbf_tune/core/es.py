@@ -57,6 +57,7 @@ from ..errors import ParameterError, ShapeError
 from ..filters.base import FilterStatus, SafetyFilter
 from ..filters.closed_form import ClosedFormFilter
 from ..validation import finite_array, integer, require_finite
+from .demod import demod_gain
 from .kernel import StepKernel
 from .params import ESParams
 from .state import KEEP as _KEEP
@@ -172,6 +173,9 @@ class ESBase:
         self.B, self.n = th.shape
         self._a = params.amplitudes(self.n)
         self._w = params.frequencies(self.n)
+        # the dither margin's weights: G_h of the paper's estimators averages to Γ⊙∇h
+        # (cbf_tune.core.trust), so a ⊘ Γ; the compensated controllers use a (_setup)
+        self._mw = self._a / demod_gain(self._w, params.omega_f, params.dt)
         self._theta0 = np.ascontiguousarray(th, dtype=float).copy()
         self._m: int | None = (
             None if n_constraints is None else integer("n_constraints", n_constraints, minimum=1)
@@ -205,7 +209,7 @@ class ESBase:
             self.B, self.n, self._kernel_m(m),
             a=self._a, w=self._w, omega_f=p.omega_f, dt=p.dt, c=p.c,
             m_plus=self._m_plus, mode=self._mode, radius=p.trust_radius,
-            kappa=p.dither_margin, allowance=p.dip_allowance,
+            kappa=p.dither_margin, allowance=p.dip_allowance, margin_weights=self._mw,
         )  # fmt: skip
         k.theta_hat[:] = self._theta0
         k.theta[:] = self._theta0 + self._a * np.sin(self._w * 0.0)
@@ -580,7 +584,7 @@ class SafeES(ESBase):
         if k > 0.0 and self._mode == "external":
             gain = p.dt * k * p.omega_f
             th = kern.theta_hat if self.safety_filter.uses_theta else None
-            eta = kern.eta_h - dither_margin(kern.G_h, self._a, p.dither_margin, p.dip_allowance)
+            eta = kern.eta_h - dither_margin(kern.G_h, self._mw, p.dither_margin, p.dip_allowance)
             try:
                 res = self.safety_filter.solve(
                     kern.G_J, kern.G_h, eta, p.c, m_plus=self._m_plus, theta_hat=th,

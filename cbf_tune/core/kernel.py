@@ -101,7 +101,7 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     dt = ca.SX.sym("dt")
     c = ca.SX.sym("c")
     m_plus = ca.SX.sym("m_plus")
-    a = ca.SX.sym("a", n)
+    a = ca.SX.sym("mw", n)  # the dither margin's weights (a, or a ⊘ Γ)
     radius = ca.SX.sym("radius")
     kappa = ca.SX.sym("kappa")
     allowance = ca.SX.sym("allowance")
@@ -153,7 +153,7 @@ def _step_function(n: int, m: int, mode: str) -> Any:
             "dt",
             "c",
             "m_plus",
-            "a",
+            "mw",
             "radius",
             "kappa",
             "allowance",
@@ -181,16 +181,16 @@ def _batched_function(n: int, m: int, mode: str, B: int, jit: bool) -> tuple[Any
     h = ca.MX.sym("h", inner.size_in(2))
     v = ca.MX.sym("v", inner.size_in(3))
     t, t_next, k = ca.MX.sym("t"), ca.MX.sym("t_next"), ca.MX.sym("k")
-    a, w = ca.MX.sym("a", n), ca.MX.sym("w", n)
+    a, w, mw = ca.MX.sym("a", n), ca.MX.sym("w", n), ca.MX.sym("mw", n)
     consts = [
         ca.MX.sym(nm) for nm in ("omega_f", "dt", "c", "m_plus", "radius", "kappa", "allowance")
     ]
     M = (2.0 / a) * ca.sin(w * t)
     S_next = a * ca.sin(w * t_next)
-    outs = inner(x, J, h, v, M, S_next, k, *consts[:4], a, *consts[4:])
+    outs = inner(x, J, h, v, M, S_next, k, *consts[:4], mw, *consts[4:])
     f = ca.Function(
         f"es_step_{mode}_{n}_{m}_B{B}",
-        [x, J, h, v, t, t_next, k, a, w, *consts],
+        [x, J, h, v, t, t_next, k, a, w, mw, *consts],
         outs,
         [
             "x",
@@ -202,6 +202,7 @@ def _batched_function(n: int, m: int, mode: str, B: int, jit: bool) -> tuple[Any
             "k",
             "a",
             "w",
+            "mw",
             "omega_f",
             "dt",
             "c",
@@ -243,6 +244,7 @@ class StepKernel:
         radius: float = float("inf"),
         kappa: float = 0.0,
         allowance: float = 0.0,
+        margin_weights: np.ndarray | None = None,
         jit: bool | None = None,
     ) -> None:
         f, self.compiled = _batched_function(n, m, mode, B, jit_enabled() if jit is None else jit)
@@ -256,7 +258,8 @@ class StepKernel:
         self._t = np.zeros(1)
         self._t_next = np.zeros(1)
         self._k = np.zeros(1)
-        consts = [np.array(a, dtype=float), np.array(w, dtype=float)]
+        mw = a if margin_weights is None else margin_weights
+        consts = [np.array(a, dtype=float), np.array(w, dtype=float), np.array(mw, dtype=float)]
         consts += [np.array([float(v)]) for v in (omega_f, dt, c, m_plus, radius, kappa, allowance)]
         self._consts = consts
         self._theta = np.zeros(B * n)

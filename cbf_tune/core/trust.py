@@ -33,9 +33,12 @@ since |Σᵢ aᵢ sin(ωᵢt) ∂ᵢh| ≤ Σᵢ aᵢ|∂ᵢh| (the bound is rea
 which they do again and again for incommensurate ωᵢ). So the law is given the
 tightened barrier
 
-.. math::  \tilde\eta_h = \eta_h - \kappa\,\textstyle\sum_i a_i\,|G_{h,i}|
+.. math::  \tilde\eta_h = \eta_h - \kappa\,\textstyle\sum_i (a_i/\Gamma_i)\,|G_{h,i}|
 
-in place of η_h (each row of G_h for several metrics): with κ = 1 the CBF condition
+in place of η_h (each row of G_h for several metrics), Γᵢ the demodulation gain
+(:func:`~cbf_tune.core.demod.demod_gain`): the paper's G_h averages to Γ⊙∇h, so
+(aᵢ/Γᵢ)|G_h,ᵢ| estimates aᵢ|∂ᵢh|; the compensated controllers (whose estimate is ∇h) use
+Γ = 1. With κ = 1 the CBF condition
 keeps h(θ̂) ≥ Σᵢ aᵢ|∂ᵢh| practically, i.e. the *applied* setting θ̂ + S(t) safe to first
 order. κ = 0 is the paper's law (bit for bit). A machine that accepts a dither dip of δ
 below the barrier (``ESParams.dip_allowance`` = δ ≥ 0, h units; the designer's ``dip``)
@@ -76,7 +79,8 @@ def dither_margin(
     G_h: np.ndarray, a: np.ndarray, kappa: float, allowance: float = 0.0
 ) -> np.ndarray | float:
     """max{κ·Σᵢ aᵢ|G_h,ᵢ| − δ, 0} per episode and metric: G_h (B, m, n) → (B, m);
-    κ = 0 → 0.0."""
+    κ = 0 → 0.0. ``a`` is the weight vector: the amplitudes, or a ⊘ Γ for the paper's
+    estimates (module docstring)."""
     if kappa == 0.0:
         return 0.0
     return np.maximum(kappa * np.einsum("bmi,i->bm", np.abs(G_h), a) - allowance, 0.0)

@@ -175,9 +175,8 @@ def averaged_run(
             g = p.dt * k * p.omega_f
             th_f = u if filt.uses_theta else None
             m_plus = filt.effective_m_plus(p.m_plus)
-            eta_t = eta - dither_margin(
-                ghc, a_n, p.dither_margin, p.dip_allowance
-            )  # as the controllers
+            mw = a_n / gam if algo == "safe" else a_n  # the controllers' margin weights
+            eta_t = eta - dither_margin(ghc, mw, p.dither_margin, p.dip_allowance)
             if newton and p.filter_metric == "newton":  # the controller's Newton metric
                 res = metric_filter(
                     filt, P, d, ghc, eta_t, p.c, m_plus=m_plus, gain=g, theta_hat=th_f

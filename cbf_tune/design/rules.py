@@ -70,10 +70,10 @@ The other rules
 * **Dither margin** κ (``ESParams.dither_margin``, :mod:`cbf_tune.core.trust`): the law
   is given η_h − max{κ·Σᵢaᵢ|G_h,ᵢ| − ``dip``, 0} (``ESParams.dip_allowance`` = ``dip``),
   so the dithered setting, not only θ̂, stays above −``dip``.
-  κ = ``dither``·(1 + max_path ½·a·n·max(0, −λ_min(∇²h))/Σᵢ|∂ᵢh|)/Γ_min for the paper's
-  estimates (G_h ≈ Γ⊙∇h), without /Γ_min for the compensated ones: the first-order dip
-  a·Σ|∂h| plus the curvature part of the amplitude rule's dip, both in units of the
-  first-order term, capped at 3. ``dither`` = 0 gives the paper's untightened law.
+  κ = ``dither``·(1 + max_path ½·a·n·max(0, −λ_min(∇²h))/Σᵢ|∂ᵢh|): the first-order dip
+  a·Σ|∂h| plus the curvature part of the amplitude rule's dip, in units of the
+  first-order term, capped at 3 (the controllers divide the paper's G_h by Γ
+  themselves). ``dither`` = 0 gives the paper's untightened law.
 * **Warm-up** W = max(⌈ln(1/settle)/β⌉, one period of the slowest dither) (Newton without
   a designed Hessian: also ⌈ln(1/settle)/(dt·ω_H)⌉).
 * **Newton**: ω_H = min(ω_f, Δ/2) with Δ the smallest gap of {ω_i} ∪ {2ω_i, ω_i ± ω_j};
@@ -442,7 +442,7 @@ def dither_margin_weight(algo, path, gam, a, limits) -> float:
     lam_min = np.linalg.eigvalsh(0.5 * (path.H_h + np.swapaxes(path.H_h, -1, -2)))[..., 0]
     curv = 0.5 * a * n * np.maximum(0.0, -lam_min)
     ratio = float(np.max(curv / s1, initial=0.0, where=s1 > 0))
-    kappa = limits.dither * (1.0 + ratio) / (float(gam.min()) if algo == "safe" else 1.0)
+    kappa = limits.dither * (1.0 + ratio)
     return float(min(kappa, 3.0 * limits.dither))
 
 
@@ -459,7 +459,9 @@ def trust_region(algo, dt, k, wf, c, a, w, path, gam, P0, m_plus, kappa, limits,
     g = dt * k * wf
     d = nominal_direction(algo, path, gam, P0, kappa)
     gh = path.grad_h[:, 0, :] * (gam if algo == "safe" else 1.0)
-    dip = margin_k * (np.abs(gh) @ np.broadcast_to(a, (gh.shape[1],))) - limits.dip
+    # the controllers' margin weights a ⊘ Γ (paper's estimates) undo Γ: a·|∇h|
+    dip = margin_k * (np.abs(path.grad_h[:, 0, :]) @ np.broadcast_to(a, (gh.shape[1],)))
+    dip = dip - limits.dip
     eta = path.h[:, 0] - np.maximum(dip, 0.0)
     v, _ = law.correction(d, gh, eta, c, m_plus, law.NUMPY)
     path_step = float(np.max(np.linalg.norm(g * (v - d), axis=1), initial=0.0))

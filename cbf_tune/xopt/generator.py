@@ -53,6 +53,7 @@ log = logging.getLogger(__name__)
 _Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 _NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 _Finite = Annotated[float, Field(allow_inf_nan=False)]
+_Radius = Annotated[float, Field(gt=0, allow_inf_nan=True)]  # inf: no cap (NaN: ESParams)
 #: The controllers the generator runs (``algorithm``).
 _Ctrl = SafeES | ClassicalES | CompensatedSafeES
 
@@ -68,6 +69,11 @@ class SafeESParams(BaseModel):
     The defaults are the paper's LEBT steering parameters (its one in-hardware run,
     whose three steerers had the range [−1, 1]); ``omegas`` defaults to n frequencies
     evenly spaced in [1, 1.75] rad/s (for n = 3 the paper's 1, 1.375, 1.75).
+
+    Two defaults differ from the paper: the barrier counts the dither (``dither_margin`` = 1,
+    :mod:`cbf_tune.core.trust`: Xopt evaluates θ̂ + a·sin(ωt), so that point is kept
+    feasible) and a step of θ̂ is capped at ``trust_radius`` = 0.05 (half a dither
+    amplitude); ``dither_margin=0, trust_radius=inf`` is the paper's law.
 
     Accepts an :class:`~cbf_tune.ESParams` or any mapping of its fields.
     """
@@ -87,6 +93,18 @@ class SafeESParams(BaseModel):
     m_plus: _Pos = Field(1e4, description="M⁺, cap on ‖G_h‖⁻²")
     warmup_steps: int = Field(35, ge=0, description="first steps with k = 0")
     penalty: _NonNeg = Field(0.0, description="Classical ES only: descend J − penalty·Σh")
+    trust_radius: _Radius = Field(
+        0.05,
+        description="cap on ‖Δθ̂‖ per step [normalized units] (inf: no cap, the paper's law)",
+    )
+    dither_margin: _NonNeg = Field(
+        1.0,
+        description="κ: the barrier is tightened by κ·Σ a|G_h| so that the evaluated point "
+        "θ̂ + dither, not only θ̂, stays feasible (0: the paper's untightened law)",
+    )
+    dip_allowance: _NonNeg = Field(
+        0.0, description="δ: the tightening is max(κ·Σ a|G_h| − δ, 0) [scaled h units]"
+    )
 
     @model_validator(mode="before")
     @classmethod
