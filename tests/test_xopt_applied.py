@@ -3,7 +3,6 @@ dither counted in the barrier, cbf_tune.core.trust), not only θ̂ (skipped with
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 pytest.importorskip("xopt")
