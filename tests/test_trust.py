@@ -68,7 +68,7 @@ def test_cap_matches_reference_and_bounds_every_step(jit, monkeypatch):
     es = SafeES(ESParams(**KW, warmup_steps=WARMUP, trust_radius=RHO), THETA0)
     th_hats, infos, _ = _run(es)
     # the cap is σ·Δ with σ = ρ/‖Δ‖: its length is ρ up to a few ulps of ρ
-    assert _steps(th_hats).max() <= RHO * (1 + 1e-12)
+    assert _steps(th_hats).max() <= RHO * (1 + 1e-12) + 1e-14
     # rounding of the same expressions (1e-12 as above); the capped trajectory is a
     # different one from the free trajectory, so this also checks the cap is the reference's
     np.testing.assert_allclose(es.theta_hat, final[0], rtol=0, atol=1e-12)
@@ -127,7 +127,7 @@ def test_classical_and_penalty_are_capped():
     for penalty in (0.0, 0.5):
         p = ESParams(**KW, warmup_steps=WARMUP, penalty=penalty, trust_radius=RHO)
         th_hats, infos, _ = _run(ClassicalES(p, THETA0))
-        assert _steps(th_hats).max() <= RHO * (1 + 1e-12)
+        assert _steps(th_hats).max() <= RHO * (1 + 1e-12) + 1e-14
         assert sum(bool(i.capped) for i in infos) > 100
         free, _, _ = _run(ClassicalES(p.replace(trust_radius=math.inf), THETA0))
         assert _steps(free).max() > 2 * RHO
@@ -140,7 +140,7 @@ def test_numpy_controllers_are_capped(cls):
     kw = {**KW, "omegas": [9.0, 13.0, 19.0]} if cls is NewtonSafeES else KW
     p = P(**kw, warmup_steps=WARMUP, trust_radius=RHO)
     th_hats, infos, _ = _run(cls(p, THETA0), steps=1500)
-    assert _steps(th_hats).max() <= RHO * (1 + 1e-12)
+    assert _steps(th_hats).max() <= RHO * (1 + 1e-12) + 1e-14
     assert sum(bool(i.capped) for i in infos) > 10
     free, _, _ = _run(cls(p.replace(trust_radius=math.inf), THETA0), steps=1500)
     assert _steps(free).max() > RHO

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import math
 import shlex
 import sys
 from datetime import UTC, datetime
@@ -178,13 +179,29 @@ def _model_design(args: argparse.Namespace) -> Any:
         horizon=args.horizon, J_goal=args.goal, newton_hessian0=newton_h0,
     )  # fmt: skip
     print(design.table())
+    floor = default_h_floor(plant, th0)
+    lim = limits_from(args.limit)
+    if math.isfinite(lim.h_floor):
+        floor = lim.h_floor * float(np.min(sc.h_scale))
     head = [
         "# Safe ES gains designed from the model of plant "
         f"{plant.name!r} ({th0.shape[0]} start(s)) by:",
         f"#   {_command(args)}",
         f"# use: cbf-tune run {plant.name} --config THIS_FILE (same start(s))",
+        f"# h_floor: a run stops when a measured h < {floor:.4g} (--h-floor overrides)",
+        "",
+        f"h_floor = {floor!r}",
     ]
     return design, head
+
+
+def default_h_floor(plant: Any, theta0: np.ndarray) -> float:
+    """The h floor a model design writes for its runs: −3·max(0.1, max|h(θ₀)|) over the
+    design's starts (raw h units; the smallest over several metrics). A run stops, with
+    its record, when a measured h falls below it (an episode running away); starts
+    elsewhere than the design's may need ``cbf-tune run --h-floor``."""
+    h0 = np.asarray(plant.values(theta0)[1], dtype=float)
+    return -3.0 * max(0.1, float(np.max(np.abs(h0))))
 
 
 def _probe_design(args: argparse.Namespace) -> Any:

@@ -545,6 +545,10 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
     highs = [p.upper for p in params]
     algo, es, scaling = parse_gains(es_raw, sc_raw, [p.scale for p in params], lows, highs)
     n = len(params)
+    if "trust_radius" not in es_raw:  # half the smallest step limit, in the gains' units
+        units = np.ones(n) if scaling is None else np.broadcast_to(scaling.scale, (n,))
+        steps_u = np.array([p.max_step for p in params], dtype=float) / units
+        es = es.replace(trust_radius=0.5 * float(steps_u.min()))
     try:
         es.amplitudes(n)
         es.frequencies(n)

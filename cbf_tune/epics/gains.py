@@ -13,6 +13,13 @@ Each knob's scale is its ``[[parameter]] scale``, else the ``[scaling] scale`` e
 half its bound range; ``ref`` is the box centre unless ``[scaling] ref`` says otherwise.
 ``cbf-tune design --out`` writes ``[es]`` and ``[scaling]`` tables in exactly this form.
 Without either, the gains are in the PVs' units (no scaling), as before.
+
+Two safety defaults differ from the paper's law on a machine (:mod:`cbf_tune.core.trust`):
+``dither_margin`` = 1 (the barrier counts the dither, so the setting written, θ̂ plus the
+dither, is kept safe, not only θ̂) and, unless ``[es] trust_radius`` is given, a trust
+radius of half the smallest ``max_step``, in the gains' units (``max_step_i/scale_i`` when
+scaled): a step of θ̂ then never takes the proposal past the checker's step limit.
+``dither_margin = 0`` and ``trust_radius = inf`` in ``[es]`` give the paper's law.
 """
 
 from __future__ import annotations
@@ -56,6 +63,7 @@ def parse_gains(
         Naming the table, the key and the fix.
     """
     es = dict(es_raw)
+    es.setdefault("dither_margin", 1.0)  # the machine sees θ̂ + dither (module docstring)
     algo = es.pop("algo", "safe")
     if algo not in SAFE_ALGORITHMS:
         raise ConfigError(

@@ -38,7 +38,14 @@ import numpy as np
 
 from .._version import __version__
 from ..core.controllers import ALGORITHMS
-from ..errors import CBFTuneError, NonFiniteError, ParameterError, PlantError, RecordError
+from ..errors import (
+    BoundsError,
+    CBFTuneError,
+    NonFiniteError,
+    ParameterError,
+    PlantError,
+    RecordError,
+)
 from ..plant_api.base import Plant
 from ..plant_api.registry import get_plant_class
 from ..signals import RunInterrupted, SignalGuard, signal_name
@@ -153,7 +160,9 @@ def tune(
         ``stop_reason`` "h below floor ...".
     stop_outside : bool
         Stop, before measuring, when some episode's θ̂ has left the knob bounds (default
-        True; ``stop_reason`` "theta_hat left the knob bounds ...", the record kept).
+        True): a :class:`~cbf_tune.errors.BoundsError` "theta_hat left the knob bounds at
+        step i: episode b, knob = value outside [lower, upper]", handled by ``on_error``
+        (the default returns the record up to the step before).
     progress : bool, optional
         Show a progress bar (default: only when stderr is a terminal).
     on_error : {"stop", "raise"}
@@ -201,8 +210,7 @@ def tune(
                 st = controller.get_state()
                 st_step = i
                 if stop_outside and (why := _left_bounds(plant, st.theta_hat, i)) is not None:
-                    stop_reason = why
-                    break
+                    raise BoundsError(why)  # stops (on_error="stop") with the record
                 meas = plant.measure(theta, t=ti)
                 J, h = _measurement(plant, meas, B, m)
                 if exact:

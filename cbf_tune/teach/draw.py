@@ -418,8 +418,11 @@ def _vec(x: np.ndarray) -> str:
     return "(" + ", ".join(f"{float(v):.4g}" for v in np.ravel(x)) + ")"
 
 
-def panel_html(sv: StepView, *, c: float, m_plus: float, warmup: int) -> str:
-    """The side panel: the estimates at the step, and what the filter did with them."""
+def panel_html(
+    sv: StepView, *, c: float, m_plus: float, warmup: int, a: float | None = None
+) -> str:
+    """The side panel: the estimates at the step, and what the filter did with them
+    (with the dither amplitude ``a``: the dither's tightening of the barrier too)."""
     e = html.escape
     qp = sv.filter_name.startswith("qp")
     phase = "adapting" if sv.adapting else f"warm-up (k = 0 for the first {warmup} steps)"
@@ -441,6 +444,13 @@ def panel_html(sv: StepView, *, c: float, m_plus: float, warmup: int) -> str:
             f"<td>{_vec(sv.grad_h[j])}</td></tr>"
         )
     out.append("</table>")
+    if a is not None:  # the dither's first-order effect on h (cbf_tune.core.trust)
+        dip = a * float(np.abs(sv.G_h[0]).sum())
+        out.append(
+            f"<div data-tightening='{dip:.6g}'>dither tightening a·Σᵢ|G_h,ᵢ| = {dip:.4g}: "
+            f"the measured θ stays safe if η_h ≥ {dip:.4g} (this page runs the paper's "
+            f"untightened law)</div>"
+        )
     if not qp:
         r = -sv.nominal_margin[0]
         inv = m_plus if sv.capped[0] else 1.0 / sv.gh_norm2[0]

@@ -208,7 +208,7 @@ class TeachPage:
         sv = step_view(L, min(int(i), L.n_steps - 1))
         self.figures.draw_step(L, sv)
         s = L.settings
-        self.side.object = panel_html(sv, c=s.c, m_plus=s.m_plus, warmup=s.warmup_steps)
+        self.side.object = panel_html(sv, c=s.c, m_plus=s.m_plus, warmup=s.warmup_steps, a=s.a)
 
     def _status(self, *, draw_s: float = 0.0, error: str | None = None) -> None:
         L = self.lesson
