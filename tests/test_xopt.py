@@ -42,6 +42,10 @@ NAMES = [k.name for k in SteeringPlant.knobs]
 #: c·25, M⁺/25; dt, ω_f, ω, warm-up the paper's): stable on the surrogate, so the run
 #: recovers. The VOCS box [−1, 1] is the plant's, so normalized = knob units.
 GAINS = {"a": 0.02, "k": 0.0012, "c": 25.0, "m_plus": 400.0}
+#: The paper's law (the generator's defaults add the dither margin and a trust radius,
+#: tests/test_xopt_applied.py): these tests compare the generator with `cbf-tune run`, whose
+#: default is the paper's law, and the paper's recovery of the steering study.
+PAPER_LAW = {"dither_margin": 0.0, "trust_radius": float("inf")}
 STEPS = 300
 
 
@@ -65,7 +69,7 @@ def evaluator(plant: SteeringPlant) -> Evaluator:
 def steering_xopt(plant: SteeringPlant, **gen_kw) -> Xopt:
     kw = {
         "vocs": steering_vocs(),
-        "params": GAINS,
+        "params": {**GAINS, **PAPER_LAW},
         "constraint_scales": {"I_c": 0.1},
         "initial_point": dict(zip(NAMES, detuned_start("unsafe").tolist())),
         **gen_kw,

@@ -21,6 +21,9 @@ Steps i = 0, 1, 2, …, t_i = i·dt.
   ‖G_h‖² ≥ 1/M⁺ and adds bounds, rate limits and several constraints).
 * Warm-up: for i < ``warmup_steps``, k = 0: θ̂ stays, only the estimators move
   (the filter is not evaluated).
+* Off the paper, both off by default (:mod:`cbf_tune.core.trust`): the trust radius
+  ``ESParams.trust_radius`` caps ‖θ̂_{i+1} − θ̂_i‖₂ (``StepInfo.capped``), and the dither
+  margin ``ESParams.dither_margin`` tightens η_h by the dither's effect on h.
 
 With m safety metrics, G_h has one row and η_h one entry per metric
 (QP filters only). B episodes (θ̂₀ of shape (B, n)) advance together with the

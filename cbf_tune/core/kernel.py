@@ -33,7 +33,12 @@ ES (eqs. th_dyn_classical–etaj_dyn_classical) has v = 0 and no h estimators.
     \theta_{i+1} &= \hat\theta_{i+1} + S(t_{i+1})
 
 with J_i = J(θ_i), h_i = h(θ_i) measured at θ_i, and v_i the law evaluated on the
-step-i estimates (G_J,i, G_h,i, η_h,i). With m safety metrics each row of G_h and entry of
+step-i estimates (G_J,i, G_h,i, η_h,i).
+
+Beyond the paper (:mod:`cbf_tune.core.trust`, both off by default so the above is exact):
+the law sees η_h,i − max{κ·Σⱼ wⱼ|G_h,i,j| − δ, 0} (the dither margin, w = a ⊘ Γ), and the
+step θ̂_{i+1} − θ̂_i is multiplied by σ_i = min{1, ρ/‖θ̂_{i+1} − θ̂_i‖₂} (the trust radius
+ρ; the output ``capped`` marks σ_i < 1). With m safety metrics each row of G_h and entry of
 η_h has its own estimator. The controllers (:mod:`cbf_tune.core.es`) set k = 0 during
 warm-up, η_J ← J_0 and η_h ← h_0 on the first measurement, and G_J = G_h = 0 at the
 start; Classical ES with a penalty w feeds J − w·Σⱼhⱼ in place of J.

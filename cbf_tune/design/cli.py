@@ -174,9 +174,13 @@ def _model_design(args: argparse.Namespace) -> Any:
         plant, scale=args.scale, J_scale=args.J_scale or 1.0, h_scale=args.h_scale or 1.0
     )
     newton_h0 = "per-start" if th0.shape[0] == 1 else "mean"  # one hessian0 in the file
+    spread = None
+    if rc.start == "random" and args.theta0 is None:  # 400 more starts, another seed
+        spread = starts(plant, dataclasses.replace(rc, episodes=400, seed=rc.seed + 104729))
     design = design_from_model(
         plant, th0, algo=args.algo, scaling=sc, limits=limits_from(args.limit),
         horizon=args.horizon, J_goal=args.goal, newton_hessian0=newton_h0,
+        spread_starts=spread,
     )  # fmt: skip
     print(design.table())
     floor = default_h_floor(plant, th0)
@@ -196,12 +200,13 @@ def _model_design(args: argparse.Namespace) -> Any:
 
 
 def default_h_floor(plant: Any, theta0: np.ndarray) -> float:
-    """The h floor a model design writes for its runs: −3·max(0.1, max|h(θ₀)|) over the
-    design's starts (raw h units; the smallest over several metrics). A run stops, with
-    its record, when a measured h falls below it (an episode running away); starts
-    elsewhere than the design's may need ``cbf-tune run --h-floor``."""
+    """The h floor a model design writes for its runs: −10·max(0.1, max|h(θ₀)|) over the
+    design's starts (raw h units; over every metric). A run stops, with its record, when a
+    measured h falls below it: far below anything the design's starts measure (their
+    dither dips included), so it catches an episode running away, not a start. Starts far
+    from the design's may need their own ``cbf-tune run --h-floor``."""
     h0 = np.asarray(plant.values(theta0)[1], dtype=float)
-    return -3.0 * max(0.1, float(np.max(np.abs(h0))))
+    return -10.0 * max(0.1, float(np.max(np.abs(h0))))
 
 
 def _probe_design(args: argparse.Namespace) -> Any:

@@ -42,6 +42,7 @@ from .rules import (
     max_amplitude,
     min_beat,
     signal_to_noise,
+    spread_amplitude,
     start_inverse,
     trust_region,
     warmup_steps,
@@ -75,6 +76,7 @@ def design_gains(
     mu_floor: float = 0.0,
     verify: Simulator | None = None,
     search_frequencies: bool = True,
+    spread: LocalData | None = None,
 ) -> GainDesign:
     """The rules of :mod:`cbf_tune.design.rules` on the path quantities; the fastest ω_f wins.
 
@@ -118,12 +120,18 @@ def design_gains(
     search_frequencies : bool
         Try other frequency ratios besides the given ones (False: the given ratios only,
         when collision-free; cheaper for slow models).
+    spread : LocalData, optional
+        Quantities at a sample of other starts from the same spread as the design's
+        (:func:`~cbf_tune.design.rules.spread_amplitude`): a also keeps the dither dip of
+        the safe ones within ``dip``, but for a fraction ``spread_quantile``.
     """
     if algo not in ALGOS:
         raise ParameterError(f"algo must be one of {ALGOS}, got {algo!r}")
     n = path.u.shape[1]
     newton = algo == "newton"
     a = max_amplitude(path.h, path.grad_h, path.H_h, limits, safe_origin)
+    if spread is not None:
+        a = min(a, spread_amplitude(spread, limits))
     if not a > 0:
         raise ParameterError(
             "no dither amplitude meets the dip limit on this path (some point has h below the "
@@ -350,6 +358,7 @@ def design_from_model(
     hessian_method: str = "auto",
     verify: bool = True,
     search_frequencies: bool = True,
+    spread_starts: Any = None,
 ) -> GainDesign:
     """Design gains for ``plant`` (a model with ``exact``) from ``starts`` (raw units).
 
@@ -391,6 +400,9 @@ def design_from_model(
         start measuring h < −dip) rather than by the averaged loop.
     search_frequencies : bool
         See :func:`design_gains`.
+    spread_starts : (M, n), optional
+        Other starts from the spread the runs will start from [raw units]: the dither
+        amplitude also suits their safe ones (:func:`design_gains`, ``spread``).
     """
     lim = limits or DesignLimits()
     sc = scaling or Scaling.for_plant(plant)
@@ -422,6 +434,10 @@ def design_from_model(
         else np.broadcast_to(np.asarray(J_goal, float), J0.shape)
     )
     start_data = evaluate(plant, sc, u0, method=hessian_method)
+    spread = None
+    if spread_starts is not None:
+        su = sc.to_scaled(np.atleast_2d(np.asarray(spread_starts, dtype=float)))
+        spread = evaluate(plant, sc, su, method=hessian_method)
     H0 = None
     if algo == "newton" and newton_hessian0 is not None:
         if newton_hessian0 not in ("per-start", "mean"):
@@ -445,7 +461,7 @@ def design_from_model(
         algo=algo, dt=dt, path=path, scaling=sc, limits=lim, noise_J=nJ_u, simulate=simulate,
         horizon=horizon, omegas=om, hessian0=H0, goal=goal, start=start_data, noise_h=nh_u,
         safe_origin=safe0[origin], origin=origin, mu_floor=mu_floor,
-        search_frequencies=search_frequencies,
+        search_frequencies=search_frequencies, spread=spread,
     )  # fmt: skip
     run = simulate(design.params, design.initial_hessian)
     idx = np.unique(np.linspace(0, run.u.shape[0] - 1, path_points * 4).astype(int))
@@ -467,5 +483,5 @@ def design_from_model(
         algo=algo, dt=dt, path=path2, scaling=sc, limits=lim, noise_J=nJ_u, simulate=simulate,
         horizon=horizon, omegas=om, hessian0=H0, goal=goal, start=start_data, noise_h=nh_u,
         safe_origin=safe0[origin2], origin=origin2, mu_floor=mu_floor,
-        verify=check if verify else None, search_frequencies=search_frequencies,
+        verify=check if verify else None, search_frequencies=search_frequencies, spread=spread,
     )  # fmt: skip

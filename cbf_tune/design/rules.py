@@ -45,6 +45,11 @@ The other rules
   stays within ``dip`` below max(h, 0) at every point of the paths from safe starts (a safe
   start never measures h < −dip) and above ``h_floor`` on the paths from unsafe starts,
   capped at ``a_max``.
+* **Spread**: designed from random starts (``cbf-tune design --start random``), a also
+  meets the same dip at all but a fraction ``spread_quantile`` (1 %) of 400 more safe
+  starts drawn from the same spread with another seed (:func:`spread_amplitude`): the
+  design's few starts do not know the start nearest a steep barrier, and the dither's dip
+  during the warm-up (θ̂ still, so no barrier can help) is the amplitude's alone.
 * **Noise** (white, σ_J per measurement): the demodulated gradient has noise
   σ_G = (σ_J/a)·√(2β/(2 − β)) per knob; a mode with Euler gain g·p (p = 1 for gradient ES,
   P's eigenvalue for Newton) then sits at an excess E[J] − J* = g·p·σ_J²/(2a²). With
@@ -156,6 +161,9 @@ class DesignLimits:
     trust : float
         Trust radius over the largest step of the designed path (> 1; inf: no cap, the
         paper's unbounded step).
+    spread_quantile : float
+        Fraction of the safe starts sampled from a design's spread whose dither dip may
+        exceed ``dip`` (:func:`spread_amplitude`).
     dither : float
         Weight of the dither margin (1: the applied setting kept safe to first order and
         the design's curvature; 0: the paper's untightened barrier).
@@ -179,6 +187,7 @@ class DesignLimits:
     snr_h: float = 5.0
     trust: float = 2.0
     dither: float = 1.0
+    spread_quantile: float = 0.01
 
     def __post_init__(self) -> None:
         for name in (
@@ -200,6 +209,10 @@ class DesignLimits:
             raise ParameterError(
                 f"design limit trust must be > 1 (the cap over the path's largest step; inf: "
                 f"no cap), got {self.trust!r}"
+            )
+        if not (isinstance(self.spread_quantile, int | float) and 0 <= self.spread_quantile < 1):
+            raise ParameterError(
+                f"design limit spread_quantile must be in [0, 1), got {self.spread_quantile!r}"
             )
         if not (isinstance(self.dither, int | float) and 0 <= self.dither < math.inf):
             raise ParameterError(
@@ -378,6 +391,25 @@ def max_amplitude(
             np.where(s1 > 0, room / np.where(s1 > 0, s1, 1.0), math.inf),
         )
     return float(min(limits.a_max, np.nanmin(quad)))
+
+
+def spread_amplitude(spread: LocalData, limits: DesignLimits) -> float:
+    """The amplitude rule on a sample of starts from the design's spread (module docstring).
+
+    At each safe sampled start the largest a whose dip a·S₁ + ½a²·n·C₂ stays within
+    ``dip`` + h (as :func:`max_amplitude`); the result is the ``spread_quantile`` quantile
+    of those, so that fraction of such starts may dip further (a start arbitrarily near
+    a steep barrier would otherwise force a → 0). inf if no sampled start is safe.
+    """
+    safe = spread.h.min(axis=1) >= 0
+    if not safe.any():
+        return math.inf
+    per = [
+        max_amplitude(spread.h[i : i + 1], spread.grad_h[i : i + 1], spread.H_h[i : i + 1],
+                      limits)
+        for i in np.flatnonzero(safe)
+    ]  # fmt: skip
+    return float(np.quantile(per, limits.spread_quantile))
 
 
 def gains_for(omegas: np.ndarray, omega_f: float, dt: float) -> np.ndarray:
