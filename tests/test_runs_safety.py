@@ -76,6 +76,7 @@ def test_every_algorithm_records_its_capped_steps(algo):
     assert d.max() <= 1e-4 * (1 + 1e-12) + 1e-14  # rounding of θ̂ ~ 1 (as above)
 
 
+@pytest.mark.integration  # a model design with its verification runs (~20 s)
 def test_design_writes_a_default_h_floor_that_run_uses(tmp_path, capsys):
     from cbf_tune.cli.main import main
 
@@ -91,3 +92,16 @@ def test_design_writes_a_default_h_floor_that_run_uses(tmp_path, capsys):
 
     rc = RunConfig.from_mapping({**read_configs([str(out)]), "plant": "quadratic"})
     assert rc.h_floor == cfg["h_floor"]
+
+
+def test_sweep_axes_reach_the_cap_and_the_margin():
+    from cbf_tune.errors import ConfigError
+    from cbf_tune.sweep.spec import Sweep
+
+    grid = {"params.trust_radius": [1e-4, math.inf], "params.dither_margin": [0.0, 1.0]}
+    s = Sweep.from_mapping({"base": {"plant": "quadratic", "steps": 100}, "grid": grid})
+    assert sorted((c.config.params["trust_radius"], c.config.params["dither_margin"])
+                  for c in s.expand()) == [(1e-4, 0.0), (1e-4, 1.0), (math.inf, 0.0),
+                                        (math.inf, 1.0)]  # fmt: skip
+    with pytest.raises(ConfigError, match="trust_radiu"):
+        Sweep.from_mapping({"base": {"plant": "quadratic"}, "grid": {"params.trust_radiu": [1]}})
