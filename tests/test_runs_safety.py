@@ -13,12 +13,11 @@ from cbf_tune.errors import BoundsError
 from cbf_tune.runs.runner import build
 
 
-def _runaway(stop_outside):
-    """Classical ES with too large a gain on the quadratic plant, clipped settings: θ̂
-    leaves the box (the plant measures at the clipped θ, so nothing else stops it)."""
+def _runaway(stop_outside, **plant_options):
+    """Classical ES with too large a gain on the quadratic plant: θ̂ leaves the box."""
     cfg = RunConfig(
         plant="quadratic", algo="classical", steps=2000, record_exact=False,
-        params={"k": 0.04}, plant_options={"out_of_bounds": "clip"},
+        params={"k": 0.04}, plant_options=plant_options,
     )  # fmt: skip
     plant, ctrl, steps = build(cfg)
     return plant, tune(plant, ctrl, steps, progress=False, stop_outside=stop_outside)
@@ -28,17 +27,34 @@ def test_theta_hat_leaving_the_bounds_stops_the_run_with_its_record():
     plant, res = _runaway(True)
     assert res.stop_reason == "error" and 0 < res.n_steps < 2000
     assert res.error.startswith("BoundsError: theta_hat left the knob bounds")
-    # every recorded θ̂ is inside; the one that left is the final θ̂ (not measured)
-    assert ((res.theta_hat >= plant.lower) & (res.theta_hat <= plant.upper)).all()
+    # every recorded θ̂ is inside; the one that left is the final θ̂ (never measured)
+    inside = (res.theta_hat >= plant.lower) & (res.theta_hat <= plant.upper)
+    assert inside.all()
     assert not ((res.theta_hat_final >= plant.lower) & (res.theta_hat_final <= plant.upper)).all()
-    _, free = _runaway(False)  # without the stop the run goes on to its end, out of the box
-    assert free.n_steps == 2000 and np.abs(free.theta_hat[-1]).max() > plant.upper.max()
+    # without the stop, the run goes on until the plant refuses a dithered θ outside
+    _, late = _runaway(False)
+    assert late.n_steps >= res.n_steps and "theta_hat left" not in late.error
     with pytest.raises(BoundsError, match="theta_hat left"):
         plant, ctrl, steps = build(
             RunConfig(plant="quadratic", algo="classical", steps=2000, params={"k": 0.04},
-                      plant_options={"out_of_bounds": "clip"}, record_exact=False)
+                      record_exact=False)
         )  # fmt: skip
         tune(plant, ctrl, steps, progress=False, on_error="raise")
+
+
+def test_a_clipping_plant_stops_a_theta_hat_one_range_outside():
+    """A clipping plant measures θ at the bound, so θ̂ may overshoot (the studies count
+    it); a θ̂ one bound range beyond a bound is a runaway and stops the run."""
+    from cbf_tune.runs.runner import _left_bounds
+
+    plant = cbf_tune.make_plant("quadratic", out_of_bounds="clip")
+    lo, hi = plant.lower, plant.upper
+    assert _left_bounds(plant, np.array([hi + 0.5 * (hi - lo)]), 3) is None
+    why = _left_bounds(plant, np.array([[0.0, 0.0], hi + 1.01 * (hi - lo)]), 3)
+    assert why.startswith("theta_hat left the knob bounds at step 3: episode 1")
+    strict = cbf_tune.make_plant("quadratic")
+    assert _left_bounds(strict, np.array([hi + 1e-9]), 0) is not None
+    assert _left_bounds(strict, np.array([[np.nan, 0.0]]), 0) is not None
 
 
 def test_capped_steps_are_counted_in_record_and_summary(tmp_path):

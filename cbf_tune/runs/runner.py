@@ -115,9 +115,16 @@ def _finite_min(x: np.ndarray) -> float:
 
 
 def _left_bounds(plant: Plant, theta_hat: np.ndarray, i: int) -> str | None:
-    """The stop reason if some episode's θ̂ is outside the knob bounds (or not finite)."""
+    """The stop reason if some episode's θ̂ is outside the knob bounds (or not finite).
+
+    A plant that clips (``out_of_bounds="clip"``) applies a setting beyond a bound at the
+    bound, so θ̂ may overshoot there (the studies count such steps); for it the limit is
+    the bounds widened by one bound range on each side: θ̂ that far out is running away.
+    """
     th = np.asarray(theta_hat)
     lo, hi = plant.lower, plant.upper
+    if getattr(plant, "out_of_bounds", "raise") == "clip":
+        lo, hi = lo - (hi - lo), hi + (hi - lo)
     out = ~((th >= lo) & (th <= hi))  # NaN counts as outside
     if not out.any():
         return None
@@ -160,7 +167,7 @@ def tune(
         ``stop_reason`` "h below floor ...".
     stop_outside : bool
         Stop, before measuring, when some episode's θ̂ has left the knob bounds (default
-        True): a :class:`~cbf_tune.errors.BoundsError` "theta_hat left the knob bounds at
+        True; a clipping plant: the bounds widened by their range on each side): a :class:`~cbf_tune.errors.BoundsError` "theta_hat left the knob bounds at
         step i: episode b, knob = value outside [lower, upper]", handled by ``on_error``
         (the default returns the record up to the step before).
     progress : bool, optional
