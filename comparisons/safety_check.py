@@ -16,7 +16,11 @@ For each plant and design seed S::
 * **ending unsafe**: h(θ̂) < 0 at the end (the model's exact h at θ̂);
 * **safe dips**: the episodes that start safe (exact h(θ̂₀) ≥ 0) and measure an applied
   (dithered) h < −0.02 at some step;
-* **median J(θ̂)** at the end (exact).
+* **median J(θ̂)** at the end (exact);
+* **margins**: whether ``cbf-tune design`` passed every margin (exit 0).
+
+The steering plant is designed with the README's options (:data:`DESIGN_ARGS`) and its
+default design starts at the README's unsafe detuned start.
 
 Run: ``python -m cbf_tune.comparisons.safety_check [--plants prad lebt steering]
 [--seeds 0 1 2 3 4] [--test-seed 1000] [--out DIR]``. It prints one row per design and
@@ -58,8 +62,18 @@ class Goal:
     J_median: float = 1e-6
 
 
-#: Goals per plant (pRad's from the issue; LEBT, steering stated here: their J scales).
-GOALS = {"prad": Goal(J_median=1e-6), "lebt": Goal(J_median=1e-6), "steering": Goal(J_median=1e-3)}
+#: Goals per plant (pRad's from the issue; LEBT's the same; steering's J is I_b [mA], the
+#: goal the README's steering design aims at).
+GOALS = {"prad": Goal(J_median=1e-6), "lebt": Goal(J_median=1e-6), "steering": Goal(J_median=-1.75)}
+#: Design options per plant: the steering plant's are the README's ("Choosing gains").
+DESIGN_ARGS = {
+    "steering": [
+        "--goal", "-1.75", "--limit", "dip=0.5", "--limit", "h_floor=-1.75",
+        "--limit", "omega_max=1.75", "--limit", "J_noise=0.01",
+    ],
+}  # fmt: skip
+#: The default-start design's start (the steering study's unsafe detuned start).
+DEFAULT_START = {"steering": ["--theta0=-0.1133,0.4966,0.2144"]}
 
 
 @dataclass
@@ -75,6 +89,7 @@ class Row:
     median_J: float
     capped_steps: int
     stop: str
+    design_ok: bool = True
 
     def ok(self, goal: Goal) -> bool:
         return (
@@ -85,12 +100,13 @@ class Row:
         )
 
 
-def _cli(argv: list[str]) -> None:
+def _cli(argv: list[str], ok: tuple[int, ...] = (0,)) -> int:
     out = io.StringIO()
-    with contextlib.redirect_stdout(out):
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
         code = cli(argv)
-    if code != 0:
+    if code not in ok:
         raise RuntimeError(f"cbf-tune {' '.join(argv)} exited {code}:\n{out.getvalue()[-2000:]}")
+    return code
 
 
 def measure(rec_path: Path, plant: str, design: str) -> Row:
@@ -129,26 +145,30 @@ def measure(rec_path: Path, plant: str, design: str) -> Row:
 def check(plant: str, design_args: list[str], label: str, test_seed: int, work: Path) -> Row:
     """Design with ``design_args``, run 100 random starts of ``test_seed``, measure."""
     gains = work / f"{plant}-{label}.toml"
-    _cli(["design", plant, *design_args, "--out", str(gains)])
+    # exit 1: a margin FAILs (the file is written all the same); the row says so
+    code = _cli(["design", plant, *design_args, "--out", str(gains), "--overwrite"], ok=(0, 1))
     out = work / f"{plant}-{label}-run"
     _cli([
         "run", plant, "--config", str(gains), "--episodes", "100", "--start", "random",
         "--seed", str(test_seed), "--out", str(out), "--quiet", "--overwrite",
     ])  # fmt: skip
-    return measure(out / "record.nc", plant, label)
+    row = measure(out / "record.nc", plant, label)
+    row.design_ok = code == 0
+    return row
 
 
 def table(rows: Sequence[Row]) -> str:
     head = (
         f"{'plant':9} {'design':12} {'runaway':>7} {'end h<0':>7} {'safe':>5} {'dips':>5} "
-        f"{'worst safe h':>12} {'median J':>10} {'capped':>7}  ok"
+        f"{'worst safe h':>12} {'median J':>10} {'capped':>7} {'margins':>7}  ok"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
         goal = GOALS.get(r.plant, Goal())
         lines.append(
             f"{r.plant:9} {r.design:12} {r.runaway:7d} {r.unsafe_end:7d} {r.safe_starts:5d} "
-            f"{r.safe_dips:5d} {r.worst_safe_h:12.4f} {r.median_J:10.3g} {r.capped_steps:7d}  "
+            f"{r.safe_dips:5d} {r.worst_safe_h:12.4f} {r.median_J:10.3g} {r.capped_steps:7d} "
+            f"{'pass' if r.design_ok else 'FAIL':>7}  "
             f"{'yes' if r.ok(goal) else 'NO'}"
         )
     return "\n".join(lines)
@@ -168,10 +188,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         work.mkdir(parents=True, exist_ok=True)
         for plant in args.plants:
             if not args.no_default:
-                rows.append(check(plant, [], "default", args.test_seed, work))
+                d = [*DEFAULT_START.get(plant, []), *DESIGN_ARGS.get(plant, [])]
+                rows.append(check(plant, d, "default", args.test_seed, work))
                 print(table(rows[-1:]).splitlines()[-1], flush=True)
             for s in args.seeds:
                 d = ["--start", "random", "--episodes", "10", "--seed", str(s)]
+                d += DESIGN_ARGS.get(plant, [])
                 rows.append(check(plant, d, f"random s={s}", args.test_seed, work))
                 print(table(rows[-1:]).splitlines()[-1], flush=True)
     print()

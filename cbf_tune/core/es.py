@@ -587,7 +587,9 @@ class SafeES(ESBase):
         if k > 0.0 and self._mode == "external":
             gain = p.dt * k * p.omega_f
             th = kern.theta_hat if self.safety_filter.uses_theta else None
-            eta = kern.eta_h - dither_margin(kern.G_h, self._mw, p.dither_margin, p.dip_allowance)
+            eta = kern.eta_h  # the paper's barrier (κ = 0), the kernel's own array as before
+            if p.dither_margin:
+                eta = eta - dither_margin(kern.G_h, self._mw, p.dither_margin, p.dip_allowance)
             try:
                 res = self.safety_filter.solve(
                     kern.G_J, kern.G_h, eta, p.c, m_plus=self._m_plus, theta_hat=th,

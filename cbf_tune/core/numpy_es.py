@@ -184,7 +184,8 @@ class _NumpyES(ESBase):
             gJ, gh, eta = self.estimates()
             d = self._direction(gJ)
             gain = p.dt * k * p.omega_f
-            eta = eta - dither_margin(gh, self._a, p.dither_margin, p.dip_allowance)  # compensated
+            if p.dither_margin:  # compensated estimates: the weights are a
+                eta = eta - dither_margin(gh, self._a, p.dither_margin, p.dip_allowance)
             res = self._filter(d, gh, eta, gain)
             step, capped = cap_step(gain * (res.v - d), p.trust_radius)
         dev_J = Jb - s["eta_J"] if self._rls is None else None
