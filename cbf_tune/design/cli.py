@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import math
 import shlex
 import sys
 from datetime import UTC, datetime
@@ -188,10 +187,8 @@ def _model_design(args: argparse.Namespace) -> Any:
         spread_starts=spread,
     )  # fmt: skip
     print(design.table())
+    # the run's floor, not the design's h_floor limit (the dither's floor on unsafe paths)
     floor = default_h_floor(plant, th0)
-    lim = limits_from(args.limit)
-    if math.isfinite(lim.h_floor):
-        floor = lim.h_floor * float(np.min(sc.h_scale))
     head = [
         "# Safe ES gains designed from the model of plant "
         f"{plant.name!r} ({th0.shape[0]} start(s)) by:",
