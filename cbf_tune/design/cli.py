@@ -207,6 +207,8 @@ def default_h_floor(plant: Any, theta0: np.ndarray) -> float:
     measured h falls below it: far below anything the design's starts measure (their
     dither dips included), so it catches an episode running away, not a start. Starts far
     from the design's may need their own ``cbf-tune run --h-floor``."""
+    import numpy as np
+
     h0 = np.asarray(plant.values(theta0)[1], dtype=float)
     return -10.0 * max(0.1, float(np.max(np.abs(h0))))
 
