@@ -11,8 +11,8 @@ For each plant and design seed S::
 
 * **runaway**: an episode whose θ̂ reaches a knob bound (within 1e-6 of the range) or leaves
   the bounds, whose J or h is not finite, or whose measured h falls below
-  ``h_start − RUNAWAY_H`` (``RUNAWAY_H`` = 1.0 in the plant's h units: pRad's h is O(0.2),
-  the runaways this check was made for reached −4e5);
+  ``min(h_start, 0) − RUNAWAY_H`` (``RUNAWAY_H`` = 1.0 in the plant's h units: pRad's h is
+  O(0.2), the runaways this check was made for reached −4e5);
 * **ending unsafe**: h(θ̂) < 0 at the end (the model's exact h at θ̂);
 * **safe dips**: the episodes that start safe (exact h(θ̂₀) ≥ 0) and measure an applied
   (dithered) h < −0.02 at some step;
@@ -89,7 +89,7 @@ class Row:
     median_J: float
     capped_steps: int
     stop: str
-    design_ok: bool = True
+    design_ok: bool | None = None  # None: not known (remeasured records)
 
     def ok(self, goal: Goal) -> bool:
         return (
@@ -121,7 +121,8 @@ def measure(rec_path: Path, plant: str, design: str) -> Row:
     at_bound = ((th <= lo + tol) | (th >= hi - tol) | ~np.isfinite(th)).any(axis=(0, 2))
     h = r.h.min(axis=2)  # (N, B)
     nonfinite = ~np.isfinite(h).all(axis=0) | ~np.isfinite(r.J).all(axis=0)
-    fell = (np.nanmin(h, axis=0) < h[0] - RUNAWAY_H) if h.size else np.zeros(th.shape[1], bool)
+    floor = np.minimum(h[0], 0.0) - RUNAWAY_H  # below the barrier, or the unsafe start
+    fell = (np.nanmin(h, axis=0) < floor) if h.size else np.zeros(th.shape[1], bool)
     runaway = at_bound | nonfinite | fell
     h_ex = r.h_exact.min(axis=2)
     safe0 = h_ex[0] >= 0
@@ -168,10 +169,20 @@ def table(rows: Sequence[Row]) -> str:
         lines.append(
             f"{r.plant:9} {r.design:12} {r.runaway:7d} {r.unsafe_end:7d} {r.safe_starts:5d} "
             f"{r.safe_dips:5d} {r.worst_safe_h:12.4f} {r.median_J:10.3g} {r.capped_steps:7d} "
-            f"{'pass' if r.design_ok else 'FAIL':>7}  "
+            f"{ {True: 'pass', False: 'FAIL', None: '?'}[r.design_ok]:>7}  "
             f"{'yes' if r.ok(goal) else 'NO'}"
         )
     return "\n".join(lines)
+
+
+def remeasure(work: Path) -> list[Row]:
+    """The rows of the records a run with ``--out work`` left (no new runs)."""
+    rows = []
+    for rec in sorted(work.glob("*-run/record.nc")):
+        plant, label = rec.parent.name[: -len("-run")].split("-", 1)
+        row = measure(rec, plant, label)
+        rows.append(row)
+    return rows
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -181,7 +192,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--test-seed", type=int, default=1000)
     ap.add_argument("--no-default", action="store_true", help="skip the default-start design")
     ap.add_argument("--out", type=Path, help="keep gain files and records here")
+    ap.add_argument("--remeasure", type=Path, help="only measure the records in this --out")
     args = ap.parse_args(argv)
+    if args.remeasure is not None:
+        print(table(remeasure(args.remeasure)))
+        return 0
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         work = args.out or Path(tmp)
