@@ -1,4 +1,4 @@
-"""pRad Line C rebuilt from its lattice file: :mod:`cbf_tune.lattice` on ``lattices/prad_line_c.toml``.
+"""pRad Line C rebuilt from its lattice file (``lattices/prad_line_c.toml``, cbf_tune.lattice).
 
 The same line, beam, loss model, knobs, J, h, signals, Safe ES defaults and random starts as
 :class:`cbf_tune.plants.prad.PRadPlant` (the data sheet's surrogate; see that module for the

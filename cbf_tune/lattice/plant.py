@@ -420,7 +420,7 @@ class LatticePlant(CasadiPlant):
         rng: int | np.random.Generator | None = None,
         spread: float = 0.2,
     ) -> np.ndarray:
-        """Random starts: the default perturbed by up to ±spread (see :meth:`cbf_tune.Plant.random_starts`).
+        """Random starts: the default perturbed by up to ±spread (as :meth:`cbf_tune.Plant`'s).
 
         With a start rule (``spec.starts``) draws are made as the pRad plant makes them,
         θ = default·(1 + spread·U(−1, 1)) (± spread·half-range for a knob whose default is 0),
