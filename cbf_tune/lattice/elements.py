@@ -157,7 +157,12 @@ class Element:
             if f.name == "name":
                 continue
             v = getattr(self, f.name)
-            if isinstance(v, (int, float)) and not isinstance(v, bool) and not math.isfinite(v):
+            inf_ok = (
+                f.name in ("half_width", "half_height", "radius_x", "radius_y") and v == math.inf
+            )
+            if isinstance(v, (int, float)) and not (
+                isinstance(v, bool) or math.isfinite(v) or inf_ok
+            ):
                 raise ParameterError(f"{self.name}.{f.name} must be finite, got {v!r}")
         if self.length < 0:
             raise ParameterError(f"{self.name}.length must be >= 0 [m], got {self.length!r}")

@@ -76,9 +76,19 @@ def names_in(expr: str, what: str = "expression") -> set[str]:
     return {n for n in out if n not in heads or "." in n}
 
 
-def evaluate(expr: str, lookup: Callable[[str], Any], what: str = "expression") -> Any:
-    """Evaluate ``expr`` with names resolved by ``lookup`` (raises ParameterError if unknown)."""
-    funcs = _functions()
+def evaluate(
+    expr: str,
+    lookup: Callable[[str], Any],
+    what: str = "expression",
+    *,
+    functions: dict[str, Callable[..., Any]] | None = None,
+) -> Any:
+    """Evaluate ``expr`` with names resolved by ``lookup`` (raises ParameterError if unknown).
+
+    ``functions`` replaces the CasADi implementations of :data:`FUNCTIONS` (e.g. torch's, to
+    evaluate the same expression on another code's moments).
+    """
+    funcs = _functions() if functions is None else functions
     tree = _parse(expr, what)
 
     def ev(node: ast.AST) -> Any:

@@ -389,10 +389,14 @@ class LatticePlant(CasadiPlant):
     def _envelope_elements(self) -> list[tuple[str, float, float, str]]:
         return [(e.name, a, b, e.KIND) for e, a, b in self.spec.lattice.positions() if e.KIND]
 
-    def moments(self, theta: Any, point: str = "end", *, t: float = 0.0) -> tuple[Any, Any]:
+    def moments(
+        self, theta: Any, point: str = "end", *, t: float = 0.0, jacobian: bool = False
+    ) -> tuple[Any, ...]:
         """Centroid μ (5,) and σ-matrix Σ (5, 5) at observation point ``point`` (one setting).
 
         Coordinates (x, px, y, py, p) [m, rad, m, rad, 1] (:mod:`cbf_tune.lattice.beam`).
+        With ``jacobian=True`` also their exact derivatives ∂μ/∂θ (5, n) and ∂Σ/∂θ (5, 5, n)
+        (CasADi AD of the same graph).
         """
         import casadi as ca
 
@@ -407,10 +411,15 @@ class LatticePlant(CasadiPlant):
                     f"{', '.join(self.spec.lattice.observation_points)}"
                 )
             th, p, tr = self._track()
-            mu, cov = tr.at[point]
-            cache[point] = ca.Function("moments", [th, p], [ca.densify(mu), ca.densify(cov)])
-        mu, cov = cache[point](arr[0], self._p_at(t))
-        return np.array(mu).ravel(), np.array(cov)
+            mu, cov = (ca.densify(x) for x in tr.at[point])
+            jac = ca.jacobian(ca.vertcat(mu, ca.vec(cov)), th)
+            cache[point] = ca.Function("moments", [th, p], [mu, cov, ca.densify(jac)])
+        mu, cov, jac = cache[point](arr[0], self._p_at(t))
+        mu, cov, jac = np.array(mu).ravel(), np.array(cov), np.array(jac)
+        if not jacobian:
+            return mu, cov
+        dcov = jac[5:].reshape(5, 5, self.n, order="F")  # vec() stacks columns
+        return mu, cov, jac[:5], dcov
 
     # ----------------------------------------------------------------- starts
     def random_starts(
