@@ -107,6 +107,7 @@ STUDIES: dict[str, str] = {
     "gradients": "cbf_tune.comparisons.studies.gradients",
     "filters": "cbf_tune.comparisons.studies.filters",
     "peers": "cbf_tune.comparisons.studies.peers",
+    "ares-ea": "cbf_tune.comparisons.studies.ares_ea",
 }
 
 #: What a study module must define (see the module docstring).
