@@ -156,7 +156,9 @@ def spec_from_mapping(d: Mapping[str, Any], *, source: str = "lattice") -> Plant
             loss=LossModel(**loss),
             slice_length=float(pl.get("slice_length", 0.1)),
             constants={k: float(v) for k, v in dict(d.get("constants", {})).items()},
-            es_defaults=dict(d.get("es", {})),
+            es_defaults={
+                k: tuple(v) if isinstance(v, list) else v for k, v in d.get("es", {}).items()
+            },
             starts=starts,
         )
     except ParameterError as exc:

@@ -220,7 +220,8 @@ def track(
     slice_length : float
         Largest slice [m].
     bounds : mapping, optional
-        Element name → attribute → bound on its magnitude (for the slice plan).
+        Element name → attribute → bound on the magnitude of a tuned attribute (for the slice
+        plan and the series terms; fixed attributes bound themselves).
     beam_scale : float or casadi.SX
         Factor on the entrance σ's (Σ ↦ beam_scale² Σ).
     loss : LossModel, optional
@@ -248,7 +249,10 @@ def track(
     contact: list[Any] = []
     for el, s0, _ in lattice.positions():
         vals = {**el.values(), **dict(values.get(el.name, {}))}
-        n, n_terms = slice_plan(el, slice_length, dict(bounds.get(el.name, {})), optics)
+        own = {a: abs(float(v)) for a, v in el.values().items()}
+        given = dict(bounds.get(el.name, {}))
+        bd = {a: max(own.get(a, 0.0), given.get(a, 0.0)) for a in {*own, *given}}
+        n, n_terms = slice_plan(el, slice_length, bd, optics)
         ell = el.length / n if el.length else 0.0
         fx, fy = [X[-1]], [Y[-1]]
         for i, m in enumerate(el.maps(vals, optics, n, n_terms)):

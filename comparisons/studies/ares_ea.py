@@ -247,7 +247,9 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
         f"{data['episodes']} safe random starts (median J {data['median_J0']:.3g} mm²), "
         f"{data['steps']} measurements each. J is the squared distance of (μx, μy, σx, σy) "
         f"on AREABSCR1 from (0.5, −0.3, 0.1, 0.1) mm; h the smooth least margin [mm] of the "
-        f"footprint μ ± 3σ to the screen's edges.\n\n" + _table(data)
+        f"footprint μ ± 3σ to the screen's edges.\n\n"
+        + _table(data)
+        + "\n![final error per method](final_error.png)\n"
     )
     if not data["xopt"]:
         text += "\n\nXopt is not installed (extra [xopt]): its row is missing."
