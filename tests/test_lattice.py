@@ -11,6 +11,10 @@ import sys
 
 import numpy as np
 import pytest
+from cbf_tune.plants.ares_ea import LATTICE_FILE as EA_FILE
+from cbf_tune.plants.prad import PRadPlant
+from cbf_tune.plants.prad_lattice import PRadLatticePlant
+from lattice_cases import random_plant
 from scipy.integrate import solve_ivp
 
 from cbf_tune import LinearDrift, check_plant, make_plant
@@ -28,11 +32,6 @@ from cbf_tune.lattice import (
 )
 from cbf_tune.lattice.elements import focusing_series, series_terms
 from cbf_tune.lattice.expressions import evaluate
-from cbf_tune.plants.ares_ea import LATTICE_FILE as EA_FILE
-from cbf_tune.plants.prad import PRadPlant
-from cbf_tune.plants.prad_lattice import PRadLatticePlant
-
-from lattice_cases import random_plant
 
 
 # ------------------------------------------------------------------ pRad equality
@@ -103,9 +102,9 @@ def test_focusing_series_is_cos_and_cosh():
         else:
             c, s, d = 1.0, ell, ell**2 / 2
         # a few ulp (the references are the stable forms, D = 2 sin²(√K ℓ/2)/K)
-        assert C == pytest.approx(c, rel=1e-15, abs=0)
-        assert S == pytest.approx(s, rel=1e-15, abs=0)
-        assert D == pytest.approx(d, rel=1e-14, abs=0)
+        assert pytest.approx(c, rel=1e-15, abs=0) == C
+        assert pytest.approx(s, rel=1e-15, abs=0) == S
+        assert pytest.approx(d, rel=1e-14, abs=0) == D
 
 
 def _transfer(lattice, beam_mu):
@@ -226,7 +225,7 @@ def test_random_line_plant_is_smooth_and_batched():
     ex = p.exact(th)
     for i in (0, 4):
         one = p.exact(th[i])
-        assert one.J == pytest.approx(ex.J[i], rel=1e-14)
+        assert pytest.approx(ex.J[i], rel=1e-14) == one.J
     assert len(p.spec.lattice.elements) >= 20
 
 

@@ -13,23 +13,25 @@ conditioning. Errors are measured relative to the natural scale of each quantity
 entry to sqrt(Σᵢᵢ) + |μᵢ|, a σ-matrix entry Σᵢⱼ to sqrt(Σᵢᵢ Σⱼⱼ) (a correlation), a
 derivative to the largest derivative of the same quantity over the knobs (plus the scale of
 the quantity per unit knob for quantities that do not depend on a knob). Measured worst
-cases: ~3e-13 on pRad (a 27 m line whose 2.5 cm spot is a small difference of large
-terms), ~3e-15 on the EA, ~1e-13 on the random line; the tolerance 1e-9 leaves three orders
+cases: ~2e-13 on pRad (a 27 m line whose 2.5 cm spot is a small difference of large
+terms; measured 2.0e-13 for moments and gradients), 9e-14 (moments) and 9e-15 (gradients)
+on the EA, 5e-14 and 1.4e-14 on the random line; the tolerance 1e-9 leaves three orders
 of magnitude for other BLAS/compilers while a wrong sign, a missing edge term or a slice error
 (all ≥ 1e-4 here) fails it.
 """
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
+from cbf_tune.plants.ares_ea import LATTICE_FILE as EA_FILE
+from cbf_tune.plants.prad_lattice import LATTICE_FILE as PRAD_FILE
+from lattice_cases import random_spec
 
 from cbf_tune.lattice import load_spec, plant_class
 from cbf_tune.lattice.expressions import evaluate
-from cbf_tune.plants.ares_ea import LATTICE_FILE as EA_FILE
-from cbf_tune.plants.prad_lattice import LATTICE_FILE as PRAD_FILE
-
-from lattice_cases import random_spec
 
 cheetah = pytest.importorskip("cheetah", reason="the Cheetah cross-check needs the cheetah extra")
 torch = pytest.importorskip("torch", reason="the Cheetah cross-check needs torch")
@@ -64,24 +66,11 @@ def _cheetah_track(spec, theta, points):
         m = cheetah_moments(seg, beam_to_cheetah(spec.beam), points)
         return torch.cat([torch.cat([m[p][0], m[p][1].reshape(-1)]) for p in points])
 
-    with pytest.warns() if False else _quiet():
+    with warnings.catch_warnings():  # Cheetah: apertures act on particle beams only (expected)
+        warnings.filterwarnings("ignore", message="Aperture tracking")
         val = outputs(th).detach().numpy()
         jac = torch.autograd.functional.jacobian(outputs, th).numpy()
     return val, jac
-
-
-class _quiet:
-    """Cheetah warns that apertures act on particle beams only: expected for moments."""
-
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
-        warnings.simplefilter("ignore")
-
-    def __exit__(self, *a):
-        self._w.__exit__(*a)
 
 
 def _scales(mu, cov):

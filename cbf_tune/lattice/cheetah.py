@@ -240,7 +240,7 @@ def _t(v: Any, torch: Any) -> Any:
     return v if hasattr(v, "detach") else torch.tensor(float(v), dtype=torch.float64)
 
 
-def to_cheetah(lattice: Lattice, beam: Beam, values: Mapping[str, Mapping[str, Any]] = {}) -> Any:  # noqa: B006
+def to_cheetah(lattice: Lattice, beam: Beam, values: Mapping[str, Mapping[str, Any]] = {}) -> Any:
     """A Cheetah ``Segment`` (float64) of ``lattice``; ``values`` override attributes.
 
     Values may be torch tensors (for autograd through Cheetah). A quadrupole's ``gradient``
