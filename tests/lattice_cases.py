@@ -84,6 +84,7 @@ def random_spec(seed: int = 0, n_cells: int = 6) -> PlantSpec:
         cost=Quantity("J", "(end.sigma_x**2 + end.sigma_y**2) / 1e-6 + end.mu_x**2 / 1e-6", "mm^2"),
         safety=(Quantity("h", "3e-3 - end.sigma_x - abs(end.mu_y)", "m"),),
         slice_length=0.25,
+        es_defaults={"dt": 0.01},
     )
 
 

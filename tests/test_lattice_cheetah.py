@@ -210,6 +210,7 @@ def test_plant_from_cheetah_segment_equals_the_ares_ea_plant():
         cost=spec.cost,
         safety=spec.safety,
         constants=spec.constants,
+        es_defaults=spec.es_defaults,
         name="ea_from_cheetah",
     )
     ref = plant_class(spec)()

@@ -201,7 +201,7 @@ def plant_from_cheetah(
     cost, safety
         Expressions of observables (:mod:`.plant`), or :class:`~.plant.Quantity`.
     signals, name, title, version, constants, es_defaults, loss, slice_length
-        As in :class:`~.plant.PlantSpec`.
+        As in :class:`~.plant.PlantSpec` (``es_defaults`` needs at least ``dt`` [s]).
     **options
         Plant options (noise_J, seed, ...).
 
@@ -211,7 +211,8 @@ def plant_from_cheetah(
     ...     segment, beam,
     ...     knobs=[{"target": "AREAMQZM1.k1", "lower": -30, "upper": 30}],
     ...     cost="(AREABSCR1.sigma_x - 1e-4)**2 / 1e-6",
-    ...     safety=["(AREABSCR1.half_width - AREABSCR1.mu_x - 3*AREABSCR1.sigma_x) / 1e-3"])
+    ...     safety=["(AREABSCR1.half_width - AREABSCR1.mu_x - 3*AREABSCR1.sigma_x) / 1e-3"],
+    ...     es_defaults={"dt": 0.1})
     """
 
     def q(x: str | Quantity, nm: str) -> Quantity:

@@ -123,7 +123,8 @@ class PlantSpec:
     constants : mapping
         Names usable in expressions → numbers.
     es_defaults : mapping
-        Safe ES parameters (keys of :class:`cbf_tune.ESParams`) and ``steps``.
+        Safe ES parameters (keys of :class:`cbf_tune.ESParams`) and ``steps``; at least
+        ``dt``, the time between two measurements [s] (the gain designer chooses the rest).
     starts : StartRule or None
         Rejection rule of :meth:`LatticePlant.random_starts`.
     """
@@ -184,6 +185,13 @@ class PlantSpec:
                     + (", b, loss_halo, loss_contact" if self.lattice.has_pipe else "")
                     + (f", constants {', '.join(self.constants)}" if self.constants else "")
                 )
+        dt = self.es_defaults.get("dt")
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+            raise ParameterError(
+                f"plant {self.name!r}: the Safe ES defaults need dt, the time between two "
+                f"measurements of the machine [s] (> 0), got {dt!r}; e.g. [es] dt = 0.1 in a "
+                f"lattice file (the gain designer chooses the rest)"
+            )
         if self.starts is not None and self.starts.keep not in {s.name for s in self.signals}:
             raise ParameterError(
                 f"start rule keeps on {self.starts.keep!r}, which is not one of the signals"
