@@ -160,7 +160,7 @@ def test_space_charge_matches_the_rms_envelope_equation():
     )
     L = 1.0
     lat = Lattice((Drift("D", L),))
-    tr = track(lat, beam, {}, slice_length=0.002)
+    tr = track(lat, beam, {}, slice_length=0.005)
     import casadi as ca
 
     _, cov = tr.at["end"]
@@ -189,12 +189,15 @@ def test_space_charge_matches_the_rms_envelope_equation():
     ]
     sol = solve_ivp(rhs, (0, L), z0, rtol=1e-12, atol=1e-15)
     sx, sy = math.sqrt(cov[0, 0]), math.sqrt(cov[2, 2])
-    # Strang splitting, second order: 2 mm slices leave ~1e-7 relative (measured 2e-8)
-    assert sx == pytest.approx(sol.y[0, -1], rel=1e-6)
-    assert sy == pytest.approx(sol.y[2, -1], rel=1e-6)
+    # Strang splitting, second order in the slice: 5 mm slices leave 1.4e-7 (x) and 1.3e-6 (y)
+    # relative (measured; 5.4e-7 and 5.1e-6 at 1 cm, 3.4e-8 and 3.2e-7 at 2.5 mm: ×4 per
+    # halving). 5e-6 holds 4× that; a wrong perveance (K is 1.4995e-5 here, the LEBT
+    # plant's value at 15 mA) or a first-order kick (error ~1e-3) fails it.
+    assert sx == pytest.approx(sol.y[0, -1], rel=5e-6)
+    assert sy == pytest.approx(sol.y[2, -1], rel=5e-6)
     # and space charge is visible: without it the beam is smaller
     tr0 = track(lat, Beam(energy=beam.energy, species="h-", mu=beam.mu, cov=beam.cov), {},
-                slice_length=0.002)  # fmt: skip
+                slice_length=0.005)  # fmt: skip
     assert float(ca.DM(tr0.at["end"][1][0, 0])) < cov[0, 0] * (1 - 1e-3)
 
 
