@@ -22,6 +22,9 @@ from cbf_tune.lattice import (
 )
 from cbf_tune.plant_api import Knob
 
+#: 18 distinct dither frequencies [rad/s] below the Nyquist limit of dt = 0.01 s.
+OMEGAS = tuple(20.0 + 3.0 * i for i in range(18))
+
 
 def random_spec(seed: int = 0, n_cells: int = 6) -> PlantSpec:
     """A random line: per cell a drift, a quad (either sign, misaligned), a bend with edges,
@@ -84,7 +87,7 @@ def random_spec(seed: int = 0, n_cells: int = 6) -> PlantSpec:
         cost=Quantity("J", "(end.sigma_x**2 + end.sigma_y**2) / 1e-6 + end.mu_x**2 / 1e-6", "mm^2"),
         safety=(Quantity("h", "3e-3 - end.sigma_x - abs(end.mu_y)", "m"),),
         slice_length=0.25,
-        es_defaults={"dt": 0.01},
+        es_defaults={"dt": 0.01, "a": 0.01, "k": 0.01, "omega_f": 2.0, "omegas": OMEGAS},
     )
 
 

@@ -33,6 +33,9 @@ from cbf_tune.lattice import (
 from cbf_tune.lattice.elements import focusing_series, series_terms
 from cbf_tune.lattice.expressions import evaluate
 
+#: Plants this module tests (tests/test_plants_registry.py checks every plant has one).
+TESTED_PLANTS = ["prad_lattice", "ares_ea", "lattice"]
+
 
 # ------------------------------------------------------------------ pRad equality
 @pytest.fixture(scope="module")
@@ -288,10 +291,13 @@ def test_cheetah_reader_without_the_extra(monkeypatch):
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize("name", ["prad_lattice", "ares_ea", "lattice"])
-def test_check_plant_passes_for_every_lattice_plant(name):
-    report = check_plant(make_plant(name), raise_on_failure=False)
-    assert report.ok, str(report)
+@pytest.mark.parametrize("name", TESTED_PLANTS)
+def test_cbf_tune_check_plant_passes_for_every_lattice_plant(name, capsys):
+    """``cbf-tune check-plant NAME`` (in process) passes with every check at full size."""
+    from cbf_tune.cli.main import main
+
+    assert main(["check-plant", name]) == 0
+    assert "conformance of plant" in capsys.readouterr().out
 
 
 @pytest.mark.integration
