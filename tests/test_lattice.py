@@ -304,3 +304,18 @@ def test_cbf_tune_check_plant_passes_for_every_lattice_plant(name, capsys):
 def test_check_plant_passes_for_a_random_line():
     report = check_plant(random_plant(2), raise_on_failure=False)
     assert report.ok, str(report)
+
+
+def test_a_knob_on_k1_replaces_a_quadrupole_given_by_gradient():
+    """The tuned attribute wins over the element's own strength in either form."""
+    import casadi as ca
+
+    beam = Beam(energy=1e9, cov=np.eye(5) * 1e-8)
+    brho = beam.optics.brho
+    for own, knob in (({"gradient": 2.0}, ("k1", 3.0)), ({"k1": 3.0}, ("gradient", 3.0 * brho))):
+        lat = Lattice((Quadrupole("Q", 0.3, **own), Drift("D", 1.0)))
+        tr = track(lat, beam, {"Q": {knob[0]: knob[1]}}, slice_length=0.1)
+        ref = track(Lattice((Quadrupole("Q", 0.3, k1=3.0), Drift("D", 1.0))), beam, {},
+                    slice_length=0.1)  # fmt: skip
+        a, b = (float(ca.DM(t.at["end"][1][0, 0])) for t in (tr, ref))
+        assert a == pytest.approx(b, rel=1e-14)

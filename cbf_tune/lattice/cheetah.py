@@ -253,7 +253,7 @@ def to_cheetah(lattice: Lattice, beam: Beam, values: Mapping[str, Mapping[str, A
     f64 = {"dtype": torch.float64}
     out = []
     for e in lattice.elements:
-        v = {**e.values(), **dict(values.get(e.name, {}))}
+        v = e.merged(values.get(e.name, {}))
         L = torch.tensor(e.length, **f64)
         if isinstance(e, Drift):
             out.append(ch.Drift(L, name=e.name, **f64))

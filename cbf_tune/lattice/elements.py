@@ -112,7 +112,7 @@ class AffineMap:
             if not (_is_zero(v) and i != j):
                 self.R[i, j] = v
         self.r = ca.SX(5, 1)
-        for i, v in offsets.items():
+        for i, v in (offsets or {}).items():
             if not _is_zero(v):
                 self.r[i] = v
 
@@ -171,6 +171,10 @@ class Element:
     def values(self) -> dict[str, Any]:
         """The tunable attributes' values (numbers) by name."""
         return {a: getattr(self, a) for a in self.ATTRIBUTES}
+
+    def merged(self, overrides: Mapping[str, Any]) -> dict[str, Any]:
+        """:meth:`values` with ``overrides`` (knob expressions) in place of the own values."""
+        return {**self.values(), **dict(overrides)}
 
     def strength(self, values: Mapping[str, Any], optics: Optics) -> tuple[Any, Any]:
         """Focusing strengths (K_x, K_y) [1/m²] of the body (0 for a field-free element)."""
@@ -261,6 +265,13 @@ class Quadrupole(Element):
             return {"gradient": self.gradient}
         return {"k1": self.k1}
 
+    def merged(self, overrides: Mapping[str, Any]) -> dict[str, Any]:
+        if "k1" in overrides and "gradient" in overrides:
+            raise ParameterError(f"quadrupole {self.name}: tune k1 or gradient, not both")
+        if overrides:  # a tuned k1 (or gradient) replaces the element's own strength
+            return dict(overrides)
+        return self.values()
+
     def _k1(self, values: Mapping[str, Any], optics: Optics) -> Any:
         if "gradient" in values:
             return values["gradient"] / optics.brho
@@ -278,13 +289,13 @@ class Quadrupole(Element):
         dx, dy = self.misalignment
         if dx == 0 and dy == 0:
             return out
+        import casadi as ca
+
+        d = AffineMap(offsets={0: dx, 2: dy}).r
         shifted = []
         for m in out:  # r' = r + d − R d
-            d = AffineMap(offsets={0: dx, 2: dy}).r
             mm = AffineMap.__new__(AffineMap)
             mm.R = m.R
-            import casadi as ca
-
             mm.r = m.r + d - ca.mtimes(m.R, d)
             shifted.append(mm)
         return shifted

@@ -248,7 +248,7 @@ def track(
     halo: list[Any] = []
     contact: list[Any] = []
     for el, s0, _ in lattice.positions():
-        vals = {**el.values(), **dict(values.get(el.name, {}))}
+        vals = el.merged(values.get(el.name, {}))
         own = {a: abs(float(v)) for a, v in el.values().items()}
         given = dict(bounds.get(el.name, {}))
         bd = {a: max(own.get(a, 0.0), given.get(a, 0.0)) for a in {*own, *given}}
