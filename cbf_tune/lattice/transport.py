@@ -225,7 +225,7 @@ def track(
     beam_scale : float or casadi.SX
         Factor on the entrance σ's (Σ ↦ beam_scale² Σ).
     loss : LossModel, optional
-        Loss coefficients (default :class:`LossModel`()); used only with an aperture.
+        Loss coefficients (default ``LossModel()``); used only with an aperture.
     """
     import casadi as ca
 
