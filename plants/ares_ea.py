@@ -9,7 +9,12 @@ al., ICML 2022; sources in the lattice file). Knobs in the task's order Q1, Q2, 
 
 J [mm²]: squared distance of the beam's (μx, μy, σx, σy) on the screen from the target
 (0.5, −0.3, 0.1, 0.1) mm. Safety, an operator's: the beam's footprint, centroid ± 3σ, stays on
-the screen (4.06 × 2.50 mm half extents); one metric per edge, the margin to it [mm].
+the screen (4.06 × 2.50 mm half extents). The four margins to the edges [mm] are signals;
+h [mm] is their smooth minimum −τ log Σ exp(−mᵢ/τ), τ = 0.1 mm, a lower bound of the least
+margin within τ log 4 = 0.14 mm (so h ≥ 0 keeps every margin ≥ 0).
+
+Safe ES defaults: dt = 0.01 s, a = 0.05, k = 0.01 (hand-picked, in raw knob units); the
+``ares-ea`` study designs better ones (``cbf-tune design ares_ea``).
 
 Incoming beam: 107.32 MeV electrons, σ = 0.2 mm, σ' ≈ 3.7 µrad, a few µm/0.1 µrad off axis
 (the file's choice). No space charge, no aperture loss (the EA beam pipe is far wider than the

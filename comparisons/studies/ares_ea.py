@@ -42,7 +42,8 @@ __all__ = ["FULL", "IN_ALL", "NAME", "REDUCED", "TITLE", "checks", "compute", "f
 
 NAME = "ares-ea"
 TITLE = "ARES experimental area: beam position and size on the screen, beam kept on it (issue 26)"
-#: Xopt's generator costs ~3.5 ms a step (2000 × 50 steps ≈ 6 min): run it by name.
+#: ``reproduce all`` leaves it out: 1592 s at full size on this machine under load (1470 s of
+#: it Xopt's generator, 100,000 Xopt.step calls; ~3.5 ms a step when the machine is idle).
 IN_ALL = False
 
 log = logging.getLogger(__name__)
