@@ -143,10 +143,11 @@ def test_load_or_run_refuses_a_record_of_another_plant_version(tmp_path, monkeyp
 
 
 def test_reproduce_all_leaves_out_the_long_studies_only():
-    """peers (extras, ~40 min) and tuning (~10 min) run by name; every other study in all."""
+    """peers (extras, ~40 min), tuning (~10 min) and ares-ea (Xopt's ES, ~25 min) run by
+    name; every other study in all."""
     from cbf_tune.comparisons.cli import study_names
 
-    assert study_names("all") == [n for n in STUDIES if n not in ("peers", "tuning")]
+    assert study_names("all") == [n for n in STUDIES if n not in ("peers", "tuning", "ares-ea")]
     assert study_names("peers") == ["peers"] and study_names("tuning") == ["tuning"]
 
 
