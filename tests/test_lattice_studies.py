@@ -23,11 +23,12 @@ from cbf_tune import make_plant, run
 def test_prad_lattice_gives_the_prad_episodes_numbers(algo, reduced):
     """The prad-episodes runs (reduced: 12 episodes × 2500 steps; full, ``-m slow``: 100) on
     the lattice-file plant give that study's numbers: the same episodes end unsafe, the same
-    steps are unsafe, and final J, h and the knob travel agree to 1e-4 of their largest value. The models differ by
-    ~3e-13 relative (tests/test_lattice.py); 2500 steps of the ES loop carry that to at most
-    2e-7 of the largest final J and 1e-6 of the largest knob travel (measured at full size,
-    100 episodes: one Safe ES episode where the filter switches often; classical ES 1e-13),
-    which leaves every number the study prints (counts, medians to 7 digits) unchanged."""
+    steps are unsafe, and final J, h and the knob travel agree to 1e-4 of their largest value.
+    The models differ by ~3e-13 relative (tests/test_lattice.py); 2500 steps of the ES loop
+    carry that to at most 2e-7 of the largest final J and 1e-6 of the largest knob travel
+    (measured at full size, 100 episodes: one Safe ES episode where the filter switches
+    often; classical ES 1e-13), which leaves every number the study prints (counts, medians
+    to 7 digits) unchanged."""
     stats = {}
     for name in ("prad", "prad_lattice"):
         cfg = dataclasses.replace(episode_config(algo, reduced=reduced), plant=name)
