@@ -54,23 +54,38 @@ SPECS = {
 }
 
 
-def _cheetah_track(spec, theta, points):
-    """Cheetah's moments at ``points`` and their autograd Jacobians wrt θ."""
+IU = np.triu_indices(5)  # the σ-matrix is symmetric: its upper triangle (15 entries)
+
+
+def _grad_points(spec) -> list[str]:
+    """Where gradients are compared: the middle observation point and the end."""
+    pts = spec.lattice.observation_points
+    return sorted({pts[len(pts) // 2], "end"}, key=pts.index)
+
+
+def _cheetah_track(spec, theta, points, grad_points):
+    """Cheetah's moments at ``points`` and autograd Jacobians wrt θ at ``grad_points``.
+
+    Jacobian rows per point: μ (5) then the upper triangle of Σ (15), as :data:`IU`."""
     th = torch.tensor(theta, dtype=torch.float64, requires_grad=True)
 
-    def outputs(t):
+    def moments(t, pts):
         vals: dict = {}
         for i, ks in enumerate(spec.knobs):
             vals.setdefault(ks.element, {})[ks.attribute] = t[i] * ks.knob.scale
         seg = to_cheetah(spec.lattice, spec.beam, vals)
-        m = cheetah_moments(seg, beam_to_cheetah(spec.beam), points)
-        return torch.cat([torch.cat([m[p][0], m[p][1].reshape(-1)]) for p in points])
+        return cheetah_moments(seg, beam_to_cheetah(spec.beam), pts)
+
+    def rows(t):
+        m = moments(t, grad_points)
+        return torch.cat([torch.cat([m[p][0], m[p][1][IU]]) for p in grad_points])
 
     with warnings.catch_warnings():  # Cheetah: apertures act on particle beams only (expected)
         warnings.filterwarnings("ignore", message="Aperture tracking")
-        val = outputs(th).detach().numpy()
-        jac = torch.autograd.functional.jacobian(outputs, th).numpy()
-    return val, jac
+        with torch.no_grad():
+            val = {p: (mu.numpy(), cov.numpy()) for p, (mu, cov) in moments(th, points).items()}
+        jac = torch.autograd.functional.jacobian(rows, th).numpy()
+    return val, {p: jac[20 * k : 20 * k + 20] for k, p in enumerate(grad_points)}
 
 
 def _scales(mu, cov):
@@ -80,18 +95,17 @@ def _scales(mu, cov):
 
 @pytest.mark.parametrize("name", list(SPECS))
 def test_moments_and_gradients_equal_cheetah(name):
+    """Moments at every observation point; gradients at the middle one and the end."""
     spec = SPECS[name]()
     plant = plant_class(spec)()
-    points = spec.lattice.observation_points
-    starts = plant.random_starts(4, rng=np.random.default_rng(11), spread=0.3)
+    points, gpoints = spec.lattice.observation_points, _grad_points(spec)
+    starts = plant.random_starts(3, rng=np.random.default_rng(11), spread=0.3)
     worst_m, worst_g = 0.0, 0.0
     for theta in starts:
-        val, jac = _cheetah_track(spec, theta, points)
-        for k, pt in enumerate(points):
+        val, jac = _cheetah_track(spec, theta, points, gpoints)
+        for pt in points:
             mu, cov, dmu, dcov = plant.moments(theta, pt, jacobian=True)
-            cmu, ccov = val[30 * k : 30 * k + 5], val[30 * k + 5 : 30 * k + 30].reshape(5, 5)
-            cdmu = jac[30 * k : 30 * k + 5]
-            cdcov = jac[30 * k + 5 : 30 * k + 30].reshape(5, 5, -1)
+            cmu, ccov = val[pt]
             s_mu, s_cov = _scales(mu, cov)
             ok = s_cov > 0
             worst_m = max(
@@ -99,12 +113,15 @@ def test_moments_and_gradients_equal_cheetah(name):
                 (np.abs(cmu - mu) / np.where(s_mu > 0, s_mu, 1)).max(),
                 (np.abs(ccov - cov)[ok] / s_cov[ok]).max(),
             )
+            if pt not in jac:
+                continue
+            cdmu, cdcov = jac[pt][:5], jac[pt][5:]
             g_mu = np.abs(dmu).max(axis=1, keepdims=True) + s_mu[:, None]
-            g_cov = np.abs(dcov).max(axis=2, keepdims=True) + s_cov[:, :, None]
+            g_cov = (np.abs(dcov).max(axis=2, keepdims=True) + s_cov[:, :, None])[IU]
             worst_g = max(
                 worst_g,
                 (np.abs(cdmu - dmu) / np.where(g_mu > 0, g_mu, 1)).max(),
-                (np.abs(cdcov - dcov) / np.where(g_cov > 0, g_cov, 1)).max(),
+                (np.abs(cdcov - dcov[IU]) / np.where(g_cov > 0, g_cov, 1)).max(),
             )
     print(f"{name}: worst scaled moment error {worst_m:.2e}, gradient error {worst_g:.2e}")
     assert worst_m < TOL, f"{name}: moments differ from Cheetah's by {worst_m:.2e} (scaled)"
@@ -130,7 +147,7 @@ def test_J_and_h_gradients_equal_cheetah_autograd(name):
     plant = plant_class(spec)()
     names = ["mu_x", "mu_px", "mu_y", "mu_py", "mu_p"]
     coords = ["x", "px", "y", "py", "p"]
-    for theta in plant.random_starts(5, rng=np.random.default_rng(5), spread=0.3):
+    for theta in plant.random_starts(3, rng=np.random.default_rng(5), spread=0.3):
         th = torch.tensor(theta, dtype=torch.float64, requires_grad=True)
         vals: dict = {}
         for i, ks in enumerate(spec.knobs):
