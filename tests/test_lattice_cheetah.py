@@ -45,6 +45,10 @@ from cbf_tune.lattice.cheetah import (  # noqa: E402
     to_cheetah,
 )
 
+#: The slow tier (each lattice takes seconds of autograd through Cheetah); .ci/run runs this
+#: file with the cheetah extra after the rest of that tier.
+pytestmark = pytest.mark.integration
+
 #: See the module docstring.
 TOL = 1e-9
 SPECS = {
