@@ -14,13 +14,7 @@ from study_checks import assert_study_outputs
 from cbf_tune import make_plant, run
 
 
-@pytest.mark.integration
-@pytest.mark.parametrize(
-    "reduced",
-    [pytest.param(True, id="reduced"), pytest.param(False, marks=pytest.mark.slow, id="full")],
-)
-@pytest.mark.parametrize("algo", ["safe", "classical"])
-def test_prad_lattice_gives_the_prad_episodes_numbers(algo, reduced):
+def _compare_prad_episodes(algo: str, reduced: bool) -> None:
     """The prad-episodes runs (reduced: 12 episodes × 2500 steps; full, ``-m slow``: 100) on
     the lattice-file plant give that study's numbers: the same episodes end unsafe, the same
     steps are unsafe, and final J, h and the knob travel agree to 1e-4 of their largest value.
@@ -39,6 +33,20 @@ def test_prad_lattice_gives_the_prad_episodes_numbers(algo, reduced):
     for f in ("J_start", "J_end", "h_end", "h_min", "dtheta"):
         x, y = getattr(a, f), getattr(b, f)
         assert np.abs(x - y).max() <= 1e-4 * np.abs(x).max(), f
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("algo", ["safe", "classical"])
+def test_prad_lattice_gives_the_prad_episodes_numbers(algo):
+    """See :func:`_compare_prad_episodes` (reduced size)."""
+    _compare_prad_episodes(algo, reduced=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["safe", "classical"])
+def test_prad_lattice_gives_the_prad_episodes_numbers_full_size(algo):
+    """See :func:`_compare_prad_episodes` (full size: 100 episodes)."""
+    _compare_prad_episodes(algo, reduced=False)
 
 
 @pytest.mark.integration
