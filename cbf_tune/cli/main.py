@@ -226,6 +226,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def cmd_teach(args: argparse.Namespace) -> int:
     if args.serve:
         return _serve_teach(args)
+    if args.config:
+        return _teach_config(args)
     if args.plant is None:
         raise ConfigError(
             "name a plant (cbf-tune teach quadratic), or add --serve for the interactive page"
@@ -233,6 +235,7 @@ def cmd_teach(args: argparse.Namespace) -> int:
     from ..plant_api.registry import make_plant
     from ..runs import figures
     from ..runs.runner import RunConfig, run
+    from ..runs.schema import H_MEASURED
 
     plant = make_plant(args.plant)
     if plant.n != 2:
@@ -257,10 +260,33 @@ def cmd_teach(args: argparse.Namespace) -> int:
         s = r.summary()
         e = s.episodes[0]
         print(
-            f"{label:>13}: J {e.J_start:.4g} -> {e.J_end:.4g}, min h {e.h_min:.4f}, "
-            f"steps with h<0: {e.steps_unsafe}"
+            f"{label:>13}: J {e.J_start:.4g} -> {e.J_end:.4g}, min h {H_MEASURED} "
+            f"{e.h_min:.4f}, steps with h<0 ({H_MEASURED}): {e.steps_unsafe}"
         )
     print("wrote " + ", ".join(str(f) for f in files))
+    return EXIT_OK
+
+
+def _teach_config(args: argparse.Namespace) -> int:
+    """The teaching page's picture of an exported run config (its Export PNG, redrawn)."""
+    from ..teach.export import lesson_png
+    from ..teach.lesson import Settings, compute
+
+    if args.plant or args.set or args.steps:
+        raise ConfigError(
+            "--config draws the exported run as it is: drop the plant, --set, --steps"
+        )
+    out = Path(args.out)
+    _writable_dir(out.parent, "the folder of --out")
+    lesson = compute(Settings.load(args.config))
+    tmp = out.with_name(out.name + ".part")
+    try:
+        tmp.write_bytes(lesson_png(lesson))
+        os.replace(tmp, out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise RecordError(f"cannot write {out}: {exc}") from exc
+    print(f"wrote {out}")
     return EXIT_OK
 
 
@@ -278,9 +304,12 @@ def _serve_teach(args: argparse.Namespace) -> int:
         )
     if args.port is not None and not 0 <= args.port <= 65535:
         raise ConfigError(f"--port must be 0 (any free port) or 1..65535, got {args.port}")
-    settings = Settings.for_plant(
-        args.plant or "quadratic", steps=args.steps or PAGE_STEPS, **params
-    )
+    if args.config:
+        settings = Settings.load(args.config)
+    else:
+        settings = Settings.for_plant(
+            args.plant or "quadratic", steps=args.steps or PAGE_STEPS, **params
+        )
     serve(settings, address=args.address, port=args.port or 0, open_browser=not args.no_open)
     return EXIT_OK
 
@@ -516,6 +545,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--steps", type=int, help="steps of each run (default: plant's; --serve 2000)")
     sp.add_argument("--out", default="teaching.png", help="output file (PNG and PDF)")
     sp.add_argument("--serve", action="store_true", help="serve the interactive teaching page")
+    sp.add_argument(
+        "--config",
+        metavar="TOML",
+        help="a run config the page exported: draw its PNG (the page's Export PNG) to --out, "
+        "or with --serve start the page from it",
+    )
     sp.add_argument("--port", type=int, help="--serve: TCP port (default: any free port)")
     sp.add_argument(
         "--address", default="127.0.0.1", help="--serve: interface to listen on (loopback)"

@@ -26,6 +26,8 @@ from ..filters.base import FilterStatus
 
 __all__ = [
     "FORMAT_VERSION",
+    "H_EXACT",
+    "H_MEASURED",
     "READABLE_VERSIONS",
     "SCHEMA",
     "SIGNAL_PREFIX",
@@ -58,6 +60,12 @@ class VarSpec:
     fill: float = math.nan  # value of a step not (yet) recorded
 
 
+#: The one vocabulary of "h" (records, the run summary, the teaching page): the safety
+#: metric measured at the dithered setting θ the machine was given, or computed exactly
+#: by the model at the estimate θ̂.
+H_MEASURED = "measured at θ"
+H_EXACT = "exact at θ̂"
+
 #: Every variable of a run record. Per-step variables have a leading ``step`` axis before
 #: ``dims``; ``theta_hat_final`` is the one per-run variable. Units: ``knob`` = the plant's
 #: knob units, ``J``/``h`` = those of the cost and safety.
@@ -66,7 +74,7 @@ SCHEMA: dict[str, VarSpec] = {
     "theta": VarSpec(("episode", "knob"), "knob", "measured setting θ_i = θ̂_i + S(t_i)"),
     "theta_hat": VarSpec(("episode", "knob"), "knob", "parameter estimate θ̂_i at step i"),
     "J": VarSpec(("episode",), "J", "measured cost J(θ_i)"),
-    "h": VarSpec(("episode", "constraint"), "h", "measured safety metric(s) h(θ_i)"),
+    "h": VarSpec(("episode", "constraint"), "h", f"safety metric(s) h(θ_i), {H_MEASURED}"),
     "G_J": VarSpec(("episode", "knob"), "J/knob", "estimate G_J of ∇J at step i"),
     "eta_J": VarSpec(("episode",), "J", "estimate η_J of J at step i"),
     "G_h": VarSpec(("episode", "constraint", "knob"), "h/knob", "estimate G_h of ∇h at step i"),
@@ -88,7 +96,9 @@ SCHEMA: dict[str, VarSpec] = {
         fill=0,
     ),
     "J_exact": VarSpec(("episode",), "J", "exact J(θ̂_i) from the model", optional=True),
-    "h_exact": VarSpec(("episode", "constraint"), "h", "exact h(θ̂_i)", optional=True),
+    "h_exact": VarSpec(
+        ("episode", "constraint"), "h", f"h(θ̂_i), {H_EXACT} (the model)", optional=True
+    ),
     "grad_J": VarSpec(("episode", "knob"), "J/knob", "exact ∇J(θ̂_i)", optional=True),
     "grad_h": VarSpec(("episode", "constraint", "knob"), "h/knob", "exact ∇h(θ̂_i)", optional=True),
     "theta_hat_final": VarSpec(

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .schema import H_MEASURED
+
 __all__ = ["EpisodeSummary", "RunSummary"]
 
 
@@ -82,6 +84,7 @@ class RunSummary:
             )
         if len(self.episodes) > 20:
             lines.append(f"... {len(self.episodes) - 20} more episodes")
+        lines.append(f"(h start, h end, min h, h<0: h {H_MEASURED})")
         relaxed = sum(e.steps_relaxed for e in self.episodes)
         held = sum(e.steps_held for e in self.episodes)
         if relaxed or held:

@@ -28,7 +28,10 @@ __all__ = [
     "CHROMIUM",
     "CHROMIUM_ARGS",
     "DATA_JS",
+    "LAYOUT_JS",
+    "MODEL_COUNT_JS",
     "READY_JS",
+    "SET_SLIDER_JS",
     "TO_SCREEN_JS",
     "PageServer",
     "browser_missing",
@@ -163,3 +166,44 @@ class PageServer:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+#: Set a Panel slider (found by its CSS class) as a release of the handle does: ``value``
+#: and ``value_throttled`` (of a DiscreteSlider: the index of the option).
+SET_SLIDER_JS = """([cls, value]) => {
+  const doc = Bokeh.documents[0];
+  const box = [...doc.all_models].find(m => m.css_classes != null && m.css_classes.includes(cls));
+  // a DiscreteSlider is a column around a slider over the index of its options
+  const w = 'value_throttled' in box ? box : box.children.find(c => 'value_throttled' in c);
+  w.value = value;
+  w.value_throttled = value;
+}"""
+#: How many models the browser document holds.
+MODEL_COUNT_JS = "() => Bokeh.documents[0].all_models.size"
+#: For every plot: the page rectangles of its canvas, its frame and each of its legends.
+LAYOUT_JS = """() => {
+  const out = [];
+  for (const plot of [...Bokeh.documents[0].all_models].filter(m => m.type === 'Plot'
+                                                              || m.frame_width !== undefined)) {
+    const view = Bokeh.index.find_one(plot);
+    if (view == null || view.frame == null) continue;
+    const c = view.canvas_view.el.getBoundingClientRect();
+    const f = view.frame.bbox;
+    const frame = {left: c.left + f.left, top: c.top + f.top,
+                   right: c.left + f.right, bottom: c.top + f.bottom};
+    const legends = [];
+    for (const r of [...plot.center, ...plot.above, ...plot.below, ...plot.left,
+                     ...plot.right]) {
+      if (r.type !== 'Legend') continue;
+      const lv = view.views.find_one(r);
+      if (lv == null || !r.visible) continue;
+      const b = lv.bbox;
+      legends.push({left: c.left + b.left, top: c.top + b.top, right: c.left + b.right,
+                    bottom: c.top + b.bottom,
+                    labels: r.items.filter(i => i.visible).map(i => i.label.value)});
+    }
+    out.push({name: plot.name, canvas: {left: c.left, top: c.top, right: c.right,
+                                        bottom: c.bottom}, frame, legends});
+  }
+  return out;
+}"""

@@ -28,7 +28,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
 import time
+import tomllib
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -47,13 +50,16 @@ __all__ = [
     "PAGE_STEPS",
     "SLIDERS",
     "TEACHING_PLANTS",
+    "BoundCheck",
     "Field",
     "Lesson",
     "PlaneView",
     "Settings",
     "SliderSpec",
     "barrier_bound",
+    "bound_check",
     "compute",
+    "explain_stop",
     "make_page_filter",
     "plane_view",
     "teaching_plant",
@@ -176,6 +182,46 @@ class Settings:
         }
         base.update(overrides)
         return cls(**base)
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> Settings:
+        """The settings of a run config the page exported (:meth:`to_toml`), as a dict.
+
+        Raises
+        ------
+        ConfigError
+            If the config is not a Safe ES run of a teaching plant with the page's keys.
+        """
+        if cfg.get("algo", "safe") != "safe":
+            raise ConfigError(
+                f"the teaching page draws a Safe ES run config (algo = 'safe'), got algo = "
+                f"{cfg.get('algo')!r}; export one from the page (Export run config)"
+            )
+        params = dict(cfg.get("params") or {})
+        bad = sorted(set(params) - set(_SLIDER_FIELDS))
+        if bad:
+            raise ConfigError(
+                f"params {', '.join(bad)} are not the page's sliders ({', '.join(_SLIDER_FIELDS)});"
+                f" remove them to draw this config on the page"
+            )
+        theta0 = cfg.get("theta0")
+        over: dict[str, Any] = {"steps": int(cfg.get("steps", PAGE_STEPS)), **params}
+        if theta0 is not None:
+            over["theta0"] = tuple(theta0)
+        over["filter"] = cfg.get("filter", "closed-form")
+        if cfg.get("solver"):
+            over["solver"] = cfg["solver"]
+        return cls.for_plant(str(cfg.get("plant", "quadratic")), **over)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Settings:
+        """:meth:`from_config` of a TOML file (``cbf-tune teach --config FILE``)."""
+        try:
+            with open(path, "rb") as f:
+                cfg = tomllib.load(f)
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"cannot read the run config {path}: {exc}") from exc
+        return cls.from_config(cfg)
 
     def replace(self, **changes: Any) -> Settings:
         """A copy with some fields changed (validated again)."""
@@ -404,6 +450,42 @@ def barrier_bound(
     return out
 
 
+@dataclass(frozen=True)
+class BoundCheck:
+    """How the Safe ES run stands against its drawn bound (Theorem 2 without its O(δ)).
+
+    Attributes
+    ----------
+    fraction_below : float
+        Share of the steps after the warm-up where some h_j(θ̂) is below its bound.
+    worst_gap : float
+        Largest bound_j − h_j(θ̂) over those steps (≤ 0: never below) [units of h].
+    end_h : float
+        min_j h_j(θ̂) at the last step (exact at θ̂).
+    start_unsafe : bool
+        Some h_j(θ̂) < 0 at the end of the warm-up: the bound rises towards 0.
+    """
+
+    fraction_below: float
+    worst_gap: float
+    end_h: float
+    start_unsafe: bool
+
+
+def bound_check(lesson: Lesson) -> BoundCheck:
+    """Compare h(θ̂) exact at θ̂ with the drawn bound after the warm-up (see
+    :class:`BoundCheck`). The theorem's O(δ) term (O(a), O(1/ω)) is what the gap measures."""
+    w = min(lesson.settings.warmup_steps, lesson.n_steps - 1)
+    h, b = lesson.exact.h[w:], lesson.bound[w:]
+    gap = b - h
+    return BoundCheck(
+        fraction_below=float(np.mean(np.any(gap > 0, axis=1))),
+        worst_gap=float(np.max(gap)),
+        end_h=float(lesson.exact.h[-1].min()),
+        start_unsafe=bool(np.any(lesson.exact.h[w] < 0)),
+    )
+
+
 # ------------------------------------------------------------------ the lesson
 @dataclass
 class Lesson:
@@ -457,6 +539,24 @@ def _field_key(s: Settings) -> tuple:
     return (s.plant, s.c, s.m_plus, s.filter, s.solver)
 
 
+_OUT_OF_BOUNDS = re.compile(r"= ([-+0-9.eE]+) \((\w+)\) is outside its bounds \[([^\]]+)\]")
+
+
+def explain_stop(error: str) -> str:
+    """A run's error as a student reads it: which knob left which bound, and what to do.
+
+    The library's message (its exception class, the plant option that would clip) is for
+    the log; the page says what happened in the lesson's terms."""
+    m = _OUT_OF_BOUNDS.search(error)
+    if m:
+        value, knob, bounds = m.groups()
+        return (
+            f"θ = θ̂ + a·sin(ωt) left the knob range: {knob} = {float(value):.3g} is outside "
+            f"[{bounds}]. The run is drawn up to there; a smaller k or a keeps it inside"
+        )
+    return re.sub(r"^.*?\b\w+Error: ", "", error)
+
+
 def _stopped(result: Trace, label: str) -> str | None:
     """A run that stopped early (a setting left the knob bounds, ...) is kept up to its
     last completed step, as the runner records it; this says why, or raises if nothing is
@@ -465,10 +565,10 @@ def _stopped(result: Trace, label: str) -> str | None:
         return None
     if result.n_steps < 2:
         raise ParameterError(
-            f"the {label} run stopped at its first step: {result.error}. Choose another "
-            f"start (a click inside the knob bounds) or smaller k or a"
+            f"the {label} run stopped at its first step: {explain_stop(result.error)}. "
+            f"Choose another start (a click inside the knob bounds) or smaller k or a"
         )
-    return f"{label} stopped at step {result.n_steps}: {result.error}"
+    return f"{label} stopped at step {result.n_steps}: {explain_stop(result.error)}"
 
 
 def compute(

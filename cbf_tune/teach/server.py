@@ -61,6 +61,7 @@ def serve(
         If the address and port cannot be listened on.
     """
     try:
+        import panel as pn
         from panel.io.server import get_server
 
         from .page import TeachPage
@@ -75,6 +76,9 @@ def serve(
         log.warning("serving the teaching page on %s: reachable from the network", address)
 
     def app():
+        # the Markdown panes typeset their $…$ with the MathJax that Bokeh bundles (the
+        # server serves it: the page makes no request off this machine)
+        pn.extension("mathjax")
         return TeachPage(settings, lesson=first).layout
 
     # a pattern without a port matches any port (bokeh.server.util.match_host)
