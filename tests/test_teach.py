@@ -267,3 +267,93 @@ def test_serve_reports_a_port_in_use(capsys):
         code = main(["teach", "--serve", "--port", str(port), "--no-open", "--steps", "300"])
     assert code == 2
     assert f"cannot listen on 127.0.0.1:{port}" in capsys.readouterr().err
+
+
+# ------------------------------------------------- issue 24: export, words, switches
+def test_exported_toml_draws_the_same_png(quad, tmp_path, capsys):
+    """The page's TOML gives back its settings, and ``cbf-tune teach --config`` draws the
+    PNG the page exports, byte for byte; the PNG's caption names the parameters and start."""
+    pytest.importorskip("matplotlib")
+    from cbf_tune.teach.export import caption, lesson_png
+
+    s = quad.settings.replace(theta0=(-2.0, 2.5), c=2.5)
+    path = tmp_path / "teach.toml"
+    path.write_text(s.to_toml(), encoding="utf-8")
+    assert Settings.load(path) == s
+    lesson = compute(s)
+    text = caption(lesson)
+    for part in ("c = 2.5", "k = 0.03", "a = 0.05", "ω_f = 2", "M⁺ = 10000", "600 steps",
+                 "start θ̂₀ = (-2, 2.5)"):  # fmt: skip
+        assert part in text, part
+    out = tmp_path / "again.png"
+    assert main(["teach", "--config", str(path), "--out", str(out)]) == 0
+    assert out.read_bytes() == lesson_png(lesson)
+    assert main(["teach", "quadratic", "--config", str(path), "--out", str(out)]) == 2
+    bad = tmp_path / "classical.toml"
+    bad.write_text(s.to_toml().replace('algo = "safe"', 'algo = "classical"'), encoding="utf-8")
+    with pytest.raises(ConfigError, match="Safe ES run config"):
+        Settings.load(bad)
+
+
+def test_one_vocabulary_for_h(quad):
+    """Records, the run summary and the page say "measured at θ" and "exact at θ̂"."""
+    from cbf_tune.runs.schema import H_EXACT, H_MEASURED, SCHEMA
+
+    assert H_MEASURED in SCHEMA["h"].description and H_EXACT in SCHEMA["h_exact"].description
+    res = run(RunConfig(plant="quadratic", steps=50), progress=False)
+    assert f"min h, h<0: h {H_MEASURED}" in str(res.summary())
+    pytest.importorskip("panel", reason="the teach extra (Panel) is not installed")
+    from cbf_tune.teach.page import TeachPage
+
+    page = TeachPage(quad.settings, lesson=quad)
+    assert f"min h {H_EXACT}" in page.status.object and f"min h {H_MEASURED}" in page.status.object
+
+
+def test_a_stop_is_said_in_the_lessons_words(quad):
+    from cbf_tune.teach.lesson import explain_stop
+
+    msg = explain_stop(
+        "BoundsError: theta[0, 1] = -5.13 (theta2) is outside its bounds [-5, 5] 1 (1 value(s)"
+        " out of bounds in all); keep settings within plant.lower/plant.upper, or create the "
+        "plant with out_of_bounds='clip'"
+    )
+    assert "theta2 = -5.13 is outside [-5, 5]" in msg and "smaller k or a" in msg
+    assert "Error" not in msg and "out_of_bounds" not in msg
+    lesson = compute(quad.settings.replace(k=0.09, warmup_steps=0, steps=2000), previous=quad)
+    assert lesson.notes and "left the knob range" in lesson.notes[0]
+
+
+def test_bound_check_and_theorem_text():
+    from cbf_tune.teach.lesson import bound_check
+    from cbf_tune.teach.text import theorem_markdown
+
+    s = Settings.for_plant("nonconvex", steps=2000)
+    lesson = compute(s)
+    chk = bound_check(lesson)
+    # the issue's measurement: below the bound for 96 % of the run, by up to 0.20
+    assert 0.9 < chk.fraction_below < 1.0 and 0.1 < chk.worst_gap < 0.3
+    text = theorem_markdown(chk, s)
+    assert "O(a)" in text and "O(1/\\omega)" in text and "vanishing" in text
+    assert f"{100 * chk.fraction_below:.0f} %" in text
+
+
+def test_a_problem_switch_keeps_the_figures_models():
+    """One set of Bokeh models serves every plant (issue 24, item 2), and a switch sets the
+    released value of every slider (item 1)."""
+    pytest.importorskip("panel", reason="the teach extra (Panel) is not installed")
+    from cbf_tune.teach.page import TeachPage
+
+    page = TeachPage(Settings.for_plant("quadratic", steps=300))
+    ids = {m.id for m in page.figures.plane.references()}
+    with_c = page.sliders["c"]
+    page._on_slider(SimpleNamespace(obj=with_c, new=3.4))
+    assert page.settings.c == 3.4
+    for plant in ("two_constraints", "nonconvex", "quadratic"):
+        page._on_plant(SimpleNamespace(new=plant))
+        assert with_c.value == with_c.value_throttled == 1.0
+    assert {m.id for m in page.figures.plane.references()} == ids
+    labels = [it.label["value"] for it in page.figures.barrier_items if it.visible]
+    assert labels == ["barrier h = 0"]
+    page._on_plant(SimpleNamespace(new="two_constraints"))
+    labels = [it.label["value"] for it in page.figures.barrier_items if it.visible]
+    assert labels == ["barrier h₁ = 0", "barrier h₂ = 0"]

@@ -160,7 +160,7 @@ class Figures:
         self.barrier_items = []
         for j in range(self.rows):
             s[f"barrier{j}"] = _src(f"barrier{j}", xs=[], ys=[])
-            r = p.multi_line("xs", "ys", source=s[f"barrier{j}"], line_color="#d62728",
+            r = p.multi_line("xs", "ys", source=s[f"barrier{j}"], line_color="#7f0000",
                              line_width=2.5, line_dash=_ROW_DASH[j % 2])  # fmt: skip
             self.barrier_items.append(LegendItem(label=f"barrier h{j} = 0", renderers=[r]))
         return items + self.barrier_items

@@ -46,9 +46,9 @@ def _plane(ax, lesson: Lesson) -> None:
                     colors=["#d62728"], alpha=0.16)  # fmt: skip
     for j, sig in enumerate(plant.safety):
         if view.H[j].min() < 0 < view.H[j].max():
-            ax.contour(view.x, view.y, view.H[j], levels=[0.0], colors="#d62728",
+            ax.contour(view.x, view.y, view.H[j], levels=[0.0], colors="#7f0000",
                        linewidths=2, linestyles="solid" if j == 0 else "dashed")  # fmt: skip
-            ax.plot([], [], color="#d62728", ls="-" if j == 0 else "--",
+            ax.plot([], [], color="#7f0000", ls="-" if j == 0 else "--",
                     label=f"barrier {pretty(sig.name)} = 0")  # fmt: skip
     for r, col, label in ((lesson.safe, _SAFE, "Safe ES θ̂"),
                           (lesson.classical, _CLASSICAL, "Classical ES θ̂")):  # fmt: skip

@@ -141,22 +141,22 @@ class TeachPage:
         s = self.settings
         plants = list(TEACHING_PLANTS) + ([s.plant] if s.plant not in TEACHING_PLANTS else [])
         self.w_plant = pn.widgets.Select(
-            name="problem", options=plants, value=s.plant, css_classes=["teach-plant"], width=_W
+            label="problem", options=plants, value=s.plant, css_classes=["teach-plant"], width=_W
         )
         self.w_plant.param.watch(self._on_plant, "value")
         self.sliders = {spec.name: self._slider(spec, getattr(s, spec.name)) for spec in SLIDERS}
         self.w_filter = pn.widgets.RadioButtonGroup(
-            name="safety filter", options=self._filter_options(), value=_FILTER_LABEL[s.filter],
-            css_classes=["teach-filter"], width=_W, button_type="primary",
+            label="safety filter", options=self._filter_options(), value=_FILTER_LABEL[s.filter],
+            css_classes=["teach-filter"], width=_W, color="primary",
         )  # fmt: skip
         self.w_filter.param.watch(self._on_filter, "value")
         self.w_solver = pn.widgets.Select(
-            name="QP backend (qpsolvers)", value=s.solver, options=available_solvers(),
+            label="QP backend (qpsolvers)", value=s.solver, options=available_solvers(),
             width=_W, css_classes=["teach-solver"],
         )  # fmt: skip
         self.w_solver.param.watch(self._on_solver, "value")
         self.w_reset = pn.widgets.Button(
-            name="default start", width=_W, css_classes=["teach-reset"]
+            label="default start", width=_W, css_classes=["teach-reset"]
         )
         self.w_reset.on_click(lambda _e: self._rerun(theta0=None))
         self.status = pn.pane.HTML("", width=_W, css_classes=["teach-status"])
@@ -171,7 +171,7 @@ class TeachPage:
         )  # fmt: skip
 
     def _slider(self, spec, value) -> pn.widgets.Widget:
-        common = {"name": spec.label, "css_classes": [f"teach-slider-{spec.name}"], "width": _W}
+        common = {"label": spec.label, "css_classes": [f"teach-slider-{spec.name}"], "width": _W}
         if spec.name == "m_plus":
             opts = dict(M_PLUS_OPTIONS)
             if value not in opts.values():
@@ -189,15 +189,15 @@ class TeachPage:
     def _player(self) -> list:
         n = self.lesson.n_steps
         self.w_step = pn.widgets.IntSlider(
-            name="step", start=0, end=n - 1, value=n - 1, width=_W, css_classes=["teach-step"]
+            label="step", start=0, end=n - 1, value=n - 1, width=_W, css_classes=["teach-step"]
         )
         self.w_step.param.watch(self._on_step, "value")
         self.w_speed = pn.widgets.Select(
-            name="speed", options=list(PLAY_SPEEDS), value="×2", width=110,
+            label="speed", options=list(PLAY_SPEEDS), value="×2", width=110,
             css_classes=["teach-speed"],
         )  # fmt: skip
         self.w_play = pn.widgets.Button(
-            name="Play", width=110, button_type="success", css_classes=["teach-play"]
+            label="Play", width=110, color="success", css_classes=["teach-play"]
         )
         self.play_label = pn.pane.HTML("", width=_W, css_classes=["teach-play-label"])
         f = self.figures

@@ -89,11 +89,19 @@ def theorem_markdown(check: BoundCheck, s: Settings) -> str:
         else f"here $h$ *{H_EXACT}* stays above the drawn bound at every step"
     )
     unsafe = (
-        f" From an unsafe start the bound rises towards 0; $h$ climbs back, to "
-        f"{check.end_h:.3g} at the end, but only as far as the O(δ) allowance lets it."
+        f" From an unsafe start the bound rises towards 0 and $h$ climbs back with it (to "
+        f"{check.end_h:.3g} at the end): the theorem promises the safe side only up to "
+        "$O(\\delta)$."
         if check.start_unsafe
         else ""
     )
+    if check.fraction_below > 0.5:
+        unsafe += (
+            " Most of the run is below the bound: read it as these settings leaving the "
+            "theorem's small-parameter conditions (here the bound asks $h$ to recover at "
+            f"$c k \\omega_f$ = {s.c * s.k * s.omega_f:.3g} /s, faster than the estimates "
+            "can follow)."
+        )
     return markdown_math(
         "**Theorem 2 (practical safety).** For $k$, $\\omega_f$, $a$ small enough,\n\n"
         "$$h(\\theta(t)) \\ge h(\\theta(t_w))\\, e^{-c k \\omega_f (t-t_w)} + O(\\delta)$$\n\n"
