@@ -23,7 +23,7 @@ the change cost (user + system; in process: ``time.process_time``; with the brow
 server process and every chromium process, from ``/proc/PID/stat``, at the kernel's clock
 tick of 10 ms), and the server's part of it. On a shared machine the wall time grows with
 the load average (printed); the CPU time does not wait for a busy core and shows the work
-itself. Target (issue 14): < 300 ms.
+itself. Target (issue 24): ≤ 0.5 s for the browser part, on a quiet machine.
 """
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ def bench_browser(repeats: int) -> list[Row]:
         try:
             for plant in dict.fromkeys(c[0] for c in CASES):
                 with PageServer(plant, "--steps", str(STEPS)) as srv:
-                    page = browser.new_page(viewport={"width": 1960, "height": 1100})
+                    page = browser.new_page(viewport={"width": 1366, "height": 768})
                     page.goto(srv.url)
                     page.wait_for_function(READY_JS, timeout=120_000)
                     # the server and every chromium process (Playwright's driver is a child

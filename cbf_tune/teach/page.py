@@ -89,6 +89,8 @@ const frame = (now) => {
   label.text = 'step ' + st.step + ' / ' + last;
   if (st.running && st.step < last) { requestAnimationFrame(frame); return; }
   st.running = false; button.label = 'Play';
+  // the server redraws the side panel, trail and arrows when the step changes
+  if (slider.value === st.step) slider.value = Math.max(st.step - 1, 0);
   slider.value = st.step;
 };
 requestAnimationFrame(frame);
@@ -134,7 +136,6 @@ class TeachPage:
             controls, figs, self.side, story, flex_wrap="wrap", align_items="flex-start"
         )
         self._draw()
-        pn.state.onload(self._redraw_step)
 
     # ----------------------------------------------------------------- widgets
     def _controls(self) -> pn.Column:
@@ -217,11 +218,6 @@ class TeachPage:
             label="Export run config (TOML)", width=_W, css_classes=["teach-toml"],
         )  # fmt: skip
         return [self.w_png, self.w_toml]
-
-    def _redraw_step(self) -> None:
-        last = self.lesson.n_steps - 1
-        self._set_quietly(self.w_step, value=max(last - 1, 0))
-        self._set_quietly(self.w_step, value=last)
 
     # ----------------------------------------------------------------- helpers
     def _filter_options(self) -> list[str]:

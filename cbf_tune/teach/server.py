@@ -27,6 +27,30 @@ def _is_loopback(address: str) -> bool:
         return False
 
 
+def _bokeh_server(app, *, address: str, port: int, loopback: bool):
+    """Panel's Bokeh server for ``app`` on ``address:port``, not started yet."""
+    from panel.io.server import get_server
+
+    # a pattern without a port matches any port (bokeh.server.util.match_host)
+    origins = [address, "localhost", "127.0.0.1"] if loopback else [address]
+    try:
+        return get_server(
+            {"/": app},
+            port=port,
+            address=address,
+            websocket_origin=origins,
+            show=False,
+            start=False,
+            title="cbf-tune teach",
+            location=False,
+        )
+    except OSError as exc:  # port taken, address not on this machine
+        raise ConfigError(
+            f"cannot listen on {address}:{port} ({exc}); choose another --port (0: any free "
+            f"one) or --address"
+        ) from exc
+
+
 def serve(
     settings: Settings,
     *,
@@ -62,7 +86,6 @@ def serve(
     """
     try:
         import panel as pn
-        from panel.io.server import get_server
 
         from .page import TeachPage
     except ImportError as exc:
@@ -81,24 +104,7 @@ def serve(
         pn.extension("mathjax")
         return TeachPage(settings, lesson=first).layout
 
-    # a pattern without a port matches any port (bokeh.server.util.match_host)
-    origins = [address, "localhost", "127.0.0.1"] if loopback else [address]
-    try:
-        server = get_server(
-            {"/": app},
-            port=port,
-            address=address,
-            websocket_origin=origins,
-            show=False,
-            start=False,
-            title="cbf-tune teach",
-            location=False,
-        )
-    except OSError as exc:  # port taken, address not on this machine
-        raise ConfigError(
-            f"cannot listen on {address}:{port} ({exc}); choose another --port (0: any free "
-            f"one) or --address"
-        ) from exc
+    server = _bokeh_server(app, address=address, port=port, loopback=loopback)
     server.start()
     host = f"[{address}]" if ":" in address else address
     url = f"http://{host}:{server.port}/"
