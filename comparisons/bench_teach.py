@@ -1,7 +1,7 @@
 """Benchmark of the teaching page: the time from a slider change to the redraw.
 
 Run: ``python comparisons/bench_teach.py`` (``--repeats N``, default 15; ``--no-browser``
-for the server-side part only).
+for the server-side part only; ``--plants quadratic`` for one plant's cases).
 
 Two measurements, each for a 2,000-step run (the page's default), for a change of c (only
 Safe ES re-runs: Classical ES does not depend on c) and of k (both runs), on the quadratic
@@ -168,7 +168,11 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--no-browser", action="store_true", help="only the server-side part")
+    ap.add_argument("--plants", nargs="+", help="only these plants' cases (default: all)")
     args = ap.parse_args(argv)
+    if args.plants:
+        global CASES
+        CASES = tuple(c for c in CASES if c[0] in args.plants)
     load0 = os.getloadavg()[0]
     parts = [("server (callback, in process)", bench_server(args.repeats))]
     if not args.no_browser:

@@ -325,16 +325,16 @@ def test_a_stop_is_said_in_the_lessons_words(quad):
 
 def test_bound_check_and_theorem_text():
     from cbf_tune.teach.lesson import bound_check
-    from cbf_tune.teach.text import theorem_markdown
+    from cbf_tune.teach.text import THEOREM, bound_html
 
     s = Settings.for_plant("nonconvex", steps=2000)
     lesson = compute(s)
     chk = bound_check(lesson)
     # the measurement: below the bound for 96 % of the run, by up to 0.20
     assert 0.9 < chk.fraction_below < 1.0 and 0.1 < chk.worst_gap < 0.3
-    text = theorem_markdown(chk, s)
-    assert "O(a)" in text and "O(1/\\omega)" in text and "vanishing" in text
-    assert f"{100 * chk.fraction_below:.0f} %" in text
+    assert "O(a)" in THEOREM and "O(1/\\omega)" in THEOREM and "vanishing" in THEOREM
+    text = bound_html(chk, s)
+    assert f"below the drawn bound at {100 * chk.fraction_below:.0f} %" in text
 
 
 def test_a_problem_switch_keeps_the_figures_models():

@@ -294,7 +294,9 @@ def test_unsafe_start_recovers_with_bound_and_caveat(page, tmp_path):
     assert ok and all(ok)
     theorem = page.locator(".teach-theorem")
     text = " ".join(theorem.locator("p").all_inner_texts())  # the pane's shadow DOM
-    assert "Theorem 2" in text and "From an unsafe start" in text
+    assert "Theorem 2" in text
+    run = page.locator(".teach-bound-inner").inner_text()
+    assert "From an unsafe start" in run and "stays above the drawn bound" in run
     assert "Where the assumptions fail" in text and "vanishing" in text
     # MathJax typeset the statement and its O(a), O(1/ω) terms (no raw $ left)
     assert theorem.locator("mjx-container").count() >= 4 and "$" not in text

@@ -42,7 +42,7 @@ from .draw import PLANE_W, TIME_W, Figures
 from .export import lesson_png
 from .lesson import SLIDERS, TEACHING_PLANTS, Lesson, Settings, bound_check, compute
 from .step import step_view
-from .text import NARRATIVE, panel_html, theorem_markdown
+from .text import NARRATIVE, THEOREM, bound_html, panel_html
 from .words import H_EXACT, H_MEASURED
 
 __all__ = ["M_PLUS_OPTIONS", "PLAY_SPEEDS", "TeachPage"]
@@ -56,6 +56,9 @@ PLAY_SPEEDS = {"×1 (real time)": 1.0, "×2": 2.0, "×5": 5.0, "×10": 10.0, "×
 _FILTER_LABEL = {"closed-form": "closed form", "qp": "QP"}
 _FILTER_KIND = {v: k for k, v in _FILTER_LABEL.items()}
 _W = 240
+#: The panes whose text changes with every run have a fixed size: a pane that grows or
+#: shrinks makes the browser lay out the whole page again, most of a redraw's time.
+_FIXED = {"styles": {"overflow-y": "auto"}}
 
 #: Play in the browser: advance the step with the page's clock, steps = speed·elapsed/dt,
 #: and move the marks along the thinned paths it holds; pause writes the step back.
@@ -123,11 +126,14 @@ class TeachPage:
         self.figures = Figures(self.lesson)
         self.figures.plane.on_event(Tap, self._on_tap)
         controls = self._controls()
-        self.side = pn.pane.HTML("", width=400, css_classes=["teach-side"])
-        self.theorem = pn.pane.Markdown("", width=TIME_W, css_classes=["teach-theorem"])
+        self.side = pn.pane.HTML("", width=400, height=640, css_classes=["teach-side"], **_FIXED)
+        self.theorem = pn.pane.Markdown(THEOREM, width=TIME_W, css_classes=["teach-theorem"])
+        self.bound = pn.pane.HTML(
+            "", width=TIME_W, height=64, css_classes=["teach-bound"], **_FIXED
+        )
         figs = pn.Row(
             pn.pane.Bokeh(self.figures.plane),
-            pn.Column(pn.pane.Bokeh(self.figures.hplot), self.theorem,
+            pn.Column(pn.pane.Bokeh(self.figures.hplot), self.bound, self.theorem,
                       pn.pane.Bokeh(self.figures.gjplot), pn.pane.Bokeh(self.figures.ghplot)),
             width=PLANE_W + TIME_W + 20, css_classes=["teach-figures"],
         )  # fmt: skip
@@ -160,7 +166,7 @@ class TeachPage:
             label="default start", width=_W, css_classes=["teach-reset"]
         )
         self.w_reset.on_click(lambda _e: self._rerun(theta0=None))
-        self.status = pn.pane.HTML("", width=_W, css_classes=["teach-status"])
+        self.status = pn.pane.HTML("", width=_W, height=230, css_classes=["teach-status"], **_FIXED)
         return pn.Column(
             pn.pane.HTML(
                 "<h2 style='margin:4px 0'>Safe ES, live</h2><div style='font-size:12px'>"
@@ -200,7 +206,9 @@ class TeachPage:
         self.w_play = pn.widgets.Button(
             label="Play", width=110, color="success", css_classes=["teach-play"]
         )
-        self.play_label = pn.pane.HTML("", width=_W, css_classes=["teach-play-label"])
+        self.play_label = pn.pane.HTML(
+            "", width=_W, height=24, css_classes=["teach-play-label"], **_FIXED
+        )
         f = self.figures
         args = {"src": f.src, "slider": self.w_step, "speed_select": self.w_speed,
                 "speeds": PLAY_SPEEDS, "spans": f.now_spans, "button": self.w_play,
@@ -256,7 +264,7 @@ class TeachPage:
             self.figures.draw(L, previous)
             self._set_quietly(self.w_step, end=L.n_steps - 1, value=L.n_steps - 1)
             self._show_step(L.n_steps - 1)
-            self.theorem.object = theorem_markdown(bound_check(L), L.settings)
+            self.bound.object = bound_html(bound_check(L), L.settings)
             self._status(draw_s=time.perf_counter() - t)
 
     def _show_step(self, i: int) -> None:

@@ -2,8 +2,8 @@ r"""What the teaching page says: the side panel of a step, the narrative, Theore
 
 :func:`panel_html` works one step of the Safe ES run through the filter's arithmetic (a
 :class:`~cbf_tune.teach.step.StepView`). :data:`NARRATIVE` explains the figures with
-"try this" prompts, and :func:`theorem_markdown` puts the paper's practical-safety
-statement (Theorem 2, eq. practical_safety_inequality) beside the drawn bound,
+"try this" prompts, and :data:`THEOREM` with :func:`bound_html` put the paper's
+practical-safety statement (Theorem 2, eq. practical_safety_inequality) beside the drawn bound,
 
 .. math:: h(\theta(t)) \ge h(\theta(t_0))\,e^{-c k \omega_f (t-t_0)} + O(\delta),
 
@@ -25,7 +25,7 @@ from .lesson import BoundCheck, Settings
 from .step import StepView
 from .words import H_EXACT, H_MEASURED
 
-__all__ = ["NARRATIVE", "THETA_HAT", "panel_html", "theorem_markdown"]
+__all__ = ["NARRATIVE", "THEOREM", "THETA_HAT", "bound_html", "panel_html"]
 
 _INLINE = re.compile(r"(?<![$\\])\$([^$]+?)\$(?!\$)")
 
@@ -79,41 +79,43 @@ correction $v$ and the CBF condition $c\,\eta_h + G_h^\top(-G_J + v) \ge 0$.
 NARRATIVE = markdown_math(NARRATIVE_SOURCE)
 
 
-def theorem_markdown(check: BoundCheck, s: Settings) -> str:
-    """Theorem 2 beside the bound: the statement, its O(δ) terms, where it fails, and how
-    this run stands against the drawn bound."""
-    below = (
-        f"here $h$ *{H_EXACT}* is below the drawn bound at {100 * check.fraction_below:.0f} % "
-        f"of the steps after the warm-up, by up to {check.worst_gap:.3g}"
-        if check.worst_gap > 0
-        else f"here $h$ *{H_EXACT}* stays above the drawn bound at every step"
-    )
-    unsafe = (
-        f" From an unsafe start the bound rises towards 0 and $h$ climbs back with it (to "
-        f"{check.end_h:.3g} at the end): the theorem promises the safe side only up to "
-        "$O(\\delta)$."
-        if check.start_unsafe
-        else ""
-    )
-    if check.fraction_below > 0.5:
-        unsafe += (
-            " Most of the run is below the bound: read it as these settings leaving the "
-            "theorem's small-parameter conditions (here the bound asks $h$ to recover at "
-            f"$c k \\omega_f$ = {s.c * s.k * s.omega_f:.3g} /s, faster than the estimates "
-            "can follow)."
+#: Theorem 2 beside the bound (typeset once: MathJax is the costly part of a redraw).
+THEOREM = markdown_math(
+    "**Theorem 2 (practical safety).** For $k$, $\\omega_f$, $a$ small enough,\n\n"
+    "$$h(\\theta(t)) \\ge h(\\theta(t_w))\\, e^{-c k \\omega_f (t-t_w)} + O(\\delta)$$\n\n"
+    "The green curve drops the $O(\\delta)$ term. It holds $O(a)$: $\\theta$ sits up to "
+    "$a$ away from $\\hat\\theta$, and the estimates $G_h$, $\\eta_h$ carry a curvature "
+    "bias of order $a$; and $O(1/\\omega)$: the estimates are averages over dither periods. "
+    "So the bound holds *practically*, within that allowance.\n\n"
+    "**Where the assumptions fail:** a vanishing $\\nabla h$ (the filter cannot steer, "
+    "$M^+$ caps it), a large $a$ (the dither crosses the barrier), a fast $k$ (the "
+    "averaging behind the estimates breaks down)."
+)
+
+
+def bound_html(check: BoundCheck, s: Settings) -> str:
+    """How this run stands against the drawn bound, in the words of :data:`THEOREM`."""
+    h = f"h {H_EXACT}"
+    if check.worst_gap > 0:
+        out = (
+            f"In this run {h} is below the drawn bound at {100 * check.fraction_below:.0f} % "
+            f"of the steps after the warm-up, by up to {check.worst_gap:.3g} (a = {s.a:g})."
         )
-    return markdown_math(
-        "**Theorem 2 (practical safety).** For $k$, $\\omega_f$, $a$ small enough,\n\n"
-        "$$h(\\theta(t)) \\ge h(\\theta(t_w))\\, e^{-c k \\omega_f (t-t_w)} + O(\\delta)$$\n\n"
-        "The green curve drops the $O(\\delta)$ term. It holds $O(a)$: $\\theta$ sits up to "
-        f"$a$ = {s.a:g} away from $\\hat\\theta$, and the estimates $G_h$, $\\eta_h$ carry a "
-        "curvature bias of order $a$; and $O(1/\\omega)$: the estimates are averages over "
-        "dither periods. So the bound holds *practically*, within that allowance: "
-        f"{below}.{unsafe}\n\n"
-        "**Where the assumptions fail:** a vanishing $\\nabla h$ (the filter cannot steer, "
-        "$M^+$ caps it), a large $a$ (the dither crosses the barrier), a fast $k$ (the "
-        "averaging behind the estimates breaks down)."
-    )
+    else:
+        out = f"In this run {h} stays above the drawn bound at every step."
+    if check.start_unsafe:
+        out += (
+            f" From an unsafe start the bound rises towards 0 and h climbs back with it (to "
+            f"{check.end_h:.3g} at the end): the theorem promises the safe side only up to "
+            "O(δ)."
+        )
+    if check.fraction_below > 0.5:
+        out += (
+            " Most of the run is below the bound: read it as these settings leaving the "
+            "theorem's small-parameter conditions (here the bound asks h to recover at "
+            f"c·k·ω_f = {s.c * s.k * s.omega_f:.3g} /s, faster than the estimates can follow)."
+        )
+    return f"<div class='teach-bound-inner' style='font-size:13px'>{html.escape(out)}</div>"
 
 
 def _vec(x: np.ndarray) -> str:
