@@ -219,6 +219,9 @@ def test_sliders_reach_the_run_after_problem_switches(page, tmp_path):
     for plant in ("nonconvex", "two_constraints", "quadratic", "nonconvex", "quadratic"):
         _switch(page, plant)
         assert _settings(page)["c"] == 1.0  # the plant's own value after each switch
+        if plant == "nonconvex":  # item 3: h below the drawn bound, and the page says so
+            bound = page.locator(".teach-bound-inner").inner_text()
+            assert re.search(r"below the drawn bound at 9\d % of the steps", bound), bound
     # the case: c = 3.40 again after the switches (Panel saw 3.40 released before)
     _set_slider(page, "c", 3.4)
     assert _settings(page)["c"] == 3.4
