@@ -241,6 +241,7 @@ def test_cli_config_file(tmp_path):
     assert main(["run", "--config", str(bad), "--out", str(tmp_path / "b")]) == 2
 
 
+@pytest.mark.integration  # several CLI runs (about 2 s)
 def test_cli_plants_teach_crosscheck(tmp_path, capsys):
     assert main(["plants"]) == 0
     text = capsys.readouterr().out
@@ -433,6 +434,7 @@ def test_run_config_on_nonfinite_reaches_the_controller():
     assert ctrl.on_nonfinite == "stop"
 
 
+@pytest.mark.integration  # a CLI subprocess
 @pytest.mark.parametrize(
     "sig, sigint_ignored, code",
     [
@@ -455,7 +457,9 @@ def test_signal_stops_the_run_and_keeps_the_record(tmp_path, sig, sigint_ignored
     assert proc.returncode == code, err
     assert "interrupted" in err and "Traceback" not in err
     rec = load_record(out / "record.nc")
-    assert 50 <= rec.n_steps < 200000 and rec.stop_reason.startswith("interrupted")
+    # The marker appears once MARKER_AT steps are complete, whatever the machine's speed.
+    assert run_helpers.MARKER_AT <= rec.n_steps < 200000
+    assert rec.stop_reason.startswith("interrupted")
     assert rec.meta["signal"] == signal.Signals(sig).name
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["steps"] == rec.n_steps and rec.meta["steps_requested"] == 200000
@@ -464,6 +468,7 @@ def test_signal_stops_the_run_and_keeps_the_record(tmp_path, sig, sigint_ignored
     assert diff == 0.0 and new.n_steps == rec.n_steps
 
 
+@pytest.mark.integration  # a CLI subprocess
 def test_sigkill_while_saving_leaves_no_hidden_folder(tmp_path):
     """Issue 10, item 8: a SIGKILL while the record is saved leaves no hidden temporary
     folder; what it leaves (record.nc.part, visible) the next run into --out removes."""

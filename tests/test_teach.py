@@ -216,6 +216,7 @@ def test_cli_teach_errors(capsys):
 
 
 # ------------------------------------------------------- the page, without a browser
+@pytest.mark.integration  # needs the teach extra (Panel), installed for the slow tier
 def test_page_callbacks():
     pytest.importorskip("panel", reason="the teach extra (Panel) is not installed")
     from cbf_tune.teach.page import TeachPage
@@ -238,6 +239,7 @@ def test_page_callbacks():
     assert page._toml().read().startswith("# Safe ES run exported")
 
 
+@pytest.mark.integration  # needs the teach extra (Panel), installed for the slow tier
 def test_a_run_that_leaves_the_bounds_is_drawn_up_to_there(quad):
     """With k = 0.04 Classical ES wanders out of the knob bounds [−5, 5] (its estimate's
     ripple, see the G plots); the lesson keeps it up to the step it stopped at and says so."""
@@ -256,6 +258,7 @@ def test_a_run_that_leaves_the_bounds_is_drawn_up_to_there(quad):
     assert fig.src["classical_now"].data["x"] == [lesson.classical.theta_hat[-1, 0]]
 
 
+@pytest.mark.integration  # needs the teach extra (Panel), installed for the slow tier
 def test_serve_reports_a_port_in_use(capsys):
     pytest.importorskip("panel", reason="the teach extra (Panel) is not installed")
     import socket
@@ -302,8 +305,13 @@ def test_one_vocabulary_for_h(quad):
     assert H_MEASURED in SCHEMA["h"].description and H_EXACT in SCHEMA["h_exact"].description
     res = run(RunConfig(plant="quadratic", steps=50), progress=False)
     assert f"min h, h<0: h {H_MEASURED}" in str(res.summary())
+
+
+@pytest.mark.integration  # needs the teach extra (Panel), installed for the slow tier
+def test_the_page_status_says_which_h(quad):
     pytest.importorskip("panel", reason="the teach extra (Panel) is not installed")
     from cbf_tune.teach.page import TeachPage
+    from cbf_tune.teach.words import H_EXACT, H_MEASURED
 
     page = TeachPage(quad.settings, lesson=quad)
     assert f"min h {H_EXACT}" in page.status.object and f"min h {H_MEASURED}" in page.status.object
@@ -337,6 +345,7 @@ def test_bound_check_and_theorem_text():
     assert f"below the drawn bound at {100 * chk.fraction_below:.0f} %" in text
 
 
+@pytest.mark.integration  # needs the teach extra (Panel), installed for the slow tier
 def test_a_problem_switch_keeps_the_figures_models():
     """One set of Bokeh models serves every plant (issue 24, item 2), and a switch sets the
     released value of every slider (item 1)."""

@@ -44,7 +44,8 @@ from playwright import sync_api
 from cbf_tune.cli.main import main
 from cbf_tune.runs.records import load_record
 
-pytestmark = pytest.mark.integration  # a server subprocess and a browser: the slow tier
+#: Slow tier (pytest -m integration, after the fast tier in .ci/run): a browser and a server.
+pytestmark = pytest.mark.integration
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 SIZES = [(1366, 768), (1920, 1080)]  # a projector's, a lecture hall screen's
