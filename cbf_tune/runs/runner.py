@@ -131,8 +131,8 @@ def _left_bounds(plant: Plant, theta_hat: np.ndarray, i: int) -> str | None:
         return None
     b, j = (int(x[0]) for x in np.nonzero(out))
     return (
-        f"theta_hat left the knob bounds at step {i}: episode {b}, "
-        f"{plant.knob_names[j]} = {th[b, j]:.6g} outside [{lo[j]:g}, {hi[j]:g}]"
+        f"theta_hat left the knob bounds at step {i}: episode {b}, theta_hat[{b}, {j}] = "
+        f"{th[b, j]:.6g} ({plant.knob_names[j]}) is outside its bounds [{lo[j]:g}, {hi[j]:g}]"
     )
 
 
