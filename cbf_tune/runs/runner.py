@@ -171,8 +171,8 @@ def tune(
         Stop, before measuring, when some episode's θ̂ has left the knob bounds (default
         True; for a clipping plant the bounds widened by their range on each side): a
         :class:`~cbf_tune.errors.BoundsError` "theta_hat left the knob bounds at step i:
-        episode b, knob = value outside [lower, upper]", handled by ``on_error`` (the
-        default returns the record up to the step before).
+        episode b, theta_hat[b, j] = value (knob) is outside its bounds [lower, upper]",
+        handled by ``on_error`` (the default returns the record up to the step before).
     progress : bool, optional
         Show a progress bar (default: only when stderr is a terminal).
     on_error : {"stop", "raise"}
