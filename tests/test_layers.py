@@ -16,6 +16,7 @@ LAYERS = (
     {"filters"},
     {"core"},
     {"plant_api"},
+    {"lattice"},  # beamline plants built from element lists (on the plant contract)
     {"runs"},
     {"design"},
     {"epics"},

@@ -33,6 +33,7 @@ from ..core.fast_es import NewtonParams, regularize_curvature, riccati_step, spd
 from ..core.newton import metric_filter, trust_scale
 from ..core.params import ESParams
 from ..core.scaling import Scaling
+from ..core.trust import cap_step, dither_margin
 from ..errors import NonFiniteError, ParameterError
 from ..filters.base import SafetyFilter
 from ..filters.closed_form import ClosedFormFilter
@@ -127,7 +128,9 @@ def averaged_run(
             d, ghc = (GJ, Gh) if algo == "safe" else (GJ / gam, Gh / gam)
             if newton is not None:
                 d = newton.direction(d, a_n, w_min)
-            step, a_i = _filtered_step(filt, p, newton, d, ghc, eta, u, k)
+            mw = a_n / gam if algo == "safe" else a_n  # the controllers' margin weights
+            eta_t = eta - dither_margin(ghc, mw, p.dither_margin, p.dip_allowance)
+            step, a_i = _filtered_step(filt, p, newton, d, ghc, eta_t, u, k)
         if newton is not None:
             newton.track(i, plant, scaling, th)
         # the estimators with every demodulated product replaced by its average
@@ -190,7 +193,8 @@ def _exact_model(plant: Plant, scaling: Scaling, u: np.ndarray) -> tuple[np.ndar
 
 def _filtered_step(filt, p, newton, d, ghc, eta, u, k) -> tuple[np.ndarray, np.ndarray]:
     """The step g·(v − d) of direction ``d`` through the filter (Newton: in its metric, then
-    the Riccati update of P), and which episodes the filter changed."""
+    the Riccati update of P), capped at the trust radius, and which episodes the filter
+    changed (``eta``: the tightened η_h the controllers' filter sees)."""
     g = p.dt * k * p.omega_f
     th_f = u if filt.uses_theta else None
     m_plus = filt.effective_m_plus(p.m_plus)
@@ -200,7 +204,7 @@ def _filtered_step(filt, p, newton, d, ghc, eta, u, k) -> tuple[np.ndarray, np.n
         res = filt.solve(d, ghc, eta, p.c, m_plus=m_plus, theta_hat=th_f, gain=g)
     if newton is not None:
         newton.riccati()
-    return g * (res.v - d), res.active
+    return cap_step(g * (res.v - d), p.trust_radius)[0], res.active
 
 
 class _NewtonPart:

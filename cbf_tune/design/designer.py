@@ -36,13 +36,16 @@ from .rules import (
     Margin,
     choose_frequencies,
     direction_norm,
+    dither_margin_weight,
     hessian_ripple,
     local_rates,
     margins_table,
     max_amplitude,
     min_beat,
     signal_to_noise,
+    spread_amplitude,
     start_inverse,
+    trust_region,
     warmup_steps,
 )
 
@@ -74,6 +77,7 @@ def design_gains(
     mu_floor: float = 0.0,
     verify: Simulator | None = None,
     search_frequencies: bool = True,
+    spread: LocalData | None = None,
 ) -> GainDesign:
     """The rules of :mod:`cbf_tune.design.rules` on the path quantities; the fastest ω_f wins.
 
@@ -117,6 +121,10 @@ def design_gains(
     search_frequencies : bool
         Try other frequency ratios besides the given ones (False: the given ratios only,
         when collision-free; cheaper for slow models).
+    spread : LocalData, optional
+        Quantities at a sample of other starts from the same spread as the design's
+        (:func:`~cbf_tune.design.rules.spread_amplitude`): a also keeps the dither dip of
+        the safe ones within ``dip``, but for a fraction ``spread_quantile``.
     """
     return _Design(**locals()).run()  # the parameters, as given
 
@@ -144,12 +152,15 @@ class _Design:
     mu_floor: float
     verify: Simulator | None
     search_frequencies: bool
+    spread: LocalData | None
 
     def run(self) -> GainDesign:
         if self.algo not in ALGOS:
             raise ParameterError(f"algo must be one of {ALGOS}, got {self.algo!r}")
         lim, path = self.limits, self.path
         a = max_amplitude(path.h, path.grad_h, path.H_h, lim, self.safe_origin)
+        if self.spread is not None:
+            a = min(a, spread_amplitude(self.spread, lim))
         if not a > 0:
             raise ParameterError(
                 "no dither amplitude meets the dip limit on this path (some point has h below "
@@ -307,8 +318,17 @@ def _candidate(
         float(ghn[ghn > 0].min()) if (ghn > 0).any() else 1.0, 1e-300
     )
     W = warmup_steps(wf, dt, w, limits.settle)
-    base = dict(dt=dt, a=a, k=k, omega_f=wf, omegas=tuple(float(x) for x in w), c=c, m_plus=m_plus)
     notes: list[str] = []
+    margin_k = dither_margin_weight(algo, path, gam, a, limits)
+    rho, m_plus, note = trust_region(
+        algo, dt, k, wf, c, a, w, path, gam, P0, m_plus, kappa, limits, margin_k
+    )
+    if note:
+        notes.append(note)
+    base = dict(
+        dt=dt, a=a, k=k, omega_f=wf, omegas=tuple(float(x) for x in w), c=c, m_plus=m_plus,
+        trust_radius=rho, dither_margin=margin_k, dip_allowance=limits.dip if margin_k else 0.0,
+    )  # fmt: skip
     init_h = None
     if algo == "newton":
         params, init_h = _newton_params(
@@ -394,6 +414,7 @@ def design_from_model(
     hessian_method: str = "auto",
     verify: bool = True,
     search_frequencies: bool = True,
+    spread_starts: Any = None,
 ) -> GainDesign:
     """Design gains for ``plant`` (a model with ``exact``) from ``starts`` (raw units).
 
@@ -435,6 +456,9 @@ def design_from_model(
         start measuring h < −dip) rather than by the averaged loop.
     search_frequencies : bool
         See :func:`design_gains`.
+    spread_starts : (M, n), optional
+        Other starts from the spread the runs will start from [raw units]: the dither
+        amplitude also suits their safe ones (:func:`design_gains`, ``spread``).
     """
     return _ModelDesign(**locals()).run()  # the parameters, as given
 
@@ -461,6 +485,7 @@ class _ModelDesign:
     hessian_method: str
     verify: bool
     search_frequencies: bool
+    spread_starts: Any
 
     def run(self) -> GainDesign:
         plant, algo = self.plant, self.algo
@@ -474,6 +499,10 @@ class _ModelDesign:
         nJ_u, nh_u = self._noise()
         u0, u_opt, goal = self._goal(th0)
         start_data = evaluate(plant, sc, u0, method=self.hessian_method)
+        spread = None
+        if self.spread_starts is not None:
+            su = sc.to_scaled(np.atleast_2d(np.asarray(self.spread_starts, dtype=float)))
+            spread = evaluate(plant, sc, su, method=self.hessian_method)
         H0 = self._start_hessian(start_data)
 
         def simulate(par: ESParams, init_h: Any = None) -> AveragedRun:
@@ -486,7 +515,7 @@ class _ModelDesign:
         common = dict(
             algo=algo, dt=dt, scaling=sc, limits=lim, noise_J=nJ_u, simulate=simulate,
             horizon=horizon, omegas=om, hessian0=H0, goal=goal, start=start_data, noise_h=nh_u,
-            mu_floor=self.mu_floor, search_frequencies=self.search_frequencies,
+            mu_floor=self.mu_floor, search_frequencies=self.search_frequencies, spread=spread,
         )  # fmt: skip
         pts = self.path_points
         path = evaluate(plant, sc, _line_path(u0, u_opt, pts), method=self.hessian_method)

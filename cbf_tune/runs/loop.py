@@ -22,6 +22,8 @@ One step (index i, :meth:`Loop.step`)
 1. θ_i = ``controller.ask()`` (shape (B, n)); the controller's state before the step
    (``get_state()``) if the sink records it.
 2. ``source.measure(θ_i, t_i, i)``.
+   Before measuring, ``StopRules.outside`` (θ̂ left the knob bounds: a
+   :class:`~cbf_tune.errors.BoundsError`, nothing measured).
 3. **Hard floor** (:class:`StopRules`, ``h_floor``): if the smallest finite measured h
    is below it, the controller is **not told** (a measurement below the shutdown
    level is not a data point to learn from), the step is recorded (``info = None``),
@@ -55,13 +57,13 @@ import logging
 import math
 import time
 import traceback
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from ..errors import CBFTuneError, NonFiniteError, ParameterError
+from ..errors import BoundsError, CBFTuneError, NonFiniteError, ParameterError
 from ..signals import RunInterrupted, SignalGuard, signal_name
 from ..validation import integer, number
 from .stop import Stop, StopReason, reason_for
@@ -172,10 +174,15 @@ class StopRules:
         Stop when any measured h < h_floor (the controller is not told that step).
     goal : float, optional
         Stop when every episode's measured J ≤ goal.
+    outside : callable(theta_hat (B, n), step) -> str or None, optional
+        Checked before measuring: a message (θ̂ has left where it may be, e.g. the knob
+        bounds) stops the run with a :class:`~cbf_tune.errors.BoundsError` of that message,
+        nothing measured at that step.
     """
 
     h_floor: float | None = None
     goal: float | None = None
+    outside: Callable[[np.ndarray, int], str | None] | None = None
 
     def __post_init__(self) -> None:
         if self.h_floor is not None:
@@ -298,6 +305,11 @@ class Loop:
         if self._wants_state:
             state = ctrl.get_state()
             self._state, self._state_step = state, i
+        if self.rules.outside is not None:
+            th_hat = state.theta_hat if state is not None else self.theta_hat_now()
+            why = self.rules.outside(th_hat, i)
+            if why is not None:
+                raise BoundsError(why)  # stops (on_error="stop") with the record so far
         sample = self.source.measure(theta, t, i)
         floor = self.rules.below_floor(sample.h)
         info = None if floor else self._tell(sample)

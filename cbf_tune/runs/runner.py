@@ -25,6 +25,7 @@ steps (``meta["steps_requested"]`` keeps what was asked), so it replays exactly.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -68,6 +69,27 @@ log = logging.getLogger(__name__)
 
 
 # --------------------------------------------------------------------- running
+def _left_bounds(plant: Plant, theta_hat: np.ndarray, i: int) -> str | None:
+    """The stop reason if some episode's θ̂ is outside the knob bounds (or not finite).
+
+    A plant that clips (``out_of_bounds="clip"``) applies a setting beyond a bound at the
+    bound, so θ̂ may overshoot there (the studies count such steps); for it the limit is
+    the bounds widened by one bound range on each side: θ̂ that far out is running away.
+    """
+    th = np.asarray(theta_hat)
+    lo, hi = plant.lower, plant.upper
+    if getattr(plant, "out_of_bounds", "raise") == "clip":
+        lo, hi = lo - (hi - lo), hi + (hi - lo)
+    out = ~((th >= lo) & (th <= hi))  # NaN counts as outside
+    if not out.any():
+        return None
+    b, j = (int(x[0]) for x in np.nonzero(out))
+    return (
+        f"theta_hat left the knob bounds at step {i}: episode {b}, theta_hat[{b}, {j}] = "
+        f"{th[b, j]:.6g} ({plant.knob_names[j]}) is outside its bounds [{lo[j]:g}, {hi[j]:g}]"
+    )
+
+
 def tune(
     plant: Plant,
     controller: Any,
@@ -76,6 +98,7 @@ def tune(
     record_exact: bool = True,
     goal: float | None = None,
     h_floor: float | None = None,
+    stop_outside: bool = True,
     progress: bool | None = None,
     on_error: Literal["stop", "raise"] = "stop",
     callback: Callable[[int, Any, Any], None] | None = None,
@@ -104,6 +127,13 @@ def tune(
     h_floor : float, optional
         Stop when any measured h < h_floor (the higher-level shutdown of the paper;
         ``"h_floor"``); that step is recorded and the controller is not told it.
+    stop_outside : bool
+        Stop, before measuring, when some episode's θ̂ has left the knob bounds (default
+        True; for a clipping plant the bounds widened by their range on each side): a
+        :class:`~cbf_tune.errors.BoundsError` "theta_hat left the knob bounds at step i:
+        episode b, theta_hat[b, j] = value (knob) is outside its bounds [lower, upper]",
+        handled by ``on_error`` (the default returns the record up to the step before;
+        ``stop_reason`` ``"error"``, the loop's ``StopRules.outside``).
     progress : bool, optional
         Show a progress bar (default: only when stderr is a terminal).
     on_error : {"stop", "raise"}
@@ -122,7 +152,8 @@ def tune(
         run stops on an error or a signal, its ``steps`` is set to the completed steps.
     """
     steps = integer("steps", steps, minimum=1)
-    rules = StopRules(h_floor=h_floor, goal=goal)
+    outside = functools.partial(_left_bounds, plant) if stop_outside else None
+    rules = StopRules(h_floor=h_floor, goal=goal, outside=outside)
     if not isinstance(record_exact, bool):
         raise ParameterError(f"record_exact must be True or False, got {record_exact!r}")
     if on_error not in ("stop", "raise"):
