@@ -121,7 +121,7 @@ def make_controller(
     on_nonfinite : {"hold", "stop"}
         SafeES and ClassicalES hold a batch's bad episode; the compensated and Newton
         controllers have no hold, so for them a NaN/inf always raises (the "stop" policy,
-        :attr:`~cbf_tune.core.es.ESBase.holds_nonfinite`).
+        :attr:`~cbf_tune.core.base.ESBase.holds_nonfinite`).
     scaling : Scaling, optional
         Wrap in :class:`~cbf_tune.core.scaling.ScaledController` (θ̂₀ converted to u).
     initial_hessian : array_like, optional

@@ -157,7 +157,7 @@ class CompensatedSafeES(_NumpyES):
     n_constraints : int, optional
     on_nonfinite : {"hold", "stop"}
         Accepted as by SafeES, but this controller holds no episode: a NaN/inf J or h
-        raises (:attr:`~cbf_tune.core.es.ESBase.holds_nonfinite`).
+        raises (:attr:`~cbf_tune.core.base.ESBase.holds_nonfinite`).
     decoding : {"mean", "instantaneous"}
         ``"mean"``: divide by Γ (the mean gain). ``"instantaneous"``: solve R_i·ĝ = G with
         R_i the estimator's exact response at step i to unit gradients

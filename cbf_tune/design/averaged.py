@@ -120,6 +120,7 @@ def averaged_run(
     newton = _NewtonPart(p, B, n, steps, initial_hessian) if algo == "newton" else None
     goal = _Goal(J_goal, J)
     trace, act = [(u.copy(), J.copy(), h.copy())], []
+    mw = a_n / gam if algo == "safe" else a_n  # the controllers' dither-margin weights
     filt.reset()
     for i in range(steps):
         k = 0.0 if i < p.warmup_steps else p.k
@@ -128,15 +129,14 @@ def averaged_run(
             d, ghc = (GJ, Gh) if algo == "safe" else (GJ / gam, Gh / gam)
             if newton is not None:
                 d = newton.direction(d, a_n, w_min)
-            mw = a_n / gam if algo == "safe" else a_n  # the controllers' margin weights
             eta_t = eta - dither_margin(ghc, mw, p.dither_margin, p.dip_allowance)
             step, a_i = _filtered_step(filt, p, newton, d, ghc, eta_t, u, k)
         if newton is not None:
             newton.track(i, plant, scaling, th)
         # the estimators with every demodulated product replaced by its average
-        GJ = lowpass(GJ, gam * gJ, p.dt, p.omega_f)
-        Gh = lowpass(Gh, gam * gh, p.dt, p.omega_f)
-        eta = lowpass(eta, hu, p.dt, p.omega_f)
+        GJ, Gh, eta = (
+            lowpass(x, y, p.dt, p.omega_f) for x, y in ((GJ, gam * gJ), (Gh, gam * gh), (eta, hu))
+        )
         u = np.clip(u + step, lo_b, hi_b)
         th, J, h, gJ, gh = _exact_model(plant, scaling, u)
         hu = scaling.h_to_scaled(h)
@@ -145,13 +145,8 @@ def averaged_run(
         if goal.update(J, i + 1) and stop_when_reached:
             break
     us, Js, hs = (np.array(x) for x in zip(*trace))
-    return AveragedRun(
-        u=us,
-        J=Js,
-        h=hs,
-        active=np.array(act) if act else np.zeros((0, B), dtype=bool),
-        steps_to_target=goal.reached,
-    )
+    active = np.array(act) if act else np.zeros((0, B), dtype=bool)
+    return AveragedRun(u=us, J=Js, h=hs, active=active, steps_to_target=goal.reached)
 
 
 def _check_algo(algo: str, params: ESParams) -> None:

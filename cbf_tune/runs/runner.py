@@ -154,12 +154,7 @@ def tune(
     steps = integer("steps", steps, minimum=1)
     outside = functools.partial(_left_bounds, plant) if stop_outside else None
     rules = StopRules(h_floor=h_floor, goal=goal, outside=outside)
-    if not isinstance(record_exact, bool):
-        raise ParameterError(f"record_exact must be True or False, got {record_exact!r}")
-    if on_error not in ("stop", "raise"):
-        raise ParameterError(f"on_error must be 'stop' or 'raise', got {on_error!r}")
-    if callback is not None and not callable(callback):
-        raise ParameterError(f"callback must be callable(step, meas, info), got {callback!r}")
+    _check_options(record_exact, on_error, callback)
     B, n, m = controller.B, controller.n, plant.m
     if n != plant.n:
         raise ParameterError(f"controller has {n} parameters, plant {plant.name!r} has {plant.n}")
@@ -170,13 +165,28 @@ def tune(
     every += [Callback(callback)] if callback is not None else []
     loop = Loop(controller, PlantSource(plant, B), sink, rules=rules, hooks=[*every, *hooks])
     out = loop.run(steps, on_error=on_error)
-    if exact is not None:  # the model at every recorded θ̂_i, in batched calls after the loop
-        late = fill_exact(plant, sink.arr, sink.t, out.done)
-        if late is not None and out.stop.signum is None:  # a signal while it was evaluated
-            name = signal_name(late)
-            out.stop = Stop(StopReason.INTERRUPTED, f"{name} after the last step", signum=late)
-            out.error = f"interrupted by {name} after the last step"
+    if exact is not None:
+        _record_exact(plant, sink, out)
     return _result(plant, controller, sink, out, steps, config)
+
+
+def _check_options(record_exact: Any, on_error: Any, callback: Any) -> None:
+    if not isinstance(record_exact, bool):
+        raise ParameterError(f"record_exact must be True or False, got {record_exact!r}")
+    if on_error not in ("stop", "raise"):
+        raise ParameterError(f"on_error must be 'stop' or 'raise', got {on_error!r}")
+    if callback is not None and not callable(callback):
+        raise ParameterError(f"callback must be callable(step, meas, info), got {callback!r}")
+
+
+def _record_exact(plant: Plant, sink: ArraySink, out: Outcome) -> None:
+    """The model at every recorded θ̂_i, in batched calls after the loop; a signal while it
+    was evaluated marks the run interrupted after its last step."""
+    late = fill_exact(plant, sink.arr, sink.t, out.done)
+    if late is not None and out.stop.signum is None:
+        name = signal_name(late)
+        out.stop = Stop(StopReason.INTERRUPTED, f"{name} after the last step", signum=late)
+        out.error = f"interrupted by {name} after the last step"
 
 
 def _units(plant: Plant) -> dict[str, str]:
