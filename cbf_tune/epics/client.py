@@ -1,6 +1,7 @@
-r"""The Channel Access client: a machine's parameters and measurements, checked and verified.
+r"""The machine client: a machine's parameters and measurements, checked and verified.
 
-:class:`Machine` (``caproto.threading.client``) connects every PV of a
+:class:`Machine` (over Channel Access, ``caproto.threading.client``, or PVAccess, p4p:
+each PV by its config's ``protocol``, :mod:`cbf_tune.epics.channels`) connects every PV of a
 :class:`~cbf_tune.epics.config.MachineConfig` before anything is written, checks a
 setting (finite, inside the bounds, change within the step limit) *before* any write
 (:meth:`Machine.check`), writes with put-completion and verifies the readbacks within a
@@ -45,7 +46,7 @@ log = logging.getLogger(__name__)
 
 
 class Machine:
-    """The Channel Access side of a machine run (see the module docstring).
+    """The machine side of a run, over CA or PVA (see the module docstring).
 
     Parameters
     ----------
@@ -62,7 +63,9 @@ class Machine:
     -----
     Uses ``caproto.threading.client`` with its own broadcaster, configured like any CA
     client by ``EPICS_CA_ADDR_LIST``, ``EPICS_CA_AUTO_ADDR_LIST`` and
-    ``EPICS_CA_SERVER_PORT`` (read when :meth:`connect` is called). A measurement PV
+    ``EPICS_CA_SERVER_PORT``, and for PVs with ``protocol = "pva"`` a p4p context
+    configured by ``EPICS_PVA_ADDR_LIST``, ``EPICS_PVA_AUTO_ADDR_LIST`` and
+    ``EPICS_PVA_BROADCAST_PORT`` (read when :meth:`connect` is called). A measurement PV
     must post every sample (an ai record with ``MDEL = -1``, or a value that changes
     each scan): an update with an old timestamp does not count as new.
     """
@@ -110,11 +113,11 @@ class Machine:
         """
         if self._ctx is not None:
             return
-        from caproto.threading.client import Context, SharedBroadcaster
+        from .channels import open_context
 
         cfg = self.config
         ms = cfg.machine
-        self._ctx = Context(SharedBroadcaster(), timeout=ms.write_timeout)
+        self._ctx = open_context(cfg.pv_protocols(), timeout=ms.write_timeout)
         try:
             self._connect()
         except BaseException:
@@ -156,8 +159,8 @@ class Machine:
             raise UnknownPVError(
                 f"{len(missing)} PV(s) did not connect within {ms.connect_timeout:g} s: "
                 f"{', '.join(missing)}. Check the names (and [machine] prefix) and that the "
-                f"IOC is reachable (EPICS_CA_ADDR_LIST, EPICS_CA_SERVER_PORT). Nothing was "
-                f"written"
+                f"IOC is reachable (EPICS_CA_ADDR_LIST, EPICS_CA_SERVER_PORT; over PVA "
+                f"EPICS_PVA_ADDR_LIST, EPICS_PVA_BROADCAST_PORT). Nothing was written"
             )
         # drive limits on the IOC must contain the config's bounds
         self.ioc_limits = []
@@ -212,11 +215,9 @@ class Machine:
                 log.debug("clearing a subscription: %s", exc)
         self._subs = []
         if ctx is not None:
-            try:
-                ctx.disconnect(wait=False)
-                ctx.broadcaster.disconnect(wait=False)
-            except Exception as exc:
-                log.debug("disconnecting: %s", exc)
+            from .channels import close_context
+
+            close_context(ctx)
 
     def __enter__(self) -> Machine:
         self.connect()
@@ -274,7 +275,7 @@ class Machine:
 
     # ---------------------------------------------------------------- reads
     def read_setpoints(self) -> np.ndarray:
-        """The setpoint PVs' values now (CA get) [PV units]."""
+        """The setpoint PVs' values now (a CA or PVA get) [PV units]."""
         self._require()
         out = []
         for pv in self._sp:

@@ -11,6 +11,8 @@ File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented examp
 
     [machine]                 # how to talk to the machine
     prefix = ""               # prepended to every PV name
+    protocol = "ca"           # "ca" (Channel Access) or "pva" (PVAccess, EPICS 7); a
+                              # [[parameter]] or [[measurement]] may set its own
     settle = 0.2              # s after the readbacks are verified, before reading   (required)
     n_average = 10            # readings of each measurement averaged per step        (required)
     max_age = 1.0             # s: timestamp not advancing for longer = stale         (required)
@@ -34,6 +36,7 @@ File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented examp
     tolerance = 1e-6          # |readback − setpoint| accepted                        (required)
     unit = "1"
     # scale = 1.0             # PV units per scaled unit (turns scaled coordinates on)
+    # protocol = "pva"        # this parameter's setpoint and readback over PVAccess
 
     [[measurement]]           # one table per measured PV
     name = "I_b"              # the name used in the expressions (a Python identifier)
@@ -87,6 +90,7 @@ from .expression import FUNCTIONS, Expression
 from .gains import parse_gains, raw_amplitudes
 
 __all__ = [
+    "PROTOCOLS",
     "MachineConfig",
     "MachineSettings",
     "MeasurementSpec",
@@ -117,6 +121,8 @@ class ParameterSpec:
     scale : float or None
         PV units per scaled unit (None: the default, half the bound range, if scaled
         coordinates are on at all; :mod:`cbf_tune.epics.gains`).
+    protocol : {"ca", "pva"}
+        How its setpoint and readback are reached (default ``[machine] protocol``).
     """
 
     name: str
@@ -128,16 +134,19 @@ class ParameterSpec:
     tolerance: float
     unit: str = ""
     scale: float | None = None
+    protocol: str = "ca"
 
 
 @dataclass(frozen=True)
 class MeasurementSpec:
-    """One measured PV: the name used in the expressions, the PV, unit, safety role."""
+    """One measured PV: the name used in the expressions, the PV, unit, safety role, and
+    the protocol it is read over (``"ca"`` or ``"pva"``)."""
 
     name: str
     pv: str
     unit: str = ""
     safety: bool = False
+    protocol: str = "ca"
 
 
 @dataclass(frozen=True)
@@ -156,7 +165,9 @@ class MachineSettings:
     the IOC took at the old setting (but delivered after the readback) is never
     attributed to the new one. It compares the timestamps of two PVs, so the IOCs' clocks
     must agree to better than a scan period (EPICS time synchronization); set it false
-    where they do not, and cover the latency with ``settle``.
+    where they do not, and cover the latency with ``settle``. ``protocol = "ca"``: every
+    PV over Channel Access unless its table says ``protocol = "pva"`` (PVAccess,
+    :mod:`cbf_tune.epics.channels`); the safety layer is the same for both.
     """
 
     settle: float
@@ -169,6 +180,7 @@ class MachineSettings:
     readback_timeout: float = 2.0
     rollback: bool = True
     after_readback: bool = True
+    protocol: str = "ca"
 
 
 @dataclass(frozen=True)
@@ -268,6 +280,15 @@ class MachineConfig:
             out.append((m.pv, f"measurement[{i}].pv"))
         return out
 
+    def pv_protocols(self) -> dict[str, str]:
+        """Every PV with the protocol it is reached over: {pv: "ca" | "pva"}."""
+        out = {}
+        for p in self.parameters:
+            out[p.setpoint] = out[p.readback] = p.protocol
+        for m in self.measurements:
+            out[m.pv] = m.protocol
+        return out
+
     def to_dict(self) -> dict[str, Any]:
         """A plain, JSON-able summary (for the run record's header)."""
         return {
@@ -305,15 +326,29 @@ _MACHINE_KEYS = tuple(
             "readback_timeout",
             "rollback",
             "after_readback",
+            "protocol",
         }
     )
 )
 _PARAM_KEYS = tuple(
     sorted(
-        {"name", "setpoint", "readback", "lower", "upper", "max_step", "tolerance", "unit", "scale"}
+        {
+            "name",
+            "setpoint",
+            "readback",
+            "lower",
+            "upper",
+            "max_step",
+            "tolerance",
+            "unit",
+            "scale",
+            "protocol",
+        }
     )
 )
-_MEAS_KEYS = tuple(sorted({"name", "pv", "unit", "safety"}))
+_MEAS_KEYS = tuple(sorted({"name", "pv", "unit", "safety", "protocol"}))
+#: The protocols a PV can be reached over.
+PROTOCOLS = ("ca", "pva")
 _OBJ_KEYS = tuple(sorted({"J", "h", "h_names", "h_floor", "J_unit", "h_unit"}))
 _FILTER_KEYS = tuple(sorted({"solver", "on_infeasible", "slack_weight"}))
 _RUN_KEYS = tuple(sorted({"steps"}))
@@ -323,6 +358,15 @@ def _pv_name(where: str, value: Any, prefix: str) -> str:
     if not isinstance(value, str) or not value.strip() or any(c.isspace() for c in value):
         raise ConfigError(f"{where} must be a PV name (a string without spaces), got {value!r}")
     return prefix + value
+
+
+def _protocol(where: str, table: Mapping[str, Any], default: str) -> str:
+    value = table.get("protocol", default)
+    if value not in PROTOCOLS:
+        raise ConfigError(
+            f'{where} protocol = {value!r}: give "ca" (Channel Access) or "pva" (PVAccess)'
+        )
+    return value
 
 
 def _require(where: str, table: Mapping[str, Any], key: str, fix: str) -> Any:
@@ -420,6 +464,7 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
         ),
         rollback=m.get("rollback", True),
         after_readback=m.get("after_readback", True),
+        protocol=_protocol("[machine]", m, "ca"),
     )
     for key in ("rollback", "after_readback"):
         if not isinstance(getattr(settings, key), bool):
@@ -471,7 +516,8 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
         scale = None
         if "scale" in t:
             scale = number(f"{where} scale", t["scale"], positive=True, error=ConfigError)
-        params.append(ParameterSpec(name, sp, rb, lo, hi, ms, tol, unit, scale))
+        proto = _protocol(where, t, settings.protocol)
+        params.append(ParameterSpec(name, sp, rb, lo, hi, ms, tol, unit, scale, proto))
     _no_duplicates("[[parameter]] name", [p.name for p in params])
     _no_duplicates("[[parameter]] setpoint", [p.setpoint for p in params])
 
@@ -537,7 +583,8 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
         safety = t.get("safety", t["name"] in safety_used)
         if not isinstance(safety, bool):
             raise ConfigError(f"{where} safety must be true or false, got {safety!r}")
-        measurements.append(MeasurementSpec(t["name"], pv, str(unit), safety))
+        proto = _protocol(where, t, settings.protocol)
+        measurements.append(MeasurementSpec(t["name"], pv, str(unit), safety, proto))
 
     es_raw = _table(raw, "es", required=True)
     sc_raw = raw.get("scaling")
@@ -669,6 +716,7 @@ def config_from_record(record: Mapping[str, Any]) -> MachineConfig:
                 "setpoint": local(p["setpoint"]),
                 "readback": local(p["readback"]),
                 **({} if p.get("scale") is None else {"scale": p["scale"]}),
+                **({} if "protocol" not in p else {"protocol": p["protocol"]}),
             }
             for p in record["parameters"]
         ]

@@ -558,6 +558,7 @@ IOC_EPILOG = """examples:
   cbf-tune ioc steering --port 5070 --scan 0.02 --write-log ioc-writes.jsonl
   cbf-tune ioc steering --set TBSM502P01=0.3 --option noise=false
   cbf-tune ioc quadratic --prefix SIM: --alias J=SIM_COST
+  cbf-tune ioc steering --protocol pva --port 5080     (PVAccess: NTScalar PVs, p4p)
 
 then, from another shell (same port):
   export EPICS_CA_ADDR_LIST=127.0.0.1 EPICS_CA_AUTO_ADDR_LIST=NO EPICS_CA_SERVER_PORT=5070
@@ -565,6 +566,10 @@ then, from another shell (same port):
   caproto-put FAULT beam_off        (none, nan, stale, invalid, beam_off, readback_stuck)
   caproto-put RESET 1
   cbf-tune tune --config steering.toml --dry-run
+over PVA (--protocol pva --port 5080):
+  export EPICS_PVA_ADDR_LIST=127.0.0.1 EPICS_PVA_AUTO_ADDR_LIST=NO EPICS_PVA_BROADCAST_PORT=5080
+  python -m p4p.client.cli get TDCM001102; python -m p4p.client.cli put FAULT=nan
+  cbf-tune tune --config steering.toml --config pva.toml --dry-run   ([machine] protocol = "pva")
 
 PVs: one setpoint per knob (drive limits = the knob bounds; out-of-range puts are
 rejected), KNOB:RBV readbacks, the measured signals (steering: TDCM001102 = I_b,
@@ -575,12 +580,20 @@ SIGTERM."""
 def add_ioc_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``cbf-tune ioc`` (shared with ``python -m cbf_tune.epics.ioc``)."""
     p.add_argument("plant", help="registered plant to serve (cbf-tune plants)")
+    p.add_argument(
+        "--protocol",
+        choices=("ca", "pva"),
+        default="ca",
+        help="serve over Channel Access (caproto, default) or PVAccess (p4p: NTScalar PVs, "
+        "the same names, plant and faults; cbf_tune.epics.pva_ioc)",
+    )
     p.add_argument("--prefix", default="", help="prefix of every PV name")
     p.add_argument(
         "--port",
         type=int,
         default=None,
-        help="CA server port (default: $EPICS_CA_SERVER_PORT, else 5064)",
+        help="CA server port (default: $EPICS_CA_SERVER_PORT, else 5064); with --protocol "
+        "pva the PVA TCP and UDP search port (default 5075 and 5076)",
     )
     p.add_argument(
         "--interface",
@@ -615,7 +628,10 @@ def add_ioc_arguments(p: argparse.ArgumentParser) -> None:
 
 def ioc_from_args(args: argparse.Namespace) -> PlantIOC:
     """Build the IOC from parsed ``cbf-tune ioc`` arguments."""
-    return PlantIOC(
+    cls = PlantIOC
+    if getattr(args, "protocol", "ca") == "pva":
+        from .pva_ioc import PVAPlantIOC as cls
+    return cls(
         args.plant,
         prefix=args.prefix,
         scan=args.scan,
@@ -638,12 +654,23 @@ def cmd_ioc(args: argparse.Namespace) -> int:
     ioc = ioc_from_args(args)
     interfaces = args.interface or ["127.0.0.1"]
     port = args.port
-    shown = port if port is not None else os.environ.get("EPICS_CA_SERVER_PORT", "5064")
+    pva = getattr(args, "protocol", "ca") == "pva"
+    default = os.environ.get("EPICS_PVAS_SERVER_PORT", "5075") if pva else None
+    shown = port if port is not None else default or os.environ.get("EPICS_CA_SERVER_PORT", "5064")
     print(ioc.describe(), flush=True)
-    print(f"serving on {', '.join(interfaces)} port {shown} (Ctrl-C to stop)", flush=True)
+    print(
+        f"serving {'PVAccess' if pva else 'Channel Access'} on {', '.join(interfaces)} port "
+        f"{shown} (Ctrl-C to stop)",
+        flush=True,
+    )
 
     with contextlib.suppress(KeyboardInterrupt), SignalGuard(once=False):
-        run_ioc(ioc, interfaces=interfaces, port=port)
+        if pva:
+            from .pva_ioc import run_pva_ioc
+
+            run_pva_ioc(ioc, interfaces=interfaces, port=port)  # type: ignore[arg-type]
+        else:
+            run_ioc(ioc, interfaces=interfaces, port=port)
     return 0
 
 

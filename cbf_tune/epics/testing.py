@@ -5,11 +5,13 @@
 ...     print(ioc.get("TDCM001102"))
 
 :class:`SoftIOC` starts ``python -m cbf_tune.cli ioc PLANT --port P`` with ``P`` free for
-both UDP and TCP on 127.0.0.1 (:func:`free_port`), waits until the IOC answers a Channel
-Access read, and stops it (SIGTERM, then SIGKILL) when the ``with`` block ends or
+both UDP and TCP on 127.0.0.1 (:func:`free_port`), waits until the IOC answers a read
+(Channel Access, or PVAccess with ``protocol="pva"``: ``--protocol pva``), and stops it
+(SIGTERM, then SIGKILL) when the ``with`` block ends or
 :meth:`SoftIOC.stop` is called — also when starting fails, so no IOC outlives a failed
 start. :meth:`SoftIOC.get` and :meth:`SoftIOC.put` talk to it through
-``caproto.sync.client``, independently of :class:`~cbf_tune.epics.client.Machine`.
+``caproto.sync.client`` (or a p4p client context), independently of
+:class:`~cbf_tune.epics.client.Machine`.
 """
 
 from __future__ import annotations
@@ -34,8 +36,10 @@ __all__ = [
     "TIME_FACTOR",
     "SoftIOC",
     "ca_env",
+    "epics_env",
     "example_gains",
     "free_port",
+    "pva_env",
     "steering_config",
 ]
 
@@ -72,6 +76,22 @@ def ca_env(port: int) -> dict[str, str]:
     }
 
 
+def pva_env(port: int) -> dict[str, str]:
+    """The environment of a PVA client that talks to an IOC on loopback port ``port``
+    (its UDP search port; the IOC's TCP port is found by the search)."""
+    return {
+        "EPICS_PVA_ADDR_LIST": "127.0.0.1",
+        "EPICS_PVA_AUTO_ADDR_LIST": "NO",
+        "EPICS_PVA_BROADCAST_PORT": str(port),
+        "EPICS_PVA_SERVER_PORT": str(port),
+    }
+
+
+def epics_env(port: int) -> dict[str, str]:
+    """:func:`ca_env` and :func:`pva_env` of ``port``: either protocol finds the IOC."""
+    return {**ca_env(port), **pva_env(port)}
+
+
 class SoftIOC:
     """``cbf-tune ioc PLANT`` in a subprocess on a free loopback port (module docstring).
 
@@ -88,6 +108,8 @@ class SoftIOC:
     start_timeout : float
         Seconds to wait for the IOC to answer [s]. It imports caproto, numpy and CasADi
         and builds the plant (~3 s alone); 60 s covers a machine loaded by other jobs.
+    protocol : {"ca", "pva"}
+        Serve over Channel Access or PVAccess (``cbf-tune ioc --protocol``).
 
     Raises
     ------
@@ -103,12 +125,17 @@ class SoftIOC:
         prefix: str = "",
         log: str | os.PathLike | None = None,
         start_timeout: float = 60.0,
+        protocol: str = "ca",
     ) -> None:
+        if protocol not in ("ca", "pva"):
+            raise EPICSError(f"protocol must be 'ca' or 'pva', got {protocol!r}")
+        self.protocol = protocol
+        self._pva: Any = None  # the harness's own p4p client context (made when needed)
         self.port = free_port()
         self.prefix = prefix
         self.log_path = None if log is None else Path(log)
         cmd = [sys.executable, "-m", "cbf_tune.cli", "ioc", plant, "--port", str(self.port)]
-        cmd += ["--prefix", prefix, *args]
+        cmd += ["--prefix", prefix, "--protocol", protocol, *args]
         self._log: IO[str] | None = None
         if self.log_path is not None:
             self._log = open(self.log_path, "w", encoding="utf-8")  # noqa: SIM115 - in stop()
@@ -130,7 +157,7 @@ class SoftIOC:
             try:
                 self.get("FAULT", timeout=0.5)
                 return
-            except Exception as exc:  # not up yet: any CA failure means "try again"
+            except Exception as exc:  # not up yet: any CA/PVA failure means "try again"
                 if time.monotonic() > deadline:
                     raise EPICSError(
                         f"the IOC did not answer within {timeout:g} s ({exc}):\n{self.output()}"
@@ -138,8 +165,8 @@ class SoftIOC:
                 time.sleep(0.2)
 
     def env(self) -> dict[str, str]:
-        """:func:`ca_env` of this IOC's port."""
-        return ca_env(self.port)
+        """:func:`epics_env` of this IOC's port (a CA or PVA client finds it)."""
+        return epics_env(self.port)
 
     def output(self) -> str:
         """What the IOC printed so far (empty without ``log``)."""
@@ -164,7 +191,14 @@ class SoftIOC:
                     os.environ[k] = v
 
     def get(self, name: str, *, timeout: float = SYNC_TIMEOUT, full: bool = False) -> Any:
-        """Read ``prefix + name`` (with its timestamp and severity if ``full``)."""
+        """Read ``prefix + name`` (with its timestamp and severity if ``full``: a response
+        with ``data`` and ``metadata``; over PVA a
+        :class:`~cbf_tune.epics.pva_client.PVAResponse`)."""
+        if self.protocol == "pva":
+            from .pva_client import pva_response
+
+            r = pva_response(self._pva_context().get(self.prefix + name, timeout=timeout))
+            return r if full else r.data[0]
         from caproto.sync.client import read
 
         with self._environ():
@@ -173,10 +207,24 @@ class SoftIOC:
 
     def put(self, name: str, value: Any, *, timeout: float = SYNC_TIMEOUT) -> None:
         """Write ``prefix + name`` and wait for the put completion."""
+        if self.protocol == "pva":
+            ctx = self._pva_context()
+            if isinstance(value, str):  # an enum (FAULT): its index among the choices
+                choices = list(ctx.get(self.prefix + name, timeout=timeout)["value.choices"])
+                value = {"value.index": choices.index(value)}
+            ctx.put(self.prefix + name, value, timeout=timeout, wait=True, get=False)
+            return
         from caproto.sync.client import write
 
         with self._environ():
             write(self.prefix + name, value, notify=True, timeout=timeout, repeater=False)
+
+    def _pva_context(self) -> Any:
+        if self._pva is None:
+            from p4p.client.thread import Context
+
+            self._pva = Context("pva", conf=pva_env(self.port), useenv=False, nt=False)
+        return self._pva
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -184,6 +232,9 @@ class SoftIOC:
     def stop(self) -> None:
         """SIGTERM, then SIGKILL after 10 s; idempotent."""
         terminate(self.proc, timeout=10)
+        if self._pva is not None:
+            self._pva.close()
+            self._pva = None
         if self._log is not None:
             self._log.close()
             self._log = None
@@ -231,7 +282,9 @@ def example_gains(
     return es, dict(raw["scaling"])
 
 
-def steering_config(prefix: str = "", *, max_step: float = 0.01, **machine: Any) -> dict:
+def steering_config(
+    prefix: str = "", *, max_step: float = 0.01, protocol: str = "ca", **machine: Any
+) -> dict:
     """A machine config (a mapping for :func:`~cbf_tune.epics.parse_config`) for the
     steering soft IOC, as the tests and ``comparisons/bench_epics.py`` run it.
 
@@ -239,7 +292,8 @@ def steering_config(prefix: str = "", *, max_step: float = 0.01, **machine: Any)
     reached by the live IOC, short enough for a stale test), max_retries 3, connect_timeout
     :data:`SYNC_TIMEOUT` (PV searches on a loaded host), the default 2 s write and readback
     timeouts (a put answers in ms; 2 s covers a loaded host);
-    ``machine`` overrides any of them. Parameters: the three steerers in [-1, 1], readback
+    ``machine`` overrides any of them; ``protocol`` is ``[machine] protocol`` (every PV
+    over it). Parameters: the three steerers in [-1, 1], readback
     tolerance 1e-9 (a double PV reads back the double written; 1e-9 absorbs a float32
     one). J = I_b, h = 10 (0.5 + I_c) [mA], h_floor -3. ES: the example config's designed
     gains (:data:`EXAMPLE_CONFIG`, ``cbf-tune design steering``) ten times faster
@@ -254,6 +308,7 @@ def steering_config(prefix: str = "", *, max_step: float = 0.01, **machine: Any)
         "connect_timeout": SYNC_TIMEOUT,
         "write_timeout": 2.0,
         "readback_timeout": 2.0,
+        "protocol": protocol,
         **machine,
     }
     signals = MACHINE_SIGNALS["steering"]
