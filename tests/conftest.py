@@ -46,3 +46,10 @@ def seed(request: pytest.FixtureRequest) -> int:
 def rng(seed: int) -> np.random.Generator:
     """A numpy Generator seeded with ``--seed``."""
     return np.random.default_rng(seed)
+
+
+@pytest.fixture(scope="module")
+def protocol() -> str:
+    """The EPICS protocol of a module's soft IOC (``tests/epics_support.py``): CA, unless the
+    module imports ``protocols_fixture`` (CA and PVA)."""
+    return "ca"

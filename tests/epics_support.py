@@ -10,7 +10,12 @@ received, accepted or rejected). The IOC's measurement noise is seeded with ``py
 --seed`` (the ``seed`` fixture of ``tests/conftest.py``).
 
 A test module imports the fixtures ``ioc_fixture``, ``fresh_fixture``, ``spawn_fixture``
-(named ``ioc``, ``fresh``, ``spawn``) from here. Tests that hold on a busy machine: every
+(named ``ioc``, ``fresh``, ``spawn``) from here. The IOC speaks the protocol of the fixture
+``protocol``: ``"ca"`` by default (``tests/conftest.py``); a module that also imports
+``protocols_fixture`` runs each of its IOC tests over Channel Access and over PVAccess
+(``cbf-tune ioc --protocol pva``, p4p; the PVA runs skip where p4p is not installed), the
+same test with the config's ``[machine] protocol`` (``fresh.config()``) and the harness's
+own checks over the same protocol. Tests that hold on a busy machine: every
 subprocess a test starts (the IOC, the CLI) is killed on every path out of the test (the
 fixtures), and tests wait on conditions (a journal line, the IOC's scan counter
 ``SCANS``), never a sleep against a scan period.
@@ -49,11 +54,23 @@ import numpy as np
 import pytest
 from cbf_tune.plants.steering import SteeringPlant
 
-from cbf_tune.epics.testing import STEERING_KNOBS, SoftIOC, ca_env, steering_config
+from cbf_tune.epics.testing import STEERING_KNOBS, SoftIOC, epics_env, steering_config
 from cbf_tune.runs.journal import read_journal
 
-#: Tests that talk Channel Access to a soft IOC.
-epics = pytest.mark.epics
+
+def epics(test: Callable) -> Callable:
+    """Mark a test that talks to a soft IOC: ``epics`` and the slow tier ``integration``."""
+    return pytest.mark.integration(pytest.mark.epics(test))
+
+
+try:
+    import p4p  # noqa: F401
+
+    _NO_P4P = ""
+except ImportError:  # pragma: no cover - p4p is the [pva] extra
+    _NO_P4P = "PVAccess needs p4p (pip install 'cbf-tune[pva]')"
+#: The protocols the parametrized IOC tests run over.
+PROTOCOLS = ["ca", pytest.param("pva", marks=pytest.mark.skipif(bool(_NO_P4P), reason=_NO_P4P))]
 
 KNOBS = STEERING_KNOBS
 I_B, I_C = "TDCM001102", "TDBA001101"
@@ -97,6 +114,7 @@ class TestIOC(SoftIOC):
         prefix: str = "",
         start: np.ndarray = START,
         n_average: int = 5,
+        protocol: str = "ca",
     ) -> None:
         self.write_log = tmp / f"ioc-{prefix.strip(':') or 'main'}-writes.jsonl"
         self.start = np.asarray(start, dtype=float)
@@ -105,8 +123,14 @@ class TestIOC(SoftIOC):
             "--write-log", str(self.write_log),
             *[a for k, v in zip(KNOBS, self.start) for a in ("--set", f"{k}={float(v)!r}")],
         ]  # fmt: skip
-        super().__init__("steering", args=args, prefix=prefix, log=tmp / "ioc.log")
+        super().__init__(
+            "steering", args=args, prefix=prefix, log=tmp / "ioc.log", protocol=protocol
+        )
         self.mark = 0
+
+    def config(self, prefix: str = "", **machine: Any) -> dict:
+        """The tests' run config (:func:`config_dict`) over this IOC's protocol."""
+        return steering_config(prefix, protocol=self.protocol, **machine)
 
     def setpoints(self) -> np.ndarray:
         return np.array([self.get(k) for k in KNOBS])
@@ -140,10 +164,17 @@ class TestIOC(SoftIOC):
         wait_until(lambda: self.get("SCANS") >= first + n, f"{n} IOC scans")
 
 
+@pytest.fixture(scope="module", name="protocol", params=PROTOCOLS)
+def protocols_fixture(request) -> str:
+    """``"ca"``, then ``"pva"``: import it into a module to run its IOC tests over both."""
+    return request.param
+
+
 @pytest.fixture(scope="module", name="ioc")
-def ioc_fixture(tmp_path_factory, seed):
-    """One soft IOC per test module, its noise seeded with ``--seed``; CA env pointed at it."""
-    server = TestIOC(tmp_path_factory.mktemp("ioc"), seed=seed)
+def ioc_fixture(tmp_path_factory, seed, protocol):
+    """One soft IOC per test module (and protocol), its noise seeded with ``--seed``; the
+    CA and PVA environment pointed at it."""
+    server = TestIOC(tmp_path_factory.mktemp("ioc"), seed=seed, protocol=protocol)
     try:
         with pytest.MonkeyPatch.context() as mp:
             for k, v in server.env().items():
@@ -174,7 +205,7 @@ class Spawner:
         ``sigint_ignored``: start it as a non-interactive shell starts a background job,
         with SIGINT ignored (inherited through exec).
         """
-        env = {**os.environ, **ca_env(port)}
+        env = {**os.environ, **epics_env(port)}
         f = open(out, "w")  # noqa: SIM115 - closed in close()
         pre = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint_ignored else None
         proc = subprocess.Popen(

@@ -14,12 +14,12 @@ from epics_support import (
     START,
     WAIT,
     assert_safe_writes,
-    config_dict,
     epics,
     events,
-    fresh_fixture,  # noqa: F401 - the fixtures ioc, fresh, spawn
+    fresh_fixture,  # noqa: F401 - the fixtures ioc, fresh, protocol (CA and PVA), spawn
     ioc_fixture,  # noqa: F401
     journal_lines,
+    protocols_fixture,  # noqa: F401
     spawn_fixture,  # noqa: F401
     wait_until,
     write_toml,
@@ -47,7 +47,7 @@ def _running(proc, journal, log, n: int) -> None:
 def _tuning(spawn, fresh, tmp_path, name: str, n: int, *extra: str):
     """``cbf-tune tune`` (5000 steps) in the background once it has made ``n`` steps:
     (process, journal, its output, the TOML config)."""
-    toml = write_toml(config_dict(), tmp_path / f"{name}.toml")
+    toml = write_toml(fresh.config(), tmp_path / f"{name}.toml")
     journal, log = tmp_path / f"{name}.jsonl", tmp_path / f"{name}.log"
     args = ["tune", "--config", str(toml), "--steps", "5000", "--journal", str(journal)]
     proc = spawn([*args, *extra], fresh.port, log)
@@ -82,7 +82,7 @@ def test_sigkill_leaves_a_record_readable_up_to_the_last_completed_step(fresh, t
 )
 @epics
 def test_a_signal_stops_the_cli_and_rolls_back(fresh, tmp_path, spawn, signum, sigint_ignored):
-    cfg = write_toml(config_dict(), tmp_path / "run.toml")
+    cfg = write_toml(fresh.config(), tmp_path / "run.toml")
     journal, log = tmp_path / "int.jsonl", tmp_path / "tune.log"
     proc = spawn(["tune", "--config", str(cfg), "--steps", "5000", "--journal", str(journal)],
                  fresh.port, log, sigint_ignored=sigint_ignored)  # fmt: skip
@@ -100,7 +100,7 @@ def test_a_signal_stops_the_cli_and_rolls_back(fresh, tmp_path, spawn, signum, s
 
 @epics
 def test_dry_run_reads_everything_and_writes_nothing(fresh, tmp_path, spawn):
-    cfg = write_toml(config_dict(), tmp_path / "run.toml")
+    cfg = write_toml(fresh.config(), tmp_path / "run.toml")
     journal = tmp_path / "dry.jsonl"
     proc = spawn(["tune", "--config", str(cfg), "--dry-run", "--steps", "5", "--journal",
                   str(journal)], fresh.port, tmp_path / "dry.log")  # fmt: skip
@@ -117,7 +117,7 @@ def test_dry_run_reads_everything_and_writes_nothing(fresh, tmp_path, spawn):
 @epics
 def test_bad_configs_are_rejected_before_anything_is_written(fresh, tmp_path, spawn):
     # a bad expression, through the CLI: exit 2, the key named, nothing written
-    d = config_dict()
+    d = fresh.config()
     d["objective"]["h"] = "10 * (0.5 + I_cc)"
     bad = write_toml(d, tmp_path / "bad.toml")
     proc = spawn(["tune", "--config", str(bad), "--steps", "3"], fresh.port, tmp_path / "b.log")
@@ -125,19 +125,19 @@ def test_bad_configs_are_rejected_before_anything_is_written(fresh, tmp_path, sp
     out = (tmp_path / "b.log").read_text()
     assert "objective.h" in out and "I_cc" in out
     # missing bounds
-    d = config_dict()
+    d = fresh.config()
     del d["parameter"][1]["upper"]
     with pytest.raises(ConfigError, match=r"TBSM502P01.*missing 'upper'"):
         parse_config(d)
     # an unknown PV: refused at connect
-    d = config_dict(connect_timeout=1.0)  # loopback answers in ms; 1 s keeps the test short
+    d = fresh.config(connect_timeout=1.0)  # loopback answers in ms; 1 s keeps the test short
     d["measurement"][0]["pv"] = "TDCM001199"
     tuner = MachineTuner(parse_config(d), tmp_path / "u.jsonl")
     with pytest.raises(UnknownPVError, match=r"TDCM001199 \(measurement\[0\]\.pv\)"):
         tuner.start()
     assert not (tmp_path / "u.jsonl").exists()
     # bounds wider than the IOC's drive limits
-    d = config_dict()
+    d = fresh.config()
     d["parameter"][0]["upper"] = 2.0
     with pytest.raises(ConfigError, match="drive limits"):
         MachineTuner(parse_config(d), tmp_path / "w.jsonl").start()
@@ -147,7 +147,7 @@ def test_bad_configs_are_rejected_before_anything_is_written(fresh, tmp_path, sp
 
 @epics
 def test_a_start_within_the_dither_of_a_bound_is_refused_before_writing(fresh, tmp_path):
-    d = config_dict()
+    d = fresh.config()
     d["parameter"][1]["upper"] = float(START[1]) + 0.005  # a = 0.0136 does not fit above
     with pytest.raises(MachineSafetyError, match="dither amplitude"):
         MachineTuner(parse_config(d), tmp_path / "edge.jsonl").start()
@@ -225,11 +225,11 @@ def test_after_kill_9_restore_ramps_back_to_the_start_from_the_journal(fresh, tm
 def test_restore_refuses_when_the_journal_and_the_machine_do_not_match(fresh, tmp_path):
     # a run that kept its result (no rollback): restore undoes it, if the machine matches
     journal = tmp_path / "run.jsonl"
-    with MachineTuner(parse_config(config_dict()), journal, rollback=False) as tuner:
+    with MachineTuner(parse_config(fresh.config()), journal, rollback=False) as tuner:
         tuner.run(steps=20)
     mark = len(fresh.log_lines())
     # a config that differs from the journal's (another step limit)
-    d = config_dict()
+    d = fresh.config()
     d["parameter"][1]["max_step"] = 0.02
     other = write_toml(d, tmp_path / "other.toml")
     with pytest.raises(ConfigError, match=r"TBSM502P01 max_step = 0.02 \(config\) vs 0.01"):
@@ -268,7 +268,7 @@ def test_tune_algo_overrides_the_configs_es_algo(fresh, tmp_path, capsys):
     frequencies (they collide for the Hessian estimate) is refused before any write."""
     from cbf_tune.cli.main import main
 
-    toml = write_toml(config_dict(), tmp_path / "run.toml")  # [es] algo = "compensated"
+    toml = write_toml(fresh.config(), tmp_path / "run.toml")  # [es] algo = "compensated"
     journal = tmp_path / "safe.jsonl"
     argv = ["tune", "--config", str(toml), "--steps", "30", "--quiet"]
     assert main([*argv, "--algo", "safe", "--journal", str(journal)]) == 0, capsys.readouterr()

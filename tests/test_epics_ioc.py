@@ -1,4 +1,5 @@
-"""The soft IOC itself (``cbf-tune ioc``): puts, alarms, timestamps, seeded noise."""
+"""The soft IOC itself (``cbf-tune ioc``, over CA and PVA): puts, alarms, timestamps,
+seeded noise."""
 
 from __future__ import annotations
 
@@ -12,9 +13,10 @@ from epics_support import (
     epics,
     fresh_fixture,  # noqa: F401 - the fixtures ioc, fresh
     ioc_fixture,  # noqa: F401
+    protocols_fixture,  # noqa: F401
 )
 
-from cbf_tune.epics import MachineTuner, load_config
+from cbf_tune.epics import MachineTuner, load_config, parse_config
 from cbf_tune.epics.ioc import PlantIOC
 from cbf_tune.runs.journal import read_journal
 
@@ -24,9 +26,10 @@ pytest.importorskip("caproto")
 @epics
 def test_ioc_rejects_out_of_range_and_read_only_puts_and_logs_them(fresh):
     before = fresh.get("REJECTS")
+    # CA: a put failure (ECA_PUTFAIL); PVA: the put completes with the IOC's error
     with pytest.raises(Exception, match=r"ECA_PUTFAIL|[Ll]imits"):
         fresh.put(KNOBS[0], 1.5)
-    with pytest.raises(Exception, match=r"ECA_PUTFAIL|cannot write"):
+    with pytest.raises(Exception, match=r"ECA_PUTFAIL|cannot write|read-only"):
         fresh.put(I_B, 0.0)
     assert fresh.get(KNOBS[0]) == START[0]
     (w,) = fresh.writes_since(fresh.mark)
@@ -58,6 +61,9 @@ def test_ioc_pvs_carry_their_own_severity_and_timestamps(fresh):
 def test_the_example_config_runs_against_the_soft_ioc(fresh, tmp_path):
     """The shipped example (the paper's channels and gains) connects and dry-runs."""
     cfg = load_config(EXAMPLE)
+    if fresh.protocol != "ca":  # the example over PVA: only [machine] protocol changes
+        raw = {**cfg.raw, "machine": {**cfg.raw["machine"], "protocol": fresh.protocol}}
+        cfg = parse_config(raw)
     with MachineTuner(cfg, tmp_path / "example.jsonl", dry_run=True) as tuner:
         res = tuner.run(steps=2)
     assert res.stop_reason == "steps" and res.n_steps == 2

@@ -18,12 +18,12 @@ from epics_support import (
     START,
     TestIOC,
     assert_safe_writes,
-    config_dict,
     epics,
     events,
-    fresh_fixture,  # noqa: F401 - the fixtures ioc, fresh
+    fresh_fixture,  # noqa: F401 - the fixtures ioc, fresh, protocol (CA and PVA)
     ioc_fixture,  # noqa: F401
     journal_lines,
+    protocols_fixture,  # noqa: F401
     wait_until,
 )
 
@@ -42,7 +42,7 @@ def started(fresh, tmp_path):
     made: list[MachineTuner] = []
 
     def make(name: str, steps: int = 3, **machine: Any) -> MachineTuner:
-        tuner = MachineTuner(parse_config(config_dict(**machine)), tmp_path / f"{name}.jsonl")
+        tuner = MachineTuner(parse_config(fresh.config(**machine)), tmp_path / f"{name}.jsonl")
         made.append(tuner)
         tuner.start()
         for _ in range(steps):
@@ -68,7 +68,7 @@ def test_safe_es_recovers_the_detuned_steering_plant_through_ca(fresh, tmp_path)
     I_c ∈ [−0.507, −0.500] mA, with the lowest 10-sample I_c at −0.554 mA; the 10-step mean
     of I_b first reached −1.75 mA at steps 113–186.
     """
-    cfg = parse_config(config_dict())
+    cfg = parse_config(fresh.config())
     journal = tmp_path / "recover.jsonl"
     I_b0 = fresh.get(I_B)
     with MachineTuner(cfg, journal) as tuner:
@@ -110,7 +110,7 @@ def test_safe_es_recovers_the_detuned_steering_plant_through_ca(fresh, tmp_path)
 # ----------------------------------------------------------------- rollback
 @epics
 def test_rollback_restores_the_start_setpoints_or_is_skipped_when_asked(fresh, tmp_path):
-    cfg = parse_config(config_dict())
+    cfg = parse_config(fresh.config())
     with MachineTuner(cfg, tmp_path / "a.jsonl") as tuner:
         for _ in range(60):
             tuner.step()
@@ -126,7 +126,7 @@ def test_rollback_restores_the_start_setpoints_or_is_skipped_when_asked(fresh, t
     # no readback PVs in the config: the setpoints themselves are read back (the example
     # config's way), and no rollback when asked
     mark = fresh.reset()
-    d = config_dict()
+    d = fresh.config()
     for p in d["parameter"]:
         del p["readback"]
     with MachineTuner(parse_config(d), tmp_path / "b.jsonl", rollback=False) as tuner:
@@ -143,7 +143,7 @@ def test_rollback_restores_the_start_setpoints_or_is_skipped_when_asked(fresh, t
 @epics
 def test_any_optimizer_can_drive_the_machine_through_the_safety_layer(fresh):
     """Machine.evaluate: the same checks for a script or an optimizer other than Safe ES."""
-    cfg = parse_config(config_dict())
+    cfg = parse_config(fresh.config())
     with Machine(cfg) as m:
         np.testing.assert_array_equal(m.initial, START)
         first = m.evaluate(START + [0.005, -0.005, 0.0])
@@ -259,7 +259,7 @@ def test_refused_proposals_are_never_written(fresh, tmp_path):
         def tell(self, J, h):
             self.todo.pop(0)
 
-    cfg = parse_config(config_dict())
+    cfg = parse_config(fresh.config())
     tuner = MachineTuner(cfg, tmp_path / "refused.jsonl", controller=Proposer())
     tuner.start()
     try:
@@ -284,13 +284,13 @@ def test_refused_proposals_are_never_written(fresh, tmp_path):
 
 @epics
 def test_an_ioc_that_dies_is_a_disconnect_and_the_failed_rollback_is_reported(
-    tmp_path, monkeypatch, seed
+    tmp_path, monkeypatch, seed, protocol
 ):
-    server = TestIOC(tmp_path, seed=seed, prefix="D:")
+    server = TestIOC(tmp_path, seed=seed, prefix="D:", protocol=protocol)
     try:
         for k, v in server.env().items():
             monkeypatch.setenv(k, v)
-        cfg = parse_config(config_dict(prefix="D:", write_timeout=0.5))
+        cfg = parse_config(server.config(prefix="D:", write_timeout=0.5))
         tuner = MachineTuner(cfg, tmp_path / "dead.jsonl")
         tuner.start()
         try:
