@@ -4,6 +4,8 @@ gains, at its own step period (dt = 0.359 s: this test takes about a minute of r
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import pytest
 from epics_support import EXAMPLE, EXAMPLE_NEWTON, KNOBS, UNSAFE, TestIOC, epics
@@ -101,3 +103,61 @@ def test_newton_safe_es_through_the_tuner_with_the_example_config(tmp_path, seed
             np.testing.assert_array_equal([server.get(k) for k in KNOBS], server.start)
     finally:
         server.stop()
+
+
+def _example_run(tmp_path, seed: int, protocol: str) -> dict[str, float]:
+    """The shipped example config from the unsafe start over ``protocol`` (only ``[machine]
+    protocol`` changed), 150 steps; the numbers the comparison looks at."""
+    server = TestIOC(tmp_path / protocol, seed=seed, start=UNSAFE, n_average=1, protocol=protocol)
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            for k, v in server.env().items():
+                mp.setenv(k, v)
+            raw = load_config(EXAMPLE).raw
+            cfg = parse_config({**raw, "machine": {**raw["machine"], "protocol": protocol}})
+            with MachineTuner(cfg, tmp_path / f"{protocol}.jsonl") as tuner:
+                res = tuner.run(steps=150)
+            assert res.stop_reason == "steps", res.meta.get("error")
+            assert res.meta["rollback"] == "ok"
+            np.testing.assert_array_equal([server.get(k) for k in KNOBS], server.start)
+    finally:
+        server.stop()
+    Ib, Ic = res.signals["I_b"][:, 0], res.signals["I_c"][:, 0]
+    hit = np.flatnonzero(np.convolve(Ib, np.ones(10) / 10, "valid") <= -1.75)
+    assert hit.size, protocol  # recovered (the 10-step mean of I_b reached −1.75 mA)
+    return {
+        "Ib": float(Ib[-20:].mean()),
+        "Ic": float(Ic[-20:].mean()),
+        "hit": float(hit[0] + 9),
+        "h_min": float(res.h.min()),
+        "floor": cfg.h_floor,
+    }
+
+
+@pytest.mark.parametrize("offset", [0, 1, 2], ids=["seed", "seed+1", "seed+2"])
+@pytest.mark.skipif(importlib.util.find_spec("p4p") is None, reason="PVAccess needs p4p")
+@epics
+def test_the_example_over_pva_reaches_the_ca_result(tmp_path, seed, offset):
+    """The example as shipped, from the unsafe start, over PVAccess (``cbf-tune ioc
+    --protocol pva``, ``[machine] protocol = "pva"``) ends where it ends over Channel
+    Access, within noise, for three IOC noise seeds (``--seed``, +1, +2).
+
+    The two runs see the same seeded IOC but not the same samples (which scan each reading
+    comes from depends on timing), so they differ like two noise seeds. Measured when this
+    test was written (3 seeds, both protocols; the report of issue 25): the last-20 mean of
+    I_b in [−1.760, −1.754] mA, of I_c in [−0.512, −0.505] mA, the first step with the 10-step
+    mean of I_b ≤ −1.75 mA 38 in every run.
+    """
+    ca = _example_run(tmp_path, seed + offset, "ca")
+    pva = _example_run(tmp_path, seed + offset, "pva")
+    # the last-20 mean of I_b: σ = 0.05/√(10·20) = 0.0035 mA from the noise alone, and the
+    # worst of 30 simulated seeds (−1.720 mA, the test above) lies 0.035 mA from the
+    # typical −1.755; 0.05 mA covers that and 3 σ of a difference of two means (0.015)
+    assert abs(pva["Ib"] - ca["Ib"]) <= 0.05, (ca, pva)
+    # I_c's last-20 mean: σ = 0.02/√200 = 0.0014 mA; simulations put it in [−0.513, −0.500]
+    # (the test above): 0.02 mA is that range and 5 σ of the difference
+    assert abs(pva["Ic"] - ca["Ic"]) <= 0.02, (ca, pva)
+    # the recovery's timing is the discrete loop's, not the protocol's: simulations gave
+    # step 38–39 in every seed; 5 steps absorb a few 0.05 mA noise excursions at the edge
+    assert abs(pva["hit"] - ca["hit"]) <= 5, (ca, pva)
+    assert pva["h_min"] > pva["floor"] and ca["h_min"] > ca["floor"]
