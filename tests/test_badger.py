@@ -83,8 +83,8 @@ def test_a_badger_routine_runs_safe_es_headless_and_stays_safe(
     ``epics_support`` (I_b ≈ −1.06 mA, I_c ≈ −0.46 mA).
 
     Reference (in-process, the same generator and VOCS on the plant with its 10-sample
-    noise, 20 seeds, the report of issue 25): the last-20 mean of I_b in [−1.758, −1.744]
-    mA, the lowest single I_c −0.560 mA, the largest change of a setting 0.015.
+    noise, 20 seeds, the report of issue 25): the last-20 mean of I_b in [−1.761, −1.744]
+    mA, the lowest single I_c −0.558 mA, the largest change of a setting 0.016.
     """
     import pandas as pd
     from badger.core import run_routine
@@ -130,10 +130,10 @@ def test_a_badger_routine_runs_safe_es_headless_and_stays_safe(
             # the environment's h is the config's 10·(0.5 + I_c) of the same readings
             np.testing.assert_allclose(h, 10 * (0.5 + Ic), rtol=0, atol=1e-12)
             # the constraint I_c ≥ −0.5 mA holds practically: in-process the lowest single
-            # I_c over 20 seeds was −0.560 mA (the dither swings I_c by ~0.05 mA at the
-            # boundary); 0.02 mA more is 3 σ of one 10-sample I_c (0.0063 mA)
+            # I_c over 20 seeds was −0.558 mA (the dither swings I_c by ~0.05 mA at the
+            # boundary); 0.022 mA more is 3.5 σ of one 10-sample I_c (0.0063 mA)
             assert Ic.min() > -0.58, Ic.min()
-            # and the objective: from −1.06 mA to the in-process [−1.758, −1.744] mA;
+            # and the objective: from −1.06 mA to the in-process [−1.761, −1.744] mA;
             # −1.72 leaves 0.024 mA (7 σ of the 20-step mean's noise, 0.0035 mA)
             assert Ib[:20].mean() > -1.2 and Ib[-20:].mean() < -1.72, Ib[-20:]
             # the IOC received only checked settings: inside the bounds, each within the

@@ -144,9 +144,10 @@ def test_the_example_over_pva_reaches_the_ca_result(tmp_path, seed, offset):
 
     The two runs see the same seeded IOC but not the same samples (which scan each reading
     comes from depends on timing), so they differ like two noise seeds. Measured when this
-    test was written (3 seeds, both protocols; the report of issue 25): the last-20 mean of
-    I_b in [−1.760, −1.754] mA, of I_c in [−0.512, −0.505] mA, the first step with the 10-step
-    mean of I_b ≤ −1.75 mA 38 in every run.
+    test was written (seeds 0, 1, 2, both protocols; the report of issue 25): the last-20
+    mean of I_b in [−1.770, −1.754] mA (|PVA − CA| ≤ 0.012 mA), of I_c in [−0.512, −0.505] mA
+    (|PVA − CA| ≤ 0.006 mA), the first step with the 10-step mean of I_b ≤ −1.75 mA 38 in
+    every run.
     """
     ca = _example_run(tmp_path, seed + offset, "ca")
     pva = _example_run(tmp_path, seed + offset, "pva")
