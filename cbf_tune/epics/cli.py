@@ -56,6 +56,10 @@ the machine back to the start values.
 Channel Access: set EPICS_CA_ADDR_LIST, EPICS_CA_AUTO_ADDR_LIST and EPICS_CA_SERVER_PORT as
 for any CA client; against the soft IOC (cbf-tune ioc steering --port 5070):
   export EPICS_CA_ADDR_LIST=127.0.0.1 EPICS_CA_AUTO_ADDR_LIST=NO EPICS_CA_SERVER_PORT=5070
+PVAccess ([machine] protocol = "pva", or per [[parameter]]/[[measurement]]): set
+EPICS_PVA_ADDR_LIST, EPICS_PVA_AUTO_ADDR_LIST and EPICS_PVA_BROADCAST_PORT as for any PVA
+client; against cbf-tune ioc steering --protocol pva --port 5080:
+  export EPICS_PVA_ADDR_LIST=127.0.0.1 EPICS_PVA_AUTO_ADDR_LIST=NO EPICS_PVA_BROADCAST_PORT=5080
 
 exit status: 0 all steps done, 1 the run stopped early (safety, readings, CA), 2 bad config,
 130 interrupted."""
@@ -199,8 +203,9 @@ def add_epics_commands(sub: Any, formatter_class: type[argparse.HelpFormatter]) 
     """Add the ``ioc``, ``tune`` and ``restore`` subcommands to ``cbf-tune``."""
     sp = sub.add_parser(
         "ioc",
-        help="serve a simulated plant as an EPICS soft IOC (Channel Access, caproto)",
-        description="Serve a registered plant as an EPICS soft IOC on Channel Access: one "
+        help="serve a simulated plant as an EPICS soft IOC (CA, or PVA with --protocol pva)",
+        description="Serve a registered plant as an EPICS soft IOC on Channel Access (or "
+        "PVAccess with --protocol pva: NTScalar PVs of the same names): one "
         "writable PV per knob (with drive limits), read-only readbacks and measurements "
         "with noise, alarm severity and timestamps, and a FAULT PV to inject faults.",
         formatter_class=formatter_class,

@@ -569,7 +569,7 @@ then, from another shell (same port):
 over PVA (--protocol pva --port 5080):
   export EPICS_PVA_ADDR_LIST=127.0.0.1 EPICS_PVA_AUTO_ADDR_LIST=NO EPICS_PVA_BROADCAST_PORT=5080
   python -m p4p.client.cli get TDCM001102; python -m p4p.client.cli put FAULT=nan
-  cbf-tune tune --config steering.toml --config pva.toml --dry-run   ([machine] protocol = "pva")
+  cbf-tune tune --config my-steering.toml --dry-run   (a copy with [machine] protocol = "pva")
 
 PVs: one setpoint per knob (drive limits = the knob bounds; out-of-range puts are
 rejected), KNOB:RBV readbacks, the measured signals (steering: TDCM001102 = I_b,
