@@ -140,3 +140,29 @@ def test_a_gain_file_with_the_same_scales_merges_with_parameter_scales(tmp_path)
     assert cfg.algo == "compensated" and cfg.scaling.scale == (1.0, 1.0, 1.0)
     with pytest.raises(ConfigError, match="given twice and differ"):
         load_config([machine, tmp_path / "bad.toml"])
+
+
+def test_the_protocol_is_per_machine_or_per_pv_and_survives_the_journal():
+    """``[machine] protocol`` is every PV's default; a ``[[parameter]]`` or
+    ``[[measurement]]`` may set its own; the stored config (the journal's header, which
+    ``cbf-tune restore`` reloads) keeps each; anything else is refused naming the key."""
+    from cbf_tune.epics.config import config_from_record
+
+    assert load_config(EXAMPLE).machine.protocol == "ca"
+    cfg = parse_config(config_dict())  # no protocol key in a table: the machine's, "ca"
+    assert set(cfg.pv_protocols().values()) == {"ca"}
+    d = config_dict(protocol="pva")
+    d["parameter"][1]["protocol"] = "ca"  # one steerer on a CA IOC
+    d["measurement"][0]["protocol"] = "ca"
+    cfg = parse_config(d)
+    proto = cfg.pv_protocols()
+    assert proto[KNOBS[1]] == proto[KNOBS[1] + ":RBV"] == "ca" and proto[I_B] == "ca"
+    assert proto[KNOBS[0]] == proto[KNOBS[2] + ":RBV"] == proto[I_C] == "pva"
+    back = config_from_record(cfg.to_dict())
+    assert back.pv_protocols() == proto and back.machine.protocol == "pva"
+    for where in ("machine", "parameter", "measurement"):
+        d = config_dict()
+        table = d[where][0] if isinstance(d[where], list) else d[where]
+        table["protocol"] = "pvac"
+        with pytest.raises(ConfigError, match=r"protocol = 'pvac'.*\"ca\".*\"pva\""):
+            parse_config(d)

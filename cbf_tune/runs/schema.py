@@ -117,6 +117,7 @@ def versions() -> dict[str, str]:
         "xarray",
         "h5netcdf",
         "caproto",
+        "p4p",
     ):
         try:
             out[dist] = metadata.version(dist)
