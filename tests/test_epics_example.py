@@ -108,6 +108,7 @@ def test_newton_safe_es_through_the_tuner_with_the_example_config(tmp_path, seed
 def _example_run(tmp_path, seed: int, protocol: str) -> dict[str, float]:
     """The shipped example config from the unsafe start over ``protocol`` (only ``[machine]
     protocol`` changed), 150 steps; the numbers the comparison looks at."""
+    (tmp_path / protocol).mkdir()
     server = TestIOC(tmp_path / protocol, seed=seed, start=UNSAFE, n_average=1, protocol=protocol)
     try:
         with pytest.MonkeyPatch.context() as mp:

@@ -4,7 +4,8 @@ EPICS 7 IOCs publish normative types: an ``NTScalar`` carries ``value``, ``alarm
 (``severity``, ``status``, ``message``) and ``timeStamp`` in one structure, and the
 control limits in ``control.limitLow``/``limitHigh``. :class:`PVAChannel` maps them onto
 the response of a CA read (``data``, ``metadata.severity``, ``metadata.timestamp``,
-``metadata.lower_ctrl_limit``, ...), so :class:`~cbf_tune.epics.client.Machine` applies
+``metadata.lower_ctrl_limit``, ...; the alarm condition named in ``alarm.message``
+becomes CA's status code), so :class:`~cbf_tune.epics.client.Machine` applies
 the same checks to both: freshness by the IOC's timestamp, INVALID and MAJOR severities,
 the drive limits against the config's bounds.
 
@@ -87,15 +88,28 @@ def pva_response(value: Any) -> PVAResponse:
         v = choices[idx] if 0 <= idx < len(choices) else idx
     sec = _get(value, "timeStamp.secondsPastEpoch", 0)
     ns = _get(value, "timeStamp.nanoseconds", 0)
+    message = str(_get(value, "alarm.message", ""))
     md = PVAMetadata(
         severity=int(_get(value, "alarm.severity", 0)),
-        status=int(_get(value, "alarm.status", 0)),
+        status=_ca_status(message, int(_get(value, "alarm.status", 0))),
         timestamp=float(sec) + float(ns) * 1e-9,
         lower_ctrl_limit=float(_get(value, "control.limitLow", 0.0)),
         upper_ctrl_limit=float(_get(value, "control.limitHigh", 0.0)),
-        message=str(_get(value, "alarm.message", "")),
+        message=message,
     )
     return PVAResponse((v,), md)
+
+
+def _ca_status(message: str, status: int) -> int:
+    """The CA alarm status of an NTScalar alarm: the condition named by ``alarm.message``
+    (``LOLO``, ``READ``, ...: what an EPICS 7 IOC's QSRV puts there), else PVA's own
+    ``alarm.status`` (its source: DEVICE, DRIVER, RECORD, ...)."""
+    from caproto import AlarmStatus
+
+    try:
+        return int(AlarmStatus[message.strip().upper()].value) if message else status
+    except KeyError:
+        return status
 
 
 class PVASubscription:
