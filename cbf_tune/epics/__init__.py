@@ -1,4 +1,4 @@
-"""Tune a real machine over EPICS Channel Access, and a soft IOC to test it against.
+"""Tune a real machine over EPICS Channel Access or PVAccess, and a soft IOC to test it against.
 
 >>> from cbf_tune.epics import load_config, MachineTuner          # doctest: +SKIP
 >>> cfg = load_config("steering.toml")                           # doctest: +SKIP
@@ -9,8 +9,10 @@
   J and h, ES and filter parameters), validated before any PV is touched;
 * :mod:`cbf_tune.epics.expression` — J and h as safe arithmetic expressions (no ``eval``);
 * :mod:`cbf_tune.epics.readings` — readings, measurements and rollback reports;
-* :mod:`cbf_tune.epics.client` — :class:`Machine`: the checked, verified Channel Access
-  side, usable by any optimizer;
+* :mod:`cbf_tune.epics.client` — :class:`Machine`: the checked, verified machine side
+  (CA or PVA per PV), usable by any optimizer;
+* :mod:`cbf_tune.epics.channels` — the protocol factory under it;
+  :mod:`cbf_tune.epics.pva_client` — PVAccess channels (p4p);
 * :mod:`cbf_tune.epics.tuner` — :class:`MachineTuner`: Safe ES on a :class:`Machine`,
   journaled (every write as an intent before it is sent), with rollback;
 * :mod:`cbf_tune.epics.report` — :func:`summarize`: the summary of a machine run;
@@ -21,7 +23,8 @@
 * :mod:`cbf_tune.epics.testing` — :class:`~cbf_tune.epics.testing.SoftIOC`: the soft IOC
   in a subprocess on a free loopback port;
 * :mod:`cbf_tune.epics.ioc` — ``cbf-tune ioc PLANT``: any registered plant as a caproto
-  soft IOC with fault injection;
+  soft IOC with fault injection; :mod:`cbf_tune.epics.pva_ioc` — the same over PVAccess
+  (``--protocol pva``);
 * :mod:`cbf_tune.epics.cli` — the ``ioc``, ``tune`` and ``restore`` commands.
 """
 
