@@ -58,8 +58,9 @@ from cbf_tune.epics.testing import STEERING_KNOBS, SoftIOC, epics_env, steering_
 from cbf_tune.runs.journal import read_journal
 
 
-def epics(test: Callable) -> Callable:
-    """Mark a test that talks to a soft IOC: ``epics`` and the slow tier ``integration``."""
+def epics(test: Callable[..., Any]) -> Callable[..., Any]:
+    """Mark a test that talks CA or PVA to a soft IOC: ``epics``, and ``integration``
+    (the slow tier: the IOC runs in real time)."""
     return pytest.mark.integration(pytest.mark.epics(test))
 
 
