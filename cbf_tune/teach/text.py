@@ -207,8 +207,11 @@ def _condition(sv: StepView) -> list[str]:
     ]
 
 
-def panel_html(sv: StepView, *, c: float, m_plus: float, warmup: int) -> str:
-    """The side panel: the estimates at the step, and what the filter did with them."""
+def panel_html(
+    sv: StepView, *, c: float, m_plus: float, warmup: int, a: float | None = None
+) -> str:
+    """The side panel: the estimates at the step, and what the filter did with them
+    (with the dither amplitude ``a``: the dither's tightening of the barrier too)."""
     e = html.escape
     phase = "adapting" if sv.adapting else f"warm-up (k = 0 for the first {warmup} steps)"
     out = [
@@ -219,6 +222,13 @@ def panel_html(sv: StepView, *, c: float, m_plus: float, warmup: int) -> str:
         f"<div>{e(phase)}; h {H_MEASURED} at this step enters η_h</div>",
         *_estimates(sv),
     ]
+    if a is not None:  # the dither's first-order effect on h (cbf_tune.core.trust)
+        dip = a * float(np.abs(sv.G_h[0]).sum())
+        out.append(
+            f"<div data-tightening='{dip:.6g}'>dither tightening a·Σᵢ|G_h,ᵢ| = {dip:.4g}: "
+            f"the measured θ stays safe if η_h ≥ {dip:.4g} (this page runs the paper's "
+            f"untightened law)</div>"
+        )
     if sv.filter_name.startswith("qp"):
         out += _qp(sv)
     else:
