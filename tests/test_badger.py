@@ -80,11 +80,16 @@ def test_a_badger_routine_runs_safe_es_headless_and_stays_safe(
     badger_root, tmp_path, monkeypatch, seed, protocol
 ):
     """300 Safe ES steps in Badger's run loop, from the detuned safe start of
-    ``epics_support`` (I_b ≈ −1.06 mA, I_c ≈ −0.46 mA).
+    ``epics_support`` (I_b ≈ −1.06 mA, I_c ≈ −0.46 mA), with the generator's defaults for
+    what is applied: the barrier counts the dither (``dither_margin`` = 1) and a step of θ̂
+    is capped (``trust_radius`` = 0.05), so the settings Badger writes, not only θ̂, are
+    kept feasible.
 
     Reference (in-process, the same generator and VOCS on the plant with its 10-sample
-    noise, 20 seeds, the report of issue 25): the last-20 mean of I_b in [−1.761, −1.744]
-    mA, the lowest single I_c −0.558 mA, the largest change of a setting 0.016.
+    noise, 20 seeds, the report of issue 25): the last-20 mean of I_b in [−1.705, −1.589]
+    mA and of I_c in [−0.473, −0.452] mA, the lowest single I_c −0.526 mA, the largest
+    change of a setting 0.016. (With the paper's untightened law, ``dither_margin=0``, the
+    last-20 mean of I_c was −0.513 to −0.502 mA: the dithered settings sat on the boundary.)
     """
     import pandas as pd
     from badger.core import run_routine
@@ -130,12 +135,18 @@ def test_a_badger_routine_runs_safe_es_headless_and_stays_safe(
             # the environment's h is the config's 10·(0.5 + I_c) of the same readings
             np.testing.assert_allclose(h, 10 * (0.5 + Ic), rtol=0, atol=1e-12)
             # the constraint I_c ≥ −0.5 mA holds practically: in-process the lowest single
-            # I_c over 20 seeds was −0.558 mA (the dither swings I_c by ~0.05 mA at the
-            # boundary); 0.022 mA more is 3.5 σ of one 10-sample I_c (0.0063 mA)
-            assert Ic.min() > -0.58, Ic.min()
-            # and the objective: from −1.06 mA to the in-process [−1.761, −1.744] mA;
-            # −1.72 leaves 0.024 mA (7 σ of the 20-step mean's noise, 0.0035 mA)
-            assert Ib[:20].mean() > -1.2 and Ib[-20:].mean() < -1.72, Ib[-20:]
+            # I_c over 20 seeds was −0.526 mA; 0.024 mA more is 3.8 σ of one 10-sample I_c
+            # (0.0063 mA)
+            assert Ic.min() > -0.55, Ic.min()
+            # the applied-setting margin: the evaluated (dithered) settings end inside the
+            # constraint, in-process the last-20 mean of I_c in [−0.473, −0.452] mA (−0.513 to
+            # −0.502 without the margin); −0.49 leaves 0.017 mA, 12 σ of that mean's noise
+            # (0.0014 mA)
+            assert Ic[-20:].mean() > -0.49, Ic[-20:]
+            # and the objective: from −1.06 mA to the in-process [−1.705, −1.589] mA; −1.55
+            # leaves 0.039 mA beyond the worst of 20 seeds (11 σ of the 20-step mean's
+            # noise, 0.0035 mA)
+            assert Ib[:20].mean() > -1.2 and Ib[-20:].mean() < -1.55, Ib[-20:]
             # the IOC received only checked settings: inside the bounds, each within the
             # example config's max_step = 0.1 of the one before (exact doubles)
             assert_safe_writes(server.writes_since(0), max_step=0.1)
