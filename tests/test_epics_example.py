@@ -145,17 +145,19 @@ def test_the_example_over_pva_reaches_the_ca_result(tmp_path, seed, offset):
 
     The two runs see the same seeded IOC but not the same samples (which scan each reading
     comes from depends on timing), so they differ like two noise seeds. Measured when this
-    test was written (seeds 0, 1, 2, both protocols; the report of issue 25): the last-20
-    mean of I_b in [−1.770, −1.754] mA (|PVA − CA| ≤ 0.012 mA), of I_c in [−0.512, −0.505] mA
-    (|PVA − CA| ≤ 0.006 mA), the first step with the 10-step mean of I_b ≤ −1.75 mA 38 in
+    test was written (seeds 0, 1, 2, both protocols, the example's gains with its trust
+    radius and dither margin; the report of issue 25): the last-20 mean of I_b in
+    [−1.773, −1.726] mA (|PVA − CA| = 0.032, 0.004, 0.010 mA), of I_c in [−0.512, −0.506] mA
+    (|PVA − CA| ≤ 0.002 mA), the first step with the 10-step mean of I_b ≤ −1.75 mA 38 in
     every run.
     """
     ca = _example_run(tmp_path, seed + offset, "ca")
     pva = _example_run(tmp_path, seed + offset, "pva")
-    # the last-20 mean of I_b: σ = 0.05/√(10·20) = 0.0035 mA from the noise alone, and the
-    # worst of 30 simulated seeds (−1.720 mA, the test above) lies 0.035 mA from the
-    # typical −1.755; 0.05 mA covers that and 3 σ of a difference of two means (0.015)
-    assert abs(pva["Ib"] - ca["Ib"]) <= 0.05, (ca, pva)
+    # the last-20 mean of I_b: σ = 0.05/√(10·20) = 0.0035 mA from the noise alone, but two
+    # runs differ like two noise seeds: over the 6 runs measured it spans [−1.773, −1.726]
+    # mA, and the test above's worst simulated seed is −1.720 mA; 0.06 mA is that spread
+    # (0.053) and 2 σ of a difference of two means
+    assert abs(pva["Ib"] - ca["Ib"]) <= 0.06, (ca, pva)
     # I_c's last-20 mean: σ = 0.02/√200 = 0.0014 mA; simulations put it in [−0.513, −0.500]
     # (the test above): 0.02 mA is that range and 5 σ of the difference
     assert abs(pva["Ic"] - ca["Ic"]) <= 0.02, (ca, pva)
