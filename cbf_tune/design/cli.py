@@ -177,6 +177,7 @@ def _model_design(args: argparse.Namespace) -> Any:
         plant, th0, algo=args.algo, scaling=sc, limits=limits_from(args.limit),
         horizon=args.horizon, J_goal=args.goal, newton_hessian0=newton_h0,
     )  # fmt: skip
+    design = _validate(args, plant, rc, th0, design, sc)
     print(design.table())
     head = [
         "# Safe ES gains designed from the model of plant "
@@ -187,11 +188,79 @@ def _model_design(args: argparse.Namespace) -> Any:
     return design, head
 
 
+def _validate(args, plant, rc, th0, design, sc) -> Any:
+    """The design checked on starts it was not designed on (:mod:`cbf_tune.design.validate`)."""
+    from .validate import SEED_OFFSET, validate_model_design
+
+    single = np.unique(np.atleast_2d(th0), axis=0).shape[0] == 1
+    if single:
+        at = np.round(np.atleast_2d(th0)[0], 6).tolist()
+        print(
+            f"note: designed from one start, {at}: the gains are valid only near it; for gains "
+            f"that hold over a spread of starts: cbf-tune design {plant.name} --start random "
+            f"--episodes N"
+        )
+    n = args.validate if args.validate is not None else (20 if single else 100)
+    if n == 0:
+        print("validation: skipped (--validate 0); the gains are checked at the design starts only")
+        return design
+    seed = rc.seed + SEED_OFFSET if args.validate_seed is None else args.validate_seed
+    steps = args.horizon or int(plant.es_defaults.get("steps", 1000))
+    v = validate_model_design(
+        plant, design, episodes=n, spread=rc.spread, seed=seed, steps=steps, J_goal=args.goal,
+        single_start=np.atleast_2d(th0)[0] if single else None, plant_options=rc.plant_options,
+        dip=_dip_raw(args, sc),
+    )  # fmt: skip
+    return dataclasses.replace(design, validation=v, step_interval=v.interval)
+
+
+def _dip_raw(args: argparse.Namespace, sc: Any) -> float:
+    """The design's dip limit in raw units of h (the largest h scale)."""
+    return float(limits_from(args.limit).dip * np.max(np.atleast_1d(sc.h_scale)))
+
+
+def _machine_raw(paths: list[str]) -> dict[str, Any]:
+    """The merged TOML of machine config files (as :func:`~cbf_tune.epics.load_config`)."""
+    import tomllib
+
+    raw: dict[str, Any] = {}
+    for p in map(Path, paths):
+        try:
+            with open(p, "rb") as f:
+                raw.update(tomllib.load(f))
+        except OSError as exc:
+            raise ConfigError(f"cannot read config {p}: {exc.strerror or exc}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p} is not valid TOML: {exc}") from exc
+    return raw
+
+
+def _load_for_probe(args: argparse.Namespace) -> tuple[Any, bool]:
+    """The machine config to probe, and whether the probe sizes its own dither (no [es])."""
+    from ..epics.config import load_config, parse_config
+    from ..epics.probe import probe_es_table
+
+    raw = _machine_raw(args.config)
+    if "es" in raw:
+        if args.dt is not None:
+            raise ConfigError("--dt is for a config without [es]; the config's [es] dt is used")
+        return load_config(args.config), False
+    if args.dt is None:
+        raise ConfigError(
+            "the config has no [es] table: give the machine's step period, --dt SECONDS (the "
+            "probe then sizes its own dither from the step limits and the bounds)"
+        )
+    n = len(raw.get("parameter", []) or [])
+    om = parse_pairs(args.limit, "--limit").get("omega_max")
+    raw["es"] = probe_es_table(args.dt, max(n, 1), omega_max=om)
+    source = " + ".join(str(p) for p in args.config) + " (no [es]: the probe's own dither)"
+    return parse_config(raw, source=source), True
+
+
 def _probe_design(args: argparse.Namespace) -> Any:
-    from ..epics.config import load_config
     from ..epics.probe import probe_machine
     from ..signals import SignalGuard
-    from .probe import design_from_probe
+    from .probe import DesignRefused, design_from_probe
 
     if args.plant:
         raise ConfigError("give either PLANT (a model) or --config with --probe (a machine)")
@@ -200,7 +269,7 @@ def _probe_design(args: argparse.Namespace) -> Any:
                     ("--scale", args.scale)):  # fmt: skip
         if v is not None:
             raise ConfigError(f"{flag} is for a model design; a probe starts where the machine is")
-    cfg = load_config(args.config)
+    cfg, own = _load_for_probe(args)
     stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     journal = Path(args.journal) if args.journal else Path("runs") / f"probe-{stamp}.jsonl"
     journal.parent.mkdir(parents=True, exist_ok=True)
@@ -210,8 +279,9 @@ def _probe_design(args: argparse.Namespace) -> Any:
           f"each stage", flush=True)  # fmt: skip
     with SignalGuard(once=False):
         pr = probe_machine(
-            cfg, args.probe, journal, first_amplitude=args.probe_amplitude, overwrite=args.overwrite
-        )
+            cfg, args.probe, journal, first_amplitude=args.probe_amplitude,
+            overwrite=args.overwrite, own_dither=own,
+        )  # fmt: skip
     est = pr.estimate
     print(est.summary())
     sc = cfg.scaling
@@ -232,10 +302,14 @@ def _probe_design(args: argparse.Namespace) -> Any:
                 f"max_step is 0; move the machine inside its bounds (nothing was designed)"
             )
         limits = dataclasses.replace(limits, a_max=min(limits.a_max, fit))
-    design = design_from_probe(
-        est, lower=cfg.lower, upper=cfg.upper, algo=args.algo, scaling=sc, limits=limits,
-        horizon=args.horizon or 1000, J_goal=args.goal, names=cfg.knob_names,
-    )  # fmt: skip
+    try:
+        design = design_from_probe(
+            est, lower=cfg.lower, upper=cfg.upper, algo=args.algo, scaling=sc, limits=limits,
+            horizon=args.horizon or 1000, J_goal=args.goal, names=cfg.knob_names,
+        )  # fmt: skip
+    except DesignRefused as exc:
+        print(f"cbf-tune design: {exc}; nothing was written", file=sys.stderr)
+        return None, []
     print(design.table())
     head = [
         f"# Safe ES gains designed from a probe of {cfg.source} by:",
@@ -258,6 +332,8 @@ def cmd_design(args: argparse.Namespace) -> int:
         if not args.config:
             raise ConfigError("--probe N needs --config machine.toml (the machine to probe)")
         design, head = _probe_design(args)
+        if design is None:  # refused (the reason is printed); the machine was rolled back
+            return 1
     else:
         if not args.plant:
             raise ConfigError(
@@ -273,8 +349,11 @@ def cmd_design(args: argparse.Namespace) -> int:
     failed = [m.name for m in design.margins if not m.ok]
     if failed:
         print(f"cbf-tune design: margins that FAIL: {'; '.join(failed)}", file=sys.stderr)
-        return 1
-    return 0
+    v = design.validation
+    if v is not None and not v.ok:
+        for f in v.failures:
+            print(f"cbf-tune design: validation FAILS: {f}", file=sys.stderr)
+    return 1 if failed or (v is not None and not v.ok) else 0
 
 
 def add_design_command(sub: Any, formatter_class: type[argparse.HelpFormatter]) -> None:
@@ -312,6 +391,15 @@ def add_design_command(sub: Any, formatter_class: type[argparse.HelpFormatter]) 
     sp.add_argument("--probe-amplitude", dest="probe_amplitude", type=float,
                     help="probe: stage-1 amplitude [scaled units] (a fifth of [es] a)")  # fmt: skip
     sp.add_argument("--journal", help="probe: journal name X.jsonl (X-1, X-2 are written)")
+    sp.add_argument("--dt", type=float, help="probe: step period [s] of a config without [es]")
+    sp.add_argument(
+        "--validate", type=int, metavar="N",
+        help="model: validation episodes on new starts (100; one start: 20; 0: none)",
+    )  # fmt: skip
+    sp.add_argument(
+        "--validate-seed", dest="validate_seed", type=int,
+        help="model: seed of the validation starts and noise (--seed + 1000)",
+    )  # fmt: skip
     sp.add_argument("--out", help="write the [es] and [scaling] tables to this TOML file")
     sp.add_argument("--overwrite", action="store_true", help="replace --out (and journals)")
     sp.set_defaults(func=cmd_design)

@@ -44,6 +44,7 @@ from ..errors import ParameterError, ShapeError
 from ..plant_api.base import CasadiPlant, Knob, Plant, SignalInfo
 from ..validation import finite_array, integer
 from .designer import GainDesign, design_from_model
+from .report import step_interval
 from .rules import DesignLimits
 
 __all__ = [
@@ -308,7 +309,10 @@ class ProbeModel(CasadiPlant):
     J(θ) = J₀ + ĝᵀΔ + ½ΔᵀĤΔ and h_j(θ) = h₀ⱼ + ĝ_{h,j}ᵀΔ + ½ΔᵀĤ_{h,j}Δ, Δ = θ − θ₀, with
     the Hessian of J multiplied by ``curvature_margin``; Hessian entries smaller than twice
     their standard error are set to 0 (not distinguishable from the noise); knob bounds
-    are the given bounds intersected with θ₀ ± ``trust``.
+    are the given bounds intersected with θ₀ ± ``trust``. ``use_curvature=False``: the
+    Hessian of J is 0 (a linear model; :func:`check_curvature` found a curvature it cannot
+    trust); ``hessian`` [raw units]: the Hessian of J in place of the probe's (Newton's
+    positive-definite one), times ``curvature_margin``.
     """
 
     name: ClassVar[str] = "probe_model"
@@ -323,9 +327,13 @@ class ProbeModel(CasadiPlant):
         trust: Any,
         curvature_margin: float = 2.0,
         names: Any = None,
+        use_curvature: bool = True,
+        hessian: Any = None,
     ) -> None:
         self.est = est
         self.margin = float(curvature_margin)
+        self.use_curvature = bool(use_curvature)
+        self.hessian = None if hessian is None else finite_array("hessian", hessian)
         lo = np.maximum(finite_array("lower", lower), est.theta - trust)
         hi = np.minimum(finite_array("upper", upper), est.theta + trust)
         nm = list(names) if names is not None else [f"k{i}" for i in range(est.theta.size)]
@@ -349,12 +357,93 @@ class ProbeModel(CasadiPlant):
         p = ca.SX.sym("p", 0)
         d = th - ca.DM(e.theta)
         HJ = self.margin * significant(e.hessian_J, e.se_hessian_J)
+        if self.hessian is not None:  # Newton's positive-definite Hessian (check_curvature)
+            HJ = self.margin * self.hessian
+        elif not self.use_curvature:  # the first-order fallback: a linear model of J
+            HJ = np.zeros_like(HJ)
         J = e.J + ca.dot(ca.DM(e.grad_J), d) + 0.5 * ca.bilin(ca.DM(HJ), d, d)
         hs = []
         for j in range(e.h.size):
             Hh = significant(e.hessian_h[j], e.se_hessian_h[j])
             hs.append(e.h[j] + ca.dot(ca.DM(e.grad_h[j]), d) + 0.5 * ca.bilin(ca.DM(Hh), d, d))
         return ca.Function("probe_model", [th, p], [J, ca.vertcat(*hs), ca.SX(0, 1)])
+
+
+#: Standard errors either side of an estimate: its confidence interval (≈ 95 % for a
+#: Gaussian estimate).
+CI_Z = 2.0
+
+
+class DesignRefused(ParameterError):
+    """The probe does not support the requested design (e.g. Newton without a positive
+    definite Hessian); nothing is designed."""
+
+
+@dataclass(frozen=True)
+class CurvatureCheck:
+    """Which of the probe's curvature estimates the design may use (:func:`check_curvature`).
+
+    Attributes
+    ----------
+    use : bool
+        Every per-knob curvature ∂²J/∂θ_k² is positive with its confidence interval
+        Ĥ_kk ± z·se_kk excluding zero: the local quadratic model of J keeps its Hessian.
+        Otherwise the model of J is linear and the design falls back to the first-order
+        rules (k from the speed, noise and barrier rules, with the Euler and separation
+        limits taken at the upper end of the curvature's interval).
+    reasons : tuple of str
+        Why the per-knob curvature is not used (one per knob).
+    newton_hessian : ndarray (n, n) or None
+        The positive-definite Hessian Newton's P may be built from [raw units], or None
+        (Newton refused, ``newton_reason`` says why). In the eigenbasis of Ĥ (scaled
+        units) with b = z·‖se(Ĥ)‖₂ — every Hessian within z standard errors of Ĥ entrywise
+        has its eigenvalues within ±b of Ĥ's (Weyl's inequality, ‖E‖₂ ≤ ‖|E|‖₂ ≤ b) — a
+        resolved eigenvalue (λ > b) is kept, an unresolved one (|λ| ≤ b) is taken at its
+        interval's upper end λ + b (never a larger step than the data allow); the result
+        is refused when some λ < −b (J is not convex there: P would point away from the
+        minimum) or when no eigenvalue is resolved.
+    newton_reason : str
+    eigenvalues, bound : ndarray, float
+        λ(Ĥ) and b in scaled units.
+    """
+
+    use: bool
+    reasons: tuple[str, ...]
+    newton_hessian: np.ndarray | None
+    newton_reason: str
+    eigenvalues: np.ndarray
+    bound: float
+
+
+def check_curvature(
+    est: ProbeEstimate, scaling: Scaling, *, z: float = CI_Z, names: Any = None
+) -> CurvatureCheck:
+    """Test the probe's curvature estimates against their confidence intervals (± z·se)."""
+    H = scaling.hessian_to_scaled(est.hessian_J)
+    se = scaling.hessian_to_scaled(est.se_hessian_J)
+    n = est.theta.size
+    nm = list(names) if names is not None else [f"knob {i}" for i in range(n)]
+    reasons = []
+    for k in range(n):
+        c, e = float(est.hessian_J[k, k]), float(est.se_hessian_J[k, k])
+        if abs(c) < z * e:
+            reasons.append(f"{nm[k]}: curvature {c:.4g} ± {e:.3g}, its interval contains 0")
+        elif c < 0:
+            reasons.append(f"{nm[k]}: curvature {c:.4g} ± {e:.3g} < 0 (not a minimum)")
+    lam, V = np.linalg.eigh(0.5 * (H + H.T))
+    b = float(z * np.linalg.norm(se, 2))
+    eig = f"eigenvalues of ∇²J {np.round(lam, 4).tolist()} ± {b:.4g} (scaled units, {z:g} σ)"
+    newton_H, why = None, ""
+    if (lam < -b).any():
+        why = f"{eig}: one is negative beyond its interval, so J is not convex at the probe"
+    elif not (lam > b).any():
+        why = f"{eig}: none is resolved from 0"
+    else:
+        lam_p = np.where(lam > b, lam, lam + b)
+        newton_H = scaling.hessian_to_raw(np.einsum("ij,j,kj->ik", V, lam_p, V))
+        if not (lam > b).all():
+            why = f"{eig}: the unresolved ones taken at their interval's upper end"
+    return CurvatureCheck(not reasons, tuple(reasons), newton_H, why, lam, b)
 
 
 def design_from_probe(
@@ -371,8 +460,17 @@ def design_from_probe(
     J_goal: float | None = None,
     omegas: Any = None,
     names: Any = None,
+    interval_samples: int = 64,
+    seed: int = 0,
 ) -> GainDesign:
     """Gains from a probe: the model design on :class:`ProbeModel` (module docstring).
+
+    The curvature is checked first (:func:`check_curvature`): a per-knob curvature whose
+    confidence interval contains zero (or that is negative) is not used: the model of J
+    is linear and the design falls back to the first-order rules, saying so in its
+    notes. Newton needs every Hessian within the interval to be positive definite, or it
+    is refused (:class:`DesignRefused`, with why). The predicted steps carry an interval
+    (:func:`predict_steps`, in ``notes`` and ``GainDesign.step_interval``).
 
     Parameters
     ----------
@@ -395,13 +493,30 @@ def design_from_probe(
         Frequency ratios to keep (default: the probe's).
     names : sequence of str, optional
         Knob names.
+    interval_samples, seed : int
+        Monte Carlo runs of the step interval, and their seed.
+
+    Raises
+    ------
+    DesignRefused
+        ``algo="newton"`` and the probed Hessian is not positive definite within its
+        interval.
     """
     if not curvature_margin >= 1.0:
         raise ParameterError(f"curvature_margin must be >= 1, got {curvature_margin}")
     sc = scaling or Scaling.from_bounds(lower, upper)
+    cc = check_curvature(est, sc, names=names)
+    newton = algo == "newton"
+    if newton and cc.newton_hessian is None:
+        raise DesignRefused(
+            f"Newton refused: its P = (∇²J)⁻¹ needs a positive-definite Hessian, and this "
+            f"probe cannot show one ({cc.newton_reason}); design first-order Safe ES instead "
+            f"(--algo compensated), or probe longer or with a larger --probe-amplitude"
+        )
     model = ProbeModel(
-        est, lower, upper, trust=trust * sc.s, curvature_margin=curvature_margin, names=names
-    )
+        est, lower, upper, trust=trust * sc.s, curvature_margin=curvature_margin, names=names,
+        use_curvature=cc.use or newton, hessian=cc.newton_hessian if newton else None,
+    )  # fmt: skip
     model.es_defaults = {"dt": est.dt, "omegas": tuple(est.omegas), "steps": horizon}
     d = design_from_model(
         model,
@@ -417,9 +532,131 @@ def design_from_probe(
         noise_h=est.noise_h,
         mu_floor=curvature_bound(est, sc, curvature_margin),
     )
-    notes = (
+    notes = [
         *d.notes,
         f"from a probe of {est.samples} samples; curvature × {curvature_margin:g}, trust region "
         f"± {trust:g} scaled units",
+    ]
+    if newton:
+        notes.append(
+            "Newton's P from the probe's Hessian, positive definite: "
+            + (cc.newton_reason or "every eigenvalue resolved from 0")
+        )
+    elif not cc.use:
+        notes.append(
+            "curvature not used (" + "; ".join(cc.reasons) + "): J's model is linear and the "
+            "design falls back to the first-order rules (speed, noise, barrier; the Euler and "
+            "separation limits at the upper end of the curvature's interval)"
+        )
+    goal = float(d.goal[0]) if J_goal is None else float(J_goal)
+    iv = predict_steps(
+        est, d, lower=lower, upper=upper, goal=goal, horizon=horizon,
+        use_curvature=cc.use or newton,
+        curvature_margin=curvature_margin, samples=interval_samples, seed=seed,
+    )  # fmt: skip
+    notes.append(
+        f"predicted steps to J ≤ {goal:g} ({MEASURED_WINDOW}-step mean of the measured J): "
+        f"{_iv(iv)} (5th–95th percentile of {interval_samples} noisy runs on models drawn "
+        f"from the probe's intervals, curvature × {1 / curvature_margin:g}–{curvature_margin:g})"
     )
-    return replace(d, source="probe", notes=notes)
+    return replace(d, source="probe", notes=tuple(notes), step_interval=iv)
+
+
+#: Steps of the running mean of the measured J that the predicted and measured steps count.
+MEASURED_WINDOW = 10
+
+
+def _iv(iv: tuple[float, float]) -> str:
+    lo, hi = iv
+    if not np.isfinite(lo):
+        return "not within the horizon in most runs"
+    return f"{lo:.0f}–{hi:.0f}" if np.isfinite(hi) else f"{lo:.0f}–(beyond the horizon)"
+
+
+def measured_steps(J: Any, goal: float, window: int = MEASURED_WINDOW) -> np.ndarray:
+    """Steps until the ``window``-step mean of the measured J first reaches ``goal``.
+
+    ``J`` (T,) or (T, B): measured J per step; returns (B,) step counts (1-based, the last
+    step of the first window whose mean is ≤ goal), −1 where it never is. The same count
+    on the machine's journal and in :func:`predict_steps`.
+    """
+    Jv = np.asarray(J, dtype=float)
+    Jv = Jv[:, None] if Jv.ndim == 1 else Jv
+    c = np.cumsum(np.vstack([np.zeros((1, Jv.shape[1])), Jv]), axis=0)
+    m = (c[window:] - c[:-window]) / window  # (T − window + 1, B)
+    hit = m <= goal
+    first = np.argmax(hit, axis=0)
+    return np.where(hit.any(axis=0), first + window, -1)
+
+
+def _draw_models(est, sc, use_curvature, margin, B, rng):
+    """B quadratic models of J (g, H) in raw units drawn from the probe's intervals."""
+    n = est.theta.size
+    H = significant(est.hessian_J, est.se_hessian_J)
+    z = rng.standard_normal((B, n, n))
+    z = np.triu(z) + np.swapaxes(np.triu(z, 1), 1, 2)
+    Hb = H[None] + est.se_hessian_J[None] * z
+    if not use_curvature:  # anything the interval allows, made convex
+        lam, V = np.linalg.eigh(est.hessian_J[None] + est.se_hessian_J[None] * z)
+        Hb = np.einsum("bij,bj,bkj->bik", V, np.maximum(lam, 0.0), V)
+    f = np.exp(rng.uniform(-np.log(margin), np.log(margin), B))  # it differs along the path
+    gb = est.grad_J[None] + est.se_grad_J[None] * rng.standard_normal((B, n))
+    return gb, Hb * f[:, None, None]
+
+
+def predict_steps(
+    est: ProbeEstimate,
+    design: GainDesign,
+    *,
+    lower: Any,
+    upper: Any,
+    goal: float,
+    horizon: int,
+    use_curvature: bool = True,
+    curvature_margin: float = 2.0,
+    samples: int = 64,
+    seed: int = 0,
+) -> tuple[float, float]:
+    r"""An interval of the steps to the goal: 5th–95th percentile of noisy model runs.
+
+    Each of ``samples`` runs is the designed controller (its class, gains, filter and
+    scaling) on a quadratic model drawn from the probe's estimates: ∇J ~ N(ĝ, se²),
+    ∇²J = f·(Ĥ_sig + se⊙Z) with Z symmetric standard normal and f log-uniform in
+    [1/``curvature_margin``, ``curvature_margin``] (the curvature along the path may
+    differ from the one the probe saw, either way); without usable curvature, the positive
+    part of Ĥ + se⊙Z. h is the probe's quadratic model of h. Each measured J and h carries
+    the probe's noise (σ̂_J, σ̂_h), and the steps are counted as on the machine
+    (:func:`measured_steps`). The upper end is inf when more than 5 % of the runs do not
+    reach the goal within ``horizon``; both ends when fewer than half do.
+    """
+    from ..core.es import SafeES
+    from ..core.fast_es import CompensatedSafeES, NewtonSafeES
+
+    rng = np.random.default_rng(seed)
+    sc, B = design.scaling, int(samples)
+    gb, Hb = _draw_models(est, sc, use_curvature, curvature_margin, B, rng)
+    u0 = np.repeat(sc.to_scaled(est.theta)[None], B, axis=0)
+    par = design.params
+    if design.algo == "safe":
+        ctrl: Any = SafeES(par, u0)
+    elif design.algo == "compensated":
+        ctrl = CompensatedSafeES(par, u0)
+    else:
+        ctrl = NewtonSafeES(par, u0, initial_hessian=design.initial_hessian)
+    lo, hi = np.asarray(lower, float), np.asarray(upper, float)
+    Hh = np.stack([significant(est.hessian_h[j], est.se_hessian_h[j]) for j in range(est.h.size)])
+    Js = np.empty((horizon, B))
+    with np.errstate(all="ignore"):
+        for i in range(horizon):
+            d = np.clip(sc.to_raw(ctrl.ask()), lo, hi) - est.theta
+            J = est.J + np.einsum("bi,bi->b", gb, d)
+            J = J + 0.5 * np.einsum("bi,bij,bj->b", d, Hb, d)
+            h = est.h[None] + d @ est.grad_h.T + 0.5 * np.einsum("bi,jik,bk->bj", d, Hh, d)
+            J = J + est.noise_J * rng.standard_normal(B)
+            h = h + est.noise_h[None] * rng.standard_normal(h.shape)
+            if not (np.isfinite(J).all() and np.isfinite(h).all()):
+                Js[i:] = np.inf
+                break
+            Js[i] = J
+            ctrl.tell(sc.J_to_scaled(J), sc.h_to_scaled(h))
+    return step_interval(measured_steps(Js, goal))

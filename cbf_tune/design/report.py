@@ -12,7 +12,7 @@ from ..core.params import ESParams
 from ..core.scaling import Scaling
 from .rules import Margin
 
-__all__ = ["GainDesign"]
+__all__ = ["GainDesign", "step_interval"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,12 @@ class GainDesign:
     verified_steps : ndarray or None
         Steps to the goal per design start of the real controller on the noise-free model
         (−1: not within the horizon); candidates were ranked by it.
+    step_interval : tuple of float or None
+        The predicted steps' interval (5th, 95th percentile; inf: beyond the horizon):
+        of the probe's Monte Carlo runs (:func:`cbf_tune.design.probe.predict_steps`), or
+        of the validation episodes (:mod:`cbf_tune.design.validate`).
+    validation : Validation or None
+        The check on starts the design did not use (:mod:`cbf_tune.design.validate`).
     initial_hessian : ndarray (B, n, n) or None
         Newton designed per start: the start Hessians (scaled) to pass to
         ``NewtonSafeES(..., initial_hessian=...)`` (one start: in ``params.hessian0``).
@@ -57,6 +63,8 @@ class GainDesign:
     initial_hessian: np.ndarray | None = field(default=None, repr=False)
     verified_steps: np.ndarray | None = None
     speed_factor: float | None = None
+    step_interval: tuple[float, float] | None = None
+    validation: Any = field(default=None, repr=False)
 
     def start_hessians(self, H_J: Any, grad_J: Any) -> np.ndarray:
         """Newton: start Hessians (scaled units) for new starts, by the design's speed rule.
@@ -127,7 +135,10 @@ class GainDesign:
                     f"{label}: goal reached from {hit.size}/{steps.size} starts, median {med} "
                     f"steps (warm-up included)"
                 )
-        return "\n".join(head + lines + [f"note: {n}" for n in self.notes])
+        tail = [f"note: {n}" for n in self.notes]
+        if self.validation is not None:
+            tail.append(self.validation.row())
+        return "\n".join(head + lines + tail)
 
     def to_toml(self) -> str:
         """An ``[es]`` block (and ``[scaling]``) that a run or machine config can read."""
@@ -143,6 +154,21 @@ class GainDesign:
         for key, v in self.scaling.to_dict().items():
             lines.append(f"{key} = {_toml(v)}")
         return "\n".join(lines) + "\n"
+
+
+def step_interval(steps: Any) -> tuple[float, float]:
+    """(5th, 95th percentile) of steps to the goal, an episode that does not reach it
+    counting as infinitely many (−1 in ``steps``); both inf when fewer than half reach it.
+    Percentiles are order statistics (no interpolation), so a finite end is a measured
+    count."""
+    s = np.asarray(steps, dtype=float).ravel()
+    hit = s >= 0
+    if not hit.any() or hit.sum() < 0.5 * s.size:
+        return (math.inf, math.inf)
+    v = np.where(hit, s, math.inf)
+    lo = float(np.percentile(v, 5, method="lower"))
+    hi = float(np.percentile(v, 95, method="higher"))
+    return lo, hi
 
 
 def _fmt(x: Any) -> str:

@@ -12,7 +12,8 @@ at the machine's setting θ₀ and only the dither θ₀ + a⊙sin(ω t_i) is wr
 Stages (N = ``steps``; p = 1 + n + n(n+1)/2 terms of the local quadratic model):
 
 1. N₁ = max(4p, ⌊N/5⌋) steps at a small amplitude a₁ [scaled units, default a fifth of
-   the config's ``[es] a``], to measure ∇h and the noise;
+   the config's ``[es] a``; a config without ``[es]``: a fifth of the largest amplitude
+   that fits the step limits and the bounds], to measure ∇h and the noise;
 2. N₂ = N − N₁ steps (at least 4p) at a₂ = :func:`~cbf_tune.design.probe.probe_amplitude`
    of stage 1: half the room above ``h_floor`` left after four noise standard deviations,
    per Σ|∂h/∂u| (scaled), capped at ``a_max`` and so that the dither fits inside the bounds
@@ -44,12 +45,41 @@ from ..validation import integer
 from .config import MachineConfig, check_dither
 from .setup import QP_MARGIN
 
-__all__ = ["ProbeOutcome", "probe_config", "probe_fit", "probe_machine", "probe_omegas"]
+__all__ = [
+    "ProbeOutcome",
+    "probe_config",
+    "probe_es_table",
+    "probe_fit",
+    "probe_machine",
+    "probe_omegas",
+]
 
 log = logging.getLogger(__name__)
 
 #: Share of the fitting room a probe's dither may use (bounds and step limits).
 FIT_SHARE = 0.9
+#: Stage 1's amplitude: this share of ``[es] a`` (or, without ``[es]``, of the fit).
+FIRST_SHARE = 0.2
+#: ω_max·dt of a probe without ``[es]`` (the design's default ``omega_dt``).
+OWN_OMEGA_DT = 0.8
+
+
+def probe_es_table(dt: float, n: int, *, omega_max: float | None = None) -> dict[str, Any]:
+    """A stand-in ``[es]`` table for a config without one, so that it loads for a probe.
+
+    Only dt (the machine's step period) and the fastest frequency, ω_max =
+    min(:data:`OWN_OMEGA_DT`/dt, ``omega_max``), carry meaning: the probe's frequencies
+    are :func:`probe_omegas` scaled to it, and its amplitudes are sized from the step
+    limits and the bounds (``probe_machine(own_dither=True)``). a is a placeholder 1e-12
+    (it must fit the step limits for the config to load) and k = 0.
+    """
+    w_top = OWN_OMEGA_DT / float(dt)
+    if omega_max is not None:
+        w_top = min(w_top, float(omega_max))
+    r = np.asarray(non_resonant_ratios(n, hessian=True), dtype=float)
+    om = r * (w_top / r.max())
+    return {"dt": float(dt), "a": 1e-12, "k": 0.0, "omega_f": float(om.min()) / 2.0,
+            "omegas": [float(w) for w in om]}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -139,6 +169,7 @@ def probe_machine(
     first_amplitude: float | None = None,
     a_max: float = 0.05,
     overwrite: bool = False,
+    own_dither: bool = False,
 ) -> ProbeOutcome:
     """Probe the machine of ``cfg`` in two stages (module docstring); it ends rolled back.
 
@@ -156,6 +187,10 @@ def probe_machine(
         Largest a₂ [scaled units].
     overwrite : bool
         Replace existing journals.
+    own_dither : bool
+        The config has no gains (no ``[es]``; :func:`probe_es_table` stood in): a₁ is a
+        fifth of the largest amplitude that fits each knob's step limit and bounds
+        (:func:`probe_fit`) instead of a fifth of ``[es] a``.
 
     Raises
     ------
@@ -185,8 +220,12 @@ def probe_machine(
     finally:
         m.close()
     fit = probe_fit(cfg, theta0, w)
-    a1_u = 0.2 * float(np.max(cfg.es.amplitudes(n))) if first_amplitude is None else first_amplitude
-    a1 = np.minimum(s * a1_u, fit)
+    if first_amplitude is not None:
+        a1 = np.minimum(s * first_amplitude, fit)
+    elif own_dither:
+        a1 = FIRST_SHARE * fit
+    else:
+        a1 = np.minimum(s * FIRST_SHARE * float(np.max(cfg.es.amplitudes(n))), fit)
     if not (a1 > 0).all():
         raise ConfigError(
             f"no probe amplitude fits at θ₀ = {theta0.tolist()} (bounds, step limits): move the "
