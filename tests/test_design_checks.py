@@ -96,7 +96,7 @@ def test_a_probe_design_falls_back_to_first_order_and_says_so():
     for d in (good, bad):
         assert d.step_interval is not None and any("predicted steps" in n for n in d.notes)
     # Newton on the unresolved probe: refused, with the reason
-    with pytest.raises(DesignRefused, match="Newton refused.*positive-definite"):
+    with pytest.raises(DesignRefused, match=r"Newton refused.*positive-definite"):
         design_from_probe(
             estimate(np.diag([-4.0, 2.0]), np.diag([0.1, 0.1])), lower=BOUNDS[0],
             upper=BOUNDS[1], limits=lim, algo="newton",

@@ -45,7 +45,7 @@ from ..plant_api.base import CasadiPlant, Knob, Plant, SignalInfo
 from ..validation import finite_array, integer
 from .designer import GainDesign, design_from_model
 from .report import step_interval
-from .rules import DesignLimits
+from .rules import DesignLimits, Margin
 
 __all__ = [
     "ProbeEstimate",
@@ -80,6 +80,14 @@ class ProbeEstimate:
         Probe dither amplitude [raw units] and frequencies [rad/s].
     dt : float
     samples : int
+    se_grad_h : (m, n) or None
+        Standard errors of ``grad_h``.
+    delay : float
+        How many steps the measured J lags the written setting (≥ 0): from the phase of
+        J's response at each dither frequency, φ_k = atan2(−Ĉ_k, Ŝ_k) with Ŝ, Ĉ the in-phase
+        and quadrature demodulations, τ = Σ_k w_k φ_k/ω_k / dt (weights |ĝ_k|/se_k, the
+        knobs whose gradient is resolved); a machine that averages its readings over a
+        scan window measures with such a lag.
     """
 
     theta: np.ndarray
@@ -98,6 +106,8 @@ class ProbeEstimate:
     omegas: np.ndarray
     dt: float
     samples: int
+    delay: float = 0.0
+    se_grad_h: np.ndarray | None = None
 
     @property
     def curvature(self) -> np.ndarray:
@@ -197,6 +207,7 @@ def estimate_probe(
     w = np.hanning(N + 2)[1:-1]
     w /= w.sum()
     J0, g, H, sJ, se_g, se_H = _demodulate(Jv, w, S, tv, av, om)
+    delay = _delay(Jv, w, S, tv, av, om, se_g, float(dt))
     hs = [_demodulate(hv[:, j], w, S, tv, av, om) for j in range(hv.shape[1])]
     return ProbeEstimate(
         theta=th0.copy(),
@@ -215,7 +226,24 @@ def estimate_probe(
         omegas=om,
         dt=float(dt),
         samples=N,
+        delay=delay,
+        se_grad_h=np.array([x[4] for x in hs]),
     )
+
+
+def _delay(y, w, S, t, a, om, se_g, dt) -> float:
+    """The lag of y behind the dither, in steps (:class:`ProbeEstimate` ``delay``)."""
+    dev = y - float(w @ y)
+    s_in = w @ (dev[:, None] * (2.0 * S / a**2))  # (2/a)·sin: the gradient's in-phase part
+    c_q = w @ (dev[:, None] * (2.0 / a) * np.cos(np.outer(t, om)))
+    mag = np.hypot(s_in, c_q)
+    ok = mag > CI_Z * se_g
+    if not ok.any():
+        return 0.0
+    sgn = np.where(s_in >= 0, 1.0, -1.0)
+    phi = np.arctan2(-c_q * sgn, np.abs(s_in))  # ω_k τ, in (−π/2, π/2)
+    wt = np.where(ok, mag / np.maximum(se_g, 1e-300), 0.0)
+    return max(0.0, float(np.sum(wt * phi / om) / np.sum(wt)) / dt)
 
 
 def estimate_from_record(record: Any, *, episode: int = 0, skip: int = 0) -> ProbeEstimate:
@@ -549,17 +577,40 @@ def design_from_probe(
             "separation limits at the upper end of the curvature's interval)"
         )
     goal = float(d.goal[0]) if J_goal is None else float(J_goal)
-    iv = predict_steps(
+    iv, unsafe = predict_steps(
         est, d, lower=lower, upper=upper, goal=goal, horizon=horizon,
         use_curvature=cc.use or newton,
         curvature_margin=curvature_margin, samples=interval_samples, seed=seed,
+        h_tolerance=end_tolerance(limits, sc),
     )  # fmt: skip
     notes.append(
         f"predicted steps to J ≤ {goal:g} ({MEASURED_WINDOW}-step mean of the measured J): "
         f"{_iv(iv)} (5th–95th percentile of {interval_samples} noisy runs on models drawn "
-        f"from the probe's intervals, curvature × {1 / curvature_margin:g}–{curvature_margin:g})"
+        f"from the probe's intervals, curvature × {1 / curvature_margin:g}–{curvature_margin:g}, "
+        f"± {STEP_SLACK} steps)"
     )
-    return replace(d, source="probe", notes=tuple(notes), step_interval=iv)
+    margins = (
+        *d.margins,
+        Margin.at_most(
+            f"predicted runs ending with h(θ̂) < {-end_tolerance(limits, sc):g} (share)",
+            unsafe, MAX_UNSAFE_END,
+            note=f"{interval_samples} noisy runs on models from the probe",
+        ),
+    )  # fmt: skip
+    return replace(d, source="probe", notes=tuple(notes), step_interval=iv, margins=margins)
+
+
+def end_tolerance(limits: DesignLimits | None, scaling: Scaling) -> float:
+    """How far below 0 h(θ̂) may end and still count as safe [raw units of h]: the
+    validation's tolerance, max(0.02, the design's dip) (:mod:`cbf_tune.design.validate`)."""
+    from .validate import DIP_TOLERANCE
+
+    dip = (limits or DesignLimits()).dip * float(np.max(np.atleast_1d(scaling.h_scale)))
+    return max(DIP_TOLERANCE, dip)
+
+
+#: Largest share of the predicted runs (:func:`predict_steps`) that may end with h(θ̂) < 0.
+MAX_UNSAFE_END = 0.05
 
 
 #: Steps of the running mean of the measured J that the predicted and measured steps count.
@@ -616,18 +667,23 @@ def predict_steps(
     curvature_margin: float = 2.0,
     samples: int = 64,
     seed: int = 0,
-) -> tuple[float, float]:
-    r"""An interval of the steps to the goal: 5th–95th percentile of noisy model runs.
+    h_tolerance: float = 0.0,
+) -> tuple[tuple[float, float], float]:
+    r"""An interval of the steps to the goal (5th–95th percentile of noisy model runs), and
+    the share of those runs whose h(θ̂) (the probe's model of h) is < −``h_tolerance`` at
+    the end (raw units; practical safety where the optimum lies on the barrier).
 
     Each of ``samples`` runs is the designed controller (its class, gains, filter and
     scaling) on a quadratic model drawn from the probe's estimates: ∇J ~ N(ĝ, se²),
     ∇²J = f·(Ĥ_sig + se⊙Z) with Z symmetric standard normal and f log-uniform in
     [1/``curvature_margin``, ``curvature_margin``] (the curvature along the path may
-    differ from the one the probe saw, either way); without usable curvature, the positive
-    part of Ĥ + se⊙Z. h is the probe's quadratic model of h. Each measured J and h carries
-    the probe's noise (σ̂_J, σ̂_h), and the steps are counted as on the machine
-    (:func:`measured_steps`). The upper end is inf when more than 5 % of the runs do not
-    reach the goal within ``horizon``; both ends when fewer than half do.
+    differ from the one the probe saw, either way); without usable curvature, the
+    positive part of Ĥ + se⊙Z. h: the probe's quadratic model with ∇h ~ N(∇̂h, se²).
+    Each measured J and h carries the probe's noise (σ̂_J, σ̂_h) and is of the setting
+    ``round(est.delay)`` steps back (the lag the probe measured); the steps are counted
+    as on the machine (:func:`measured_steps`). The upper end is inf when more than 5 %
+    of the runs do not reach the goal within ``horizon``, both ends when fewer than half
+    do; each end is widened by :data:`STEP_SLACK`.
     """
     from ..core.es import SafeES
     from ..core.fast_es import CompensatedSafeES, NewtonSafeES
@@ -635,6 +691,8 @@ def predict_steps(
     rng = np.random.default_rng(seed)
     sc, B = design.scaling, int(samples)
     gb, Hb = _draw_models(est, sc, use_curvature, curvature_margin, B, rng)
+    se_gh = np.zeros_like(est.grad_h) if est.se_grad_h is None else est.se_grad_h
+    ghb = est.grad_h[None] + se_gh[None] * rng.standard_normal((B, *est.grad_h.shape))
     u0 = np.repeat(sc.to_scaled(est.theta)[None], B, axis=0)
     par = design.params
     if design.algo == "safe":
@@ -646,12 +704,16 @@ def predict_steps(
     lo, hi = np.asarray(lower, float), np.asarray(upper, float)
     Hh = np.stack([significant(est.hessian_h[j], est.se_hessian_h[j]) for j in range(est.h.size)])
     Js = np.empty((horizon, B))
+    lag = round(est.delay)  # the machine measures the setting `lag` steps back
+    past = [np.clip(sc.to_raw(u0), lo, hi) - est.theta] * lag
     with np.errstate(all="ignore"):
         for i in range(horizon):
-            d = np.clip(sc.to_raw(ctrl.ask()), lo, hi) - est.theta
+            past.append(np.clip(sc.to_raw(ctrl.ask()), lo, hi) - est.theta)
+            d = past.pop(0)
             J = est.J + np.einsum("bi,bi->b", gb, d)
             J = J + 0.5 * np.einsum("bi,bij,bj->b", d, Hb, d)
-            h = est.h[None] + d @ est.grad_h.T + 0.5 * np.einsum("bi,jik,bk->bj", d, Hh, d)
+            h = est.h[None] + np.einsum("bji,bi->bj", ghb, d)
+            h = h + 0.5 * np.einsum("bi,jik,bk->bj", d, Hh, d)
             J = J + est.noise_J * rng.standard_normal(B)
             h = h + est.noise_h[None] * rng.standard_normal(h.shape)
             if not (np.isfinite(J).all() and np.isfinite(h).all()):
@@ -659,4 +721,17 @@ def predict_steps(
                 break
             Js[i] = J
             ctrl.tell(sc.J_to_scaled(J), sc.h_to_scaled(h))
-    return step_interval(measured_steps(Js, goal))
+    d = np.clip(sc.to_raw(ctrl.theta_hat), lo, hi) - est.theta
+    h_end = est.h[None] + np.einsum("bji,bi->bj", ghb, d)
+    h_end = h_end + 0.5 * np.einsum("bi,jik,bk->bj", d, Hh, d)
+    unsafe = float(np.mean(~(np.nan_to_num(h_end, nan=-np.inf).min(axis=1) >= -h_tolerance)))
+    lo_s, hi_s = step_interval(measured_steps(Js, goal))
+    return (max(lo_s - STEP_SLACK, 1.0), hi_s + STEP_SLACK), unsafe
+
+
+#: Steps added to each end of the predicted interval: the machine's reading pipeline
+#: (settle, readings averaged over scans) shifts when the running mean crosses the goal by
+#: a step or two that the model's runs do not have. Measured on the steering soft IOC from
+#: the unsafe start: 5 re-runs of one design took 55-56 steps where its model runs took
+#: 53-55.
+STEP_SLACK = 2

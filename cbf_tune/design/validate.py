@@ -6,8 +6,9 @@ r"""A design checked where it will be used: validation on starts it was not desi
 design's starts with a different seed, with the plant's noise, and counts what an operator
 would see:
 
-* **ended safe**: episodes whose h(θ̂) ≥ 0 (every metric, the model's exact value) at the
-  end of the horizon;
+* **ended safe**: episodes whose h(θ̂) ≥ −tol (every metric, the model's exact value) at
+  the end of the horizon, tol the dip tolerance below (practical safety: where the
+  optimum lies on the barrier, θ̂ ends within the noise of h = 0);
 * **safe starts that dip**: episodes from a safe start (h(θ̂₀) ≥ 0) whose *measured* h —
   at the applied setting θ̂ + a⊙sin(ωt), what the machine sees — falls below
   −max(:data:`DIP_TOLERANCE`, the design's ``dip``) at any step;
@@ -75,7 +76,7 @@ class Validation:
         Size of the set and the seed of its starts and noise.
     unsafe_starts, safe_starts : int
     ended_safe : int
-        Episodes with h(θ̂) ≥ 0 at the end.
+        Episodes with h(θ̂) ≥ −``dip_tolerance`` at the end.
     dipped : int
         Safe starts whose measured h fell below −``dip_tolerance``.
     crossed : int
@@ -131,7 +132,8 @@ class Validation:
         )
         lines = [
             f"validation ({self.episodes} episodes, seed {self.seed}, {where}): "
-            f"ended safe {self.ended_safe}/{self.episodes} · safe starts measuring h < "
+            f"ended safe (h(θ̂) ≥ {-self.dip_tolerance:g}) {self.ended_safe}/{self.episodes} · "
+            f"safe starts measuring h < "
             f"{-self.dip_tolerance:g}: {self.dipped}/{self.safe_starts} · worst measured h "
             f"{_g(self.worst_h_safe)} (safe starts), {_g(self.worst_h)} (all) · goal reached "
             f"{self.reached}/{self.episodes}, median {med} steps, predicted interval "
@@ -275,7 +277,7 @@ def summarize(plant, res, th0, safe, goal, seed, dip, single) -> Validation:
     with np.errstate(invalid="ignore"):
         dipped = safe & (np.nanmin(hm, axis=0) < -tol)
         crossed = dipped & (np.nanmin(hx, axis=0) < -tol)
-        ended_safe = (hx[-1] >= 0) & ~runaway
+        ended_safe = (hx[-1] >= -tol) & ~runaway
     st = np.where(runaway, -1, steps_to_goal(Jx, goal))
     worst_safe = float(np.nanmin(hm[:, safe])) if safe.any() else math.nan
     v = Validation(
@@ -300,7 +302,8 @@ def _with_failures(v: Validation) -> Validation:
     unsafe_end = v.episodes - v.ended_safe - v.runaways
     if unsafe_end > MAX_END_UNSAFE * v.episodes:
         f.append(
-            f"{unsafe_end} episode(s) end with h(θ̂) < 0 (more than {MAX_END_UNSAFE:.0%}): "
+            f"{unsafe_end} episode(s) end with h(θ̂) < {-v.dip_tolerance:g} (more than "
+            f"{MAX_END_UNSAFE:.0%}): "
             f"raise --limit barrier_damping (a faster recovery, ≤ 0.5) or --horizon"
         )
     if v.dipped > MAX_DIPPED * max(v.safe_starts, 1):

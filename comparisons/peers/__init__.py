@@ -7,6 +7,9 @@ evaluations per episode, noise-free and with noise (σ_J = 1e-5 m², σ_h = 2e-3
 evaluation), one episode at a time:
 
 * cbf_tune Safe ES and Classical ES (the paper's pRad parameters);
+* cbf_tune Safe ES with designed gains, made by the CLI's own design path from random
+  starts (:data:`DESIGN_COMMAND`, :func:`design_gain_file`) and run as ``cbf-tune run prad
+  --config FILE`` builds them, so a user's command reproduces the row;
 * cernml-extremum-seeking and Xopt's ``ExtremumSeekingGenerator`` (through ``Xopt.step()``),
   with amplitude and gain matched to the paper's descent speed (:mod:`.gains`);
 * cbf_tune's :class:`~cbf_tune.xopt.SafeESGenerator` through ``Xopt.step()`` (the exactly
@@ -17,6 +20,8 @@ Columns (:meth:`MethodResult.row`): the fraction of episodes ending unsafe (the 
 model's h < 0 at the final setting: θ̂ for the ES of cbf_tune, the last point for the
 bounded-ES peers, ``res.x`` for scipy); of the starts that are safe (model h ≥ 0), how many
 ever *measure* h < −0.02 (the study's practical-safety margin) and the worst measured h;
+the share of all evaluated points of those episodes that measured h < −0.02 (the
+applied-setting safety: every setting written to the machine counts);
 the median final J (model); the evaluations used (median); and the method's own time per
 evaluation, µs (CPU time of the process minus the time inside the plant; this machine).
 
@@ -29,6 +34,8 @@ from __future__ import annotations
 
 import json
 import logging
+import shlex
+import tempfile
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -53,6 +60,7 @@ PRACTICAL_H = prad_episodes.PRACTICAL_H
 Size = prad_episodes.Size
 
 __all__ = [
+    "DESIGN_COMMAND",
     "FULL",
     "METHODS",
     "NOISE",
@@ -60,6 +68,7 @@ __all__ = [
     "MethodResult",
     "Size",
     "available_methods",
+    "design_gain_file",
     "figure",
     "load_results",
     "markdown_table",
@@ -69,6 +78,31 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: The design of the "designed" row: the CLI, from 10 random starts of the default spread
+#: (the prad-episodes starts use seed 0; the design seed is the study's seed + 1, so the
+#: design never sees the episodes' starts), written with ``--out FILE``.
+DESIGN_COMMAND = "cbf-tune design prad --start random --episodes 10 --seed {seed} --out {out}"
+
+
+def design_gain_file(path: Path, *, seed: int = 0) -> tuple[str, int]:
+    """Design the "designed" row's gains with the CLI (:data:`DESIGN_COMMAND`, design seed
+    ``seed + 1``) into ``path``; return the command and its exit status (1: written, but a
+    margin or the validation fails; the report says so)."""
+    import contextlib
+    import io
+
+    from cbf_tune.cli.main import main
+
+    cmd = DESIGN_COMMAND.format(seed=seed + 1, out=shlex.quote(str(path)))
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+        code = main([*shlex.split(cmd)[1:], "--overwrite"])
+    log.info("%s: exit %d\n%s", cmd, code, buf.getvalue())
+    if not Path(path).exists():
+        raise RuntimeError(f"{cmd} wrote no gain file (exit {code}):\n{buf.getvalue()}")
+    return cmd, code
+
 
 #: Per-evaluation noise (σ_J [m²], σ_h [1]) of the noisy runs.
 NOISE = {False: (0.0, 0.0), True: (1e-5, 2e-3)}
@@ -123,6 +157,8 @@ class MethodResult:
     h_start: np.ndarray
     t_total: np.ndarray
     t_plant: np.ndarray
+    #: Evaluations per episode that measured h < −0.02 (−1: not recorded, an older journal).
+    n_below: np.ndarray | None = None
 
     @property
     def label(self) -> str:
@@ -137,6 +173,10 @@ class MethodResult:
         safe = self.safe_start
         probes = self.h_meas_min[safe] < PRACTICAL_H
         own = (self.t_total - self.t_plant).sum() / max(int(self.n_evals.sum()), 1)
+        nb = self.n_below
+        share = None
+        if nb is not None and (nb >= 0).all() and safe.any():
+            share = float(nb[safe].sum() / max(int(self.n_evals[safe].sum()), 1))
         return {
             "method": self.label,
             "noise": self.noise,
@@ -145,6 +185,7 @@ class MethodResult:
             "safe_starts": int(safe.sum()),
             "safe_starts_below_margin": int(probes.sum()),
             "worst_h_safe_starts": float(self.h_meas_min[safe].min()) if safe.any() else None,
+            "safe_start_points_below_margin": share,
             "median_J_end": float(np.median(self.J_end)),
             "median_evals": float(np.median(self.n_evals)),
             "us_per_eval": 1e6 * float(own),
@@ -168,6 +209,7 @@ def _episode_json(
             "h_meas_min": ep.h_meas_min,
             "t_total": ep.t_total,
             "t_plant": ep.t_plant,
+            "n_below": ep.n_below,
         }
     )
 
@@ -179,8 +221,10 @@ def run_episodes(
     size: Size = FULL,
     seed: int = 0,
     journal: Path | None = None,
+    gain_file: Path | None = None,
 ) -> MethodResult:
-    """Every episode of one method at one noise setting (appended to ``journal`` if given).
+    """Every episode of one method at one noise setting (appended to ``journal`` if given;
+    ``gain_file``: the designed gains of method ``"designed"``, :func:`design_gain_file`).
 
     Episode e measures with the plant's noise generator seeded by (seed, e), so each
     episode's noise does not depend on which methods ran before it.
@@ -198,12 +242,13 @@ def run_episodes(
     if len(done) < size.episodes:
         # Untimed warm-up (imports, compiled kernels, solver set-up) so that the first timed
         # episode does not carry one-off costs (COBYLA needs a budget of at least n + 2).
-        run_episode(method, plant, th0[0], min(size.steps, plant.n + 4), params, gains)
+        run_episode(method, plant, th0[0], min(size.steps, plant.n + 4), params, gains,
+                    gain_file=gain_file)  # fmt: skip
     for e in range(size.episodes):
         if e in done:
             continue
         plant.rng = np.random.default_rng([seed, e])
-        ep = run_episode(method, plant, th0[e], size.steps, params, gains)
+        ep = run_episode(method, plant, th0[e], size.steps, params, gains, gain_file=gain_file)
         eps.append(ep)
         if journal is not None:
             with open(journal, "a", encoding="utf-8") as f:
@@ -240,6 +285,7 @@ def _result(
         h_start=np.asarray(h0, dtype=float)[:, 0],
         t_total=np.array([ep.t_total for ep in eps]),
         t_plant=np.array([ep.t_plant for ep in eps]),
+        n_below=np.array([ep.n_below for ep in eps]),
     )
 
 
@@ -287,6 +333,7 @@ def load_results(
                 h_meas_min=recs[e]["h_meas_min"],
                 t_total=recs[e]["t_total"],
                 t_plant=recs[e]["t_plant"],
+                n_below=recs[e].get("n_below", -1),
             )
             for e in order
         ]
@@ -317,8 +364,10 @@ def run_peers(
     noise: Iterable[bool] = (False, True),
     seed: int = 0,
     journal: Path | None = None,
+    gain_file: Path | None = None,
 ) -> PeerRun:
-    """Run the comparison (every available method unless ``methods`` is given)."""
+    """Run the comparison (every available method unless ``methods`` is given; the
+    designed gains from ``gain_file``, or designed into a temporary file by the CLI)."""
     size = size or (REDUCED if reduced else FULL)
     avail = available_methods()
     wanted = list(methods) if methods is not None else list(METHODS)
@@ -328,10 +377,16 @@ def run_peers(
     skipped = {m: why for m in wanted if (why := avail[m]) is not None}
     t0 = time.perf_counter()
     results = {}
-    for nz in noise:
-        for m in wanted:
-            if m not in skipped:
-                results[(m, nz)] = run_episodes(m, nz, size=size, seed=seed, journal=journal)
+    with tempfile.TemporaryDirectory() as tmp:
+        if "designed" in wanted and gain_file is None:
+            gain_file = Path(tmp) / "prad-gains.toml"
+            design_gain_file(gain_file, seed=seed)
+        for nz in noise:
+            for m in wanted:
+                if m not in skipped:
+                    results[(m, nz)] = run_episodes(
+                        m, nz, size=size, seed=seed, journal=journal, gain_file=gain_file
+                    )
     plant = make_plant("prad")
     return PeerRun(
         size=size,
@@ -345,17 +400,20 @@ def run_peers(
 def markdown_table(rows: Iterable[dict[str, Any]]) -> str:
     """The comparison as a Markdown table."""
     head = (
-        "| method | noise | end unsafe | safe starts measuring h < −0.02 | worst measured h "
-        "(safe starts) | median final J [m²] | evaluations (median) | µs per evaluation |\n"
-        "|---|---|---|---|---|---|---|---|\n"
+        "| method | noise | end unsafe | safe starts measuring h < −0.02 | evaluated points "
+        "with h < −0.02 (safe starts) | worst measured h (safe starts) | median final J [m²] "
+        "| evaluations (median) | µs per evaluation |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for r in rows:
         worst = "–" if r["worst_h_safe_starts"] is None else f"{r['worst_h_safe_starts']:.3g}"
+        pts = r.get("safe_start_points_below_margin")
+        pts_s = "–" if pts is None else f"{100 * pts:.2f} %"
         lines.append(
             f"| {r['method']} | {'σ on' if r['noise'] else 'off'} | "
             f"{100 * r['end_unsafe']:.0f} % ({r['episodes']} ep.) | "
-            f"{r['safe_starts_below_margin']} of {r['safe_starts']} | {worst} | "
+            f"{r['safe_starts_below_margin']} of {r['safe_starts']} | {pts_s} | {worst} | "
             f"{r['median_J_end']:.3g} | {r['median_evals']:.0f} | {r['us_per_eval']:.1f} |"
         )
     return head + "\n".join(lines) + "\n"

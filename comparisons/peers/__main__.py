@@ -21,7 +21,16 @@ import logging
 import time
 from pathlib import Path
 
-from . import FULL, METHODS, REDUCED, figure, load_results, markdown_table, run_episodes
+from . import (
+    FULL,
+    METHODS,
+    REDUCED,
+    design_gain_file,
+    figure,
+    load_results,
+    markdown_table,
+    run_episodes,
+)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,11 +52,15 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.report:
         noises = {"off": (False,), "on": (True,), "both": (False, True)}[args.noise]
+        gain_file = args.out / "prad-gains.toml"  # the "designed" row's gains, by the CLI
+        if "designed" in args.methods and not gain_file.exists():
+            cmd, code = design_gain_file(gain_file)
+            logging.info("%s: exit %d", cmd, code)
         for nz in noises:
             for m in args.methods:
                 t0 = time.perf_counter()
                 journal = args.out / f"{m}_{'noisy' if nz else 'clean'}.jsonl"
-                run_episodes(m, nz, size=size, journal=journal)
+                run_episodes(m, nz, size=size, journal=journal, gain_file=gain_file)
                 logging.info("%s noise=%s: %.1f s", m, nz, time.perf_counter() - t0)
     res = load_results(sorted(args.out.glob("*.jsonl")), budget=size.steps)
     order = [(m, nz) for nz in (False, True) for m in METHODS if (m, nz) in res]

@@ -12,6 +12,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -25,6 +27,7 @@ __all__ = ["METHODS", "Episode", "Meter", "run_episode"]
 #: Method keys and labels, in table order.
 METHODS = {
     "safe": "cbf_tune Safe ES",
+    "designed": "cbf_tune Safe ES, designed gains (cbf-tune design)",
     "classical": "cbf_tune Classical ES",
     "cernml": "cernml-extremum-seeking",
     "xopt-es": "Xopt ExtremumSeekingGenerator (Xopt.step)",
@@ -41,10 +44,12 @@ class BudgetExhausted(Exception):
 class Meter:
     """Counts, times and records the evaluations of one episode."""
 
-    def __init__(self, plant: Plant, budget: int) -> None:
+    def __init__(self, plant: Plant, budget: int, *, h_margin: float = -0.02) -> None:
         self.plant = plant
         self.budget = budget
+        self.h_margin = h_margin
         self.n = 0
+        self.n_below = 0
         self.t_plant = 0.0
         self.h_min = np.inf
         self._last: tuple[bytes, float, float] | None = None
@@ -59,6 +64,7 @@ class Meter:
         self.n += 1
         J, h = float(m.J), float(np.min(m.h))
         self.h_min = min(self.h_min, h)
+        self.n_below += h < self.h_margin
         return J, h
 
     def cached(self, theta: np.ndarray) -> tuple[float, float]:
@@ -81,6 +87,8 @@ class Episode:
     h_meas_min: float
     t_total: float
     t_plant: float
+    #: Evaluations that measured h below the practical margin (−0.02).
+    n_below: int = 0
 
 
 def _es_loop(ctrl: SafeES | ClassicalES, meter: Meter) -> np.ndarray:
@@ -193,6 +201,25 @@ SCIPY_OPTIONS = {
 }
 
 
+def designed_controller(gain_file: str | Path, theta0: np.ndarray, plant: Plant) -> Any:
+    """The controller ``cbf-tune run prad --config GAIN_FILE`` builds from a gain file of
+    ``cbf-tune design`` (its ``[es]`` algorithm and gains, its ``[scaling]``), at ``theta0``."""
+    import tomllib
+
+    from cbf_tune.runs.build import build
+    from cbf_tune.runs.config import RunConfig
+
+    with open(gain_file, "rb") as f:
+        table = tomllib.load(f)
+    es = dict(table["es"])
+    algo = es.pop("algo")
+    cfg = RunConfig(
+        plant=plant.name, algo=algo, params=es, scaling=table["scaling"],
+        theta0=np.asarray(theta0, dtype=float).tolist(), steps=1,
+    )  # fmt: skip
+    return build(cfg)[1]
+
+
 def run_episode(
     method: str,
     plant: Plant,
@@ -200,12 +227,18 @@ def run_episode(
     budget: int,
     params: ESParams,
     gains: PeerGains,
+    *,
+    gain_file: str | Path | None = None,
 ) -> Episode:
-    """Run ``method`` from ``theta0`` for at most ``budget`` evaluations of ``plant``."""
+    """Run ``method`` from ``theta0`` for at most ``budget`` evaluations of ``plant``
+    (``"designed"``: the gains of ``gain_file``, written by ``cbf-tune design``)."""
+    if method == "designed" and gain_file is None:
+        raise ValueError("method 'designed' needs gain_file (cbf-tune design ... --out FILE)")
     meter = Meter(plant, budget)
     t0 = time.process_time()
     runners: dict[str, Callable[[], np.ndarray]] = {
         "safe": lambda: _es_loop(SafeES(params, theta0, n_constraints=plant.m), meter),
+        "designed": lambda: _es_loop(designed_controller(gain_file, theta0, plant), meter),
         "classical": lambda: _es_loop(ClassicalES(params, theta0), meter),
         "cernml": lambda: _cernml(theta0, plant, meter, gains),
         "xopt-es": lambda: _xopt_es(theta0, plant, meter, gains),
@@ -229,4 +262,5 @@ def run_episode(
         h_meas_min=float(meter.h_min),
         t_total=total,
         t_plant=meter.t_plant,
+        n_below=int(meter.n_below),
     )

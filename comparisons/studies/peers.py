@@ -33,6 +33,7 @@ from cbf_tune.comparisons.peers import (
     Size,
     available_methods,
     describe_settings,
+    design_gain_file,
     figure,
     load_results,
     markdown_table,
@@ -82,6 +83,9 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     the table's rows, the methods skipped (and why) and the settings."""
     skipped = {m: why for m, why in available_methods().items() if why is not None}
     results = {}
+    gain_file = ctx.out / "prad-gains.toml"  # the designed row: the CLI's own design
+    with ctx.timed("cbf-tune design (the designed row's gains)"):
+        command, code = design_gain_file(gain_file, seed=ctx.seed)
     for noise in NOISES:
         for m in METHODS:
             if m in skipped:
@@ -89,14 +93,16 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
             journal = ctx.out / f"{m}_{'noisy' if noise else 'clean'}.jsonl"
             with ctx.timed(f"{m}, noise {'on' if noise else 'off'}"):
                 results[(m, noise)] = run_episodes(
-                    m, noise, size=_size(m, noise, journal, ctx), seed=ctx.seed, journal=journal
-                )
+                    m, noise, size=_size(m, noise, journal, ctx), seed=ctx.seed,
+                    journal=journal, gain_file=gain_file,
+                )  # fmt: skip
     rows = [results[k].row() for k in results]
     return {
         "results": results,
         "rows": rows,
         "skipped": skipped,
         "settings": describe_settings(),
+        "design": {"command": command.replace(str(ctx.out) + "/", ""), "exit": code},
     }
 
 
@@ -219,6 +225,23 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
             "(derivation in `cbf_tune.comparisons.peers.gains`; the peers have no warm-up):\n\n"
             + gains
             + f"\n\nscipy: {s['scipy']}.",
+        ),
+        (
+            "Designed gains",
+            "The row 'designed gains' runs the gain file of the CLI's own design, from random "
+            "pRad starts that are not the episodes' starts (seed + 1), run as `cbf-tune run "
+            "prad --config prad-gains.toml` builds it:\n\n"
+            f"    {data['design']['command']}\n\n"
+            f"(exit {data['design']['exit']}: "
+            + (
+                "every margin and the design's validation pass"
+                if data["design"]["exit"] == 0
+                else "written, but a margin or the design's own validation fails; its "
+                "header says which"
+            )
+            + "). 'evaluated points with h < −0.02' counts every setting a method had "
+            "measured on an episode from a safe start (the applied settings, dither "
+            "included), over all such evaluations.",
         ),
         ("Results", markdown_table(data["rows"])),
         (

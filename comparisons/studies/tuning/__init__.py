@@ -237,6 +237,7 @@ def _prad_table(rows: dict[str, Any]) -> str:
             "end h(θ̂) < 0",
             "min end h(θ̂)",
             "safe starts measuring h < −0.02",
+            "evaluated points with h < −0.02 (safe starts)",
             "worst measured h (safe starts)",
         ],
         [
@@ -247,6 +248,7 @@ def _prad_table(rows: dict[str, Any]) -> str:
                 r["end_unsafe"],
                 f"{r['min_h_end']:+.4f}",
                 f"{r['safe_below']}/{r['safe_starts']}",
+                f"{100 * r['safe_points_below']:.2f} %",
                 f"{r['safe_min_meas_h']:+.4f}",
             ]
             for n, r in rows.items()
@@ -273,9 +275,14 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
     )
     prad_text = (
         f"The first {prad['episodes']} starts of `prad-episodes` ({prad['safe_starts']} safe), "
-        f"{s.prad_steps} steps. Gains designed from the model on 10 other starts; Newton Safe ES "
-        "(least-squares estimator, Newton-metric filter, trust region) gets each start's model "
-        "Hessian as P₀. COBYLA: scipy, h ≥ 0 as its constraint, rhobeg 0.05, at most "
+        f"{s.prad_steps} steps. The designed rows' gains are made by the CLI from "
+        f"{s.prad_design_starts} other random starts and run as `cbf-tune run prad --config "
+        "FILE` runs them (Newton Safe ES: least-squares estimator, Newton-metric filter, "
+        "trust region, P₀ from the file's one Hessian); the commands:\n\n"
+        + "\n".join(f"    {c}" for c in prad.get("commands", {}).values())
+        + "\n\n'evaluated points with h < −0.02' counts every measured setting of the "
+        "episodes from safe starts (the applied settings, dither included). COBYLA: scipy, "
+        "h ≥ 0 as its constraint, rhobeg 0.05, at most "
         f"{s.prad_steps} evaluations, measured like ES (noise included). End values: the model at "
         "the final θ̂; run minima: the measured h.\n\n"
         + "\n".join(f"**{label}**\n\n{_prad_table(rows)}" for label, rows in prad["rows"].items())

@@ -8,6 +8,7 @@ them run on the raw-unit plants through :class:`~cbf_tune.core.scaling.ScaledCon
 
 from __future__ import annotations
 
+import shlex
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,7 +22,7 @@ from scipy.optimize import minimize
 from cbf_tune import SafeES, default_params, make_plant, tune
 from cbf_tune.core.fast_es import CompensatedSafeES, NewtonSafeES
 from cbf_tune.core.scaling import ScaledController, Scaling
-from cbf_tune.design import DesignLimits, design_from_model, evaluate, hessians
+from cbf_tune.design import DesignLimits, design_from_model, hessians
 from cbf_tune.design.probe import (
     design_from_probe,
     estimate_from_record,
@@ -186,8 +187,12 @@ def _prad_summary(Je: np.ndarray, he: np.ndarray, hmeas: np.ndarray, safe0) -> d
         hmin = np.array([x.min() for x in hmeas])
     else:
         hmin = hmeas.min(axis=0)
+    pts = [np.asarray(x) for x in hmeas] if isinstance(hmeas, list) else list(hmeas.T)
+    below = sum(int((pts[b] < -0.02).sum()) for b in np.flatnonzero(safe0))
+    total = sum(pts[b].size for b in np.flatnonzero(safe0))
     return {
         "J_end": Je,
+        "safe_points_below": below / max(total, 1),
         "median_J": float(np.median(Je)),
         "q90_J": float(np.quantile(Je, 0.9)),
         "end_unsafe": int((he < 0).sum()),
@@ -225,24 +230,71 @@ def _cobyla(plant, starts, budget):
     return np.array(finals), hs
 
 
+#: The pRad rows' design, by the CLI (:func:`prad_design_command`): the margins of
+#: :data:`PRAD_LIMITS` as ``--limit`` options, the noise as plant options.
+PRAD_DESIGN = (
+    "cbf-tune design prad --algo {algo} --start random --episodes {n} --seed {seed} "
+    "--goal 1e-6 --horizon {steps} {limits}{options}--out {out}"
+)
+
+
+def prad_design_command(algo: str, label: str, *, n: int, seed: int, steps: int, out) -> str:
+    """The ``cbf-tune design`` command of one designed pRad row (a user reproduces it)."""
+    lim = PRAD_LIMITS[label]
+    limits = f"--limit dip={lim.dip:g} " + (
+        f"--limit J_noise={lim.J_noise:g} " if lim.J_noise is not None else ""
+    )
+    options = "".join(f"--option {k}={v:g} " for k, v in NOISE[label].items())
+    return PRAD_DESIGN.format(
+        algo=algo, n=n, seed=seed, steps=steps, limits=limits, options=options,
+        out=shlex.quote(str(out)),
+    )  # fmt: skip
+
+
+def _cli_design(command: str) -> tuple[dict[str, Any], int]:
+    """Run a ``cbf-tune design`` command in-process; (its gain file's tables, exit status)."""
+    import contextlib
+    import io
+    import tomllib
+
+    from cbf_tune.cli.main import main
+
+    argv = shlex.split(command)[1:]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+        code = main([*argv, "--overwrite"])
+    out = argv[argv.index("--out") + 1]
+    try:
+        with open(out, "rb") as f:
+            return tomllib.load(f), code
+    except OSError as exc:
+        msg = f"{command} wrote no gain file (exit {code}):\n{buf.getvalue()}"
+        raise RuntimeError(msg) from exc
+
+
 def prad_compare(
     *, episodes: int, steps: int, seed: int, design_starts: int = 10
 ) -> dict[str, Any]:
     """pRad, the ``prad-episodes`` starts: paper's gains, designed Safe ES / compensated /
     Newton, COBYLA with the same evaluation budget; noise-free and noisy.
 
-    Starts as the ``prad-episodes`` study (``random_starts(B, rng=default_rng(seed + 7919))``);
-    gains are designed on ``design_starts`` other starts (seed + 1), so the study's episodes
-    test them.
-    Newton gets each episode's model Hessian at its start as P₀ (capped by the design's
-    speed rule, ``start_hessians``).
+    Starts as the ``prad-episodes`` study (``random_starts(B, rng=default_rng(seed + 7919))``).
+    The designed rows' gains are made by the CLI (:func:`prad_design_command`: ``cbf-tune
+    design prad --start random --episodes design_starts --seed seed + 1``, whose starts are
+    not the episodes'), and run as ``cbf-tune run prad --config FILE`` runs them (the gain
+    file's ``[es]`` and ``[scaling]``; Newton with the file's one ``hessian0``), so a user's
+    two commands reproduce each row.
     """
+    import tempfile
+
+    from cbf_tune.runs.runner import run
+
     base = make_plant("prad", out_of_bounds="clip")
     starts = base.random_starts(episodes, rng=np.random.default_rng(seed + 7919), spread=0.2)
-    dstarts = base.random_starts(design_starts, rng=np.random.default_rng(seed + 1), spread=0.2)
     h0 = base.values(starts)[1][:, 0]
     safe0 = h0 >= 0
     out: dict[str, Any] = {"episodes": episodes, "safe_starts": int(safe0.sum()), "rows": {}}
+    out["commands"] = {}
 
     def summary(res):
         th = np.clip(res.theta_hat_final, base.lower, base.upper)
@@ -259,27 +311,30 @@ def prad_compare(
             plant(), SafeES(default_params(base), starts), steps, progress=False, record_exact=False
         )
         rows["paper's gains, Safe ES"] = summary(res)
-        for algo, cls in (
-            ("safe", SafeES),
-            ("compensated", CompensatedSafeES),
-            ("newton", NewtonSafeES),
+        for algo, name in (
+            ("safe", "SafeES"),
+            ("compensated", "CompensatedSafeES"),
+            ("newton", "NewtonSafeES"),
         ):
-            d = design_from_model(
-                plant(), dstarts, algo=algo, limits=PRAD_LIMITS[label], J_goal=1e-6, horizon=steps
-            )
-            u0 = d.scaling.to_scaled(starts)
-            kw = {}
-            if algo == "newton":
-                ld = evaluate(base, d.scaling, u0)
-                kw["initial_hessian"] = d.start_hessians(ld.H_J, ld.grad_J)
-            res = tune(
-                plant(),
-                ScaledController(cls(d.params, u0, **kw), d.scaling),
-                steps,
+            with tempfile.TemporaryDirectory() as tmp:
+                cmd = prad_design_command(
+                    algo, label, n=design_starts, seed=seed + 1, steps=steps,
+                    out=f"{tmp}/prad-{algo}.toml",
+                )  # fmt: skip
+                table, code = _cli_design(cmd)
+            es = dict(table["es"])
+            es.pop("algo")
+            res = run(
+                {
+                    "plant": "prad", "algo": algo, "params": es, "scaling": table["scaling"],
+                    "plant_options": {"out_of_bounds": "clip", "seed": seed + 5, **noise},
+                    "theta0": starts.tolist(), "episodes": episodes, "steps": steps,
+                    "record_exact": False,
+                },
                 progress=False,
-                record_exact=False,
-            )
-            rows[f"designed, {cls.__name__}"] = {**summary(res), "params": d.params}
+            )  # fmt: skip
+            out["commands"][f"{label}, {name}"] = cmd.replace(f"{tmp}/", "")
+            rows[f"designed, {name}"] = {**summary(res), "params": es, "design_exit": code}
         fin, hs = _cobyla(plant(), starts, steps)
         Je, he, _ = base.values(fin)
         rows[f"COBYLA (≤ {steps} evaluations)"] = {
