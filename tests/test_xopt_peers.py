@@ -150,3 +150,24 @@ def test_the_peers_study_at_reduced_size_and_its_rerun_reads_the_journals(tmp_pa
     assert again.data["rows"] == res.data["rows"]
     lines = (tmp_path / "peers" / "safe_clean.jsonl").read_text().splitlines()
     assert len(lines) == REDUCED.episodes
+
+
+@pytest.mark.integration  # a CLI design (with its validation) and two reduced methods (~20 s)
+def test_the_designed_row_is_the_clis_design_and_every_row_counts_applied_points(tmp_path):
+    from cbf_tune.comparisons.peers import DESIGN_COMMAND, design_gain_file
+    from cbf_tune.comparisons.peers.methods import designed_controller
+
+    gains = tmp_path / "prad-gains.toml"
+    cmd, code = design_gain_file(gains, seed=0, validate=10)
+    assert cmd == DESIGN_COMMAND.format(seed=1, out=gains) + " --validate 10"
+    assert code in (0, 1)  # 1: written, but its validation fails (the report says so)
+    # the controller is the one cbf-tune run --config builds from the file
+    ctrl = designed_controller(gains, prad_starts(1)[0], make_plant("prad"))
+    assert type(ctrl).__name__ == "ScaledController"
+    run = run_peers(reduced=True, methods=["safe", "designed"], noise=(True,), gain_file=gains)
+    for r in run.results.values():
+        row = r.row()
+        # a share of the safe starts' evaluations, each one counted by the meter
+        assert 0.0 <= row["safe_start_points_below_margin"] <= 1.0
+        assert (r.n_below <= r.n_evals).all()
+    assert "evaluated points with h < −0.02" in markdown_table(run.rows())

@@ -65,6 +65,7 @@ __all__ = [
     "METHODS",
     "NOISE",
     "REDUCED",
+    "REDUCED_VALIDATION",
     "MethodResult",
     "Size",
     "available_methods",
@@ -85,16 +86,19 @@ log = logging.getLogger(__name__)
 DESIGN_COMMAND = "cbf-tune design prad --start random --episodes 10 --seed {seed} --out {out}"
 
 
-def design_gain_file(path: Path, *, seed: int = 0) -> tuple[str, int]:
+def design_gain_file(path: Path, *, seed: int = 0, validate: int | None = None) -> tuple[str, int]:
     """Design the "designed" row's gains with the CLI (:data:`DESIGN_COMMAND`, design seed
-    ``seed + 1``) into ``path``; return the command and its exit status (1: written, but a
-    margin or the validation fails; the report says so)."""
+    ``seed + 1``; ``validate``: ``--validate N``, fewer validation episodes than the
+    default 100, for a reduced run) into ``path``; return the command and its exit status
+    (1: written, but a margin or the validation fails; the report says so)."""
     import contextlib
     import io
 
     from cbf_tune.cli.main import main
 
     cmd = DESIGN_COMMAND.format(seed=seed + 1, out=shlex.quote(str(path)))
+    if validate is not None:
+        cmd += f" --validate {int(validate)}"
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
         code = main([*shlex.split(cmd)[1:], "--overwrite"])
@@ -111,6 +115,8 @@ NOISE = {False: (0.0, 0.0), True: (1e-5, 2e-3)}
 FULL = prad_episodes.FULL
 #: A few episodes and steps: enough to run every method end to end in a test.
 REDUCED = Size(episodes=2, steps=320)
+#: Validation episodes of the designed row's design at reduced size (default 100).
+REDUCED_VALIDATION = 10
 
 
 def prad_starts(episodes: int = 100, *, seed: int = 0) -> np.ndarray:
@@ -380,7 +386,7 @@ def run_peers(
     with tempfile.TemporaryDirectory() as tmp:
         if "designed" in wanted and gain_file is None:
             gain_file = Path(tmp) / "prad-gains.toml"
-            design_gain_file(gain_file, seed=seed)
+            design_gain_file(gain_file, seed=seed, validate=REDUCED_VALIDATION if reduced else None)
         for nz in noise:
             for m in wanted:
                 if m not in skipped:

@@ -30,6 +30,7 @@ from cbf_tune.comparisons.peers import (
     FULL,
     METHODS,
     REDUCED,
+    REDUCED_VALIDATION,
     Size,
     available_methods,
     describe_settings,
@@ -85,7 +86,9 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
     results = {}
     gain_file = ctx.out / "prad-gains.toml"  # the designed row: the CLI's own design
     with ctx.timed("cbf-tune design (the designed row's gains)"):
-        command, code = design_gain_file(gain_file, seed=ctx.seed)
+        command, code = design_gain_file(
+            gain_file, seed=ctx.seed, validate=REDUCED_VALIDATION if ctx.reduced else None
+        )
     for noise in NOISES:
         for m in METHODS:
             if m in skipped:

@@ -94,6 +94,7 @@ def compute(ctx: StudyContext) -> dict[str, Any]:
             steps=s.prad_steps,
             seed=seed,
             design_starts=s.prad_design_starts,
+            validate=10 if ctx.reduced else None,  # the design's own check, reduced
         )
     with ctx.timed("LEBT"):
         data["lebt"] = cases.lebt_compare(steps=s.lebt_steps, seed=seed)

@@ -238,13 +238,18 @@ PRAD_DESIGN = (
 )
 
 
-def prad_design_command(algo: str, label: str, *, n: int, seed: int, steps: int, out) -> str:
-    """The ``cbf-tune design`` command of one designed pRad row (a user reproduces it)."""
+def prad_design_command(
+    algo: str, label: str, *, n: int, seed: int, steps: int, out, validate: int | None = None
+) -> str:
+    """The ``cbf-tune design`` command of one designed pRad row (a user reproduces it);
+    ``validate``: ``--validate N`` (fewer validation episodes, for a reduced run)."""
     lim = PRAD_LIMITS[label]
     limits = f"--limit dip={lim.dip:g} " + (
         f"--limit J_noise={lim.J_noise:g} " if lim.J_noise is not None else ""
     )
     options = "".join(f"--option {k}={v:g} " for k, v in NOISE[label].items())
+    if validate is not None:
+        options += f"--validate {int(validate)} "
     return PRAD_DESIGN.format(
         algo=algo, n=n, seed=seed, steps=steps, limits=limits, options=options,
         out=shlex.quote(str(out)),
@@ -273,7 +278,7 @@ def _cli_design(command: str) -> tuple[dict[str, Any], int]:
 
 
 def prad_compare(
-    *, episodes: int, steps: int, seed: int, design_starts: int = 10
+    *, episodes: int, steps: int, seed: int, design_starts: int = 10, validate: int | None = None
 ) -> dict[str, Any]:
     """pRad, the ``prad-episodes`` starts: paper's gains, designed Safe ES / compensated /
     Newton, COBYLA with the same evaluation budget; noise-free and noisy.
@@ -319,7 +324,7 @@ def prad_compare(
             with tempfile.TemporaryDirectory() as tmp:
                 cmd = prad_design_command(
                     algo, label, n=design_starts, seed=seed + 1, steps=steps,
-                    out=f"{tmp}/prad-{algo}.toml",
+                    out=f"{tmp}/prad-{algo}.toml", validate=validate,
                 )  # fmt: skip
                 table, code = _cli_design(cmd)
             es = dict(table["es"])
