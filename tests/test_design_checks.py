@@ -115,11 +115,16 @@ def test_a_newton_probe_design_has_a_positive_definite_p():
     assert any("positive definite" in n for n in d.notes)
 
 
-def test_measured_steps_count_the_running_mean():
+def test_measured_steps_count_the_running_mean_that_holds():
     J = np.r_[np.zeros(20), -np.ones(30)]
     # the 10-step mean first reaches -1 when the window holds only the -1s: step 30
     assert measured_steps(J, -1.0).tolist() == [30]
     assert measured_steps(J, -2.0).tolist() == [-1]
+    # a transient: 10 steps at the goal, then back up for 15, then at the goal to the end
+    J2 = np.r_[np.zeros(10), -np.ones(10), np.zeros(15), -np.ones(40)]
+    assert measured_steps(J2, -1.0).tolist() == [20 + 15 + 10]
+    # the run ends 5 steps after reaching the goal: it counts (held to the end)
+    assert measured_steps(np.r_[np.zeros(10), -np.ones(15)], -1.0).tolist() == [20]
 
 
 def test_steps_to_goal_must_hold_to_the_end():

@@ -29,7 +29,8 @@ pytest.importorskip("caproto")
 README_PROBE = ["--probe", "500", "--goal", "-1.75", "--limit", "dip=0.5"]
 GOAL = -1.75
 INTERVAL = re.compile(
-    r"predicted steps to J ≤ (\S+) \(10-step mean of the measured J\): (\d+)–(\d+)"
+    r"predicted steps to J ≤ (\S+) \(10-step mean of the measured J, held 20 steps\): "
+    r"(\d+)–(\d+)"
 )
 
 

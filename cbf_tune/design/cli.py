@@ -58,7 +58,8 @@ step limits and the h floor, with the tuner's checks, holds, stop and rollback a
 journals (--journal X.jsonl: X-1.jsonl, X-2.jsonl); ∇J, ∇h, the Hessian (second-harmonic
 demodulation) and the noise are estimated, the same rules run on the local quadratic
 model, and the machine is rolled back. Defaults for a probe: h_floor = the config's floor
-+ 4σ_h (measured), omega_max = the config's fastest ω, a_max = the largest a whose dither
++ 4σ_h (measured), omega_max = the config's fastest ω, speed = 1 (a probe sees ∇h at θ₀
+only; half the model default keeps θ̂ slow enough for the barrier's estimate), a_max = the largest a whose dither
 takes at most half of each knob's max_step and of its room to the bounds (so tune accepts
 the file).
 
@@ -79,6 +80,13 @@ def limits_from(pairs: list[str] | None, **defaults: Any) -> Any:
     reject_unknown("design limit (--limit)", given, names, error=ConfigError)
     return DesignLimits(**{**defaults, **given})
 
+
+#: The speed margin of a probe design (the model design's default is 2). A probe sees ∇h
+#: at θ₀ only; on the steering soft IOC from the unsafe start, speed 2 moved θ̂ faster than
+#: the low-passed η_h follows h: the filter kept correcting after h had crossed 0 (h
+#: overshot to +0.5, I_b fell back from −1.72 to −1.06 mA), and the goal held only from
+#: step 134–150 or not in 150 steps (3 IOC seeds); with 1 it held from step 58 (seed 0).
+PROBE_SPEED = 1.0
 
 #: Share of a machine's step limit (and of the room to its bounds) the designed dither may
 #: take; the rest is left for θ̂ to move.
@@ -289,6 +297,7 @@ def _probe_design(args: argparse.Namespace) -> Any:
     defaults = {
         "h_floor": (cfg.h_floor + 4.0 * float(np.max(est.noise_h))) / hs,
         "omega_max": float(max(cfg.es.omegas)),
+        "speed": PROBE_SPEED,
     }
     from ..core.scaling import Scaling
 

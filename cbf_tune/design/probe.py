@@ -584,7 +584,8 @@ def design_from_probe(
         h_tolerance=end_tolerance(limits, sc),
     )  # fmt: skip
     notes.append(
-        f"predicted steps to J ≤ {goal:g} ({MEASURED_WINDOW}-step mean of the measured J): "
+        f"predicted steps to J ≤ {goal:g} ({MEASURED_WINDOW}-step mean of the measured J, "
+        f"held {MEASURED_HOLD} steps): "
         f"{_iv(iv)} (5th–95th percentile of {interval_samples} noisy runs on models drawn "
         f"from the probe's intervals, curvature × {1 / curvature_margin:g}–{curvature_margin:g}, "
         f"± {STEP_SLACK} steps)"
@@ -615,6 +616,8 @@ MAX_UNSAFE_END = 0.05
 
 #: Steps of the running mean of the measured J that the predicted and measured steps count.
 MEASURED_WINDOW = 10
+#: Steps the running mean must then stay at the goal (:func:`measured_steps`).
+MEASURED_HOLD = 20
 
 
 def _iv(iv: tuple[float, float]) -> str:
@@ -624,20 +627,31 @@ def _iv(iv: tuple[float, float]) -> str:
     return f"{lo:.0f}–{hi:.0f}" if np.isfinite(hi) else f"{lo:.0f}–(beyond the horizon)"
 
 
-def measured_steps(J: Any, goal: float, window: int = MEASURED_WINDOW) -> np.ndarray:
-    """Steps until the ``window``-step mean of the measured J first reaches ``goal``.
+def measured_steps(
+    J: Any, goal: float, window: int = MEASURED_WINDOW, hold: int = MEASURED_HOLD
+) -> np.ndarray:
+    """Steps until the ``window``-step mean of the measured J reaches ``goal`` and holds.
 
     ``J`` (T,) or (T, B): measured J per step; returns (B,) step counts (1-based, the last
-    step of the first window whose mean is ≤ goal), −1 where it never is. The same count
-    on the machine's journal and in :func:`predict_steps`.
+    step of the first window whose mean is ≤ goal and stays ≤ goal for the next ``hold``
+    windows, or to the end of the run if it ends sooner), −1 where it never does. A
+    transient crossing (J passing the goal while the barrier is still recovering, then
+    rising again) does not count. The same count on the machine's journal and in
+    :func:`predict_steps`.
     """
     Jv = np.asarray(J, dtype=float)
     Jv = Jv[:, None] if Jv.ndim == 1 else Jv
     c = np.cumsum(np.vstack([np.zeros((1, Jv.shape[1])), Jv]), axis=0)
     m = (c[window:] - c[:-window]) / window  # (T − window + 1, B)
-    hit = m <= goal
-    first = np.argmax(hit, axis=0)
-    return np.where(hit.any(axis=0), first + window, -1)
+    ok = m <= goal
+    M = ok.shape[0]
+    out = np.full(ok.shape[1], -1)
+    for b in range(ok.shape[1]):
+        for i in np.flatnonzero(ok[:, b]):
+            if ok[i : min(i + hold + 1, M), b].all():
+                out[b] = i + window
+                break
+    return out
 
 
 def _draw_models(est, sc, use_curvature, margin, B, rng):
