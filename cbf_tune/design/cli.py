@@ -59,9 +59,9 @@ journals (--journal X.jsonl: X-1.jsonl, X-2.jsonl); ∇J, ∇h, the Hessian (sec
 demodulation) and the noise are estimated, the same rules run on the local quadratic
 model, and the machine is rolled back. Defaults for a probe: h_floor = the config's floor
 + 4σ_h (measured), omega_max = the config's fastest ω, speed = 1 (a probe sees ∇h at θ₀
-only; half the model default keeps θ̂ slow enough for the barrier's estimate), a_max = the largest a whose dither
-takes at most half of each knob's max_step and of its room to the bounds (so tune accepts
-the file).
+only; half the model default keeps θ̂ slow enough for the barrier's estimate), a_max =
+the largest a whose dither takes at most half of each knob's max_step and of its room to
+the bounds (so tune accepts the file).
 
 gains are in scaled units θ = ref + scale·u (default: half each bound range; the machine's
 [scaling] and scale keys, or --scale). Units: every --limit in scaled units of J and h
