@@ -63,13 +63,22 @@ def test_resolved_curvature_is_used_and_newton_gets_it():
 
 
 def test_an_unresolved_eigenvalue_is_taken_at_its_upper_end():
-    # eigenvalues 4 and 0.05, b = 2‖se‖₂ = 2·0.1·2 = 0.4 (se a constant 0.1 matrix: ‖·‖₂ = 0.2)
+    # eigenvalues 4 and 0.05, b = 2‖se‖₂ = 2·0.1·2 = 0.4 (se a constant 0.1 matrix: ‖·‖₂ = 0.2);
+    # ∇J along the resolved direction only (a flat direction it does not point down)
     H = np.diag([4.0, 0.05])
-    cc = check_curvature(estimate(H, np.full((2, 2), 0.1)), SC)
+    cc = check_curvature(estimate(H, np.full((2, 2), 0.1), grad=(0.4, 0.0)), SC)
     b = 2.0 * np.linalg.norm(np.full((2, 2), 0.1), 2)
     np.testing.assert_allclose(np.linalg.eigvalsh(cc.newton_hessian), [0.05 + b, 4.0])
     assert "upper end" in cc.newton_reason
     assert np.linalg.eigvalsh(cc.newton_hessian).min() > 0  # positive definite
+
+
+def test_a_gradient_down_an_unresolved_valley_refuses_newton():
+    # the valley start: ∇J mostly along the flat direction, whose curvature 0.05 ± 0.4 the
+    # probe cannot resolve; Newton's P there would be a guess
+    cc = check_curvature(estimate(np.diag([4.0, 0.05]), np.full((2, 2), 0.1), grad=(0.1, 0.4)), SC)
+    assert cc.newton_hessian is None and "not resolved" in cc.newton_reason
+    assert "94%" in cc.newton_reason  # 0.4² / (0.1² + 0.4²) of ‖∇J‖²
 
 
 def test_nothing_resolved_refuses_newton():

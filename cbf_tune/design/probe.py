@@ -402,6 +402,12 @@ class ProbeModel(CasadiPlant):
 CI_Z = 2.0
 
 
+#: Newton is refused when more than this share of ‖∇J‖² lies along eigendirections of Ĥ
+#: whose curvature the probe does not resolve (:func:`check_curvature`): Newton's gain over
+#: first-order Safe ES is P along the low-curvature directions the gradient points down.
+NEWTON_UNRESOLVED_SHARE = 0.1
+
+
 class DesignRefused(ParameterError):
     """The probe does not support the requested design (e.g. Newton without a positive
     definite Hessian); nothing is designed."""
@@ -429,7 +435,8 @@ class CurvatureCheck:
         resolved eigenvalue (λ > b) is kept, an unresolved one (|λ| ≤ b) is taken at its
         interval's upper end λ + b (never a larger step than the data allow); the result
         is refused when some λ < −b (J is not convex there: P would point away from the
-        minimum) or when no eigenvalue is resolved.
+        minimum), when no eigenvalue is resolved, or when more than
+        :data:`NEWTON_UNRESOLVED_SHARE` of ‖∇J‖² lies along unresolved eigendirections.
     newton_reason : str
     eigenvalues, bound : ndarray, float
         λ(Ĥ) and b in scaled units.
@@ -467,10 +474,20 @@ def check_curvature(
     elif not (lam > b).any():
         why = f"{eig}: none is resolved from 0"
     else:
-        lam_p = np.where(lam > b, lam, lam + b)
-        newton_H = scaling.hessian_to_raw(np.einsum("ij,j,kj->ik", V, lam_p, V))
-        if not (lam > b).all():
-            why = f"{eig}: the unresolved ones taken at their interval's upper end"
+        g = scaling.grad_J_to_scaled(est.grad_J)
+        proj = (V.T @ g) ** 2 / max(float(g @ g), 1e-300)
+        share = float(proj[lam <= b].sum())
+        if share > NEWTON_UNRESOLVED_SHARE:
+            why = (
+                f"{eig}: {share:.0%} of ∇J lies along eigendirections whose curvature is not "
+                f"resolved, where P would be a guess (at the interval's upper end it moves no "
+                f"faster than first-order Safe ES)"
+            )
+        else:
+            lam_p = np.where(lam > b, lam, lam + b)
+            newton_H = scaling.hessian_to_raw(np.einsum("ij,j,kj->ik", V, lam_p, V))
+            if not (lam > b).all():
+                why = f"{eig}: the unresolved ones taken at their interval's upper end"
     return CurvatureCheck(not reasons, tuple(reasons), newton_H, why, lam, b)
 
 
