@@ -113,3 +113,31 @@ def test_a_config_without_es_is_probed_with_its_own_dither(tmp_path, capsys, mon
         load_config([machine, gains])  # the gains fit the machine's step limits
     finally:
         ioc.stop()
+
+
+#: A safe start on the steering optimum's flat valley (I_b = −1.551 mA, I_c = −0.390 mA):
+#: the optimum moved by −0.29 along the eigenvector of ∇²J's second-smallest eigenvalue
+#: (2.9; the largest is 480), rounded to 4 digits.
+VALLEY = np.array([-0.0354, 0.1517, 0.0799])
+
+
+@epics
+@pytest.mark.integration  # a 500-step probe on a soft IOC (~35 s)
+def test_newton_from_a_valley_probe_is_refused_with_the_reason(tmp_path, capsys, monkeypatch):
+    ioc = _ioc(tmp_path, monkeypatch, 0, VALLEY)
+    try:
+        machine = write_toml(config_dict(), tmp_path / "machine.toml")
+        gains = tmp_path / "gains.toml"
+        argv = ["design", "--config", str(machine), *README_PROBE, "--algo", "newton",
+                "--journal", str(tmp_path / "probe.jsonl"), "--out", str(gains)]  # fmt: skip
+        code = main(argv)
+        cap = capsys.readouterr()
+        # the probe resolves the steep direction (λ ≈ 400 ± 60) but not the valley's
+        # curvature, along which ∇J points: Newton's P there would be a guess
+        assert code == 1, cap.out + cap.err
+        assert "Newton refused" in cap.err and "not resolved" in cap.err, cap.err
+        assert "--algo compensated" in cap.err
+        assert not gains.exists()  # nothing designed, nothing written
+        np.testing.assert_array_equal(ioc.setpoints(), VALLEY)  # rolled back
+    finally:
+        ioc.stop()
