@@ -171,11 +171,17 @@ def test_validation_failures_name_the_margin_to_relax():
 @pytest.mark.integration  # a pRad design and 20 validation episodes (~10 s)
 def test_a_design_whose_validation_fails_exits_1(tmp_path, capsys):
     out = tmp_path / "g.toml"
+    # a barrier loop 100× slower than the default (k·c_eff = 0.002): the design's three
+    # starts are safe, so its own margins hold; the validation's unsafe starts (a fifth of
+    # the set) do not recover within the horizon
     code = main(["design", "prad", "--start", "random", "--episodes", "3", "--seed", "0",
-                 "--validate", "20", "--out", str(out)])  # fmt: skip
+                 "--limit", "barrier_damping=0.002", "--validate", "20",
+                 "--out", str(out)])  # fmt: skip
     cap = capsys.readouterr()
-    assert "validation (20 episodes, seed 1000" in cap.out
-    assert code == 1 and "validation FAILS" in cap.err, cap.out + cap.err
+    assert "validation (20 episodes, seed 1000, 4 unsafe" in cap.out
+    assert "FAIL" not in cap.out.split("validation (")[0]  # every margin passes
+    assert code == 1, cap.out + cap.err
+    assert "end with h(θ̂) < -0.02" in cap.err and "raise --limit barrier_damping" in cap.err
     assert out.exists()  # written, as a design whose margin fails (the header says why)
 
 
