@@ -16,12 +16,13 @@ import shlex
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from ..errors import ConfigError
 from ..validation import parse_pairs, reject_unknown
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "DESIGN_EPILOG",
@@ -102,6 +103,8 @@ def machine_a_max(cfg: Any, theta0: np.ndarray, scaling: Any, limits: Any) -> fl
     from θ₀ to the nearer bound. Without this cap, ``cbf-tune tune`` would refuse the file
     (the dither alone would leave θ̂ no step to move).
     """
+    import numpy as np
+
     dt = float(cfg.es.dt)
     w_top = limits.omega_dt / dt
     if limits.omega_max is not None:
@@ -161,6 +164,8 @@ def _command(args: argparse.Namespace) -> str:
 
 
 def _model_design(args: argparse.Namespace) -> Any:
+    import numpy as np
+
     from ..core.scaling import Scaling
     from ..plant_api.registry import make_plant
     from ..runs.build import starts
@@ -198,6 +203,8 @@ def _model_design(args: argparse.Namespace) -> Any:
 
 def _validate(args, plant, rc, th0, design, sc) -> Any:
     """The design checked on starts it was not designed on (:mod:`cbf_tune.design.validate`)."""
+    import numpy as np
+
     from .validate import SEED_OFFSET, validate_model_design
 
     single = np.unique(np.atleast_2d(th0), axis=0).shape[0] == 1
@@ -224,6 +231,8 @@ def _validate(args, plant, rc, th0, design, sc) -> Any:
 
 def _dip_raw(args: argparse.Namespace, sc: Any) -> float:
     """The design's dip limit in raw units of h (the largest h scale)."""
+    import numpy as np
+
     return float(limits_from(args.limit).dip * np.max(np.atleast_1d(sc.h_scale)))
 
 
@@ -266,6 +275,8 @@ def _load_for_probe(args: argparse.Namespace) -> tuple[Any, bool]:
 
 
 def _probe_design(args: argparse.Namespace) -> Any:
+    import numpy as np
+
     from ..epics.probe import probe_machine
     from ..signals import SignalGuard
     from .probe import DesignRefused, design_from_probe
