@@ -48,7 +48,14 @@ DESIGN_EPILOG = """examples:
 
 from a model (PLANT): the margins of the rules (cbf_tune.design.rules) at the starts and
 along the averaged loop's path to IPOPT's constrained optimum, the fastest candidate kept
-(checked by the real controller on the noise-free model). --limit sets a stated margin
+(checked by the real controller on the noise-free model). Then a validation on starts it
+did not design on (cbf_tune.design.validate): --validate N starts (100; one design start:
+20 noise seeds there) from the same spread with another seed (--validate-seed, default
+--seed + 1000), a fifth of them unsafe, run as run --config runs the file, with the
+plant's noise; its row: episodes ending safe, safe starts measuring h < -0.02 at an applied
+setting, worst h, steps to the goal (with their interval), runaways.
+
+--limit sets a stated margin
 (DesignLimits: euler, separation, speed, barrier_damping, dip, h_floor, J_noise, a_max,
 omega_dt, omega_max, min_gamma, ripple, settle, m_plus_factor, snr_h, hessian_ripple), in
 scaled units; --goal is the raw J the predicted steps count to.
@@ -62,13 +69,19 @@ model, and the machine is rolled back. Defaults for a probe: h_floor = the confi
 + 4σ_h (measured), omega_max = the config's fastest ω, speed = 1 (a probe sees ∇h at θ₀
 only; half the model default keeps θ̂ slow enough for the barrier's estimate), a_max =
 the largest a whose dither takes at most half of each knob's max_step and of its room to
-the bounds (so tune accepts the file).
+the bounds (so tune accepts the file). The probe's curvature is used only where its
+interval (± 2 se) excludes 0, else the first-order rules (said in a note); Newton gets a
+positive-definite P or is refused (exit 1, nothing written); the predicted steps carry an
+interval (64 noisy runs on models drawn from the probe's errors). Without [es] in the
+config, give --dt SECONDS: the probe sizes its own dither from the step limits and the
+bounds.
 
 gains are in scaled units θ = ref + scale·u (default: half each bound range; the machine's
 [scaling] and scale keys, or --scale). Units: every --limit in scaled units of J and h
 (J_scale = h_scale = 1 unless --J-scale/--h-scale).
-exit status: 0 designed (and written), every margin holds; 1 written but a margin fails
-(the table says which), or the probe stopped (rolled back); 2 bad input (nothing run or
+exit status: 0 designed (and written), every margin and the validation hold; 1 written
+but a margin or the validation fails (the output says which margin to relax), or the probe
+stopped or refused Newton (rolled back, nothing written); 2 bad input (nothing run or
 written)."""
 
 
