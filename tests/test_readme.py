@@ -128,11 +128,19 @@ def test_readme_choosing_gains_commands_and_numbers(tmp_path, monkeypatch, capsy
     assert len(rows) == int(n_pass) and not any("FAIL" in r for r in rows)
     (binds,) = [r for r in rows if "(binds)" in r]
     assert binds.startswith("separation ω_min/ω_n") and "≥ 3" in binds
-    (steps_check,) = _stated(text, r"noise-free model reaches I_b ≤ −1\.75 mA in (\d+) steps")
+    (steps_check,) = _stated(text, r"noise-free model reaches I_b ≤ −1\.75 mA in (\d+)\s+steps")
     assert (
         f"verified (the controller on the noise-free model): goal reached from 1/1 "
         f"starts, median {steps_check} steps" in printed
     )
+    # the validation row: one start, other noise seeds, its interval and median
+    n_val, v_lo, v_hi, v_med = _stated(
+        text,
+        r"its validation, (\d+) noise seeds, holds I_b ≤ −1\.75 mA to the end of \d+\s+"
+        r"steps from step (\d+)–(\d+) \(median (\d+)\)",
+    )
+    assert "valid only near it" in printed and f"validation ({n_val} episodes" in printed
+    assert f"median {v_med} steps, predicted interval {v_lo}–{v_hi}" in printed
     import tomllib
 
     es = tomllib.loads((tmp_path / "gains.toml").read_text())["es"]
@@ -141,10 +149,15 @@ def test_readme_choosing_gains_commands_and_numbers(tmp_path, monkeypatch, capsy
     assert main([*shlex.split(block[1])[1:], "--quiet"]) == 0
     rec = load_record(tmp_path / "runs" / "designed" / "record.nc")
     assert rec.config["plant_options"] == {}  # the plant's noise is on by default
-    first, Ib, Ic = _stated(
-        text, r"≤ −1\.75 mA from step (\d+) and ends at I_b = (−[\d.]+) mA,\s+I_c = (−[\d.]+) mA"
+    first, held, Ib, Ic = _stated(
+        text,
+        r"first has I_b\(θ̂\) ≤ −1\.75 mA at step (\d+), holds it\s+from step (\d+) to the "
+        r"end, and ends at I_b = (−[\d.]+) mA, h\(θ̂\) = −[\d.]+ \(I_c = (−[\d.]+) mA",
     )
     Ib_hat = rec.J_exact[:, 0]  # the model's I_b at θ̂ (J = I_b)
     Ic_hat = rec.h_exact[:, 0, 0] / 10.0 - 0.5  # h = 10 (0.5 + I_c)
-    assert int(np.flatnonzero(Ib_hat <= -1.75)[0]) == int(first)
+    assert int(np.flatnonzero(Ib_hat <= -1.75)[0]) + 1 == int(first)
+    from cbf_tune.design.validate import steps_to_goal
+
+    assert steps_to_goal(rec.J_exact, -1.75).tolist() == [int(held)]
     assert _as_stated(Ib_hat[-1], Ib) and _as_stated(Ic_hat[-1], Ic)
