@@ -15,8 +15,8 @@ would see:
 * **worst h**: the lowest measured h of the safe starts' episodes (and of all episodes);
 * **steps to the goal**: first step with J(θ̂) ≤ the goal (the model's value; per start
   J* + 5 % of J₀ − J* unless a goal was given), which must still hold at the end;
-* **runaways**: episodes whose θ̂ leaves the knob bounds by more than one bound range or
-  turns non-finite.
+* **runaways**: episodes whose θ̂ leaves the knob bounds (where ``cbf-tune run`` stops
+  the run) or turns non-finite; the validation runs every episode to the end.
 
 The set includes unsafe starts: when the draw has fewer than :data:`UNSAFE_SHARE` of them,
 unsafe starts from further draws of the same spread replace safe ones.
@@ -241,7 +241,7 @@ def validate_model_design(
     dip : float
         The design's dip limit [raw units of h]; the tolerance is max(0.02, dip).
     """
-    from ..runs.runner import run
+    from ..runs.runner import RunConfig, build, tune
 
     if single_start is not None:
         th0 = np.repeat(np.asarray(single_start, dtype=float)[None], episodes, axis=0)
@@ -253,7 +253,11 @@ def validate_model_design(
         design, plant=plant.name, plant_options=opts, episodes=episodes, seed=seed,
         theta0=th0.tolist(), steps=steps, record_exact=True,
     )  # fmt: skip
-    res = run(cfg, progress=False)
+    rc = RunConfig.from_mapping(cfg)
+    built = build(rc)
+    # every episode to the end: a θ̂ leaving the bounds (where `cbf-tune run` stops the
+    # run) is counted as that episode's runaway, the others go on
+    res = tune(*built, record_exact=True, progress=False, stop_outside=False)
     if J_goal is None:
         Js = np.array([plant.optimum(t).J for t in th0])
         J0 = np.asarray(plant.exact(th0).J, dtype=float).reshape(-1)
@@ -268,8 +272,7 @@ def summarize(plant, res, th0, safe, goal, seed, dip, single) -> Validation:
     B = th0.shape[0]
     hm = np.asarray(res.h, dtype=float).reshape(res.n_steps, B, -1).min(axis=2)  # measured
     th = np.asarray(res.theta_hat, dtype=float)
-    span = plant.upper - plant.lower
-    out = (th < plant.lower - span) | (th > plant.upper + span) | ~np.isfinite(th)
+    out = ~((th >= plant.lower) & (th <= plant.upper))  # NaN counts as outside
     runaway = out.any(axis=(0, 2))
     Jx = np.asarray(res.J_exact, dtype=float).reshape(res.n_steps, B)
     hx = np.asarray(res.h_exact, dtype=float).reshape(res.n_steps, B, -1).min(axis=2)

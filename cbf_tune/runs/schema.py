@@ -26,6 +26,8 @@ from ..filters.base import FilterStatus
 
 __all__ = [
     "FORMAT_VERSION",
+    "H_EXACT",
+    "H_MEASURED",
     "READABLE_VERSIONS",
     "SCHEMA",
     "SIGNAL_PREFIX",
@@ -58,6 +60,12 @@ class VarSpec:
     fill: float = math.nan  # value of a step not (yet) recorded
 
 
+#: The one vocabulary of "h" (records, the run summary, the teaching page): the safety
+#: metric measured at the dithered setting θ the machine was given, or computed exactly
+#: by the model at the estimate θ̂.
+H_MEASURED = "measured at θ"
+H_EXACT = "exact at θ̂"
+
 #: Every variable of a run record. Per-step variables have a leading ``step`` axis before
 #: ``dims``; ``theta_hat_final`` is the one per-run variable. Units: ``knob`` = the plant's
 #: knob units, ``J``/``h`` = those of the cost and safety.
@@ -66,7 +74,7 @@ SCHEMA: dict[str, VarSpec] = {
     "theta": VarSpec(("episode", "knob"), "knob", "measured setting θ_i = θ̂_i + S(t_i)"),
     "theta_hat": VarSpec(("episode", "knob"), "knob", "parameter estimate θ̂_i at step i"),
     "J": VarSpec(("episode",), "J", "measured cost J(θ_i)"),
-    "h": VarSpec(("episode", "constraint"), "h", "measured safety metric(s) h(θ_i)"),
+    "h": VarSpec(("episode", "constraint"), "h", f"safety metric(s) h(θ_i), {H_MEASURED}"),
     "G_J": VarSpec(("episode", "knob"), "J/knob", "estimate G_J of ∇J at step i"),
     "eta_J": VarSpec(("episode",), "J", "estimate η_J of J at step i"),
     "G_h": VarSpec(("episode", "constraint", "knob"), "h/knob", "estimate G_h of ∇h at step i"),
@@ -87,8 +95,17 @@ SCHEMA: dict[str, VarSpec] = {
         "bool",
         fill=0,
     ),
+    "capped": VarSpec(
+        ("episode",),
+        "1",
+        "the step hit the trust radius (ESParams.trust_radius) and was shortened",
+        "bool",
+        fill=0,
+    ),
     "J_exact": VarSpec(("episode",), "J", "exact J(θ̂_i) from the model", optional=True),
-    "h_exact": VarSpec(("episode", "constraint"), "h", "exact h(θ̂_i)", optional=True),
+    "h_exact": VarSpec(
+        ("episode", "constraint"), "h", f"h(θ̂_i), {H_EXACT} (the model)", optional=True
+    ),
     "grad_J": VarSpec(("episode", "knob"), "J/knob", "exact ∇J(θ̂_i)", optional=True),
     "grad_h": VarSpec(("episode", "constraint", "knob"), "h/knob", "exact ∇h(θ̂_i)", optional=True),
     "theta_hat_final": VarSpec(
@@ -204,7 +221,7 @@ def step_row(
     -------
     dict
         ``theta, theta_hat, J, h, G_J, eta_J, G_h, eta_h, correction, safety_active,
-        filter_status, nonfinite``, each with a leading episode axis.
+        filter_status, nonfinite, capped``, each with a leading episode axis.
     """
     B, n = theta.shape
     m = h.shape[1]
@@ -244,10 +261,13 @@ def step_row(
         row["safety_active"] = np.zeros(B, dtype=bool)
         row["filter_status"] = np.full(B, FilterStatus.WARMUP, dtype=np.int8)
         row["nonfinite"] = np.zeros(B, dtype=bool)
+        row["capped"] = np.zeros(B, dtype=bool)
     else:
         row["correction"] = np.asarray(info.correction, dtype=float).reshape(B, n)
         row["safety_active"] = np.asarray(info.safety_active, dtype=bool).reshape(B)
         row["filter_status"] = np.asarray(info.status, dtype=np.int8).reshape(B)
         held = getattr(info, "nonfinite", False)
         row["nonfinite"] = np.broadcast_to(np.asarray(held, dtype=bool), (B,))
+        capped = getattr(info, "capped", False)
+        row["capped"] = np.broadcast_to(np.asarray(capped, dtype=bool), (B,))
     return row
