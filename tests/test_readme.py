@@ -31,6 +31,11 @@ def _number(text: str) -> float:
     return float(text.replace("−", "-").replace(",", ""))
 
 
+def _ws(pattern: str) -> str:
+    """``pattern`` with each space matching any run of whitespace (the README's line breaks)."""
+    return pattern.replace(" ", r"\s+")
+
+
 def _stated(text: str, pattern: str) -> tuple[str, ...]:
     """The groups of ``pattern`` in ``text`` (the README must still say it)."""
     match = re.search(pattern, text, flags=re.S)
@@ -136,8 +141,10 @@ def test_readme_choosing_gains_commands_and_numbers(tmp_path, monkeypatch, capsy
     # the validation row: one start, other noise seeds, its interval and median
     n_val, v_lo, v_hi, v_med = _stated(
         text,
-        r"its validation, (\d+) noise seeds, holds I_b ≤ −1\.75 mA to the end of \d+\s+"
-        r"steps from step (\d+)–(\d+) \(median (\d+)\)",
+        _ws(
+            r"its validation, (\d+) noise seeds, holds I_b ≤ −1\.75 mA to the end of \d+ "
+            r"steps from step (\d+)–(\d+) \(median (\d+)\)"
+        ),
     )
     assert "valid only near it" in printed and f"validation ({n_val} episodes" in printed
     assert f"median {v_med} steps, predicted interval {v_lo}–{v_hi}" in printed
@@ -151,8 +158,10 @@ def test_readme_choosing_gains_commands_and_numbers(tmp_path, monkeypatch, capsy
     assert rec.config["plant_options"] == {}  # the plant's noise is on by default
     first, held, Ib, Ic = _stated(
         text,
-        r"first has I_b\(θ̂\) ≤ −1\.75 mA at step (\d+), holds it\s+from step (\d+) to the "
-        r"end, and ends at I_b = (−[\d.]+) mA, h\(θ̂\) = −[\d.]+ \(I_c = (−[\d.]+) mA",
+        _ws(
+            r"first has I_b\(θ̂\) ≤ −1\.75 mA at step (\d+), holds it from step (\d+) to the "
+            r"end, and ends at I_b = (−[\d.]+) mA, h\(θ̂\) = −[\d.]+ \(I_c = (−[\d.]+) mA"
+        ),
     )
     Ib_hat = rec.J_exact[:, 0]  # the model's I_b at θ̂ (J = I_b)
     Ic_hat = rec.h_exact[:, 0, 0] / 10.0 - 0.5  # h = 10 (0.5 + I_c)
