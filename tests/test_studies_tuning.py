@@ -43,8 +43,9 @@ def test_prad_rows_and_newton_beats_paper_gains(result):
     The designed rows' gains are the CLI's (``cbf-tune design prad --algo newton --start
     random ...``, run as ``cbf-tune run --config`` runs the file: P₀ from the file's one
     Hessian for every episode). Measured at this size (3 episodes, 400 steps, designed on 2
-    starts): noise-free 8.2e-9 against the paper's gains' 5.6e-4 m² (a factor 10 asserted);
-    noisy 1.5e-4 and 2.5e-4 (two runs) against 5.6e-4 (below asserted).
+    starts), with and without the trust region and dither margin of designed gains:
+    noise-free 1.2e-9 and 8.2e-9 against the paper's gains' 5.6e-4 m² (a factor 10
+    asserted); noisy 2.5e-4 and 1.5e-4 against 5.6e-4 (below asserted).
 
     The safety targets are not asserted at this size: gains designed on 2–3 starts for a
     400–600-step horizon are more aggressive than the full study's (10 starts, 2,500
