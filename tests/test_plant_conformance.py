@@ -246,7 +246,7 @@ BROKEN = [
         "es_defaults parse as ESParams",
         "es_defaults do not parse as ESParams for 2 knobs: UnknownOptionError: unknown ES "
         "parameter 'gain'; valid ES parameters are: dt, a, k, omega_f, omegas, c, m_plus, "
-        "warmup_steps, penalty",
+        "warmup_steps, penalty, trust_radius, dither_margin, dip_allowance",
         None,
     ),
     (
