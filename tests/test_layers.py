@@ -20,7 +20,7 @@ LAYERS = (
     {"runs"},
     {"design"},
     {"epics"},
-    {"sweep", "teach", "xopt"},
+    {"sweep", "teach", "xopt", "badger"},
     {"cli", "__init__"},
 )
 ROOT = pathlib.Path(cbf_tune.__file__).parent

@@ -11,6 +11,8 @@ File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented examp
 
     [machine]                 # how to talk to the machine
     prefix = ""               # prepended to every PV name
+    protocol = "ca"           # "ca" (Channel Access) or "pva" (PVAccess, EPICS 7); a
+                              # [[parameter]] or [[measurement]] may set its own
     settle = 0.2              # s after the readbacks are verified, before reading   (required)
     n_average = 10            # readings of each measurement averaged per step        (required)
     max_age = 1.0             # s: timestamp not advancing for longer = stale         (required)
@@ -34,6 +36,7 @@ File format (see ``cbf_tune/epics/examples/steering.toml`` for a commented examp
     tolerance = 1e-6          # |readback − setpoint| accepted                        (required)
     unit = "1"
     # scale = 1.0             # PV units per scaled unit (turns scaled coordinates on)
+    # protocol = "pva"        # this parameter's setpoint and readback over PVAccess
 
     [[measurement]]           # one table per measured PV
     name = "I_b"              # the name used in the expressions (a Python identifier)
@@ -73,20 +76,19 @@ from __future__ import annotations
 import os
 import tomllib
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..core.params import ESParams
-from ..core.scaling import Scaling
 from ..errors import CBFTuneError, ConfigError
 from ..validation import integer, number, reject_unknown
 from .expression import FUNCTIONS, Expression
-from .gains import parse_gains, raw_amplitudes
+from .gains import parse_gains
+from .specs import MachineConfig, MachineSettings, MeasurementSpec, ParameterSpec
 
 __all__ = [
+    "PROTOCOLS",
     "MachineConfig",
     "MachineSettings",
     "MeasurementSpec",
@@ -95,199 +97,6 @@ __all__ = [
     "load_config",
     "parse_config",
 ]
-
-
-@dataclass(frozen=True)
-class ParameterSpec:
-    """One tuned parameter: its PVs, bounds, step limit and readback tolerance.
-
-    Attributes
-    ----------
-    name : str
-        Label in the record (``knob`` coordinate).
-    setpoint, readback : str
-        Full PV names (prefix included); ``readback`` is ``setpoint`` when not given.
-    lower, upper : float
-        Bounds [PV units].
-    max_step : float
-        Largest change of the written value from one step to the next [PV units].
-    tolerance : float
-        Accepted |readback − written value| [PV units].
-    unit : str
-    scale : float or None
-        PV units per scaled unit (None: the default, half the bound range, if scaled
-        coordinates are on at all; :mod:`cbf_tune.epics.gains`).
-    """
-
-    name: str
-    setpoint: str
-    readback: str
-    lower: float
-    upper: float
-    max_step: float
-    tolerance: float
-    unit: str = ""
-    scale: float | None = None
-
-
-@dataclass(frozen=True)
-class MeasurementSpec:
-    """One measured PV: the name used in the expressions, the PV, unit, safety role."""
-
-    name: str
-    pv: str
-    unit: str = ""
-    safety: bool = False
-
-
-@dataclass(frozen=True)
-class MachineSettings:
-    """How to talk to the machine (section ``[machine]``); times in seconds.
-
-    ``settle``, ``n_average`` and ``max_age`` depend on the machine and have no default.
-    The others default to: ``max_retries = 3`` (each retry waits for a fresh update or
-    ``max_age``: a stale or disconnected signal is held through for about
-    ``(max_retries + 1)·max_age``, NaN or INVALID readings for ``max_retries + 1`` fresh
-    readings; then the run stops);
-    ``write_timeout = readback_timeout = 2`` (the usual Channel Access timeout, caproto's
-    default); ``connect_timeout = 5`` (searches on a busy control network); ``rollback =
-    true``; ``after_readback = true``: a reading counts only if its IOC timestamp is later
-    than the timestamp of the readback update that confirmed the step's write, so a sample
-    the IOC took at the old setting (but delivered after the readback) is never
-    attributed to the new one. It compares the timestamps of two PVs, so the IOCs' clocks
-    must agree to better than a scan period (EPICS time synchronization); set it false
-    where they do not, and cover the latency with ``settle``.
-    """
-
-    settle: float
-    n_average: int
-    max_age: float
-    prefix: str = ""
-    max_retries: int = 3
-    connect_timeout: float = 5.0
-    write_timeout: float = 2.0
-    readback_timeout: float = 2.0
-    rollback: bool = True
-    after_readback: bool = True
-
-
-@dataclass(frozen=True)
-class MachineConfig:
-    """A validated machine run (see the module docstring for the file format).
-
-    Attributes
-    ----------
-    machine : MachineSettings
-    parameters : tuple of ParameterSpec
-        In the order of θ.
-    measurements : tuple of MeasurementSpec
-    J : Expression
-    h : tuple of Expression
-    h_names : tuple of str
-    h_floor : float
-        The run stops when any measured h falls below it.
-    es : ESParams
-        The gains of ``algo`` (NewtonParams for ``"newton"``), in scaled units when
-        ``scaling`` is set; ``es.dt`` is also the wall-clock step period.
-    filter : dict
-        Options of :class:`~cbf_tune.filters.QPFilter` (``solver``, ``on_infeasible``,
-        ``slack_weight``); bounds and step limits come from the parameters.
-    steps : int or None
-        Default number of steps.
-    J_unit, h_unit : str
-    source : str
-        Where the config came from.
-    raw : dict
-        The mapping it was parsed from (stored in the run record).
-    algo : str
-        ``"safe"``, ``"compensated"`` or ``"newton"`` (``[es] algo``).
-    scaling : Scaling or None
-        Scaled coordinates of the controller (None: the PVs' units).
-    """
-
-    machine: MachineSettings
-    parameters: tuple[ParameterSpec, ...]
-    measurements: tuple[MeasurementSpec, ...]
-    J: Expression
-    h: tuple[Expression, ...]
-    h_names: tuple[str, ...]
-    h_floor: float
-    es: ESParams
-    filter: dict[str, Any]
-    steps: int | None = None
-    J_unit: str = ""
-    h_unit: str = ""
-    source: str = "<mapping>"
-    raw: dict[str, Any] = field(default_factory=dict, repr=False)
-    algo: str = "safe"
-    scaling: Scaling | None = None
-
-    @property
-    def n(self) -> int:
-        """Number of tuned parameters."""
-        return len(self.parameters)
-
-    @property
-    def knob_names(self) -> list[str]:
-        return [p.name for p in self.parameters]
-
-    @property
-    def lower(self) -> np.ndarray:
-        return np.array([p.lower for p in self.parameters], dtype=float)
-
-    @property
-    def upper(self) -> np.ndarray:
-        return np.array([p.upper for p in self.parameters], dtype=float)
-
-    @property
-    def max_step(self) -> np.ndarray:
-        return np.array([p.max_step for p in self.parameters], dtype=float)
-
-    @property
-    def tolerance(self) -> np.ndarray:
-        return np.array([p.tolerance for p in self.parameters], dtype=float)
-
-    def dither_amplitude(self) -> np.ndarray:
-        """The dither amplitude of each parameter [PV units]: scale ⊙ a, or a unscaled."""
-        return raw_amplitudes(self.es, self.scaling, self.n)
-
-    def dither_step(self) -> np.ndarray:
-        """Largest change of the dither a⊙sin(ωt) between two steps: 2a|sin(ω dt/2)| [PV units]."""
-        a = self.dither_amplitude()
-        w = self.es.frequencies(self.n)
-        return 2.0 * a * np.abs(np.sin(w * self.es.dt / 2.0))
-
-    def pv_names(self) -> list[tuple[str, str]]:
-        """Every PV with the config key it comes from: [(pv, key), ...]."""
-        out = []
-        for i, p in enumerate(self.parameters):
-            out.append((p.setpoint, f"parameter[{i}].setpoint"))
-            if p.readback != p.setpoint:
-                out.append((p.readback, f"parameter[{i}].readback"))
-        for i, m in enumerate(self.measurements):
-            out.append((m.pv, f"measurement[{i}].pv"))
-        return out
-
-    def to_dict(self) -> dict[str, Any]:
-        """A plain, JSON-able summary (for the run record's header)."""
-        return {
-            "source": self.source,
-            "machine": asdict(self.machine),
-            "parameters": [asdict(p) for p in self.parameters],
-            "measurements": [asdict(m) for m in self.measurements],
-            "objective": {
-                "J": self.J.source,
-                "h": [e.source for e in self.h],
-                "h_names": list(self.h_names),
-                "h_floor": self.h_floor,
-                "J_unit": self.J_unit,
-                "h_unit": self.h_unit,
-            },
-            "es": {"algo": self.algo, **self.es.to_dict()},
-            "scaling": None if self.scaling is None else self.scaling.to_dict(),
-            "filter": dict(self.filter),
-            "steps": self.steps,
-        }
 
 
 # ------------------------------------------------------------------ parsing
@@ -305,15 +114,29 @@ _MACHINE_KEYS = tuple(
             "readback_timeout",
             "rollback",
             "after_readback",
+            "protocol",
         }
     )
 )
 _PARAM_KEYS = tuple(
     sorted(
-        {"name", "setpoint", "readback", "lower", "upper", "max_step", "tolerance", "unit", "scale"}
+        {
+            "name",
+            "setpoint",
+            "readback",
+            "lower",
+            "upper",
+            "max_step",
+            "tolerance",
+            "unit",
+            "scale",
+            "protocol",
+        }
     )
 )
-_MEAS_KEYS = tuple(sorted({"name", "pv", "unit", "safety"}))
+_MEAS_KEYS = tuple(sorted({"name", "pv", "unit", "safety", "protocol"}))
+#: The protocols a PV can be reached over.
+PROTOCOLS = ("ca", "pva")
 _OBJ_KEYS = tuple(sorted({"J", "h", "h_names", "h_floor", "J_unit", "h_unit"}))
 _FILTER_KEYS = tuple(sorted({"solver", "on_infeasible", "slack_weight"}))
 _RUN_KEYS = tuple(sorted({"steps"}))
@@ -323,6 +146,15 @@ def _pv_name(where: str, value: Any, prefix: str) -> str:
     if not isinstance(value, str) or not value.strip() or any(c.isspace() for c in value):
         raise ConfigError(f"{where} must be a PV name (a string without spaces), got {value!r}")
     return prefix + value
+
+
+def _protocol(where: str, table: Mapping[str, Any], default: str) -> str:
+    value = table.get("protocol", default)
+    if value not in PROTOCOLS:
+        raise ConfigError(
+            f'{where} protocol = {value!r}: give "ca" (Channel Access) or "pva" (PVAccess)'
+        )
+    return value
 
 
 def _require(where: str, table: Mapping[str, Any], key: str, fix: str) -> Any:
@@ -368,7 +200,7 @@ def parse_config(raw: Mapping[str, Any], *, source: str = "<mapping>") -> Machin
     reject_unknown("key in the config file (top level)", raw, _SECTIONS, error=ConfigError)
     settings = _parse_machine(_table(raw, "machine", required=True))
     params = [
-        _parse_parameter(f"[[parameter]] #{i + 1}", t, settings.prefix)
+        _parse_parameter(f"[[parameter]] #{i + 1}", t, settings)
         for i, t in enumerate(_array_of_tables(raw, "parameter"))
     ]
     _no_duplicates("[[parameter]] name", [p.name for p in params])
@@ -445,6 +277,7 @@ def _parse_machine(m: dict[str, Any]) -> MachineSettings:
         },
         rollback=m.get("rollback", True),
         after_readback=m.get("after_readback", True),
+        protocol=_protocol("[machine]", m, "ca"),
     )  # fmt: skip
     for key in ("rollback", "after_readback"):
         if not isinstance(getattr(settings, key), bool):
@@ -465,8 +298,9 @@ _PARAMETER_NUMBERS: tuple[tuple[str, str, dict[str, bool]], ...] = (
 )
 
 
-def _parse_parameter(where: str, t: dict[str, Any], prefix: str) -> ParameterSpec:
+def _parse_parameter(where: str, t: dict[str, Any], settings: MachineSettings) -> ParameterSpec:
     """One [[parameter]] table (``where``: "[[parameter]] #i")."""
+    prefix = settings.prefix
     reject_unknown(f"key in {where}", t, _PARAM_KEYS, error=ConfigError)
     sp_raw = _require(where, t, "setpoint", 'add setpoint = "<PV name>"')
     sp = _pv_name(f"{where} setpoint", sp_raw, prefix)
@@ -488,7 +322,8 @@ def _parse_parameter(where: str, t: dict[str, Any], prefix: str) -> ParameterSpe
     scale = None
     if "scale" in t:
         scale = number(f"{where} scale", t["scale"], positive=True, error=ConfigError)
-    return ParameterSpec(name, sp, rb, *val.values(), unit, scale)
+    proto = _protocol(where, t, settings.protocol)
+    return ParameterSpec(name, sp, rb, *val.values(), unit, scale, proto)
 
 
 def _measurement_names(meas_tables: list[dict[str, Any]]) -> list[str]:
@@ -516,7 +351,8 @@ def _parse_measurement(
     safety = t.get("safety", t["name"] in safety_used)
     if not isinstance(safety, bool):
         raise ConfigError(f"{where} safety must be true or false, got {safety!r}")
-    return MeasurementSpec(t["name"], pv, str(t.get("unit", "")), safety)
+    proto = _protocol(where, t, settings.protocol)
+    return MeasurementSpec(t["name"], pv, str(t.get("unit", "")), safety, proto)
 
 
 def _parse_objective(obj: dict[str, Any], names: list[str]) -> dict[str, Any]:
@@ -670,6 +506,7 @@ def config_from_record(record: Mapping[str, Any]) -> MachineConfig:
                 "setpoint": local(p["setpoint"]),
                 "readback": local(p["readback"]),
                 **({} if p.get("scale") is None else {"scale": p["scale"]}),
+                **({} if "protocol" not in p else {"protocol": p["protocol"]}),
             }
             for p in record["parameters"]
         ]
