@@ -19,13 +19,13 @@ from pathlib import Path
 from typing import Any
 
 from .._version import __version__
-from ..core.algorithms import ALGORITHMS
 from ..epics.cli import add_epics_commands
 from ..errors import CBFTuneError, ConfigError, RecordError
 from ..files import write_text_atomic
-from ..sweep.cli import add_plot_sweep_options, add_sweep_command
-from ..validation import float_list, integer, number, parse_pairs
+from ..sweep.cli import add_sweep_command
+from ..validation import integer, number, parse_pairs
 from .design import add_design_command
+from .parser import add_own_commands
 
 log = logging.getLogger("cbf_tune.cli")
 
@@ -427,170 +427,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    sp = sub.add_parser(
-        "plants",
-        help="list the registered plants, their knobs, units and defaults",
-        formatter_class=_Formatter,
-        epilog="example:\n  cbf-tune plants",
+    add_own_commands(
+        sub,
+        _Formatter,
+        {
+            "plants": cmd_plants,
+            "run": cmd_run,
+            "plot": cmd_plot,
+            "teach": cmd_teach,
+            "crosscheck": cmd_crosscheck,
+            "check-plant": cmd_check_plant,
+        },
+        RUN_EXAMPLES,
     )
-    sp.set_defaults(func=cmd_plants)
-
-    sp = sub.add_parser(
-        "run",
-        help="tune a plant and write a record, a figure and a summary",
-        formatter_class=_Formatter,
-        epilog=RUN_EXAMPLES,
-    )
-    sp.add_argument("plant", nargs="?", help="plant name (cbf-tune plants)")
-    sp.add_argument(
-        "--algo",
-        choices=list(ALGORITHMS),
-        help="algorithm (default safe, or the [es] algo of --config): the paper's Safe ES, "
-        "Classical ES, Classical ES with a penalty, Γ-compensated or Newton-based Safe ES",
-    )
-    sp.add_argument(
-        "--filter",
-        choices=["closed-form", "qp", "cvxpy"],
-        help="safety filter (default closed-form)",
-    )
-    sp.add_argument(
-        "--solver", help="QP backend for --filter qp (osqp, daqp, quadprog, ...) or cvxpy"
-    )
-    sp.add_argument(
-        "--steps", type=int, help="number of steps, warm-up included (default: plant's)"
-    )
-    sp.add_argument("--episodes", type=int, help="episodes advanced together (default 1)")
-    sp.add_argument(
-        "--start", choices=["default", "random"], help="start at the default or at random starts"
-    )
-    sp.add_argument(
-        "--spread", type=float, help="relative perturbation of random starts (default 0.2)"
-    )
-    sp.add_argument("--seed", type=int, help="seed of noise and random starts (default 0)")
-    sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override an ES parameter")
-    sp.add_argument(
-        "--option", action="append", metavar="KEY=VALUE", help="plant constructor option"
-    )
-    sp.add_argument(
-        "--filter-option",
-        action="append",
-        metavar="KEY=VALUE",
-        help="filter option (max_step, on_infeasible, slack_weight, ...)",
-    )
-    sp.add_argument(
-        "--respect-bounds", action="store_true", help="keep θ̂ inside the knob bounds (QP rows)"
-    )
-    sp.add_argument("--goal", type=float, help="stop when J <= GOAL in every episode")
-    sp.add_argument("--h-floor", dest="h_floor", type=float, help="stop when any h < H_FLOOR")
-    sp.add_argument(
-        "--no-exact", action="store_true", help="do not record the model's exact gradients"
-    )
-    sp.add_argument(
-        "--on-nonfinite",
-        dest="on_nonfinite",
-        choices=["hold", "stop"],
-        help="an episode of a batch measures NaN/inf: hold it, the others go on (default), "
-        "or stop the run",
-    )
-    sp.add_argument(
-        "--scaling",
-        choices=["bounds"],
-        help="run in scaled units (half each knob's bound range); gains in those units",
-    )
-    sp.add_argument(
-        "--theta0",
-        type=float_list,
-        metavar="X,Y,...",
-        help="start θ̂₀ [raw knob units] (default: the plant's default or --start)",
-    )
-    sp.add_argument(
-        "--config",
-        action="append",
-        help="TOML file with the run options, e.g. a gain file of cbf-tune design (repeat "
-        "to merge: later files replace earlier tables; flags override them)",
-    )
-    sp.add_argument("--out", default="runs/latest", help="output directory")
-    sp.add_argument(
-        "--overwrite", action="store_true", help="replace an earlier run in the --out directory"
-    )
-    sp.add_argument("--quiet", action="store_true", help="no progress bar")
-    sp.set_defaults(func=cmd_run)
-
-    sp = sub.add_parser(
-        "plot",
-        help="redraw the figure of a record, or draw a sweep's summary",
-        formatter_class=_Formatter,
-        epilog="examples:\n  cbf-tune plot runs/quad/record.nc --out quad.png\n"
-        "  cbf-tune plot lebt_c.sweep --x params.c --y seed    (a sweep folder or sweep.nc)",
-    )
-    sp.add_argument("record", help="record file (.nc or .jsonl), or a sweep (folder, sweep.nc)")
-    sp.add_argument(
-        "--out", help="output file (PNG and PDF are written); default beside the record"
-    )
-    add_plot_sweep_options(sp)
-    sp.set_defaults(func=cmd_plot)
-
-    sp = sub.add_parser(
-        "teach",
-        help="teaching picture of a 2-D plant: contours, barrier, "
-        "Safe vs Classical ES, the filter as a vector field (--serve: interactive page)",
-        formatter_class=_Formatter,
-        epilog="examples:\n  cbf-tune teach quadratic --out quad.png\n"
-        "  cbf-tune teach two_constraints --set c=5 --out two.png\n"
-        "  cbf-tune teach --serve                   (interactive page, opens the browser)\n"
-        "  cbf-tune teach --serve nonconvex --port 5006 --no-open\n"
-        "  cbf-tune teach --config cbf_tune_teach.toml --out fig.png   (the page's PNG)\n\n"
-        "--serve: a local web page (loopback only unless --address) with sliders for c, k,\n"
-        "a, omega_f, M+ and the warm-up; a click sets the start; play/scrub the run; the\n"
-        "closed form or the QP; export PNG and the run config (TOML for cbf-tune run\n"
-        "--config). Needs the teach extra: pip install 'cbf-tune[teach]'.",
-    )
-    sp.add_argument(
-        "plant",
-        nargs="?",
-        help="a 2-knob plant: quadratic, nonconvex, two_constraints (--serve: default quadratic)",
-    )
-    sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override an ES parameter")
-    sp.add_argument("--steps", type=int, help="steps of each run (default: plant's; --serve 2000)")
-    sp.add_argument("--out", default="teaching.png", help="output file (PNG and PDF)")
-    sp.add_argument("--serve", action="store_true", help="serve the interactive teaching page")
-    sp.add_argument(
-        "--config",
-        metavar="TOML",
-        help="a run config the page exported: draw its PNG (the page's Export PNG) to --out, "
-        "or with --serve start the page from it",
-    )
-    sp.add_argument("--port", type=int, help="--serve: TCP port (default: any free port)")
-    sp.add_argument(
-        "--address", default="127.0.0.1", help="--serve: interface to listen on (loopback)"
-    )
-    sp.add_argument("--no-open", action="store_true", help="--serve: do not open a browser")
-    sp.set_defaults(func=cmd_teach)
-
-    sp = sub.add_parser(
-        "crosscheck",
-        help="closed-form filter vs every installed QP backend",
-        formatter_class=_Formatter,
-        epilog="examples:\n  cbf-tune crosscheck --states 2000 --n 6\n"
-        "  cbf-tune crosscheck --record runs/prad/record.nc     (the states a run visited)",
-    )
-    sp.add_argument("--states", type=int, default=500, help="number of states (at most)")
-    sp.add_argument("--record", help="use the filter states visited by this run record")
-    sp.add_argument("--n", type=int, default=4, help="number of parameters")
-    sp.add_argument("--c", type=float, default=1.0, help="CBF rate c")
-    sp.add_argument("--m-plus", dest="m_plus", type=float, default=1e4, help="M⁺")
-    sp.add_argument("--seed", type=int, default=0)
-    sp.set_defaults(func=cmd_crosscheck)
-
-    sp = sub.add_parser(
-        "check-plant",
-        help="run a plant through the conformance checker",
-        formatter_class=_Formatter,
-        epilog="example:\n  cbf-tune check-plant prad",
-    )
-    sp.add_argument("plant")
-    sp.set_defaults(func=cmd_check_plant)
-
     add_design_command(sub, _Formatter)
     add_registered_commands(sub, _Formatter)
     add_epics_commands(sub, _Formatter)
