@@ -369,7 +369,7 @@ class LEBTPlant(CasadiPlant):
         step: float = 0.01,
         station_spacing: float | None = 0.2,
         fixed_gradients: Mapping[str, float] | None = None,
-        drift: Callable[[float], Any] | None = None,
+        drift: Callable[[float], Any] | str | None = None,
         noise_J: float = 0.0,
         noise_h: float | Sequence[float] = 0.0,
         n_average: int = 1,

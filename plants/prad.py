@@ -433,7 +433,7 @@ class PRadPlant(CasadiPlant):
         self,
         *,
         slice_length: float = 0.1,
-        drift: DriftFn | None = None,
+        drift: DriftFn | str | None = None,
         noise_J: float = 0.0,
         noise_h: float | Sequence[float] = 0.0,
         n_average: int = 1,

@@ -382,7 +382,7 @@ class SteeringPlant(CasadiPlant):
         noise_Ib: float = NOISE_IB,
         noise_Ic: float = NOISE_IC,
         n_average: int = N_AVERAGE,
-        drift: DriftFn | None = None,
+        drift: DriftFn | str | None = None,
         kick_per_unit: float = KICK_PER_UNIT,
         out_of_bounds: Literal["raise", "clip"] = "raise",
         seed: int | np.random.Generator | None = None,

@@ -611,6 +611,22 @@ def add_ioc_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--write-log", dest="write_log", help="JSON-lines log of every setpoint put and reset"
     )
+    p.add_argument(
+        "--drift",
+        metavar="SPEC",
+        help="a drifting plant: drift law(s) of its drift parameters in time since the IOC "
+        "started [s], e.g. 'linear:y0=0.001;ou:yp0=0.02@tau=30,seed=1' for steering "
+        "(kinds linear, sine, step, ou: cbf_tune.plant_api.drift)",
+    )
+
+
+def _with_drift(options: dict[str, Any], drift: str | None) -> dict[str, Any]:
+    """The plant options with ``--drift SPEC`` as the plant's ``drift`` option."""
+    if drift is not None:
+        if "drift" in options:
+            raise ConfigError("give the drift once: --drift SPEC or --option drift=SPEC")
+        options = {**options, "drift": drift}
+    return options
 
 
 def ioc_from_args(args: argparse.Namespace) -> PlantIOC:
@@ -619,7 +635,7 @@ def ioc_from_args(args: argparse.Namespace) -> PlantIOC:
         args.plant,
         prefix=args.prefix,
         scan=args.scan,
-        plant_options=parse_pairs(args.option, "--option"),
+        plant_options=_with_drift(parse_pairs(args.option, "--option"), args.drift),
         initial={
             k: number(f"--set {k}", v, fix="give KNOB=<number>", error=ConfigError)
             for k, v in parse_pairs(args.set, "--set").items()

@@ -37,6 +37,7 @@ from .datatypes import (
     SignalInfo,
     SineDrift,
 )
+from .drift import MovingOptimum, OUDrift, StepDrift, SumDrift, moving_optimum, parse_drift
 from .registry import get_plant_class, make_plant, plant_names, register_plant
 
 __all__ = [
@@ -52,16 +53,22 @@ __all__ = [
     "Knob",
     "LinearDrift",
     "Measurement",
+    "MovingOptimum",
+    "OUDrift",
     "Optimum",
     "Plant",
     "PlantCheck",
     "SignalInfo",
     "SineDrift",
+    "StepDrift",
+    "SumDrift",
     "check_plant",
     "compile_function",
     "get_plant_class",
     "jit_enabled",
     "make_plant",
+    "moving_optimum",
+    "parse_drift",
     "plant_names",
     "register_plant",
 ]

@@ -319,11 +319,13 @@ class CasadiPlant(Plant):
 
     Parameters
     ----------
-    drift : callable t -> array (n_p,), optional
+    drift : callable t -> array (n_p,) or str, optional
         Offsets added to the nominal drift parameters at time t [s]
         (see :class:`~cbf_tune.plant_api.datatypes.LinearDrift`,
-        :class:`~cbf_tune.plant_api.datatypes.SineDrift`); the drift parameters of each
-        plant are listed in :attr:`drift_info`.
+        :class:`~cbf_tune.plant_api.datatypes.SineDrift` and the composable, seeded laws of
+        :mod:`cbf_tune.plant_api.drift`), or their text form, e.g.
+        ``"linear:y0=0.001;ou:yp0=0.02@tau=30,seed=1"`` (kept as :attr:`drift_spec`); the
+        drift parameters of each plant, with their units, are listed in :attr:`drift_info`.
     noise_J, noise_h : float or array_like
         Standard deviation of white Gaussian noise on one sample of J and of
         each h row (units of J and h). Default 0 (noise-free).
@@ -343,7 +345,7 @@ class CasadiPlant(Plant):
     def __init__(
         self,
         *,
-        drift: DriftFn | None = None,
+        drift: DriftFn | str | None = None,
         noise_J: float = 0.0,
         noise_h: float | Sequence[float] = 0.0,
         n_average: int = 1,
@@ -351,8 +353,18 @@ class CasadiPlant(Plant):
         seed: int | np.random.Generator | None = None,
     ) -> None:
         super().__init__(out_of_bounds=out_of_bounds, seed=seed)
+        if isinstance(drift, str):  # the text form (cbf_tune.plant_api.drift), e.g. from a config
+            from .drift import parse_drift
+
+            self.drift_spec: str | None = drift
+            drift = parse_drift(drift, [d.name for d in self.drift_info])
+        else:
+            self.drift_spec = None
         if drift is not None and not callable(drift):
-            raise ParameterError(f"drift must be a callable t -> offsets, got {drift!r}")
+            raise ParameterError(
+                f"drift must be a callable t -> offsets or a drift spec such as "
+                f"'linear:NAME=RATE', got {drift!r}"
+            )
         self.drift = drift
         self.noise_J = positive("noise_J", noise_J, allow_zero=True)
         nh = finite_array("noise_h", noise_h)

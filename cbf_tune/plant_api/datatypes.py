@@ -18,6 +18,7 @@ import numpy as np
 from ..errors import ParameterError
 
 __all__ = [
+    "Composable",
     "DriftFn",
     "Envelope",
     "Exact",
@@ -27,6 +28,7 @@ __all__ = [
     "Optimum",
     "SignalInfo",
     "SineDrift",
+    "SumDrift",
 ]
 
 DriftFn = Callable[[float], Any]
@@ -185,8 +187,34 @@ class Optimum:
     iterations: int = 0
 
 
+class Composable:
+    """A drift law that adds to another: ``law_a + law_b`` is their :class:`SumDrift`."""
+
+    def __add__(self, other: Any) -> SumDrift:
+        if not callable(other):
+            return NotImplemented
+        a = self.laws if isinstance(self, SumDrift) else (self,)
+        b = other.laws if isinstance(other, SumDrift) else (other,)
+        return SumDrift((*a, *b))
+
+
 @dataclass(frozen=True)
-class LinearDrift:
+class SumDrift(Composable):
+    """The sum of drift laws: ``offset(t) = Σ law(t)`` (each of shape (n_p,)).
+
+    Parameters
+    ----------
+    laws : tuple of callables t -> array (n_p,)
+    """
+
+    laws: tuple[DriftFn, ...]
+
+    def __call__(self, t: float) -> np.ndarray:
+        return sum((np.asarray(f(t), dtype=float) for f in self.laws), np.float64(0.0))
+
+
+@dataclass(frozen=True)
+class LinearDrift(Composable):
     """Drift offsets growing linearly in time: ``offset(t) = rate · t``.
 
     Parameters
@@ -202,7 +230,7 @@ class LinearDrift:
 
 
 @dataclass(frozen=True)
-class SineDrift:
+class SineDrift(Composable):
     """Drift offsets oscillating slowly: ``offset(t) = amplitude · sin(2π t / period + phase)``.
 
     Parameters
