@@ -17,4 +17,5 @@ STUDIES: dict[str, str] = {
     "gradients": "cbf_tune.comparisons.studies.gradients",
     "filters": "cbf_tune.comparisons.studies.filters",
     "peers": "cbf_tune.comparisons.studies.peers",
+    "drift": "cbf_tune.comparisons.studies.drift",
 }

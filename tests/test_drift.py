@@ -69,3 +69,40 @@ def test_ioc_drift_option():
     assert _with_drift({}, args.drift) == {"drift": "linear:y0=0.05"}
     with pytest.raises(ConfigError, match="once"):
         _with_drift({"drift": "x"}, "y")
+
+
+def test_design_for_drift_rules():
+    from cbf_tune import ESParams
+    from cbf_tune.design.drift import design_for_drift, predicted_lag
+
+    base = ESParams(dt=0.01, a=0.1, k=0.1, omega_f=10.0, omegas=(5.0, 7.0))
+    H = np.diag([2.0, 1.0])
+    v = np.array([0.0, 0.01])
+    # the steady lag is linear in 1/k: k = 1 gives ten times the lag of k = 10
+    e1 = predicted_lag(base.replace(k=1.0), H, v)
+    e10 = predicted_lag(base.replace(k=10.0), H, v)
+    np.testing.assert_allclose(e1, 10 * e10, rtol=1e-12)
+    d = design_for_drift(
+        base, hessian=H, theta_rate=v, grad_h=[[1.0, 0.0]], lag_limit=1e-2, max_margin=0.5
+    )
+    # k = 2 k_track: half the allowed lag (1e-9: rounding of the pseudo-inverse)
+    assert d.feasible and d.params.k >= d.k_track and d.lag <= 0.5e-2 * (1 + 1e-9)
+    # a drift 1000x faster cannot be tracked within the averaging bound
+    fast = design_for_drift(
+        base, hessian=H, theta_rate=1000 * v, grad_h=[[1.0, 0.0]], lag_limit=1e-3
+    )
+    assert not fast.feasible and fast.reason == "track"
+    # a back-off smaller than a quarter of the dither's dip cannot be met by a smaller a
+    tight = design_for_drift(
+        base, hessian=H, theta_rate=v, grad_h=[[1.0, 0.0]], lag_limit=1e-2, max_margin=0.01
+    )
+    assert not tight.feasible and tight.reason == "safe"
+
+
+def test_design_cli_drift_rate(capsys):
+    from cbf_tune.cli.main import main
+
+    assert main(["design", "prad", "--drift-rate", "1"]) == 0
+    assert "drift design: feasible" in capsys.readouterr().out
+    assert main(["design", "prad", "--drift-rate", "1000"]) == 1
+    assert "NOT feasible (track)" in capsys.readouterr().out

@@ -256,10 +256,28 @@ def _probe_design(args: argparse.Namespace) -> Any:
     return design, head
 
 
+def _drift_design(args: argparse.Namespace) -> int:
+    """``--drift-rate``: size k and the dither for tracking (cbf_tune.design.drift)."""
+    from ..plant_api.registry import make_plant
+    from .drift import drift_design_from_model
+
+    if not args.plant:
+        raise ConfigError("--drift-rate designs from a model: name a plant (cbf-tune plants)")
+    plant = make_plant(args.plant, **parse_pairs(args.option, "--option"))
+    d = drift_design_from_model(
+        plant, args.drift_rate, lag=args.drift_lag, max_margin=args.drift_margin
+    )
+    print(d.summary())
+    print(f"  gains: {d.params}")
+    return 0 if d.feasible else 1
+
+
 def cmd_design(args: argparse.Namespace) -> int:
     """``cbf-tune design``: print the margin table, write the gain file (module docstring)."""
     from ..cli.main import write_text_atomic
 
+    if args.drift_rate is not None:
+        return _drift_design(args)
     out = _check_out(args.out, args.overwrite)
     if args.probe is not None:
         if not args.config:
@@ -321,4 +339,27 @@ def add_design_command(sub: Any, formatter_class: type[argparse.HelpFormatter]) 
     sp.add_argument("--journal", help="probe: journal name X.jsonl (X-1, X-2 are written)")
     sp.add_argument("--out", help="write the [es] and [scaling] tables to this TOML file")
     sp.add_argument("--overwrite", action="store_true", help="replace --out (and journals)")
+    sp.add_argument(
+        "--drift-rate",
+        dest="drift_rate",
+        type=float,
+        metavar="PCT",
+        help="model: size k and the dither to track an optimum moving PCT %% of a knob's "
+        "range per 1,000 steps; exit 1 if no gains track and stay safe",
+    )
+    sp.add_argument(
+        "--drift-lag",
+        dest="drift_lag",
+        type=float,
+        default=1.0,
+        metavar="PCT",
+        help="with --drift-rate: the allowed lag, %% of the knob range (1)",
+    )
+    sp.add_argument(
+        "--drift-margin",
+        dest="drift_margin",
+        type=float,
+        default=float("inf"),
+        help="with --drift-rate: the largest barrier back-off accepted [h units]",
+    )
     sp.set_defaults(func=cmd_design)

@@ -586,6 +586,7 @@ class CasadiPlant(Plant):
         *,
         constrained: bool = True,
         t: float = 0.0,
+        margin: float = 0.0,
         tol: float = 1e-10,
         max_iter: int = 3000,
         ipopt_options: dict[str, Any] | None = None,
@@ -601,6 +602,8 @@ class CasadiPlant(Plant):
             Impose every hᵢ(θ) ≥ 0.
         t : float
             Time [s] for drifting plants.
+        margin : float
+            Impose hᵢ(θ) ≥ margin instead (a tightened barrier) when ``constrained``.
         tol : float
             IPOPT's convergence tolerance.
         ipopt_options : dict, optional
@@ -636,7 +639,7 @@ class CasadiPlant(Plant):
             "ubx": self.upper,
         }
         if constrained:
-            args["lbg"] = 0.0
+            args["lbg"] = float(margin)
             args["ubg"] = np.inf
         sol = solver(**args)
         stats = solver.stats()

@@ -221,9 +221,12 @@ class MovingOptimum:
         return np.moveaxis(th, 0, -1), np.interp(tt, self.t, self.J)
 
 
-def moving_optimum(plant: Any, times: Any, *, start: Any = None) -> MovingOptimum:
-    """The constrained optimum θ*(t) at each time, by the plant's IPOPT :meth:`optimum`,
-    each solve warm-started at the previous optimum (so the path follows one local optimum).
+def moving_optimum(
+    plant: Any, times: Any, *, start: Any = None, margin: float = 0.0
+) -> MovingOptimum:
+    """The constrained optimum θ*(t) (h ≥ ``margin``) at each time, by the plant's IPOPT
+    :meth:`optimum`, each solve warm-started at the previous optimum (so the path follows
+    one local optimum).
 
     Raises
     ------
@@ -234,7 +237,7 @@ def moving_optimum(plant: Any, times: Any, *, start: Any = None) -> MovingOptimu
     th, J, ok = [], [], []
     x = start
     for t in times:
-        o = plant.optimum(x, constrained=True, t=float(t))
+        o = plant.optimum(x, constrained=True, t=float(t), margin=margin)
         if not o.success and not th:
             raise SolverError(f"IPOPT found no constrained optimum at t = {t:g} s: {o.status}")
         th.append(o.theta)
