@@ -106,3 +106,24 @@ def test_design_cli_drift_rate(capsys):
     assert "drift design: feasible" in capsys.readouterr().out
     assert main(["design", "prad", "--drift-rate", "1000"]) == 1
     assert "NOT feasible (track)" in capsys.readouterr().out
+
+
+def test_run_records_exact_model_at_each_steps_time():
+    from cbf_tune import RunConfig, run
+
+    r = run(
+        RunConfig(
+            plant="steering",
+            plant_options={"drift": "linear:y0=0.05", "noise": False},
+            steps=40,
+            record_exact=True,
+        )
+    )
+    assert r.config["plant_options"]["drift"] == "linear:y0=0.05"  # replayable from the record
+    p = make_plant("steering", drift="linear:y0=0.05", noise=False)
+    i = 39
+    ex = p.exact(r.theta_hat[i, 0], t=float(r.t[i]))
+    # the same compiled model at the same (θ̂, t): equal to rounding
+    np.testing.assert_allclose(r.J_exact[i, 0], ex.J, rtol=1e-12)
+    # and not the static model: the orbit moved by 0.05 mm/s · t
+    assert abs(p.exact(r.theta_hat[i, 0], t=0.0).J - ex.J) > 1e-6
