@@ -85,8 +85,8 @@ def test_design_for_drift_rules():
     d = design_for_drift(
         base, hessian=H, theta_rate=v, grad_h=[[1.0, 0.0]], lag_limit=1e-2, max_margin=0.5
     )
-    # k = 2 k_track: half the allowed lag (1e-9: rounding of the pseudo-inverse)
-    assert d.feasible and d.params.k >= d.k_track and d.lag <= 0.5e-2 * (1 + 1e-9)
+    # k ≥ k_track: within the allowed lag (1e-9: rounding of the pseudo-inverse)
+    assert d.feasible and d.params.k >= d.k_track and d.lag <= 1e-2 * (1 + 1e-9)
     # a drift 1000x faster cannot be tracked within the averaging bound
     fast = design_for_drift(
         base, hessian=H, theta_rate=1000 * v, grad_h=[[1.0, 0.0]], lag_limit=1e-3

@@ -33,7 +33,8 @@ averaged over the last :data:`LAG_POINTS` grid times; the method's own CPU
 time per step. Theory: the averaged lag from e' = −k ω_f Γ H e − θ̇* (warm-up: θ̂ held),
 integrated over the same times (:func:`cbf_tune.design.drift.predicted_lag` gives its
 steady value); it applies where the constraint is inactive along θ*(t)
-(h(θ*) > :data:`INACTIVE_H`) and the predicted lag is within 5 % of the knob range.
+(h(θ*) > :data:`INACTIVE_H`), the loop is slower than the dither and the estimator
+(k ω_f max eig(ΓH) ≤ min(ω_min, ω_f)/4) and the predicted lag is within 5 % of the knob range.
 """
 
 from __future__ import annotations
@@ -58,8 +59,8 @@ NAME = "drift"
 TITLE = "Tracking a drifting optimum: Safe ES, COBYLA restarts and Xopt's time-dependent BO"
 IN_ALL = False  # needs [xopt] for two rows, and takes minutes
 TIME_BUDGET_S = 600.0
-GRID = 26
-LAG_POINTS = 6  # the last grid times, where the lag is measured (IPOPT from θ̂ at each)
+GRID = 16
+LAG_POINTS = 4  # the last grid times, where the lag is measured (IPOPT from θ̂ at each)
 COBYLA_RESTART = 200
 INACTIVE_H = 0.05
 UNSAFE_DEEP = -0.02
@@ -73,7 +74,7 @@ class Size:
 
 
 FULL, REDUCED = sizes(
-    Size, {"rates": ((1, 2, 4, 8, 16), (1, 2, 16)), "steps": (2000, 900), "bo_evals": (12, 5)}
+    Size, {"rates": ((1, 2, 4, 8, 16), (1, 2, 16)), "steps": (1500, 600), "bo_evals": (8, 4)}
 )
 
 #: Plant → (drift parameter, plant options, the barrier back-off accepted by the design [h
@@ -188,7 +189,9 @@ def _case(name: str, size: Size, seed: int, skip: set[str]) -> dict[str, Any]:
         )
         if mult == size.rates[0]:
             delta0 = des.margin if active.any() else 0.0
-            theta0 = plant.optimum(o0.theta, t=0.0, margin=delta0).theta
+            theta0 = np.clip(  # IPOPT may end a rounding error outside a bound
+                plant.optimum(o0.theta, t=0.0, margin=delta0).theta, plant.lower, plant.upper
+            )
         for m in METHODS:
             if m in skip:
                 continue
@@ -240,8 +243,13 @@ def _metrics(name, mult, m, plant, tr, path, tg, W, par, des, H, v, theta0, Q) -
         pred = _averaged_lag(p, H, v, Q @ (theta0 - path["theta"][0]), T)
         row["lag_pred"] = float(np.mean(pred[[gi[k] for k in late]]))
         inactive = bool(np.min(path["h"]) > INACTIVE_H)
-        row["theory"] = inactive and row["lag_pred"] < 0.05 * float(
-            np.min(plant.upper - plant.lower)
+        gam = demod_gain(p.frequencies(plant.n), p.omega_f, p.dt)
+        fast = p.k * p.omega_f * float(np.max(np.abs(np.linalg.eigvals(gam[:, None] * H))))
+        separated = fast <= min(float(np.min(p.frequencies(plant.n))), p.omega_f) / 4
+        row["theory"] = (
+            inactive
+            and separated
+            and row["lag_pred"] < 0.05 * float(np.min(plant.upper - plant.lower))
         )
     return row
 
@@ -392,8 +400,10 @@ def sections(data: dict[str, Any], ctx: StudyContext) -> list[tuple[str, str]]:
     secs.append(
         (
             "Where the averaged theory does not apply",
-            "The lag prediction e' = −kω_fΓH e − θ̇* assumes the CBF filter inactive and a small "
-            "lag. It is marked n/a where the constraint is active along θ*(t) (LEBT and "
+            "The lag prediction e' = −kω_fΓH e − θ̇* assumes the CBF filter inactive, a small "
+            "lag and a loop slower than the dither (k ω_f max eig(ΓH) ≤ min(ω_min, ω_f)/4). "
+            "It is marked n/a where that fails, where the constraint is active along θ*(t) "
+            "(LEBT and "
             "steering: their optima sit on the barrier, the filter holds the normal direction "
             "and steering's optimum is a line), and where the predicted lag exceeds 5 % of the "
             "range (the quadratic model of J no longer holds).\n\n![lag](drift_lag.png)",
