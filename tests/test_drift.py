@@ -77,7 +77,7 @@ def test_design_for_drift_rules():
 
     base = ESParams(dt=0.01, a=0.1, k=0.1, omega_f=10.0, omegas=(5.0, 7.0))
     H = np.diag([2.0, 1.0])
-    v = np.array([0.0, 0.01])
+    v = np.array([0.0, 0.002])
     # the steady lag is linear in 1/k: k = 1 gives ten times the lag of k = 10
     e1 = predicted_lag(base.replace(k=1.0), H, v)
     e10 = predicted_lag(base.replace(k=10.0), H, v)

@@ -20,8 +20,8 @@ Rules of :func:`design_for_drift`
    design takes k = ``lag_safety`` · k_track (default 2: half the allowed lag) capped at the
    bound of rule 2, never below the base gains' k.
 2. **Stay averaged**: the averaged law holds only while θ̂ moves slower than the dither
-   and the estimator, k ω_f max eig(ΓH) ≤ min(ω_min, ω_f) / ``separation`` (default 4;
-   on pRad the loop diverged at separation 1).
+   and the estimator, k ω_f max eig(ΓH) ≤ min(ω_min, ω_f) / ``separation`` (default 10;
+   on drifting pRad the loop with k at separation 4.2 diverged, at 7.4 it tracked).
    If k_track exceeds this bound (and the base's k, known to work), no k can track at that
    rate: the design says so (``feasible = False``, reason "track").
 3. **Stay safe**: the applied setting θ̂ + S dips below h(θ̂) by up to a‖∇h‖₁ (the dither
@@ -131,7 +131,7 @@ def design_for_drift(
     lag_limit: float,
     max_margin: float = np.inf,
     lag_safety: float = 2.0,
-    separation: float = 4.0,
+    separation: float = 10.0,
     dip_safety: float = 1.2,
     min_amplitude: float = 0.25,
 ) -> DriftDesign:
