@@ -1,7 +1,7 @@
 """Benchmark of the teaching page: the time from a slider change to the redraw.
 
 Run: ``python comparisons/bench_teach.py`` (``--repeats N``, default 15; ``--no-browser``
-for the server-side part only).
+for the server-side part only; ``--plants quadratic`` for one plant's cases).
 
 Two measurements, each for a 2,000-step run (the page's default), for a change of c (only
 Safe ES re-runs: Classical ES does not depend on c) and of k (both runs), on the quadratic
@@ -23,7 +23,7 @@ the change cost (user + system; in process: ``time.process_time``; with the brow
 server process and every chromium process, from ``/proc/PID/stat``, at the kernel's clock
 tick of 10 ms), and the server's part of it. On a shared machine the wall time grows with
 the load average (printed); the CPU time does not wait for a busy core and shows the work
-itself. Target (issue 14): < 300 ms.
+itself. Target (issue 24): ≤ 0.5 s for the browser part, on a quiet machine.
 """
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ def bench_browser(repeats: int) -> list[Row]:
         try:
             for plant in dict.fromkeys(c[0] for c in CASES):
                 with PageServer(plant, "--steps", str(STEPS)) as srv:
-                    page = browser.new_page(viewport={"width": 1960, "height": 1100})
+                    page = browser.new_page(viewport={"width": 1366, "height": 768})
                     page.goto(srv.url)
                     page.wait_for_function(READY_JS, timeout=120_000)
                     # the server and every chromium process (Playwright's driver is a child
@@ -168,7 +168,11 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--no-browser", action="store_true", help="only the server-side part")
+    ap.add_argument("--plants", nargs="+", help="only these plants' cases (default: all)")
     args = ap.parse_args(argv)
+    if args.plants:
+        global CASES
+        CASES = tuple(c for c in CASES if c[0] in args.plants)
     load0 = os.getloadavg()[0]
     parts = [("server (callback, in process)", bench_server(args.repeats))]
     if not args.no_browser:

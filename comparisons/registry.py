@@ -18,4 +18,5 @@ STUDIES: dict[str, str] = {
     "filters": "cbf_tune.comparisons.studies.filters",
     "peers": "cbf_tune.comparisons.studies.peers",
     "drift": "cbf_tune.comparisons.studies.drift",
+    "ares-ea": "cbf_tune.comparisons.studies.ares_ea",
 }

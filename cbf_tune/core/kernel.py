@@ -33,7 +33,12 @@ ES (eqs. th_dyn_classical–etaj_dyn_classical) has v = 0 and no h estimators.
     \theta_{i+1} &= \hat\theta_{i+1} + S(t_{i+1})
 
 with J_i = J(θ_i), h_i = h(θ_i) measured at θ_i, and v_i the law evaluated on the
-step-i estimates (G_J,i, G_h,i, η_h,i). With m safety metrics each row of G_h and entry of
+step-i estimates (G_J,i, G_h,i, η_h,i).
+
+Beyond the paper (:mod:`cbf_tune.core.trust`, both off by default so the above is exact):
+the law sees η_h,i − max{κ·Σⱼ wⱼ|G_h,i,j| − δ, 0} (the dither margin, w = a ⊘ Γ), and the
+step θ̂_{i+1} − θ̂_i is multiplied by σ_i = min{1, ρ/‖θ̂_{i+1} − θ̂_i‖₂} (the trust radius
+ρ; the output ``capped`` marks σ_i < 1). With m safety metrics each row of G_h and entry of
 η_h has its own estimator. The controllers (:mod:`cbf_tune.core.es`) set k = 0 during
 warm-up, η_J ← J_0 and η_h ← h_0 on the first measurement, and G_J = G_h = 0 at the
 start; Classical ES with a penalty w feeds J − w·Σⱼhⱼ in place of J.
@@ -72,6 +77,7 @@ import numpy as np
 
 from ..filters import law
 from .codegen import compile_function, jit_enabled
+from .trust import cap_step_casadi, dither_margin_casadi
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +106,10 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     dt = ca.SX.sym("dt")
     c = ca.SX.sym("c")
     m_plus = ca.SX.sym("m_plus")
+    a = ca.SX.sym("mw", n)  # the dither margin's weights (a, or a ⊘ Γ)
+    radius = ca.SX.sym("radius")
+    kappa = ca.SX.sym("kappa")
+    allowance = ca.SX.sym("allowance")
     th = x[0:n]
     GJ = x[n : 2 * n]
     eJ = x[2 * n]
@@ -109,7 +119,8 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     if mode == "closed":
         if m != 1:
             raise ValueError("the closed-form step handles one constraint")
-        v, Acoef = law.correction(GJ, Gh[0], eh[0], c, m_plus, law.casadi_ops())
+        eta = eh[0] - dither_margin_casadi(Gh[0], a, kappa, allowance)  # κ = 0: η_h exactly
+        v, Acoef = law.correction(GJ, Gh[0], eta, c, m_plus, law.casadi_ops())
         active = Acoef > 0
     elif mode == "external":
         v = v_in
@@ -119,8 +130,9 @@ def _step_function(n: int, m: int, mode: str) -> Any:
         active = ca.SX(0)
     else:
         raise ValueError(mode)
-    # explicit Euler, all right-hand sides at step i
-    th_n = th + dt * (k * omega_f * (-GJ + v))
+    # explicit Euler, all right-hand sides at step i; the step capped (ρ = inf: σ = 1)
+    step, capped = cap_step_casadi(dt * (k * omega_f * (-GJ + v)), radius)
+    th_n = th + step
     GJ_n = GJ + dt * (-omega_f * (GJ - (J - eJ) * M))
     eJ_n = eJ + dt * (-omega_f * (eJ - J))
     parts = [th_n, GJ_n, eJ_n]
@@ -132,10 +144,26 @@ def _step_function(n: int, m: int, mode: str) -> Any:
     theta_next = th_n + S_next
     return ca.Function(
         f"es_step_{mode}_{n}_{m}",
-        [x, J, h, v_in, M, S_next, k, omega_f, dt, c, m_plus],
-        [x_n, theta_next, v, active],
-        ["x", "J", "h", "v", "M", "S_next", "k", "omega_f", "dt", "c", "m_plus"],
-        ["x_next", "theta_next", "v_used", "active"],
+        [x, J, h, v_in, M, S_next, k, omega_f, dt, c, m_plus, a, radius, kappa, allowance],
+        [x_n, theta_next, v, active, capped],
+        [
+            "x",
+            "J",
+            "h",
+            "v",
+            "M",
+            "S_next",
+            "k",
+            "omega_f",
+            "dt",
+            "c",
+            "m_plus",
+            "mw",
+            "radius",
+            "kappa",
+            "allowance",
+        ],
+        ["x_next", "theta_next", "v_used", "active", "capped"],
     )
 
 
@@ -150,7 +178,7 @@ def _batched_function(n: int, m: int, mode: str, B: int, jit: bool) -> tuple[Any
     inner = _step_function(n, m, mode)
     if B > 1:
         inner = inner.map(
-            B, [False] * _N_MAPPED + [True] * (inner.n_in() - _N_MAPPED), [False] * 4, {}
+            B, [False] * _N_MAPPED + [True] * (inner.n_in() - _N_MAPPED), [False] * 5, {}
         )
     # the dither is shared by all episodes: S, M computed once per step, outside the map
     x = ca.MX.sym("x", inner.size_in(0))
@@ -158,17 +186,37 @@ def _batched_function(n: int, m: int, mode: str, B: int, jit: bool) -> tuple[Any
     h = ca.MX.sym("h", inner.size_in(2))
     v = ca.MX.sym("v", inner.size_in(3))
     t, t_next, k = ca.MX.sym("t"), ca.MX.sym("t_next"), ca.MX.sym("k")
-    a, w = ca.MX.sym("a", n), ca.MX.sym("w", n)
-    consts = [ca.MX.sym(nm) for nm in ("omega_f", "dt", "c", "m_plus")]
+    a, w, mw = ca.MX.sym("a", n), ca.MX.sym("w", n), ca.MX.sym("mw", n)
+    consts = [
+        ca.MX.sym(nm) for nm in ("omega_f", "dt", "c", "m_plus", "radius", "kappa", "allowance")
+    ]
     M = (2.0 / a) * ca.sin(w * t)
     S_next = a * ca.sin(w * t_next)
-    outs = inner(x, J, h, v, M, S_next, k, *consts)
+    outs = inner(x, J, h, v, M, S_next, k, *consts[:4], mw, *consts[4:])
     f = ca.Function(
         f"es_step_{mode}_{n}_{m}_B{B}",
-        [x, J, h, v, t, t_next, k, a, w, *consts],
+        [x, J, h, v, t, t_next, k, a, w, mw, *consts],
         outs,
-        ["x", "J", "h", "v", "t", "t_next", "k", "a", "w", "omega_f", "dt", "c", "m_plus"],
-        ["x_next", "theta_next", "v_used", "active"],
+        [
+            "x",
+            "J",
+            "h",
+            "v",
+            "t",
+            "t_next",
+            "k",
+            "a",
+            "w",
+            "mw",
+            "omega_f",
+            "dt",
+            "c",
+            "m_plus",
+            "radius",
+            "kappa",
+            "allowance",
+        ],
+        ["x_next", "theta_next", "v_used", "active", "capped"],
     )
     if not jit:
         return f, False
@@ -181,7 +229,8 @@ class StepKernel:
 
     Attributes (numpy views into the buffers the function reads and writes):
     ``x (B, nx)``, ``J (B,)``, ``h (B, m)``, ``v (B, n)``, ``theta (B, n)``
-    (θ to measure next), ``v_used (B, n)``, ``active (B,)``.
+    (θ to measure next), ``v_used (B, n)``, ``active (B,)``, ``capped (B,)`` (1.0 where
+    the step hit the trust radius, :mod:`cbf_tune.core.trust`).
     """
 
     def __init__(
@@ -197,6 +246,10 @@ class StepKernel:
         c: float,
         m_plus: float,
         mode: str,
+        radius: float = float("inf"),
+        kappa: float = 0.0,
+        allowance: float = 0.0,
+        margin_weights: np.ndarray | None = None,
         jit: bool | None = None,
     ) -> None:
         f, self.compiled = _batched_function(n, m, mode, B, jit_enabled() if jit is None else jit)
@@ -210,17 +263,20 @@ class StepKernel:
         self._t = np.zeros(1)
         self._t_next = np.zeros(1)
         self._k = np.zeros(1)
-        consts = [np.array(a, dtype=float), np.array(w, dtype=float)]
-        consts += [np.array([float(v)]) for v in (omega_f, dt, c, m_plus)]
+        mw = a if margin_weights is None else margin_weights
+        consts = [np.array(a, dtype=float), np.array(w, dtype=float), np.array(mw, dtype=float)]
+        consts += [np.array([float(v)]) for v in (omega_f, dt, c, m_plus, radius, kappa, allowance)]
         self._consts = consts
         self._theta = np.zeros(B * n)
         self._v_used = np.zeros(B * n)
         self._active = np.zeros(B)
+        self._capped = np.zeros(B)
         buf, self._ev = f.buffer()
         ins = (self._x, self._J, self._h, self._v, self._t, self._t_next, self._k, *consts)
         for i, arr in enumerate(ins):
             buf.set_arg(i, memoryview(arr))
-        for i, arr in enumerate((self._x_out, self._theta, self._v_used, self._active)):
+        outs = (self._x_out, self._theta, self._v_used, self._active, self._capped)
+        for i, arr in enumerate(outs):
             buf.set_res(i, memoryview(arr))
         self._buf = buf  # keep alive with the arrays it points to
         self.x = self._x.reshape(B, self.nx)
@@ -230,6 +286,7 @@ class StepKernel:
         self.theta = self._theta.reshape(B, n)
         self.v_used = self._v_used.reshape(B, n)
         self.active = self._active
+        self.capped = self._capped
 
     # state views
     @property

@@ -48,7 +48,14 @@ DESIGN_EPILOG = """examples:
 
 from a model (PLANT): the margins of the rules (cbf_tune.design.rules) at the starts and
 along the averaged loop's path to IPOPT's constrained optimum, the fastest candidate kept
-(checked by the real controller on the noise-free model). --limit sets a stated margin
+(checked by the real controller on the noise-free model). Then a validation on starts it
+did not design on (cbf_tune.design.validate): --validate N starts (100; one design start:
+20 noise seeds there) from the same spread with another seed (--validate-seed, default
+--seed + 1000), a fifth of them unsafe, run as run --config runs the file, with the
+plant's noise; its row: episodes ending safe, safe starts measuring h < -0.02 at an applied
+setting, worst h, steps to the goal (with their interval), runaways.
+
+--limit sets a stated margin
 (DesignLimits: euler, separation, speed, barrier_damping, dip, h_floor, J_noise, a_max,
 omega_dt, omega_max, min_gamma, ripple, settle, m_plus_factor, snr_h, hessian_ripple), in
 scaled units; --goal is the raw J the predicted steps count to.
@@ -59,15 +66,22 @@ step limits and the h floor, with the tuner's checks, holds, stop and rollback a
 journals (--journal X.jsonl: X-1.jsonl, X-2.jsonl); ∇J, ∇h, the Hessian (second-harmonic
 demodulation) and the noise are estimated, the same rules run on the local quadratic
 model, and the machine is rolled back. Defaults for a probe: h_floor = the config's floor
-+ 4σ_h (measured), omega_max = the config's fastest ω, a_max = the largest a whose dither
-takes at most half of each knob's max_step and of its room to the bounds (so tune accepts
-the file).
++ 4σ_h (measured), omega_max = the config's fastest ω, speed = 1 (a probe sees ∇h at θ₀
+only; half the model default keeps θ̂ slow enough for the barrier's estimate), a_max =
+the largest a whose dither takes at most half of each knob's max_step and of its room to
+the bounds (so tune accepts the file). The probe's curvature is used only where its
+interval (± 2 se) excludes 0, else the first-order rules (said in a note); Newton gets a
+positive-definite P or is refused (exit 1, nothing written); the predicted steps carry an
+interval (64 noisy runs on models drawn from the probe's errors). Without [es] in the
+config, give --dt SECONDS: the probe sizes its own dither from the step limits and the
+bounds.
 
 gains are in scaled units θ = ref + scale·u (default: half each bound range; the machine's
 [scaling] and scale keys, or --scale). Units: every --limit in scaled units of J and h
 (J_scale = h_scale = 1 unless --J-scale/--h-scale).
-exit status: 0 designed (and written), every margin holds; 1 written but a margin fails
-(the table says which), or the probe stopped (rolled back); 2 bad input (nothing run or
+exit status: 0 designed (and written), every margin and the validation hold; 1 written
+but a margin or the validation fails (the output says which margin to relax), or the probe
+stopped or refused Newton (rolled back, nothing written); 2 bad input (nothing run or
 written)."""
 
 
@@ -80,6 +94,13 @@ def limits_from(pairs: list[str] | None, **defaults: Any) -> Any:
     reject_unknown("design limit (--limit)", given, names, error=ConfigError)
     return DesignLimits(**{**defaults, **given})
 
+
+#: The speed margin of a probe design (the model design's default is 2). A probe sees ∇h
+#: at θ₀ only; on the steering soft IOC from the unsafe start, speed 2 moved θ̂ faster than
+#: the low-passed η_h follows h: the filter kept correcting after h had crossed 0 (h
+#: overshot to +0.5, I_b fell back from −1.72 to −1.06 mA), and the goal held only from
+#: step 134–150 or not in 150 steps (3 IOC seeds); with 1 it held from step 58 (seed 0).
+PROBE_SPEED = 1.0
 
 #: Share of a machine's step limit (and of the room to its bounds) the designed dither may
 #: take; the rest is left for θ̂ to move.
@@ -178,27 +199,121 @@ def _model_design(args: argparse.Namespace) -> Any:
         plant, scale=args.scale, J_scale=args.J_scale or 1.0, h_scale=args.h_scale or 1.0
     )
     newton_h0 = "per-start" if th0.shape[0] == 1 else "mean"  # one hessian0 in the file
+    spread = None
+    if rc.start == "random" and args.theta0 is None:  # 400 more starts, another seed
+        spread = starts(plant, dataclasses.replace(rc, episodes=400, seed=rc.seed + 104729))
     design = design_from_model(
         plant, th0, algo=args.algo, scaling=sc, limits=limits_from(args.limit),
         horizon=args.horizon, J_goal=args.goal, newton_hessian0=newton_h0,
+        spread_starts=spread,
     )  # fmt: skip
+    design = _validate(args, plant, rc, th0, design, sc)
     print(design.table())
+    # the run's floor, not the design's h_floor limit (the dither's floor on unsafe paths)
+    floor = default_h_floor(plant, th0)
     head = [
         "# Safe ES gains designed from the model of plant "
         f"{plant.name!r} ({th0.shape[0]} start(s)) by:",
         f"#   {_command(args)}",
         f"# use: cbf-tune run {plant.name} --config THIS_FILE (same start(s))",
+        f"# h_floor: a run stops when a measured h < {floor:.4g} (--h-floor overrides)",
+        "",
+        f"h_floor = {floor!r}",
     ]
     return design, head
+
+
+def _validate(args, plant, rc, th0, design, sc) -> Any:
+    """The design checked on starts it was not designed on (:mod:`cbf_tune.design.validate`)."""
+    import numpy as np
+
+    from .validate import SEED_OFFSET, validate_model_design
+
+    single = np.unique(np.atleast_2d(th0), axis=0).shape[0] == 1
+    if single:
+        at = np.round(np.atleast_2d(th0)[0], 6).tolist()
+        print(
+            f"note: designed from one start, {at}: the gains are valid only near it; for gains "
+            f"that hold over a spread of starts: cbf-tune design {plant.name} --start random "
+            f"--episodes N"
+        )
+    n = args.validate if args.validate is not None else (20 if single else 100)
+    if n == 0:
+        print("validation: skipped (--validate 0); the gains are checked at the design starts only")
+        return design
+    seed = rc.seed + SEED_OFFSET if args.validate_seed is None else args.validate_seed
+    steps = args.horizon or int(plant.es_defaults.get("steps", 1000))
+    v = validate_model_design(
+        plant, design, episodes=n, spread=rc.spread, seed=seed, steps=steps, J_goal=args.goal,
+        single_start=np.atleast_2d(th0)[0] if single else None, plant_options=rc.plant_options,
+        dip=_dip_raw(args, sc),
+    )  # fmt: skip
+    return dataclasses.replace(design, validation=v, step_interval=v.interval)
+
+
+def _dip_raw(args: argparse.Namespace, sc: Any) -> float:
+    """The design's dip limit in raw units of h (the largest h scale)."""
+    import numpy as np
+
+    return float(limits_from(args.limit).dip * np.max(np.atleast_1d(sc.h_scale)))
+
+
+def _machine_raw(paths: list[str]) -> dict[str, Any]:
+    """The merged TOML of machine config files (as :func:`~cbf_tune.epics.load_config`)."""
+    import tomllib
+
+    raw: dict[str, Any] = {}
+    for p in map(Path, paths):
+        try:
+            with open(p, "rb") as f:
+                raw.update(tomllib.load(f))
+        except OSError as exc:
+            raise ConfigError(f"cannot read config {p}: {exc.strerror or exc}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p} is not valid TOML: {exc}") from exc
+    return raw
+
+
+def _load_for_probe(args: argparse.Namespace) -> tuple[Any, bool]:
+    """The machine config to probe, and whether the probe sizes its own dither (no [es])."""
+    from ..epics.config import load_config, parse_config
+    from ..epics.probe import probe_es_table
+
+    raw = _machine_raw(args.config)
+    if "es" in raw:
+        if args.dt is not None:
+            raise ConfigError("--dt is for a config without [es]; the config's [es] dt is used")
+        return load_config(args.config), False
+    if args.dt is None:
+        raise ConfigError(
+            "the config has no [es] table: give the machine's step period, --dt SECONDS (the "
+            "probe then sizes its own dither from the step limits and the bounds)"
+        )
+    n = len(raw.get("parameter", []) or [])
+    om = parse_pairs(args.limit, "--limit").get("omega_max")
+    raw["es"] = probe_es_table(args.dt, max(n, 1), omega_max=om)
+    source = " + ".join(str(p) for p in args.config) + " (no [es]: the probe's own dither)"
+    return parse_config(raw, source=source), True
+
+
+def default_h_floor(plant: Any, theta0: np.ndarray) -> float:
+    """The h floor a model design writes for its runs: −10·max(0.1, max|h(θ₀)|) over the
+    design's starts (raw h units; over every metric). A run stops, with its record, when a
+    measured h falls below it: far below anything the design's starts measure (their
+    dither dips included), so it catches an episode running away, not a start. Starts far
+    from the design's may need their own ``cbf-tune run --h-floor``."""
+    import numpy as np
+
+    h0 = np.asarray(plant.values(theta0)[1], dtype=float)
+    return -10.0 * max(0.1, float(np.max(np.abs(h0))))
 
 
 def _probe_design(args: argparse.Namespace) -> Any:
     import numpy as np
 
-    from ..epics.config import load_config
     from ..epics.probe import probe_machine
     from ..signals import SignalGuard
-    from .probe import design_from_probe
+    from .probe import DesignRefused, design_from_probe
 
     if args.plant:
         raise ConfigError("give either PLANT (a model) or --config with --probe (a machine)")
@@ -207,7 +322,7 @@ def _probe_design(args: argparse.Namespace) -> Any:
                     ("--scale", args.scale)):  # fmt: skip
         if v is not None:
             raise ConfigError(f"{flag} is for a model design; a probe starts where the machine is")
-    cfg = load_config(args.config)
+    cfg, own = _load_for_probe(args)
     stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     journal = Path(args.journal) if args.journal else Path("runs") / f"probe-{stamp}.jsonl"
     journal.parent.mkdir(parents=True, exist_ok=True)
@@ -217,8 +332,9 @@ def _probe_design(args: argparse.Namespace) -> Any:
           f"each stage", flush=True)  # fmt: skip
     with SignalGuard(once=False):
         pr = probe_machine(
-            cfg, args.probe, journal, first_amplitude=args.probe_amplitude, overwrite=args.overwrite
-        )
+            cfg, args.probe, journal, first_amplitude=args.probe_amplitude,
+            overwrite=args.overwrite, own_dither=own,
+        )  # fmt: skip
     est = pr.estimate
     print(est.summary())
     sc = cfg.scaling
@@ -226,6 +342,7 @@ def _probe_design(args: argparse.Namespace) -> Any:
     defaults = {
         "h_floor": (cfg.h_floor + 4.0 * float(np.max(est.noise_h))) / hs,
         "omega_max": float(max(cfg.es.omegas)),
+        "speed": PROBE_SPEED,
     }
     from ..core.scaling import Scaling
 
@@ -239,10 +356,14 @@ def _probe_design(args: argparse.Namespace) -> Any:
                 f"max_step is 0; move the machine inside its bounds (nothing was designed)"
             )
         limits = dataclasses.replace(limits, a_max=min(limits.a_max, fit))
-    design = design_from_probe(
-        est, lower=cfg.lower, upper=cfg.upper, algo=args.algo, scaling=sc, limits=limits,
-        horizon=args.horizon or 1000, J_goal=args.goal, names=cfg.knob_names,
-    )  # fmt: skip
+    try:
+        design = design_from_probe(
+            est, lower=cfg.lower, upper=cfg.upper, algo=args.algo, scaling=sc, limits=limits,
+            horizon=args.horizon or 1000, J_goal=args.goal, names=cfg.knob_names,
+        )  # fmt: skip
+    except DesignRefused as exc:
+        print(f"cbf-tune design: {exc}; nothing was written", file=sys.stderr)
+        return None, []
     print(design.table())
     head = [
         f"# Safe ES gains designed from a probe of {cfg.source} by:",
@@ -283,6 +404,8 @@ def cmd_design(args: argparse.Namespace) -> int:
         if not args.config:
             raise ConfigError("--probe N needs --config machine.toml (the machine to probe)")
         design, head = _probe_design(args)
+        if design is None:  # refused (the reason is printed); the machine was rolled back
+            return 1
     else:
         if not args.plant:
             raise ConfigError(
@@ -298,8 +421,11 @@ def cmd_design(args: argparse.Namespace) -> int:
     failed = [m.name for m in design.margins if not m.ok]
     if failed:
         print(f"cbf-tune design: margins that FAIL: {'; '.join(failed)}", file=sys.stderr)
-        return 1
-    return 0
+    v = design.validation
+    if v is not None and not v.ok:
+        for f in v.failures:
+            print(f"cbf-tune design: validation FAILS: {f}", file=sys.stderr)
+    return 1 if failed or (v is not None and not v.ok) else 0
 
 
 def add_design_command(sub: Any, formatter_class: type[argparse.HelpFormatter]) -> None:
@@ -337,6 +463,15 @@ def add_design_command(sub: Any, formatter_class: type[argparse.HelpFormatter]) 
     sp.add_argument("--probe-amplitude", dest="probe_amplitude", type=float,
                     help="probe: stage-1 amplitude [scaled units] (a fifth of [es] a)")  # fmt: skip
     sp.add_argument("--journal", help="probe: journal name X.jsonl (X-1, X-2 are written)")
+    sp.add_argument("--dt", type=float, help="probe: step period [s] of a config without [es]")
+    sp.add_argument(
+        "--validate", type=int, metavar="N",
+        help="model: validation episodes on new starts (100; one start: 20; 0: none)",
+    )  # fmt: skip
+    sp.add_argument(
+        "--validate-seed", dest="validate_seed", type=int,
+        help="model: seed of the validation starts and noise (--seed + 1000)",
+    )  # fmt: skip
     sp.add_argument("--out", help="write the [es] and [scaling] tables to this TOML file")
     sp.add_argument("--overwrite", action="store_true", help="replace --out (and journals)")
     sp.add_argument(
