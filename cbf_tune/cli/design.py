@@ -380,7 +380,7 @@ def _probe_design(args: argparse.Namespace) -> Any:
 def _drift_design(args: argparse.Namespace) -> int:
     """``--drift-rate``: size k and the dither for tracking (cbf_tune.design.drift)."""
     from ..plant_api.registry import make_plant
-    from .drift import drift_design_from_model
+    from ..design.drift import drift_design_from_model
 
     if not args.plant:
         raise ConfigError("--drift-rate designs from a model: name a plant (cbf-tune plants)")
