@@ -83,3 +83,20 @@ def test_the_library_and_its_cli_import_without_the_studies():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["[]", "True"], out.stdout
+
+
+def test_every_relative_import_names_a_module_that_exists():
+    """Also the imports inside functions (which run only when a command does): a module
+    moved to another package keeps no import of its old neighbours."""
+    import importlib.util
+
+    missing = []
+    for path in sorted(ROOT.rglob("*.py")):
+        rel = path.relative_to(ROOT).with_suffix("").parts
+        package = ".".join(("cbf_tune", *rel[:-1]))
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.level and node.module:
+                name = "." * node.level + node.module
+                if importlib.util.find_spec(name, package) is None:
+                    missing.append(f"{path.relative_to(ROOT)}:{node.lineno} from {name}")
+    assert not missing, "relative imports of modules that do not exist:\n" + "\n".join(missing)
