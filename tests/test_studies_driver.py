@@ -147,7 +147,9 @@ def test_reproduce_all_leaves_out_the_long_studies_only():
     name; every other study in all."""
     from cbf_tune.comparisons.cli import study_names
 
-    assert study_names("all") == [n for n in STUDIES if n not in ("peers", "tuning", "ares-ea")]
+    assert study_names("all") == [
+        n for n in STUDIES if n not in ("peers", "tuning", "drift", "ares-ea")
+    ]
     assert study_names("peers") == ["peers"] and study_names("tuning") == ["tuning"]
 
 
