@@ -379,8 +379,8 @@ def _probe_design(args: argparse.Namespace) -> Any:
 
 def _drift_design(args: argparse.Namespace) -> int:
     """``--drift-rate``: size k and the dither for tracking (cbf_tune.design.drift)."""
-    from ..plant_api.registry import make_plant
     from ..design.drift import drift_design_from_model
+    from ..plant_api.registry import make_plant
 
     if not args.plant:
         raise ConfigError("--drift-rate designs from a model: name a plant (cbf-tune plants)")
