@@ -231,7 +231,37 @@ def test_a_run_that_stops_on_an_error_is_kept_as_stopped(tmp_path):
     assert list(ds["status"].values) == ["done", "stopped"]
     assert "BoundsError" in ds["error"].values[1]
     assert 0 < ds["n_steps"].values[1] < 400 and np.isfinite(ds["J_end"].values[1]).all()
-    assert run_sweep(sw, tmp_path / "s", processes=1).ran == 0
+    # the stopped cell is listed under failed/ and runs again; the done one does not
+    assert (tmp_path / "s" / "failed" / f"{res.cells[1].key}.json").exists()
+    assert run_sweep(sw, tmp_path / "s", processes=1).ran == 1
+
+
+def test_cli_sweep_with_a_cell_stopped_on_an_error_exits_1(tmp_path, capsys):
+    # issue 22 item 14: a = 1e9 sends θ̂ out of bounds at once; the sweep must not exit 0
+    f = write(
+        tmp_path / "s.toml",
+        '[base]\nplant = "quadratic"\nsteps = 60\n[grid]\n"params.a" = [0.05, 1e9]\n',
+    )
+    rc = main(["sweep", str(f), "--out", str(tmp_path / "o"), "--processes", "1", "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "1 stopped on an error" in out
+
+
+def test_a_cell_whose_run_records_an_interruption_is_failed_and_retried(monkeypatch):
+    # issue 19: the runner records "interrupted (SIGINT)", never the bare "interrupted"
+    from cbf_tune.sweep import engine
+
+    real = engine.run
+
+    def interrupted(config, **kw):
+        rec = real(config, **kw)
+        rec.meta["stop_reason"] = "interrupted (SIGINT)"
+        rec.meta["error"] = "interrupted by SIGINT at step 3"
+        return rec
+
+    monkeypatch.setattr(engine, "run", interrupted)
+    out = engine.run_cell("k", {**BASE, "steps": 5}, False)
+    assert out.status == "failed" and "SIGINT" in out.error
 
 
 # --------------------------------------------------------------- CLI, plot

@@ -54,7 +54,8 @@ after an interruption (Ctrl-C, a lost node) and only the missing cells run; a ch
 runs again. Each cell's seed is in its config, so the numbers do not depend on where it runs.
 Workers of a cluster need the same cbf_tune (and plants) installed; they send results back,
 so no shared disk is needed.
-exit status: 0 every cell finished, 1 some cells failed (run again to retry them),
+exit status: 0 every cell finished, 1 some cells failed or stopped on an error (run again
+to retry them),
 2 bad sweep file or option, 130 interrupted (finished cells are kept)."""
 
 
@@ -156,10 +157,10 @@ def _sweep(args: argparse.Namespace, guard: Any) -> int:
         f"{len(res.cells)} cells: {res.ran} run now, {res.reused} finished before; "
         f"{res.done} done, {res.stopped} stopped on an error, {res.failed} failed"
     )
-    if res.failed:
-        print(f"failed cells: see {out / 'failed'}/ (run the same command to retry them)")
+    if res.failed or res.stopped:
+        print(f"failed or stopped cells: see {out / 'failed'}/ (run the same command to retry)")
     print(f"wrote {out / 'sweep.nc'}")
-    return EXIT_FAILED if res.failed else EXIT_OK
+    return EXIT_FAILED if res.failed or res.stopped else EXIT_OK
 
 
 def add_sweep_command(sub: Any, formatter_class: Any) -> None:

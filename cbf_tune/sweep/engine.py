@@ -10,9 +10,12 @@ Failure policy
 --------------
 * A cell that raises is **failed**: its error and traceback go to ``failed/KEY.json``, the
   sweep goes on, and the next run of the sweep tries it again.
-* A run that ends on a cbf_tune error (a setting out of bounds, a NaN measurement: the run's
-  own ``on_error="stop"``) is **stopped**: its record up to that step is summarized and kept
-  like a finished cell (the same config would stop the same way).
+* A run that ends on an error (a setting out of bounds, a NaN measurement: the run's own
+  ``on_error="stop"``) is **stopped**: its record up to that step is summarized and stored
+  (to be looked at), its error goes to ``failed/KEY.json`` too, the sweep exits 1, and the
+  next run of the sweep tries it again (it is not a finished cell).
+* A run that records an interruption (its ``stop_reason`` is ``"interrupted (SIGINT)"``
+  etc.: a signal reached the worker) is **failed**: it is not stored and is retried.
 * A result whose worker ran another cbf_tune or plant version than the cell's key names is
   failed, not stored (the cluster's installation differs from this one).
 * A worker process that dies is replaced: a local pool is started again and the unfinished
@@ -76,8 +79,10 @@ def run_cell(key: str, config: dict[str, Any], traces: bool) -> CellOutcome:
         )
     finally:
         lib.setLevel(level)
-    if rec.stop_reason == "interrupted":
-        return CellOutcome(key=key, status="failed", error="interrupted", worker=worker)
+    if rec.stop_reason.startswith("interrupted"):  # "interrupted (SIGINT)", "(SIGTERM)", ...
+        return CellOutcome(
+            key=key, status="failed", error=rec.error or rec.stop_reason, worker=worker
+        )
     return CellOutcome(
         key=key,
         status="stopped" if rec.error else "done",
@@ -361,6 +366,8 @@ def run_sweep(
             ds = cell_dataset(cell, outcome, traces=traces)
             if store is not None:
                 store.write_cell(cell, ds, traces=traces)
+                if outcome.status == "stopped":  # kept to look at, retried next time
+                    store.write_failure(cell, outcome)
             res._data[cell.key] = ds
             if keep_records and outcome.record is not None:
                 res.records[cell.key] = outcome.record

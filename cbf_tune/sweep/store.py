@@ -227,7 +227,12 @@ class SweepStore:
         return self.cells_dir / (f"{key}.traces.nc" if traces else f"{key}.nc")
 
     def finished(self, key: str, *, traces: bool) -> Path | None:
-        """The file of a finished cell that serves a sweep with or without traces, or None."""
+        """The file of a finished cell that serves a sweep with or without traces, or None.
+
+        A cell stopped on an error (its record stored beside ``failed/KEY.json``) is not
+        finished: it runs again."""
+        if (self.failed_dir / f"{key}.json").exists():
+            return None
         full = self.cell_path(key, traces=True)
         if full.exists():
             return full
