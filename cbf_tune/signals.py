@@ -19,6 +19,13 @@ A raise from a signal handler can land where Python swallows exceptions (a weakr
 callback or a ``__del__`` that ran between two bytecodes: "Exception ignored in ...").
 Loops therefore also call :meth:`SignalGuard.check` at their safe points: it raises the
 signal's :class:`RunInterrupted` again if it was received while armed and not yet taken.
+
+Nested guards hand a signal on, so one that arrives at any moment is honoured: ``cbf-tune``
+holds a guard from the first line of ``main`` to the last, a command holds its own inside it,
+and a run loop its own inside that. A signal remembered by a disarmed guard (the run was
+still being built or allocated) is taken over by the next guard entered inside it, and a
+guard raises it as soon as it is armed (on entering it armed, or on setting ``armed =
+True``): the run stops before its first step instead of running to its end.
 """
 
 from __future__ import annotations
@@ -55,20 +62,39 @@ class SignalGuard:
     and are remembered in ``received`` otherwise (module docstring)."""
 
     def __init__(self, *, armed: bool = True, once: bool = True) -> None:
-        self.armed = armed
+        self._armed = armed
         self.once = once
         self.received: int | None = None
         self._pending: int | None = None
+        self._waiting: int | None = None  # received while disarmed, not yet raised anywhere
         self._old: dict[int, Any] = {}
+
+    @property
+    def armed(self) -> bool:
+        """Whether a signal raises now. Setting it True raises :class:`RunInterrupted` at
+        once if a signal arrived while disarmed (or was handed on by an outer guard) and has
+        not been raised yet (module docstring)."""
+        return self._armed
+
+    @armed.setter
+    def armed(self, value: bool) -> None:
+        self._armed = bool(value)
+        if self._armed and self._waiting is not None:
+            signum, self._waiting = self._waiting, None
+            if self.once:
+                self._armed = False
+            raise RunInterrupted(signum)
 
     def _handler(self, signum: int, frame: FrameType | None) -> None:
         if self.received is None:
             self.received = signum
-        if self.armed:
+        if self._armed:
             if self.once:
-                self.armed = False  # a second signal while stopping must not cut the save
+                self._armed = False  # a second signal while stopping must not cut the save
             self._pending = signum
             raise RunInterrupted(signum)
+        if self._waiting is None:
+            self._waiting = signum
 
     def check(self) -> None:
         """Raise :class:`RunInterrupted` if a signal arrived while armed and its raise has
@@ -85,11 +111,20 @@ class SignalGuard:
     def __enter__(self) -> SignalGuard:
         if threading.current_thread() is threading.main_thread():
             for s in _SIGNALS:
-                self._old[s] = signal.signal(s, self._handler)
+                self._old[s] = old = signal.signal(s, self._handler)
+                outer = getattr(old, "__self__", None)
+                if isinstance(outer, SignalGuard) and outer._waiting is not None:
+                    # an outer guard remembered a signal nobody has raised: take it over
+                    if self.received is None:
+                        self.received = outer._waiting
+                    self._waiting, outer._waiting = outer._waiting, None
+        if self._armed and self._waiting is not None:
+            self.__exit__()
+            self.armed = True  # raises the signal handed on
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        self.armed = False
+        self._armed = False
         for s, old in self._old.items():
             signal.signal(s, old)
         self._old.clear()

@@ -15,6 +15,7 @@ import sys
 import tempfile
 import tomllib
 from collections.abc import Mapping, Sequence
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -172,12 +173,14 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from ..runs import figures
     from ..runs.runner import build, run
     from ..signals import SignalGuard
+    from .checks import check_record_memory
 
     config = _config_from_args(args)
     plant, ctrl, steps = build(config)  # validates everything before a file is touched
+    check_record_memory(steps, ctrl.B, plant.n, plant.m, exact=config.record_exact
+                        and plant.has_exact, force=args.force)  # fmt: skip
     out = Path(args.out)
     prepare_out(out, overwrite=args.overwrite)
     # signals that arrive after the run (while the record is written) wait for the save
@@ -185,18 +188,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress = False if args.quiet else None
         result = run(config, progress=progress, built=(plant, ctrl, steps))
         summary = result.summary(plant, optimum=plant.has_exact and result.n_episodes <= 10)
-        result.save(out / "record.nc")
-        write_text_atomic(out / "summary.txt", str(summary) + "\n")
-        write_text_atomic(out / "config.json", json.dumps(result.config, indent=2) + "\n")
-        figures.save(figures.plot_run(result), out / "run")
-    print(summary)
-    print(f"wrote {', '.join(str(out / f) for f in RUN_FILES)}")
+        if result.n_steps and not _save_run(result, summary, out):
+            return EXIT_RUN_ERROR
     signame = result.meta.get("signal")
+    if result.n_steps:
+        print(summary)
+        print(f"wrote {', '.join(str(out / f) for f in RUN_FILES)}")
     if signame is not None or guard.received is not None:
         signum = int(signal.Signals[signame]) if signame else guard.received
+        kept = "they are saved" if result.n_steps else "nothing was run or written"
         print(
             f"cbf-tune run: interrupted by {signal.Signals(signum).name} after "
-            f"{result.n_steps} completed step(s); they are saved",
+            f"{result.n_steps} completed step(s); {kept}",
             file=sys.stderr,
         )
         return 128 + signum
@@ -204,6 +207,32 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"cbf-tune run: error: {result.error}", file=sys.stderr)
         return EXIT_RUN_ERROR
     return EXIT_OK
+
+
+def _save_run(result: Any, summary: Any, out: Path) -> bool:
+    """Write the run's files into ``out``; if the record cannot be written there, write it
+    to a fallback file (named in the error) so no completed step is lost. True: all written."""
+    from ..runs import figures
+
+    try:
+        result.save(out / "record.nc")
+    except RecordError as exc:
+        rescue = Path(tempfile.gettempdir()) / (
+            f"cbf-tune-rescue-{os.getpid()}-{datetime.now(UTC):%Y%m%d-%H%M%S}.nc"
+        )
+        try:
+            result.save(rescue)
+        except RecordError as again:
+            print(f"cbf-tune run: error: {exc}; the fallback failed too: {again}",
+                  file=sys.stderr)  # fmt: skip
+        else:
+            print(f"cbf-tune run: error: {exc}; the {result.n_steps} completed step(s) are "
+                  f"saved in {rescue} instead", file=sys.stderr)  # fmt: skip
+        return False
+    write_text_atomic(out / "summary.txt", str(summary) + "\n")
+    write_text_atomic(out / "config.json", json.dumps(result.config, indent=2) + "\n")
+    figures.save(figures.plot_run(result), out / "run")
+    return True
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -477,6 +506,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--overwrite", action="store_true", help="replace an earlier run in the --out directory"
     )
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
+    sp.add_argument(
+        "--force",
+        action="store_true",
+        help="run even if the record's arrays would take more than half the available memory",
+    )
     sp.set_defaults(func=cmd_run)
 
     sp = sub.add_parser(
@@ -555,6 +589,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``cbf-tune`` command: SIGINT and SIGTERM are owned from this line to the last
+    (:mod:`cbf_tune.signals`: a signal before a run's own guard is armed is handed on to
+    it, so the run stops before its first step; one at start-up exits 128 + signal)."""
+    from ..signals import RunInterrupted, SignalGuard
+
+    guard = SignalGuard()
+    try:
+        with guard:
+            return _main(argv)
+    except RunInterrupted as exc:
+        print(f"cbf-tune: interrupted by {signal.Signals(exc.signum).name}", file=sys.stderr)
+        return 128 + exc.signum
+    except KeyboardInterrupt:
+        print("cbf-tune: interrupted", file=sys.stderr)
+        return 128 + (guard.received or signal.SIGINT)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
@@ -568,8 +620,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE  # the record given on the command line cannot be read
         return EXIT_USAGE if isinstance(exc, usage) else EXIT_RUN_ERROR
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+        raise
     except Exception as exc:  # a bug: one line here, the traceback with -vv
         log.debug("traceback", exc_info=True)
         print(
