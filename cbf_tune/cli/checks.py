@@ -6,8 +6,8 @@ One set of rules serves every way a value reaches a command — ``--set``, a TOM
 
 * a number is a real number (not a bool, not a string), finite unless the key allows inf,
   and inside the key's range (:func:`check_number`);
-* a flag is ``true``/``false`` (TOML) or one of ``true false yes no on off 1 0`` on the
-  command line, never a truthy string such as ``"no"`` (:func:`check_flag`);
+* a flag is ``true``/``false`` (TOML, unquoted; the same on the command line), never a
+  truthy string such as ``"no"`` (:func:`check_flag`);
 * a list of numbers has the right length and finite entries (:func:`check_vector`);
 * the memory the run's record will take is estimated and refused above
   :data:`MEMORY_FRACTION` of the available memory unless ``--force``
@@ -42,9 +42,6 @@ __all__ = [
 #: refused (``--force`` runs it anyway).
 MEMORY_FRACTION = 0.5
 
-_TRUE = {"true", "yes", "on", "1"}
-_FALSE = {"false", "no", "off", "0"}
-
 
 def check_number(
     where: str,
@@ -73,15 +70,13 @@ def check_number(
 
 
 def check_flag(where: str, value: Any) -> bool:
-    """``value`` as a bool: a bool, or one of ``true false yes no on off 1 0`` (any case)."""
-    if isinstance(value, bool):
-        return value
-    if isinstance(value, int | np.integer) and value in (0, 1):
+    """``value`` as a bool: TOML ``true`` or ``false`` (unquoted, also on the command line:
+    ``--filter-option fast=false``). ``"no"``, ``1`` or NaN is refused, never read as True."""
+    if isinstance(value, bool | np.bool_):
         return bool(value)
-    if isinstance(value, str) and value.strip().lower() in _TRUE | _FALSE:
-        return value.strip().lower() in _TRUE
     raise ConfigError(
-        f"{where} is a flag: give true or false (also yes/no, on/off, 1/0), got {value!r:.60}"
+        f"{where} is a flag: give true or false (unquoted), got {value!r:.60}; a string such "
+        f"as no, or a number, is not read as a flag"
     )
 
 
@@ -152,3 +147,201 @@ def check_record_memory(
             f"fewer --steps or --episodes (or --no-exact), or pass --force to run it anyway"
         )
     return need
+
+
+# ---------------------------------------------------------------- cbf-tune run
+#: ``filter_options`` rules: flags, positive numbers, per-knob vectors.
+_FILTER_FLAGS = ("m_plus_cap", "fast")
+_FILTER_POSITIVE = ("m_plus", "slack_weight", "feasibility_tol", "optimality_tol")
+_FILTER_VECTORS = ("lower", "upper", "max_step")
+_ON_INFEASIBLE = ("slack", "hold", "raise")
+
+
+def check_filter_options(opts: Mapping[str, Any], *, n: int | None = None) -> None:
+    """The values of ``filter_options`` (``--filter-option``, ``[filter_options]``): flags
+    are booleans, tolerances and weights finite > 0, bounds and ``max_step`` a number or
+    ``n`` numbers (``max_step`` > 0)."""
+    check_table("filter_options", opts)
+    for key, v in opts.items():
+        where = f"filter option {key}"
+        if v is None:
+            continue
+        if key in _FILTER_FLAGS:
+            check_flag(where, v)
+        elif key in _FILTER_POSITIVE:
+            check_number(where, v, low=0.0, low_open=True)
+        elif key in _FILTER_VECTORS:
+            arr = (
+                np.array([check_number(where, v)])
+                if not isinstance(v, list | tuple)
+                else check_vector(where, v, n)
+            )
+            if key == "max_step" and not (arr > 0).all():
+                raise ConfigError(f"{where} must be > 0 (per knob), got {v!r}")
+        elif key == "on_infeasible" and v not in _ON_INFEASIBLE:
+            raise ConfigError(f"{where} must be one of {', '.join(_ON_INFEASIBLE)}, got {v!r}")
+        elif key == "solver_options":
+            check_table(where, v)
+
+
+def check_theta0(value: Any) -> None:
+    """``theta0``: a list of numbers, or a list of equally long lists of numbers."""
+    if value is None:
+        return
+    if (
+        isinstance(value, list | tuple)
+        and value
+        and all(isinstance(r, list | tuple) for r in value)
+    ):
+        lengths = {len(r) for r in value}
+        if len(lengths) != 1:
+            raise ConfigError(
+                f"theta0 lists starts of different lengths {sorted(lengths)}; give one list "
+                f"of n numbers per start, all of the same length"
+            )
+        for i, r in enumerate(value):
+            check_vector(f"theta0[{i}]", r)
+    else:
+        check_vector("theta0", value)
+
+
+def check_run_mapping(base: Mapping[str, Any]) -> None:
+    """The merged run options (TOML files, then flags) before a :class:`RunConfig` is made."""
+    check_theta0(base.get("theta0"))
+    if isinstance(base.get("filter_options"), Mapping):
+        check_filter_options(base["filter_options"])
+    for key in ("goal", "h_floor"):
+        if base.get(key) is not None:
+            check_number(key, base[key])
+
+
+def check_built(plant: Any, ctrl: Any, filter_options: Mapping[str, Any]) -> None:
+    """What needs the plant: per-knob filter options of the plant's length, and a start
+    whose dither stays inside the bounds (else the run would fail at step 0)."""
+    check_filter_options(filter_options, n=plant.n)
+    if getattr(plant, "out_of_bounds", "raise") != "raise":
+        return
+    a = np.asarray(ctrl.params.amplitudes(plant.n), dtype=float)
+    sc = getattr(ctrl, "scaling", None)
+    if sc is not None:
+        a = a * np.asarray(sc.s, dtype=float)
+    th = np.atleast_2d(np.asarray(ctrl.theta_hat, dtype=float))
+    lo, hi = np.asarray(plant.lower, dtype=float), np.asarray(plant.upper, dtype=float)
+    bad = (th - a < lo) | (th + a > hi)
+    if bad.any():
+        ep, j = (int(x) for x in np.argwhere(bad)[0])
+        raise ConfigError(
+            f"the start θ̂₀[{ep}] = {th[ep].tolist()} leaves no room for the dither a = "
+            f"{a[j]:.4g} of knob {plant.knob_names[j]} inside its bounds [{lo[j]:g}, "
+            f"{hi[j]:g}] (the first step would be out of bounds); start at least a inside "
+            f"the bounds"
+        )
+
+
+# ---------------------------------------------------------------- cbf-tune design
+#: The longest prediction horizon [steps] ``design --horizon`` takes (the averaged loop is
+#: simulated step by step over it: 10⁷ steps are minutes, 10¹² would never end).
+MAX_HORIZON = 10_000_000
+
+#: ``--limit`` rules (:class:`~cbf_tune.design.rules.DesignLimits`, scaled units):
+#: name -> (low, low_open, high, allow_inf). h_floor may be −inf (no floor), never +inf.
+LIMIT_RULES: dict[str, tuple[float | None, bool, float | None, bool]] = {
+    "euler": (0.0, True, 1.0, False),
+    "separation": (0.0, True, None, False),
+    "speed": (0.0, True, None, False),
+    "barrier_damping": (0.0, True, None, False),
+    "dip": (0.0, True, None, False),
+    "h_floor": (None, False, None, True),
+    "J_noise": (0.0, True, None, False),
+    "a_max": (0.0, True, None, False),
+    "omega_dt": (0.0, True, math.pi / 2, False),
+    "omega_max": (0.0, True, None, False),
+    "min_gamma": (0.0, True, 1.0, False),
+    "ripple": (0.0, True, None, False),
+    "settle": (0.0, True, 1.0, False),
+    "m_plus_factor": (0.0, True, None, False),
+    "snr_h": (0.0, True, None, False),
+    "hessian_ripple": (0.0, True, None, False),
+}
+
+
+def check_limits(given: Mapping[str, Any]) -> None:
+    """``--limit KEY=VALUE`` values by :data:`LIMIT_RULES` (unknown keys are left to
+    :func:`~cbf_tune.design.cli.limits_from`, which lists the valid ones)."""
+    for key, v in given.items():
+        if key not in LIMIT_RULES:
+            continue
+        low, low_open, high, allow_inf = LIMIT_RULES[key]
+        where = f"--limit {key}"
+        if key == "h_floor" and isinstance(v, int | float) and v == math.inf:
+            raise ConfigError(f"{where} must be finite or -inf (no floor), got {v!r}")
+        check_number(where, v, low=low, low_open=low_open, high=high, allow_inf=allow_inf)
+
+
+def check_design_args(args: Any) -> None:
+    """``cbf-tune design``'s flags, before a plant is built or a machine connected."""
+    from ..validation import parse_pairs
+
+    check_limits(parse_pairs(args.limit, "--limit"))
+    if args.goal is not None:
+        check_number("--goal", args.goal, fix="the raw J the predicted steps count to")
+    if args.horizon is not None:
+        h = args.horizon
+        if not 1 <= h <= MAX_HORIZON:
+            raise ConfigError(f"--horizon must be 1..{MAX_HORIZON} steps, got {h}")
+    for flag, v in (("--J-scale", args.J_scale), ("--h-scale", args.h_scale)):
+        if v is not None:
+            check_number(flag, v, low=0.0, low_open=True, fix="a scale is > 0")
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.spread is not None:
+        check_number("--spread", args.spread, low=0.0)
+    if args.probe is not None and args.probe < 1:
+        raise ConfigError(f"--probe must be a number of steps >= 1, got {args.probe}")
+    if args.probe_amplitude is not None:
+        check_number(
+            "--probe-amplitude", args.probe_amplitude, low=0.0, low_open=True,
+            fix="the stage-1 dither amplitude in the config's scaled units",
+        )  # fmt: skip
+    for flag, v in (("--theta0", args.theta0), ("--scale", args.scale)):
+        if v is not None:
+            arr = check_vector(flag, v)
+            if flag == "--scale" and not (arr > 0).all():
+                raise ConfigError(f"--scale must be > 0 per knob, got {v}")
+
+
+# ---------------------------------------------------------------- tune, restore, ioc
+def check_journal_path(journal: Any, *, overwrite: bool, flag: str = "--journal") -> None:
+    """A journal to write: a ``.jsonl`` name in a writable folder, new unless ``overwrite``."""
+    from pathlib import Path
+
+    path = Path(journal)
+    if path.suffix != ".jsonl":
+        raise ConfigError(f"{flag} {path}: a journal is a .jsonl file; name it e.g. run.jsonl")
+    if path.is_dir():
+        raise ConfigError(f"{flag} {path} is a directory; give a file name such as run.jsonl")
+    if path.exists() and not overwrite:
+        raise ConfigError(
+            f"{flag} {path} exists (an earlier run's journal); choose a new name, or pass "
+            f"--overwrite to replace it"
+        )
+    folder = path.parent
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ConfigError(f"{flag} {path}: the folder {probe} is not writable; choose another")
+
+
+def check_tune_args(args: Any) -> None:
+    """``cbf-tune tune``'s flags, before the machine is connected."""
+    if args.steps is not None and args.steps < 1:
+        raise ConfigError(f"--steps must be >= 1, got {args.steps}")
+    if args.journal is not None:
+        check_journal_path(args.journal, overwrite=args.overwrite)
+
+
+def check_pause(pause: Any) -> None:
+    """``restore --pause``: seconds between ramp increments, finite, 0..3600."""
+    if pause is not None:
+        check_number("--pause", pause, low=0.0, high=3600.0, fix="seconds between increments")

@@ -93,6 +93,7 @@ def read_configs(paths: Sequence[str] | str | None) -> dict[str, Any]:
 
 def _config_from_args(args: argparse.Namespace):
     from ..runs.runner import RunConfig
+    from .checks import check_run_mapping
 
     base = read_configs(args.config)
     base.pop("out", None)
@@ -127,6 +128,7 @@ def _config_from_args(args: argparse.Namespace):
     base["filter_options"] = _table(base, "filter_options", args.filter_option, "--filter-option")
     if "plant" not in base:
         raise ConfigError("name a plant (cbf-tune run PLANT) or set plant in the config file")
+    check_run_mapping(base)
     return RunConfig.from_mapping(base)
 
 
@@ -175,10 +177,11 @@ def write_text_atomic(path: Path, text: str) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from ..runs.runner import build, run
     from ..signals import SignalGuard
-    from .checks import check_record_memory
+    from .checks import check_built, check_record_memory
 
     config = _config_from_args(args)
     plant, ctrl, steps = build(config)  # validates everything before a file is touched
+    check_built(plant, ctrl, config.filter_options)
     check_record_memory(steps, ctrl.B, plant.n, plant.m, exact=config.record_exact
                         and plant.has_exact, force=args.force)  # fmt: skip
     out = Path(args.out)
@@ -237,7 +240,7 @@ def _save_run(result: Any, summary: Any, out: Path) -> bool:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from ..runs import figures
-    from ..runs.records import load_record
+    from ..runs.loader import load_bounded
     from ..sweep import cli as sweep_cli
 
     if sweep_cli.is_sweep(args.record):
@@ -245,7 +248,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     sweep_cli.check_options(args)
     out = Path(args.out) if args.out else Path(args.record).with_suffix("")
     _writable_dir(out.parent, "the folder of --out")
-    res = load_record(args.record)
+    res = load_bounded(args.record)  # checked, and a damaged file cannot hang the parse
     fig = (figures.plot_machine_run if figures.is_machine_run(res) else figures.plot_run)(res)
     files = figures.save(fig, out)
     print("wrote " + ", ".join(str(f) for f in files))
@@ -324,9 +327,9 @@ def cmd_crosscheck(args: argparse.Namespace) -> int:
     c = number("--c", args.c, positive=True, fix="c is the CBF rate > 0", error=ConfigError)
     m_plus = number("--m-plus", args.m_plus, positive=True, error=ConfigError)
     if args.record:
-        from ..runs.records import load_record
+        from ..runs.loader import load_bounded
 
-        res = load_record(args.record)
+        res = load_bounded(args.record)
         if res.G_h.shape[2] != 1:
             raise ConfigError(
                 f"{args.record} has {res.G_h.shape[2]} safety metrics; the closed form (the "

@@ -251,8 +251,10 @@ def _probe_design(args: argparse.Namespace) -> Any:
 
 def cmd_design(args: argparse.Namespace) -> int:
     """``cbf-tune design``: print the margin table, write the gain file (module docstring)."""
+    from ..cli.checks import check_design_args
     from ..cli.main import write_text_atomic
 
+    check_design_args(args)  # before a plant is built or a machine connected
     out = _check_out(args.out, args.overwrite)
     if args.probe is not None:
         if not args.config:

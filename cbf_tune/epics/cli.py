@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -84,9 +85,11 @@ failed (the message says which and what to set by hand), 2 a bad journal or conf
 
 def cmd_restore(args: argparse.Namespace) -> int:
     """``cbf-tune restore``: ramp a killed run's machine back to its start values."""
-    from ..errors import RecordError
+    from ..cli.checks import check_pause
+    from ..errors import EPICSError, RecordError
     from .restore import restore_from_journal
 
+    check_pause(args.pause)
     try:
         with SignalGuard(once=False):
             res = restore_from_journal(
@@ -95,6 +98,9 @@ def cmd_restore(args: argparse.Namespace) -> int:
     except RecordError as exc:
         print(f"cbf-tune restore: error: {exc}", file=sys.stderr)
         return 2
+    except EPICSError as exc:  # a PV does not connect (the IOC is down): refused, exit 1
+        print(f"cbf-tune restore: error: {exc}", file=sys.stderr)
+        return 1
     print(res.message, flush=True)
     if args.dry_run:
         for j, v in enumerate(res.increments, start=1):
@@ -110,10 +116,12 @@ def _default_journal() -> Path:
 
 def cmd_tune(args: argparse.Namespace) -> int:
     """``cbf-tune tune``: Safe ES on the machine described by ``--config`` (merged files)."""
+    from ..cli.checks import check_journal_path, check_tune_args
     from .config import load_config, parse_config
     from .report import summarize
     from .tuner import MachineTuner
 
+    check_tune_args(args)  # before the config's PVs are connected
     cfg = load_config(args.config)
     if args.algo is not None and args.algo != cfg.algo:  # --algo wins over [es] algo
         raw = dict(cfg.raw)
@@ -126,7 +134,14 @@ def cmd_tune(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    journal = Path(args.journal) if args.journal else _default_journal()
+    if args.journal:
+        journal = Path(args.journal)
+    elif args.dry_run:  # a dry run writes nothing: its journal lives in a temporary folder
+        scratch = tempfile.TemporaryDirectory(prefix="cbf-tune-dry-run-")
+        journal = Path(scratch.name) / "dry-run.jsonl"
+    else:
+        journal = _default_journal()
+        check_journal_path(journal, overwrite=args.overwrite)
     tuner = MachineTuner(
         cfg,
         journal,
@@ -158,7 +173,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
             f"answers: cbf-tune restore --journal {journal}",
             file=sys.stderr,
         )
-    print(f"journal: {journal}")
+    print("journal: none (a dry run writes nothing)" if not args.journal and args.dry_run
+          else f"journal: {journal}")  # fmt: skip
     if tuner.stop_reason == "steps":
         return 0
     if tuner.stop_reason == "interrupted":

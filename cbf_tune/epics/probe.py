@@ -186,6 +186,12 @@ def probe_machine(
         m.close()
     fit = probe_fit(cfg, theta0, w)
     a1_u = 0.2 * float(np.max(cfg.es.amplitudes(n))) if first_amplitude is None else first_amplitude
+    if first_amplitude is not None and (s * a1_u > fit).any():  # refused, never clamped
+        raise ConfigError(
+            f"--probe-amplitude {first_amplitude:g} is a dither of {(s * a1_u).tolist()} [PV "
+            f"units] at θ₀ = {theta0.tolist()}; the bounds and step limits allow at most "
+            f"{fit.tolist()}: give at most {float(np.min(fit / s)):.4g} (nothing was written)"
+        )
     a1 = np.minimum(s * a1_u, fit)
     if not (a1 > 0).all():
         raise ConfigError(

@@ -21,6 +21,7 @@ from typing import IO, Any
 import numpy as np
 
 from ..errors import RecordError
+from .loader import MAX_DEPTH, check_depth, check_journal, check_size
 from .schema import FORMAT_VERSION, READABLE_VERSIONS, SCHEMA, STEP_ARRAYS, _unjson, dumps
 
 __all__ = ["Journal", "JournalWriter", "journal_arrays", "read_journal"]
@@ -161,17 +162,24 @@ def read_journal(path: str | os.PathLike) -> Journal:
     format version this reader does not know.
     """
     path = Path(path)
+    check_size(path)
     header: dict[str, Any] | None = None
     j = Journal(header={}, steps=[], events=[], footer=None, torn_tail=False, path=str(path))
     try:
         for lineno, raw, maybe_torn in _lines(path):
             try:
-                obj = _unjson(json.loads(raw.decode("utf-8")))
+                obj = json.loads(raw.decode("utf-8"))
             except (UnicodeDecodeError, json.JSONDecodeError) as exc:
                 if maybe_torn:
                     j.torn_tail = True
                     break
                 raise RecordError(f"{path}:{lineno}: not a journal line ({exc})") from exc
+            except RecursionError:
+                raise RecordError(
+                    f"{path}:{lineno}: values nested deeper than {MAX_DEPTH} levels"
+                ) from None
+            check_depth(obj, f"{path}:{lineno}")
+            obj = _unjson(obj)
             if not isinstance(obj, dict):
                 raise RecordError(f"{path}:{lineno}: not a journal line (a JSON object)")
             kind = obj.pop("kind", None)
@@ -201,6 +209,7 @@ def read_journal(path: str | os.PathLike) -> Journal:
     if header is None:
         raise RecordError(f"{path} has no journal header line")
     j.header = header
+    check_journal(j)  # schema, types, finite values, monotone steps (runs.loader)
     return j
 
 

@@ -343,13 +343,21 @@ def _labels(dims: Sequence[str], knobs: list[str], cons: list[str]) -> list[str]
 
 
 def load_record(path: str | os.PathLike):
-    """Load a run record (``.nc`` or ``.jsonl``) as a :class:`RunResult`."""
+    """Load a run record (``.nc`` or ``.jsonl``) as a :class:`RunResult`, checked
+    (:mod:`cbf_tune.runs.loader`): a damaged file is a RecordError naming it."""
+    from .loader import check_result, check_size
+
     path = Path(path)
     if not path.exists():
         raise RecordError(f"no record at {path}")
-    if path.suffix == ".jsonl":
-        return RunResult.from_journal(read_journal(path))
-    return RunResult.load(path)
+    check_size(path)
+    res = (
+        RunResult.from_journal(read_journal(path))
+        if path.suffix == ".jsonl"
+        else RunResult.load(path)
+    )
+    check_result(res, path)  # shapes and finite values (runs.loader)
+    return res
 
 
 def journal_to_netcdf(journal: str | os.PathLike, out: str | os.PathLike) -> Path:
