@@ -141,3 +141,118 @@ def cli(*args: str, timeout: float = 300, cwd: Path | None = None) -> subprocess
         cwd=cwd,
         env={**os.environ, "PYTHONWARNINGS": "ignore"},
     )
+
+
+# ------------------------------------------------------------- 5, 11: the checked loader
+@pytest.fixture(scope="module")
+def nc_record(tmp_path_factory):
+    from cbf_tune import RunConfig, run
+
+    res = run(RunConfig(plant="quadratic", steps=30), progress=False)
+    return res.save(tmp_path_factory.mktemp("rec") / "rec.nc")
+
+
+def test_corrupted_records_through_plot_exit_2_never_an_internal_error(nc_record, tmp_path, capsys):
+    # 40 single-bit flips spread over the file (the fuzz runs more): plot either draws the
+    # record (a flip in padding the checksum does not cover) or refuses it with exit 2
+    import numpy as np
+
+    data = nc_record.read_bytes()
+    rng = np.random.default_rng(22)
+    for k, off in enumerate(rng.choice(len(data), 40, replace=False)):
+        bad = bytearray(data)
+        bad[off] ^= 1 << int(rng.integers(8))
+        path = tmp_path / f"flip{k}.nc"
+        path.write_bytes(bytes(bad))
+        rc = main(["plot", str(path), "--out", str(tmp_path / f"f{k}")])
+        err = capsys.readouterr().err
+        assert rc in (0, 2) and "internal error" not in err, (off, err)
+        if rc == 2:
+            assert str(path) in err
+
+
+def test_a_record_whose_parse_does_not_end_is_refused_after_the_time_bound(nc_record, monkeypatch):
+    # the parse runs in a forked child: a parser stuck in a loop (here: a sleep, as the
+    # h5netcdf loop on a damaged file was) is killed and reported, not waited for
+    import time
+
+    from cbf_tune.errors import RecordError
+    from cbf_tune.runs.loader import load_bounded
+
+    monkeypatch.setattr(RunResult, "load", classmethod(lambda cls, p: time.sleep(3600)))
+    with pytest.raises(RecordError, match="took longer than 1 s"):
+        load_bounded(nc_record, timeout=1.0)
+
+
+JOURNAL_HEADER = (
+    '{"kind":"header","format_version":2,"config":{"plant":"x"},"knob":["a","b"],'
+    '"constraint":["h"],"theta0":[0.0,0.0]}'
+)
+
+
+def _step(i, t=None, **kw):
+    import json
+
+    line = {"kind": "step", "step": i, "t": 0.1 * i if t is None else t, "theta": [0.0, 0.0],
+            "J": 1.0, "h": [1.0], **kw}  # fmt: skip
+    return json.dumps(line)
+
+
+@pytest.mark.parametrize(
+    "lines, line, words",
+    [
+        ([_step(0, J=None).replace('"J": null', '"J": 1e999999')], 2, "'J'"),
+        (['{"kind":"step","step":0,"J":1.0}'], 2, "without 'theta'"),
+        ([_step(0), _step(0).replace('"step": 0', '"step": 1.5')], 3, "step = 1.5"),
+        ([_step(0).replace('"step": 0', '"step": -5')], 2, "step = -5"),
+        ([_step(0), _step(0)], 3, "expected 1"),
+        ([_step(1), _step(0)], 2, "expected 0"),
+        ([_step(0), _step(1, t=0.0)], 3, "does not increase"),
+        ([_step(0), '{"kind":"surprise"}'], 3, "kind 'surprise'"),
+        (
+            [_step(0), '{"kind":"event","event":"x","v":' + "[" * 100_000 + "]" * 100_000 + "}"],
+            3,
+            "nested deeper",
+        ),  # fmt: skip
+    ],
+    ids=[
+        "J inf",
+        "no theta",
+        "step 1.5",
+        "step -5",
+        "duplicate",
+        "reversed",
+        "t back",
+        "unknown kind",
+        "nested 100k",
+    ],  # fmt: skip
+)
+def test_damaged_journal_lines_are_refused_naming_the_line(tmp_path, capsys, lines, line, words):
+    path = tmp_path / "j.jsonl"
+    path.write_text("\n".join([JOURNAL_HEADER, *lines]) + "\n", encoding="utf-8")
+    for argv in (["plot", str(path)], ["restore", "--journal", str(path), "--dry-run"]):
+        rc = main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2 and f"{path}:{line}:" in err and words in err, (argv, err)
+        assert "internal error" not in err
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [('"config":{"plant":"x"}', '"config":"x"'), ('"theta0":[0.0,0.0]', '"theta0":[0.0]')],
+    ids=["config a string", "theta0 short"],
+)
+def test_a_damaged_journal_header_is_refused_by_plot_and_restore(tmp_path, capsys, change, words):
+    path = tmp_path / "j.jsonl"
+    head = JOURNAL_HEADER.replace(change, words)
+    path.write_text(head + "\n" + _step(0) + "\n", encoding="utf-8")
+    for argv in (["plot", str(path)], ["restore", "--journal", str(path), "--dry-run"]):
+        rc = main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2 and f"{path}:1:" in err and "internal error" not in err, (argv, err)
+
+
+def test_a_good_journal_still_loads(tmp_path):
+    path = tmp_path / "j.jsonl"
+    path.write_text("\n".join([JOURNAL_HEADER, _step(0), _step(1)]) + "\n", encoding="utf-8")
+    assert load_record(path).n_steps == 2

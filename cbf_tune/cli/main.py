@@ -243,12 +243,15 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from ..runs.loader import load_bounded
     from ..sweep import cli as sweep_cli
 
-    if sweep_cli.is_sweep(args.record):
+    if Path(args.record).is_dir() and sweep_cli.is_sweep(args.record):
+        return sweep_cli.cmd_plot_sweep(args)
+    # checked, and a damaged file cannot hang the parse; a sweep.nc is told apart there too
+    res = load_bounded(args.record, other=sweep_cli.is_sweep)
+    if res is None:
         return sweep_cli.cmd_plot_sweep(args)
     sweep_cli.check_options(args)
     out = Path(args.out) if args.out else Path(args.record).with_suffix("")
     _writable_dir(out.parent, "the folder of --out")
-    res = load_bounded(args.record)  # checked, and a damaged file cannot hang the parse
     fig = (figures.plot_machine_run if figures.is_machine_run(res) else figures.plot_run)(res)
     files = figures.save(fig, out)
     print("wrote " + ", ".join(str(f) for f in files))

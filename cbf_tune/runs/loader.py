@@ -159,10 +159,13 @@ def check_result(res: Any, path: str | os.PathLike) -> None:
         raise RecordError(f"{path}: its config and meta must be tables")
 
 
-def _child(path: str, conn: Any) -> None:  # pragma: no cover - runs in the child process
+def _child(path: str, conn: Any, other: Any) -> None:  # pragma: no cover - in the child
     from .records import load_record
 
     try:
+        if other is not None and other(path):
+            conn.send(("other", None))
+            return
         conn.send(("ok", load_record(path)))
     except RecordError as exc:
         conn.send(("error", str(exc)))
@@ -172,10 +175,13 @@ def _child(path: str, conn: Any) -> None:  # pragma: no cover - runs in the chil
         conn.close()
 
 
-def load_bounded(path: str | os.PathLike, *, timeout: float = 120.0) -> Any:
+def load_bounded(path: str | os.PathLike, *, timeout: float = 120.0, other: Any = None) -> Any:
     """:func:`~cbf_tune.runs.records.load_record` under a time bound: a NetCDF record is
     parsed in a child process (forked, so nothing is imported again) that is killed after
     ``timeout`` seconds; a journal (pure Python, linear in its size) is read here.
+
+    ``other``: a test ``other(path) -> bool`` run first in the child (``cbf-tune plot``:
+    "is it a sweep?"); if it holds, None is returned and nothing is loaded.
 
     The bound is generous: the library's largest records parse in seconds, and a parse
     that runs for minutes is a damaged file's loop, not a slow disk.
@@ -184,11 +190,11 @@ def load_bounded(path: str | os.PathLike, *, timeout: float = 120.0) -> Any:
 
     path = Path(path)
     if path.suffix == ".jsonl" or "fork" not in multiprocessing.get_all_start_methods():
-        return load_record(path)
+        return None if other is not None and other(path) else load_record(path)
     check_size(path)
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(str(path), send), daemon=True)
+    proc = ctx.Process(target=_child, args=(str(path), send, other), daemon=True)
     proc.start()
     send.close()
     try:
@@ -206,6 +212,6 @@ def load_bounded(path: str | os.PathLike, *, timeout: float = 120.0) -> Any:
             proc.kill()
         proc.join(timeout=10)
         recv.close()
-    if status != "ok":
+    if status == "error":
         raise RecordError(value)
     return value

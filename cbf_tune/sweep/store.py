@@ -425,7 +425,7 @@ def is_sweep(path: str | os.PathLike) -> bool:
         try:
             with xr.open_dataset(p, engine="h5netcdf") as ds:
                 return ds.attrs.get("format") == FORMAT
-        except (OSError, ValueError):
+        except Exception:
             return False
     return False
 
