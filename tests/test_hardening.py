@@ -213,7 +213,7 @@ def _step(i, t=None, **kw):
             [_step(0), '{"kind":"event","event":"x","v":' + "[" * 100_000 + "]" * 100_000 + "}"],
             3,
             "nested deeper",
-        ),  # fmt: skip
+        ),
     ],
     ids=[
         "J inf",
