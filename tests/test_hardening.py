@@ -225,7 +225,7 @@ def _step(i, t=None, **kw):
         "t back",
         "unknown kind",
         "nested 100k",
-    ],  # fmt: skip
+    ],
 )
 def test_damaged_journal_lines_are_refused_naming_the_line(tmp_path, capsys, lines, line, words):
     path = tmp_path / "j.jsonl"
