@@ -256,3 +256,114 @@ def test_a_good_journal_still_loads(tmp_path):
     path = tmp_path / "j.jsonl"
     path.write_text("\n".join([JOURNAL_HEADER, _step(0), _step(1)]) + "\n", encoding="utf-8")
     assert load_record(path).n_steps == 2
+
+
+# ------------------------------------------------------------- 6-9: run and design input
+@pytest.mark.parametrize(
+    "flags, words",
+    [
+        (["--filter", "qp", "--filter-option", "fast=no"], "fast is a flag"),  # item 8
+        (["--filter", "qp", "--filter-option", "m_plus_cap=no"], "m_plus_cap is a flag"),
+        (["--filter", "qp", "--filter-option", "m_plus_cap=nan"], "m_plus_cap is a flag"),
+        (["--filter", "qp", "--filter-option", "m_plus_cap=-1"], "m_plus_cap is a flag"),
+        (["--filter", "qp", "--filter-option", "lower=[1,1,1]"], "2 numbers"),  # item 9
+        (["--theta0=5,5"], "no room for the dither"),
+    ],
+    ids=["fast=no", "cap=no", "cap=nan", "cap=-1", "lower of 3", "theta0 on the bound"],
+)
+def test_bad_run_options_are_refused_before_the_run_files(tmp_path, capsys, flags, words):
+    out = tmp_path / "o"
+    rc, _, err = _run(["run", "quadratic", "--steps", "20", "--quiet", "--out", str(out),
+                       *flags], capsys)  # fmt: skip
+    assert rc == 2 and words in err, err
+    assert not out.exists()
+
+
+def test_a_ragged_toml_theta0_is_a_config_error(tmp_path, capsys):
+    cfg = tmp_path / "r.toml"
+    cfg.write_text('plant = "quadratic"\ntheta0 = [[1, 2], [1]]\n')
+    rc, _, err = _run(["run", "--config", str(cfg), "--out", str(tmp_path / "o")], capsys)
+    assert rc == 2 and "different lengths" in err and "internal error" not in err
+
+
+@pytest.mark.parametrize(
+    "flags, words",
+    [
+        (["--limit", "omega_max=0"], "--limit omega_max"),  # item 6
+        (["--limit", "ripple=0"], "--limit ripple"),
+        (["--goal", "nan"], "--goal"),  # item 7
+        (["--goal", "inf"], "--goal"),
+        (["--limit", "h_floor=nan"], "--limit h_floor"),
+        (["--limit", "h_floor=inf"], "--limit h_floor"),
+        (["--limit", "dip=true"], "--limit dip"),
+        (["--limit", "min_gamma=-1"], "--limit min_gamma"),
+        (["--limit", "J_noise=-1"], "--limit J_noise"),
+        (["--episodes", "0"], "--episodes"),
+        (["--J-scale", "0"], "--J-scale"),
+        (["--horizon", "0"], "--horizon"),
+        (["--horizon", "-5"], "--horizon"),
+        (["--horizon", "1000000000000"], "--horizon"),
+    ],
+)
+def test_bad_design_input_is_refused_before_the_design(tmp_path, capsys, flags, words):
+    out = tmp_path / "g.toml"
+    rc, _, err = _run(["design", "quadratic", "--out", str(out), *flags], capsys)
+    assert rc == 2 and words in err and "internal error" not in err, err
+    assert not out.exists()
+
+
+# ------------------------------------------------------------- 10, 17: cbf-tune ioc
+@pytest.mark.parametrize(
+    "flags, words",
+    [
+        (["--port", "70000"], "0..65535"),
+        (["--port", "-1"], "0..65535"),
+        (["--interface", "999.1.1.1"], "not an IP address"),
+        (["--write-log", "/proc/no-such-dir/w.jsonl"], "--write-log"),
+        (["--alias", "I_b=TBSM402P01"], "already a PV"),  # item 10: a setpoint's name
+    ],
+    ids=["port 70000", "port -1", "interface", "write log", "alias a setpoint"],
+)
+def test_bad_ioc_options_are_refused_before_serving(capsys, flags, words):
+    pytest.importorskip("caproto")
+    rc, out, err = _run(["ioc", "steering", *flags], capsys)
+    assert rc == 2 and words in err and "serving on" not in out, (out, err)
+
+
+@pytest.mark.integration
+def test_an_ioc_on_a_port_another_server_holds_is_refused(tmp_path):
+    # item 10: it served anyway on a random TCP port, and reads alternated between the two
+    import socket
+
+    pytest.importorskip("caproto")
+    with socket.socket() as other:
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        port = other.getsockname()[1]
+        r = cli("ioc", "steering", "--port", str(port), timeout=120)  # killed on timeout
+    assert r.returncode == 2 and "already in use" in r.stderr and "serving on" not in r.stdout
+
+
+# ------------------------------------------------------------- 16: out and theta0
+def test_a_toml_out_is_used_and_an_empty_out_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = tmp_path / "r.toml"
+    cfg.write_text(f'plant = "quadratic"\nsteps = 20\nout = "{tmp_path / "from-toml"}"\n')
+    rc, _, err = _run(["run", "--config", str(cfg), "--quiet"], capsys)
+    assert rc == 0 and (tmp_path / "from-toml" / "record.nc").exists(), err
+    rc, _, err = _run(["run", "quadratic", "--steps", "20", "--out", ""], capsys)
+    assert rc == 2 and "--out is empty" in err
+    assert not (tmp_path / "record.nc").exists()
+
+
+def test_plot_out_a_folder_writes_inside_it(tmp_path, nc_record, capsys):
+    folder = tmp_path / "figs"
+    folder.mkdir()
+    rc, out, _ = _run(["plot", str(nc_record), "--out", str(folder)], capsys)
+    assert rc == 0 and (folder / "rec.png").exists() and not (tmp_path / "figs.png").exists()
+
+
+def test_theta0_with_an_empty_item_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["run", "quadratic", "--theta0=1,,2", "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2 and "empty item" in capsys.readouterr().err

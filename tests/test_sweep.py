@@ -210,16 +210,18 @@ def test_traces_wanted_reruns_cells_stored_without_them(tmp_path):
 
 
 def test_a_failed_cell_is_recorded_the_others_finish_and_a_rerun_retries_it(tmp_path):
-    # the third start does not fit the plant's 2 knobs: build() raises in the cell
-    sw = Sweep(base={**BASE, "episodes": 1}, cells=[{}, {"theta0": [0.0, 0.0, 0.0]}, {"seed": 5}])
+    # the second cell's filter refuses its max_step: build() raises in the cell (a bad
+    # theta0 would be refused up front, before anything runs)
+    bad = {"filter": "qp", "filter_options.max_step": -1.0}
+    sw = Sweep(base={**BASE, "episodes": 1}, cells=[{}, bad, {"seed": 5}])
     out = tmp_path / "s"
     res = run_sweep(sw, out, processes=1)
     assert (res.done, res.failed) == (2, 1)
     ds = res.dataset
     assert list(ds["status"].values) == ["done", "failed", "done"]
-    assert "theta0" in ds["error"].values[1] and math.isnan(ds["J_end"].values[1, 0])
+    assert "max_step" in ds["error"].values[1] and math.isnan(ds["J_end"].values[1, 0])
     info = json.loads((out / "failed" / f"{res.cells[1].key}.json").read_text())
-    assert "theta0" in info["error"] and "Traceback" in info["traceback"]
+    assert "max_step" in info["error"] and "Traceback" in info["traceback"]
     assert run_sweep(sw, out, processes=1).ran == 1
 
 
@@ -245,6 +247,13 @@ def test_cli_sweep_with_a_cell_stopped_on_an_error_exits_1(tmp_path, capsys):
     rc = main(["sweep", str(f), "--out", str(tmp_path / "o"), "--processes", "1", "--quiet"])
     out = capsys.readouterr().out
     assert rc == 1 and "1 stopped on an error" in out
+
+
+def test_a_grid_theta0_of_the_wrong_length_is_refused_before_anything_runs():
+    # issue 22 item 14: it failed only at run time, though a bad c is refused up front
+    sw = Sweep(base={**BASE, "episodes": 1}, grid={"theta0": [[0.0, 0.0], [0.0, 0.0, 0.0]]})
+    with pytest.raises(ConfigError, match=r"cell 1 \(theta0=\[0.0, 0.0, 0.0\]\).*shape"):
+        sw.expand()
 
 
 def test_a_cell_whose_run_records_an_interruption_is_failed_and_retried(monkeypatch):

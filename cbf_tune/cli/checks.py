@@ -345,3 +345,74 @@ def check_pause(pause: Any) -> None:
     """``restore --pause``: seconds between ramp increments, finite, 0..3600."""
     if pause is not None:
         check_number("--pause", pause, low=0.0, high=3600.0, fix="seconds between increments")
+
+
+def check_ioc_args(args: Any) -> tuple[list[str], int | None]:
+    """``cbf-tune ioc``: the interfaces and port (valid, and the TCP port free on each
+    interface: a second IOC on a held port would share its UDP searches and answer on a
+    random TCP port, so reads would alternate between the two) and the write log writable.
+    Returns (interfaces, port)."""
+    import ipaddress
+    import socket
+
+    interfaces = args.interface or ["127.0.0.1"]
+    for addr in interfaces:
+        try:
+            ipaddress.ip_address(addr)
+        except ValueError:
+            raise ConfigError(
+                f"--interface {addr!r} is not an IP address (e.g. 127.0.0.1, or 0.0.0.0 for all)"
+            ) from None
+    port = args.port
+    env = os.environ.get("EPICS_CA_SERVER_PORT")
+    where = "--port"
+    if port is None and env is not None:
+        where = "EPICS_CA_SERVER_PORT"
+        try:
+            port = int(env)
+        except ValueError:
+            raise ConfigError(f"EPICS_CA_SERVER_PORT = {env!r} is not a port number") from None
+    if port is not None and not 0 <= port <= 65535:
+        raise ConfigError(f"{where} must be 0..65535, got {port}")
+    for addr in interfaces if port else []:
+        family = socket.AF_INET6 if ":" in addr else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                sock.bind((addr, port))
+            except OSError as exc:
+                raise ConfigError(
+                    f"cannot serve on {addr} port {port}: {exc.strerror} (another IOC holds "
+                    f"it?); choose another --port, or stop the other server"
+                ) from None
+    if args.write_log:
+        try:
+            with open(args.write_log, "a", encoding="utf-8"):
+                pass
+        except OSError as exc:
+            raise ConfigError(f"--write-log {args.write_log}: cannot write it ({exc})") from None
+    return interfaces, port
+
+
+def check_ioc_aliases(args: Any, ioc: Any) -> None:
+    """No ``--alias`` channel of ``cbf-tune ioc`` is another PV of the IOC."""
+    from ..validation import parse_pairs
+
+    aliases = parse_pairs(args.alias, "--alias")
+    if aliases:
+        # the PV names that are not signals (setpoints, readbacks, FAULT, ...), and the
+        # channels of the signals not renamed: an alias may take none of them
+        signal_pvs = {ioc.pv(ch) for ch in ioc.channels.values()}
+        taken = {p for p in ioc.pvdb if p not in signal_pvs}
+        counts: dict[str, int] = {}
+        for ch in ioc.channels.values():
+            counts[ch] = counts.get(ch, 0) + 1
+        base = type(ioc)(args.plant, prefix=args.prefix,
+                         plant_options=parse_pairs(args.option, "--option"))  # fmt: skip
+        taken |= {p for p in base.pvdb if p not in {base.pv(c) for c in base.channels.values()}}
+        for sig, ch in aliases.items():
+            if ioc.pv(str(ch)) in taken or counts.get(str(ch), 0) > 1:
+                raise ConfigError(
+                    f"--alias {sig}={ch}: {ch!r} is already a PV of this IOC (a setpoint, a "
+                    f"readback or another signal); choose a channel name that is not served"
+                )

@@ -96,7 +96,14 @@ def _config_from_args(args: argparse.Namespace):
     from .checks import check_run_mapping
 
     base = read_configs(args.config)
-    base.pop("out", None)
+    toml_out = base.pop("out", None)
+    if args.out is None:  # the flag wins over the config's out, which wins over the default
+        if toml_out is not None and not isinstance(toml_out, str):
+            raise ConfigError(f"out in the config file must be a directory name, got "
+                              f"{toml_out!r:.60}")  # fmt: skip
+        args.out = toml_out or DEFAULT_OUT
+    if not str(args.out).strip():
+        raise ConfigError("--out is empty; give the directory to write the run into")
     if args.plant is not None:
         base["plant"] = args.plant
     if args.algo is not None and isinstance(base.get("es"), Mapping):
@@ -131,6 +138,9 @@ def _config_from_args(args: argparse.Namespace):
     check_run_mapping(base)
     return RunConfig.from_mapping(base)
 
+
+#: Where ``cbf-tune run`` writes without ``--out`` (or ``out`` in its config file).
+DEFAULT_OUT = "runs/latest"
 
 #: The files ``cbf-tune run`` writes into its ``--out`` directory.
 RUN_FILES = ("record.nc", "run.png", "run.pdf", "summary.txt", "config.json")
@@ -250,7 +260,11 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if res is None:
         return sweep_cli.cmd_plot_sweep(args)
     sweep_cli.check_options(args)
+    if args.out is not None and not args.out.strip():
+        raise ConfigError("--out is empty; give a file name (PNG and PDF are written)")
     out = Path(args.out) if args.out else Path(args.record).with_suffix("")
+    if out.is_dir():  # a folder: the figure goes inside it, named after the record
+        out = out / Path(args.record).stem
     _writable_dir(out.parent, "the folder of --out")
     fig = (figures.plot_machine_run if figures.is_machine_run(res) else figures.plot_run)(res)
     files = figures.save(fig, out)
@@ -366,8 +380,13 @@ def cmd_check_plant(args: argparse.Namespace) -> int:
 
 def float_list(text: str) -> list[float]:
     """``X,Y,...`` → floats (an argparse type: a bad value is a usage error, exit 2)."""
+    items = text.split(",")
+    if any(not x.strip() for x in items):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} has an empty item; give numbers separated by single commas (e.g. 1,0,2)"
+        )
     try:
-        return [float(x) for x in text.split(",") if x.strip()]
+        return [float(x) for x in items]
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"{text!r} is not a comma-separated list of numbers (e.g. -0.11,0.5,0.21)"
@@ -507,7 +526,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="TOML file with the run options, e.g. a gain file of cbf-tune design (repeat "
         "to merge: later files replace earlier tables; flags override them)",
     )
-    sp.add_argument("--out", default="runs/latest", help="output directory")
+    sp.add_argument(
+        "--out", help="output directory (default: out in the config file, else runs/latest)"
+    )
     sp.add_argument(
         "--overwrite", action="store_true", help="replace an earlier run in the --out directory"
     )

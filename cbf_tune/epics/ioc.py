@@ -633,11 +633,12 @@ def ioc_from_args(args: argparse.Namespace) -> PlantIOC:
 
 def cmd_ioc(args: argparse.Namespace) -> int:
     """``cbf-tune ioc``: build and serve (blocks until SIGINT or SIGTERM)."""
+    from ..cli.checks import check_ioc_aliases, check_ioc_args
     from ..signals import SignalGuard
 
+    interfaces, port = check_ioc_args(args)  # before anything is built or "serving" printed
     ioc = ioc_from_args(args)
-    interfaces = args.interface or ["127.0.0.1"]
-    port = args.port
+    check_ioc_aliases(args, ioc)
     shown = port if port is not None else os.environ.get("EPICS_CA_SERVER_PORT", "5064")
     print(ioc.describe(), flush=True)
     print(f"serving on {', '.join(interfaces)} port {shown} (Ctrl-C to stop)", flush=True)

@@ -53,6 +53,7 @@ import numpy as np
 from .._version import __version__
 from ..errors import CBFTuneError, ConfigError
 from ..plant_api.registry import get_plant_class, make_plant
+from ..runs.build import starts
 from ..runs.runner import RunConfig, default_params
 from ..validation import reject_unknown
 
@@ -328,6 +329,8 @@ class Sweep:
                             plants[pkey] = make_plant(cfg.plant, **opts)
                     if validate:
                         default_params(plants[pkey], algo=cfg.algo, **cfg.params)
+                        if cfg.theta0 is not None:  # its length and bounds, as a run checks
+                            starts(plants[pkey], cfg)
                 except (CBFTuneError, TypeError) as exc:
                     raise ConfigError(f"cell {i} ({where or 'the base'}): {exc}") from exc
                 values = {a: _get(cfg, a) for a in axes if a != LABEL}
