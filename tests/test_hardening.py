@@ -359,7 +359,7 @@ def test_a_toml_out_is_used_and_an_empty_out_refused(tmp_path, capsys, monkeypat
 def test_plot_out_a_folder_writes_inside_it(tmp_path, nc_record, capsys):
     folder = tmp_path / "figs"
     folder.mkdir()
-    rc, out, _ = _run(["plot", str(nc_record), "--out", str(folder)], capsys)
+    rc, _, _ = _run(["plot", str(nc_record), "--out", str(folder)], capsys)
     assert rc == 0 and (folder / "rec.png").exists() and not (tmp_path / "figs.png").exists()
 
 
