@@ -622,6 +622,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ..signals import RunInterrupted, SignalGuard
 
     guard = SignalGuard()
+    old_hook = sys.unraisablehook
+    sys.unraisablehook = _unraisable  # a library's noisy __del__ is not printed as a traceback
     try:
         with guard:
             return _main(argv)
@@ -631,6 +633,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("cbf-tune: interrupted", file=sys.stderr)
         return 128 + (guard.received or signal.SIGINT)
+    finally:
+        sys.unraisablehook = old_hook
+
+
+def _unraisable(u: Any) -> None:
+    """An exception Python could not raise (in a ``__del__``, e.g. h5netcdf closing a file
+    it failed to open): logged at debug level (-vv), not printed as "Exception ignored"."""
+    log.debug("ignored %s in %r: %s", type(u.exc_value).__name__, u.object, u.exc_value)
 
 
 def _main(argv: Sequence[str] | None) -> int:
