@@ -347,8 +347,9 @@ def _damage_journal(text: str, rng: np.random.Generator) -> str:
         keys = re.findall(r'"(\w+)": ', lines[k])
         if keys:
             key = _pick(rng, keys)
-            lines[k] = re.sub(rf'"{key}": ("[^"]*"|\[[^\]]*\]|[^,}}]+)',
-                              f'"{key}": {_pick(rng, JOURNAL_VALUES)}', lines[k], count=1)  # fmt: skip
+            value = _pick(rng, JOURNAL_VALUES)
+            pattern = rf'"{key}": ("[^"]*"|\[[^\]]*\]|[^,}}]+)'
+            lines[k] = re.sub(pattern, f'"{key}": {value}', lines[k], count=1)
     elif how == 3:  # a key dropped
         keys = re.findall(r'"(\w+)": ', lines[k])
         if keys:
@@ -499,8 +500,10 @@ def machine_cases(rng: np.random.Generator, tmp: Path, n: int, report: Report) -
             argv = _machine_argv(rng, tmp, i, base, good, dry, existing)
             before = _writes(wlog)
             try:
-                r = subprocess.run([sys.executable, "-m", "cbf_tune.cli", *argv], env=env,
-                                   capture_output=True, text=True, timeout=CASE_TIMEOUT)  # fmt: skip
+                cmd = [sys.executable, "-m", "cbf_tune.cli", *argv]
+                r = subprocess.run(
+                    cmd, env=env, capture_output=True, text=True, timeout=CASE_TIMEOUT
+                )
                 o = judge_cli(Outcome("machine", argv, r.returncode, r.stdout, r.stderr))
             except subprocess.TimeoutExpired:
                 o = Outcome("machine", argv, None, hang=True)
@@ -545,9 +548,15 @@ def _machine_argv(rng, tmp, i, base, good, dry, existing) -> list[str]:
 
 # ------------------------------------------------------------------ the driver
 def run_fuzz(
-    *, seed: int = 0, n: int = 520, machine: int = 60, workdir: Path | None = None
+    *,
+    seed: int = 0,
+    n: int = 520,
+    machine: int = 60,
+    workdir: Path | None = None,
+    families: tuple[str, ...] | None = None,
 ) -> Report:
-    """``n`` cases (``machine`` of them against a soft IOC; 0: none), drawn from ``seed``."""
+    """``n`` cases (``machine`` of them against a soft IOC; 0: none), drawn from ``seed``;
+    ``families``: only these of the others (default all)."""
     from cbf_tune import RunConfig, run
 
     rng = np.random.default_rng(seed)
@@ -565,8 +574,11 @@ def run_fuzz(
         ]  # fmt: skip
         rest = n - machine
         weights = {"run": 0.36, "design": 0.1, "record": 0.26, "journal": 0.2, "signal": 0.08}
+        if families is not None:
+            weights = {f: w / sum(weights[g] for g in families) for f, w in weights.items()
+                       if f in families}  # fmt: skip
         plan = [f for f, w in weights.items() for _ in range(round(w * rest))]
-        plan += ["run"] * (rest - len(plan))
+        plan = (plan + [next(iter(weights))] * rest)[:rest]
         rng.shuffle(plan)
         for i, fam in enumerate(plan):
             report.outcomes.append(_one(fam, i, rng, tmp, recs))
