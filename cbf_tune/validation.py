@@ -47,6 +47,8 @@ def _short(value: Any, limit: int = 80) -> str:
 def as_float_array(name: str, value: Any) -> np.ndarray:
     """Convert ``value`` to a float64 array or raise a :class:`ShapeError`/``TypeError``."""
     try:
+        if isinstance(value, bool | np.bool_) or np.asarray(value).dtype == np.bool_:
+            raise TypeError("booleans are not numbers here")
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ShapeError(

@@ -367,3 +367,44 @@ def test_theta0_with_an_empty_item_is_refused(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["run", "quadratic", "--theta0=1,,2", "--out", str(tmp_path / "o")])
     assert exc.value.code == 2 and "empty item" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------- 7, 20: messages and values
+def test_design_says_what_it_does_before_the_long_part(capsys, monkeypatch):
+    # item 7: `cbf-tune design lebt` printed nothing for 500 s
+    from cbf_tune.design import designer
+
+    def stop(*a, **kw):
+        raise KeyboardInterrupt  # the long part starts: what was printed before it?
+
+    monkeypatch.setattr(designer, "design_from_model", stop)
+    rc = main(["design", "quadratic"])
+    assert rc == 130 and "designing compensated gains for 'quadratic'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        ({"dt": 1e-300}, "dt = 1e-300 s is below"),
+        ({"a": 1e-300}, "a = 1e-300 is below"),
+        ({"warmup_steps": 10**20}, "warmup_steps = 100000000000000000000 is above"),
+        ({"omegas": [314.16, 11.0]}, "Use dt < 0.00999998 s"),  # not "< 0.01", the dt given
+    ],
+)
+def test_es_parameters_out_of_any_real_range_are_refused(change, words):
+    from cbf_tune.core.params import ESParams
+    from cbf_tune.errors import ParameterError
+
+    p = ESParams(dt=0.01, a=0.05, k=1.0, omega_f=4.0, omegas=[7.0, 11.0])
+    with pytest.raises(ParameterError, match=re.escape(words)):
+        p.replace(**change)
+
+
+def test_a_start_of_booleans_is_refused():
+    from cbf_tune.core.es import SafeES
+    from cbf_tune.core.params import ESParams
+    from cbf_tune.errors import ShapeError
+
+    p = ESParams(dt=0.01, a=0.05, k=1.0, omega_f=4.0, omegas=[7.0, 11.0])
+    with pytest.raises(ShapeError, match="numeric"):
+        SafeES(p, [True, False])

@@ -60,7 +60,7 @@ def check_number(
         raise ConfigError(f"{where} must be a number, got {value!r:.60}{tail}")
     x = float(value)
     if math.isnan(x) or (math.isinf(x) and not allow_inf):
-        raise ConfigError(f"{where} must be a finite number, got {value!r}{tail}")
+        raise ConfigError(f"{where} must be finite, got {value!r}{tail}")
     if low is not None and (x <= low if low_open else x < low):
         rel = ">" if low_open else ">="
         raise ConfigError(f"{where} must be {rel} {low:g}, got {value!r}{tail}")

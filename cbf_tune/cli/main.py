@@ -255,17 +255,17 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     if Path(args.record).is_dir() and sweep_cli.is_sweep(args.record):
         return sweep_cli.cmd_plot_sweep(args)
-    # checked, and a damaged file cannot hang the parse; a sweep.nc is told apart there too
-    res = load_bounded(args.record, other=sweep_cli.is_sweep)
-    if res is None:
-        return sweep_cli.cmd_plot_sweep(args)
-    sweep_cli.check_options(args)
     if args.out is not None and not args.out.strip():
         raise ConfigError("--out is empty; give a file name (PNG and PDF are written)")
     out = Path(args.out) if args.out else Path(args.record).with_suffix("")
     if out.is_dir():  # a folder: the figure goes inside it, named after the record
         out = out / Path(args.record).stem
     _writable_dir(out.parent, "the folder of --out")
+    # checked, and a damaged file cannot hang the parse; a sweep.nc is told apart there too
+    res = load_bounded(args.record, other=sweep_cli.is_sweep)
+    if res is None:
+        return sweep_cli.cmd_plot_sweep(args)
+    sweep_cli.check_options(args)
     fig = (figures.plot_machine_run if figures.is_machine_run(res) else figures.plot_run)(res)
     files = figures.save(fig, out)
     print("wrote " + ", ".join(str(f) for f in files))

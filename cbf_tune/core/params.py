@@ -40,6 +40,12 @@ def _float_or_tuple(name: str, value: Any) -> float | tuple[float, ...]:
     return tuple(_real(f"{name}[{i}]", v) for i, v in enumerate(vals))
 
 
+#: Smallest time step [s] and dither amplitude accepted (a nanosecond step, or an amplitude
+#: of 10⁻¹² units, is a typo: the estimators' updates underflow against J and h).
+MIN_DT, MIN_AMPLITUDE = 1e-9, 1e-12
+#: Largest warm-up [steps] accepted (10⁹ steps of the fastest plant take days).
+MAX_WARMUP = 10**9
+
 #: Two dither frequencies closer than this fraction of the larger one are refused.
 MIN_FREQUENCY_SEPARATION = 0.01
 
@@ -136,12 +142,14 @@ class ESParams:
         set_(self, "m_plus", _real("m_plus", self.m_plus))
         set_(self, "warmup_steps", integer("warmup_steps", self.warmup_steps, minimum=0))
         set_(self, "penalty", _real("penalty", self.penalty, nonneg=True))
+        self._check_scale()
         wdt = max(om) * self.dt
         if wdt >= math.pi:
             raise ParameterError(
                 f"dt = {self.dt:g} s is too coarse for the fastest dither ω = {max(om):g} rad/s: "
-                f"ω·dt = {wdt:.3g} >= π, so the dither aliases. Use dt < {math.pi / max(om):.4g} s "
-                f"(ideally dt <= {1 / max(om):.4g} s) or lower frequencies"
+                f"ω·dt = {wdt:.6g} >= π, so the dither aliases. Use dt < "
+                f"{math.pi / max(om):.6g} s (ideally dt <= {1 / max(om):.4g} s), or every ω "
+                f"below π/dt = {math.pi / self.dt:.6g} rad/s"
             )
         if wdt > 1.0:
             warnings.warn(
@@ -170,6 +178,20 @@ class ESParams:
                 CBFTuneWarning,
                 stacklevel=3,
             )
+
+    def _check_scale(self) -> None:
+        """dt, a and warm-up inside the ranges a real run has (:data:`MIN_DT` ...)."""
+        if self.dt < MIN_DT:
+            raise ParameterError(f"dt = {self.dt:g} s is below {MIN_DT:g} s; dt is the time "
+                                 f"step in seconds (e.g. 0.01)")  # fmt: skip
+        amps = self.a if isinstance(self.a, tuple) else (self.a,)
+        if min(amps) < MIN_AMPLITUDE:
+            raise ParameterError(f"a = {min(amps):g} is below {MIN_AMPLITUDE:g}: no dither to "
+                                 f"measure a gradient with; give the amplitude in the knobs' "
+                                 f"units (e.g. a = 0.05)")  # fmt: skip
+        if self.warmup_steps > MAX_WARMUP:
+            raise ParameterError(f"warmup_steps = {self.warmup_steps} is above {MAX_WARMUP}; "
+                                 f"it counts steps of the run (e.g. 50)")  # fmt: skip
 
     # ------------------------------------------------------------ conveniences
     @classmethod

@@ -173,6 +173,9 @@ def _model_design(args: argparse.Namespace) -> Any:
         plant, scale=args.scale, J_scale=args.J_scale or 1.0, h_scale=args.h_scale or 1.0
     )
     newton_h0 = "per-start" if th0.shape[0] == 1 else "mean"  # one hessian0 in the file
+    print(f"designing {args.algo} gains for {plant.name!r} from its model at {th0.shape[0]} "
+          f"start(s): IPOPT's optimum, then the averaged loop's path (this can take a few "
+          f"minutes for a large plant)...", file=sys.stderr, flush=True)  # fmt: skip
     design = design_from_model(
         plant, th0, algo=args.algo, scaling=sc, limits=limits_from(args.limit),
         horizon=args.horizon, J_goal=args.goal, newton_hessian0=newton_h0,
