@@ -408,3 +408,58 @@ def test_a_start_of_booleans_is_refused():
     p = ESParams(dt=0.01, a=0.05, k=1.0, omega_f=4.0, omegas=[7.0, 11.0])
     with pytest.raises(ShapeError, match="numeric"):
         SafeES(p, [True, False])
+
+
+# ------------------------------------------------------------- 15: sweep workers
+def _children(pid: int) -> set[int]:
+    """Live processes whose parent is ``pid`` (from /proc)."""
+    out = set()
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.add(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PDEATHSIG")
+def test_a_sweep_killed_with_sigkill_leaves_no_orphan_workers(tmp_path):
+    import time
+
+    from run_helpers import wait_for
+
+    spec = tmp_path / "s.toml"
+    spec.write_text('[base]\nplant = "quadratic"\nsteps = 400000\n[grid]\nseed = [0, 1, 2, 3]\n')
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cbf_tune.cli", "sweep", str(spec), "--out", str(tmp_path / "o"),
+         "--processes", "2", "--quiet"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    kids: set[int] = set()
+    try:
+        # the two workers and the resource tracker (generous: the spawn imports cbf_tune)
+        wait_for(lambda: len(_children(proc.pid)) >= 3, 300, "the pool's processes")
+        time.sleep(1.0)  # let the workers finish their initializer (no timing is asserted)
+        kids = _children(proc.pid)
+        proc.kill()
+        proc.wait(timeout=60)
+        wait_for(lambda: not any(_alive(k) for k in kids), 120, "the workers to end")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=60)
+        for k in kids:
+            if _alive(k):
+                os.kill(k, signal.SIGKILL)

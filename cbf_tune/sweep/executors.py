@@ -20,10 +20,12 @@ each result as it arrives, in the calling process, so workers need no shared fil
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import logging
 import multiprocessing
 import os
 import signal
+import sys
 import uuid
 from collections.abc import Iterable, Iterator
 from typing import Any
@@ -88,9 +90,20 @@ class InProcess(Backend):
         return future.result()
 
 
-def _worker_init() -> None:
-    """Pool worker initializer: SIGINT is the driver's to handle (it ends the workers)."""
+def _worker_init(driver: int | None = None) -> None:
+    """Pool worker initializer: SIGINT is the driver's to handle (it ends the workers).
+
+    On Linux the worker also asks the kernel for SIGKILL when its parent dies
+    (``prctl(PR_SET_PDEATHSIG)``), so a driver killed with SIGKILL leaves no orphan workers
+    (nor the resource tracker, which exits once no process holds its pipe)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+        if driver is not None and os.getppid() != driver:  # it died before the prctl
+            os._exit(1)
 
 
 class LocalPool(Backend):
@@ -106,6 +119,7 @@ class LocalPool(Backend):
             max_workers=self.workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_worker_init,
+            initargs=(os.getpid(),),
         )
 
     def submit(self, fn: Any, *args: Any) -> Any:
