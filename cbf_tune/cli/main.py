@@ -21,7 +21,7 @@ from typing import Any
 
 from .._version import __version__
 from ..comparisons.cli import add_reproduce_command
-from ..core.controllers import ALGORITHMS
+from ..core.algorithms import ALGORITHMS
 from ..design.cli import add_design_command
 from ..epics.cli import add_epics_commands
 from ..errors import CBFTuneError, ConfigError, RecordError
@@ -252,8 +252,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from ..runs import figures
     from ..runs.loader import load_bounded
     from ..sweep import cli as sweep_cli
+    from ..sweep.store import is_sweep
 
-    if Path(args.record).is_dir() and sweep_cli.is_sweep(args.record):
+    if Path(args.record).is_dir() and is_sweep(args.record):
         return sweep_cli.cmd_plot_sweep(args)
     if args.out is not None and not args.out.strip():
         raise ConfigError("--out is empty; give a file name (PNG and PDF are written)")
@@ -262,7 +263,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
         out = out / Path(args.record).stem
     _writable_dir(out.parent, "the folder of --out")
     # checked, and a damaged file cannot hang the parse; a sweep.nc is told apart there too
-    res = load_bounded(args.record, other=sweep_cli.is_sweep)
+    res = load_bounded(args.record, other=is_sweep)
     if res is None:
         return sweep_cli.cmd_plot_sweep(args)
     sweep_cli.check_options(args)
