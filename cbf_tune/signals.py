@@ -23,7 +23,8 @@ signal's :class:`RunInterrupted` again if it was received while armed and not ye
 Nested guards hand a signal on, so one that arrives at any moment is honoured: ``cbf-tune``
 holds a guard from the first line of ``main`` to the last, a command holds its own inside it,
 and a run loop its own inside that. A signal remembered by a disarmed guard (the run was
-still being built or allocated) is taken over by the next guard entered inside it, and a
+still being built or allocated), or raised by an armed one and swallowed by Python, is
+taken over by the next guard entered inside it, and a
 guard raises it as soon as it is armed (on entering it armed, or on setting ``armed =
 True``): the run stops before its first step instead of running to its end.
 """
@@ -113,11 +114,15 @@ class SignalGuard:
             for s in _SIGNALS:
                 self._old[s] = old = signal.signal(s, self._handler)
                 outer = getattr(old, "__self__", None)
-                if isinstance(outer, SignalGuard) and outer._waiting is not None:
-                    # an outer guard remembered a signal nobody has raised: take it over
+                sig = None if not isinstance(outer, SignalGuard) else (
+                    outer._waiting if outer._waiting is not None else outer._pending
+                )  # fmt: skip
+                if sig is not None and isinstance(outer, SignalGuard):
+                    # an outer guard remembered a signal nobody has raised, or raised one
+                    # that Python swallowed (a __del__): take it over
                     if self.received is None:
-                        self.received = outer._waiting
-                    self._waiting, outer._waiting = outer._waiting, None
+                        self.received = sig
+                    self._waiting, outer._waiting, outer._pending = sig, None, None
         if self._armed and self._waiting is not None:
             self.__exit__()
             self.armed = True  # raises the signal handed on

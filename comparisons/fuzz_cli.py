@@ -146,6 +146,11 @@ def forked(
         try:
             rc, out, err = recv.recv()
         except (EOFError, OSError):
+            proc.join(timeout=30)
+            if signal_after is not None and proc.exitcode == -signal_after[1]:
+                # killed by the signal before main() owned it (the interpreter's start-up
+                # of a real process): nothing had run, so nothing is lost
+                return 128 + signal_after[1], "", "killed before main", False
             return -1, "", "the child died without a result", False
         return rc, out, err, False
     finally:
@@ -421,7 +426,7 @@ def save_fault_case(tmp: Path, i: int, rng: np.random.Generator) -> Outcome:
 
     rc, so, se, hang = forked(call)
     o = judge_cli(Outcome("signal", [*argv, "<save fails>"], rc, so, se, hang))
-    if not hang and "saved in" not in se:
+    if not hang and rc != 2 and "saved in" not in se:  # 2: refused, nothing ran
         o.lost, o.note = True, "the save failed and no fallback was named"
     return judge_steps(o, out)
 

@@ -463,3 +463,29 @@ def test_a_sweep_killed_with_sigkill_leaves_no_orphan_workers(tmp_path):
         for k in kids:
             if _alive(k):
                 os.kill(k, signal.SIGKILL)
+
+
+# ------------------------------------------------------------- found by the fuzz
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_signal_swallowed_under_mains_guard_is_raised_by_the_runs_guard():
+    # the fuzz: SIGINT landed in a __del__ while main's guard was armed; its raise was
+    # dropped ("Exception ignored") and the run went on to its end
+    from cbf_tune.signals import RunInterrupted, SignalGuard
+
+    class _SignalOnDelete:
+        def __del__(self) -> None:
+            signal.raise_signal(signal.SIGINT)
+            _ = sum(range(10))  # a few bytecodes for the handler to run in
+
+    with SignalGuard():
+        obj = _SignalOnDelete()
+        del obj  # the handler's raise is dropped here
+        with SignalGuard(armed=False) as run_guard, pytest.raises(RunInterrupted):
+            run_guard.armed = True
+
+
+def test_tune_journal_in_a_folder_that_cannot_be_made_is_refused_first(capsys):
+    # the fuzz: an internal FileNotFoundError after connecting
+    rc, _, err = _run(["tune", "--config", "none.toml", "--steps", "3", "--journal",
+                       "/proc/no-such-dir/j.jsonl"], capsys)  # fmt: skip
+    assert rc == 2 and "cannot write into its folder" in err and "internal error" not in err

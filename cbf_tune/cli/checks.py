@@ -325,12 +325,17 @@ def check_journal_path(journal: Any, *, overwrite: bool, flag: str = "--journal"
             f"{flag} {path} exists (an earlier run's journal); choose a new name, or pass "
             f"--overwrite to replace it"
         )
-    folder = path.parent
-    probe = folder
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise ConfigError(f"{flag} {path}: the folder {probe} is not writable; choose another")
+    import tempfile
+
+    try:  # the folder is made now (the journal's first line comes after the connection)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path.parent):
+            pass
+    except OSError as exc:
+        raise ConfigError(
+            f"{flag} {path}: cannot write into its folder {path.parent} ({exc.strerror}); "
+            f"choose another"
+        ) from None
 
 
 def check_tune_args(args: Any) -> None:
