@@ -9,7 +9,6 @@ import pytest
 from epics_support import (
     START,
     config_dict,
-    epics,
     fresh_fixture,  # noqa: F401 - the fixtures ioc, fresh
     ioc_fixture,  # noqa: F401
     write_toml,
@@ -19,7 +18,7 @@ from cbf_tune.cli.main import main
 
 pytest.importorskip("caproto")
 
-pytestmark = [epics, pytest.mark.integration]
+pytestmark = [pytest.mark.epics, pytest.mark.integration]
 
 
 def _refused(fresh, argv, capsys, *words) -> None:
