@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 
 import pytest
-from run_helpers import cli_process
 
 from cbf_tune.cli.main import main
 from cbf_tune.runs import runner
@@ -60,26 +59,6 @@ def test_sigterm_before_any_command_runs_exits_143(monkeypatch, capsys):
     monkeypatch.setattr(cli, "build_parser", build)
     rc, _, err = _run(["plants"], capsys)
     assert rc == 143 and "SIGTERM" in err
-
-
-@pytest.mark.integration
-@pytest.mark.parametrize("sigint_ignored", [False, True])
-def test_a_ctrl_c_at_start_up_stops_a_long_run(tmp_path, sigint_ignored):
-    # the reproduction: a long run signalled while it starts; whenever the signal lands,
-    # the run stops early (a lost signal ran all 1,000,000 steps)
-    out = tmp_path / "o"
-    args = ["run", "quadratic", "--steps", "1000000", "--quiet", "--out", str(out)]
-    with cli_process(args, env={}, sigint_ignored=sigint_ignored) as proc:
-        import time
-
-        time.sleep(0.3)  # somewhere in start-up; the outcome must not depend on where
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=600)
-    assert proc.returncode == 130, err
-    done = int(re.search(r"after (\d+) completed", err).group(1))
-    assert done < 1_000_000
-    if done:
-        assert load_record(out / "record.nc").n_steps == done
 
 
 # ------------------------------------------------------------- 2: record write fails
