@@ -17,4 +17,6 @@ STUDIES: dict[str, str] = {
     "gradients": "cbf_tune.comparisons.studies.gradients",
     "filters": "cbf_tune.comparisons.studies.filters",
     "peers": "cbf_tune.comparisons.studies.peers",
+    "drift": "cbf_tune.comparisons.studies.drift",
+    "ares-ea": "cbf_tune.comparisons.studies.ares_ea",
 }

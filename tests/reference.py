@@ -24,7 +24,14 @@ def reference_run(
     steps=100,
     safe=True,
     penalty=0.0,
+    trust_radius=np.inf,
+    dither_margin=0.0,
+    dip_allowance=0.0,
+    margin_weights=None,
 ):
+    """``trust_radius`` ρ: the step θ̂_{i+1} − θ̂_i is shortened to length ρ when longer;
+    ``dither_margin`` κ, ``dip_allowance`` δ: the law sees η_h − max(κ·Σ a|G_h| − δ, 0)
+    (both off by default: the paper); ``margin_weights`` replaces a in that sum."""
     theta_hat = np.array(theta0, dtype=float)
     n = theta_hat.size
     a = np.broadcast_to(np.asarray(a, dtype=float), (n,))
@@ -45,7 +52,10 @@ def reference_run(
         if safe:
             gg = G_h @ G_h
             inv = m_plus if gg * m_plus <= 1.0 else 1.0 / gg
-            A = inv * max(G_J @ G_h - c * eta_h, 0.0)
+            mw = a if margin_weights is None else np.asarray(margin_weights, dtype=float)
+            margin = dither_margin * float(np.sum(mw * np.abs(G_h))) - dip_allowance
+            barrier = eta_h - (margin if dither_margin and margin > 0 else 0.0)
+            A = inv * max(G_J @ G_h - c * barrier, 0.0)
             dtheta = kk * omega_f * (-G_J + A * G_h)
         else:
             dtheta = -kk * omega_f * G_J
@@ -54,7 +64,11 @@ def reference_run(
         dG_h = -omega_f * (G_h - (hi - eta_h) * M)
         deta_h = -omega_f * (eta_h - hi)
         out.append((theta.copy(), theta_hat.copy(), G_J.copy(), eta_J, G_h.copy(), eta_h, Ji, hi))
-        theta_hat = theta_hat + dt * dtheta
+        step = dt * dtheta
+        length = float(np.sqrt(step @ step))
+        if length > trust_radius:
+            step = step * (trust_radius / length)
+        theta_hat = theta_hat + step
         G_J, eta_J = G_J + dt * dG_J, eta_J + dt * deta_J
         G_h, eta_h = G_h + dt * dG_h, eta_h + dt * deta_h
     return out, (theta_hat, G_J, eta_J, G_h, eta_h)

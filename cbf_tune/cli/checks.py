@@ -371,7 +371,7 @@ def check_ioc_args(args: Any) -> tuple[list[str], int | None]:
     port = args.port
     env = os.environ.get("EPICS_CA_SERVER_PORT")
     where = "--port"
-    if port is None and env is not None:
+    if port is None and env is not None and getattr(args, "protocol", "ca") != "pva":
         where = "EPICS_CA_SERVER_PORT"
         try:
             port = int(env)

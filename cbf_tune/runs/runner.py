@@ -38,7 +38,14 @@ import numpy as np
 
 from .._version import __version__
 from ..core.controllers import ALGORITHMS
-from ..errors import CBFTuneError, NonFiniteError, ParameterError, PlantError, RecordError
+from ..errors import (
+    BoundsError,
+    CBFTuneError,
+    NonFiniteError,
+    ParameterError,
+    PlantError,
+    RecordError,
+)
 from ..plant_api.base import Plant
 from ..plant_api.registry import get_plant_class
 from ..signals import RunInterrupted, SignalGuard, signal_name
@@ -108,6 +115,27 @@ def _finite_min(x: np.ndarray) -> float:
     return low if math.isfinite(low) else float(np.min(x, initial=np.inf, where=np.isfinite(x)))
 
 
+def _left_bounds(plant: Plant, theta_hat: np.ndarray, i: int) -> str | None:
+    """The stop reason if some episode's θ̂ is outside the knob bounds (or not finite).
+
+    A plant that clips (``out_of_bounds="clip"``) applies a setting beyond a bound at the
+    bound, so θ̂ may overshoot there (the studies count such steps); for it the limit is
+    the bounds widened by one bound range on each side: θ̂ that far out is running away.
+    """
+    th = np.asarray(theta_hat)
+    lo, hi = plant.lower, plant.upper
+    if getattr(plant, "out_of_bounds", "raise") == "clip":
+        lo, hi = lo - (hi - lo), hi + (hi - lo)
+    out = ~((th >= lo) & (th <= hi))  # NaN counts as outside
+    if not out.any():
+        return None
+    b, j = (int(x[0]) for x in np.nonzero(out))
+    return (
+        f"theta_hat left the knob bounds at step {i}: episode {b}, theta_hat[{b}, {j}] = "
+        f"{th[b, j]:.6g} ({plant.knob_names[j]}) is outside its bounds [{lo[j]:g}, {hi[j]:g}]"
+    )
+
+
 def tune(
     plant: Plant,
     controller: Any,
@@ -116,6 +144,7 @@ def tune(
     record_exact: bool = True,
     goal: float | None = None,
     h_floor: float | None = None,
+    stop_outside: bool = True,
     progress: bool | None = None,
     on_error: Literal["stop", "raise"] = "stop",
     callback: Callable[[int, Any, Any], None] | None = None,
@@ -136,7 +165,14 @@ def tune(
     goal : float, optional
         Stop when every episode's measured J ≤ goal.
     h_floor : float, optional
-        Stop when any measured h < h_floor (the higher-level shutdown of the paper).
+        Stop when any measured h < h_floor (the higher-level shutdown of the paper);
+        ``stop_reason`` "h below floor ...".
+    stop_outside : bool
+        Stop, before measuring, when some episode's θ̂ has left the knob bounds (default
+        True; for a clipping plant the bounds widened by their range on each side): a
+        :class:`~cbf_tune.errors.BoundsError` "theta_hat left the knob bounds at step i:
+        episode b, theta_hat[b, j] = value (knob) is outside its bounds [lower, upper]",
+        handled by ``on_error`` (the default returns the record up to the step before).
     progress : bool, optional
         Show a progress bar (default: only when stderr is a terminal).
     on_error : {"stop", "raise"}
@@ -183,6 +219,8 @@ def tune(
                 theta = np.asarray(controller.ask()).reshape(B, n)
                 st = controller.get_state()
                 st_step = i
+                if stop_outside and (why := _left_bounds(plant, st.theta_hat, i)) is not None:
+                    raise BoundsError(why)  # stops (on_error="stop") with the record
                 meas = plant.measure(theta, t=ti)
                 J, h = _measurement(plant, meas, B, m)
                 info = controller.tell(
