@@ -48,6 +48,8 @@ def _short(value: Any, limit: int = 80) -> str:
 def as_float_array(name: str, value: Any) -> np.ndarray:
     """Convert ``value`` to a float64 array or raise a :class:`ShapeError`/``TypeError``."""
     try:
+        if isinstance(value, bool | np.bool_) or np.asarray(value).dtype == np.bool_:
+            raise TypeError("booleans are not numbers here")
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ShapeError(
@@ -221,8 +223,13 @@ def float_list(text: str) -> list[float]:
     """``X,Y,...`` → floats (an argparse type: a bad value is a usage error, exit 2)."""
     import argparse
 
+    items = text.split(",")
+    if any(not x.strip() for x in items):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} has an empty item; give numbers separated by single commas (e.g. 1,0,2)"
+        )
     try:
-        return [float(x) for x in text.split(",") if x.strip()]
+        return [float(x) for x in items]
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"{text!r} is not a comma-separated list of numbers (e.g. -0.11,0.5,0.21)"

@@ -210,16 +210,18 @@ def test_traces_wanted_reruns_cells_stored_without_them(tmp_path):
 
 
 def test_a_failed_cell_is_recorded_the_others_finish_and_a_rerun_retries_it(tmp_path):
-    # the third start does not fit the plant's 2 knobs: build() raises in the cell
-    sw = Sweep(base={**BASE, "episodes": 1}, cells=[{}, {"theta0": [0.0, 0.0, 0.0]}, {"seed": 5}])
+    # the second cell's filter refuses its max_step: build() raises in the cell (a bad
+    # theta0 would be refused up front, before anything runs)
+    bad = {"filter": "qp", "filter_options.max_step": -1.0}
+    sw = Sweep(base={**BASE, "episodes": 1}, cells=[{}, bad, {"seed": 5}])
     out = tmp_path / "s"
     res = run_sweep(sw, out, processes=1)
     assert (res.done, res.failed) == (2, 1)
     ds = res.dataset
     assert list(ds["status"].values) == ["done", "failed", "done"]
-    assert "theta0" in ds["error"].values[1] and math.isnan(ds["J_end"].values[1, 0])
+    assert "max_step" in ds["error"].values[1] and math.isnan(ds["J_end"].values[1, 0])
     info = json.loads((out / "failed" / f"{res.cells[1].key}.json").read_text())
-    assert "theta0" in info["error"] and "Traceback" in info["traceback"]
+    assert "max_step" in info["error"] and "Traceback" in info["traceback"]
     assert run_sweep(sw, out, processes=1).ran == 1
 
 
@@ -231,7 +233,44 @@ def test_a_run_that_stops_on_an_error_is_kept_as_stopped(tmp_path):
     assert list(ds["status"].values) == ["done", "stopped"]
     assert "BoundsError" in ds["error"].values[1]
     assert 0 < ds["n_steps"].values[1] < 400 and np.isfinite(ds["J_end"].values[1]).all()
-    assert run_sweep(sw, tmp_path / "s", processes=1).ran == 0
+    # the stopped cell is listed under failed/ and runs again; the done one does not
+    assert (tmp_path / "s" / "failed" / f"{res.cells[1].key}.json").exists()
+    assert run_sweep(sw, tmp_path / "s", processes=1).ran == 1
+
+
+def test_cli_sweep_with_a_cell_stopped_on_an_error_exits_1(tmp_path, capsys):
+    # issue 22 item 14: a = 1e9 sends θ̂ out of bounds at once; the sweep must not exit 0
+    f = write(
+        tmp_path / "s.toml",
+        '[base]\nplant = "quadratic"\nsteps = 60\n[grid]\n"params.a" = [0.05, 1e9]\n',
+    )
+    rc = main(["sweep", str(f), "--out", str(tmp_path / "o"), "--processes", "1", "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "1 stopped on an error" in out
+
+
+def test_a_grid_theta0_of_the_wrong_length_is_refused_before_anything_runs():
+    # issue 22 item 14: it failed only at run time, though a bad c is refused up front
+    sw = Sweep(base={**BASE, "episodes": 1}, grid={"theta0": [[0.0, 0.0], [0.0, 0.0, 0.0]]})
+    with pytest.raises(ConfigError, match=r"cell 1 \(theta0=\[0.0, 0.0, 0.0\]\).*shape"):
+        sw.expand()
+
+
+def test_a_cell_whose_run_records_an_interruption_is_failed_and_retried(monkeypatch):
+    # issue 19: the runner records "interrupted (SIGINT)", never the bare "interrupted"
+    from cbf_tune.sweep import engine
+
+    real = engine.run
+
+    def interrupted(config, **kw):
+        rec = real(config, **kw)
+        rec.meta["stop_reason"] = "interrupted (SIGINT)"
+        rec.meta["error"] = "interrupted by SIGINT at step 3"
+        return rec
+
+    monkeypatch.setattr(engine, "run", interrupted)
+    out = engine.run_cell("k", {**BASE, "steps": 5}, False)
+    assert out.status == "failed" and "SIGINT" in out.error
 
 
 # --------------------------------------------------------------- CLI, plot

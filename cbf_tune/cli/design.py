@@ -199,6 +199,9 @@ def _model_design(args: argparse.Namespace) -> Any:
         plant, scale=args.scale, J_scale=args.J_scale or 1.0, h_scale=args.h_scale or 1.0
     )
     newton_h0 = "per-start" if th0.shape[0] == 1 else "mean"  # one hessian0 in the file
+    print(f"designing {args.algo} gains for {plant.name!r} from its model at {th0.shape[0]} "
+          f"start(s): IPOPT's optimum, then the averaged loop's path (this can take a few "
+          f"minutes for a large plant)...", file=sys.stderr, flush=True)  # fmt: skip
     spread = None
     if rc.start == "random" and args.theta0 is None:  # 400 more starts, another seed
         spread = starts(plant, dataclasses.replace(rc, episodes=400, seed=rc.seed + 104729))
@@ -396,7 +399,9 @@ def _drift_design(args: argparse.Namespace) -> int:
 def cmd_design(args: argparse.Namespace) -> int:
     """``cbf-tune design``: print the margin table, write the gain file (module docstring)."""
     from ..files import write_text_atomic
+    from .checks import check_design_args
 
+    check_design_args(args)  # before a plant is built or a machine connected
     if args.drift_rate is not None:
         return _drift_design(args)
     out = _check_out(args.out, args.overwrite)

@@ -15,6 +15,7 @@ import sys
 import tempfile
 import tomllib
 from collections.abc import Mapping, Sequence
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -92,9 +93,17 @@ def read_configs(paths: Sequence[str] | str | None) -> dict[str, Any]:
 
 def _config_from_args(args: argparse.Namespace):
     from ..runs.runner import RunConfig
+    from .checks import check_run_mapping
 
     base = read_configs(args.config)
-    base.pop("out", None)
+    toml_out = base.pop("out", None)
+    if args.out is None:  # the flag wins over the config's out, which wins over the default
+        if toml_out is not None and not isinstance(toml_out, str):
+            raise ConfigError(f"out in the config file must be a directory name, got "
+                              f"{toml_out!r:.60}")  # fmt: skip
+        args.out = toml_out or DEFAULT_OUT
+    if not str(args.out).strip():
+        raise ConfigError("--out is empty; give the directory to write the run into")
     if args.plant is not None:
         base["plant"] = args.plant
     if args.algo is not None and isinstance(base.get("es"), Mapping):
@@ -126,8 +135,12 @@ def _config_from_args(args: argparse.Namespace):
     base["filter_options"] = _table(base, "filter_options", args.filter_option, "--filter-option")
     if "plant" not in base:
         raise ConfigError("name a plant (cbf-tune run PLANT) or set plant in the config file")
+    check_run_mapping(base)
     return RunConfig.from_mapping(base)
 
+
+#: Where ``cbf-tune run`` writes without ``--out`` (or ``out`` in its config file).
+DEFAULT_OUT = "runs/latest"
 
 #: The files ``cbf-tune run`` writes into its ``--out`` directory.
 RUN_FILES = ("record.nc", "run.png", "run.pdf", "summary.txt", "config.json")
@@ -161,12 +174,15 @@ def prepare_out(out: Path, *, overwrite: bool) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from ..runs import figures
     from ..runs.runner import build, run
     from ..signals import SignalGuard
+    from .checks import check_built, check_record_memory
 
     config = _config_from_args(args)
     plant, ctrl, steps = build(config)  # validates everything before a file is touched
+    check_built(plant, ctrl, config.filter_options)
+    check_record_memory(steps, ctrl.B, plant.n, plant.m, exact=config.record_exact
+                        and plant.has_exact, force=args.force)  # fmt: skip
     out = Path(args.out)
     prepare_out(out, overwrite=args.overwrite)
     # signals that arrive after the run (while the record is written) wait for the save
@@ -174,18 +190,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress = False if args.quiet else None
         result = run(config, progress=progress, built=(plant, ctrl, steps))
         summary = result.summary(plant, optimum=plant.has_exact and result.n_episodes <= 10)
-        result.save(out / "record.nc")
-        write_text_atomic(out / "summary.txt", str(summary) + "\n")
-        write_text_atomic(out / "config.json", json.dumps(result.config, indent=2) + "\n")
-        figures.save(figures.plot_run(result), out / "run")
-    print(summary)
-    print(f"wrote {', '.join(str(out / f) for f in RUN_FILES)}")
+        if result.n_steps and not _save_run(result, summary, out):
+            return EXIT_RUN_ERROR
     signame = result.meta.get("signal")
+    if result.n_steps:
+        print(summary)
+        print(f"wrote {', '.join(str(out / f) for f in RUN_FILES)}")
     if signame is not None or guard.received is not None:
         signum = int(signal.Signals[signame]) if signame else guard.received
+        kept = "they are saved" if result.n_steps else "nothing was run or written"
         print(
             f"cbf-tune run: interrupted by {signal.Signals(signum).name} after "
-            f"{result.n_steps} completed step(s); they are saved",
+            f"{result.n_steps} completed step(s); {kept}",
             file=sys.stderr,
         )
         return 128 + signum
@@ -195,18 +211,51 @@ def cmd_run(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _save_run(result: Any, summary: Any, out: Path) -> bool:
+    """Write the run's files into ``out``; if the record cannot be written there, write it
+    to a fallback file (named in the error) so no completed step is lost. True: all written."""
+    from ..runs import figures
+
+    try:
+        result.save(out / "record.nc")
+    except RecordError as exc:
+        rescue = Path(tempfile.gettempdir()) / (
+            f"cbf-tune-rescue-{os.getpid()}-{datetime.now(UTC):%Y%m%d-%H%M%S}.nc"
+        )
+        try:
+            result.save(rescue)
+        except RecordError as again:
+            print(f"cbf-tune run: error: {exc}; the fallback failed too: {again}",
+                  file=sys.stderr)  # fmt: skip
+        else:
+            print(f"cbf-tune run: error: {exc}; the {result.n_steps} completed step(s) are "
+                  f"saved in {rescue} instead", file=sys.stderr)  # fmt: skip
+        return False
+    write_text_atomic(out / "summary.txt", str(summary) + "\n")
+    write_text_atomic(out / "config.json", json.dumps(result.config, indent=2) + "\n")
+    figures.save(figures.plot_run(result), out / "run")
+    return True
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from ..runs import figures
-    from ..runs.records import load_record
+    from ..runs.loader import load_bounded
     from ..sweep import cli as sweep_cli
     from ..sweep.store import is_sweep
 
-    if is_sweep(args.record):
+    if Path(args.record).is_dir() and is_sweep(args.record):
+        return sweep_cli.cmd_plot_sweep(args)
+    if args.out is not None and not args.out.strip():
+        raise ConfigError("--out is empty; give a file name (PNG and PDF are written)")
+    out = Path(args.out) if args.out else Path(args.record).with_suffix("")
+    if out.is_dir():  # a folder: the figure goes inside it, named after the record
+        out = out / Path(args.record).stem
+    _writable_dir(out.parent, "the folder of --out")
+    # checked, and a damaged file cannot hang the parse; a sweep.nc is told apart there too
+    res = load_bounded(args.record, other=is_sweep)
+    if res is None:
         return sweep_cli.cmd_plot_sweep(args)
     sweep_cli.check_options(args)
-    out = Path(args.out) if args.out else Path(args.record).with_suffix("")
-    _writable_dir(out.parent, "the folder of --out")
-    res = load_record(args.record)
     fig = (figures.plot_machine_run if figures.is_machine_run(res) else figures.plot_run)(res)
     files = figures.save(fig, out)
     print("wrote " + ", ".join(str(f) for f in files))
@@ -314,9 +363,9 @@ def cmd_crosscheck(args: argparse.Namespace) -> int:
     c = number("--c", args.c, positive=True, fix="c is the CBF rate > 0", error=ConfigError)
     m_plus = number("--m-plus", args.m_plus, positive=True, error=ConfigError)
     if args.record:
-        from ..runs.records import load_record
+        from ..runs.loader import load_bounded
 
-        res = load_record(args.record)
+        res = load_bounded(args.record)
         if res.G_h.shape[2] != 1:
             raise ConfigError(
                 f"{args.record} has {res.G_h.shape[2]} safety metrics; the closed form (the "
@@ -448,6 +497,34 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``cbf-tune`` command: SIGINT and SIGTERM are owned from this line to the last
+    (:mod:`cbf_tune.signals`: a signal before a run's own guard is armed is handed on to
+    it, so the run stops before its first step; one at start-up exits 128 + signal)."""
+    from ..signals import RunInterrupted, SignalGuard
+
+    guard = SignalGuard()
+    old_hook = sys.unraisablehook
+    sys.unraisablehook = _unraisable  # a library's noisy __del__ is not printed as a traceback
+    try:
+        with guard:
+            return _main(argv)
+    except RunInterrupted as exc:
+        print(f"cbf-tune: interrupted by {signal.Signals(exc.signum).name}", file=sys.stderr)
+        return 128 + exc.signum
+    except KeyboardInterrupt:
+        print("cbf-tune: interrupted", file=sys.stderr)
+        return 128 + (guard.received or signal.SIGINT)
+    finally:
+        sys.unraisablehook = old_hook
+
+
+def _unraisable(u: Any) -> None:
+    """An exception Python could not raise (in a ``__del__``, e.g. h5netcdf closing a file
+    it failed to open): logged at debug level (-vv), not printed as "Exception ignored"."""
+    log.debug("ignored %s in %r: %s", type(u.exc_value).__name__, u.object, u.exc_value)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
@@ -461,8 +538,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE  # the record given on the command line cannot be read
         return EXIT_USAGE if isinstance(exc, usage) else EXIT_RUN_ERROR
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+        raise
     except Exception as exc:  # a bug: one line here, the traceback with -vv
         log.debug("traceback", exc_info=True)
         print(

@@ -93,12 +93,22 @@ RUN_OPTIONS: tuple[tuple[tuple[str, ...], dict[str, Any]], ...] = (
             "to merge: later files replace earlier tables; flags override them)",
         ),
     ),
-    (("--out",), dict(default="runs/latest", help="output directory")),
+    (
+        ("--out",),
+        dict(help="output directory (default: out in the config file, else runs/latest)"),
+    ),
     (
         ("--overwrite",),
         dict(action="store_true", help="replace an earlier run in the --out directory"),
     ),
     (("--quiet",), dict(action="store_true", help="no progress bar")),
+    (
+        ("--force",),
+        dict(
+            action="store_true",
+            help="run even if the record's arrays would take more than half the available memory",
+        ),
+    ),
 )
 
 

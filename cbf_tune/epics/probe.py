@@ -220,6 +220,13 @@ def probe_machine(
     finally:
         m.close()
     fit = probe_fit(cfg, theta0, w)
+    if first_amplitude is not None and (s * first_amplitude > fit).any():  # refused, never clamped
+        raise ConfigError(
+            f"--probe-amplitude {first_amplitude:g} is a dither of "
+            f"{(s * first_amplitude).tolist()} [PV units] at θ₀ = {theta0.tolist()}; the "
+            f"bounds and step limits allow at most "
+            f"{fit.tolist()}: give at most {float(np.min(fit / s)):.4g} (nothing was written)"
+        )
     if first_amplitude is not None:
         a1 = np.minimum(s * first_amplitude, fit)
     elif own_dither:
