@@ -263,18 +263,9 @@ def _dip_raw(args: argparse.Namespace, sc: Any) -> float:
 
 def _machine_raw(paths: list[str]) -> dict[str, Any]:
     """The merged TOML of machine config files (as :func:`~cbf_tune.epics.load_config`)."""
-    import tomllib
+    from ..epics.config import merged_toml
 
-    raw: dict[str, Any] = {}
-    for p in map(Path, paths):
-        try:
-            with open(p, "rb") as f:
-                raw.update(tomllib.load(f))
-        except OSError as exc:
-            raise ConfigError(f"cannot read config {p}: {exc.strerror or exc}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p} is not valid TOML: {exc}") from exc
-    return raw
+    return merged_toml(paths)
 
 
 def _load_for_probe(args: argparse.Namespace) -> tuple[Any, bool]:

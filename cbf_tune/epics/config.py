@@ -95,6 +95,7 @@ __all__ = [
     "ParameterSpec",
     "config_from_record",
     "load_config",
+    "merged_toml",
     "parse_config",
 ]
 
@@ -469,6 +470,18 @@ def load_config(path: str | os.PathLike | Sequence[str | os.PathLike]) -> Machin
         A file cannot be read, is not TOML, or the result fails validation.
     """
     paths = [path] if isinstance(path, str | os.PathLike) else list(path)
+    return parse_config(merged_toml(paths), source=" + ".join(str(p) for p in paths))
+
+
+def merged_toml(paths: Sequence[str | os.PathLike]) -> dict[str, Any]:
+    """The top-level tables of TOML files merged in order (a later file's keys win), not
+    validated: what :func:`load_config` reads before :func:`parse_config`.
+
+    Raises
+    ------
+    ConfigError
+        A file cannot be read or is not TOML (the message names the file).
+    """
     raw: dict[str, Any] = {}
     for p in map(Path, paths):
         try:
@@ -478,7 +491,7 @@ def load_config(path: str | os.PathLike | Sequence[str | os.PathLike]) -> Machin
             raise ConfigError(f"cannot read config {p}: {exc.strerror or exc}") from exc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p} is not valid TOML: {exc}") from exc
-    return parse_config(raw, source=" + ".join(str(p) for p in paths))
+    return raw
 
 
 def config_from_record(record: Mapping[str, Any]) -> MachineConfig:
