@@ -104,6 +104,36 @@ def test_every_relative_import_names_a_module_that_exists():
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.ImportFrom) and node.level and node.module:
                 name = "." * node.level + node.module
-                if importlib.util.find_spec(name, package) is None:
+                if not _module_exists(importlib.util.resolve_name(name, package)):
                     missing.append(f"{path.relative_to(ROOT)}:{node.lineno} from {name}")
     assert not missing, "relative imports of modules that do not exist:\n" + "\n".join(missing)
+
+
+def _module_exists(name: str) -> bool:
+    """Whether module ``name`` exists, found without importing it or its packages (a
+    package such as ``cbf_tune.badger`` refuses to import without its optional extra)."""
+    import importlib.util
+
+    parts = name.split(".")
+    if parts[0] != "cbf_tune":
+        return importlib.util.find_spec(name) is not None
+    import cbf_tune.comparisons
+    import cbf_tune.plants
+
+    mapped = {  # installed as cbf_tune.plants / .comparisons from top-level folders
+        "cbf_tune.plants": pathlib.Path(cbf_tune.plants.__file__).parent,
+        "cbf_tune.comparisons": pathlib.Path(cbf_tune.comparisons.__file__).parent,
+    }
+    dirs = [str(ROOT)]
+    for i, part in enumerate(parts[1:], start=1):
+        sub = ".".join(parts[: i + 1])
+        if sub in mapped:
+            dirs = [str(mapped[sub])]
+            continue
+        found = [pathlib.Path(d) / part for d in dirs if (pathlib.Path(d) / part).is_dir()]
+        if i == len(parts) - 1:
+            return bool(found) or any((pathlib.Path(d) / f"{part}.py").is_file() for d in dirs)
+        if not found:
+            return False
+        dirs = [str(f) for f in found]
+    return True
