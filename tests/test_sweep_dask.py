@@ -137,6 +137,9 @@ def sweep_process(tmp_path) -> Iterator[callable]:
             stderr=subprocess.PIPE,
             text=True,
             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+            # a sweep that does not end is sent SIGABRT; faulthandler then prints every
+            # thread's stack into the failure message
+            env={**os.environ, "PYTHONFAULTHANDLER": "1"},
         )
         procs.append(p)
         return p
@@ -160,7 +163,12 @@ def test_rerun_after_sigint_runs_only_the_missing_cells(tmp_path, sweep_process,
     wait_for(lambda: len(cells_done(out)) >= 2 or p.poll() is not None, "2 finished cells")
     assert p.poll() is None, f"the sweep ended before SIGINT: {p.communicate()}"
     p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=DEADLINE_S)
+    try:
+        _, err = p.communicate(timeout=DEADLINE_S)
+    except subprocess.TimeoutExpired:
+        p.send_signal(signal.SIGABRT)
+        _, err = p.communicate(timeout=60)
+        pytest.fail(f"the sweep did not end within {DEADLINE_S} s of SIGINT; its stacks:\n{err}")
     assert p.returncode == 130, err
     assert "interrupted" in err and "Run the same command again" in err
     before = {q: q.stat().st_mtime_ns for q in cells_done(out)}
