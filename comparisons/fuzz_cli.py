@@ -378,7 +378,7 @@ def load_case(path: Path) -> Callable[[], int]:
 
     def call() -> int:
         from cbf_tune.errors import RecordError
-        from cbf_tune.runs.loader import load_bounded
+        from cbf_tune.runs.bounded import load_bounded
 
         sys.unraisablehook = lambda u: None  # judged by what it raises, not by __del__ noise
         try:

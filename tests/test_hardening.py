@@ -156,7 +156,7 @@ def test_a_record_whose_parse_does_not_end_is_refused_after_the_time_bound(nc_re
     import time
 
     from cbf_tune.errors import RecordError
-    from cbf_tune.runs.loader import load_bounded
+    from cbf_tune.runs.bounded import load_bounded
 
     monkeypatch.setattr(RunResult, "load", classmethod(lambda cls, p: time.sleep(3600)))
     with pytest.raises(RecordError, match="took longer than 1 s"):

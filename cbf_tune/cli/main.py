@@ -239,7 +239,7 @@ def _save_run(result: Any, summary: Any, out: Path) -> bool:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from ..runs import figures
-    from ..runs.loader import load_bounded
+    from ..runs.bounded import load_bounded
     from ..sweep import cli as sweep_cli
     from ..sweep.store import is_sweep
 
@@ -363,7 +363,7 @@ def cmd_crosscheck(args: argparse.Namespace) -> int:
     c = number("--c", args.c, positive=True, fix="c is the CBF rate > 0", error=ConfigError)
     m_plus = number("--m-plus", args.m_plus, positive=True, error=ConfigError)
     if args.record:
-        from ..runs.loader import load_bounded
+        from ..runs.bounded import load_bounded
 
         res = load_bounded(args.record)
         if res.G_h.shape[2] != 1:

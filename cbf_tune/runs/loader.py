@@ -7,9 +7,9 @@ file is a :class:`~cbf_tune.errors.RecordError` naming the file (and, for a jour
 line), never an internal error, a silently wrong record, or a hang:
 
 * **size and time bounds**: a file above :data:`MAX_BYTES` is refused unread; a NetCDF
-  parse can run in a child process (:func:`load_bounded`, used by the CLI) that is killed
-  after ``timeout`` seconds (a damaged HDF5 file can send the parser into a CPU-bound
-  loop, which no in-process timer can interrupt);
+  parse can run in a child process (:func:`cbf_tune.runs.bounded.load_bounded`, used by
+  the CLI) that is killed after ``timeout`` seconds (a damaged HDF5 file can send the
+  parser into a CPU-bound loop, which no in-process timer can interrupt);
 * **depth**: a JSON value nested deeper than :data:`MAX_DEPTH` is refused;
 * **schema and types** (journals): every step line has ``theta`` (n numbers), ``J`` (a
   number), ``h`` (m numbers) and ``t`` (a number), all finite; ``step``, where given, is an
@@ -23,7 +23,6 @@ line), never an internal error, a silently wrong record, or a hang:
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -40,7 +39,6 @@ __all__ = [
     "check_depth",
     "check_journal",
     "check_result",
-    "load_bounded",
 ]
 
 #: The largest record or journal file read [bytes] (4 GiB).
@@ -157,61 +155,3 @@ def check_result(res: Any, path: str | os.PathLike) -> None:
         raise RecordError(f"{path}: theta_hat holds inf (θ̂ is finite, or NaN: not recorded)")
     if not isinstance(res.config, Mapping) or not isinstance(res.meta, Mapping):
         raise RecordError(f"{path}: its config and meta must be tables")
-
-
-def _child(path: str, conn: Any, other: Any) -> None:  # pragma: no cover - in the child
-    from .records import load_record
-
-    try:
-        if other is not None and other(path):
-            conn.send(("other", None))
-            return
-        conn.send(("ok", load_record(path)))
-    except RecordError as exc:
-        conn.send(("error", str(exc)))
-    except BaseException as exc:
-        conn.send(("error", f"cannot read record {path}: {type(exc).__name__}: {exc}"))
-    finally:
-        conn.close()
-
-
-def load_bounded(path: str | os.PathLike, *, timeout: float = 120.0, other: Any = None) -> Any:
-    """:func:`~cbf_tune.runs.records.load_record` under a time bound: a NetCDF record is
-    parsed in a child process (forked, so nothing is imported again) that is killed after
-    ``timeout`` seconds; a journal (pure Python, linear in its size) is read here.
-
-    ``other``: a test ``other(path) -> bool`` run first in the child (``cbf-tune plot``:
-    "is it a sweep?"); if it holds, None is returned and nothing is loaded.
-
-    The bound is generous: the library's largest records parse in seconds, and a parse
-    that runs for minutes is a damaged file's loop, not a slow disk.
-    """
-    from .records import load_record
-
-    path = Path(path)
-    if path.suffix == ".jsonl" or "fork" not in multiprocessing.get_all_start_methods():
-        return None if other is not None and other(path) else load_record(path)
-    check_size(path)
-    ctx = multiprocessing.get_context("fork")
-    recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(str(path), send, other), daemon=True)
-    proc.start()
-    send.close()
-    try:
-        if not recv.poll(timeout):
-            raise RecordError(
-                f"{path}: reading it took longer than {timeout:g} s (a damaged HDF5 file "
-                f"can make the parser loop); it is not read"
-            )
-        try:
-            status, value = recv.recv()
-        except (EOFError, OSError) as exc:
-            raise RecordError(f"cannot read record {path}: the reader died ({exc})") from exc
-    finally:
-        if proc.is_alive():
-            proc.kill()
-        proc.join(timeout=10)
-        recv.close()
-    if status == "error":
-        raise RecordError(value)
-    return value
