@@ -338,6 +338,10 @@ class PlantIOC:
         self._log_line(
             {"t": time.time(), "pv": pv, "value": v, "accepted": accepted, "reason": reason}
         )
+        self._post_counts()
+
+    def _post_counts(self) -> None:
+        """Publish WRITES and REJECTS after a put (Channel Access: as an asyncio task)."""
         task = asyncio.get_running_loop().create_task(self._publish_counts())
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)

@@ -134,16 +134,8 @@ class PVAPlantIOC(PlantIOC):
         return db
 
     # ------------------------------------------------------------- the puts
-    def _log_write(self, pv: str, value: float, accepted: bool, reason: str) -> None:
-        if accepted:
-            self.writes += 1
-        else:
-            self.rejects += 1
-            log.warning("rejected put %s = %r: %s", pv, value, reason)
-        v = value if math.isfinite(value) else str(value)
-        self._log_line(
-            {"t": time.time(), "pv": pv, "value": v, "accepted": accepted, "reason": reason}
-        )
+    def _post_counts(self) -> None:
+        """Publish WRITES and REJECTS after a put (PVAccess: posted to the shared PVs)."""
         self._writes_pv.post(self.writes, timestamp=time.time())
         self._rejects_pv.post(self.rejects, timestamp=time.time())
 
